@@ -1,0 +1,458 @@
+"""The hexapod model: a frozen :class:`Geometry`, its parameter names and groups, pack and unpack.
+
+Frames and units
+----------------
+* Base joints ``F_i`` (``base_joints``) and sensor targets ``T_j`` (``sensor_base_points``) are in the
+  base frame; platform joints ``m_i`` (``platform_joints``) and sensor points ``s_j``
+  (``sensor_platform_points``) are in the platform frame, which coincides with the base frame at the
+  zero pose.
+* Limb ``i`` has length ``o_i + scale_i * l_i`` (offset, encoder scale, encoder reading).
+* All lengths are in ``units`` (``"mm"``, ``"m"`` or ``"um"``); angles are radians in memory.
+
+Parameters
+----------
+Every calibratable quantity has a name (``limb3.base.x``, ``limb3.platform.z``, ``limb3.offset``,
+``limb2.scale``, ``bb1.platform.y``, ``bb1.base.x``, ``mocap.frame.gamma``, ``mocap.tool.z``,
+``lt.point.y``) and belongs to a group (``base``, ``platform``, ``offsets``, ``scale``, ``sensors``,
+``targets``, ``tracker-frames``, ``tracker-tools``). :func:`parameter_layout` lists them in one fixed
+order; :func:`pack` and :func:`unpack` move between a geometry and a flat vector of any subset of
+groups.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+
+from .errors import GeometryError, UsageError
+
+__all__ = [
+    "GROUPS",
+    "LENGTH_UNITS",
+    "Geometry",
+    "ParameterLayout",
+    "Tracker",
+    "degeneracy_warnings",
+    "pack",
+    "parameter_layout",
+    "parse_groups",
+    "unpack",
+]
+
+#: Millimetres per unit of each accepted length unit.
+LENGTH_UNITS = {"mm": 1.0, "m": 1000.0, "um": 0.001}
+
+#: Parameter groups, in the order they appear in a parameter vector.
+GROUPS = ("base", "platform", "offsets", "scale", "sensors", "targets", "tracker-frames", "tracker-tools")
+
+_AXES = ("x", "y", "z")
+_POSE_AXES = ("x", "y", "z", "alpha", "beta", "gamma")
+LIMBS = 6
+
+
+def _array(value, shape: tuple[int, ...], what: str) -> np.ndarray:
+    """A read-only float copy of ``value`` with the given shape, or a GeometryError naming ``what``."""
+    try:
+        array = np.array(value, dtype=float)
+    except (TypeError, ValueError) as error:
+        raise GeometryError(f"{what}: expected numbers, got {value!r}") from error
+    if array.shape != shape:
+        raise GeometryError(f"{what}: expected shape {shape}, got {array.shape}")
+    bad = np.argwhere(~np.isfinite(array))
+    if bad.size:
+        raise GeometryError(f"{what}: non-finite value at index {tuple(int(i) for i in bad[0])}")
+    array.flags.writeable = False
+    return array
+
+
+@dataclass(frozen=True, eq=False)
+class Tracker:
+    """An instrument that measures the platform's pose (``kind="pose"``) or one platform point.
+
+    Attributes
+    ----------
+    name : str
+        Unique among sensors and trackers; data columns are ``name.x`` etc.
+    kind : {"pose", "point"}
+    frame : numpy.ndarray, shape (6,)
+        The tracker's frame in the base frame, ``(x, y, z, alpha, beta, gamma)``, lengths in the
+        geometry's units, angles in radians.
+    tool : numpy.ndarray, shape (6,) or (3,)
+        For a pose tracker the measured body frame in the platform frame (a pose, as ``frame``);
+        for a point tracker the measured point in the platform frame.
+    sigma : tuple of float, optional
+        Reading noise: ``(position,)`` for a point tracker, ``(position, orientation_rad)`` for a pose
+        tracker. ``None`` when the geometry file states none.
+    """
+
+    name: str
+    kind: str
+    frame: np.ndarray
+    tool: np.ndarray
+    sigma: tuple[float, ...] | None = None
+
+    def __post_init__(self):
+        where = f"tracker {self.name!r}"
+        if not isinstance(self.name, str) or not self.name:
+            raise GeometryError(f"{where}: name must be a non-empty string")
+        if self.kind not in ("pose", "point"):
+            raise GeometryError(f"{where}: kind must be 'pose' or 'point', got {self.kind!r}")
+        object.__setattr__(self, "frame", _array(self.frame, (6,), f"{where} frame"))
+        tool_shape = (6,) if self.kind == "pose" else (3,)
+        tool_name = "tool" if self.kind == "pose" else "point"
+        object.__setattr__(self, "tool", _array(self.tool, tool_shape, f"{where} {tool_name}"))
+        if self.sigma is not None:
+            sigma = tuple(float(s) for s in np.atleast_1d(self.sigma))
+            expected = 2 if self.kind == "pose" else 1
+            if len(sigma) != expected or not all(np.isfinite(s) and s > 0 for s in sigma):
+                raise GeometryError(f"{where} sigma: expected {expected} positive number(s), got {sigma}")
+            object.__setattr__(self, "sigma", sigma)
+
+    @property
+    def readings_per_pose(self) -> int:
+        """Number of scalar residuals per pose: 6 for a pose tracker, 3 for a point tracker."""
+        return 6 if self.kind == "pose" else 3
+
+
+@dataclass(frozen=True, eq=False)
+class Geometry:
+    """A Gough-Stewart hexapod with its distance sensors and trackers.
+
+    Attributes
+    ----------
+    base_joints : numpy.ndarray, shape (6, 3)
+        ``F_i``, base frame.
+    platform_joints : numpy.ndarray, shape (6, 3)
+        ``m_i``, platform frame.
+    offsets : numpy.ndarray, shape (6,)
+        ``o_i``: the limb length when the encoder reads 0.
+    sensor_names : tuple of str, length n_r
+    sensor_platform_points : numpy.ndarray, shape (n_r, 3)
+        ``s_j``, platform frame.
+    sensor_base_points : numpy.ndarray, shape (n_r, 3)
+        ``t_j`` (targets), base frame.
+    encoder_scale : numpy.ndarray, shape (6,)
+        Length units per encoder unit (1 when encoders read lengths).
+    strokes : numpy.ndarray, shape (6, 2)
+        Encoder range ``[min, max]`` per limb, NaN where unknown.
+    trackers : tuple of Tracker
+    units : {"mm", "m", "um"}
+    name : str
+    encoder_sigma : float or None
+        Encoder noise in length units, if stated.
+    sensor_sigmas : numpy.ndarray, shape (n_r,)
+        Distance-sensor noise in length units, NaN where not stated.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> angles = np.radians(np.arange(6) * 60.0)
+    >>> ring = np.stack([np.cos(angles), np.sin(angles), np.zeros(6)], axis=1)
+    >>> geometry = Geometry(base_joints=200 * ring, platform_joints=100 * ring + [0, 0, 150],
+    ...                     offsets=np.full(6, 150.0), sensor_names=("bb1",),
+    ...                     sensor_platform_points=[[0, 0, 150]], sensor_base_points=[[0, 0, 0]])
+    >>> geometry.sensor_count
+    1
+    """
+
+    base_joints: np.ndarray
+    platform_joints: np.ndarray
+    offsets: np.ndarray
+    sensor_names: tuple[str, ...] = ()
+    sensor_platform_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    sensor_base_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    encoder_scale: np.ndarray | None = None
+    strokes: np.ndarray | None = None
+    trackers: tuple[Tracker, ...] = ()
+    units: str = "mm"
+    name: str = ""
+    encoder_sigma: float | None = None
+    sensor_sigmas: np.ndarray | None = None
+
+    def __post_init__(self):
+        setter = object.__setattr__
+        setter(self, "base_joints", _array(self.base_joints, (LIMBS, 3), "base joints"))
+        setter(self, "platform_joints", _array(self.platform_joints, (LIMBS, 3), "platform joints"))
+        setter(self, "offsets", _array(self.offsets, (LIMBS,), "offsets"))
+        names = tuple(self.sensor_names)
+        if not all(isinstance(n, str) and n for n in names):
+            raise GeometryError(f"sensor names must be non-empty strings, got {names}")
+        setter(self, "sensor_names", names)
+        count = len(names)
+        setter(self, "sensor_platform_points",
+               _array(self.sensor_platform_points, (count, 3), "sensor platform points"))
+        setter(self, "sensor_base_points", _array(self.sensor_base_points, (count, 3), "sensor base points"))
+        scale = np.ones(LIMBS) if self.encoder_scale is None else self.encoder_scale
+        setter(self, "encoder_scale", _array(scale, (LIMBS,), "encoder scale"))
+        if np.any(self.encoder_scale == 0):
+            raise GeometryError("encoder scale: limb %d has scale 0" % (np.argmin(np.abs(self.encoder_scale)) + 1))
+        strokes = np.full((LIMBS, 2), np.nan) if self.strokes is None else np.array(self.strokes, dtype=float)
+        if strokes.shape != (LIMBS, 2):
+            raise GeometryError(f"strokes: expected shape (6, 2), got {strokes.shape}")
+        for limb, (low, high) in enumerate(strokes, start=1):
+            if np.isnan(low) != np.isnan(high) or np.isinf(low) or np.isinf(high) or low >= high:
+                raise GeometryError(f"limb {limb} stroke: expected [min, max] with min < max, got {[low, high]}")
+        strokes.flags.writeable = False
+        setter(self, "strokes", strokes)
+        trackers = tuple(self.trackers)
+        if not all(isinstance(t, Tracker) for t in trackers):
+            raise GeometryError("trackers must be Tracker objects")
+        setter(self, "trackers", trackers)
+        instrument_names = names + tuple(t.name for t in trackers)
+        duplicates = sorted({n for n in instrument_names if instrument_names.count(n) > 1})
+        if duplicates:
+            raise GeometryError(f"sensor and tracker names must be unique; repeated: {', '.join(duplicates)}")
+        if not instrument_names:
+            raise GeometryError("a geometry needs at least one distance sensor or tracker")
+        if self.units not in LENGTH_UNITS:
+            raise GeometryError(f"units: expected one of {', '.join(LENGTH_UNITS)}, got {self.units!r}")
+        if self.encoder_sigma is not None:
+            sigma = float(self.encoder_sigma)
+            if not (np.isfinite(sigma) and sigma > 0):
+                raise GeometryError(f"encoder sigma: expected a positive number, got {self.encoder_sigma!r}")
+            setter(self, "encoder_sigma", sigma)
+        sigmas = np.full(count, np.nan) if self.sensor_sigmas is None else np.array(self.sensor_sigmas, float)
+        if sigmas.shape != (count,) or np.any(sigmas[~np.isnan(sigmas)] <= 0):
+            raise GeometryError(f"sensor sigmas: expected {count} positive numbers or NaN, got {sigmas}")
+        sigmas.flags.writeable = False
+        setter(self, "sensor_sigmas", sigmas)
+
+    @property
+    def sensor_count(self) -> int:
+        """Number of distance sensors ``n_r``."""
+        return len(self.sensor_names)
+
+    @property
+    def millimetres_per_unit(self) -> float:
+        """How many millimetres one length unit of this geometry is."""
+        return LENGTH_UNITS[self.units]
+
+    @property
+    def size(self) -> float:
+        """A characteristic length of the robot (largest joint distance from the origin), in its units."""
+        points = np.concatenate([self.base_joints, self.platform_joints])
+        return float(np.max(np.linalg.norm(points, axis=1)))
+
+    def replace(self, **changes) -> Geometry:
+        """A copy with some attributes replaced (validated like a new geometry)."""
+        return dataclasses.replace(self, **changes)
+
+    @cached_property
+    def layout(self) -> ParameterLayout:
+        """The names and groups of every calibratable parameter of this geometry."""
+        return parameter_layout(self)
+
+
+@dataclass(frozen=True)
+class ParameterLayout:
+    """Names and groups of the parameters of one geometry, in vector order.
+
+    Attributes
+    ----------
+    names : tuple of str
+    groups : tuple of str
+        The group of each parameter.
+    """
+
+    names: tuple[str, ...]
+    groups: tuple[str, ...]
+
+    def indices(self, groups: Iterable[str]) -> np.ndarray:
+        """Positions (in the full vector) of the parameters of ``groups``, in vector order."""
+        wanted = set(parse_groups(groups))
+        return np.array([k for k, g in enumerate(self.groups) if g in wanted], dtype=int)
+
+    def index(self, name: str) -> int:
+        """Position of one parameter in the full vector."""
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise UsageError(f"unknown parameter {name!r}") from None
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+
+def parse_groups(groups: str | Iterable[str]) -> tuple[str, ...]:
+    """Validate parameter groups, given as ``"base,platform"`` or as a sequence; canonical order.
+
+    Examples
+    --------
+    >>> parse_groups("platform, base")
+    ('base', 'platform')
+    """
+    if isinstance(groups, str):
+        groups = [g.strip() for g in groups.split(",") if g.strip()]
+    groups = list(groups)
+    unknown = [g for g in groups if g not in GROUPS]
+    if unknown:
+        raise UsageError(f"unknown parameter group {unknown[0]!r}; expected some of {', '.join(GROUPS)}")
+    if not groups:
+        raise UsageError(f"no parameter group given; expected some of {', '.join(GROUPS)}")
+    return tuple(g for g in GROUPS if g in groups)
+
+
+def parameter_layout(geometry: Geometry) -> ParameterLayout:
+    """Every parameter of ``geometry`` in vector order, with its group.
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry
+    >>> layout = parameter_layout(example_geometry())
+    >>> layout.names[:4]
+    ('limb1.base.x', 'limb1.base.y', 'limb1.base.z', 'limb2.base.x')
+    """
+    entries: list[tuple[str, str]] = []
+    limbs = range(1, LIMBS + 1)
+    entries += [(f"limb{i}.base.{a}", "base") for i in limbs for a in _AXES]
+    entries += [(f"limb{i}.platform.{a}", "platform") for i in limbs for a in _AXES]
+    entries += [(f"limb{i}.offset", "offsets") for i in limbs]
+    entries += [(f"limb{i}.scale", "scale") for i in limbs]
+    entries += [(f"{n}.platform.{a}", "sensors") for n in geometry.sensor_names for a in _AXES]
+    entries += [(f"{n}.base.{a}", "targets") for n in geometry.sensor_names for a in _AXES]
+    entries += [(f"{t.name}.frame.{a}", "tracker-frames") for t in geometry.trackers for a in _POSE_AXES]
+    for tracker in geometry.trackers:
+        if tracker.kind == "pose":
+            entries += [(f"{tracker.name}.tool.{a}", "tracker-tools") for a in _POSE_AXES]
+        else:
+            entries += [(f"{tracker.name}.point.{a}", "tracker-tools") for a in _AXES]
+    names, groups = zip(*entries, strict=True)
+    return ParameterLayout(names=names, groups=groups)
+
+
+def _full_vector(geometry: Geometry) -> np.ndarray:
+    parts = [
+        geometry.base_joints.ravel(),
+        geometry.platform_joints.ravel(),
+        geometry.offsets,
+        geometry.encoder_scale,
+        geometry.sensor_platform_points.ravel(),
+        geometry.sensor_base_points.ravel(),
+        *[t.frame for t in geometry.trackers],
+        *[t.tool for t in geometry.trackers],
+    ]
+    return np.concatenate(parts)
+
+
+def pack(geometry: Geometry, groups: str | Iterable[str] | None = None) -> np.ndarray:
+    """The parameters of ``groups`` (all when None) as one flat vector, in layout order.
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry
+    >>> pack(example_geometry(), "base,offsets").shape
+    (24,)
+    """
+    full = _full_vector(geometry)
+    if groups is None:
+        return full
+    return full[geometry.layout.indices(groups)]
+
+
+def unpack(geometry: Geometry, values, groups: str | Iterable[str] | None = None) -> Geometry:
+    """A copy of ``geometry`` whose parameters of ``groups`` (all when None) are taken from ``values``.
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry
+    >>> g = example_geometry()
+    >>> bool(np.all(pack(unpack(g, pack(g, "base") + 1.0, "base"), "base") == pack(g, "base") + 1.0))
+    True
+    """
+    full = _full_vector(geometry).copy()
+    index = np.arange(full.size) if groups is None else geometry.layout.indices(groups)
+    values = np.asarray(values, dtype=float)
+    if values.shape != index.shape:
+        raise UsageError(f"parameter vector: expected {index.size} values, got shape {values.shape}")
+    full[index] = values
+    n_r = geometry.sensor_count
+    cursor = 0
+
+    def take(count: int) -> np.ndarray:
+        nonlocal cursor
+        part = full[cursor:cursor + count]
+        cursor += count
+        return part
+
+    base = take(18).reshape(LIMBS, 3)
+    platform = take(18).reshape(LIMBS, 3)
+    offsets = take(LIMBS)
+    scale = take(LIMBS)
+    sensor_points = take(3 * n_r).reshape(n_r, 3)
+    target_points = take(3 * n_r).reshape(n_r, 3)
+    frames = [take(6) for _ in geometry.trackers]
+    tools = [take(t.tool.size) for t in geometry.trackers]
+    trackers = tuple(dataclasses.replace(t, frame=f, tool=u)
+                     for t, f, u in zip(geometry.trackers, frames, tools, strict=True))
+    return geometry.replace(base_joints=base, platform_joints=platform, offsets=offsets,
+                            encoder_scale=scale, sensor_platform_points=sensor_points,
+                            sensor_base_points=target_points, trackers=trackers)
+
+
+def _coincident_pairs(points: np.ndarray, tolerance: float) -> list[tuple[int, int]]:
+    distances = np.linalg.norm(points[:, None, :] - points[None, :, :], axis=-1)
+    rows, cols = np.nonzero(np.triu(distances <= tolerance, k=1))
+    return list(zip(rows.tolist(), cols.tolist(), strict=True))
+
+
+def _is_collinear(points: np.ndarray, tolerance: float) -> bool:
+    centred = points - points.mean(axis=0)
+    singular = np.linalg.svd(centred, compute_uv=False)
+    return len(points) >= 3 and singular.size > 1 and singular[1] <= tolerance
+
+
+def degeneracy_warnings(geometry: Geometry, relative_tolerance: float = 1e-6) -> list[str]:
+    """Layouts that make kinematics or calibration ill-posed, as human-readable warnings.
+
+    A rough start estimate may have them (calibration by the ``ml`` method still works from it); a
+    calibrated geometry should not.
+
+    Parameters
+    ----------
+    geometry : Geometry
+    relative_tolerance : float
+        Two points closer than this times ``geometry.size`` count as coincident.
+
+    Returns
+    -------
+    list of str
+        Empty when nothing is degenerate.
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry
+    >>> g = example_geometry()
+    >>> degeneracy_warnings(g)
+    []
+    >>> base = g.base_joints.copy(); base[1] = base[0]
+    >>> degeneracy_warnings(g.replace(base_joints=base))
+    ['base joints of limbs 1 and 2 coincide']
+    """
+    tolerance = relative_tolerance * geometry.size
+    warnings = []
+    for label, points, what in (("base joints", geometry.base_joints, "limbs"),
+                                ("platform joints", geometry.platform_joints, "limbs")):
+        pairs = _coincident_pairs(points, tolerance)
+        warnings += [f"{label} of {what} {i + 1} and {j + 1} coincide" for i, j in pairs]
+        if not pairs and _is_collinear(points, tolerance):
+            warnings.append(f"all six {label} lie on one line")
+    legs = np.linalg.norm(geometry.platform_joints - geometry.base_joints, axis=1)
+    warnings += [f"limb {i + 1}: base and platform joints coincide at the zero pose"
+                 for i in np.flatnonzero(legs <= tolerance)]
+    names = geometry.sensor_names
+    for label, points in (("targets", geometry.sensor_base_points),
+                          ("sensor points", geometry.sensor_platform_points)):
+        pairs = _coincident_pairs(points, tolerance)
+        warnings += [f"{label} of sensors {names[i]} and {names[j]} coincide" for i, j in pairs]
+        if not pairs and _is_collinear(points, tolerance):
+            warnings.append(f"all {label} lie on one line")
+    return warnings
+
+
+def strokes_known(geometry: Geometry) -> np.ndarray:
+    """Boolean mask (6,) of limbs whose stroke is known."""
+    return ~np.isnan(geometry.strokes[:, 0])
