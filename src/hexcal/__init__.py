@@ -2,6 +2,18 @@
 
 from .errors import DataError, GeometryError, HexcalError, UsageError
 from .geometry import GROUPS, Geometry, Tracker, degeneracy_warnings, pack, parameter_layout, unpack
+from .io import (
+    check_outputs,
+    geometry_from_dict,
+    geometry_to_dict,
+    load_geometry,
+    load_measurements,
+    save_geometry,
+    save_measurements,
+    write_bytes_atomic,
+    write_json,
+    write_text_atomic,
+)
 from .kinematics import (
     FKResult,
     FKStatus,
@@ -27,14 +39,24 @@ __all__ = [
     "Measurements",
     "Tracker",
     "UsageError",
+    "check_outputs",
     "degeneracy_warnings",
     "encoder_readings",
     "forward_kinematics",
+    "geometry_from_dict",
+    "geometry_to_dict",
     "leg_jacobian",
     "leg_lengths",
+    "load_geometry",
+    "load_measurements",
     "pack",
     "parameter_layout",
+    "save_geometry",
+    "save_measurements",
     "sensor_distances",
     "sensor_jacobian",
     "unpack",
+    "write_bytes_atomic",
+    "write_json",
+    "write_text_atomic",
 ]

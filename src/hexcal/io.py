@@ -1,0 +1,746 @@
+"""File formats and their validation: geometry files, measurement files, JSON outputs. No math.
+
+Geometry files (TOML, or the same structure as JSON)
+----------------------------------------------------
+``units`` (required: a wrong unit would silently ruin a calibration), ``name`` (optional), exactly six
+``[[limb]]`` tables (``base``, ``platform``: 3 numbers; ``offset``: a number; optional ``stroke``:
+``[min, max]``), ``[[sensor]]`` tables (``name``, ``platform``, ``base``, optional ``sigma``), an optional
+``[encoder]`` table (``scale``: 6 numbers, ``sigma``) and ``[[tracker]]`` tables (``name``, ``kind`` =
+``"pose"`` | ``"point"``, ``frame``: 6 numbers, ``tool`` (pose: 6 numbers) or ``point`` (point: 3
+numbers), optional ``sigma``: ``[length, degrees]`` for a pose tracker, ``length`` or ``[length]`` for a
+point tracker). Reading is strict: an unknown or missing key, a wrong count, a non-number (TOML
+``true`` is not a number) is a :class:`~hexcal.errors.GeometryError` naming the file, table and key.
+
+Lengths are in ``units`` everywhere. Angles (tracker ``frame`` and ``tool`` orientations, the pose
+tracker's orientation sigma) are degrees in files and radians in memory.
+
+Measurement files (CSV)
+-----------------------
+A header row (the first line that is neither blank nor a ``#`` comment), then one row per pose:
+``l1`` .. ``l6`` (encoder readings, required), one column per distance sensor (named as in the
+geometry), optional ``pose`` (label), optional true pose ``x, y, z, alpha_deg, beta_deg, gamma_deg``
+(degrees in the file, radians in :attr:`Measurements.true_poses`), and per tracker ``name.x, name.y,
+name.z`` plus, for a pose tracker, ``name.qx, name.qy, name.qz, name.qw`` (unit quaternion, scalar last).
+An empty or ``nan`` cell is a missing reading, except for encoders, which must be present. A tracker
+reading is all its cells or none. Other columns are ignored with one warning. Every problem is a
+:class:`~hexcal.errors.DataError` naming the file, the line (1-based, comments counted) and the column.
+
+Writing
+-------
+Every writer goes through :func:`write_bytes_atomic`: a temporary file in the target's directory, then
+``os.replace``, so an output is complete or absent. Floats are written with ``repr`` precision, so
+write -> read gives bit-identical arrays.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import logging
+import math
+import os
+import re
+import tempfile
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import tomli_w
+
+from .errors import DataError, GeometryError, UsageError
+from .geometry import LIMBS, Geometry, Tracker
+from .measurements import Measurements
+
+__all__ = [
+    "check_outputs",
+    "geometry_from_dict",
+    "geometry_to_dict",
+    "load_geometry",
+    "load_measurements",
+    "save_geometry",
+    "save_measurements",
+    "write_bytes_atomic",
+    "write_json",
+    "write_text_atomic",
+]
+
+logger = logging.getLogger("hexcal")
+
+_TOP_KEYS = ("units", "name", "limb", "sensor", "encoder", "tracker")
+_LIMB_KEYS = ("base", "platform", "offset", "stroke")
+_SENSOR_KEYS = ("name", "platform", "base", "sigma")
+_ENCODER_KEYS = ("scale", "sigma")
+_TRACKER_ANY_KEYS = ("name", "kind", "frame", "tool", "point", "sigma")
+_TRACKER_KEYS = {"pose": ("name", "kind", "frame", "tool", "sigma"),
+                 "point": ("name", "kind", "frame", "point", "sigma")}
+
+_ENCODER_COLUMNS = tuple(f"l{i}" for i in range(1, LIMBS + 1))
+_TRUE_POSE_COLUMNS = ("x", "y", "z", "alpha_deg", "beta_deg", "gamma_deg")
+_TRACKER_AXES = {"pose": ("x", "y", "z", "qx", "qy", "qz", "qw"), "point": ("x", "y", "z")}
+_RESERVED_COLUMNS = frozenset(("pose", *_ENCODER_COLUMNS, *_TRUE_POSE_COLUMNS))
+#: Instrument names become CSV column names: no separators, quotes, dots, comment marks or spaces.
+_COLUMN_NAME = re.compile(r'[^\s,".#]+')
+_QUATERNION_TOLERANCE = 1e-6
+
+
+# --------------------------------------------------------------------------------------------------
+# Reading files
+
+
+def _read_text(path, error: type[Exception]) -> str:
+    """The UTF-8 text of ``path`` (a byte-order mark is dropped), or ``error`` naming the path."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as failure:
+        raise error(f"{path}: cannot read: {failure.strerror or failure}") from None
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as failure:
+        line = data[:failure.start].count(b"\n") + 1
+        raise error(f"{path}, line {line}: not UTF-8 text ({failure.reason})") from None
+
+
+def _reject_duplicate_keys(pairs: list[tuple[str, object]]) -> dict:
+    keys = [key for key, _ in pairs]
+    repeated = next((key for key in keys if keys.count(key) > 1), None)
+    if repeated is not None:
+        raise ValueError(f"duplicate key {repeated!r}")
+    return dict(pairs)
+
+
+def _parse_json(text: str) -> object:
+    return json.loads(text, object_pairs_hook=_reject_duplicate_keys)
+
+
+def _parse_geometry_text(text: str, source: str) -> object:
+    """The parsed document: TOML for ``.toml``, JSON for ``.json``, else whichever parses."""
+    suffix = Path(source).suffix.lower()
+    parsers = {".toml": [("TOML", tomllib.loads)], ".json": [("JSON", _parse_json)]}.get(
+        suffix, [("TOML", tomllib.loads), ("JSON", _parse_json)])
+    failures = []
+    for kind, parse in parsers:
+        try:
+            return parse(text)
+        except (ValueError, RecursionError) as failure:  # TOMLDecodeError, JSONDecodeError, huge ints
+            reason = "too deeply nested" if isinstance(failure, RecursionError) else str(failure)
+            failures.append(f"invalid {kind}: {reason}")
+    raise GeometryError(f"{source}: {'; '.join(failures)}")
+
+
+# --------------------------------------------------------------------------------------------------
+# Geometry: dict <-> Geometry
+
+
+def _show(value) -> str:
+    """A short rendering of a parsed value for messages, in the file's vocabulary."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if value is None:
+        return "null"
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, str):
+        return repr(value if len(value) <= 40 else value[:40] + "...")
+    if isinstance(value, list):
+        if len(value) <= 6 and not any(isinstance(v, list | dict) for v in value):
+            return "[" + ", ".join(_show(v) for v in value) + "]"
+        return f"a list of {len(value)} values"
+    if isinstance(value, dict):
+        return "a table"
+    return f"a {type(value).__name__}"
+
+
+def _check_table(value, where: str, keys: tuple[str, ...], required: tuple[str, ...]) -> dict:
+    """``value`` if it is a table with only ``keys`` and every ``required`` key, else GeometryError."""
+    if not isinstance(value, dict):
+        raise GeometryError(f"{where}: expected a table, got {_show(value)}")
+    unknown = [key for key in value if key not in keys]
+    if unknown:
+        raise GeometryError(f"{where}: unknown key {unknown[0]!r} (expected {', '.join(keys)})")
+    missing = [key for key in required if key not in value]
+    if missing:
+        raise GeometryError(f"{where}: missing key {missing[0]!r}")
+    return value
+
+
+def _tables(data: dict, key: str, where: str) -> list:
+    """The array of tables ``[[key]]`` of the top level (empty when absent)."""
+    value = data.get(key, [])
+    if not isinstance(value, list):
+        raise GeometryError(f"{where}: key {key!r}: expected an array of tables [[{key}]], "
+                            f"got {_show(value)}")
+    return value
+
+
+def _as_number(value, where: str, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise GeometryError(f"{where}: {what}: expected a number, got {_show(value)}")
+    try:
+        number = float(value)
+    except OverflowError:
+        raise GeometryError(f"{where}: {what}: number too large") from None
+    if not math.isfinite(number):
+        raise GeometryError(f"{where}: {what}: expected a finite number, got {number}")
+    return number
+
+
+def _numbers(table: dict, key: str, count: int, where: str) -> list[float]:
+    """The list of ``count`` finite numbers at ``key`` of ``table`` (``where`` names the table)."""
+    value = table[key]
+    if not isinstance(value, list) or len(value) != count:
+        noun = "number" if count == 1 else "numbers"
+        raise GeometryError(f"{where}: key {key!r}: expected a list of {count} {noun}, got {_show(value)}")
+    return [_as_number(item, where, f"key {key!r}, item {k}") for k, item in enumerate(value, start=1)]
+
+
+def _number(table: dict, key: str, where: str) -> float:
+    return _as_number(table[key], where, f"key {key!r}")
+
+
+def _string(table: dict, key: str, where: str) -> str:
+    value = table[key]
+    if not isinstance(value, str):
+        raise GeometryError(f"{where}: key {key!r}: expected a string, got {_show(value)}")
+    return value
+
+
+def _instrument_name(table: dict, where: str) -> str:
+    """A sensor's or tracker's name, checked to be usable as (the stem of) a data column name."""
+    name = _string(table, "name", where)
+    if not _COLUMN_NAME.fullmatch(name) or name in _RESERVED_COLUMNS:
+        reserved = ", ".join(sorted(_RESERVED_COLUMNS))
+        raise GeometryError(f"{where}: key 'name': {name!r} cannot name a data column (no spaces, "
+                            f"commas, quotes, dots or '#', and none of {reserved})")
+    return name
+
+
+@contextlib.contextmanager
+def _prefixed(source: str):
+    """Re-raise the GeometryError of a Geometry or Tracker constructor with the file name in front."""
+    try:
+        yield
+    except GeometryError as error:
+        raise GeometryError(f"{source}: {error}" if source else str(error)) from None
+
+
+def _pose_from_file(values) -> np.ndarray:
+    """``(x, y, z, alpha, beta, gamma)`` with angles in degrees -> the same with angles in radians."""
+    pose = np.array(values, dtype=float)
+    pose[..., 3:] = np.radians(pose[..., 3:])
+    return pose
+
+
+def _degrees(radians) -> np.ndarray:
+    """Degrees that ``np.radians`` maps back to exactly ``radians`` wherever such a float exists.
+
+    ``np.degrees`` then ``np.radians`` can be an ulp off: of the naive value and its two nearest
+    neighbours on each side, the exact one with the shortest decimal form is taken (so an angle read
+    as ``12.345`` is written back as ``12.345``). Where none is exact, the naive value is kept.
+    """
+    radians = np.asarray(radians, dtype=float)
+    naive = np.degrees(radians)
+    up, down = np.nextafter(naive, np.inf), np.nextafter(naive, -np.inf)
+    candidates = np.stack([naive, up, down, np.nextafter(up, np.inf), np.nextafter(down, -np.inf)])
+    lengths = np.vectorize(lambda value: len(repr(float(value))), otypes=[int])(candidates)
+    cost = np.where(np.radians(candidates) == radians, lengths, np.iinfo(int).max)
+    return np.take_along_axis(candidates, np.argmin(cost, axis=0)[None], axis=0)[0]
+
+
+def _pose_to_file(pose) -> list[float]:
+    """Inverse of :func:`_pose_from_file` for one pose, as a list of floats."""
+    pose = np.asarray(pose, dtype=float)
+    return [*pose[:3].tolist(), *_degrees(pose[3:]).tolist()]
+
+
+def _read_limb(table: dict, where: str) -> tuple[list[float], list[float], float, list[float]]:
+    _check_table(table, where, _LIMB_KEYS, ("base", "platform", "offset"))
+    stroke = _numbers(table, "stroke", 2, where) if "stroke" in table else [math.nan, math.nan]
+    return _numbers(table, "base", 3, where), _numbers(table, "platform", 3, where), \
+        _number(table, "offset", where), stroke
+
+
+def _read_sensor(table: dict, where: str) -> tuple[str, list[float], list[float], float]:
+    _check_table(table, where, _SENSOR_KEYS, ("name", "platform", "base"))
+    sigma = _number(table, "sigma", where) if "sigma" in table else math.nan
+    return _instrument_name(table, where), _numbers(table, "platform", 3, where), \
+        _numbers(table, "base", 3, where), sigma
+
+
+def _read_encoder(table, where: str) -> tuple[list[float] | None, float | None]:
+    _check_table(table, where, _ENCODER_KEYS, ())
+    scale = _numbers(table, "scale", LIMBS, where) if "scale" in table else None
+    sigma = _number(table, "sigma", where) if "sigma" in table else None
+    return scale, sigma
+
+
+def _read_tracker_sigma(table: dict, kind: str, where: str) -> tuple[float, ...] | None:
+    """``(length,)`` or ``(length, radians)``; the file gives the orientation sigma in degrees."""
+    if "sigma" not in table:
+        return None
+    if kind == "point":
+        if isinstance(table["sigma"], list):
+            return tuple(_numbers(table, "sigma", 1, where))
+        return (_number(table, "sigma", where),)
+    length, degrees = _numbers(table, "sigma", 2, where)
+    return length, math.radians(degrees)
+
+
+def _read_tracker(table, where: str, source: str) -> Tracker:
+    _check_table(table, where, _TRACKER_ANY_KEYS, ("kind",))
+    kind = _string(table, "kind", where)
+    if kind not in _TRACKER_KEYS:
+        raise GeometryError(f"{where}: key 'kind': expected 'pose' or 'point', got {kind!r}")
+    tool_key = "tool" if kind == "pose" else "point"
+    _check_table(table, where, _TRACKER_KEYS[kind], ("name", "frame", tool_key))
+    name = _instrument_name(table, where)
+    frame = _pose_from_file(_numbers(table, "frame", 6, where))
+    if kind == "pose":
+        tool = _pose_from_file(_numbers(table, "tool", 6, where))
+    else:
+        tool = np.array(_numbers(table, "point", 3, where))
+    sigma = _read_tracker_sigma(table, kind, where)
+    with _prefixed(source):
+        return Tracker(name=name, kind=kind, frame=frame, tool=tool, sigma=sigma)
+
+
+def geometry_from_dict(data: dict, source: str = "") -> Geometry:
+    """Build a Geometry from the structure of a geometry file (see the module docstring).
+
+    Parameters
+    ----------
+    data : dict
+        As parsed from TOML or JSON: lengths in ``data["units"]``, tracker angles in degrees.
+    source : str
+        The file name, put in front of every message.
+
+    Returns
+    -------
+    Geometry
+        Tracker frames and tools with angles in radians.
+
+    Raises
+    ------
+    GeometryError
+        Naming the file, the table (``[[limb]] 3``) and the key at fault.
+    """
+    top = source or "geometry"
+    prefix = f"{source}: " if source else ""
+    _check_table(data, top, _TOP_KEYS, ("units", "limb"))
+    units = _string(data, "units", top)
+    name = _string(data, "name", top) if "name" in data else ""
+    limbs = _tables(data, "limb", top)
+    if len(limbs) != LIMBS:
+        raise GeometryError(f"{top}: expected exactly {LIMBS} [[limb]] tables, got {len(limbs)}")
+    base, platform, offsets, strokes = zip(
+        *(_read_limb(t, f"{prefix}[[limb]] {i}") for i, t in enumerate(limbs, start=1)), strict=True)
+    sensors = [_read_sensor(t, f"{prefix}[[sensor]] {i}")
+               for i, t in enumerate(_tables(data, "sensor", top), start=1)]
+    sensor_names, sensor_points, target_points, sensor_sigmas = (
+        zip(*sensors, strict=True) if sensors else ((), np.zeros((0, 3)), np.zeros((0, 3)), ()))
+    scale, encoder_sigma = _read_encoder(data.get("encoder", {}), f"{prefix}[encoder]")
+    trackers = tuple(_read_tracker(t, f"{prefix}[[tracker]] {i}", source)
+                     for i, t in enumerate(_tables(data, "tracker", top), start=1))
+    with _prefixed(source):
+        return Geometry(base_joints=base, platform_joints=platform, offsets=offsets,
+                        sensor_names=sensor_names, sensor_platform_points=sensor_points,
+                        sensor_base_points=target_points, encoder_scale=scale, strokes=strokes,
+                        trackers=trackers, units=units, name=name, encoder_sigma=encoder_sigma,
+                        sensor_sigmas=np.array(sensor_sigmas, dtype=float))
+
+
+def _tracker_to_dict(tracker: Tracker) -> dict:
+    entry = {"name": tracker.name, "kind": tracker.kind, "frame": _pose_to_file(tracker.frame)}
+    if tracker.kind == "pose":
+        entry["tool"] = _pose_to_file(tracker.tool)
+        if tracker.sigma is not None:
+            entry["sigma"] = [tracker.sigma[0], float(_degrees(tracker.sigma[1]))]
+    else:
+        entry["point"] = tracker.tool.tolist()
+        if tracker.sigma is not None:
+            entry["sigma"] = tracker.sigma[0]
+    return entry
+
+
+def geometry_to_dict(geometry: Geometry) -> dict:
+    """The structure of a geometry file for ``geometry``: plain floats, tracker angles in degrees.
+
+    Optional entries are written only when they carry information: ``name`` when non-empty,
+    ``stroke`` when known, sensor ``sigma`` when stated, ``[encoder]`` ``scale`` when not all 1 and
+    ``sigma`` when stated, trackers when there are any.
+    """
+    data: dict = {"units": geometry.units}
+    if geometry.name:
+        data["name"] = geometry.name
+    data["limb"] = []
+    for i in range(LIMBS):
+        limb = {"base": geometry.base_joints[i].tolist(), "platform": geometry.platform_joints[i].tolist(),
+                "offset": float(geometry.offsets[i])}
+        if not np.isnan(geometry.strokes[i, 0]):
+            limb["stroke"] = geometry.strokes[i].tolist()
+        data["limb"].append(limb)
+    sensors = []
+    for j, name in enumerate(geometry.sensor_names):
+        sensor = {"name": name, "platform": geometry.sensor_platform_points[j].tolist(),
+                  "base": geometry.sensor_base_points[j].tolist()}
+        if not np.isnan(geometry.sensor_sigmas[j]):
+            sensor["sigma"] = float(geometry.sensor_sigmas[j])
+        sensors.append(sensor)
+    if sensors:
+        data["sensor"] = sensors
+    encoder = {}
+    if np.any(geometry.encoder_scale != 1):
+        encoder["scale"] = geometry.encoder_scale.tolist()
+    if geometry.encoder_sigma is not None:
+        encoder["sigma"] = geometry.encoder_sigma
+    if encoder:
+        data["encoder"] = encoder
+    if geometry.trackers:
+        data["tracker"] = [_tracker_to_dict(t) for t in geometry.trackers]
+    return data
+
+
+def load_geometry(path) -> Geometry:
+    """Read a geometry file: TOML (``.toml``), JSON (``.json``), else whichever of the two parses.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        Lengths in the file's ``units``; tracker angles in degrees.
+
+    Returns
+    -------
+    Geometry
+        Angles in radians.
+
+    Raises
+    ------
+    GeometryError
+        For a missing or unreadable file, a syntax error (with line and column) or any invalid
+        content, naming the file as given and the table and key at fault.
+    """
+    source = str(path)
+    data = _parse_geometry_text(_read_text(path, GeometryError), source)
+    return geometry_from_dict(data, source)
+
+
+def save_geometry(geometry: Geometry, path, header: str | None = None) -> None:
+    """Write ``geometry`` as JSON (suffix ``.json``, indent 2) or else TOML, atomically.
+
+    ``header`` (TOML only; JSON has no comments) becomes comment lines ``# ...`` at the top. Floats
+    are written with full precision: :func:`load_geometry` gives back identical arrays.
+    """
+    data = geometry_to_dict(geometry)
+    if Path(path).suffix.lower() == ".json":
+        text = json.dumps(data, indent=2) + "\n"
+    else:
+        comments = "".join(f"# {line}".rstrip() + "\n" for line in (header or "").splitlines())
+        text = comments + tomli_w.dumps(data)
+    write_text_atomic(path, text)
+
+
+# --------------------------------------------------------------------------------------------------
+# Measurements
+
+
+def _csv_rows(text: str, source: str):
+    """``(line_number, cells)`` of every line that is neither blank nor a ``#`` comment."""
+    lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
+    for number, line in enumerate(lines, start=1):
+        if not line.strip() or line.startswith("#"):
+            continue
+        try:
+            cells = next(csv.reader([line], skipinitialspace=True, strict=True))
+        except csv.Error as error:
+            raise DataError(f"{source}, line {number}: malformed CSV ({error})") from None
+        yield number, cells
+
+
+def _names(header: list[str]) -> list[str]:
+    """Column names without surrounding whitespace."""
+    return [cell.strip() for cell in header]
+
+
+def _header_columns(header: list[str], line: int, source: str) -> dict[str, int]:
+    """Column index by name; unnamed columns are left out."""
+    index: dict[str, int] = {}
+    for k, name in enumerate(_names(header)):
+        if name in index:
+            raise DataError(f"{source}, line {line}, column {name}: duplicate column name")
+        if name:
+            index[name] = k
+    return index
+
+
+def _column_group(columns: dict[str, int], names, what: str, where: str, required: bool):
+    """Indices of all of ``names``; None when none is present and not ``required``; else DataError."""
+    missing = [name for name in names if name not in columns]
+    if not missing:
+        return [columns[name] for name in names]
+    if len(missing) == len(names) and not required:
+        return None
+    raise DataError(f"{where}: missing column(s) {', '.join(missing)} ({what})")
+
+
+def _cell_value(cell: str, where: str, what: str, missing_ok: bool) -> float:
+    """The number in ``cell``; NaN for an empty or ``nan`` cell when ``missing_ok``; else DataError."""
+    text = cell.strip()
+    try:
+        value = float(text) if text else math.nan
+    except ValueError:
+        raise DataError(f"{where}: {what} {text!r} is not a number") from None
+    if math.isnan(value):
+        if missing_ok:
+            return value
+        raise DataError(f"{where}: {what} is missing" + (f" ({text!r})" if text else ""))
+    if math.isinf(value):
+        raise DataError(f"{where}: {what} {text!r} is not finite")
+    return value
+
+
+def _tracker_columns(tracker: Tracker) -> list[str]:
+    return [f"{tracker.name}.{axis}" for axis in _TRACKER_AXES[tracker.kind]]
+
+
+def _check_tracker_readings(name: str, values: np.ndarray, lines: list[int], source: str) -> None:
+    """Each row of a tracker is complete or empty; a pose tracker's quaternion has norm 1."""
+    missing = np.isnan(values)
+    partial = np.flatnonzero(missing.any(axis=1) & ~missing.all(axis=1))
+    if partial.size:
+        raise DataError(f"{source}, line {lines[partial[0]]}: tracker {name}: some cells are empty; "
+                        f"a reading is all its columns or none")
+    if values.shape[1] == 7:
+        norms = np.linalg.norm(values[:, 3:], axis=1)
+        bad = np.flatnonzero(np.abs(norms - 1) > _QUATERNION_TOLERANCE)
+        if bad.size:
+            raise DataError(f"{source}, line {lines[bad[0]]}: tracker {name}: quaternion "
+                            f"{name}.qx..{name}.qw has norm {norms[bad[0]]!r}, expected 1 "
+                            f"(within {_QUATERNION_TOLERANCE})")
+
+
+@dataclass(frozen=True)
+class _CsvLayout:
+    """Where each value of a measurement file is: ``fields`` are ``(cell index or None, what,
+    missing allowed)`` in value-matrix order: encoders, sensors, trackers (``trackers`` gives each
+    one's slice), then the true pose when ``true_pose``."""
+
+    fields: list[tuple[int | None, str, bool]]
+    trackers: dict[str, slice]
+    true_pose: bool
+    label_column: int | None
+
+
+def _csv_layout(header: list[str], line: int, source: str, geometry: Geometry) -> _CsvLayout:
+    """Match the header row with the columns ``geometry`` needs; warn about the unused ones."""
+    where = f"{source}, line {line}"
+    columns = _header_columns(header, line, source)
+    required = [*_ENCODER_COLUMNS, *geometry.sensor_names]
+    _column_group(columns, required, "encoder and sensor readings", where, required=True)
+    fields = [(columns[name], "encoder reading", False) for name in _ENCODER_COLUMNS]
+    fields += [(columns[name], "sensor reading", True) for name in geometry.sensor_names]
+    used = {"pose", *required, *_TRUE_POSE_COLUMNS}
+    trackers = {}
+    for tracker in geometry.trackers:
+        names = _tracker_columns(tracker)
+        used.update(names)
+        indices = _column_group(columns, names, f"tracker {tracker.name}", where, required=False)
+        if indices is None:
+            logger.warning("%s: no columns for tracker %s: all its readings are missing",
+                           source, tracker.name)
+            indices = [None] * len(names)
+        trackers[tracker.name] = slice(len(fields), len(fields) + len(names))
+        fields += [(k, "tracker reading", True) for k in indices]
+    true_pose = _column_group(columns, _TRUE_POSE_COLUMNS, "true pose", where, required=False)
+    fields += [(k, "true pose value", True) for k in true_pose or ()]
+    ignored = [name or f"(column {k}, no name)" for k, name in enumerate(_names(header), start=1)
+               if name not in used]
+    if ignored:
+        logger.warning("%s: ignoring column(s) not used with this geometry: %s", source, ", ".join(ignored))
+    return _CsvLayout(fields, trackers, true_pose is not None, columns.get("pose"))
+
+
+def load_measurements(path, geometry: Geometry) -> Measurements:
+    """Read a measurement file (CSV) for ``geometry`` (see the module docstring for the columns).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+    geometry : Geometry
+        Gives the sensor and tracker columns to read.
+
+    Returns
+    -------
+    Measurements
+        Encoders in encoder units, sensor and tracker positions in the geometry's units, tracker
+        quaternions as read, true poses with angles in radians (degrees in the file); NaN = missing.
+        ``labels`` from the ``pose`` column (the 1-based data row where a cell is empty or there is no
+        such column), ``lines`` the file line of each row, ``source`` the path as given.
+
+    Raises
+    ------
+    DataError
+        Naming the file, the line and the column at fault.
+    """
+    source = str(path)
+    rows = _csv_rows(_read_text(path, DataError), source)
+    header_line, header = next(rows, (0, None))
+    if header is None:
+        raise DataError(f"{source}: no header row (the file is empty or holds only comments)")
+    layout = _csv_layout(header, header_line, source, geometry)
+    names = _names(header)
+    values, labels, lines = [], [], []
+    for line, cells in rows:
+        if len(cells) != len(header):
+            raise DataError(f"{source}, line {line}: expected {len(header)} cells (as in the header), "
+                            f"got {len(cells)}")
+        values.append([math.nan if k is None else
+                       _cell_value(cells[k], f"{source}, line {line}, column {names[k]}", what, missing_ok)
+                       for k, what, missing_ok in layout.fields])
+        label = "" if layout.label_column is None else cells[layout.label_column].strip()
+        labels.append(label or str(len(lines) + 1))
+        lines.append(line)
+    if not lines:
+        raise DataError(f"{source}: no data rows after the header on line {header_line}")
+    values = np.array(values, dtype=float)
+    trackers = {name: values[:, part] for name, part in layout.trackers.items()}
+    for name, readings in trackers.items():
+        _check_tracker_readings(name, readings, lines, source)
+    return Measurements(
+        encoders=values[:, :LIMBS], sensors=values[:, LIMBS:LIMBS + geometry.sensor_count],
+        trackers=trackers, labels=tuple(labels),
+        true_poses=_pose_from_file(values[:, -6:]) if layout.true_pose else None,
+        source=source, lines=tuple(lines))
+
+
+def _label_cell(label: str) -> str:
+    """A label as a CSV cell, quoted when it holds a comma or quote or would start a comment line."""
+    if any(c in label for c in "\r\n"):
+        raise DataError(f"pose label {label!r} contains a line break; it cannot be written to CSV")
+    if label.startswith("#") or label != label.strip() or any(c in label for c in ',"'):
+        return '"' + label.replace('"', '""') + '"'
+    return label
+
+
+def _number_cells(values: np.ndarray) -> list[str]:
+    return ["" if math.isnan(v) else repr(v) for v in values.tolist()]
+
+
+def save_measurements(measurements: Measurements, geometry: Geometry, path) -> None:
+    """Write ``measurements`` as a measurement file for ``geometry``, atomically.
+
+    Columns ``pose, l1..l6``, the sensors, every tracker of the geometry (empty when there are no
+    readings for it) and, when ``true_poses`` is set, ``x, y, z, alpha_deg, beta_deg, gamma_deg``
+    (angles converted to degrees). NaN becomes an empty cell; floats are written with full precision,
+    so :func:`load_measurements` gives back identical arrays.
+    """
+    measurements.check_matches(geometry)
+    header = ["pose", *_ENCODER_COLUMNS, *geometry.sensor_names]
+    blocks = [measurements.encoders, measurements.sensors]
+    for tracker in geometry.trackers:
+        header += _tracker_columns(tracker)
+        width = len(_TRACKER_AXES[tracker.kind])
+        blocks.append(measurements.trackers.get(tracker.name, np.full((measurements.count, width), np.nan)))
+    if measurements.true_poses is not None:
+        header += _TRUE_POSE_COLUMNS
+        poses = np.array(measurements.true_poses)
+        poses[:, 3:] = _degrees(poses[:, 3:])
+        blocks.append(poses)
+    table = np.concatenate(blocks, axis=1)
+    lines = [",".join(header)]
+    lines += [",".join([_label_cell(label), *_number_cells(row)])
+              for label, row in zip(measurements.labels, table, strict=True)]
+    write_text_atomic(path, "\n".join(lines) + "\n")
+
+
+# --------------------------------------------------------------------------------------------------
+# Writing files
+
+
+def _default_mode() -> int:
+    """Permissions of a new file under the current umask (``mkstemp`` would leave 0600)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
+def write_bytes_atomic(path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same directory and ``os.replace``.
+
+    The file is complete or absent (an existing file is kept intact if writing fails), and no
+    temporary file is left behind.
+
+    Raises
+    ------
+    UsageError
+        When the file cannot be written (missing directory, permissions, full disk ...).
+    """
+    target = os.fspath(path)
+    directory = os.path.dirname(os.path.abspath(target))
+    try:
+        handle, temporary = tempfile.mkstemp(dir=directory, prefix=f".{os.path.basename(target)}.",
+                                             suffix=".tmp")
+    except OSError as error:
+        raise UsageError(f"{path}: cannot write: {error.strerror or error}") from None
+    try:
+        with os.fdopen(handle, "wb") as stream:
+            stream.write(data)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.chmod(temporary, _default_mode())
+        os.replace(temporary, target)
+    except BaseException as error:
+        with contextlib.suppress(OSError):
+            os.unlink(temporary)
+        if isinstance(error, OSError):
+            raise UsageError(f"{path}: cannot write: {error.strerror or error}") from None
+        raise
+
+
+def write_text_atomic(path, text: str) -> None:
+    """Write ``text`` (UTF-8) to ``path`` atomically, as :func:`write_bytes_atomic`."""
+    write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def _json_ready(value):
+    """``value`` with numpy scalars and arrays as Python objects and NaN/inf as None."""
+    if isinstance(value, np.ndarray | np.generic):
+        return _json_ready(value.tolist())
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {key: _json_ready(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_ready(item) for item in value]
+    return value
+
+
+def write_json(path, obj) -> None:
+    """Write ``obj`` as JSON (indent 2) atomically; numpy values converted, NaN and inf as null.
+
+    Raises
+    ------
+    TypeError
+        When ``obj`` holds something JSON cannot represent; nothing is written then.
+    """
+    text = json.dumps(_json_ready(obj), indent=2, allow_nan=False)
+    write_text_atomic(path, text + "\n")
+
+
+def _same_file(first, second) -> bool:
+    try:
+        return os.path.samefile(first, second)
+    except OSError:  # one of them does not exist (yet)
+        return os.path.realpath(first) == os.path.realpath(second)
+
+
+def check_outputs(outputs, inputs) -> None:
+    """Raise UsageError if any output path is one of the input files (None entries are ignored).
+
+    Paths are compared as files (``os.path.samefile``: symlinks, hard links, different relative
+    spellings), or by their resolved paths when one does not exist yet.
+    """
+    for output in outputs:
+        for source in inputs:
+            if output is not None and source is not None and _same_file(output, source):
+                raise UsageError(f"refusing to overwrite input file {source} with the output {output}")
