@@ -1,0 +1,145 @@
+"""Geometry validation, parameter layout, pack/unpack and degeneracy warnings."""
+
+import itertools
+
+import numpy as np
+import pytest
+
+from hexcal.errors import GeometryError, UsageError
+from hexcal.geometry import GROUPS, Geometry, Tracker, degeneracy_warnings, pack, parse_groups, unpack
+
+
+@pytest.fixture(scope="module")
+def with_trackers(freehex):
+    trackers = (Tracker("mocap", "pose", [1, 2, 3, 0.1, 0.2, 0.3], [0, 0, 250, 0, 0, 0]),
+                Tracker("lt", "point", [0, 0, 0, 0, 0, 0], [0.0, 0.0, 250.0]))
+    return freehex.replace(trackers=trackers, encoder_scale=np.linspace(1.0, 2.0, 6))
+
+
+@pytest.mark.parametrize(("changes", "message"), [
+    ({"base_joints": np.zeros((5, 3))}, "base joints: expected shape (6, 3), got (5, 3)"),
+    ({"platform_joints": np.zeros(18)}, "platform joints: expected shape (6, 3)"),
+    ({"offsets": [1.0, 2.0]}, "offsets: expected shape (6,)"),
+    ({"offsets": [1.0, 2.0, np.nan, 4.0, 5.0, 6.0]}, "offsets: non-finite value at index (2,)"),
+    ({"base_joints": [[0, 0, "a"]] * 6}, "base joints: expected numbers"),
+    ({"sensor_names": ("bb1", "bb1", "bb3")}, "repeated: bb1"),
+    ({"sensor_names": ("bb1", "", "bb3")}, "sensor names must be non-empty strings"),
+    ({"sensor_base_points": np.zeros((2, 3))}, "sensor base points: expected shape (3, 3)"),
+    ({"strokes": [[0.0, 60.0]] * 5 + [[60.0, 0.0]]}, "limb 6 stroke: expected [min, max] with min < max"),
+    ({"strokes": [[0.0, np.nan]] * 6}, "limb 1 stroke"),
+    ({"strokes": np.zeros((6, 3))}, "strokes: expected shape (6, 2)"),
+    ({"sensor_names": (), "sensor_platform_points": np.zeros((0, 3)), "sensor_base_points": np.zeros((0, 3))},
+     "a geometry needs at least one distance sensor or tracker"),
+    ({"units": "inch"}, "units: expected one of mm, m, um, got 'inch'"),
+    ({"encoder_scale": [1, 1, 0, 1, 1, 1]}, "encoder scale: limb 3 has scale 0"),
+    ({"encoder_sigma": -1.0}, "encoder sigma: expected a positive number"),
+])
+def test_validation_errors_name_the_problem(freehex, changes, message):
+    with pytest.raises(GeometryError) as error:
+        freehex.replace(**changes)
+    assert message in str(error.value)
+
+
+def test_arrays_are_read_only(freehex):
+    with pytest.raises(ValueError, match="read-only"):
+        freehex.base_joints[0, 0] = 1.0
+
+
+def test_tracker_validation():
+    with pytest.raises(GeometryError, match="kind must be 'pose' or 'point'"):
+        Tracker("t", "laser", np.zeros(6), np.zeros(3))
+    with pytest.raises(GeometryError, match="tracker 't' point: expected shape"):
+        Tracker("t", "point", np.zeros(6), np.zeros(6))
+
+
+def test_layout_names_follow_the_spec(freehex):
+    layout = freehex.layout
+    assert len(layout) == 18 + 18 + 6 + 6 + 9 + 9
+    assert layout.names[layout.index("limb3.base.x")] == "limb3.base.x"
+    assert layout.index("limb3.base.x") == 6
+    assert layout.index("limb1.platform.x") == 18
+    assert layout.index("limb3.platform.z") == 18 + 8
+    assert layout.index("limb1.offset") == 36
+    assert layout.index("limb2.scale") == 43
+    assert layout.index("bb1.platform.y") == 49
+    assert layout.index("bb1.base.x") == 57
+    assert layout.names[-1] == "bb3.base.z"
+    sizes = {group: len(layout.indices(group)) for group in ("base", "platform", "offsets", "sensors", "targets")}
+    assert sizes == {"base": 18, "platform": 18, "offsets": 6, "sensors": 9, "targets": 9}
+    with pytest.raises(UsageError, match="unknown parameter 'limb7.base.x'"):
+        layout.index("limb7.base.x")
+
+
+def test_tracker_layout_names(with_trackers):
+    names = with_trackers.layout.names
+    assert "mocap.frame.gamma" in names and "mocap.tool.z" in names and "lt.point.y" in names
+    assert len(with_trackers.layout.indices("tracker-frames")) == 12
+    assert len(with_trackers.layout.indices("tracker-tools")) == 9
+
+
+def test_parse_groups():
+    assert parse_groups("targets, base") == ("base", "targets")
+    with pytest.raises(UsageError, match="unknown parameter group 'legs'"):
+        parse_groups("base,legs")
+    with pytest.raises(UsageError, match="no parameter group"):
+        parse_groups("")
+
+
+@pytest.mark.parametrize("size", range(1, len(GROUPS) + 1))
+def test_pack_unpack_round_trip_for_every_subset(with_trackers, size):
+    full = pack(with_trackers)
+    for groups in itertools.combinations(GROUPS, size):
+        values = pack(with_trackers, groups)
+        index = with_trackers.layout.indices(groups)
+        np.testing.assert_array_equal(values, full[index])
+        moved = unpack(with_trackers, values + 0.25, groups)
+        expected = full.copy()
+        expected[index] += 0.25
+        np.testing.assert_array_equal(pack(moved), expected, err_msg=str(groups))
+        np.testing.assert_array_equal(pack(unpack(with_trackers, values, groups)), full)
+
+
+def test_unpack_puts_values_in_the_named_places(with_trackers):
+    layout = with_trackers.layout
+    values = pack(with_trackers).copy()
+    for name, value in (("limb3.base.x", 1.5), ("limb2.platform.z", 2.5), ("limb4.offset", 3.5),
+                        ("limb5.scale", 4.5), ("bb2.platform.y", 5.5), ("bb3.base.x", 6.5),
+                        ("mocap.frame.beta", 0.7), ("lt.point.y", 8.5), ("mocap.tool.x", 9.5)):
+        values[layout.index(name)] = value
+    g = unpack(with_trackers, values)
+    assert g.base_joints[2, 0] == 1.5 and g.platform_joints[1, 2] == 2.5 and g.offsets[3] == 3.5
+    assert g.encoder_scale[4] == 4.5 and g.sensor_platform_points[1, 1] == 5.5
+    assert g.sensor_base_points[2, 0] == 6.5
+    assert g.trackers[0].frame[4] == 0.7 and g.trackers[1].tool[1] == 8.5 and g.trackers[0].tool[0] == 9.5
+
+
+def test_unpack_rejects_wrong_length(freehex):
+    with pytest.raises(UsageError, match="expected 18 values"):
+        unpack(freehex, np.zeros(17), "base")
+
+
+def test_no_degeneracy_in_example_robots(freehex, freehex_start, large_hexapod):
+    assert degeneracy_warnings(freehex) == []
+    assert degeneracy_warnings(large_hexapod) == []
+
+
+def test_degeneracy_warnings_find_coincident_joints_and_collinear_targets(freehex):
+    platform = freehex.platform_joints.copy()
+    platform[4] = platform[2]
+    assert degeneracy_warnings(freehex.replace(platform_joints=platform)) == [
+        "platform joints of limbs 3 and 5 coincide"]
+    targets = np.array([[0.0, 0.0, 0.0], [10.0, 5.0, 1.0], [20.0, 10.0, 2.0]])
+    assert degeneracy_warnings(freehex.replace(sensor_base_points=targets)) == ["all targets lie on one line"]
+    sensors = freehex.sensor_platform_points.copy()
+    sensors[1] = sensors[0]
+    assert degeneracy_warnings(freehex.replace(sensor_platform_points=sensors)) == [
+        "sensor points of sensors bb1 and bb2 coincide"]
+
+
+def test_geometry_needs_no_strokes():
+    angles = np.radians(np.arange(6) * 60.0)
+    ring = np.stack([np.cos(angles), np.sin(angles), np.zeros(6)], axis=1)
+    g = Geometry(base_joints=200 * ring, platform_joints=100 * ring + [0, 0, 150], offsets=np.full(6, 150.0),
+                 sensor_names=("s",), sensor_platform_points=[[0, 0, 150]], sensor_base_points=[[0, 0, 0]])
+    assert np.all(np.isnan(g.strokes))
+    np.testing.assert_array_equal(g.encoder_scale, np.ones(6))

@@ -1,0 +1,161 @@
+"""Inverse and forward kinematics, the Jacobians S and B, and the FK status."""
+
+import numpy as np
+import pytest
+
+from hexcal.kinematics import (
+    FKStatus,
+    encoder_readings,
+    forward_kinematics,
+    leg_jacobian,
+    leg_lengths,
+    sensor_distances,
+    sensor_jacobian,
+)
+from hexcal.simulation import perturb, random_poses, symmetric_hexapod
+
+
+def random_geometries(freehex, large_hexapod, rng):
+    """The two example robots and two random distortions of them (every point moved up to 20 %)."""
+    return [freehex, large_hexapod,
+            perturb(freehex, "base,platform,sensors,targets", 50.0, rng),
+            perturb(large_hexapod, "base,platform,sensors,targets", 150.0, rng)]
+
+
+def central_differences(function, poses, step):
+    """d function / d pose, shape (n, k, 6), by central differences."""
+    columns = []
+    for axis in range(6):
+        delta = np.zeros(6)
+        delta[axis] = step[axis]
+        columns.append((function(poses + delta) - function(poses - delta)) / (2 * step[axis]))
+    return np.stack(columns, axis=-1)
+
+
+@pytest.mark.parametrize(("jacobian", "distances"), [(leg_jacobian, leg_lengths),
+                                                     (sensor_jacobian, sensor_distances)])
+def test_jacobians_match_central_differences(freehex, large_hexapod, rng, jacobian, distances):
+    for geometry in random_geometries(freehex, large_hexapod, rng):
+        poses = random_poses(geometry, 20, rng, angle_range=np.radians(15.0))
+        size = geometry.size
+        step = np.array([1e-4 * size] * 3 + [1e-4] * 3)
+        numeric = central_differences(lambda q, g=geometry: distances(g, q), poses, step)
+        analytic = jacobian(geometry, poses)
+        scale = np.array([1.0] * 3 + [size] * 3)  # compare angular columns in length per radian
+        error = np.max(np.abs((analytic - numeric) / scale)) / np.max(np.abs(analytic / scale))
+        assert error < 1e-6, f"{geometry.name}: relative error {error:.2e}"
+
+
+def test_single_pose_shapes(freehex):
+    assert leg_lengths(freehex, np.zeros(6)).shape == (6,)
+    assert leg_jacobian(freehex, np.zeros(6)).shape == (6, 6)
+    assert sensor_jacobian(freehex, np.zeros((4, 6))).shape == (4, 3, 6)
+    np.testing.assert_allclose(encoder_readings(freehex, np.zeros(6)), 30.0, atol=1e-6)
+
+
+@pytest.mark.parametrize("robot", ["freehex", "large_hexapod", "large_metres"])
+def test_fk_inverts_ik(request, rng, robot):
+    if robot == "large_metres":
+        geometry = symmetric_hexapod(0.6, 0.35, 0.8, sensors=6, units="m", stroke=0.3, rng=7)
+    else:
+        geometry = request.getfixturevalue(robot)
+    poses = random_poses(geometry, 500, rng)
+    result = forward_kinematics(geometry, encoder_readings(geometry, poses))
+    assert result.all_converged, result.describe()
+    assert result.describe() == "500 converged"
+    np.testing.assert_allclose(result.poses, poses, rtol=0, atol=1e-9)
+    assert np.max(result.residuals) < 1e-9 * geometry.size
+
+
+def test_fk_with_encoder_scale(large_hexapod, rng):
+    scale = np.array([0.5, 1.0, 2.0, 4.0, 0.25, 1.5])
+    zero = encoder_readings(large_hexapod, np.zeros(6))
+    geometry = large_hexapod.replace(encoder_scale=scale, offsets=large_hexapod.offsets + zero * (1 - scale))
+    poses = random_poses(geometry, 50, rng)
+    readings = encoder_readings(geometry, poses)
+    np.testing.assert_allclose(geometry.offsets + scale * readings, leg_lengths(geometry, poses), atol=1e-9)
+    np.testing.assert_allclose(forward_kinematics(geometry, readings).poses, poses, atol=1e-9)
+
+
+def test_unreachable_lengths_give_the_least_squares_pose(freehex):
+    # limb 1 50 mm longer than the others allow (all limbs +500 mm together is reachable: z ~ 507 mm)
+    readings = encoder_readings(freehex, np.zeros(6)) + [50.0, 0, 0, 0, 0, 0]
+    result = forward_kinematics(freehex, readings, max_iterations=200)
+    assert result.status[0] == FKStatus.UNREACHABLE
+    pose = result.poses[0]
+    assert np.all(np.isfinite(pose))
+    residual = leg_lengths(freehex, pose) - (freehex.offsets + readings)
+    assert result.residuals[0] == pytest.approx(np.max(np.abs(residual)))
+    assert result.residuals[0] > 1.0
+    jacobian = leg_jacobian(freehex, pose)
+    gradient = jacobian.T @ residual
+    # stationary: the gradient of the squared residual vanishes relative to its scale
+    assert np.linalg.norm(gradient) < 1e-6 * np.linalg.norm(jacobian) * np.linalg.norm(residual)
+    assert not result.all_converged
+
+
+@pytest.mark.xfail(strict=True, reason="known: Gauss-Newton crawls on a large-residual unreachable pose")
+def test_grossly_unreachable_lengths_are_flagged_within_the_default_iterations(freehex):
+    readings = encoder_readings(freehex, np.zeros(6)) + [500.0, 0, 0, 0, 0, 0]
+    assert forward_kinematics(freehex, readings).status[0] == FKStatus.UNREACHABLE
+
+
+def test_all_limbs_500_mm_longer_is_reachable(freehex):
+    readings = encoder_readings(freehex, np.zeros(6)) + 500.0
+    result = forward_kinematics(freehex, readings)
+    assert result.all_converged
+    np.testing.assert_allclose(encoder_readings(freehex, result.poses[0]), readings, atol=1e-9)
+    assert result.poses[0, 2] > 400.0
+
+
+def test_coincident_joints_do_not_raise(freehex):
+    base, platform = freehex.base_joints.copy(), freehex.platform_joints.copy()
+    base[1], platform[1] = base[0], platform[0]
+    geometry = freehex.replace(base_joints=base, platform_joints=platform)
+    # limbs 1 and 2 are now one line: lengths differing by 5 mm cannot both be met
+    readings = np.full(6, 30.0)
+    readings[0] = (freehex.offsets[1] + 30.0 + 5.0) - freehex.offsets[0]
+    result = forward_kinematics(geometry, readings)
+    assert result.status[0] in (FKStatus.UNREACHABLE, FKStatus.SINGULAR)
+    assert result.status[0] != FKStatus.CONVERGED
+    if result.status[0] == FKStatus.SINGULAR:
+        assert np.all(np.isnan(result.poses[0]))
+
+
+def test_coincident_platform_joints_any_status_without_raising(freehex, rng):
+    platform = freehex.platform_joints.copy()
+    platform[1] = platform[0]
+    geometry = freehex.replace(platform_joints=platform)
+    readings = 30.0 + rng.uniform(-10, 10, size=(20, 6))
+    result = forward_kinematics(geometry, readings)
+    assert set(result.status.tolist()) <= {s.value for s in FKStatus}
+    assert result.poses.shape == (20, 6)
+
+
+def test_sequence_helps_a_pose_that_fails_from_the_zero_start(freehex):
+    target = np.array([15.0, -12.0, 20.0, 0.25, -0.2, 0.5])
+    path = np.linspace(0.0, 1.0, 30)[:, None] * target
+    readings = encoder_readings(freehex, path)
+    alone = forward_kinematics(freehex, readings, max_iterations=4)
+    assert alone.status[-1] != FKStatus.CONVERGED
+    assert alone.status[-1] == FKStatus.ITERATION_LIMIT
+    chained = forward_kinematics(freehex, readings, max_iterations=4, sequence=True)
+    assert chained.all_converged, chained.describe()
+    np.testing.assert_allclose(chained.poses, path, atol=1e-9)
+
+
+def test_iteration_limit_status(freehex):
+    readings = encoder_readings(freehex, [20.0, 10.0, 10.0, 0.2, 0.1, 0.3])
+    result = forward_kinematics(freehex, readings, max_iterations=1)
+    assert result.status[0] == FKStatus.ITERATION_LIMIT
+    assert result.iterations[0] == 1
+    assert "iteration limit" in result.describe()
+
+
+def test_fk_rejects_bad_input(freehex):
+    with pytest.raises(ValueError, match=r"readings: expected shape \(n, 6\)"):
+        forward_kinematics(freehex, np.zeros(5))
+    with pytest.raises(ValueError, match="non-finite encoder reading in row 2"):
+        forward_kinematics(freehex, [[30.0] * 6, [np.nan] * 6])
+    with pytest.raises(ValueError, match="max_iterations"):
+        forward_kinematics(freehex, [30.0] * 6, max_iterations=0)
