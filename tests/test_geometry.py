@@ -64,9 +64,10 @@ def test_layout_names_follow_the_spec(freehex):
     assert layout.index("bb1.platform.y") == 49
     assert layout.index("bb1.base.x") == 57
     assert layout.names[-1] == "bb3.base.z"
-    sizes = {group: len(layout.indices(group)) for group in ("base", "platform", "offsets", "sensors", "targets")}
+    groups = ("base", "platform", "offsets", "sensors", "targets")
+    sizes = {group: len(layout.indices(group)) for group in groups}
     assert sizes == {"base": 18, "platform": 18, "offsets": 6, "sensors": 9, "targets": 9}
-    with pytest.raises(UsageError, match="unknown parameter 'limb7.base.x'"):
+    with pytest.raises(UsageError, match=r"unknown parameter 'limb7\.base\.x'"):
         layout.index("limb7.base.x")
 
 

@@ -79,7 +79,7 @@ def test_fk_with_encoder_scale(large_hexapod, rng):
 
 def test_unreachable_lengths_give_the_least_squares_pose(freehex):
     # limb 1 50 mm longer than the others allow (all limbs +500 mm together is reachable: z ~ 507 mm)
-    readings = encoder_readings(freehex, np.zeros(6)) + [50.0, 0, 0, 0, 0, 0]
+    readings = encoder_readings(freehex, np.zeros(6)) + np.array([50.0, 0, 0, 0, 0, 0])
     result = forward_kinematics(freehex, readings, max_iterations=200)
     assert result.status[0] == FKStatus.UNREACHABLE
     pose = result.poses[0]
@@ -96,7 +96,7 @@ def test_unreachable_lengths_give_the_least_squares_pose(freehex):
 
 @pytest.mark.xfail(strict=True, reason="known: Gauss-Newton crawls on a large-residual unreachable pose")
 def test_grossly_unreachable_lengths_are_flagged_within_the_default_iterations(freehex):
-    readings = encoder_readings(freehex, np.zeros(6)) + [500.0, 0, 0, 0, 0, 0]
+    readings = encoder_readings(freehex, np.zeros(6)) + np.array([500.0, 0, 0, 0, 0, 0])
     assert forward_kinematics(freehex, readings).status[0] == FKStatus.UNREACHABLE
 
 
