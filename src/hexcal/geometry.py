@@ -22,7 +22,7 @@ groups.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -189,7 +189,8 @@ class Geometry:
         scale = np.ones(LIMBS) if self.encoder_scale is None else self.encoder_scale
         setter(self, "encoder_scale", _array(scale, (LIMBS,), "encoder scale"))
         if np.any(self.encoder_scale == 0):
-            raise GeometryError("encoder scale: limb %d has scale 0" % (np.argmin(np.abs(self.encoder_scale)) + 1))
+            limb = int(np.argmin(np.abs(self.encoder_scale))) + 1
+            raise GeometryError(f"encoder scale: limb {limb} has scale 0")
         strokes = np.full((LIMBS, 2), np.nan) if self.strokes is None else np.array(self.strokes, dtype=float)
         if strokes.shape != (LIMBS, 2):
             raise GeometryError(f"strokes: expected shape (6, 2), got {strokes.shape}")

@@ -9,6 +9,10 @@ and a base point ``b`` (base frame) the distance at pose ``q = (h, angles)`` is
 With ``p = m_i, b = f_i`` this is row ``i`` of the leg Jacobian S (Eq. 2.4); with ``p = s_j,
 b = t_j`` it is the sensor Jacobian B (Eq. 3.4). One function, :func:`point_distances`, serves both.
 
+The angular columns are computed as ``E^T ((R p) x v)`` with ``E`` the Euler-rate to angular
+velocity matrix (:func:`hexcal.rotation.angular_velocity_matrix`), which equals the paper's
+``v^T (dR/d angle) p`` and costs far less than forming the three derivative matrices.
+
 Forward kinematics (Fig. 2) solves ``|h + R m_i - f_i| = o_i + scale_i l_i`` for the pose by a
 damped Newton iteration (Levenberg-Marquardt on the six leg equations), all poses at once. With zero
 damping a step is the paper's Newton step ``dq = -S^{-1} g``; damping is raised only for a pose whose
@@ -25,7 +29,7 @@ import numpy as np
 
 from .errors import UsageError
 from .geometry import Geometry
-from .rotation import rotation_derivatives
+from .rotation import angular_velocity_matrix, rotation_matrix
 
 __all__ = [
     "FKResult",
@@ -82,18 +86,25 @@ def point_distances(platform_points, base_points, poses, jacobian: bool = False)
     platform_points = np.asarray(platform_points, dtype=float)
     base_points = np.asarray(base_points, dtype=float)
     poses = np.asarray(poses, dtype=float)
-    rotation, derivatives = rotation_derivatives(poses[:, 3:])
-    rotated = np.einsum("nab,kb->nka", rotation, platform_points)
-    vectors = poses[:, None, :3] + rotated - base_points[None]
-    distances = np.linalg.norm(vectors, axis=-1)
+    count, points = len(poses), len(platform_points)
+    rotation = rotation_matrix(poses[:, 3:])
+    # Work on (n, k) arrays, one per vector component: contiguous, and one (3n, 3) @ (3, k) product
+    # instead of n small ones.
+    rotated = (rotation.reshape(3 * count, 3) @ platform_points.T).reshape(count, 3, points)
+    vx, vy, vz = (poses[:, a, None] + rotated[:, a] - base_points[None, :, a] for a in range(3))
+    distances = np.sqrt(vx * vx + vy * vy + vz * vz)
     if not jacobian:
         return distances
     with np.errstate(invalid="ignore", divide="ignore"):
-        directions = vectors / distances[..., None]
-    # v^T (dR/d angle) p for each angle: (n, k, 3)
-    rotated_derivatives = np.einsum("ncab,kb->nkca", derivatives, platform_points)
-    angular = np.einsum("nka,nkca->nkc", directions, rotated_derivatives)
-    pose_jacobian = np.concatenate([directions, angular], axis=-1)
+        inverse = 1.0 / distances
+    ux, uy, uz = vx * inverse, vy * inverse, vz * inverse
+    rx, ry, rz = rotated[:, 0], rotated[:, 1], rotated[:, 2]
+    # angular columns E^T ((R p) x v), see rotation.angular_velocity_matrix
+    moments = (ry * uz - rz * uy, rz * ux - rx * uz, rx * uy - ry * ux)
+    rates = angular_velocity_matrix(poses[:, 3:])
+    angular = [sum(moments[a] * rates[:, a, c, None] for a in range(3)) for c in range(3)]
+    pose_jacobian = np.stack([ux, uy, uz, *angular], axis=-1)
+    directions = pose_jacobian[..., :3]
     return distances, directions, pose_jacobian, rotation
 
 
@@ -251,8 +262,36 @@ def _leg_residuals(geometry: Geometry, poses: np.ndarray, targets: np.ndarray):
     return lengths - targets, jacobian
 
 
+def _newton_steps(jacobian: np.ndarray, residual: np.ndarray, damping: np.ndarray) -> np.ndarray:
+    """Steps ``-(S^T S + damping diag(S^T S))^{-1} S^T g``; plain Newton ``-S^{-1} g`` where undamped."""
+    steps = np.full(residual.shape, np.nan)
+    plain = damping == 0
+    if np.any(plain):
+        with np.errstate(all="ignore"):
+            try:
+                steps[plain] = -np.linalg.solve(jacobian[plain], residual[plain][..., None])[..., 0]
+            except np.linalg.LinAlgError:  # some S exactly singular: those poses need damping
+                steps[plain] = -np.einsum("nij,nj->ni", np.linalg.pinv(jacobian[plain]), residual[plain])
+    damped = ~plain
+    if np.any(damped):
+        s, g = jacobian[damped], residual[damped]
+        normal = np.matmul(np.swapaxes(s, 1, 2), s)
+        diagonal = np.diagonal(normal, axis1=1, axis2=2)
+        # a floor on the diagonal keeps the system solvable when a column of S vanishes
+        floor = 1e-12 * np.max(diagonal, axis=1, keepdims=True)
+        normal[:, np.arange(6), np.arange(6)] += damping[damped, None] * np.maximum(diagonal, floor)
+        gradient = np.einsum("nki,nk->ni", s, g)
+        with np.errstate(all="ignore"):
+            steps[damped] = -np.linalg.solve(normal, gradient[..., None])[..., 0]
+    return steps
+
+
 def _solve_batch(geometry, targets, poses, tolerance, max_iterations):
-    """Damped Newton on every pose at once; returns poses, status, residuals, iterations."""
+    """Damped Newton on every pose at once; returns poses, status, residuals, iterations.
+
+    A pose whose residual is within ``tolerance`` takes one more (polishing) step, which brings a
+    quadratically converging Newton iteration to rounding level, and then stops.
+    """
     count = len(poses)
     poses = poses.copy()
     residual, jacobian = _leg_residuals(geometry, poses, targets)
@@ -260,47 +299,38 @@ def _solve_batch(geometry, targets, poses, tolerance, max_iterations):
     damping = np.zeros(count)
     status = np.full(count, FKStatus.ITERATION_LIMIT, dtype=int)
     iterations = np.zeros(count, dtype=int)
-    active = np.ones(count, dtype=bool)
-    identity = np.eye(6)
-    for _ in range(max_iterations + 1):
-        finite = np.all(np.isfinite(residual), axis=1)
-        done = finite & (np.max(np.abs(residual), axis=1) <= tolerance)
-        status[active & done] = FKStatus.CONVERGED
-        stalled = active & ~done & (damping >= _MAX_DAMPING)
-        status[stalled] = FKStatus.UNREACHABLE
-        active &= ~done & ~stalled & finite
+    active = np.all(np.isfinite(residual), axis=1)
+    for _ in range(max_iterations):
         index = np.flatnonzero(active)
-        if index.size == 0 or iterations.max(initial=0) >= max_iterations:
+        if index.size == 0:
             break
         iterations[index] += 1
-        s, g = jacobian[index], residual[index]
-        normal = np.einsum("nki,nkj->nij", s, s)
-        gradient = np.einsum("nki,nk->ni", s, g)
-        scaled = damping[index, None, None] * (normal * identity + identity * 1e-12 * np.trace(
-            normal, axis1=1, axis2=2)[:, None, None])
-        try:
-            step = -np.linalg.solve(normal + scaled, gradient[..., None])[..., 0]
-        except np.linalg.LinAlgError:
-            step = -np.einsum("nij,nj->ni", np.linalg.pinv(normal + scaled), gradient)
-        trial = poses[index] + step
+        within = np.max(np.abs(residual[index]), axis=1) <= tolerance
+        steps = _newton_steps(jacobian[index], residual[index], damping[index])
+        trial = poses[index] + steps
         trial_residual, trial_jacobian = _leg_residuals(geometry, trial, targets[index])
         trial_cost = np.sum(trial_residual**2, axis=1)
         better = np.isfinite(trial_cost) & (trial_cost < cost[index])
         # a step that gains nothing measurable means the least-squares pose has been reached
-        negligible = better & (cost[index] - trial_cost <= 1e-15 * cost[index])
+        stationary = better & ~within & (cost[index] - trial_cost <= 1e-15 * cost[index])
         accepted = index[better]
         poses[accepted] = trial[better]
         residual[accepted] = trial_residual[better]
         jacobian[accepted] = trial_jacobian[better]
         cost[accepted] = trial_cost[better]
-        damping[accepted] = np.where(damping[accepted] > 1e-9, damping[accepted] / 10.0, 0.0)
-        damping[index[negligible]] = _MAX_DAMPING
+        damping[accepted] /= 10.0
+        damping[accepted[damping[accepted] < 1e-9]] = 0.0
         rejected = index[~better]
         damping[rejected] = np.maximum(damping[rejected] * 10.0, 1e-6)
-    condition = np.full(count, np.inf)
-    finite_rows = np.all(np.isfinite(jacobian), axis=(1, 2))
-    condition[finite_rows] = np.linalg.cond(jacobian[finite_rows])
-    singular = condition > _SINGULAR_CONDITION
+        status[index[within]] = FKStatus.CONVERGED
+        status[index[stationary]] = FKStatus.UNREACHABLE
+        status[index[~within & (damping[index] >= _MAX_DAMPING)]] = FKStatus.UNREACHABLE
+        active[index[status[index] != FKStatus.ITERATION_LIMIT]] = False
+    unsolved = np.flatnonzero(status != FKStatus.CONVERGED)
+    finite = np.all(np.isfinite(jacobian[unsolved]), axis=(1, 2))
+    condition = np.full(unsolved.size, np.inf)
+    condition[finite] = np.linalg.cond(jacobian[unsolved[finite]])
+    singular = unsolved[condition > _SINGULAR_CONDITION]
     status[singular] = FKStatus.SINGULAR
     poses[singular] = np.nan
     return poses, status, np.max(np.abs(residual), axis=1), iterations
@@ -308,7 +338,11 @@ def _solve_batch(geometry, targets, poses, tolerance, max_iterations):
 
 def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: bool = False,
                        tolerance: float | None = None, max_iterations: int = 50) -> FKResult:
-    """Forward kinematics (Fig. 2): platform poses from encoder readings, all poses at once.
+    """The angular columns are computed as ``E^T ((R p) x v)`` with ``E`` the Euler-rate to angular
+velocity matrix (:func:`hexcal.rotation.angular_velocity_matrix`), which equals the paper's
+``v^T (dR/d angle) p`` and costs far less than forming the three derivative matrices.
+
+Forward kinematics (Fig. 2): platform poses from encoder readings, all poses at once.
 
     Parameters
     ----------
@@ -321,7 +355,9 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
         Treat the poses as a motion sequence: a pose that fails from ``initial`` is retried from the
         solution of the nearest earlier pose that converged (repeated while that helps).
     tolerance : float, optional
-        Largest accepted leg-length error, length units. Default ``1e-12 * geometry.size``.
+        Largest accepted leg-length error, length units. Default ``1e-10 * geometry.size``; a
+        pose within it takes one more Newton step, so the returned error is usually at rounding
+        level.
     max_iterations : int
         Newton iterations per attempt.
 
@@ -353,7 +389,7 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
     initial = np.broadcast_to(np.asarray(initial, dtype=float), (count, 6))
     if max_iterations < 1:
         raise UsageError(f"max_iterations: expected >= 1, got {max_iterations}")
-    tolerance = 1e-12 * geometry.size if tolerance is None else float(tolerance)
+    tolerance = 1e-10 * geometry.size if tolerance is None else float(tolerance)
     if not tolerance > 0:
         raise UsageError(f"tolerance: expected a positive length, got {tolerance}")
     targets = geometry.offsets + geometry.encoder_scale * readings

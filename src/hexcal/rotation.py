@@ -17,6 +17,7 @@ from scipy.spatial.transform import Rotation
 
 __all__ = [
     "angles_from_matrix",
+    "angular_velocity_matrix",
     "compose_poses",
     "invert_poses",
     "rotation_derivatives",
@@ -25,26 +26,47 @@ __all__ = [
 ]
 
 
-def _elementary(angles: np.ndarray):
-    """Rotations about X, Y, Z by alpha, beta, gamma and their derivatives, each ``(..., 3, 3)``."""
+def _closed_form(angles, derivatives: bool):
+    """``R = Ry(beta) Rx(alpha) Rz(gamma)`` multiplied out, and optionally its three derivatives.
+
+    Written element by element: for many small matrices this is several times faster than
+    building the elementary rotations and multiplying them.
+    """
     angles = np.asarray(angles, dtype=float)
-    alpha, beta, gamma = angles[..., 0], angles[..., 1], angles[..., 2]
-    shape = angles.shape[:-1] + (3, 3)
-    ca, sa = np.cos(alpha), np.sin(alpha)
-    cb, sb = np.cos(beta), np.sin(beta)
-    cg, sg = np.cos(gamma), np.sin(gamma)
-    zero, one = np.zeros_like(alpha), np.ones_like(alpha)
-
-    def matrix(*rows):
-        return np.stack([np.stack(row, axis=-1) for row in rows], axis=-2).reshape(shape)
-
-    rx = matrix((one, zero, zero), (zero, ca, -sa), (zero, sa, ca))
-    ry = matrix((cb, zero, sb), (zero, one, zero), (-sb, zero, cb))
-    rz = matrix((cg, -sg, zero), (sg, cg, zero), (zero, zero, one))
-    drx = matrix((zero, zero, zero), (zero, -sa, -ca), (zero, ca, -sa))
-    dry = matrix((-sb, zero, cb), (zero, zero, zero), (-cb, zero, -sb))
-    drz = matrix((-sg, -cg, zero), (cg, -sg, zero), (zero, zero, zero))
-    return rx, ry, rz, drx, dry, drz
+    ca, sa = np.cos(angles[..., 0]), np.sin(angles[..., 0])
+    cb, sb = np.cos(angles[..., 1]), np.sin(angles[..., 1])
+    cg, sg = np.cos(angles[..., 2]), np.sin(angles[..., 2])
+    sa_sg, sa_cg = sa * sg, sa * cg
+    rotation = np.empty((*angles.shape[:-1], 3, 3))
+    rotation[..., 0, 0] = cb * cg + sb * sa_sg
+    rotation[..., 0, 1] = sb * sa_cg - cb * sg
+    rotation[..., 0, 2] = sb * ca
+    rotation[..., 1, 0] = ca * sg
+    rotation[..., 1, 1] = ca * cg
+    rotation[..., 1, 2] = -sa
+    rotation[..., 2, 0] = cb * sa_sg - sb * cg
+    rotation[..., 2, 1] = sb * sg + cb * sa_cg
+    rotation[..., 2, 2] = cb * ca
+    if not derivatives:
+        return rotation
+    d = np.zeros((*angles.shape[:-1], 3, 3, 3))
+    # d/d alpha
+    d[..., 0, 0, 0] = sb * ca * sg
+    d[..., 0, 0, 1] = sb * ca * cg
+    d[..., 0, 0, 2] = -sb * sa
+    d[..., 0, 1, 0] = -sa_sg
+    d[..., 0, 1, 1] = -sa_cg
+    d[..., 0, 1, 2] = -ca
+    d[..., 0, 2, 0] = cb * ca * sg
+    d[..., 0, 2, 1] = cb * ca * cg
+    d[..., 0, 2, 2] = -cb * sa
+    # d/d beta: row 0 of R becomes row 2, row 2 becomes minus row 0, row 1 vanishes
+    d[..., 1, 0, :] = rotation[..., 2, :]
+    d[..., 1, 2, :] = -rotation[..., 0, :]
+    # d/d gamma: column 0 of R becomes column 1, column 1 becomes minus column 0
+    d[..., 2, :, 0] = rotation[..., :, 1]
+    d[..., 2, :, 1] = -rotation[..., :, 0]
+    return rotation, d
 
 
 def rotation_matrix(angles) -> np.ndarray:
@@ -66,8 +88,7 @@ def rotation_matrix(angles) -> np.ndarray:
     >>> np.round(rotation_matrix([0.0, 0.0, np.pi / 2]) @ [1.0, 0.0, 0.0], 12)
     array([0., 1., 0.])
     """
-    rx, ry, rz, *_ = _elementary(angles)
-    return ry @ rx @ rz
+    return _closed_form(angles, derivatives=False)
 
 
 def rotation_derivatives(angles) -> tuple[np.ndarray, np.ndarray]:
@@ -90,10 +111,46 @@ def rotation_derivatives(angles) -> tuple[np.ndarray, np.ndarray]:
     >>> derivatives.shape
     (3, 3, 3)
     """
-    rx, ry, rz, drx, dry, drz = _elementary(angles)
-    rotation = ry @ rx @ rz
-    derivatives = np.stack([ry @ drx @ rz, dry @ rx @ rz, ry @ rx @ drz], axis=-3)
-    return rotation, derivatives
+    return _closed_form(angles, derivatives=True)
+
+
+def angular_velocity_matrix(angles) -> np.ndarray:
+    """The matrix ``E`` with ``omega = E @ (d alpha, d beta, d gamma)``: base-frame angular velocity.
+
+    From ``R = Ry Rx Rz``: ``omega = beta' e_y + alpha' Ry e_x + gamma' Ry Rx e_z``, and
+    ``Ry Rx e_z = R e_z``. A point ``p`` fixed to the platform then moves by
+    ``d(R p) = omega x (R p)``, so ``v . d(R p) / d angles = E^T ((R p) x v)``: the angular columns
+    of the Jacobians S and B without forming ``dR / d angle``.
+
+    Parameters
+    ----------
+    angles : array_like, shape (..., 3)
+        ``(alpha, beta, gamma)`` in radians.
+
+    Returns
+    -------
+    numpy.ndarray, shape (..., 3, 3)
+        Columns: the angular velocity per unit rate of alpha, beta and gamma.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> angular_velocity_matrix([0.0, 0.0, 0.0])
+    array([[1., 0., 0.],
+           [0., 1., 0.],
+           [0., 0., 1.]])
+    """
+    angles = np.asarray(angles, dtype=float)
+    ca, sa = np.cos(angles[..., 0]), np.sin(angles[..., 0])
+    cb, sb = np.cos(angles[..., 1]), np.sin(angles[..., 1])
+    matrix = np.zeros((*angles.shape[:-1], 3, 3))
+    matrix[..., 0, 0] = cb
+    matrix[..., 2, 0] = -sb
+    matrix[..., 1, 1] = 1.0
+    matrix[..., 0, 2] = sb * ca
+    matrix[..., 1, 2] = -sa
+    matrix[..., 2, 2] = cb * ca
+    return matrix
 
 
 def angles_from_matrix(rotation) -> np.ndarray:
@@ -107,7 +164,7 @@ def angles_from_matrix(rotation) -> np.ndarray:
     """
     rotation = np.asarray(rotation, dtype=float)
     zxy = Rotation.from_matrix(rotation.reshape(-1, 3, 3)).as_euler("zxy")
-    return zxy[:, [1, 2, 0]].reshape(rotation.shape[:-2] + (3,))
+    return zxy[:, [1, 2, 0]].reshape((*rotation.shape[:-2], 3))
 
 
 def split_pose(poses) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,177 @@
+"""Calibration: identify a hexapod's geometry from encoder, sensor and tracker readings.
+
+:func:`calibrate` is the entry point. Two methods share the measurement model
+(:mod:`~hexcal.calibration.model`), the frame conventions (:mod:`~hexcal.calibration.frames`) and the
+result (:mod:`~hexcal.calibration.result`):
+
+* ``"ml"`` (default): maximum likelihood with the poses as unknowns (:mod:`~hexcal.calibration.ml`);
+* ``"paper"``: the paper's algorithm, forward kinematics then a least-squares correction of the
+  parameters from the sensor errors (:mod:`~hexcal.calibration.paper`).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from ..errors import DataError, UsageError
+from ..geometry import Geometry, degeneracy_warnings, parse_groups, unpack
+from ..kinematics import forward_kinematics
+from ..measurements import Measurements
+from .frames import CONVENTIONS, FrameFix, free_frames
+from .ml import LOSSES, solve_ml
+from .model import row_sigmas, stack_sessions
+from .result import CalibrationResult, finish
+
+__all__ = ["LOSSES", "METHODS", "CalibrationResult", "calibrate", "initial_poses"]
+
+logger = logging.getLogger("hexcal")
+
+METHODS = ("ml", "paper")
+
+
+def initial_poses(geometry: Geometry, data: Measurements) -> tuple[np.ndarray, int]:
+    """Start poses by forward kinematics with the start geometry, along the data's sequence.
+
+    Poses that FK cannot solve (singular start geometry) start at the zero pose; unreachable ones at
+    their least-squares pose.
+
+    Returns
+    -------
+    poses : numpy.ndarray, shape (n, 6)
+    failed : int
+        How many poses did not converge.
+    """
+    result = forward_kinematics(geometry, data.encoders, sequence=True)
+    poses = np.where(np.isnan(result.poses), 0.0, result.poses)
+    return poses, int(np.sum(~result.converged))
+
+
+def _check_free(geometry: Geometry, free) -> tuple[str, ...]:
+    groups = parse_groups(free)
+    empty = [g for g in groups if geometry.layout.indices([g]).size == 0]
+    if empty:
+        raise UsageError(f"free group {empty[0]!r} has no parameters in this geometry "
+                         f"({geometry.sensor_count} sensors, {len(geometry.trackers)} trackers)")
+    return groups
+
+
+def _check_counts(data: Measurements, free_count: int, method: str) -> None:
+    """Refuse a problem with fewer equations than unknowns, giving the counts."""
+    sensor_equations = int(np.sum(~np.isnan(data.sensors))) + sum(
+        int(np.sum(~np.isnan(v[:, 0]))) * (6 if v.shape[1] == 7 else 3) for v in data.trackers.values())
+    poses = data.count
+    if method == "paper":
+        needed, have = free_count, sensor_equations
+        what = "sensor and tracker readings"
+    else:
+        needed, have = free_count + 6 * poses, sensor_equations + 6 * poses
+        what = f"equations ({6 * poses} encoder + {sensor_equations} sensor/tracker)"
+    if have < needed:
+        unknowns = f"{free_count} parameters" + ("" if method == "paper" else f" + {6 * poses} pose coordinates")
+        raise DataError(f"too few readings: {have} {what} for {needed} unknowns ({unknowns}, {poses} poses); "
+                        "take more poses or free fewer parameters")
+
+
+def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
+              free=("base", "platform"), method: str = "ml", *,
+              sigma_encoder: float | None = None, sigma_sensor: float | None = None,
+              sigma_tracker: tuple[float, float] | None = None,
+              loss: str = "linear", f_scale: float = 3.0,
+              frame: str = "paper", frame_joints: tuple[int, int, int] = (1, 2, 3),
+              tolerance: float | None = None, max_iterations: int | None = None,
+              progress: Callable[[int, float], None] | None = None) -> CalibrationResult:
+    """Calibrate a hexapod: the geometry that best explains the readings.
+
+    Parameters
+    ----------
+    geometry : Geometry
+        The start estimate. Parameters outside ``free`` keep its values.
+    data : Measurements or sequence of Measurements
+        One data set, or several sessions sharing the robot's geometry.
+    free : str or sequence of str
+        Parameter groups to calibrate (``"base"``, ``"platform"``, ``"offsets"``, ``"scale"``,
+        ``"sensors"``, ``"targets"``, ``"tracker-frames"``, ``"tracker-tools"``). The paper's runs are
+        ``base``; ``base,platform``; ``base,platform,sensors,targets``.
+    method : {"ml", "paper"}
+    sigma_encoder, sigma_sensor : float, optional
+        Reading noise in length units; default: the geometry's stated sigma, else 1 µm.
+    sigma_tracker : (float, float), optional
+        Tracker noise: position (length units), orientation (radians).
+    loss : {"linear", "huber", "soft_l1", "cauchy"}
+        Robust loss (``ml`` only), applied after a linear-loss fit.
+    f_scale : float
+        Robust loss scale in sigma units.
+    frame : {"paper", "start"}
+        How to fix frames the data cannot see (see :mod:`hexcal.calibration.frames`).
+    frame_joints : (int, int, int)
+        The joints ``a, b, c`` (1-based) of the paper convention.
+    tolerance : float, optional
+        Stop when the largest parameter correction is below this (length units); default 1e-6 mm.
+    max_iterations : int, optional
+        Default 200 (``ml``) or 500 (``paper``).
+    progress : callable, optional
+        ``progress(iteration, cost)`` after each iteration.
+
+    Returns
+    -------
+    CalibrationResult
+        Not converging is a status (``result.converged`` False, ``result.message`` says why).
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry, paper_sequence, simulate
+    >>> truth, start = example_geometry("reference"), example_geometry("start")
+    >>> data = simulate(truth, paper_sequence(truth))
+    >>> result = calibrate(start, data, free="base")
+    >>> result.converged, bool(np.abs(result.geometry.base_joints - truth.base_joints).max() < 1e-6)
+    (True, True)
+    """
+    began = time.perf_counter()
+    if method not in METHODS:
+        raise UsageError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
+    if frame not in CONVENTIONS:
+        raise UsageError(f"frame: expected one of {', '.join(CONVENTIONS)}, got {frame!r}")
+    joints = tuple(int(j) for j in frame_joints)
+    if len(joints) != 3 or len(set(joints)) != 3 or not all(1 <= j <= 6 for j in joints):
+        raise UsageError(f"frame joints: expected three different limbs in 1..6, got {frame_joints}")
+    if method == "paper" and loss != "linear":
+        raise UsageError("the paper method has no robust loss; use --method ml for --loss " + loss)
+    if max_iterations is not None and max_iterations < 1:
+        raise UsageError(f"max_iterations: expected >= 1, got {max_iterations}")
+    sessions = [data] if isinstance(data, Measurements) else list(data)
+    if not sessions:
+        raise DataError("no measurements given")
+    for session_data in sessions:
+        session_data.check_matches(geometry)
+    groups = _check_free(geometry, free)
+    stacked, session = stack_sessions(sessions)
+    sigmas = row_sigmas(geometry, sigma_encoder, sigma_sensor, sigma_tracker)
+    free_indices = geometry.layout.indices(groups)
+    _check_counts(stacked, free_indices.size, method)
+    for warning in degeneracy_warnings(geometry):
+        logger.warning("start geometry: %s", warning)
+    poses, failed = initial_poses(geometry, stacked)
+    if failed:
+        logger.info("forward kinematics with the start geometry failed for %d of %d poses", failed,
+                    stacked.count)
+    fix = FrameFix(*free_frames(geometry, groups), convention=frame, joints=joints)
+    if method == "ml":
+        state, weights = solve_ml(geometry, stacked, free_indices, sigmas, poses, loss=loss, f_scale=f_scale,
+                                  tolerance=tolerance, max_iterations=max_iterations or 200,
+                                  session=session, progress=progress)
+        extra = {}
+    else:
+        from .paper import solve_paper
+
+        state, weights, extra = solve_paper(geometry, stacked, free_indices, sigmas, poses,
+                                            tolerance=tolerance, max_iterations=max_iterations or 500,
+                                            session=session, progress=progress)
+    return finish(start=geometry, geometry=unpack(geometry, state.parameters), poses=state.poses,
+                  data=stacked, free=groups, free_indices=free_indices, sigmas=sigmas, weights=weights,
+                  fix=fix, method=method, status=state.status, message=state.message,
+                  iterations=state.iterations, history=state.history,
+                  seconds=time.perf_counter() - began, session=session, extra=extra)

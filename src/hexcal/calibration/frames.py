@@ -1,0 +1,264 @@
+"""Reference frames the data cannot see, and the conventions that fix them (paper Section 4).
+
+Distance readings, limb lengths and tracker readings are unchanged when every base-frame quantity
+(base joints ``F_i``, targets ``T_j``, tracker frames) and every pose are moved by one rigid motion
+``G``: ``|G h + G R m - G f| = |h + R m - f|``. So when all base-frame quantities are free, six
+directions of the parameter space are invisible; likewise for the platform frame when the platform
+joints ``m_i``, sensor points ``s_j`` and tracker tools are all free (``pose -> pose * G^{-1}``).
+
+The solvers never step along such directions (their steps are minimum-norm, like the paper's
+pseudo-inverse); once converged, the result is moved into the frame the convention asks for:
+
+* ``"paper"`` (Section 4): the base frame has its origin at joint ``F_a``, its X axis through
+  ``F_b`` and ``F_c`` in its XY plane (positive Y side). Equivalently the six coordinates
+  ``F_a.x, F_a.y, F_a.z, F_b.y, F_b.z, F_c.z`` are zero. The platform frame, when free, is fixed
+  the same way by the platform joints ``m_a, m_b, m_c``. ``(a, b, c)`` default to joints 1, 2, 3.
+* ``"start"``: each free frame is placed where its points best fit (least squares, all free points
+  of that frame) the start estimate: the result stays as close as possible to the user's frame.
+
+Those six coordinates then carry no information (their variance is zero by construction), and the
+covariance is computed with them held fixed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..errors import UsageError
+from ..geometry import Geometry, parse_groups
+from ..rotation import angles_from_matrix, compose_poses, invert_poses, split_pose
+
+__all__ = [
+    "FrameFix",
+    "align_rigid",
+    "apply_base_transform",
+    "apply_platform_transform",
+    "convention_transform",
+    "free_frames",
+    "rigid_fit",
+]
+
+CONVENTIONS = ("paper", "start")
+
+
+@dataclass(frozen=True)
+class FrameFix:
+    """How the frames left free by a calibration were fixed.
+
+    Attributes
+    ----------
+    base_free, platform_free : bool
+        Whether the free set leaves that frame undetermined.
+    convention : str
+        ``"paper"`` or ``"start"``.
+    joints : tuple of int
+        The 1-based joints ``(a, b, c)`` of the paper convention.
+    held : tuple of str
+        Parameter names held at zero by the paper convention.
+    """
+
+    base_free: bool
+    platform_free: bool
+    convention: str
+    joints: tuple[int, int, int]
+
+    @property
+    def held(self) -> tuple[str, ...]:
+        if self.convention != "paper":
+            return ()
+        a, b, c = self.joints
+        names = []
+        for side, free in (("base", self.base_free), ("platform", self.platform_free)):
+            if free:
+                names += [f"limb{a}.{side}.x", f"limb{a}.{side}.y", f"limb{a}.{side}.z",
+                          f"limb{b}.{side}.y", f"limb{b}.{side}.z", f"limb{c}.{side}.z"]
+        return tuple(names)
+
+    def describe(self) -> str:
+        """One line for the summary's ``frame`` field."""
+        if not (self.base_free or self.platform_free):
+            return "defined by the fixed parameters (no frame convention needed)"
+        a, b, c = self.joints
+        parts = []
+        for side, letter, free in (("base", "F", self.base_free), ("platform", "M", self.platform_free)):
+            if not free:
+                continue
+            if self.convention == "paper":
+                parts.append(f"{side} frame by the paper's Section 4 convention: origin at {letter}{a}, "
+                             f"X axis through {letter}{b}, {letter}{c} in the XY plane")
+            else:
+                parts.append(f"{side} frame placed at the least-squares fit to the start estimate")
+        return "; ".join(parts)
+
+
+def free_frames(geometry: Geometry, free) -> tuple[bool, bool]:
+    """Whether the free groups leave the base frame and the platform frame undetermined.
+
+    The base frame is free when the base joints are free and so is every other base-frame quantity
+    (targets if there are distance sensors, tracker frames if there are trackers); the platform frame
+    likewise with platform joints, sensor points and tracker tools.
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry
+    >>> free_frames(example_geometry(), "base,platform,sensors,targets")
+    (True, True)
+    >>> free_frames(example_geometry(), "base,platform")
+    (False, False)
+    """
+    groups = set(parse_groups(free))
+    sensors = geometry.sensor_count > 0
+    trackers = bool(geometry.trackers)
+    base = ("base" in groups and (not sensors or "targets" in groups)
+            and (not trackers or "tracker-frames" in groups))
+    platform = ("platform" in groups and (not sensors or "sensors" in groups)
+                and (not trackers or "tracker-tools" in groups))
+    return base, platform
+
+
+def _frame_from_points(origin, on_x, in_xy, what: str) -> np.ndarray:
+    """Rotation (rows = new axes in old coordinates) of the frame at ``origin`` with X towards ``on_x``."""
+    x_axis = on_x - origin
+    if np.linalg.norm(x_axis) == 0:
+        raise UsageError(f"frame convention: {what}: the first two joints coincide; choose other joints")
+    x_axis = x_axis / np.linalg.norm(x_axis)
+    normal = np.cross(x_axis, in_xy - origin)
+    if np.linalg.norm(normal) <= 1e-9 * np.linalg.norm(in_xy - origin):
+        raise UsageError(f"frame convention: {what}: the three joints are collinear; choose other joints")
+    z_axis = normal / np.linalg.norm(normal)
+    return np.stack([x_axis, np.cross(z_axis, x_axis), z_axis])
+
+
+def rigid_fit(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rigid motion ``x -> R x + p`` that best maps ``source`` points onto ``target`` (Kabsch).
+
+    Parameters
+    ----------
+    source, target : numpy.ndarray, shape (k, 3)
+
+    Returns
+    -------
+    rotation : numpy.ndarray, shape (3, 3)
+    translation : numpy.ndarray, shape (3,)
+    """
+    from scipy.spatial.transform import Rotation
+
+    source_centre, target_centre = source.mean(axis=0), target.mean(axis=0)
+    rotation, _ = Rotation.align_vectors(target - target_centre, source - source_centre)
+    matrix = rotation.as_matrix()
+    return matrix, target_centre - matrix @ source_centre
+
+
+def _as_pose(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    return np.concatenate([translation, angles_from_matrix(rotation)])
+
+
+def apply_base_transform(geometry: Geometry, poses, transform: np.ndarray):
+    """Re-express base-frame quantities and poses in a new base frame.
+
+    Parameters
+    ----------
+    geometry : Geometry
+    poses : numpy.ndarray, shape (n, 6) or None
+    transform : numpy.ndarray, shape (6,)
+        The old base frame as a pose in the new one: ``x_new = R x_old + p``.
+
+    Returns
+    -------
+    Geometry, numpy.ndarray (n, 6) or None
+    """
+    position, rotation = split_pose(transform)
+    moved = geometry.replace(
+        base_joints=geometry.base_joints @ rotation.T + position,
+        sensor_base_points=geometry.sensor_base_points @ rotation.T + position,
+        trackers=tuple(replace(t, frame=compose_poses(transform, t.frame)) for t in geometry.trackers))
+    new_poses = None if poses is None else compose_poses(transform, poses)
+    return moved, new_poses
+
+
+def apply_platform_transform(geometry: Geometry, poses, transform: np.ndarray):
+    """Re-express platform-frame quantities and poses in a new platform frame.
+
+    Parameters
+    ----------
+    transform : numpy.ndarray, shape (6,)
+        The old platform frame as a pose in the new one: ``x_new = R x_old + p``.
+    """
+    position, rotation = split_pose(transform)
+
+    def tool(t):
+        if t.kind == "pose":
+            return compose_poses(transform, t.tool)
+        return rotation @ t.tool + position
+
+    moved = geometry.replace(
+        platform_joints=geometry.platform_joints @ rotation.T + position,
+        sensor_platform_points=geometry.sensor_platform_points @ rotation.T + position,
+        trackers=tuple(replace(t, tool=tool(t)) for t in geometry.trackers))
+    new_poses = None if poses is None else compose_poses(poses, invert_poses(transform))
+    return moved, new_poses
+
+
+def _base_points(geometry: Geometry) -> np.ndarray:
+    return np.concatenate([geometry.base_joints, geometry.sensor_base_points,
+                           np.array([t.frame[:3] for t in geometry.trackers]).reshape(-1, 3)])
+
+
+def _platform_points(geometry: Geometry) -> np.ndarray:
+    tools = [t.tool[:3] for t in geometry.trackers]
+    return np.concatenate([geometry.platform_joints, geometry.sensor_platform_points,
+                           np.array(tools).reshape(-1, 3)])
+
+
+def convention_transform(geometry: Geometry, fix: FrameFix, start: Geometry | None = None):
+    """The frame changes that put ``geometry`` into the convention of ``fix``.
+
+    Returns
+    -------
+    base, platform : numpy.ndarray, shape (6,), or None
+        Transforms for :func:`apply_base_transform` / :func:`apply_platform_transform` (None when that
+        frame is not free).
+    """
+    if fix.convention not in CONVENTIONS:
+        raise UsageError(f"frame convention: expected one of {', '.join(CONVENTIONS)}, got {fix.convention!r}")
+    a, b, c = (j - 1 for j in fix.joints)
+    transforms = []
+    for free, joints, points, reference, what in (
+            (fix.base_free, geometry.base_joints, _base_points, start, "base joints"),
+            (fix.platform_free, geometry.platform_joints, _platform_points, start, "platform joints")):
+        if not free:
+            transforms.append(None)
+            continue
+        if fix.convention == "paper":
+            axes = _frame_from_points(joints[a], joints[b], joints[c], what)
+            transforms.append(_as_pose(axes, -axes @ joints[a]))
+        else:
+            rotation, translation = rigid_fit(points(geometry), points(reference))
+            transforms.append(_as_pose(rotation, translation))
+    return transforms[0], transforms[1]
+
+
+def apply_convention(geometry: Geometry, poses, fix: FrameFix, start: Geometry | None = None):
+    """``geometry`` and ``poses`` moved into the frames of the convention (unchanged if none is free)."""
+    base, platform = convention_transform(geometry, fix, start)
+    if base is not None:
+        geometry, poses = apply_base_transform(geometry, poses, base)
+    if platform is not None:
+        geometry, poses = apply_platform_transform(geometry, poses, platform)
+    return geometry, poses
+
+
+def align_rigid(geometry: Geometry, reference: Geometry, base: bool = True, platform: bool = True) -> Geometry:
+    """``geometry`` with its base and/or platform frame moved to best fit ``reference`` (least squares).
+
+    Used to compare a calibration whose frames were free with a known truth.
+    """
+    if base:
+        rotation, translation = rigid_fit(_base_points(geometry), _base_points(reference))
+        geometry, _ = apply_base_transform(geometry, None, _as_pose(rotation, translation))
+    if platform:
+        rotation, translation = rigid_fit(_platform_points(geometry), _platform_points(reference))
+        geometry, _ = apply_platform_transform(geometry, None, _as_pose(rotation, translation))
+    return geometry

@@ -1,0 +1,295 @@
+"""The maximum-likelihood (errors-in-variables, implicit-loop) calibration method.
+
+Unknowns: the free geometry parameters ``p`` and one pose ``q_k`` per data row. Residuals: every
+limb equation weighted by the encoder sigma and every sensor or tracker equation weighted by its
+sigma (:mod:`hexcal.calibration.model`). With Gaussian noise on encoders and sensors, minimising the
+sum of squares is maximum likelihood: the estimate is efficient, unlike fitting the sensors alone at
+poses computed by forward kinematics (the paper's method), which treats the encoders as exact.
+
+There is no forward kinematics inside the loop: the poses are unknowns like the parameters, so a
+poor start estimate (joints hundreds of millimetres off, two joints at one point) does not make a
+pose "unsolvable"; its residuals are merely large.
+
+Each iteration is a Levenberg-Marquardt step on ``p`` with the poses eliminated exactly
+(:mod:`hexcal.calibration.schur`): ``(H + lambda D) dp = -b`` solved in the eigenbasis of the scaled
+``H`` (so a rejected step is retried at a new ``lambda`` without rebuilding anything), then
+``dq_k = -V_k^{-1}(g_k + W_k^T dp)``. Steps are minimum-norm: directions of ``p`` that the data
+cannot see (eigenvalue below the rank tolerance, e.g. the base frame when base joints and targets are
+both free) are never moved along. When even a tiny parameter step fails, the poses alone are
+re-estimated (a damped per-pose Gauss-Newton) before the next attempt.
+
+Robust losses (``huber``, ``soft_l1``, ``cauchy``) are applied by iteratively reweighted least squares
+on the residuals normalised by their sigma, with the loss scale ``f_scale`` in sigma units; the fit is
+first converged with the linear loss, so gross errors cannot drag the start away.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import UsageError
+from ..geometry import Geometry, pack, unpack
+from ..measurements import Measurements
+from .model import Evaluation, column_map, evaluate
+from .schur import reduce_poses
+from .uncertainty import spectrum
+
+__all__ = ["LOSSES", "SolverState", "loss_weights", "refine_poses", "solve_ml"]
+
+logger = logging.getLogger("hexcal")
+
+LOSSES = ("linear", "huber", "soft_l1", "cauchy")
+
+
+def loss_weights(normalized: np.ndarray, loss: str, f_scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """IRLS row weights ``sqrt(rho'(z))`` and the loss value per residual, scipy's conventions.
+
+    Parameters
+    ----------
+    normalized : numpy.ndarray
+        Residuals divided by their sigma.
+    loss : {"linear", "huber", "soft_l1", "cauchy"}
+    f_scale : float
+        Soft threshold between inliers and outliers, in sigma units.
+
+    Returns
+    -------
+    weights : numpy.ndarray
+        Same shape as ``normalized``.
+    cost : numpy.ndarray
+        ``f_scale^2 rho((r / f_scale)^2)``, which equals ``r^2`` for small ``r``.
+    """
+    z = (normalized / f_scale) ** 2
+    if loss == "linear":
+        rho, derivative = z, np.ones_like(z)
+    elif loss == "huber":
+        root = np.sqrt(z)
+        inside = z <= 1
+        rho = np.where(inside, z, 2 * root - 1)
+        derivative = np.where(inside, 1.0, 1.0 / np.where(inside, 1.0, root))
+    elif loss == "soft_l1":
+        rho, derivative = 2 * (np.sqrt(1 + z) - 1), 1 / np.sqrt(1 + z)
+    elif loss == "cauchy":
+        rho, derivative = np.log1p(z), 1 / (1 + z)
+    else:
+        raise UsageError(f"loss: expected one of {', '.join(LOSSES)}, got {loss!r}")
+    return np.sqrt(derivative), f_scale**2 * rho
+
+
+@dataclass
+class SolverState:
+    """Where an iterative calibration stands: parameters, poses and the record so far."""
+
+    parameters: np.ndarray          # full layout vector
+    poses: np.ndarray               # (n, 6)
+    history: list[float] = field(default_factory=list)
+    iterations: int = 0
+    status: str = "iteration-limit"
+    message: str = ""
+
+
+def _weighted(evaluation: Evaluation, weights: np.ndarray):
+    residuals = evaluation.residuals * weights
+    pose = None if evaluation.pose_jacobian is None else evaluation.pose_jacobian * weights[..., None]
+    parameter = (None if evaluation.parameter_jacobian is None
+                 else evaluation.parameter_jacobian * weights[..., None])
+    return residuals, pose, parameter
+
+
+def refine_poses(geometry: Geometry, poses: np.ndarray, data: Measurements, weights: np.ndarray,
+                 iterations: int = 30, session: np.ndarray | None = None) -> np.ndarray:
+    """Best poses for a fixed geometry: damped Gauss-Newton on each pose's weighted rows, all at once.
+
+    Parameters
+    ----------
+    geometry : Geometry
+    poses : numpy.ndarray, shape (n, 6)
+        Starting poses.
+    data : Measurements
+    weights : numpy.ndarray, shape (n, m)
+        Row weights (1 / sigma, 0 for missing readings).
+    iterations : int
+
+    Returns
+    -------
+    numpy.ndarray, shape (n, 6)
+    """
+    poses = poses.copy()
+    evaluation = evaluate(geometry, poses, data, session=session)
+    residuals, jacobian, _ = _weighted(evaluation, weights)
+    cost = np.sum(residuals**2, axis=1)
+    damping = np.full(len(poses), 1e-3)
+    identity = np.eye(6)
+    for _ in range(iterations):
+        normal = np.matmul(np.swapaxes(jacobian, 1, 2), jacobian)
+        diagonal = np.einsum("nii->ni", normal)
+        floor = 1e-12 * diagonal.max(axis=1, keepdims=True) + np.finfo(float).tiny
+        damped = normal + identity * (damping[:, None] * np.maximum(diagonal, floor) + floor)[:, None, :]
+        gradient = np.einsum("nmi,nm->ni", jacobian, residuals)
+        step = -np.linalg.solve(damped, gradient[..., None])[..., 0]
+        trial = poses + step
+        trial_evaluation = evaluate(geometry, trial, data, session=session)
+        trial_residuals, trial_jacobian, _ = _weighted(trial_evaluation, weights)
+        trial_cost = np.sum(trial_residuals**2, axis=1)
+        better = np.isfinite(trial_cost) & (trial_cost < cost)
+        poses[better], residuals[better], jacobian[better] = trial[better], trial_residuals[better], \
+            trial_jacobian[better]
+        gain = np.where(better, (cost - trial_cost) / np.maximum(cost, np.finfo(float).tiny), 0.0)
+        cost[better] = trial_cost[better]
+        damping = np.where(better, np.maximum(damping / 5.0, 1e-9), damping * 10.0)
+        if np.all(~better | (gain < 1e-12)):
+            break
+    return poses
+
+
+def _length_equivalents(geometry: Geometry, free_indices: np.ndarray, data: Measurements) -> np.ndarray:
+    """Per free parameter, the length one unit of it moves a reading by (for the step tolerance)."""
+    groups = np.array(geometry.layout.groups)[free_indices]
+    names = np.array(geometry.layout.names)[free_indices]
+    factors = np.ones(len(free_indices))
+    factors[groups == "scale"] = max(float(np.max(np.abs(data.encoders))), 1.0)
+    angular = np.array([n.rsplit(".", 1)[-1] in ("alpha", "beta", "gamma") for n in names], dtype=bool)
+    factors[angular] = geometry.size
+    return factors
+
+
+def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigmas: np.ndarray,
+             initial_poses: np.ndarray, *, loss: str = "linear", f_scale: float = 3.0,
+             tolerance: float | None = None, max_iterations: int = 200,
+             session: np.ndarray | None = None,
+             progress: Callable[[int, float], None] | None = None) -> tuple[SolverState, np.ndarray]:
+    """Run the maximum-likelihood calibration from ``start``.
+
+    Parameters
+    ----------
+    start : Geometry
+        Start estimate (its fixed parameters stay as they are).
+    data : Measurements
+        All rows (sessions stacked).
+    free_indices : numpy.ndarray of int
+        Full-layout indices of the free parameters.
+    sigmas : numpy.ndarray, shape (m,)
+        Standard deviation of each residual row.
+    initial_poses : numpy.ndarray, shape (n, 6)
+    loss, f_scale : see :func:`loss_weights`.
+    tolerance : float, optional
+        Convergence when the largest parameter step is below this (length units; angles count as
+        arc length at the robot's size). Default 1e-6 mm, as in the paper.
+    max_iterations : int
+    progress : callable, optional
+        Called as ``progress(iteration, cost)`` after each iteration.
+
+    Returns
+    -------
+    state : SolverState
+    weights : numpy.ndarray, shape (n, m)
+        The final row weights (1 / sigma times the robust-loss weight, 0 for missing readings).
+    """
+    if loss not in LOSSES:
+        raise UsageError(f"loss: expected one of {', '.join(LOSSES)}, got {loss!r}")
+    if not (np.isfinite(f_scale) and f_scale > 0):
+        raise UsageError(f"f_scale: expected a positive number, got {f_scale}")
+    tolerance = 1e-6 / start.millimetres_per_unit if tolerance is None else tolerance
+    columns = column_map(start, free_indices)
+    state = SolverState(parameters=pack(start), poses=np.array(initial_poses, dtype=float))
+    base_weights = np.ones((data.count, len(sigmas))) / sigmas
+    lengths = _length_equivalents(start, free_indices, data)
+    stages = ["linear"] if loss == "linear" else ["linear", loss]
+    for stage in stages:
+        weights = _iterate(start, data, free_indices, columns, base_weights, stage, f_scale, tolerance,
+                           max_iterations, state, lengths, session, progress)
+        if state.status != "converged":
+            break
+    return state, weights
+
+
+def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, tolerance, max_iterations,
+             state: SolverState, lengths, session, progress):
+    """Levenberg-Marquardt iterations of one loss stage; updates ``state`` in place."""
+    began = time.perf_counter()
+
+    def assess(parameters, poses, with_jacobians=True):
+        geometry = unpack(start, parameters)
+        evaluation = evaluate(geometry, poses, data, columns if with_jacobians else None,
+                              jacobians=with_jacobians, session=session)
+        normalized = evaluation.residuals * base_weights * evaluation.valid
+        robust, costs = loss_weights(normalized, loss, f_scale)
+        weights = base_weights * evaluation.valid * robust
+        return geometry, evaluation, weights, 0.5 * float(np.sum(costs))
+
+    _, evaluation, weights, cost = assess(state.parameters, state.poses)
+    if not state.history:
+        state.history.append(cost)
+    damping = 1e-3
+    growth = 2.0
+    for _ in range(max_iterations - state.iterations):
+        residuals, pose_jacobian, parameter_jacobian = _weighted(evaluation, weights)
+        reduced = reduce_poses(pose_jacobian, parameter_jacobian, residuals)
+        eigen = spectrum(reduced.information)
+        accepted = False
+        refined = False
+        while not accepted:
+            step = eigen.solve(reduced.gradient, damping)
+            pose_steps = reduced.pose_steps(step)
+            parameters = state.parameters.copy()
+            parameters[free_indices] += step
+            # one damped Gauss-Newton pass on the poses alone at the new parameters: the linearised
+            # pose steps are poor while the start is far off, and this costs two evaluations
+            poses = refine_poses(unpack(start, parameters), state.poses + pose_steps, data,
+                                 base_weights * evaluation.valid, iterations=1, session=session)
+            trial = assess(parameters, poses)
+            trial_cost = trial[3]
+            # predicted decrease of the linearised model: -(g.d) - |J d|^2 / 2
+            linear = np.einsum("nmi,ni->nm", pose_jacobian, pose_steps) + parameter_jacobian @ step
+            predicted = -(float(residuals.ravel() @ linear.ravel()) + 0.5 * float(np.sum(linear**2)))
+            if np.isfinite(trial_cost) and trial_cost < cost:
+                ratio = (cost - trial_cost) / predicted if predicted > 0 else 0.0
+                # shrink the damping fast: the weakly determined directions have scaled eigenvalues
+                # far below 1 and only move once the damping is below them
+                damping = damping / 10.0 if ratio > 0.25 else damping * (2.0 if ratio < 0.1 else 1.0)
+                growth = 2.0
+                accepted = True
+                break
+            damping *= growth
+            growth *= 2.0
+            if damping > 1e8:
+                if refined:
+                    break
+                # even a tiny parameter step fails: the poses are far from their best; re-estimate them
+                state.poses = refine_poses(unpack(start, state.parameters), state.poses, data,
+                                           base_weights * evaluation.valid, session=session)
+                _, evaluation, weights, cost = assess(state.parameters, state.poses)
+                residuals, pose_jacobian, parameter_jacobian = _weighted(evaluation, weights)
+                reduced = reduce_poses(pose_jacobian, parameter_jacobian, residuals)
+                eigen = spectrum(reduced.information)
+                damping, growth, refined = 1e-3, 2.0, True
+        state.iterations += 1
+        if not accepted:
+            state.status = "stalled"
+            state.message = (f"no step reduces the cost any more after {state.iterations} iterations "
+                             f"(cost {cost:.6g}); the start may be too far off or the data inconsistent")
+            state.history.append(cost)
+            break
+        previous_cost = cost
+        state.parameters, state.poses = parameters, poses
+        _geometry, evaluation, weights, cost = trial
+        state.history.append(cost)
+        if progress is not None:
+            progress(state.iterations, cost)
+        largest_step = float(np.max(np.abs(step) * lengths, initial=0.0))
+        if largest_step < tolerance or previous_cost - cost <= 1e-14 * previous_cost:
+            state.status = "converged"
+            state.message = (f"converged in {state.iterations} iterations ({loss} loss): largest parameter "
+                             f"step {largest_step:.3g} {start.units}, cost {cost:.6g}, "
+                             f"{time.perf_counter() - began:.3g} s")
+            return weights
+    else:
+        state.status = "iteration-limit"
+        state.message = f"iteration limit {max_iterations} reached before convergence (cost {cost:.6g})"
+    logger.debug(state.message)
+    return weights

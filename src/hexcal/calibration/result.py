@@ -1,0 +1,253 @@
+"""The calibration result: geometry, status, residuals, rank, covariance, summary.
+
+:func:`finish` is shared by every method: it moves the converged solution into the frame convention,
+evaluates residuals and the errors-in-variables information at the solution (with the convention's
+six held coordinates per free frame removed) and packs it all into a :class:`CalibrationResult`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..geometry import Geometry, pack
+from ..measurements import Measurements
+from .frames import FrameFix, apply_convention
+from .model import RowLayout, column_map, evaluate
+from .schur import reduce_poses
+from .uncertainty import Spectrum, covariance, describe_direction, spectrum
+
+__all__ = ["CalibrationResult", "finish"]
+
+#: A reading is flagged as an outlier beyond this many (robust) standard deviations.
+OUTLIER_THRESHOLD = 5.0
+
+
+@dataclass(frozen=True, eq=False)
+class CalibrationResult:
+    """What a calibration found.
+
+    Attributes
+    ----------
+    geometry : Geometry
+        The calibrated geometry, in the frames given by ``frame``.
+    start : Geometry
+        The start estimate.
+    converged : bool
+    status : str
+        ``"converged"``, ``"iteration-limit"``, ``"stalled"``, ``"fk-failed"`` ...
+    message : str
+        Why it stopped, in words.
+    method : str
+    free : tuple of str
+        Free parameter groups.
+    parameter_names : tuple of str
+        Names of the free parameters (covariance order).
+    iterations : int
+    history : numpy.ndarray
+        Cost (half the sum of squared weighted residuals) at the start and after each iteration.
+    poses : numpy.ndarray, shape (n, 6)
+        Estimated pose of each data row (stacked sessions), in the result's frames.
+    residuals : numpy.ndarray, shape (n, m)
+        Predicted minus measured reading per row and equation (``row_names``), length units
+        (radians for tracker orientations); NaN where the reading was missing.
+    row_names : tuple of str
+    row_kinds : tuple of str
+        ``"encoder"``, ``"sensor"``, ``"tracker-position"``, ``"tracker-orientation"`` per equation.
+    sigmas : numpy.ndarray, shape (m,)
+        The noise assumed for each equation.
+    rank : int
+        Numerical rank of the free set (before any frame convention).
+    singular_values : numpy.ndarray
+        Square roots of the scaled information eigenvalues, descending.
+    unidentifiable : list of list of dict
+        One entry per direction of the free set the data cannot see (``len(free) - rank`` of them,
+        e.g. the 6 + 6 frame directions of the full set): its dominant parameters and coefficients.
+    undetermined : list of list of dict
+        The same for what is still undetermined after the frame convention (normally nothing).
+    covariance : numpy.ndarray, shape (c, c)
+        Of the free parameters in the result's frames, parameter units (zero rows for held ones).
+    frame : str
+        How the frames the data cannot see were fixed.
+    held : tuple of str
+        Parameters fixed by the frame convention.
+    seconds : float
+    labels : tuple of str
+        Pose label of each row.
+    outliers : list of dict
+        ``{"pose", "sensor", "residual", "normalized"}`` per flagged reading.
+    """
+
+    geometry: Geometry
+    start: Geometry
+    converged: bool
+    status: str
+    message: str
+    method: str
+    free: tuple[str, ...]
+    parameter_names: tuple[str, ...]
+    iterations: int
+    history: np.ndarray
+    poses: np.ndarray
+    residuals: np.ndarray
+    row_names: tuple[str, ...]
+    row_kinds: tuple[str, ...]
+    sigmas: np.ndarray
+    rank: int
+    singular_values: np.ndarray
+    unidentifiable: list
+    undetermined: list
+    covariance: np.ndarray
+    frame: str
+    held: tuple[str, ...]
+    seconds: float
+    labels: tuple[str, ...]
+    outliers: list = field(default_factory=list)
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def std(self) -> np.ndarray:
+        """Standard deviation of each free parameter, parameter units (radians for angles)."""
+        return np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
+
+    @property
+    def correlation(self) -> np.ndarray:
+        """Correlation matrix of the free parameters (zero rows for held parameters)."""
+        std = self.std
+        with np.errstate(invalid="ignore", divide="ignore"):
+            matrix = self.covariance / std[:, None] / std[None, :]
+        return np.nan_to_num(matrix)
+
+    @property
+    def parameters(self) -> np.ndarray:
+        """The calibrated values of the free parameters."""
+        layout = self.geometry.layout
+        return pack(self.geometry)[[layout.index(n) for n in self.parameter_names]]
+
+    def std_by_name(self) -> dict[str, float]:
+        """``{name: sigma}`` in file units (length units; degrees for angles)."""
+        values = {}
+        for name, sigma in zip(self.parameter_names, self.std, strict=True):
+            angular = name.rsplit(".", 1)[-1] in ("alpha", "beta", "gamma")
+            values[name] = float(np.degrees(sigma) if angular else sigma)
+        return values
+
+    def residual_statistics(self) -> dict[str, dict[str, float]]:
+        """Per equation (``l1``, ``bb1``, ...): rms and largest absolute residual, and count."""
+        stats = {}
+        for k, name in enumerate(self.row_names):
+            column = self.residuals[:, k]
+            column = column[~np.isnan(column)]
+            if column.size:
+                stats[name] = {"rms": float(np.sqrt(np.mean(column**2))),
+                               "max": float(np.max(np.abs(column))), "count": int(column.size)}
+        return stats
+
+    def summary(self) -> dict:
+        """The summary JSON object (SPEC "Summary JSON", extended)."""
+        lengths = [k for k, kind in enumerate(self.row_kinds) if kind != "tracker-orientation"]
+        values = self.residuals[:, lengths]
+        values = values[~np.isnan(values)]
+        return {
+            "converged": self.converged,
+            "status": self.status,
+            "message": self.message,
+            "method": self.method,
+            "free": list(self.free),
+            "iterations": self.iterations,
+            "parameters": len(self.parameter_names),
+            "identifiable": self.rank,
+            "unidentifiable": self.unidentifiable,
+            "undetermined": self.undetermined,
+            "rms_residual": float(np.sqrt(np.mean(values**2))) if values.size else 0.0,
+            "max_residual": float(np.max(np.abs(values))) if values.size else 0.0,
+            "seconds": self.seconds,
+            "frame": self.frame,
+            "held": list(self.held),
+            "units": self.geometry.units,
+            "poses": len(self.poses),
+            "std": self.std_by_name(),
+            "outliers": self.outliers,
+            "residuals": self.residual_statistics(),
+            "cost_history": [float(c) for c in self.history],
+            "sigmas": {n: float(s) for n, s in zip(self.row_names, self.sigmas, strict=True)},
+            **self.extra,
+        }
+
+
+def _flag_outliers(residuals: np.ndarray, sigmas: np.ndarray, names, labels, kinds) -> list[dict]:
+    """Readings whose normalized residual exceeds OUTLIER_THRESHOLD robust standard deviations.
+
+    The spread is estimated per kind of equation (encoders, sensors, ...) by the median absolute
+    deviation, never below the stated sigma, so a stated sigma that is too small does not flag
+    every reading.
+    """
+    normalized = residuals / sigmas
+    flagged = []
+    for kind in sorted(set(kinds)):
+        columns = [k for k, value in enumerate(kinds) if value == kind]
+        block = normalized[:, columns]
+        finite = block[np.isfinite(block)]
+        if finite.size == 0:
+            continue
+        spread = max(1.0, 1.4826 * float(np.median(np.abs(finite))))
+        rows, cols = np.nonzero(np.abs(np.nan_to_num(block)) > OUTLIER_THRESHOLD * spread)
+        for row, col in zip(rows, cols, strict=True):
+            column = columns[col]
+            flagged.append({"pose": labels[row], "sensor": names[column],
+                            "residual": float(residuals[row, column]),
+                            "normalized": float(normalized[row, column])})
+    return flagged
+
+
+def finish(*, start: Geometry, geometry: Geometry, poses: np.ndarray, data: Measurements,
+           free: tuple[str, ...], free_indices: np.ndarray, sigmas: np.ndarray, weights: np.ndarray | None,
+           fix: FrameFix, method: str, status: str, message: str, iterations: int, history,
+           seconds: float, session: np.ndarray | None = None, extra: dict | None = None
+           ) -> CalibrationResult:
+    """Apply the frame convention and compute everything a result reports.
+
+    ``weights`` are the final row weights (None: ``1 / sigmas`` where a reading exists).
+    """
+    layout = start.layout
+    names = tuple(layout.names[k] for k in free_indices)
+    evaluation = evaluate(geometry, poses, data, column_map(geometry, free_indices), session=session)
+    if weights is None:
+        weights = evaluation.valid / sigmas
+    rank_spectrum = _information(evaluation, weights)
+    try:
+        final, final_poses = apply_convention(geometry, poses, fix, start)
+        held = fix.held
+        frame = fix.describe()
+    except ValueError as error:  # the convention's joints are degenerate in the result
+        final, final_poses, held = geometry, poses, ()
+        frame = f"not fixed: {error}"
+    kept = np.array([k for k, n in zip(free_indices, names, strict=True) if n not in held], dtype=int)
+    evaluation = evaluate(final, final_poses, data, column_map(final, kept), session=session)
+    kept_spectrum = _information(evaluation, weights)
+    kept_covariance = covariance(kept_spectrum)
+    full_covariance = np.zeros((len(names), len(names)))
+    position = [names.index(layout.names[k]) for k in kept]
+    full_covariance[np.ix_(position, position)] = kept_covariance
+    unidentifiable = [describe_direction(d, names) for d in rank_spectrum.null_directions.T]
+    kept_names = [layout.names[k] for k in kept]
+    undetermined = [describe_direction(d, kept_names) for d in kept_spectrum.null_directions.T]
+    residuals = np.where(evaluation.valid, evaluation.residuals, np.nan)
+    row_layout = RowLayout.of(start)
+    outliers = _flag_outliers(residuals, sigmas, row_layout.names, data.labels, row_layout.kinds)
+    return CalibrationResult(
+        geometry=final, start=start, converged=status == "converged", status=status, message=message,
+        method=method, free=free, parameter_names=names, iterations=iterations,
+        history=np.asarray(history, dtype=float), poses=final_poses, residuals=residuals,
+        row_names=row_layout.names, row_kinds=row_layout.kinds, sigmas=sigmas, rank=rank_spectrum.rank,
+        singular_values=np.sqrt(np.clip(rank_spectrum.values, 0.0, None)),
+        unidentifiable=unidentifiable, undetermined=undetermined, covariance=full_covariance, frame=frame, held=held,
+        seconds=seconds, labels=data.labels, outliers=outliers, extra=extra or {})
+
+
+def _information(evaluation, weights) -> Spectrum:
+    residuals = evaluation.residuals * weights
+    reduced = reduce_poses(evaluation.pose_jacobian * weights[..., None],
+                           evaluation.parameter_jacobian * weights[..., None], residuals)
+    return spectrum(reduced.information)
