@@ -46,6 +46,7 @@ __all__ = [
 #: Modules that each add subcommands through ``register(subparsers)``, in the order ``--help`` lists them.
 COMMAND_MODULES = [
     "hexcal.cli.kinematics_commands",
+    "hexcal.cli.calibrate_command",
 ]
 
 # Also a negative number in exponent notation, inf and nan: argparse's default pattern misses

@@ -1,0 +1,151 @@
+"""``hexcal calibrate``: identify the geometry from a start estimate and one or more data files."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+from .. import io
+from ..calibration import LOSSES, METHODS, calibrate
+from ..calibration.frames import CONVENTIONS
+from ..errors import UsageError
+from ..geometry import GROUPS
+from . import add_sigma_arguments, positive_float, positive_int, print_table
+
+__all__ = ["register", "run_calibrate"]
+
+
+def _joints(text: str) -> tuple[int, int, int]:
+    try:
+        joints = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected three limb numbers like 1,2,3, got {text!r}") from None
+    if len(joints) != 3 or len(set(joints)) != 3 or not all(1 <= j <= 6 for j in joints):
+        raise argparse.ArgumentTypeError(f"expected three different limb numbers in 1..6, got {text!r}")
+    return joints
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "calibrate", help="calibrate a hexapod from encoder and sensor readings",
+        description="Identify the hexapod's geometry (joints, offsets, sensors, targets...) that best "
+                    "explains the readings. GEOMETRY is the start estimate; parameters outside --free keep "
+                    "its values. Lengths are in the geometry's units, angles in degrees. Exit 0 when "
+                    "converged, 1 when not (the summary is still written and says why; the calibrated "
+                    "geometry is then written only with --write-unconverged), 2 on bad input.")
+    parser.add_argument("geometry", metavar="GEOMETRY", help="start estimate (TOML or JSON geometry file)")
+    parser.add_argument("data", metavar="DATA", nargs="+",
+                        help="measurement CSV file(s); several files are sessions sharing the geometry")
+    parser.add_argument("-o", "--output", metavar="CALIBRATED", required=True,
+                        help="calibrated geometry file to write (.toml or .json), same format as GEOMETRY")
+    parser.add_argument("--free", required=True, metavar="GROUPS",
+                        help=f"comma-separated parameter groups to calibrate: {', '.join(GROUPS)} "
+                             "(the paper's runs: base; base,platform; base,platform,sensors,targets)")
+    parser.add_argument("--method", choices=METHODS, default="ml",
+                        help="ml: maximum likelihood with the poses as unknowns (default); "
+                             "paper: the paper's algorithm (FK, then a pseudo-inverse correction)")
+    add_sigma_arguments(parser)
+    parser.add_argument("--loss", choices=LOSSES, default="linear",
+                        help="robust loss for the ml method (readings far off are down-weighted); the "
+                             "scale is --f-scale times each reading's sigma")
+    parser.add_argument("--f-scale", type=positive_float, default=3.0, metavar="K",
+                        help="robust loss scale, in sigmas (default 3)")
+    parser.add_argument("--frame", choices=CONVENTIONS, default="paper",
+                        help="how to fix frames the data cannot see (base joints and targets both free, or "
+                             "platform joints and sensor points both free): paper = Section 4 convention "
+                             "(origin at joint a, X axis through b, c in the XY plane); start = closest fit "
+                             "to the start estimate")
+    parser.add_argument("--frame-joints", type=_joints, default=(1, 2, 3), metavar="A,B,C",
+                        help="limbs a,b,c of the paper frame convention (default 1,2,3)")
+    parser.add_argument("--tolerance", type=positive_float, metavar="LENGTH",
+                        help="stop when the largest parameter correction is below this (length units; "
+                             "default 1e-6 mm)")
+    parser.add_argument("--max-iterations", type=positive_int, metavar="N",
+                        help="iteration limit (default 200 for ml, 500 for paper)")
+    parser.add_argument("--summary", metavar="SUMMARY.json", help="write the calibration summary as JSON")
+    parser.add_argument("--report", metavar="REPORT.html", help="write an HTML report with plots")
+    parser.add_argument("--residuals", metavar="RESIDUALS.csv",
+                        help="write the residual of every reading (predicted minus measured) as CSV")
+    parser.add_argument("--write-unconverged", action="store_true",
+                        help="write the calibrated geometry even when the calibration did not converge")
+    parser.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    parser.set_defaults(handler=run_calibrate)
+
+
+def _progress_printer(quiet: bool):
+    if quiet or not sys.stderr.isatty():
+        return None
+
+    def show(iteration: int, cost: float) -> None:
+        print(f"\riteration {iteration:4d}  cost {cost:.6g}", end="", file=sys.stderr, flush=True)
+
+    return show
+
+
+def _print_result(result, args) -> None:
+    summary = result.summary()
+    units = result.geometry.units
+    state = "converged" if result.converged else "NOT converged"
+    print(f"{state}: {result.message}")
+    print(f"method {result.method}, free {','.join(result.free)}: {summary['parameters']} parameters, "
+          f"{result.rank} identifiable, {len(result.poses)} poses, {result.seconds:.3f} s")
+    print(f"residuals: rms {summary['rms_residual']:.4g} {units}, max {summary['max_residual']:.4g} {units}")
+    print(f"frame: {result.frame}")
+    if result.unidentifiable and len(result.unidentifiable) <= 12:
+        print(f"{len(result.unidentifiable)} direction(s) the data cannot see (fixed by the frame convention "
+              "where it applies)")
+    if result.undetermined:
+        print(f"warning: {len(result.undetermined)} direction(s) remain undetermined; their values stay at "
+              "the start estimate:")
+        for direction in result.undetermined:
+            print("  " + " ".join(f"{e['coefficient']:+.2f} {e['parameter']}" for e in direction))
+    if result.outliers:
+        print(f"{len(result.outliers)} reading(s) flagged as outliers, e.g. pose {result.outliers[0]['pose']} "
+              f"{result.outliers[0]['sensor']}: {result.outliers[0]['residual']:.4g} {units}")
+    std = result.std_by_name()
+    worst = sorted(std.items(), key=lambda item: -item[1])[:5]
+    print_table([[name, f"{value:.3g}"] for name, value in worst], ["least certain parameters", f"std ({units})"])
+
+
+def _write_residuals(path: str, result) -> None:
+    lines = ["pose," + ",".join(result.row_names)]
+    for label, row in zip(result.labels, result.residuals, strict=True):
+        cells = ["" if np.isnan(v) else repr(float(v)) for v in row]
+        lines.append(",".join([label, *cells]))
+    io.write_text_atomic(path, "\n".join(lines) + "\n")
+
+
+def run_calibrate(args: argparse.Namespace) -> int:
+    outputs = [args.output, args.summary, args.report, args.residuals]
+    io.check_outputs(outputs, [args.geometry, *args.data])
+    named = [o for o in outputs if o]
+    if len(set(named)) != len(named):
+        raise UsageError("the output files must all be different")
+    start = io.load_geometry(args.geometry)
+    sessions = [io.load_measurements(path, start) for path in args.data]
+    result = calibrate(start, sessions, free=args.free, method=args.method,
+                       sigma_encoder=args.sigma_encoder, sigma_sensor=args.sigma_sensor, loss=args.loss,
+                       f_scale=args.f_scale, frame=args.frame, frame_joints=args.frame_joints,
+                       tolerance=args.tolerance, max_iterations=args.max_iterations,
+                       progress=_progress_printer(args.quiet))
+    if _progress_printer(args.quiet):
+        print(file=sys.stderr)
+    if result.converged or args.write_unconverged:
+        header = (f"Calibrated by hexcal ({result.method}, free {','.join(result.free)}) from {args.geometry} "
+                  f"and {', '.join(args.data)}; frame: {result.frame}")
+        io.save_geometry(result.geometry, args.output, header=header)
+    if args.summary:
+        io.write_json(args.summary, result.summary())
+    if args.residuals:
+        _write_residuals(args.residuals, result)
+    if args.report:
+        from ..report import calibration_report
+
+        calibration_report(result, args.report)
+    if not args.quiet:
+        _print_result(result, args)
+        if not result.converged and not args.write_unconverged:
+            print(f"{args.output} not written (use --write-unconverged to write it anyway)")
+    return 0 if result.converged else 1
