@@ -257,15 +257,15 @@ def _pose_to_file(pose) -> list[float]:
 def _read_limb(table: dict, where: str) -> tuple[list[float], list[float], float, list[float]]:
     _check_table(table, where, _LIMB_KEYS, ("base", "platform", "offset"))
     stroke = _numbers(table, "stroke", 2, where) if "stroke" in table else [math.nan, math.nan]
-    return _numbers(table, "base", 3, where), _numbers(table, "platform", 3, where), \
-        _number(table, "offset", where), stroke
+    return (_numbers(table, "base", 3, where), _numbers(table, "platform", 3, where),
+            _number(table, "offset", where), stroke)
 
 
 def _read_sensor(table: dict, where: str) -> tuple[str, list[float], list[float], float]:
     _check_table(table, where, _SENSOR_KEYS, ("name", "platform", "base"))
     sigma = _number(table, "sigma", where) if "sigma" in table else math.nan
-    return _instrument_name(table, where), _numbers(table, "platform", 3, where), \
-        _numbers(table, "base", 3, where), sigma
+    return (_instrument_name(table, where), _numbers(table, "platform", 3, where),
+            _numbers(table, "base", 3, where), sigma)
 
 
 def _read_encoder(table, where: str) -> tuple[list[float] | None, float | None]:
@@ -284,7 +284,7 @@ def _read_tracker_sigma(table: dict, kind: str, where: str) -> tuple[float, ...]
             return tuple(_numbers(table, "sigma", 1, where))
         return (_number(table, "sigma", where),)
     length, degrees = _numbers(table, "sigma", 2, where)
-    return length, math.radians(degrees)
+    return length, float(np.radians(degrees))
 
 
 def _read_tracker(table, where: str, source: str) -> Tracker:
