@@ -1,5 +1,7 @@
 """hexcal: calibration of Gough-Stewart hexapods from encoder and distance-sensor readings."""
 
+from .calibration import CalibrationResult, calibrate
+from .diagnostics import diagnose
 from .errors import DataError, GeometryError, HexcalError, UsageError
 from .geometry import GROUPS, Geometry, Tracker, degeneracy_warnings, pack, parameter_layout, unpack
 from .io import (
@@ -30,6 +32,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "GROUPS",
+    "CalibrationResult",
     "DataError",
     "FKResult",
     "FKStatus",
@@ -39,8 +42,10 @@ __all__ = [
     "Measurements",
     "Tracker",
     "UsageError",
+    "calibrate",
     "check_outputs",
     "degeneracy_warnings",
+    "diagnose",
     "encoder_readings",
     "forward_kinematics",
     "geometry_from_dict",

@@ -326,6 +326,9 @@ def _solve_batch(geometry, targets, poses, tolerance, max_iterations):
         status[index[stationary]] = FKStatus.UNREACHABLE
         status[index[~within & (damping[index] >= _MAX_DAMPING)]] = FKStatus.UNREACHABLE
         active[index[status[index] != FKStatus.ITERATION_LIMIT]] = False
+    # a pose whose last allowed step brought it within the tolerance has converged too
+    late = (status == FKStatus.ITERATION_LIMIT) & (np.max(np.abs(residual), axis=1) <= tolerance)
+    status[late] = FKStatus.CONVERGED
     unsolved = np.flatnonzero(status != FKStatus.CONVERGED)
     finite = np.all(np.isfinite(jacobian[unsolved]), axis=(1, 2))
     condition = np.full(unsolved.size, np.inf)
@@ -338,11 +341,7 @@ def _solve_batch(geometry, targets, poses, tolerance, max_iterations):
 
 def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: bool = False,
                        tolerance: float | None = None, max_iterations: int = 50) -> FKResult:
-    """The angular columns are computed as ``E^T ((R p) x v)`` with ``E`` the Euler-rate to angular
-velocity matrix (:func:`hexcal.rotation.angular_velocity_matrix`), which equals the paper's
-``v^T (dR/d angle) p`` and costs far less than forming the three derivative matrices.
-
-Forward kinematics (Fig. 2): platform poses from encoder readings, all poses at once.
+    """Forward kinematics (Fig. 2): platform poses from encoder readings, all poses at once.
 
     Parameters
     ----------

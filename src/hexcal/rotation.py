@@ -12,6 +12,8 @@ shape ``(..., 3, 3)``.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -163,7 +165,11 @@ def angles_from_matrix(rotation) -> np.ndarray:
     array([ 0.1, -0.2,  0.3])
     """
     rotation = np.asarray(rotation, dtype=float)
-    zxy = Rotation.from_matrix(rotation.reshape(-1, 3, 3)).as_euler("zxy")
+    with warnings.catch_warnings():
+        # at beta = +-90 degrees alpha and gamma share one axis; scipy then picks gamma = 0, which is
+        # a valid answer, and its "gimbal lock" warning means nothing to the caller
+        warnings.filterwarnings("ignore", message="Gimbal lock detected")
+        zxy = Rotation.from_matrix(rotation.reshape(-1, 3, 3)).as_euler("zxy")
     return zxy[:, [1, 2, 0]].reshape((*rotation.shape[:-2], 3))
 
 

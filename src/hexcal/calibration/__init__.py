@@ -17,9 +17,10 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from ..diagnostics import diagnose, where
 from ..errors import DataError, UsageError
-from ..geometry import Geometry, degeneracy_warnings, parse_groups, unpack
-from ..kinematics import forward_kinematics
+from ..geometry import Geometry, parse_groups, unpack
+from ..kinematics import FKResult, forward_kinematics
 from ..measurements import Measurements
 from .frames import CONVENTIONS, FrameFix, free_frames
 from .ml import LOSSES, solve_ml
@@ -33,7 +34,7 @@ logger = logging.getLogger("hexcal")
 METHODS = ("ml", "paper")
 
 
-def initial_poses(geometry: Geometry, data: Measurements) -> tuple[np.ndarray, int]:
+def initial_poses(geometry: Geometry, data: Measurements) -> tuple[np.ndarray, FKResult]:
     """Start poses by forward kinematics with the start geometry, along the data's sequence.
 
     Poses that FK cannot solve (singular start geometry) start at the zero pose; unreachable ones at
@@ -42,12 +43,12 @@ def initial_poses(geometry: Geometry, data: Measurements) -> tuple[np.ndarray, i
     Returns
     -------
     poses : numpy.ndarray, shape (n, 6)
-    failed : int
-        How many poses did not converge.
+    fk : FKResult
+        The forward kinematics behind them (its status says which poses failed and how).
     """
     result = forward_kinematics(geometry, data.encoders, sequence=True)
     poses = np.where(np.isnan(result.poses), 0.0, result.poses)
-    return poses, int(np.sum(~result.converged))
+    return poses, result
 
 
 def _check_free(geometry: Geometry, free) -> tuple[str, ...]:
@@ -152,12 +153,19 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
     sigmas = row_sigmas(geometry, sigma_encoder, sigma_sensor, sigma_tracker)
     free_indices = geometry.layout.indices(groups)
     _check_counts(stacked, free_indices.size, method)
-    for warning in degeneracy_warnings(geometry):
-        logger.warning("start geometry: %s", warning)
-    poses, failed = initial_poses(geometry, stacked)
-    if failed:
-        logger.info("forward kinematics with the start geometry failed for %d of %d poses", failed,
-                    stacked.count)
+    for session_data in sessions:
+        findings = diagnose(geometry, session_data)
+        errors = [f.message for f in findings if f.level == "error"]
+        if errors:
+            raise DataError("; ".join(errors))
+        for finding in findings:
+            logger.warning(finding.message)
+    poses, fk = initial_poses(geometry, stacked)
+    if not fk.all_converged:
+        failed = np.flatnonzero(~fk.converged)
+        logger.warning("forward kinematics with the start geometry: %s (%s); the %s method starts them at %s",
+                       fk.describe(), where(stacked, failed), method,
+                       "their least-squares pose" if method == "ml" else "the nearest solved pose")
     fix = FrameFix(*free_frames(geometry, groups), convention=frame, joints=joints)
     if method == "ml":
         state, weights = solve_ml(geometry, stacked, free_indices, sigmas, poses, loss=loss, f_scale=f_scale,

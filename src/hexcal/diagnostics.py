@@ -1,0 +1,109 @@
+"""Checks of a calibration problem before solving: what is degenerate or suspicious, and where.
+
+:func:`diagnose` never raises for a problem it finds; it returns :class:`Finding` objects, each with a
+level (``"warning"`` or ``"error"``) and a message naming the pose (label and file line) and the
+reading. :func:`hexcal.calibrate` logs the warnings and raises on the errors.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .geometry import Geometry, degeneracy_warnings
+from .measurements import Measurements
+
+__all__ = ["Finding", "diagnose", "where"]
+
+#: At most this many poses are named in one finding; the rest are counted.
+_SHOWN = 5
+
+
+@dataclass(frozen=True)
+class Finding:
+    """One thing :func:`diagnose` found.
+
+    Attributes
+    ----------
+    level : {"warning", "error"}
+    message : str
+    """
+
+    level: str
+    message: str
+
+
+def where(data: Measurements, rows) -> str:
+    """``'poses 3 (line 5), 7 (line 9) and 4 more'`` for messages."""
+    rows = list(rows)
+    shown = []
+    for row in rows[:_SHOWN]:
+        line = f" (line {data.lines[row]})" if data.lines is not None else ""
+        shown.append(f"{data.labels[row]}{line}")
+    more = f" and {len(rows) - _SHOWN} more" if len(rows) > _SHOWN else ""
+    prefix = f"{data.source}: " if data.source else ""
+    return f"{prefix}pose{'s' if len(rows) > 1 else ''} {', '.join(shown)}{more}"
+
+
+def diagnose(geometry: Geometry, data: Measurements) -> list[Finding]:
+    """Degenerate geometry, duplicate poses, readings outside the strokes, impossible distances.
+
+    Parameters
+    ----------
+    geometry : Geometry
+        The start estimate (its degeneracies are warnings: the ml method still works from them).
+    data : Measurements
+
+    Returns
+    -------
+    list of Finding
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry, paper_sequence, simulate
+    >>> g = example_geometry()
+    >>> [f.message for f in diagnose(g, simulate(g, paper_sequence(g)))]
+    []
+    """
+    findings = [Finding("warning", f"start geometry: {w}") for w in degeneracy_warnings(geometry)]
+    findings += _duplicate_poses(data)
+    findings += _outside_strokes(geometry, data)
+    findings += _impossible_distances(geometry, data)
+    return findings
+
+
+def _duplicate_poses(data: Measurements) -> list[Finding]:
+    _, first, counts = np.unique(data.encoders, axis=0, return_index=True, return_counts=True)
+    repeated = np.sort(first[counts > 1])
+    if repeated.size == 0:
+        return []
+    return [Finding("warning", f"{where(data, repeated)}: the same encoder readings appear "
+                               f"{int(counts.max())} times or more (repeated poses add no new geometry)")]
+
+
+def _outside_strokes(geometry: Geometry, data: Measurements) -> list[Finding]:
+    findings = []
+    for limb in range(6):
+        low, high = geometry.strokes[limb]
+        if np.isnan(low):
+            continue
+        readings = data.encoders[:, limb]
+        rows = np.flatnonzero((readings < low) | (readings > high))
+        if rows.size:
+            findings.append(Finding("warning", f"{where(data, rows)}: encoder l{limb + 1} reads "
+                                               f"{readings[rows[0]]:.6g}, outside its stroke [{low:g}, {high:g}]"))
+    return findings
+
+
+def _impossible_distances(geometry: Geometry, data: Measurements) -> list[Finding]:
+    findings = []
+    for column, name in enumerate(geometry.sensor_names):
+        readings = data.sensors[:, column]
+        rows = np.flatnonzero(readings <= 0)
+        if rows.size:
+            findings.append(Finding("error", f"{where(data, rows)}: sensor {name} reads {readings[rows[0]]:.6g}; "
+                                             "a distance must be positive"))
+        if np.all(np.isnan(readings)) and data.count:
+            findings.append(Finding("warning", f"{data.source or 'data'}: sensor {name} has no readings"))
+    return findings
