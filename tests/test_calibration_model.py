@@ -1,0 +1,192 @@
+"""The calibration measurement model, the Schur elimination of the poses, and the rank decision.
+
+Each is checked against an independent route: central finite differences of the residuals, the dense
+(non-eliminated) normal equations, and matrices built with a known null space.
+"""
+
+import numpy as np
+import pytest
+
+from hexcal.calibration.model import RowLayout, column_map, evaluate
+from hexcal.calibration.schur import reduce_poses
+from hexcal.calibration.uncertainty import covariance, spectrum
+from hexcal.geometry import GROUPS, pack, unpack
+from hexcal.measurements import Measurements
+from hexcal.simulation import perturb, random_poses, simulate
+
+GEOMETRY_GROUPS = [g for g in GROUPS if not g.startswith("tracker")]  # base ... targets, incl. offsets, scale
+
+
+def distorted(geometry, rng):
+    """``geometry`` with every point moved up to 5 % of its size and scales off by up to 2 %."""
+    moved = perturb(geometry, "base,platform,offsets,sensors,targets", 0.05 * geometry.size, rng)
+    return perturb(moved, "scale", 0.02, rng)
+
+
+def readings_with_gaps(geometry, poses, rng, fraction=0.2):
+    """Readings of a *different* robot at ``poses`` (so residuals are not zero), some sensors missing."""
+    other = perturb(geometry, "base,platform,offsets,sensors,targets", 0.01 * geometry.size, rng)
+    data = simulate(other, poses)
+    sensors = np.array(data.sensors)
+    sensors[rng.random(sensors.shape) < fraction] = np.nan
+    return Measurements(encoders=data.encoders, sensors=sensors)
+
+
+def all_columns(geometry, groups=GEOMETRY_GROUPS):
+    indices = geometry.layout.indices(groups)
+    return indices, column_map(geometry, indices)
+
+
+@pytest.fixture(params=["freehex", "large_hexapod"])
+def case(request, rng):
+    """A perturbed geometry, random poses (up to 15 degrees) and readings with missing sensor cells."""
+    geometry = distorted(request.getfixturevalue(request.param), rng)
+    poses = random_poses(geometry, 12, rng, angle_range=np.radians(15.0))
+    return geometry, poses, readings_with_gaps(geometry, poses, rng)
+
+
+def test_parameter_jacobian_matches_central_differences(case):
+    geometry, poses, data = case
+    indices, columns = all_columns(geometry)
+    evaluation = evaluate(geometry, poses, data, columns)
+    analytic = evaluation.parameter_jacobian
+    assert analytic.shape == (len(poses), len(RowLayout.of(geometry)), indices.size)
+    values = pack(geometry)
+    numeric = np.empty_like(analytic)
+    for column, index in enumerate(indices):
+        step = 1e-6 if geometry.layout.groups[index] == "scale" else 1e-4 * geometry.size
+        plus, minus = values.copy(), values.copy()
+        plus[index] += step
+        minus[index] -= step
+        difference = (evaluate(unpack(geometry, plus), poses, data, jacobians=False).residuals
+                      - evaluate(unpack(geometry, minus), poses, data, jacobians=False).residuals)
+        numeric[..., column] = difference / (2 * step)
+    groups = np.array(geometry.layout.groups)[indices]
+    for group in GEOMETRY_GROUPS:
+        block = groups == group
+        error = np.max(np.abs(analytic[..., block] - numeric[..., block]))
+        assert error < 1e-6 * np.max(np.abs(analytic[..., block])), f"{group}: error {error:.2e}"
+
+
+def test_pose_jacobian_matches_central_differences(case):
+    geometry, poses, data = case
+    analytic = evaluate(geometry, poses, data).pose_jacobian
+    steps = np.array([1e-4 * geometry.size] * 3 + [1e-5] * 3)
+    numeric = np.empty_like(analytic)
+    for axis in range(6):
+        delta = np.zeros(6)
+        delta[axis] = steps[axis]
+        numeric[..., axis] = (evaluate(geometry, poses + delta, data, jacobians=False).residuals
+                              - evaluate(geometry, poses - delta, data, jacobians=False).residuals) / (2 * steps[axis])
+    scale = np.array([1.0] * 3 + [geometry.size] * 3)  # angular columns in length per radian
+    error = np.max(np.abs(analytic - numeric) / scale)
+    assert error < 1e-6 * np.max(np.abs(analytic) / scale)
+
+
+def test_missing_readings_give_zero_rows_and_invalid(case):
+    geometry, poses, data = case
+    _, columns = all_columns(geometry)
+    evaluation = evaluate(geometry, poses, data, columns)
+    missing = np.isnan(data.sensors)
+    assert missing.any() and (~missing).any()
+    sensor_rows = np.arange(6, 6 + geometry.sensor_count)
+    np.testing.assert_array_equal(evaluation.valid[:, sensor_rows], ~missing)
+    assert evaluation.valid[:, :6].all()
+    for array in (evaluation.residuals[..., None], evaluation.pose_jacobian, evaluation.parameter_jacobian):
+        assert np.all(array[:, sensor_rows][missing] == 0.0)
+        assert np.all(np.isfinite(array))
+    # the valid rows are exactly those of the complete data
+    complete = Measurements(encoders=data.encoders, sensors=np.where(missing, 1.0, data.sensors))
+    full = evaluate(geometry, poses, complete, columns)
+    valid = evaluation.valid
+    np.testing.assert_array_equal(evaluation.residuals[valid], full.residuals[valid])
+    np.testing.assert_array_equal(evaluation.parameter_jacobian[valid], full.parameter_jacobian[valid])
+
+
+def test_residuals_vanish_at_the_truth(large_hexapod, rng):
+    poses = random_poses(large_hexapod, 10, rng)
+    residuals = evaluate(large_hexapod, poses, simulate(large_hexapod, poses), jacobians=False).residuals
+    assert np.max(np.abs(residuals)) < 1e-9 * large_hexapod.size
+
+
+def dense_system(pose_jacobian, parameter_jacobian):
+    """The full block Jacobian ``[blockdiag(A_1 .. A_n) | P]``, shape (n m, 6 n + c)."""
+    count, rows, width = parameter_jacobian.shape
+    dense = np.zeros((count * rows, 6 * count + width))
+    for k in range(count):
+        dense[k * rows:(k + 1) * rows, 6 * k:6 * k + 6] = pose_jacobian[k]
+    dense[:, 6 * count:] = parameter_jacobian.reshape(count * rows, width)
+    return dense
+
+
+def test_schur_reduction_matches_dense_normal_equations(large_hexapod, rng):
+    geometry = distorted(large_hexapod, rng)
+    poses = random_poses(geometry, 10, rng, angle_range=np.radians(10.0))
+    data = readings_with_gaps(geometry, poses, rng, fraction=0.1)
+    _, columns = all_columns(geometry, "base,platform")
+    evaluation = evaluate(geometry, poses, data, columns)
+    weights = evaluation.valid / np.array([1e-3] * 6 + [2e-3] * geometry.sensor_count)
+    pose_jacobian = evaluation.pose_jacobian * weights[..., None]
+    parameter_jacobian = evaluation.parameter_jacobian * weights[..., None]
+    residuals = evaluation.residuals * weights
+    reduced = reduce_poses(pose_jacobian, parameter_jacobian, residuals)
+
+    dense = dense_system(pose_jacobian, parameter_jacobian)
+    assert np.linalg.matrix_rank(dense) == dense.shape[1]  # the test problem is well posed
+    normal = dense.T @ dense
+    gradient = dense.T @ residuals.ravel()
+    full_step = -np.linalg.solve(normal, gradient)
+    count, width = len(poses), columns.max() + 1
+    parameter_step = np.linalg.solve(reduced.information, -reduced.gradient)
+
+    def relative(a, b):
+        return np.max(np.abs(a - b)) / np.max(np.abs(b))
+
+    assert relative(parameter_step, full_step[6 * count:]) < 1e-9
+    assert relative(reduced.pose_steps(parameter_step), full_step[:6 * count].reshape(count, 6)) < 1e-9
+    # the information is the Schur complement of the pose block (the inverse of the dense
+    # covariance's parameter block)
+    qq, qp, pp = normal[:6 * count, :6 * count], normal[:6 * count, 6 * count:], normal[6 * count:, 6 * count:]
+    schur = pp - qp.T @ np.linalg.solve(qq, qp)
+    assert reduced.information.shape == (width, width)
+    assert relative(reduced.information, schur) < 1e-9
+    assert relative(np.linalg.inv(reduced.information), np.linalg.inv(normal)[6 * count:, 6 * count:]) < 1e-8
+
+
+def known_null_space(rng, size=10, null=3):
+    """A PSD matrix in mixed units (diagonal scales 1e-3 .. 1e3) with a ``null``-dimensional null space."""
+    basis, _ = np.linalg.qr(rng.normal(size=(size, size)))
+    values = np.concatenate([np.logspace(0, -6, size - null), np.zeros(null)])
+    core = basis @ np.diag(values) @ basis.T
+    units = np.logspace(-3, 3, size)
+    rng.shuffle(units)
+    scaled = units[:, None] * core * units[None, :]
+    null_space = basis[:, size - null:] / units[:, None]  # H @ (D^-1 Q_null) = 0
+    return scaled, null_space
+
+
+def test_spectrum_finds_the_known_null_space(rng):
+    information, null_space = known_null_space(rng)
+    result = spectrum(information)
+    assert result.rank == 7
+    directions = result.null_directions
+    assert directions.shape == (10, 3)
+    # the reported directions span the true null space: projecting them onto it loses nothing
+    basis, _ = np.linalg.qr(null_space)
+    np.testing.assert_allclose(np.linalg.norm(basis.T @ directions, axis=0), 1.0, atol=1e-9)
+    # the minimum-norm solve satisfies H x = -g for g in the range of H
+    target = rng.normal(size=10)
+    gradient = -information @ target
+    solution = result.solve(gradient)
+    np.testing.assert_allclose(information @ solution, -gradient, atol=1e-9 * np.max(np.abs(gradient)))
+    # the covariance is a generalised inverse: H C H = H
+    product = information @ covariance(result) @ information
+    np.testing.assert_allclose(product, information, atol=1e-8 * np.max(np.abs(information)))
+
+
+def test_spectrum_full_rank_and_tolerance(rng):
+    information, _ = known_null_space(rng, null=0)
+    assert spectrum(information).rank == 10
+    # eigenvalues down to 1e-6 of the largest count unless the tolerance says otherwise
+    assert spectrum(information, tolerance=1e-3).rank < 10
+    assert spectrum(np.zeros((4, 4))).rank == 0
