@@ -59,7 +59,9 @@ class Spectrum:
 def spectrum(information: np.ndarray, tolerance: float = RANK_TOLERANCE) -> Spectrum:
     """Scaled eigen-decomposition and numerical rank of an information matrix (c, c)."""
     diagonal = np.clip(np.diag(information), 0.0, None)
-    floor = max(float(diagonal.max(initial=0.0)), np.finfo(float).tiny) * 1e-30
+    # the floor must stay a normal number: tiny * 1e-30 underflows to 0, and an all-zero matrix
+    # (nothing the data can see) then gave 0 / 0 and a LinAlgError in eigh
+    floor = max(float(diagonal.max(initial=0.0)) * 1e-30, np.finfo(float).tiny)
     scale = np.sqrt(np.maximum(diagonal, floor))
     scaled = information / scale[:, None] / scale[None, :]
     values, vectors = np.linalg.eigh(0.5 * (scaled + scaled.T))
