@@ -16,6 +16,7 @@ import time
 from collections.abc import Callable, Sequence
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from ..diagnostics import diagnose, where
 from ..errors import DataError, UsageError
@@ -160,26 +161,30 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
             raise DataError("; ".join(errors))
         for finding in findings:
             logger.warning(finding.message)
-    poses, fk = initial_poses(geometry, stacked)
-    if not fk.all_converged:
-        failed = np.flatnonzero(~fk.converged)
-        logger.warning("forward kinematics with the start geometry: %s (%s); the %s method starts them at %s",
-                       fk.describe(), where(stacked, failed), method,
-                       "their least-squares pose" if method == "ml" else "the nearest solved pose")
-    fix = FrameFix(*free_frames(geometry, groups), convention=frame, joints=joints)
-    if method == "ml":
-        state, weights = solve_ml(geometry, stacked, free_indices, sigmas, poses, loss=loss, f_scale=f_scale,
-                                  tolerance=tolerance, max_iterations=max_iterations or 200,
-                                  session=session, progress=progress)
-        extra = {}
-    else:
-        from .paper import solve_paper
+    # The products here are small (one block of 6 + n_r rows per pose); multi-threaded BLAS costs more
+    # in synchronisation than it gains on them, and many times more when studies run calibrations in
+    # parallel processes. Large problems keep the threads.
+    with threadpool_limits(limits=1 if stacked.count < 5000 else None, user_api="blas"):
+        poses, fk = initial_poses(geometry, stacked)
+        if not fk.all_converged:
+            failed = np.flatnonzero(~fk.converged)
+            logger.warning("forward kinematics with the start geometry: %s (%s); the %s method starts them at %s",
+                           fk.describe(), where(stacked, failed), method,
+                           "their least-squares pose" if method == "ml" else "the nearest solved pose")
+        fix = FrameFix(*free_frames(geometry, groups), convention=frame, joints=joints)
+        if method == "ml":
+            state, weights = solve_ml(geometry, stacked, free_indices, sigmas, poses, loss=loss, f_scale=f_scale,
+                                      tolerance=tolerance, max_iterations=max_iterations or 200,
+                                      session=session, progress=progress)
+            extra = {}
+        else:
+            from .paper import solve_paper
 
-        state, weights, extra = solve_paper(geometry, stacked, free_indices, sigmas, poses,
-                                            tolerance=tolerance, max_iterations=max_iterations or 500,
-                                            session=session, progress=progress)
-    return finish(start=geometry, geometry=unpack(geometry, state.parameters), poses=state.poses,
-                  data=stacked, free=groups, free_indices=free_indices, sigmas=sigmas, weights=weights,
-                  fix=fix, method=method, status=state.status, message=state.message,
-                  iterations=state.iterations, history=state.history,
-                  seconds=time.perf_counter() - began, session=session, extra=extra)
+            state, weights, extra = solve_paper(geometry, stacked, free_indices, sigmas, poses,
+                                                tolerance=tolerance, max_iterations=max_iterations or 500,
+                                                session=session, progress=progress)
+        return finish(start=geometry, geometry=unpack(geometry, state.parameters), poses=state.poses,
+                      data=stacked, free=groups, free_indices=free_indices, sigmas=sigmas, weights=weights,
+                      fix=fix, method=method, status=state.status, message=state.message,
+                      iterations=state.iterations, history=state.history,
+                      seconds=time.perf_counter() - began, session=session, extra=extra)

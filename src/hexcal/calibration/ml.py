@@ -227,38 +227,45 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
         state.history.append(cost)
     damping = 1e-3
     growth = 2.0
+    linear_regime = False  # the linearisation predicted the last step's gain well
     for _ in range(max_iterations - state.iterations):
         residuals, pose_jacobian, parameter_jacobian = _weighted(evaluation, weights)
         reduced = reduce_poses(pose_jacobian, parameter_jacobian, residuals)
         eigen = spectrum(reduced.information)
-        accepted = False
-        refined = False
-        while not accepted:
+        outcome, refined = None, False
+        while outcome is None:
             step = eigen.solve(reduced.gradient, damping)
             pose_steps = reduced.pose_steps(step)
-            parameters = state.parameters.copy()
-            parameters[free_indices] += step
-            # one damped Gauss-Newton pass on the poses alone at the new parameters: the linearised
-            # pose steps are poor while the start is far off, and this costs two evaluations
-            poses = refine_poses(unpack(start, parameters), state.poses + pose_steps, data,
-                                 base_weights * evaluation.valid, iterations=1, session=session)
-            trial = assess(parameters, poses)
-            trial_cost = trial[3]
             # predicted decrease of the linearised model: -(g.d) - |J d|^2 / 2
             linear = np.einsum("nmi,ni->nm", pose_jacobian, pose_steps) + parameter_jacobian @ step
             predicted = -(float(residuals.ravel() @ linear.ravel()) + 0.5 * float(np.sum(linear**2)))
-            if np.isfinite(trial_cost) and trial_cost < cost:
-                ratio = (cost - trial_cost) / predicted if predicted > 0 else 0.0
+            if predicted <= 1e-12 * cost:
+                outcome = "floor"  # nothing left to gain beyond rounding: converged where we stand
+                break
+            parameters = state.parameters.copy()
+            parameters[free_indices] += step
+            poses = state.poses + pose_steps
+            if not linear_regime:
+                # one damped Gauss-Newton pass on the poses alone at the new parameters: the
+                # linearised pose steps are poor while the start is far off (two evaluations)
+                poses = refine_poses(unpack(start, parameters), poses, data, base_weights * evaluation.valid,
+                                     iterations=1, session=session)
+            trial = assess(parameters, poses)
+            if np.isfinite(trial[3]) and trial[3] < cost:
+                ratio = (cost - trial[3]) / predicted
+                linear_regime = ratio > 0.99
                 # shrink the damping fast: the weakly determined directions have scaled eigenvalues
                 # far below 1 and only move once the damping is below them
                 damping = damping / 10.0 if ratio > 0.25 else damping * (2.0 if ratio < 0.1 else 1.0)
                 growth = 2.0
-                accepted = True
+                outcome = "accepted"
                 break
             damping *= growth
             growth *= 2.0
+            linear_regime = False
             if damping > 1e8:
                 if refined:
+                    outcome = "stalled"
                     break
                 # even a tiny parameter step fails: the poses are far from their best; re-estimate them
                 state.poses = refine_poses(unpack(start, state.parameters), state.poses, data,
@@ -268,21 +275,24 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
                 reduced = reduce_poses(pose_jacobian, parameter_jacobian, residuals)
                 eigen = spectrum(reduced.information)
                 damping, growth, refined = 1e-3, 2.0, True
-        state.iterations += 1
-        if not accepted:
+        if outcome == "stalled":
+            state.iterations += 1
+            state.history.append(cost)
             state.status = "stalled"
             state.message = (f"no step reduces the cost any more after {state.iterations} iterations "
                              f"(cost {cost:.6g}); the start may be too far off or the data inconsistent")
-            state.history.append(cost)
             break
-        previous_cost = cost
-        state.parameters, state.poses = parameters, poses
-        _geometry, evaluation, weights, cost = trial
-        state.history.append(cost)
-        if progress is not None:
-            progress(state.iterations, cost)
-        largest_step = float(np.max(np.abs(step) * lengths, initial=0.0))
-        if largest_step < tolerance or previous_cost - cost <= 1e-14 * previous_cost:
+        largest_step = 0.0
+        if outcome == "accepted":
+            state.iterations += 1
+            previous_cost = cost
+            state.parameters, state.poses = parameters, poses
+            _geometry, evaluation, weights, cost = trial
+            state.history.append(cost)
+            if progress is not None:
+                progress(state.iterations, cost)
+            largest_step = float(np.max(np.abs(step) * lengths, initial=0.0))
+        if outcome == "floor" or largest_step < tolerance or previous_cost - cost <= 1e-14 * previous_cost:
             state.status = "converged"
             state.message = (f"converged in {state.iterations} iterations ({loss} loss): largest parameter "
                              f"step {largest_step:.3g} {start.units}, cost {cost:.6g}, "

@@ -162,6 +162,17 @@ def _put(jacobian: np.ndarray, rows, columns: np.ndarray, values: np.ndarray) ->
         jacobian[:, rows, columns[keep]] = values[..., keep]
 
 
+def _put_group(jacobian: np.ndarray, rows: np.ndarray, columns: np.ndarray, layout, group: str,
+               values: np.ndarray) -> None:
+    """Write one group's derivatives, ``values`` (n, len(rows), d), if that group is requested.
+
+    A group is requested as a whole or not at all, so one fancy-indexed assignment writes it.
+    """
+    group_columns = columns[layout.indices([group])].reshape(len(rows), -1)
+    if group_columns.size and group_columns[0, 0] >= 0:
+        jacobian[:, rows[:, None], group_columns] = values
+
+
 def evaluate(geometry: Geometry, poses: np.ndarray, data: Measurements, columns: np.ndarray | None = None,
              jacobians: bool = True, session: np.ndarray | None = None) -> Evaluation:
     """Residual rows of every pose block and, optionally, their Jacobians.
@@ -209,14 +220,10 @@ def evaluate(geometry: Geometry, poses: np.ndarray, data: Measurements, columns:
     residuals[:, limb_rows] = lengths - geometry.offsets - scale * data.encoders
     if want_parameters:
         platform_directions = np.einsum("nba,nkb->nka", rotation, directions)  # R^T u_i
-        base_start, platform_start = full.index("limb1.base.x"), full.index("limb1.platform.x")
-        offset_start, scale_start = full.index("limb1.offset"), full.index("limb1.scale")
-        for i in range(LIMBS):
-            _put(parameter_jacobian, i, columns[base_start + 3 * i:base_start + 3 * i + 3], -directions[:, i])
-            _put(parameter_jacobian, i, columns[platform_start + 3 * i:platform_start + 3 * i + 3],
-                 platform_directions[:, i])
-            _put(parameter_jacobian, i, columns[offset_start + i:offset_start + i + 1], -np.ones((count, 1)))
-            _put(parameter_jacobian, i, columns[scale_start + i:scale_start + i + 1], -data.encoders[:, i:i + 1])
+        _put_group(parameter_jacobian, limb_rows, columns, full, "base", -directions)
+        _put_group(parameter_jacobian, limb_rows, columns, full, "platform", platform_directions)
+        _put_group(parameter_jacobian, limb_rows, columns, full, "offsets", np.full((count, LIMBS, 1), -1.0))
+        _put_group(parameter_jacobian, limb_rows, columns, full, "scale", -data.encoders[..., None])
 
     # distance sensors (Eq. 3.1)
     n_r = geometry.sensor_count
@@ -235,14 +242,8 @@ def evaluate(geometry: Geometry, poses: np.ndarray, data: Measurements, columns:
         if want_parameters:
             directions = np.where(missing[..., None], 0.0, directions)
             platform_directions = np.einsum("nba,nkb->nka", rotation, directions)  # R^T v_j
-            first = geometry.sensor_names[0]
-            sensor_start, target_start = full.index(f"{first}.platform.x"), full.index(f"{first}.base.x")
-            for j in range(n_r):
-                row = LIMBS + j
-                _put(parameter_jacobian, row, columns[sensor_start + 3 * j:sensor_start + 3 * j + 3],
-                     platform_directions[:, j])
-                _put(parameter_jacobian, row, columns[target_start + 3 * j:target_start + 3 * j + 3],
-                     -directions[:, j])
+            _put_group(parameter_jacobian, sensor_rows, columns, full, "sensors", platform_directions)
+            _put_group(parameter_jacobian, sensor_rows, columns, full, "targets", -directions)
 
     if geometry.trackers:
         from .trackers import tracker_rows
