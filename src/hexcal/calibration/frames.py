@@ -27,7 +27,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..errors import UsageError
-from ..geometry import Geometry, parse_groups
+from ..geometry import Geometry, pack, parse_groups, unpack
 from ..rotation import angles_from_matrix, compose_poses, invert_poses, split_pose
 
 __all__ = [
@@ -247,6 +247,11 @@ def apply_convention(geometry: Geometry, poses, fix: FrameFix, start: Geometry |
         geometry, poses = apply_base_transform(geometry, poses, base)
     if platform is not None:
         geometry, poses = apply_platform_transform(geometry, poses, platform)
+    if fix.held:
+        # the transforms leave rounding errors (~1e-13) in the held coordinates; they are zero by definition
+        values = pack(geometry)
+        values[[geometry.layout.index(name) for name in fix.held]] = 0.0
+        geometry = unpack(geometry, values)
     return geometry, poses
 
 
