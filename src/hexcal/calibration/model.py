@@ -166,11 +166,16 @@ def _put_group(jacobian: np.ndarray, rows: np.ndarray, columns: np.ndarray, layo
                values: np.ndarray) -> None:
     """Write one group's derivatives, ``values`` (n, len(rows), d), if that group is requested.
 
-    A group is requested as a whole or not at all, so one fancy-indexed assignment writes it.
+    A group requested as a whole takes one fancy-indexed assignment; part of a group (the free set
+    less the coordinates a frame convention holds) is written element by element.
     """
     group_columns = columns[layout.indices([group])].reshape(len(rows), -1)
-    if group_columns.size and group_columns[0, 0] >= 0:
+    wanted = group_columns >= 0
+    if np.all(wanted):
         jacobian[:, rows[:, None], group_columns] = values
+    elif np.any(wanted):
+        row, column = np.nonzero(wanted)
+        jacobian[:, rows[row], group_columns[row, column]] = values[:, row, column]
 
 
 def evaluate(geometry: Geometry, poses: np.ndarray, data: Measurements, columns: np.ndarray | None = None,

@@ -14,11 +14,18 @@ import numpy as np
 from ..geometry import Geometry, pack
 from ..measurements import Measurements
 from .frames import FrameFix, apply_convention
-from .model import RowLayout, column_map, evaluate
+from .model import Evaluation, RowLayout, column_map, evaluate
 from .schur import reduce_poses
 from .uncertainty import Spectrum, covariance, describe_direction, spectrum
 
-__all__ = ["CalibrationResult", "finish"]
+__all__ = [
+    "CalibrationResult",
+    "ConventionInformation",
+    "convention_information",
+    "finish",
+    "information_spectrum",
+    "std_by_name",
+]
 
 #: A reading is flagged as an outlier beyond this many (robust) standard deviations.
 OUTLIER_THRESHOLD = 5.0
@@ -127,11 +134,7 @@ class CalibrationResult:
 
     def std_by_name(self) -> dict[str, float]:
         """``{name: sigma}`` in file units (length units; degrees for angles)."""
-        values = {}
-        for name, sigma in zip(self.parameter_names, self.std, strict=True):
-            angular = name.rsplit(".", 1)[-1] in ("alpha", "beta", "gamma")
-            values[name] = float(np.degrees(sigma) if angular else sigma)
-        return values
+        return std_by_name(self.parameter_names, self.std)
 
     def residual_statistics(self) -> dict[str, dict[str, float]]:
         """Per equation (``l1``, ``bb1``, ...): rms and largest absolute residual, and count."""
@@ -215,24 +218,14 @@ def finish(*, start: Geometry, geometry: Geometry, poses: np.ndarray, data: Meas
     evaluation = evaluate(geometry, poses, data, column_map(geometry, free_indices), session=session)
     if weights is None:
         weights = evaluation.valid / sigmas
-    rank_spectrum = _information(evaluation, weights)
-    try:
-        final, final_poses = apply_convention(geometry, poses, fix, start)
-        held = fix.held
-        frame = fix.describe()
-    except ValueError as error:  # the convention's joints are degenerate in the result
-        final, final_poses, held = geometry, poses, ()
-        frame = f"not fixed: {error}"
-    kept = np.array([k for k, n in zip(free_indices, names, strict=True) if n not in held], dtype=int)
-    evaluation = evaluate(final, final_poses, data, column_map(final, kept), session=session)
-    kept_spectrum = _information(evaluation, weights)
-    kept_covariance = covariance(kept_spectrum)
-    full_covariance = np.zeros((len(names), len(names)))
-    position = [names.index(layout.names[k]) for k in kept]
-    full_covariance[np.ix_(position, position)] = kept_covariance
+    rank_spectrum = information_spectrum(evaluation, weights)
+    fixed = convention_information(start, geometry, poses, data, free_indices, weights, fix, session)
+    final, final_poses, held, frame = fixed.geometry, fixed.poses, fixed.held, fixed.frame
+    full_covariance = fixed.covariance
     unidentifiable = [describe_direction(d, names) for d in rank_spectrum.null_directions.T]
-    kept_names = [layout.names[k] for k in kept]
-    undetermined = [describe_direction(d, kept_names) for d in kept_spectrum.null_directions.T]
+    kept_names = [n for n in names if n not in held]
+    undetermined = [describe_direction(d, kept_names) for d in fixed.spectrum.null_directions.T]
+    evaluation = fixed.evaluation
     residuals = np.where(evaluation.valid, evaluation.residuals, np.nan)
     row_layout = RowLayout.of(start)
     outliers = _flag_outliers(residuals, sigmas, row_layout.names, data.labels, row_layout.kinds)
@@ -246,8 +239,79 @@ def finish(*, start: Geometry, geometry: Geometry, poses: np.ndarray, data: Meas
         seconds=seconds, labels=data.labels, outliers=outliers, extra=extra or {})
 
 
-def _information(evaluation, weights) -> Spectrum:
+def information_spectrum(evaluation: Evaluation, weights: np.ndarray) -> Spectrum:
+    """Spectrum of the errors-in-variables information (poses eliminated) of an evaluation.
+
+    ``weights`` (n, m) multiply the rows (``1 / sigma`` where a reading exists, 0 where missing).
+    """
     residuals = evaluation.residuals * weights
     reduced = reduce_poses(evaluation.pose_jacobian * weights[..., None],
                            evaluation.parameter_jacobian * weights[..., None], residuals)
     return spectrum(reduced.information)
+
+
+@dataclass(frozen=True, eq=False)
+class ConventionInformation:
+    """The free parameters' information once the frame convention is applied.
+
+    Attributes
+    ----------
+    geometry : Geometry
+        Moved into the convention's frames (unchanged when no frame is free).
+    poses : numpy.ndarray, shape (n, 6)
+        The poses in those frames.
+    held : tuple of str
+        Parameters held at zero by the convention (left out of the information).
+    frame : str
+        How the frames were fixed.
+    evaluation : Evaluation
+        At ``geometry`` and ``poses``, Jacobian columns of the kept (not held) free parameters.
+    spectrum : Spectrum
+        Of the kept parameters' information.
+    covariance : numpy.ndarray, shape (c, c)
+        Of all free parameters, parameter units; zero rows and columns for the held ones.
+    """
+
+    geometry: Geometry
+    poses: np.ndarray
+    held: tuple[str, ...]
+    frame: str
+    evaluation: Evaluation
+    spectrum: Spectrum
+    covariance: np.ndarray
+
+
+def convention_information(start: Geometry, geometry: Geometry, poses: np.ndarray, data: Measurements,
+                           free_indices: np.ndarray, weights: np.ndarray, fix: FrameFix,
+                           session: np.ndarray | None = None) -> ConventionInformation:
+    """Move ``geometry`` and ``poses`` into the convention of ``fix``; the covariance there.
+
+    ``start`` is the reference of the ``"start"`` convention; ``weights`` as for
+    :func:`information_spectrum`.
+    """
+    layout = start.layout
+    names = [layout.names[k] for k in free_indices]
+    try:
+        final, final_poses = apply_convention(geometry, poses, fix, start)
+        held = fix.held
+        frame = fix.describe()
+    except ValueError as error:  # the convention's joints are degenerate in the result
+        final, final_poses, held = geometry, poses, ()
+        frame = f"not fixed: {error}"
+    kept = np.array([k for k, n in zip(free_indices, names, strict=True) if n not in held], dtype=int)
+    evaluation = evaluate(final, final_poses, data, column_map(final, kept), session=session)
+    kept_spectrum = information_spectrum(evaluation, weights)
+    full_covariance = np.zeros((len(names), len(names)))
+    position = [names.index(layout.names[k]) for k in kept]
+    full_covariance[np.ix_(position, position)] = covariance(kept_spectrum)
+    return ConventionInformation(geometry=final, poses=final_poses, held=held, frame=frame,
+                                 evaluation=evaluation, spectrum=kept_spectrum, covariance=full_covariance)
+
+
+def std_by_name(names, std: np.ndarray) -> dict[str, float]:
+    """``{name: sigma}`` in file units: length units as given, angles (radians) in degrees."""
+    values = {}
+    for name, sigma in zip(names, std, strict=True):
+        angular = name.rsplit(".", 1)[-1] in ("alpha", "beta", "gamma")
+        values[name] = float(np.degrees(sigma) if angular else sigma)
+    return values

@@ -1,0 +1,415 @@
+"""Identifiability and predicted uncertainty of a calibration, before (or after) measuring.
+
+At a geometry and a set of poses, the calibration's errors-in-variables Fisher information is that
+of the maximum-likelihood method: every limb and sensor equation weighted by its sigma, the poses
+eliminated as nuisance parameters (:mod:`hexcal.calibration.schur`),
+
+    H = sum_k  P_k^T P_k - P_k^T A_k (A_k^T A_k)^{-1} A_k^T P_k,
+
+with ``A_k`` the weighted pose Jacobian and ``P_k`` the weighted parameter Jacobian of pose ``k``.
+``H = J_r^T J_r`` for the *reduced* Jacobian ``J_r`` (the parameter Jacobian with the pose
+directions projected out). Everything here derives from ``H``:
+
+* the numerical rank (``identifiable``) and the unidentifiable directions, decided on ``H`` scaled to
+  unit diagonal (:mod:`hexcal.calibration.uncertainty`);
+* singular values and the observability indices of the *weighted, column-scaled* reduced Jacobian
+  ``J_s = J_r D^{-1/2}``, ``D = diag(H)``: each column has unit norm, so the indices do not depend
+  on the units of the parameters nor on the noise level. Over the ``L = rank`` nonzero singular
+  values ``s_1 >= ... >= s_L`` of ``J_s`` and ``n`` poses:
+
+  - O1 (Borm and Menq): ``(s_1 s_2 ... s_L)^(1/L) / sqrt(n)``,
+  - O2: ``s_L / s_1``, the inverse condition number,
+  - O3: ``s_L``, the smallest singular value,
+  - O4 (noise amplification index, Nahvi and Hollerbach): ``s_L^2 / s_1``;
+
+* the predicted standard deviations (``std``) and correlations: the inverse of ``H`` once the frame
+  convention (:mod:`hexcal.calibration.frames`) holds six coordinates per free frame, exactly as
+  :func:`hexcal.calibrate` reports them.
+
+The directions the data cannot see are, for a free base frame (base joints and targets free), the six
+rigid motions of every base-frame point, and likewise for the platform frame. They are reported in
+that interpretable basis: each rigid-motion generator (the derivative of the parameter vector under
+an infinitesimal translation or rotation of one frame) that lies in the null space of ``H`` is one
+entry ("base frame rotation about z"); whatever null space remains is reported as further
+combinations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .calibration.frames import (
+    FrameFix,
+    apply_base_transform,
+    apply_platform_transform,
+    free_frames,
+)
+from .calibration.model import RowLayout, column_map, evaluate, row_sigmas
+from .calibration.result import convention_information, information_spectrum, std_by_name
+from .calibration.uncertainty import Spectrum, describe_direction
+from .errors import DataError, UsageError
+from .geometry import LENGTH_UNITS, LIMBS, Geometry, pack, parse_groups
+from .measurements import Measurements
+from .simulation import simulate
+
+__all__ = ["Analysis", "analyze", "frame_generators", "joint_std"]
+
+#: A rigid-motion generator counts as unidentifiable when at most this fraction of it (scaled
+#: coordinates) lies outside the numerical null space.
+_NULL_TOLERANCE = 1e-4
+#: The least certain parameter is "poorly determined" when its std exceeds this many times the median.
+_POOR_FACTOR = 3.0
+_CORRELATIONS = 10
+_AXES = ("x", "y", "z")
+
+
+@dataclass(frozen=True, eq=False)
+class Analysis:
+    """What a set of poses can identify, and how well.
+
+    Attributes
+    ----------
+    parameters : tuple of str
+        The free parameters (covariance order).
+    identifiable : int
+        Numerical rank of the free set, before any frame convention.
+    unidentifiable : list of dict
+        One entry per null-space direction: ``{"label": str, "parameters": [{"parameter", "coefficient"},
+        ...]}`` (the dominant parameters of a unit direction, parameter units).
+    undetermined : list of list of dict
+        Directions still undetermined once the frame convention holds its coordinates (normally
+        none); the ``std`` along them is not meaningful.
+    singular_values : numpy.ndarray, shape (c,)
+        Of the weighted, column-scaled reduced Jacobian, descending (unit-free).
+    covariance : numpy.ndarray, shape (c, c)
+        Predicted covariance of the free parameters in the convention's frames, parameter units
+        (radians for angles); zero rows and columns for the held parameters.
+    held : tuple of str
+        Parameters fixed by the frame convention.
+    frame : str
+        How the frames the data cannot see are fixed.
+    poses : int
+        Number of poses ``n_p``.
+    readings_per_pose : int
+        Sensor and tracker equations per pose ``n_r`` (beside the six encoders).
+    sigmas : dict of str to float
+        The noise assumed per equation (``l1`` .. ``l6``, sensor names), length units.
+    units : str
+    joints : dict of str to float
+        Per free joint (``limb3.base``, ``limb3.platform``): ``sqrt(trace)`` of its 3 x 3 position
+        covariance, length units.
+    """
+
+    parameters: tuple[str, ...]
+    identifiable: int
+    unidentifiable: list
+    undetermined: list
+    singular_values: np.ndarray
+    covariance: np.ndarray
+    held: tuple[str, ...]
+    frame: str
+    poses: int
+    readings_per_pose: int
+    sigmas: dict
+    units: str
+    joints: dict
+
+    @property
+    def std(self) -> np.ndarray:
+        """Predicted standard deviation of each free parameter (c,), parameter units."""
+        return np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
+
+    def std_by_name(self) -> dict[str, float]:
+        """``{name: sigma}`` in file units (length units; degrees for angles)."""
+        return std_by_name(self.parameters, self.std)
+
+    @property
+    def condition_number(self) -> float:
+        """``s_1 / s_L`` over the identifiable singular values (inf when nothing is identifiable)."""
+        kept = self.singular_values[:self.identifiable]
+        return float(kept[0] / kept[-1]) if kept.size and kept[-1] > 0 else float("inf")
+
+    @property
+    def observability(self) -> dict[str, float]:
+        """Indices O1 (Borm-Menq), O2 (inverse condition), O3 (smallest), O4 (noise amplification).
+
+        Computed on the identifiable singular values of the weighted, column-scaled reduced
+        Jacobian (see the module docstring); all 0 when nothing is identifiable.
+        """
+        kept = self.singular_values[:self.identifiable]
+        if not kept.size or kept[-1] <= 0:
+            return {"O1": 0.0, "O2": 0.0, "O3": 0.0, "O4": 0.0}
+        largest, smallest = float(kept[0]), float(kept[-1])
+        return {"O1": float(np.exp(np.mean(np.log(kept))) / np.sqrt(self.poses)),
+                "O2": smallest / largest, "O3": smallest, "O4": smallest**2 / largest}
+
+    @property
+    def count_rule(self) -> dict:
+        """The paper's Eq. 3.13, ``n_r (n_p - 6) > 36``, and whether it holds."""
+        value = self.readings_per_pose * (self.poses - 6)
+        return {"rule": "n_r (n_p - 6) > 36", "n_r": self.readings_per_pose, "n_p": self.poses,
+                "value": value, "holds": bool(value > 36)}
+
+    def correlations(self, count: int = _CORRELATIONS) -> list[dict]:
+        """The ``count`` most strongly correlated parameter pairs, ``{"a", "b", "correlation"}``."""
+        std = self.std
+        known = np.flatnonzero(std > 0)
+        if known.size < 2:
+            return []
+        block = self.covariance[np.ix_(known, known)] / std[known, None] / std[None, known]
+        first, second = np.triu_indices(known.size, k=1)
+        values = block[first, second]
+        order = np.argsort(-np.abs(values), kind="stable")[:count]
+        return [{"a": self.parameters[known[first[k]]], "b": self.parameters[known[second[k]]],
+                 "correlation": round(float(values[k]), 6)} for k in order]
+
+    @property
+    def worst_joint(self) -> tuple[str, float] | None:
+        """The free joint with the largest position std, and that std (None when no joint is free)."""
+        if not self.joints:
+            return None
+        name = max(self.joints, key=self.joints.get)
+        return name, self.joints[name]
+
+    def verdict(self) -> str:
+        """One plain-language line, e.g. ``36 of 36 identifiable; worst joint ±0.10 mm at 1 µm noise; ...``."""
+        total = len(self.parameters)
+        parts = [f"{self.identifiable} of {total} identifiable"]
+        frames = [e["frame"] for e in self.unidentifiable if e["frame"]]
+        if frames:
+            sides = sorted(set(frames), key=("base", "platform").index)
+            parts[0] += (f" ({len(frames)} frame direction(s) of the {' and '.join(sides)} frame, "
+                         "fixed by the frame convention)")
+        other = len(self.unidentifiable) - len(frames)
+        if other or self.undetermined:
+            parts.append(f"{max(other, len(self.undetermined))} direction(s) not determined by these poses "
+                         "(see unidentifiable); their std is not meaningful")
+        noise = _noise(self.sigmas, self.units)
+        if self.worst_joint is not None:
+            name, value = self.worst_joint
+            parts.append(f"worst joint {name} ±{value:.2g} {self.units} at {noise} noise")
+        std = self.std_by_name()
+        known = {n: v for n, v in std.items() if v > 0}
+        if known:
+            name = max(known, key=known.get)
+            unit = "deg" if name.rsplit(".", 1)[-1] in ("alpha", "beta", "gamma") else self.units
+            if known[name] > _POOR_FACTOR * float(np.median(list(known.values()))):
+                parts.append(f"{name} poorly determined (±{known[name]:.2g} {unit})")
+            else:
+                parts.append(f"least certain {name} (±{known[name]:.2g} {unit})")
+        if not self.count_rule["holds"]:
+            parts.append(f"the paper's count rule {self.count_rule['rule']} fails "
+                         f"({self.count_rule['value']})")
+        return "; ".join(parts)
+
+    def to_dict(self) -> dict:
+        """The ``hexcal analyze --json`` object (std in file units: length units, degrees)."""
+        worst = self.worst_joint
+        return {
+            "parameters": list(self.parameters),
+            "identifiable": self.identifiable,
+            "unidentifiable": self.unidentifiable,
+            "undetermined": self.undetermined,
+            "std": self.std_by_name(),
+            "singular_values": [float(s) for s in self.singular_values],
+            "condition_number": self.condition_number,
+            "observability": self.observability,
+            "count_rule": self.count_rule,
+            "correlations": self.correlations(),
+            "worst_joint": None if worst is None else worst[0],
+            "worst_joint_std": None if worst is None else worst[1],
+            "joint_std": dict(self.joints),
+            "frame": self.frame,
+            "held": list(self.held),
+            "poses": self.poses,
+            "units": self.units,
+            "sigmas": dict(self.sigmas),
+            "verdict": self.verdict(),
+        }
+
+
+def _noise(sigmas: dict, units: str) -> str:
+    """``'1 µm'`` when all equations share one sigma, else ``'encoders 1 µm, sensors 2 µm'``."""
+    def show(value: float) -> str:
+        millimetres = value * LENGTH_UNITS[units]
+        return f"{millimetres * 1000:.3g} µm" if millimetres < 1 else f"{millimetres:.3g} mm"
+
+    encoder = {sigmas[f"l{i}"] for i in range(1, LIMBS + 1)}
+    others = {v for k, v in sigmas.items() if not (k.startswith("l") and k[1:].isdigit())}
+    if len(encoder | others) == 1:
+        return show(next(iter(encoder)))
+    return (f"encoders {'/'.join(show(v) for v in sorted(encoder))}, "
+            f"sensors {'/'.join(show(v) for v in sorted(others))}")
+
+
+def frame_generators(geometry: Geometry) -> tuple[tuple[str, ...], np.ndarray]:
+    """The 12 rigid-motion generators of the base and platform frames, as full parameter vectors.
+
+    Generator ``k`` is the derivative of the packed parameter vector when the frame moves by an
+    infinitesimal translation along, or rotation about, a frame axis (every base-frame point ``x``
+    moves by ``e`` or by ``e x x``; tracker frames and tools with it). Computed by central
+    differences of :func:`~hexcal.calibration.frames.apply_base_transform` and
+    :func:`~hexcal.calibration.frames.apply_platform_transform`, exact for points (a rigid motion is
+    affine in its parameters) and to ``O(1e-12)`` for tracker angles.
+
+    Returns
+    -------
+    labels : tuple of str, length 12
+        ``"base frame translation along x"`` ... ``"platform frame rotation about z"``.
+    generators : numpy.ndarray, shape (len(geometry.layout), 12)
+        Parameter units per unit translation (length units) or per radian.
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry
+    >>> g = example_geometry()
+    >>> labels, generators = frame_generators(g)
+    >>> labels[5], float(generators[g.layout.index("limb1.base.y"), 5]) == float(g.base_joints[0, 0])
+    ('base frame rotation about z', True)
+    """
+    labels, columns = [], []
+    for side, move in (("base", apply_base_transform), ("platform", apply_platform_transform)):
+        for axis in range(6):
+            kind = "translation along" if axis < 3 else "rotation about"
+            labels.append(f"{side} frame {kind} {_AXES[axis % 3]}")
+            step = 1e-6 * (geometry.size if axis < 3 else 1.0)
+            delta = np.zeros(6)
+            delta[axis] = step
+            plus, _ = move(geometry, None, delta)
+            minus, _ = move(geometry, None, -delta)
+            columns.append((pack(plus) - pack(minus)) / (2 * step))
+    generators = np.stack(columns, axis=1)
+    generators[np.abs(generators) < 1e-9 * np.abs(generators).max()] = 0.0
+    return tuple(labels), generators
+
+
+def _label_null_space(geometry: Geometry, free_indices: np.ndarray, rank_spectrum: Spectrum) -> list[dict]:
+    """The null space of the free set as rigid-motion generators first, then the remaining combinations."""
+    names = [geometry.layout.names[k] for k in free_indices]
+    null = rank_spectrum.vectors[:, rank_spectrum.rank:]  # orthonormal, scaled coordinates
+    if null.shape[1] == 0:
+        return []
+    labels, generators = frame_generators(geometry)
+    outside = np.setdiff1d(np.arange(len(geometry.layout)), free_indices)
+    entries, accepted = [], []
+    for label, generator in zip(labels, generators.T, strict=True):
+        if np.any(generator[outside] != 0) or len(accepted) == null.shape[1]:
+            continue  # it moves a fixed parameter (or the null space is used up): not a null direction
+        scaled = generator[free_indices] * rank_spectrum.scale
+        scaled = scaled / np.linalg.norm(scaled)
+        if np.linalg.norm(scaled - null @ (null.T @ scaled)) > _NULL_TOLERANCE:
+            continue
+        accepted.append(scaled)
+        direction = generator[free_indices] / np.linalg.norm(generator[free_indices])
+        entries.append({"label": label, "frame": label.split()[0],
+                        "parameters": describe_direction(direction, names)})
+    remaining = null
+    if accepted:
+        basis, _ = np.linalg.qr(np.stack(accepted, axis=1))
+        remaining = null - basis @ (basis.T @ null)
+    vectors, values, _ = np.linalg.svd(remaining, full_matrices=False)
+    for k in np.flatnonzero(values > 0.5)[:null.shape[1] - len(accepted)]:
+        direction = vectors[:, k] / rank_spectrum.scale
+        direction /= np.linalg.norm(direction)
+        entries.append({"label": f"combination {k + 1} not determined by the poses", "frame": None,
+                        "parameters": describe_direction(direction, names)})
+    return entries
+
+
+def joint_std(names, covariance: np.ndarray, groups) -> dict[str, float]:
+    """``sqrt(trace)`` of each free joint's 3 x 3 position covariance, ``{"limb3.base": sigma}``.
+
+    Parameters
+    ----------
+    names : sequence of str
+        Parameter names in covariance order.
+    covariance : numpy.ndarray, shape (c, c)
+    groups : sequence of str
+        Free groups; joints of ``base`` and ``platform`` are reported.
+    """
+    names = list(names)
+    joints = {}
+    for side in ("base", "platform"):
+        if side not in groups:
+            continue
+        for limb in range(1, LIMBS + 1):
+            index = [names.index(f"limb{limb}.{side}.{a}") for a in _AXES]
+            joints[f"limb{limb}.{side}"] = float(np.sqrt(max(np.trace(covariance[np.ix_(index, index)]), 0.0)))
+    return joints
+
+
+def _readings(geometry: Geometry, poses: np.ndarray, data: Measurements | None) -> Measurements:
+    """The data as given (its missing readings masked), or noise-free readings at ``poses``."""
+    if data is None:
+        return simulate(geometry, poses)
+    data.check_matches(geometry)
+    if data.count != len(poses):
+        raise DataError(f"{data.source or 'data'}: {data.count} rows for {len(poses)} poses")
+    return data
+
+
+def analyze(geometry: Geometry, poses, free, sigma_encoder: float | None = None,
+            sigma_sensor: float | None = None, data: Measurements | None = None, *,
+            frame: str = "paper", frame_joints: tuple[int, int, int] = (1, 2, 3)) -> Analysis:
+    """Identifiability and predicted uncertainty of calibrating ``free`` from readings at ``poses``.
+
+    Parameters
+    ----------
+    geometry : Geometry
+        The robot (its nominal or calibrated geometry): where the Jacobians are evaluated.
+    poses : array_like, shape (n, 6)
+        The poses, length units and radians (e.g. forward kinematics of the data's encoders).
+    free : str or sequence of str
+        Parameter groups to calibrate, as for :func:`hexcal.calibrate`.
+    sigma_encoder, sigma_sensor : float, optional
+        Reading noise in length units; default: the geometry's stated sigma, else 1 µm.
+    data : Measurements, optional
+        The readings taken at ``poses``: only which of them are missing matters (those equations
+        are left out). Default: every reading present (tracker geometries need ``data``).
+    frame : {"paper", "start"}
+        Frame convention for the std, as in :func:`hexcal.calibrate` (``"start"``: frames kept
+        where ``geometry`` has them).
+    frame_joints : (int, int, int)
+        Joints ``a, b, c`` of the paper convention.
+
+    Returns
+    -------
+    Analysis
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry, paper_sequence
+    >>> g = example_geometry()
+    >>> result = analyze(g, paper_sequence(g, steps=5, repeats=1), "base,platform")
+    >>> result.identifiable, len(result.parameters), result.count_rule["holds"]
+    (36, 36, True)
+    """
+    poses = np.asarray(poses, dtype=float)
+    if poses.ndim != 2 or poses.shape[1] != 6 or not np.all(np.isfinite(poses)) or not len(poses):
+        raise UsageError(f"poses: expected finite values of shape (n, 6), n >= 1, got shape {poses.shape}")
+    groups = parse_groups(free)
+    empty = [g for g in groups if geometry.layout.indices([g]).size == 0]
+    if empty:
+        raise UsageError(f"free group {empty[0]!r} has no parameters in this geometry")
+    readings = _readings(geometry, poses, data)
+    free_indices = geometry.layout.indices(groups)
+    sigmas = row_sigmas(geometry, sigma_encoder, sigma_sensor)
+    evaluation = evaluate(geometry, poses, readings, column_map(geometry, free_indices))
+    weights = evaluation.valid / sigmas
+    rank_spectrum = information_spectrum(evaluation, weights)
+    fix = FrameFix(*free_frames(geometry, groups), convention=frame, joints=tuple(frame_joints))
+    fixed = convention_information(geometry, geometry, poses, readings, free_indices, weights, fix)
+    names = tuple(geometry.layout.names[k] for k in free_indices)
+    kept_names = [n for n in names if n not in fixed.held]
+    rows = RowLayout.of(geometry)
+    return Analysis(
+        parameters=names, identifiable=rank_spectrum.rank,
+        unidentifiable=_label_null_space(geometry, free_indices, rank_spectrum),
+        undetermined=[describe_direction(d, kept_names) for d in fixed.spectrum.null_directions.T],
+        singular_values=np.sqrt(np.clip(rank_spectrum.values, 0.0, None)),
+        covariance=fixed.covariance, held=fixed.held, frame=fixed.frame, poses=len(poses),
+        readings_per_pose=len(rows) - LIMBS,
+        sigmas={n: float(s) for n, s in zip(rows.names, sigmas, strict=True)}, units=geometry.units,
+        joints=joint_std(names, fixed.covariance, groups))
