@@ -161,10 +161,10 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
             raise DataError("; ".join(errors))
         for finding in findings:
             logger.warning(finding.message)
-    # The products here are small (one block of 6 + n_r rows per pose); multi-threaded BLAS costs more
-    # in synchronisation than it gains on them, and many times more when studies run calibrations in
-    # parallel processes. Large problems keep the threads.
-    with threadpool_limits(limits=1 if stacked.count < 5000 else None, user_api="blas"):
+    # The products here are thin (one block of 6 + n_r rows per pose, a few dozen columns): multi-threaded
+    # BLAS gains little on them and loses badly when the cores are busy (measured 25x slower for
+    # J^T J at 24,100 poses with the other core loaded), e.g. when studies run calibrations in parallel.
+    with threadpool_limits(limits=1, user_api="blas"):
         poses, fk = initial_poses(geometry, stacked)
         if not fk.all_converged:
             failed = np.flatnonzero(~fk.converged)
