@@ -1,0 +1,265 @@
+"""The maximum-likelihood calibration: noise-free recovery, rank, frames, robustness, status, summary.
+
+Noise-free data of a known robot, a perturbed start, ``calibrate(method="ml")``: the result must be the
+truth to 1e-6 mm (after a rigid alignment of the frames the free set leaves undetermined).
+"""
+
+import json
+import logging
+
+import numpy as np
+import pytest
+
+from hexcal.calibration import calibrate
+from hexcal.calibration.frames import align_rigid, free_frames
+from hexcal.errors import DataError
+from hexcal.geometry import pack
+from hexcal.measurements import Measurements
+from hexcal.simulation import example_geometry, paper_sequence, perturb, random_poses, simulate, symmetric_hexapod
+
+# free set -> (number of parameters, rank) as functions of the number of sensors n_r
+PARAMETER_SETS = {
+    "base": (lambda n: 18, lambda n: 18),
+    "base,platform": (lambda n: 36, lambda n: 36),
+    "base,platform,sensors,targets": (lambda n: 36 + 6 * n, lambda n: 36 + 6 * n - 12),
+    "base,platform,offsets,sensors,targets": (lambda n: 42 + 6 * n, lambda n: 42 + 6 * n - 12),
+    "sensors,targets": (lambda n: 6 * n, lambda n: 6 * n),
+    "offsets": (lambda n: 6, lambda n: 6),
+    "base,platform,offsets,scale": (lambda n: 48, lambda n: 48),
+}
+
+MM = 1e-6  # the recovery tolerance, mm
+
+
+@pytest.fixture(autouse=True)
+def _quiet(caplog):
+    caplog.set_level(logging.ERROR, logger="hexcal")  # repeated paper poses, FK failures of far starts
+
+
+@pytest.fixture(scope="module")
+def freehex_data():
+    truth = example_geometry("reference")
+    return truth, simulate(truth, paper_sequence(truth))
+
+
+def large_robot(units):
+    """The 1 m-class hexapod with 6 sensors, in mm or metres, and 80 random poses of it."""
+    factor = {"mm": 1.0, "m": 1e-3}[units]
+    truth = symmetric_hexapod(600.0 * factor, 350.0 * factor, 800.0 * factor, sensors=6, units=units,
+                              stroke=300.0 * factor, rng=7)
+    return truth, simulate(truth, random_poses(truth, 80, rng=3))
+
+
+def aligned_error(result, truth, free) -> float:
+    """Largest parameter difference to the truth, in mm, after aligning the free frames."""
+    base, platform = free_frames(truth, free)
+    geometry = align_rigid(result.geometry, truth, base=base, platform=platform) if base or platform \
+        else result.geometry
+    return float(np.max(np.abs(pack(geometry) - pack(truth)))) * truth.millimetres_per_unit
+
+
+def perturbed(geometry, groups, magnitude, rng):
+    """``geometry`` with the length groups of ``groups`` moved up to ``magnitude``, encoder scales up to 2 %."""
+    lengths = [g for g in groups if g != "scale"]
+    if lengths:
+        geometry = perturb(geometry, lengths, magnitude, rng)
+    return perturb(geometry, "scale", 0.02, rng) if "scale" in groups else geometry
+
+
+def freehex_start(truth, free, rng):
+    """The paper's Table 2 start for the base joints, other free groups perturbed by up to 20 mm."""
+    start = example_geometry("start") if "base" in free else truth
+    return perturbed(start, [g for g in free.split(",") if g != "base"], 20.0, rng)
+
+
+def check_recovery(result, truth, free):
+    count, rank = PARAMETER_SETS[free]
+    n_r = truth.sensor_count
+    assert result.converged, result.message
+    assert result.status == "converged"
+    assert len(result.parameter_names) == count(n_r)
+    assert result.rank == rank(n_r)
+    assert len(result.unidentifiable) == count(n_r) - rank(n_r)
+    assert result.undetermined == []
+    error = aligned_error(result, truth, free)
+    assert error < MM, f"{free}: largest error {error:.2e} mm"
+
+
+@pytest.mark.parametrize("free", list(PARAMETER_SETS))
+def test_noise_free_recovery_freehex(freehex_data, free, rng):
+    truth, data = freehex_data
+    start = freehex_start(truth, free, rng)
+    result = calibrate(start, data, free=free, method="ml")
+    check_recovery(result, truth, free)
+    assert result.method == "ml"
+
+
+@pytest.mark.parametrize("units", ["mm", "m"])
+@pytest.mark.parametrize("free", list(PARAMETER_SETS))
+def test_noise_free_recovery_large_hexapod(free, units, rng):
+    truth, data = large_robot(units)
+    magnitude = 20.0 / truth.millimetres_per_unit
+    start = perturbed(truth, free.split(","), magnitude, rng)
+    assert aligned_error(calibrate(start, data, free=free, max_iterations=1), truth, free) > 1e-3
+    result = calibrate(start, data, free=free, method="ml")
+    check_recovery(result, truth, free)
+    assert result.geometry.units == units
+
+
+def held_values(result):
+    values = pack(result.geometry)
+    return np.array([values[result.geometry.layout.index(n)] for n in result.held])
+
+
+def test_paper_frame_convention_holds_six_coordinates_per_free_frame(freehex_data, rng):
+    truth, data = freehex_data
+    free = "base,platform,offsets,sensors,targets"
+    start = freehex_start(truth, free, rng)
+    result = calibrate(start, data, free=free)
+    assert "Section 4" in result.frame and "F1" in result.frame and "M1" in result.frame
+    assert result.held == tuple(f"limb{j}.{side}.{a}" for side in ("base", "platform")
+                                for j, a in ((1, "x"), (1, "y"), (1, "z"), (2, "y"), (2, "z"), (3, "z")))
+    np.testing.assert_array_equal(held_values(result), 0.0)
+    std = result.std_by_name()
+    assert all(std[name] == 0.0 for name in result.held)
+    assert all(std[name] > 0.0 for name in result.parameter_names if name not in result.held)
+    assert result.summary()["frame"] == result.frame
+
+    other = calibrate(start, data, free=free, frame_joints=(2, 4, 6))
+    assert other.converged
+    assert other.held == tuple(f"limb{j}.{side}.{a}" for side in ("base", "platform")
+                               for j, a in ((2, "x"), (2, "y"), (2, "z"), (4, "y"), (4, "z"), (6, "z")))
+    np.testing.assert_array_equal(held_values(other), 0.0)
+    assert "F2" in other.frame
+    assert aligned_error(other, truth, free) < MM
+
+
+def test_both_frames_free_on_the_large_hexapod(rng):
+    truth, data = large_robot("mm")
+    free = "base,platform,sensors,targets"
+    result = calibrate(perturb(truth, free, 20.0, rng), data, free=free)
+    assert len(result.held) == 12
+    assert {n.split(".")[1] for n in result.held} == {"base", "platform"}
+    np.testing.assert_array_equal(held_values(result), 0.0)
+    assert "base frame" in result.frame and "platform frame" in result.frame
+
+
+def test_no_frame_convention_when_the_frames_are_fixed(freehex_data, freehex_start):
+    _, data = freehex_data
+    result = calibrate(freehex_start, data, free="base,platform")
+    assert result.held == ()
+    assert "no frame convention" in result.frame
+
+
+def test_start_frame_keeps_the_result_near_the_start(rng):
+    truth, data = large_robot("mm")
+    free = "base,platform,sensors,targets"
+    start = perturb(truth, free, 20.0, rng)
+    result = calibrate(start, data, free=free, frame="start")
+    assert result.converged and result.held == ()
+    assert "start estimate" in result.frame
+    # the truth's shape, placed where it best fits the start
+    expected = align_rigid(truth, start)
+    assert np.max(np.abs(pack(result.geometry) - pack(expected))) < MM
+    paper = calibrate(start, data, free=free, frame="paper")
+    start_distance = np.linalg.norm(pack(result.geometry) - pack(start))
+    assert start_distance < np.linalg.norm(pack(paper.geometry) - pack(start))
+
+
+def far_starts(truth, count, rng):
+    return [perturb(truth, "base,platform", 200.0, rng) for _ in range(count)]
+
+
+@pytest.mark.xfail(strict=True, reason="ml does not yet converge from every start 200 mm off (issue 3); "
+                                       "remove this mark once it does")
+def test_converges_from_starts_200_mm_off(freehex_data):
+    truth, data = freehex_data
+    rng = np.random.default_rng(2024)
+    iterations = []
+    for start in far_starts(truth, 20, rng):
+        result = calibrate(start, data, free="base,platform")
+        assert result.converged, result.message
+        assert aligned_error(result, truth, "base,platform") < MM
+        iterations.append(result.iterations)
+    assert len(iterations) == 20
+
+
+def coincident(geometry, side):
+    joints = getattr(geometry, side).copy()
+    joints[1] = joints[0]
+    return geometry.replace(**{side: joints})
+
+
+def test_start_with_two_coincident_base_joints(freehex_data, freehex_start):
+    truth, data = freehex_data
+    result = calibrate(coincident(freehex_start, "base_joints"), data, free="base,platform")
+    assert result.converged, result.message
+    assert aligned_error(result, truth, "base,platform") < MM
+
+
+@pytest.mark.xfail(strict=True, reason="ml 'converges' to a wrong geometry from coincident platform joints "
+                                       "(issue 3); remove this mark once it does not")
+def test_start_with_two_coincident_platform_joints(freehex_data, freehex_start):
+    truth, data = freehex_data
+    result = calibrate(coincident(freehex_start, "platform_joints"), data, free="base,platform")
+    assert result.converged, result.message
+    assert aligned_error(result, truth, "base,platform") < MM
+
+
+def test_missing_sensor_readings_still_recover(freehex_data, freehex_start, rng):
+    truth, data = freehex_data
+    sensors = np.array(data.sensors)
+    sensors[rng.random(sensors.shape) < 0.1] = np.nan
+    gappy = Measurements(encoders=data.encoders, sensors=sensors)
+    result = calibrate(freehex_start, gappy, free="base,platform")
+    check_recovery(result, truth, "base,platform")
+    missing = np.isnan(sensors)
+    sensor_columns = [k for k, kind in enumerate(result.row_kinds) if kind == "sensor"]
+    np.testing.assert_array_equal(np.isnan(result.residuals[:, sensor_columns]), missing)
+    assert result.residual_statistics()["bb1"]["count"] == int(np.sum(~missing[:, 0]))
+
+
+SPEC_KEYS = {"converged": bool, "method": str, "free": list, "iterations": int, "parameters": int,
+             "identifiable": int, "rms_residual": float, "max_residual": float, "seconds": float,
+             "frame": str, "std": dict, "outliers": list}
+
+
+def test_summary_has_every_spec_key(freehex_data, freehex_start):
+    _, data = freehex_data
+    # one gross sensor error, so that the outlier list is not empty
+    sensors = np.array(data.sensors)
+    sensors[17, 1] += 0.5
+    result = calibrate(freehex_start, Measurements(encoders=data.encoders, sensors=sensors, labels=data.labels),
+                       free="base")
+    summary = json.loads(json.dumps(result.summary()))  # JSON-ready
+    for key, kind in SPEC_KEYS.items():
+        assert isinstance(summary[key], kind), key
+    assert summary["converged"] is True and summary["method"] == "ml"
+    assert summary["free"] == ["base"] and summary["parameters"] == 18 and summary["identifiable"] == 18
+    assert summary["iterations"] == result.iterations > 0
+    assert set(summary["std"]) == set(result.parameter_names)
+    assert all(isinstance(v, float) and v > 0 for v in summary["std"].values())
+    assert 0 < summary["rms_residual"] <= summary["max_residual"]
+    worst = max(summary["outliers"], key=lambda o: abs(o["normalized"]))
+    assert worst["pose"] == "18" and worst["sensor"] == "bb2" and isinstance(worst["residual"], float)
+    assert len(summary["cost_history"]) == result.iterations + 1
+
+
+def test_iteration_limit_is_a_status(freehex_data, freehex_start):
+    _, data = freehex_data
+    result = calibrate(freehex_start, data, free="base,platform", max_iterations=2)
+    assert result.converged is False
+    assert result.status == "iteration-limit"
+    assert "2" in result.message and "limit" in result.message
+    assert result.iterations == 2
+    assert result.summary()["converged"] is False
+
+
+def test_too_few_poses_is_a_data_error(freehex_data, freehex_start):
+    _, data = freehex_data
+    few = data.subset(np.arange(3))
+    with pytest.raises(DataError, match="too few readings") as error:
+        calibrate(freehex_start, few, free="base,platform")
+    message = str(error.value)
+    assert "36 parameters" in message and "3 poses" in message
+    assert "27" in message and "54" in message  # 18 encoder + 9 sensor equations for 36 + 18 unknowns
