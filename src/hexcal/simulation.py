@@ -13,7 +13,9 @@ import logging
 from importlib import resources
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
+from .calibration.trackers import tracker_readings
 from .errors import UsageError
 from .geometry import LENGTH_UNITS, LIMBS, Geometry, pack, parse_groups, strokes_known, unpack
 from .kinematics import FKStatus, encoder_readings, forward_kinematics, leg_lengths, sensor_distances
@@ -339,7 +341,7 @@ def random_poses(geometry: Geometry, count: int, rng=None, position_range=None,
 
 
 def simulate(geometry: Geometry, poses, noise_encoder: float = 0.0, noise_sensor: float = 0.0,
-             rng=None, labels=None) -> Measurements:
+             rng=None, labels=None, noise_tracker: tuple[float, float] = (0.0, 0.0)) -> Measurements:
     """The readings a robot of ``geometry`` would give at ``poses``, with Gaussian noise.
 
     Parameters
@@ -355,16 +357,20 @@ def simulate(geometry: Geometry, poses, noise_encoder: float = 0.0, noise_sensor
     rng : int or numpy.random.Generator, optional
     labels : sequence of str, optional
         Pose labels (default: 1-based row numbers).
+    noise_tracker : (float, float)
+        Standard deviations of the tracker noise: position (length units, per axis) and orientation
+        (radians, per axis of a body-frame rotation vector applied to the true orientation).
 
     Returns
     -------
     Measurements
-        Encoder and sensor readings, with ``true_poses`` set to ``poses``.
+        Encoder, sensor and tracker readings (see :attr:`Measurements.trackers`), with ``true_poses``
+        set to ``poses``.
 
     Raises
     ------
     UsageError
-        For a geometry with trackers (not simulated yet) or a bad noise level.
+        For a bad noise level.
 
     Examples
     --------
@@ -375,8 +381,8 @@ def simulate(geometry: Geometry, poses, noise_encoder: float = 0.0, noise_sensor
     """
     noise_encoder = _positive(noise_encoder, "noise_encoder", allow_zero=True)
     noise_sensor = _positive(noise_sensor, "noise_sensor", allow_zero=True)
-    if geometry.trackers:
-        raise UsageError("simulation of tracker readings is not available yet")
+    noise_position, noise_orientation = (_positive(value, f"noise_tracker[{k}]", allow_zero=True)
+                                         for k, value in enumerate(noise_tracker))
     poses = np.asarray(poses, dtype=float)
     if poses.ndim != 2 or poses.shape[1] != 6 or not np.all(np.isfinite(poses)):
         raise UsageError(f"poses: expected finite values of shape (n, 6), got shape {poses.shape}")
@@ -387,7 +393,16 @@ def simulate(geometry: Geometry, poses, noise_encoder: float = 0.0, noise_sensor
         encoders = encoders + generator.normal(0.0, noise_encoder, encoders.shape) / geometry.encoder_scale
     if noise_sensor > 0:
         sensors = sensors + generator.normal(0.0, noise_sensor, sensors.shape)
-    return Measurements(encoders=encoders, sensors=sensors, labels=labels, true_poses=poses)
+    trackers = tracker_readings(geometry, poses)
+    for name, readings in trackers.items():
+        if noise_position > 0:
+            readings[:, :3] += generator.normal(0.0, noise_position, (len(poses), 3))
+        if noise_orientation > 0 and readings.shape[1] == 7:
+            turn = Rotation.from_rotvec(generator.normal(0.0, noise_orientation, (len(poses), 3)))
+            quaternion = (Rotation.from_quat(readings[:, 3:]) * turn).as_quat()
+            readings[:, 3:] = quaternion * np.where(quaternion[:, 3:] < 0, -1.0, 1.0)
+        trackers[name] = readings
+    return Measurements(encoders=encoders, sensors=sensors, trackers=trackers, labels=labels, true_poses=poses)
 
 
 def perturb(geometry: Geometry, groups, magnitude: float, rng=None, angle_magnitude: float = 0.0) -> Geometry:

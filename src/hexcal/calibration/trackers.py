@@ -1,0 +1,239 @@
+"""Tracker readings: predictions, residual rows and their analytic Jacobians.
+
+A tracker has a frame ``F = (p_F, R_F)`` in the base frame. At platform pose ``(h, R)``:
+
+* a **point tracker** reads the platform point ``u`` (platform frame) in its own coordinates,
+  ``y = R_F^T (h + R u - p_F)``;
+* a **pose tracker** reads the pose of a tool frame ``T = (p_T, R_T)`` fixed to the platform:
+  position ``y = R_F^T (h + R p_T - p_F)`` and orientation ``R_pred = R_F^T R R_T``, given as a unit
+  quaternion (scalar last).
+
+Residuals (predicted minus measured): three position rows ``y - y_meas`` (length units) and, for a
+pose tracker, three orientation rows ``phi = log(R_meas^T R_pred)`` (rotation vector, radians): the
+rotation that takes the measured body frame onto the predicted one, in body coordinates.
+
+Jacobians. With ``E`` from :func:`hexcal.rotation.angular_velocity_matrix`, a change of the angles of
+a rotation ``Q`` is ``dQ = [omega]x Q`` with ``omega = E d(angles)`` (in the frame ``Q`` maps to).
+Let ``v = h + R u - p_F``. Then
+
+* position rows:  ``d/dh = R_F^T``,  ``d/d(pose angles) = -R_F^T [R u]x E``,
+  ``d/dp_F = -R_F^T``,  ``d/d(frame angles) = R_F^T [v]x E_F``,  ``d/du = R_F^T R``;
+* orientation rows: a body-frame change ``dR_pred = R_pred [d theta]x`` moves the residual by
+  ``d phi = J_r^{-1}(phi) d theta``, because ``exp(phi) exp(d theta) = exp(phi + J_r^{-1}(phi) d theta)``
+  to first order, with the inverse right Jacobian of SO(3)
+
+      J_r^{-1}(phi) = I + [phi]x / 2 + (1 / theta^2 - (1 + cos theta) / (2 theta sin theta)) [phi]x^2,
+
+  ``theta = |phi|`` (the coefficient tends to 1/12 as theta -> 0). The body-frame changes are
+  ``d theta = R_T^T R^T E d(pose angles)`` (from ``R_F^T [omega]x R R_T = R_pred [R_pred^T R_F^T omega]x``
+  and ``R_pred^T R_F^T = R_T^T R^T``), ``d theta = -R_T^T R^T E_F d(frame angles)`` (``R_F^T`` turns
+  the other way) and ``d theta = R_T^T E_T d(tool angles)``. Positions do not move the orientation.
+
+A missing reading (NaN) gives zero rows and ``valid`` False.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from ..geometry import Geometry, Tracker
+from ..measurements import Measurements
+from ..rotation import angular_velocity_matrix, rotation_matrix, split_pose
+from .model import RowLayout, _put
+
+__all__ = ["inverse_right_jacobian", "predict_tracker", "skew", "tracker_readings", "tracker_rows"]
+
+
+def skew(vectors: np.ndarray) -> np.ndarray:
+    """Cross-product matrices ``[v]x`` (``[v]x w = v x w``), shape (..., 3, 3)."""
+    vectors = np.asarray(vectors, dtype=float)
+    matrix = np.zeros((*vectors.shape[:-1], 3, 3))
+    x, y, z = vectors[..., 0], vectors[..., 1], vectors[..., 2]
+    matrix[..., 0, 1], matrix[..., 0, 2] = -z, y
+    matrix[..., 1, 0], matrix[..., 1, 2] = z, -x
+    matrix[..., 2, 0], matrix[..., 2, 1] = -y, x
+    return matrix
+
+
+def inverse_right_jacobian(rotation_vectors: np.ndarray) -> np.ndarray:
+    """``J_r^{-1}(phi)`` of SO(3) (see the module docstring), shape (..., 3, 3).
+
+    Parameters
+    ----------
+    rotation_vectors : numpy.ndarray, shape (..., 3)
+        ``phi`` in radians, ``|phi| < pi``.
+
+    Examples
+    --------
+    >>> bool(np.allclose(inverse_right_jacobian(np.zeros(3)), np.eye(3)))
+    True
+    """
+    phi = np.asarray(rotation_vectors, dtype=float)
+    theta = np.linalg.norm(phi, axis=-1)
+    small = theta < 1e-4
+    safe = np.where(small, 1.0, theta)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        exact = 1.0 / safe**2 - (1.0 + np.cos(safe)) / (2.0 * safe * np.sin(safe))
+    coefficient = np.where(small, 1.0 / 12.0 + theta**2 / 720.0, exact)
+    matrix = skew(phi)
+    return np.eye(3) + 0.5 * matrix + coefficient[..., None, None] * (matrix @ matrix)
+
+
+def predict_tracker(tracker: Tracker, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """What a tracker reads at ``poses``: position in tracker coordinates and (pose tracker) rotation.
+
+    Parameters
+    ----------
+    tracker : Tracker
+    poses : numpy.ndarray, shape (n, 6)
+        Platform poses, length units and radians.
+
+    Returns
+    -------
+    position : numpy.ndarray, shape (n, 3)
+        The tool origin (pose tracker) or the point (point tracker) in the tracker's frame.
+    rotation : numpy.ndarray, shape (n, 3, 3) or None
+        ``R_F^T R R_T``: the tool frame's orientation in the tracker's frame (None for a point tracker).
+    """
+    position, rotation = split_pose(np.asarray(poses, dtype=float))
+    frame_position, frame_rotation = split_pose(tracker.frame)
+    point = tracker.tool[:3]
+    relative = position + rotation @ point - frame_position
+    measured_position = relative @ frame_rotation  # R_F^T v, row vectors
+    if tracker.kind == "point":
+        return measured_position, None
+    return measured_position, frame_rotation.T @ rotation @ rotation_matrix(tracker.tool[3:])
+
+
+def tracker_readings(geometry: Geometry, poses: np.ndarray) -> dict[str, np.ndarray]:
+    """Noise-free readings of every tracker at ``poses``, as :attr:`Measurements.trackers` holds them.
+
+    Parameters
+    ----------
+    geometry : Geometry
+    poses : numpy.ndarray, shape (n, 6)
+
+    Returns
+    -------
+    dict of str to numpy.ndarray
+        ``(n, 7)`` ``x, y, z, qx, qy, qz, qw`` (quaternion scalar last, ``qw >= 0``) per pose tracker,
+        ``(n, 3)`` per point tracker.
+
+    Examples
+    --------
+    >>> from hexcal.geometry import Tracker
+    >>> from hexcal.simulation import example_geometry
+    >>> g = example_geometry().replace(trackers=(Tracker("lt", "point", np.zeros(6), [0, 0, 10.0]),))
+    >>> tracker_readings(g, np.array([[1.0, 2.0, 3.0, 0, 0, 0]]))["lt"]
+    array([[ 1.,  2., 13.]])
+    """
+    readings = {}
+    for tracker in geometry.trackers:
+        position, rotation = predict_tracker(tracker, poses)
+        if rotation is None:
+            readings[tracker.name] = position
+            continue
+        quaternion = Rotation.from_matrix(rotation).as_quat()
+        quaternion *= np.where(quaternion[:, 3:] < 0, -1.0, 1.0)
+        readings[tracker.name] = np.concatenate([position, quaternion], axis=1)
+    return readings
+
+
+def _orientation_error(predicted: np.ndarray, measured: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """``log(R_meas^T R_pred)`` per row (n, 3), zero where the reading is missing."""
+    error = np.zeros((len(predicted), 3))
+    if np.any(present):
+        measured_rotation = Rotation.from_quat(measured[present])
+        error[present] = (measured_rotation.inv() * Rotation.from_matrix(predicted[present])).as_rotvec()
+    return error
+
+
+def tracker_rows(geometry: Geometry, poses: np.ndarray, data: Measurements, layout: RowLayout,
+                 columns: np.ndarray | None, jacobians: bool, residuals: np.ndarray, valid: np.ndarray,
+                 pose_jacobian: np.ndarray | None, parameter_jacobian: np.ndarray | None,
+                 session: np.ndarray | None = None) -> None:
+    """Fill the tracker rows of :func:`hexcal.calibration.model.evaluate`'s arrays, in place.
+
+    Parameters
+    ----------
+    geometry : Geometry
+    poses : numpy.ndarray, shape (n, 6)
+    data : Measurements
+        Tracker readings in ``data.trackers`` (a tracker without readings has all rows missing).
+    layout : RowLayout
+        Where each tracker's rows are (``name.x`` ... ``name.rz``).
+    columns : numpy.ndarray of int or None
+        Full-layout parameter index -> column of ``parameter_jacobian`` (-1: not wanted); None: no
+        parameter Jacobian.
+    jacobians : bool
+        Fill ``pose_jacobian`` (and ``parameter_jacobian`` when ``columns`` is given).
+    residuals, valid : numpy.ndarray, shape (n, m)
+    pose_jacobian : numpy.ndarray, shape (n, m, 6), or None
+    parameter_jacobian : numpy.ndarray, shape (n, m, c), or None
+    session : numpy.ndarray of int, shape (n,), optional
+        Not needed here: per-session tracker frames are separate trackers of an expanded geometry
+        (see :mod:`hexcal.calibration.sessions`), each with readings only in its own session's rows.
+    """
+    poses = np.asarray(poses, dtype=float)
+    count = len(poses)
+    full = geometry.layout
+    rotation = rotation_matrix(poses[:, 3:])
+    rates = angular_velocity_matrix(poses[:, 3:])
+    for tracker in geometry.trackers:
+        width = 7 if tracker.kind == "pose" else 3
+        measured = data.trackers.get(tracker.name, np.full((count, width), np.nan))
+        missing = np.isnan(measured).any(axis=1)
+        present = ~missing
+        first = layout.names.index(f"{tracker.name}.x")
+        position_rows = np.arange(first, first + 3)
+        predicted_position, predicted_rotation = predict_tracker(tracker, poses)
+        position_residual = np.where(missing[:, None], 0.0, predicted_position - np.nan_to_num(measured[:, :3]))
+        residuals[:, position_rows] = position_residual
+        valid[:, position_rows] = present[:, None]
+        orientation_rows = position_rows + 3
+        if tracker.kind == "pose":
+            phi = _orientation_error(predicted_rotation, measured[:, 3:], present)
+            residuals[:, orientation_rows] = phi
+            valid[:, orientation_rows] = present[:, None]
+        if not jacobians:
+            continue
+        mask = present[:, None, None].astype(float)
+        frame_position, frame_rotation = split_pose(tracker.frame)
+        frame_rates = angular_velocity_matrix(tracker.frame[3:])
+        rotated_point = rotation @ tracker.tool[:3]                         # R u, (n, 3)
+        relative = poses[:, :3] + rotated_point - frame_position           # v, (n, 3)
+        # position rows
+        block = np.zeros((count, 3, 6))
+        block[:, :, :3] = frame_rotation.T
+        block[:, :, 3:] = -frame_rotation.T @ skew(rotated_point) @ rates
+        pose_jacobian[:, position_rows] = block * mask
+        if tracker.kind == "pose":
+            tool_rotation = rotation_matrix(tracker.tool[3:])
+            # J_r^{-1}(phi) R_T^T R^T: body-frame change per base-frame rotation
+            body = inverse_right_jacobian(phi) @ tool_rotation.T @ np.swapaxes(rotation, 1, 2)
+            block = np.zeros((count, 3, 6))
+            block[:, :, 3:] = body @ rates
+            pose_jacobian[:, orientation_rows] = block * mask
+        if columns is None:
+            continue
+        start = full.index(f"{tracker.name}.frame.x")
+        frame_columns = columns[start:start + 6]
+        tool_name = "tool" if tracker.kind == "pose" else "point"
+        tool_start = full.index(f"{tracker.name}.{tool_name}.x")
+        tool_columns = columns[tool_start:tool_start + tracker.tool.size]
+        block = np.zeros((count, 3, 6))
+        block[:, :, :3] = -frame_rotation.T
+        block[:, :, 3:] = frame_rotation.T @ skew(relative) @ frame_rates
+        _put(parameter_jacobian, position_rows[:, None], frame_columns, block * mask)
+        block = np.zeros((count, 3, tracker.tool.size))
+        block[:, :, :3] = frame_rotation.T @ rotation
+        if tracker.kind == "pose":
+            orientation_block = np.zeros((count, 3, 6))
+            orientation_block[:, :, 3:] = -body @ frame_rates
+            _put(parameter_jacobian, orientation_rows[:, None], frame_columns, orientation_block * mask)
+            orientation_block = np.zeros((count, 3, 6))
+            orientation_block[:, :, 3:] = (inverse_right_jacobian(phi) @ tool_rotation.T
+                                           @ angular_velocity_matrix(tracker.tool[3:]))
+            _put(parameter_jacobian, orientation_rows[:, None], tool_columns, orientation_block * mask)
+        _put(parameter_jacobian, position_rows[:, None], tool_columns, block * mask)

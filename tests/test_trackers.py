@@ -1,0 +1,205 @@
+"""Tracker residuals and Jacobians (vs central differences), simulation, and recovery with trackers."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from hexcal import calibrate
+from hexcal.calibration.frames import align_rigid
+from hexcal.calibration.model import RowLayout, column_map, evaluate
+from hexcal.calibration.trackers import inverse_right_jacobian, tracker_readings
+from hexcal.geometry import Tracker, pack, unpack
+from hexcal.measurements import Measurements
+from hexcal.rotation import rotation_matrix
+from hexcal.simulation import perturb, random_poses, simulate
+
+
+def random_frame(rng, position=200.0, angle=np.pi):
+    return np.concatenate([rng.uniform(-position, position, 3), rng.uniform(-angle, angle, 3)])
+
+
+def with_trackers(geometry, rng, sensors=True, kinds=("pose", "point")):
+    """``geometry`` with a pose tracker "mocap" and/or a point tracker "lt" at random frames."""
+    trackers = {"pose": Tracker("mocap", "pose", random_frame(rng), random_frame(rng, 100.0)),
+                "point": Tracker("lt", "point", random_frame(rng), rng.uniform(-100, 100, 3))}
+    changes = {"trackers": tuple(trackers[kind] for kind in kinds)}
+    if not sensors:
+        changes.update(sensor_names=(), sensor_platform_points=np.zeros((0, 3)),
+                       sensor_base_points=np.zeros((0, 3)), sensor_sigmas=None)
+    return geometry.replace(**changes)
+
+
+def assert_recovered(result, truth, groups, tolerance=1e-6):
+    """Free parameters equal the truth's: lengths to ``tolerance``, tracker angles as rotations."""
+    layout = truth.layout
+    index = layout.indices(groups)
+    angular = np.array([layout.names[k].rsplit(".", 1)[1] in ("alpha", "beta", "gamma") for k in index])
+    difference = pack(result)[index] - pack(truth)[index]
+    assert np.abs(difference[~angular]).max(initial=0.0) < tolerance
+    for found, true in zip(result.trackers, truth.trackers, strict=True):
+        assert np.abs(rotation_matrix(found.frame[3:]) - rotation_matrix(true.frame[3:])).max() < tolerance
+        if true.kind == "pose":
+            assert np.abs(rotation_matrix(found.tool[3:]) - rotation_matrix(true.tool[3:])).max() < tolerance
+
+
+def turned_readings(data, rng, degrees):
+    """``data`` with each pose tracker's orientation turned by ``degrees`` about a random axis."""
+    trackers = dict(data.trackers)
+    values = trackers["mocap"].copy()
+    axes = rng.normal(size=(data.count, 3))
+    axes *= np.radians(degrees) / np.linalg.norm(axes, axis=1, keepdims=True)
+    values[:, 3:] = (Rotation.from_quat(values[:, 3:]) * Rotation.from_rotvec(axes)).as_quat()
+    trackers["mocap"] = values
+    return Measurements(encoders=data.encoders, sensors=data.sensors, trackers=trackers)
+
+
+def test_inverse_right_jacobian_inverts_the_right_jacobian(rng):
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    # 0.9e-4 and 1e-6 use the series branch
+    for phi in (rng.normal(size=3) * 1.2, 2.5 * axis, 1e-3 * axis, 0.9e-4 * axis, 1e-6 * axis, np.zeros(3)):
+        theta = np.linalg.norm(phi)
+        k = np.array([[0, -phi[2], phi[1]], [phi[2], 0, -phi[0]], [-phi[1], phi[0], 0]])
+        if theta > 0:
+            first = 2 * np.sin(theta / 2) ** 2 / theta**2  # (1 - cos) / theta^2 without cancellation
+            right = np.eye(3) - first * k + (theta - np.sin(theta)) / theta**3 * k @ k
+        else:
+            right = np.eye(3)
+        assert np.allclose(inverse_right_jacobian(phi) @ right, np.eye(3), rtol=0, atol=1e-14)
+
+
+def test_readings_are_predicted_exactly(freehex, rng):
+    geometry = with_trackers(freehex, rng)
+    poses = random_poses(geometry, 20, rng=rng)
+    data = simulate(geometry, poses)
+    evaluation = evaluate(geometry, poses, data, jacobians=False)
+    assert np.abs(evaluation.residuals).max() < 1e-9
+    # the point tracker reads the point independently computed
+    lt = geometry.trackers[1]
+    position, rotation = poses[:, :3], Rotation.from_euler("zxy", poses[:, [5, 3, 4]])
+    frame_rotation = Rotation.from_euler("zxy", lt.frame[[5, 3, 4]])
+    expected = frame_rotation.inv().apply(position + rotation.apply(np.array(lt.tool)) - lt.frame[:3])
+    assert np.allclose(data.trackers["lt"], expected, atol=1e-9)
+
+
+@pytest.mark.parametrize("degrees", [0.0, 3.0, 40.0])
+def test_jacobians_match_central_differences(freehex, rng, degrees):
+    geometry = with_trackers(freehex, rng)
+    poses = random_poses(geometry, 6, rng=rng)
+    data = turned_readings(simulate(geometry, poses, noise_tracker=(1.0, 0.0), rng=rng), rng, degrees)
+    layout = RowLayout.of(geometry)
+    tracker_rows = np.array([k for k, kind in enumerate(layout.kinds) if kind.startswith("tracker")])
+    free = geometry.layout.indices(["tracker-frames", "tracker-tools"])
+    evaluation = evaluate(geometry, poses, data, column_map(geometry, free))
+    if degrees:
+        assert np.degrees(np.abs(evaluation.residuals[:, -3:]).max()) > 0.5 * degrees
+    step = 1e-6
+    for column in range(6):
+        shift = np.zeros(6)
+        shift[column] = step
+        plus = evaluate(geometry, poses + shift, data, jacobians=False).residuals
+        minus = evaluate(geometry, poses - shift, data, jacobians=False).residuals
+        numeric = (plus - minus)[:, tracker_rows] / (2 * step)
+        analytic = evaluation.pose_jacobian[:, tracker_rows, column]
+        assert np.abs(analytic - numeric).max() < 1e-6 * max(1.0, np.abs(numeric).max())
+    values = pack(geometry)
+    for column, index in enumerate(free):
+        changed = []
+        for sign in (1.0, -1.0):
+            shifted = values.copy()
+            shifted[index] += sign * step
+            changed.append(evaluate(unpack(geometry, shifted), poses, data, jacobians=False).residuals)
+        numeric = (changed[0] - changed[1])[:, tracker_rows] / (2 * step)
+        analytic = evaluation.parameter_jacobian[:, tracker_rows, column]
+        assert np.abs(analytic - numeric).max() < 1e-6 * max(1.0, np.abs(numeric).max()), \
+            geometry.layout.names[index]
+
+
+def test_missing_readings_give_invalid_zero_rows(freehex, rng):
+    geometry = with_trackers(freehex, rng)
+    poses = random_poses(geometry, 5, rng=rng)
+    data = simulate(geometry, poses, noise_tracker=(0.1, 0.01), rng=rng)
+    trackers = {name: values.copy() for name, values in data.trackers.items()}
+    trackers["mocap"][1] = np.nan
+    trackers.pop("lt")
+    data = Measurements(encoders=data.encoders, sensors=data.sensors, trackers=trackers)
+    evaluation = evaluate(geometry, poses, data, column_map(geometry, np.arange(len(geometry.layout))))
+    names = RowLayout.of(geometry).names
+    mocap = [names.index(f"mocap.{a}") for a in ("x", "y", "z", "rx", "ry", "rz")]
+    lt = [names.index(f"lt.{a}") for a in "xyz"]
+    assert not evaluation.valid[1, mocap].any() and evaluation.valid[[0, 2, 3, 4]][:, mocap].all()
+    assert not evaluation.valid[:, lt].any()
+    for rows in (np.ix_([1], mocap), np.ix_(range(5), lt)):
+        assert np.all(evaluation.residuals[rows] == 0)
+        assert np.all(evaluation.pose_jacobian[rows] == 0)
+        assert np.all(evaluation.parameter_jacobian[rows] == 0)
+
+
+def test_simulated_noise_has_the_requested_spread(freehex, rng):
+    geometry = with_trackers(freehex, rng)
+    poses = random_poses(geometry, 2000, rng=rng)
+    clean, noisy = simulate(geometry, poses), simulate(geometry, poses, noise_tracker=(0.2, 0.01), rng=rng)
+    position = noisy.trackers["lt"] - clean.trackers["lt"]
+    turn = (Rotation.from_quat(clean.trackers["mocap"][:, 3:]).inv()
+            * Rotation.from_quat(noisy.trackers["mocap"][:, 3:])).as_rotvec()
+    assert np.std(position) == pytest.approx(0.2, rel=0.05)
+    assert np.std(turn) == pytest.approx(0.01, rel=0.05)
+    assert np.all(noisy.trackers["mocap"][:, 6] >= 0)
+    assert tracker_readings(geometry, poses)["mocap"].shape == (2000, 7)
+
+
+def test_recovery_with_a_pose_tracker(large_hexapod, rng):
+    truth = with_trackers(large_hexapod, rng, sensors=False, kinds=("pose",))
+    poses = random_poses(truth, 60, rng=rng)
+    data = simulate(truth, poses)
+    free = ("base", "platform", "offsets")
+    start = perturb(truth, free, 20.0, rng=rng)
+    result = calibrate(start, data, free=free)
+    assert result.converged
+    assert result.rank == len(result.parameter_names) == 42
+    assert result.held == ()
+    assert_recovered(result.geometry, truth, free)
+
+
+@pytest.mark.parametrize("kind", ["pose", "point"])
+@pytest.mark.parametrize("groups, deficit", [
+    (("base", "offsets", "tracker-frames"), 6),
+    (("platform", "offsets", "tracker-tools"), 6),
+    (("base", "platform", "offsets", "tracker-frames", "tracker-tools"), 12),
+])
+def test_frames_the_data_cannot_see(large_hexapod, rng, kind, groups, deficit):
+    """A tracker frame free with the base joints, or its tool/point with the platform joints."""
+    truth = with_trackers(large_hexapod, rng, sensors=False, kinds=(kind,))
+    poses = random_poses(truth, 40, rng=rng)
+    data = simulate(truth, poses)
+    start = perturb(truth, groups, 10.0, rng=rng, angle_magnitude=np.radians(3))
+    result = calibrate(start, data, free=groups)
+    assert result.converged
+    assert len(result.parameter_names) - result.rank == deficit
+    assert len(result.held) == deficit and not result.undetermined
+    for name in result.held:
+        assert pack(result.geometry)[result.geometry.layout.index(name)] == pytest.approx(0.0, abs=1e-9)
+    aligned = align_rigid(result.geometry, truth, base="base" in groups, platform="platform" in groups)
+    assert_recovered(aligned, truth, groups)
+
+
+def test_recovery_with_a_point_tracker(large_hexapod, rng):
+    truth = with_trackers(large_hexapod, rng, sensors=False, kinds=("point",))
+    poses = random_poses(truth, 60, rng=rng)
+    data = simulate(truth, poses)
+    free = ("base", "offsets", "tracker-tools")
+    start = perturb(truth, free, 20.0, rng=rng)
+    result = calibrate(start, data, free=free)
+    assert result.converged
+    assert result.rank == len(result.parameter_names) == 27
+    assert_recovered(result.geometry, truth, free)
+
+
+def test_a_point_tracker_alone_cannot_orient_the_platform_frame(large_hexapod, rng):
+    """Platform joints free, the point fixed: turning the platform frame about the point is invisible."""
+    truth = with_trackers(large_hexapod, rng, sensors=False, kinds=("point",))
+    data = simulate(truth, random_poses(truth, 40, rng=rng))
+    result = calibrate(perturb(truth, "platform", 5.0, rng=rng), data, free="platform")
+    assert result.converged
+    assert len(result.parameter_names) - result.rank == 3
+    assert len(result.undetermined) == 3 and result.held == ()
