@@ -219,7 +219,8 @@ def finish(*, start: Geometry, geometry: Geometry, poses: np.ndarray, data: Meas
     if weights is None:
         weights = evaluation.valid / sigmas
     rank_spectrum = information_spectrum(evaluation, weights)
-    fixed = convention_information(start, geometry, poses, data, free_indices, weights, fix, session)
+    fixed = convention_information(start, geometry, poses, data, free_indices, weights, fix, session,
+                                   unmoved=(evaluation, rank_spectrum))
     final, final_poses, held, frame = fixed.geometry, fixed.poses, fixed.held, fixed.frame
     full_covariance = fixed.covariance
     unidentifiable = [describe_direction(d, names) for d in rank_spectrum.null_directions.T]
@@ -283,12 +284,19 @@ class ConventionInformation:
 
 def convention_information(start: Geometry, geometry: Geometry, poses: np.ndarray, data: Measurements,
                            free_indices: np.ndarray, weights: np.ndarray, fix: FrameFix,
-                           session: np.ndarray | None = None) -> ConventionInformation:
+                           session: np.ndarray | None = None,
+                           unmoved: tuple[Evaluation, Spectrum] | None = None) -> ConventionInformation:
     """Move ``geometry`` and ``poses`` into the convention of ``fix``; the covariance there.
 
     ``start`` is the reference of the ``"start"`` convention; ``weights`` as for
-    :func:`information_spectrum`.
+    :func:`information_spectrum`. ``unmoved``: the evaluation (all free columns) and spectrum at
+    ``geometry`` and ``poses``, reused when no frame is free (nothing moves, nothing is held).
     """
+    if unmoved is not None and not (fix.base_free or fix.platform_free):
+        evaluation, unmoved_spectrum = unmoved
+        return ConventionInformation(geometry=geometry, poses=poses, held=(), frame=fix.describe(),
+                                     evaluation=evaluation, spectrum=unmoved_spectrum,
+                                     covariance=covariance(unmoved_spectrum))
     layout = start.layout
     names = [layout.names[k] for k in free_indices]
     try:
