@@ -1,0 +1,102 @@
+"""``hexcal calibrate`` in-process through ``hexcal.cli.main``: outputs, feeding back, exit codes."""
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+
+from hexcal import io
+from hexcal.cli import main
+from hexcal.geometry import pack
+from hexcal.simulation import example_geometry
+
+
+def run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    """The Free-Hex truth and Table 2 start as files, and noise-free paper-sequence data of the truth."""
+    folder = tmp_path_factory.mktemp("calibrate")
+    truth, start, data = folder / "truth.toml", folder / "start.toml", folder / "data.csv"
+    io.save_geometry(example_geometry("reference"), truth)
+    io.save_geometry(example_geometry("start"), start)
+    assert main(["simulate", str(truth), "-o", str(data)]) == 0
+    return truth, start, data
+
+
+def digest(*paths):
+    return [hashlib.sha256(p.read_bytes()).hexdigest() for p in paths]
+
+
+def test_calibrate_writes_geometry_and_summary_and_feeds_back(files, tmp_path, capsys):
+    truth, start, data = files
+    capsys.readouterr()
+    calibrated, summary = tmp_path / "calibrated.toml", tmp_path / "summary.json"
+    code, out, _ = run(capsys, "calibrate", start, data, "-o", calibrated, "--free", "base,platform",
+                       "--summary", summary)
+    assert code == 0
+    assert out.startswith("converged")
+    result = io.load_geometry(calibrated)
+    assert np.max(np.abs(pack(result) - pack(io.load_geometry(truth)))) < 1e-6
+    report = json.loads(summary.read_text())
+    assert report["converged"] is True and report["method"] == "ml" and report["free"] == ["base", "platform"]
+    assert report["parameters"] == report["identifiable"] == 36
+    assert set(report["std"]) == set(result.layout.names[:36])
+
+    again, again_summary = tmp_path / "again.toml", tmp_path / "again.json"
+    code, _, _ = run(capsys, "calibrate", calibrated, data, "-o", again, "--free", "base,platform",
+                     "--summary", again_summary)
+    assert code == 0
+    assert json.loads(again_summary.read_text())["iterations"] <= 3
+    assert np.max(np.abs(pack(io.load_geometry(again)) - pack(result))) < 1e-6
+
+
+def test_not_converged_exits_1_and_writes_no_geometry(files, tmp_path, capsys):
+    _, start, data = files
+    calibrated, summary = tmp_path / "calibrated.toml", tmp_path / "summary.json"
+    code, out, _ = run(capsys, "calibrate", start, data, "-o", calibrated, "--free", "base,platform",
+                       "--max-iterations", 1, "--summary", summary)
+    assert code == 1
+    assert not calibrated.exists()
+    assert "not written" in out
+    report = json.loads(summary.read_text())
+    assert report["converged"] is False and report["iterations"] == 1 and "limit" in report["message"]
+    code, _, _ = run(capsys, "calibrate", start, data, "-o", calibrated, "--free", "base,platform",
+                     "--max-iterations", 1, "--write-unconverged")
+    assert code == 1 and calibrated.exists()
+
+
+@pytest.mark.parametrize("change", [
+    ("--free", "base,elbows"),
+    ("--method", "magic"),
+    ("--sigma-encoder", "-0.001"),
+    ("--sigma-sensor", "0"),
+    ("--max-iterations", "0"),
+    ("-o", "DATA"),
+    ("-o", "START"),
+])
+def test_bad_input_exits_2_with_one_line(files, tmp_path, capsys, change):
+    _, start, data = files
+    calibrated = tmp_path / "calibrated.toml"
+    arguments = {"-o": str(calibrated), "--free": "base,platform"}
+    option, value = change
+    arguments[option] = {"DATA": str(data), "START": str(start)}.get(value, value)
+    argv = ["calibrate", start, data] + [item for pair in arguments.items() for item in pair]
+    before = digest(start, data)
+    code, _, err = run(capsys, *argv)
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "error" in lines[0] and "Traceback" not in err
+    assert digest(start, data) == before
+    assert not calibrated.exists()
+
+
+def test_unknown_group_is_named(files, tmp_path, capsys):
+    _, start, data = files
+    code, _, err = run(capsys, "calibrate", start, data, "-o", tmp_path / "c.toml", "--free", "base,elbows")
+    assert code == 2 and "elbows" in err
