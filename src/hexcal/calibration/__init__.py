@@ -27,6 +27,7 @@ from .frames import CONVENTIONS, FrameFix, free_frames
 from .ml import LOSSES, solve_ml
 from .model import row_sigmas, stack_sessions
 from .result import CalibrationResult, finish
+from .sessions import check_per_session, split_tracker_frames
 
 __all__ = ["LOSSES", "METHODS", "CalibrationResult", "calibrate", "initial_poses"]
 
@@ -85,7 +86,8 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
               loss: str = "linear", f_scale: float = 3.0,
               frame: str = "paper", frame_joints: tuple[int, int, int] = (1, 2, 3),
               tolerance: float | None = None, max_iterations: int | None = None,
-              progress: Callable[[int, float], None] | None = None) -> CalibrationResult:
+              progress: Callable[[int, float], None] | None = None,
+              per_session: Sequence[str] = ()) -> CalibrationResult:
     """Calibrate a hexapod: the geometry that best explains the readings.
 
     Parameters
@@ -117,6 +119,13 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
         Default 200 (``ml``) or 500 (``paper``).
     progress : callable, optional
         ``progress(iteration, cost)`` after each iteration.
+    per_session : sequence of str
+        Groups that get one value per session: ``("tracker-frames",)`` gives every session (data set)
+        its own tracker frames (the instrument was set up again); it must also be free. The result is
+        then a :class:`~hexcal.calibration.sessions.SessionCalibrationResult` (``geometry`` has the
+        first session's frames; ``session_geometries`` each session's; the summary's
+        ``session_frames`` lists them, their std are named ``mocap~2.frame.x`` ...). Default: all
+        sessions share one frame.
 
     Returns
     -------
@@ -151,9 +160,13 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
         session_data.check_matches(geometry)
     groups = _check_free(geometry, free)
     stacked, session = stack_sessions(sessions)
-    sigmas = row_sigmas(geometry, sigma_encoder, sigma_sensor, sigma_tracker)
-    free_indices = geometry.layout.indices(groups)
-    _check_counts(stacked, free_indices.size, method)
+    expanded = None
+    if check_per_session(per_session, geometry, groups) and len(sessions) > 1:
+        expanded = split_tracker_frames(geometry, stacked, session, len(sessions))
+    work, work_data = (geometry, stacked) if expanded is None else (expanded.geometry, expanded.data)
+    sigmas = row_sigmas(work, sigma_encoder, sigma_sensor, sigma_tracker)
+    free_indices = work.layout.indices(groups) if expanded is None else expanded.free_indices(groups)
+    _check_counts(work_data, free_indices.size, method)
     for session_data in sessions:
         findings = diagnose(geometry, session_data)
         errors = [f.message for f in findings if f.level == "error"]
@@ -173,18 +186,20 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
                            "their least-squares pose" if method == "ml" else "the nearest solved pose")
         fix = FrameFix(*free_frames(geometry, groups), convention=frame, joints=joints)
         if method == "ml":
-            state, weights = solve_ml(geometry, stacked, free_indices, sigmas, poses, loss=loss, f_scale=f_scale,
+            state, weights = solve_ml(work, work_data, free_indices, sigmas, poses, loss=loss, f_scale=f_scale,
                                       tolerance=tolerance, max_iterations=max_iterations or 200,
                                       session=session, progress=progress)
             extra = {}
         else:
             from .paper import solve_paper
 
-            state, weights, extra = solve_paper(geometry, stacked, free_indices, sigmas, poses,
+            state, weights, extra = solve_paper(work, work_data, free_indices, sigmas, poses,
                                                 tolerance=tolerance, max_iterations=max_iterations or 500,
                                                 session=session, progress=progress)
-        return finish(start=geometry, geometry=unpack(geometry, state.parameters), poses=state.poses,
-                      data=stacked, free=groups, free_indices=free_indices, sigmas=sigmas, weights=weights,
-                      fix=fix, method=method, status=state.status, message=state.message,
-                      iterations=state.iterations, history=state.history,
-                      seconds=time.perf_counter() - began, session=session, extra=extra)
+        solved = unpack(work, state.parameters)
+        result = finish(start=work, geometry=solved if expanded is None else expanded.synchronized(solved),
+                        poses=state.poses, data=work_data, free=groups, free_indices=free_indices,
+                        sigmas=sigmas, weights=weights, fix=fix, method=method, status=state.status,
+                        message=state.message, iterations=state.iterations, history=state.history,
+                        seconds=time.perf_counter() - began, session=session, extra=extra)
+    return result if expanded is None else expanded.merge(result)

@@ -30,9 +30,16 @@ Let ``v = h + R u - p_F``. Then
   the other way) and ``d theta = R_T^T E_T d(tool angles)``. Positions do not move the orientation.
 
 A missing reading (NaN) gives zero rows and ``valid`` False.
+
+Per-session frames: a tracker named ``<name>~<k>`` (:data:`SESSION_SEPARATOR`) is the copy of tracker
+``<name>`` for session ``k`` (see :mod:`hexcal.calibration.sessions`): it has its own frame but uses,
+and is differentiated with respect to, the tool (or point) of ``<name>``: the instrument was set up
+again, the body on the platform did not move.
 """
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -42,7 +49,11 @@ from ..measurements import Measurements
 from ..rotation import angular_velocity_matrix, rotation_matrix, split_pose
 from .model import RowLayout, _put
 
-__all__ = ["inverse_right_jacobian", "predict_tracker", "skew", "tracker_readings", "tracker_rows"]
+__all__ = ["SESSION_SEPARATOR", "inverse_right_jacobian", "predict_tracker", "skew", "tracker_readings", "tracker_rows"]
+
+
+#: Joins a tracker's name and a session number in the name of its per-session copy (``mocap~2``).
+SESSION_SEPARATOR = "~"
 
 
 def skew(vectors: np.ndarray) -> np.ndarray:
@@ -180,7 +191,11 @@ def tracker_rows(geometry: Geometry, poses: np.ndarray, data: Measurements, layo
     full = geometry.layout
     rotation = rotation_matrix(poses[:, 3:])
     rates = angular_velocity_matrix(poses[:, 3:])
+    by_name = {t.name: t for t in geometry.trackers}
     for tracker in geometry.trackers:
+        owner = by_name.get(tracker.name.split(SESSION_SEPARATOR)[0], tracker)
+        if owner is not tracker:
+            tracker = replace(tracker, tool=owner.tool)
         width = 7 if tracker.kind == "pose" else 3
         measured = data.trackers.get(tracker.name, np.full((count, width), np.nan))
         missing = np.isnan(measured).any(axis=1)
@@ -220,7 +235,7 @@ def tracker_rows(geometry: Geometry, poses: np.ndarray, data: Measurements, layo
         start = full.index(f"{tracker.name}.frame.x")
         frame_columns = columns[start:start + 6]
         tool_name = "tool" if tracker.kind == "pose" else "point"
-        tool_start = full.index(f"{tracker.name}.{tool_name}.x")
+        tool_start = full.index(f"{owner.name}.{tool_name}.x")
         tool_columns = columns[tool_start:tool_start + tracker.tool.size]
         block = np.zeros((count, 3, 6))
         block[:, :, :3] = -frame_rotation.T

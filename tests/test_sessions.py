@@ -1,0 +1,111 @@
+"""Several sessions in one calibration, with shared or per-session tracker frames."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from hexcal import calibrate
+from hexcal.calibration.frames import rigid_fit
+from hexcal.errors import UsageError
+from hexcal.geometry import pack
+from hexcal.rotation import rotation_matrix
+from hexcal.simulation import perturb, random_poses, simulate
+from test_trackers import assert_recovered, random_frame, with_trackers
+
+
+def moved_tracker(geometry, rng):
+    """``geometry`` with every tracker frame set up again elsewhere (a new session)."""
+    return geometry.replace(trackers=tuple(dataclasses.replace(t, frame=t.frame + random_frame(rng, 50.0, 0.2))
+                                           for t in geometry.trackers))
+
+
+def two_sessions(geometry, rng, count=30, noise=(0.0, 0.0)):
+    """Readings of two sessions of ``geometry``, the second with the trackers moved; both truths."""
+    second = moved_tracker(geometry, rng)
+    data = [simulate(truth, random_poses(truth, count, rng=rng), noise_tracker=noise, rng=rng)
+            for truth in (geometry, second)]
+    return data, second
+
+
+def same_frame(found, truth, tolerance=1e-6):
+    return (np.abs(found[:3] - truth[:3]).max() < tolerance
+            and np.abs(rotation_matrix(found[3:]) - rotation_matrix(truth[3:])).max() < tolerance)
+
+
+@pytest.mark.parametrize("kind", ["pose", "point"])
+def test_per_session_frames_are_recovered(large_hexapod, rng, kind):
+    truth = with_trackers(large_hexapod, rng, sensors=False, kinds=(kind,))
+    data, second = two_sessions(truth, rng)
+    free = ("offsets", "tracker-frames", "tracker-tools")  # the tool (point) is shared by the sessions
+    start = perturb(truth, free, 10.0, rng=rng, angle_magnitude=np.radians(3))
+    result = calibrate(start, data, free=free, per_session=("tracker-frames",))
+    assert result.converged
+    assert result.rank == len(result.parameter_names)
+    name = truth.trackers[0].name
+    assert f"{name}~2.frame.x" in result.parameter_names
+    assert all(not n.startswith(f"{name}~2.tool") and not n.startswith(f"{name}~2.point")
+               for n in result.parameter_names)
+    assert_recovered(result.geometry, truth, ("offsets", "tracker-tools"))
+    assert same_frame(result.geometry.trackers[0].frame, truth.trackers[0].frame)
+    assert same_frame(result.session_geometries[1].trackers[0].frame, second.trackers[0].frame)
+    summary = result.summary()
+    frames = summary["session_frames"][name]
+    assert len(frames) == 2 and np.allclose(frames[1][:3], second.trackers[0].frame[:3], atol=1e-6)
+    assert f"{name}~2.frame.gamma" in summary["std"]
+    assert result.residuals.shape == (60, len(result.row_names))
+    assert not any("~" in n for n in result.row_names)
+    assert np.all(np.isfinite(result.residuals)) and np.nanmax(np.abs(result.residuals)) < 1e-6
+    assert len(result.parameters) == len(result.parameter_names)
+
+
+def test_per_session_frames_with_free_base_joints(large_hexapod, rng):
+    """Base joints and every session's frame free: one base-frame direction set (6), fixed by convention."""
+    truth = with_trackers(large_hexapod, rng, sensors=False, kinds=("pose",))
+    data, second = two_sessions(truth, rng)
+    free = ("base", "offsets", "tracker-frames")
+    start = perturb(truth, free, 10.0, rng=rng, angle_magnitude=np.radians(3))
+    result = calibrate(start, data, free=free, per_session="tracker-frames")
+    assert result.converged
+    assert len(result.parameter_names) - result.rank == 6 and not result.undetermined
+    assert all(pack(result.geometry)[result.geometry.layout.index(n)] == pytest.approx(0, abs=1e-9)
+               for n in result.held)
+    # the same rigid motion takes the result's base frame to the truth's, for both sessions
+    rotation, translation = rigid_fit(result.geometry.base_joints, truth.base_joints)
+    assert np.abs(result.geometry.base_joints @ rotation.T + translation - truth.base_joints).max() < 1e-6
+    for found, true in ((result.session_geometries[0], truth), (result.session_geometries[1], second)):
+        frame = found.trackers[0].frame
+        position = rotation @ frame[:3] + translation
+        assert np.abs(position - true.trackers[0].frame[:3]).max() < 1e-6
+        turned = rotation @ rotation_matrix(frame[3:])
+        assert np.abs(turned - rotation_matrix(true.trackers[0].frame[3:])).max() < 1e-6
+
+
+def test_shared_frame_when_sessions_agree(large_hexapod, rng):
+    truth = with_trackers(large_hexapod, rng, sensors=False, kinds=("pose",))
+    data = [simulate(truth, random_poses(truth, 20, rng=rng)) for _ in range(2)]
+    free = ("platform", "offsets", "tracker-frames")
+    result = calibrate(perturb(truth, free, 10.0, rng=rng), data, free=free)
+    assert result.converged and "session_frames" not in result.summary()
+    assert same_frame(result.geometry.trackers[0].frame, truth.trackers[0].frame)
+
+
+def test_one_shared_frame_cannot_explain_a_moved_tracker(large_hexapod, rng):
+    truth = with_trackers(large_hexapod, rng, sensors=False, kinds=("pose",))
+    data, _ = two_sessions(truth, rng)
+    free = ("offsets", "tracker-frames")
+    shared = calibrate(truth, data, free=free)
+    separate = calibrate(truth, data, free=free, per_session=["tracker-frames"])
+    assert separate.summary()["rms_residual"] < 1e-9 < 1.0 < shared.summary()["rms_residual"]
+
+
+def test_per_session_checks(large_hexapod, freehex, rng):
+    truth = with_trackers(large_hexapod, rng, sensors=False, kinds=("pose",))
+    data, _ = two_sessions(truth, rng, count=10)
+    with pytest.raises(UsageError, match="must also be free"):
+        calibrate(truth, data, free="offsets", per_session=("tracker-frames",))
+    with pytest.raises(UsageError, match="only tracker-frames"):
+        calibrate(truth, data, free="offsets,tracker-tools", per_session=("tracker-tools",))
+    sensors_only = simulate(freehex, random_poses(freehex, 10, rng=rng))
+    with pytest.raises(UsageError, match="no trackers"):
+        calibrate(freehex, [sensors_only, sensors_only], free="base", per_session=("tracker-frames",))
