@@ -47,6 +47,7 @@ __all__ = [
 COMMAND_MODULES = [
     "hexcal.cli.kinematics_commands",
     "hexcal.cli.calibrate_command",
+    "hexcal.cli.analysis_commands",
 ]
 
 # Also a negative number in exponent notation, inf and nan: argparse's default pattern misses

@@ -1,0 +1,260 @@
+"""``hexcal analyze``, ``hexcal design`` and ``hexcal plan``: what a set of poses can identify, which
+poses to command, and the checked motion program for a sequence.
+
+Pose files (design output, plan input) have the columns ``x, y, z, alpha_deg, beta_deg, gamma_deg``
+(length units, degrees, ``R = Ry(beta) Rx(alpha) Rz(gamma)``) and an optional ``pose`` label. The
+files written are measurement files (``pose, l1..l6``, one empty column per sensor, the pose
+columns): the encoder targets to command, with the sensor readings still to be taken.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from .. import io
+from ..analysis import Analysis, analyze
+from ..design import CRITERIA, MAX_CONDITION, check_poses, design_poses
+from ..diagnostics import where
+from ..errors import DataError, UsageError
+from ..geometry import GROUPS, Geometry
+from ..kinematics import forward_kinematics
+from ..measurements import Measurements
+from ..simulation import paper_sequence
+from . import add_sigma_arguments, positive_float, positive_int, print_table
+from .kinematics_commands import POSE_COLUMNS, _read_table
+
+__all__ = ["register", "run_analyze", "run_design", "run_plan"]
+
+_FREE_HELP = (f"comma-separated parameter groups to calibrate: {', '.join(GROUPS)} "
+              "(the paper's runs: base; base,platform; base,platform,sensors,targets)")
+
+
+def register(subparsers) -> None:
+    """Add the ``analyze``, ``design`` and ``plan`` commands."""
+    _register_analyze(subparsers)
+    _register_design(subparsers)
+    _register_plan(subparsers)
+
+
+def _register_analyze(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "analyze", help="identifiability and predicted uncertainty of a calibration",
+        description="At GEOMETRY and the poses of DATA (forward kinematics of its encoder readings; "
+                    "missing sensor readings are left out), report what calibrating --free can "
+                    "identify: the numerical rank, the directions the data cannot see (rigid motions "
+                    "of the base or platform frame first), singular values and observability indices "
+                    "of the weighted, column-scaled reduced Jacobian, the paper's count rule "
+                    "n_r (n_p - 6) > 36, and the predicted standard deviation of every parameter "
+                    "(the errors-in-variables Fisher information, frames fixed by the paper's "
+                    "convention as in calibrate). Lengths in the geometry's units, angles in degrees.")
+    parser.add_argument("geometry", metavar="GEOMETRY", help="geometry file (TOML or JSON): nominal or calibrated")
+    parser.add_argument("data", metavar="DATA", help="measurement CSV file whose poses are analysed")
+    parser.add_argument("--free", required=True, metavar="GROUPS", help=_FREE_HELP)
+    add_sigma_arguments(parser)
+    parser.add_argument("--json", metavar="OUT.json", help="write the analysis as JSON")
+    parser.set_defaults(handler=run_analyze)
+
+
+def _add_feasibility_arguments(parser) -> None:
+    parser.add_argument("--max-condition", type=positive_float, default=MAX_CONDITION, metavar="K",
+                        help="largest condition number of the leg Jacobian (angular columns scaled by "
+                             f"the robot's size) for a pose away from singularities (default {MAX_CONDITION:g})")
+    parser.add_argument("--max-joint-angle", type=positive_float, metavar="DEG",
+                        help="largest angle between a limb and the base normal or the platform normal "
+                             "(default: no limit)")
+
+
+def _register_design(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "design", help="choose the poses that make a calibration most precise",
+        description="Choose COUNT poses, among random feasible candidates (encoder readings inside "
+                    "each stroke, away from singularities, optionally inside a joint-angle limit), that "
+                    "minimise the predicted worst joint position std of calibrating --free (or maximise "
+                    "a D- or A-optimal criterion). Writes the poses to command (pose, l1..l6, empty "
+                    "sensor columns to fill in, x, y, z, alpha_deg, beta_deg, gamma_deg) and prints the "
+                    "predicted std beside the paper's sequence on the same robot.")
+    parser.add_argument("geometry", metavar="GEOMETRY", help="geometry file (TOML or JSON) with strokes")
+    parser.add_argument("-o", "--output", required=True, metavar="POSES.csv", help="pose file to write")
+    parser.add_argument("--count", required=True, type=positive_int, metavar="N", help="poses to choose")
+    parser.add_argument("--free", required=True, metavar="GROUPS", help=_FREE_HELP)
+    add_sigma_arguments(parser)
+    parser.add_argument("--seed", type=int, metavar="N", help="random seed for the candidates")
+    parser.add_argument("--criterion", choices=CRITERIA, default="worst-joint",
+                        help="worst-joint: smallest largest joint position std (default); D: largest "
+                             "determinant of the information; A: smallest trace of the covariance")
+    parser.add_argument("--candidates", type=positive_int, default=3000, metavar="M",
+                        help="candidate poses drawn (default 3000)")
+    _add_feasibility_arguments(parser)
+    parser.set_defaults(handler=run_design)
+
+
+def _register_plan(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "plan", help="a checked motion program (encoder targets) for a pose sequence",
+        description="Write the encoder targets l1..l6 of every pose of the paper's sequence or of a "
+                    "pose file (columns x, y, z, alpha_deg, beta_deg, gamma_deg, optional pose label; "
+                    "e.g. from design), with the pose columns and empty sensor columns, after checking "
+                    "every pose against the strokes and singularities: any pose that violates them is "
+                    "named (label, limb, reading, stroke), exit 2, and nothing is written.")
+    parser.add_argument("geometry", metavar="GEOMETRY", help="geometry file (TOML or JSON) with strokes")
+    parser.add_argument("--poses", required=True, metavar="paper|FILE",
+                        help="paper: the paper's sequence; otherwise a pose CSV file")
+    parser.add_argument("-o", "--output", required=True, metavar="PROGRAM.csv", help="program file to write")
+    parser.add_argument("--step", type=positive_float, metavar="MM",
+                        help="paper sequence: motor increment in the geometry's length units (default 1.0)")
+    parser.add_argument("--steps", type=positive_int, metavar="N",
+                        help="paper sequence: increments each way per motor (default 10)")
+    parser.add_argument("--repeats", type=positive_int, metavar="N",
+                        help="paper sequence: times the 12 * STEPS motor moves are repeated (default 2)")
+    _add_feasibility_arguments(parser)
+    parser.set_defaults(handler=run_plan)
+
+
+# --------------------------------------------------------------------------------------------------
+# analyze
+
+
+def _degrees_or_length(name: str, units: str) -> str:
+    return "deg" if name.rsplit(".", 1)[-1] in ("alpha", "beta", "gamma") else units
+
+
+def _print_analysis(analysis: Analysis) -> None:
+    units = analysis.units
+    print(analysis.verdict())
+    print(f"{len(analysis.parameters)} parameters, {analysis.identifiable} identifiable, {analysis.poses} poses; "
+          f"frame: {analysis.frame}")
+    rule = analysis.count_rule
+    print(f"count rule {rule['rule']}: {rule['value']} > 36 {'holds' if rule['holds'] else 'FAILS'} "
+          f"(n_r = {rule['n_r']}, n_p = {rule['n_p']})")
+    indices = analysis.observability
+    print(f"condition number {analysis.condition_number:.4g}; observability (column-scaled): "
+          + ", ".join(f"{key} {value:.4g}" for key, value in indices.items()))
+    std = analysis.std_by_name()
+    held = set(analysis.held)
+    print_table([[name, "held by the frame convention" if name in held else f"{value:.3g}",
+                  _degrees_or_length(name, units)] for name, value in std.items()],
+                ["parameter", "predicted std", "unit"])
+    if analysis.joints:
+        worst = analysis.worst_joint
+        print(f"worst joint: {worst[0]} ±{worst[1]:.3g} {units} (sqrt of the trace of its position covariance)")
+    for entry in analysis.unidentifiable:
+        terms = " ".join(f"{e['coefficient']:+.3f} {e['parameter']}" for e in entry["parameters"])
+        print(f"unidentifiable: {entry['label']}: {terms}")
+    for direction in analysis.undetermined:
+        terms = " ".join(f"{e['coefficient']:+.3f} {e['parameter']}" for e in direction)
+        print(f"undetermined after the frame convention: {terms}")
+    correlations = analysis.correlations(5)
+    if correlations:
+        print("strongest correlations: " + ", ".join(f"{c['a']} ~ {c['b']} {c['correlation']:+.3f}"
+                                                     for c in correlations))
+
+
+def run_analyze(args: argparse.Namespace) -> int:
+    """``hexcal analyze``: identifiability and predicted std at the data's poses."""
+    io.check_outputs([args.json], [args.geometry, args.data])
+    geometry = io.load_geometry(args.geometry)
+    data = io.load_measurements(args.data, geometry)
+    fk = forward_kinematics(geometry, data.encoders, sequence=True)
+    failed = np.flatnonzero(~fk.converged)
+    if failed.size == data.count:
+        raise DataError(f"{args.data}: forward kinematics failed for every pose ({fk.describe()})")
+    if failed.size:
+        print(f"warning: forward kinematics failed for {failed.size} of {data.count} poses, left out: "
+              f"{where(data, failed)}")
+    kept = fk.converged
+    analysis = analyze(geometry, fk.poses[kept], args.free, args.sigma_encoder, args.sigma_sensor,
+                       data=data.subset(kept))
+    _print_analysis(analysis)
+    if args.json:
+        io.write_json(args.json, {**analysis.to_dict(), "failed_poses": [data.labels[k] for k in failed]})
+    return 0
+
+
+# --------------------------------------------------------------------------------------------------
+# design and plan
+
+
+def _write_program(path: str, geometry: Geometry, readings: np.ndarray, poses: np.ndarray, labels) -> None:
+    """Encoder targets and poses as a measurement file whose sensor columns are still empty."""
+    program = Measurements(encoders=readings, sensors=np.full((len(poses), geometry.sensor_count), np.nan),
+                           labels=labels, true_poses=poses)
+    io.save_measurements(program, geometry, path)
+
+
+def _paper_analysis(geometry: Geometry, args) -> Analysis | str:
+    """The analysis of the paper's sequence on this robot, or why there is none."""
+    try:
+        return analyze(geometry, paper_sequence(geometry), args.free, args.sigma_encoder, args.sigma_sensor)
+    except UsageError as error:
+        return str(error)
+
+
+def run_design(args: argparse.Namespace) -> int:
+    """``hexcal design``: the poses that minimise the predicted uncertainty."""
+    io.check_outputs([args.output], [args.geometry])
+    geometry = io.load_geometry(args.geometry)
+    design = design_poses(geometry, args.count, args.free, args.sigma_encoder, args.sigma_sensor,
+                          rng=args.seed, criterion=args.criterion, candidates=args.candidates,
+                          max_condition=args.max_condition, max_joint_angle=args.max_joint_angle)
+    _write_program(args.output, geometry, design.readings, design.poses,
+                   [str(k) for k in range(1, args.count + 1)])
+    analysis, units = design.analysis, geometry.units
+    print(f"wrote {args.count} poses to {args.output} (chosen from {design.candidates} feasible candidates, "
+          f"criterion {design.criterion})")
+    print(f"design: {analysis.verdict()}")
+    paper = _paper_analysis(geometry, args)
+    if isinstance(paper, str):
+        print(f"paper sequence: not available on this robot ({paper})")
+        return 0
+    print(f"paper sequence ({paper.poses} poses): {paper.verdict()}")
+    rows = [["poses", analysis.poses, paper.poses],
+            ["identifiable", analysis.identifiable, paper.identifiable],
+            ["condition number", f"{analysis.condition_number:.4g}", f"{paper.condition_number:.4g}"]]
+    if analysis.worst_joint and paper.worst_joint:
+        ratio = paper.worst_joint[1] / analysis.worst_joint[1]
+        rows.append([f"worst joint std ({units})", f"{analysis.worst_joint[1]:.3g}", f"{paper.worst_joint[1]:.3g}"])
+        print_table(rows, ["", "design", "paper sequence"])
+        print(f"the design's worst joint std is {ratio:.3g} times {'lower' if ratio >= 1 else 'higher'} "
+              "than the paper sequence's")
+    else:
+        print_table(rows, ["", "design", "paper sequence"])
+    return 0
+
+
+def _plan_poses(geometry: Geometry, args) -> tuple[np.ndarray, list[str], list[str], str]:
+    """The poses to plan, their labels, their names in messages, and where they came from."""
+    paper_only = {"--step": args.step, "--steps": args.steps, "--repeats": args.repeats}
+    if args.poses == "paper":
+        poses = paper_sequence(geometry, step=1.0 if args.step is None else args.step,
+                               steps=10 if args.steps is None else args.steps,
+                               repeats=2 if args.repeats is None else args.repeats)
+        labels = [str(k) for k in range(1, len(poses) + 1)]
+        return poses, labels, [f"row {label}" for label in labels], "paper sequence"
+    given = [name for name, value in paper_only.items() if value is not None]
+    if given:
+        raise UsageError(f"plan: {given[0]} applies to --poses paper only")
+    io.check_outputs([args.output], [args.poses])
+    table = _read_table(args.poses, POSE_COLUMNS)
+    poses = table.values.copy()
+    poses[:, 3:] = np.radians(poses[:, 3:])
+    labels = list(table.labels) if table.labels is not None else [str(k) for k in range(1, len(poses) + 1)]
+    names = [f"{label} (line {line})" for label, line in zip(labels, table.lines, strict=True)]
+    return poses, labels, names, args.poses
+
+
+def run_plan(args: argparse.Namespace) -> int:
+    """``hexcal plan``: the checked encoder targets of a pose sequence."""
+    io.check_outputs([args.output], [args.geometry])
+    geometry = io.load_geometry(args.geometry)
+    poses, labels, names, source = _plan_poses(geometry, args)
+    check = check_poses(geometry, poses, args.max_condition, args.max_joint_angle)
+    problems = check.problems(geometry, names)
+    if problems:
+        raise UsageError(f"{source}: {len(problems)} of {len(poses)} poses cannot be commanded, nothing "
+                         f"written: " + "; ".join(problems))
+    _write_program(args.output, geometry, check.readings, poses, labels)
+    print(f"wrote {len(poses)} poses ({source}) to {args.output}: every reading inside the strokes, "
+          f"leg Jacobian condition at most {check.condition.max():.3g}")
+    return 0

@@ -1,0 +1,478 @@
+"""Optimal calibration poses: which poses to command so that the calibration is as precise as possible.
+
+Information of one pose
+-----------------------
+With the poses as nuisance parameters, pose ``k`` (weighted pose Jacobian ``A_k``, m x 6, weighted
+parameter Jacobian ``P_k``, m x c) contributes
+
+    H_k = P_k^T P_k - P_k^T A_k (A_k^T A_k)^{-1} A_k^T P_k = P_k^T Q_k Q_k^T P_k = G_k^T G_k
+
+to the reduced information ``H = sum_k H_k`` (:mod:`hexcal.calibration.schur`), where the columns of
+``Q_k`` (m x (m - 6)) are an orthonormal basis of the complement of the range of ``A_k``: what the
+readings say beyond locating the platform. So each pose adds a rank ``m - 6 = n_r`` term with the
+factor ``G_k = Q_k^T P_k``, and the information of any set of poses is a sum: the factors of all
+candidates are computed once (batched), and adding one candidate to a design is a rank-``n_r``
+update of the covariance ``C = H^{-1}`` (Woodbury):
+
+    C' = C - C G^T S^{-1} G C,     S = I + G C G^T,     det H' = det H det S.
+
+For every candidate at once this gives the diagonal of ``C'`` (for the A-optimal and the worst-joint
+criteria) and ``log det S`` (D-optimal) in ``O(n_r c^2)`` each.
+
+Selection
+---------
+Greedy forward selection by D-optimality (with a weak prior, ``1e-6`` of an average pose's
+information, so that the first poses can be compared), then Fedorov exchange passes on the chosen
+criterion: each chosen pose in turn is removed and the candidate that best completes the others
+takes its place, until a pass changes nothing. Criteria (all to be minimised; the covariance is taken
+in the frame convention of :func:`hexcal.calibrate`, as :func:`hexcal.analysis.analyze` reports it):
+
+* ``"worst-joint"``: the largest ``sqrt(trace)`` of a free joint's 3 x 3 position covariance;
+* ``"A"``: the trace of the covariance (parameter units);
+* ``"D"``: ``-log det H``.
+
+Candidates
+----------
+When every stroke is known, candidate encoder readings are drawn uniformly inside the strokes, and
+their poses found by forward kinematics along the straight line in encoder space from the zero
+pose's readings (so each is the assembly the robot reaches from home). Otherwise poses are drawn in
+:func:`hexcal.simulation.random_poses`' default box. Feasible candidates are inside the strokes, away
+from singularities (condition number of the leg Jacobian, its angular columns scaled by the robot's
+size, below a bound) and optionally inside a joint-angle limit (the angle between a limb and the base
+normal, and between the limb and the platform normal).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from .analysis import Analysis, analyze
+from .calibration.frames import FrameFix, apply_convention, free_frames
+from .calibration.model import column_map, evaluate, row_sigmas
+from .errors import UsageError
+from .geometry import LIMBS, Geometry, parse_groups, strokes_known
+from .kinematics import encoder_readings, forward_kinematics, point_distances
+from .simulation import random_poses, simulate
+
+__all__ = [
+    "CRITERIA",
+    "Design",
+    "InformationFactors",
+    "PoseCheck",
+    "candidate_poses",
+    "check_poses",
+    "design_poses",
+    "information_factors",
+    "leg_condition",
+    "select_poses",
+]
+
+CRITERIA = ("worst-joint", "D", "A")
+#: Default bound on the scaled leg Jacobian's condition number for a feasible pose.
+MAX_CONDITION = 100.0
+_PRIOR = 1e-6
+_CONTINUATION_STEPS = 4
+
+
+def leg_condition(geometry: Geometry, poses) -> np.ndarray:
+    """Condition number of the leg Jacobian at each pose (n,), angular columns times 1 / size.
+
+    Scaling the angular columns (length per radian) by the robot's characteristic length
+    (:attr:`Geometry.size`) makes them comparable with the translational ones, so the number does
+    not depend on the length unit. Near 10 for a well-conditioned hexapod; infinite when singular.
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry
+    >>> bool(leg_condition(example_geometry(), np.zeros((1, 6)))[0] < 20)
+    True
+    """
+    poses = np.atleast_2d(np.asarray(poses, dtype=float))
+    _, _, jacobian, _ = point_distances(geometry.platform_joints, geometry.base_joints, poses, jacobian=True)
+    jacobian = jacobian.copy()
+    jacobian[..., 3:] /= geometry.size
+    condition = np.full(len(poses), np.inf)
+    finite = np.all(np.isfinite(jacobian), axis=(1, 2))
+    if np.any(finite):
+        condition[finite] = np.linalg.cond(jacobian[finite])
+    return condition
+
+
+@dataclass(frozen=True, eq=False)
+class PoseCheck:
+    """Which poses a robot can be commanded to.
+
+    Attributes
+    ----------
+    readings : numpy.ndarray, shape (n, 6)
+        Encoder readings (encoder units) at each pose.
+    outside : numpy.ndarray of bool, shape (n, 6)
+        Where a limb's reading leaves its (known) stroke.
+    condition : numpy.ndarray, shape (n,)
+        :func:`leg_condition`.
+    joint_angles : numpy.ndarray, shape (n, 6, 2)
+        Per limb, its angle to the base normal and to the platform normal, degrees.
+    max_condition : float
+    max_joint_angle : float or None
+        Degrees.
+    """
+
+    readings: np.ndarray
+    outside: np.ndarray
+    condition: np.ndarray
+    joint_angles: np.ndarray
+    max_condition: float
+    max_joint_angle: float | None
+
+    @property
+    def singular(self) -> np.ndarray:
+        """Poses (n,) at or near a singularity (condition above the bound)."""
+        return ~(self.condition <= self.max_condition)
+
+    @property
+    def beyond_angle(self) -> np.ndarray:
+        """(n, 6, 2) joint angles beyond the limit (all False without a limit)."""
+        if self.max_joint_angle is None:
+            return np.zeros(self.joint_angles.shape, dtype=bool)
+        return self.joint_angles > self.max_joint_angle
+
+    @property
+    def ok(self) -> np.ndarray:
+        """Feasible poses (n,)."""
+        return ~(self.outside.any(axis=1) | self.singular | self.beyond_angle.any(axis=(1, 2)))
+
+    def problems(self, geometry: Geometry, labels) -> list[str]:
+        """One message per infeasible pose, naming the pose, the limb, the reading and the stroke."""
+        messages = []
+        for row in np.flatnonzero(~self.ok):
+            parts = [f"limb {limb + 1} reads {self.readings[row, limb]:.6g}, outside its stroke "
+                     f"[{geometry.strokes[limb, 0]:g}, {geometry.strokes[limb, 1]:g}]"
+                     for limb in np.flatnonzero(self.outside[row])]
+            if self.singular[row]:
+                parts.append(f"near a singularity (leg Jacobian condition {self.condition[row]:.3g} > "
+                             f"{self.max_condition:g})")
+            for limb, side in zip(*np.nonzero(self.beyond_angle[row]), strict=True):
+                parts.append(f"limb {limb + 1} at {self.joint_angles[row, limb, side]:.1f} deg to the "
+                             f"{('base', 'platform')[side]} normal (limit {self.max_joint_angle:g})")
+            messages.append(f"pose {labels[row]}: " + ", ".join(parts))
+        return messages
+
+
+def check_poses(geometry: Geometry, poses, max_condition: float = MAX_CONDITION,
+                max_joint_angle: float | None = None) -> PoseCheck:
+    """Strokes, singularities and joint angles at each pose.
+
+    Parameters
+    ----------
+    geometry : Geometry
+    poses : array_like, shape (n, 6)
+        Length units and radians.
+    max_condition : float
+        Bound on :func:`leg_condition`.
+    max_joint_angle : float, optional
+        Largest angle (degrees) between a limb and the base normal (base Z) or the platform normal
+        (platform Z).
+
+    Returns
+    -------
+    PoseCheck
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry
+    >>> check = check_poses(example_geometry(), [[0, 0, 0, 0, 0, 0], [0, 0, 40.0, 0, 0, 0]])
+    >>> check.ok.tolist(), check.problems(example_geometry(), ["home", "up"])[0][:33]
+    ([True, False], 'pose up: limb 1 reads 68.5, outsi')
+    """
+    poses = np.atleast_2d(np.asarray(poses, dtype=float))
+    readings = encoder_readings(geometry, poses)
+    known = strokes_known(geometry)
+    outside = np.zeros(readings.shape, dtype=bool)
+    outside[:, known] = ((readings[:, known] < geometry.strokes[known, 0])
+                         | (readings[:, known] > geometry.strokes[known, 1]))
+    _, directions, _, rotation = point_distances(geometry.platform_joints, geometry.base_joints, poses,
+                                                 jacobian=True)
+    base_cosine = directions[..., 2]
+    platform_cosine = np.einsum("nka,na->nk", directions, rotation[:, :, 2])
+    angles = np.degrees(np.arccos(np.clip(np.stack([base_cosine, platform_cosine], axis=-1), -1.0, 1.0)))
+    return PoseCheck(readings=readings, outside=outside, condition=leg_condition(geometry, poses),
+                     joint_angles=angles, max_condition=float(max_condition),
+                     max_joint_angle=None if max_joint_angle is None else float(max_joint_angle))
+
+
+def _poses_from_home(geometry: Geometry, readings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Forward kinematics along straight encoder paths from the zero pose; poses and success mask."""
+    home = encoder_readings(geometry, np.zeros(6))
+    poses = np.zeros((len(readings), 6))
+    solved = np.ones(len(readings), dtype=bool)
+    for fraction in np.linspace(0.0, 1.0, _CONTINUATION_STEPS + 1)[1:]:
+        result = forward_kinematics(geometry, home + fraction * (readings - home), initial=poses)
+        solved &= result.converged
+        poses = np.where(solved[:, None], result.poses, 0.0)
+    return poses, solved
+
+
+def candidate_poses(geometry: Geometry, count: int, rng=None, max_condition: float = MAX_CONDITION,
+                    max_joint_angle: float | None = None) -> np.ndarray:
+    """Feasible candidate poses spread over the workspace (see the module docstring).
+
+    Parameters
+    ----------
+    geometry : Geometry
+    count : int
+        Candidates drawn (fewer are returned: the infeasible ones are dropped).
+    rng : int or numpy.random.Generator, optional
+    max_condition, max_joint_angle
+        As for :func:`check_poses`.
+
+    Returns
+    -------
+    numpy.ndarray, shape (k, 6), k <= count
+        Length units and radians; the zero pose first.
+    """
+    generator = np.random.default_rng(rng)
+    if np.all(strokes_known(geometry)):
+        readings = generator.uniform(geometry.strokes[:, 0], geometry.strokes[:, 1], size=(count, LIMBS))
+        poses, solved = _poses_from_home(geometry, readings)
+        poses = poses[solved]
+    else:
+        poses = random_poses(geometry, count, generator)
+    poses = np.vstack([np.zeros(6), poses])
+    return poses[check_poses(geometry, poses, max_condition, max_joint_angle).ok]
+
+
+@dataclass(frozen=True, eq=False)
+class InformationFactors:
+    """Per-pose factors of the reduced information, ``H_k = G_k^T G_k``.
+
+    Attributes
+    ----------
+    factors : numpy.ndarray, shape (n, m - 6, c)
+        ``G_k`` (unit-free: rows weighted by 1 / sigma), columns ``parameters``.
+    parameters : tuple of str
+        The free parameters less those the frame convention holds.
+    joints : dict of str to numpy.ndarray
+        Per free joint (``limb3.base``), its columns among ``parameters``.
+    """
+
+    factors: np.ndarray
+    parameters: tuple[str, ...]
+    joints: dict
+
+    @property
+    def information(self) -> np.ndarray:
+        """``H = sum_k G_k^T G_k`` (c, c)."""
+        flat = self.factors.reshape(-1, self.factors.shape[2])
+        return flat.T @ flat
+
+
+def information_factors(geometry: Geometry, poses, free, sigma_encoder: float | None = None,
+                        sigma_sensor: float | None = None, *, frame: str = "paper",
+                        frame_joints: tuple[int, int, int] = (1, 2, 3)) -> InformationFactors:
+    """The factors ``G_k`` of every pose's reduced information, all readings present.
+
+    Parameters as for :func:`hexcal.analysis.analyze`. The parameters held by the frame convention are
+    left out and the Jacobians are taken in the convention's frames, so
+    ``inv(information)`` is the covariance that :func:`~hexcal.analysis.analyze` reports.
+
+    Returns
+    -------
+    InformationFactors
+    """
+    groups = parse_groups(free)
+    poses = np.atleast_2d(np.asarray(poses, dtype=float))
+    data = simulate(geometry, poses)
+    fix = FrameFix(*free_frames(geometry, groups), convention=frame, joints=tuple(frame_joints))
+    moved, moved_poses = apply_convention(geometry, poses, fix, geometry)
+    layout = geometry.layout
+    kept = np.array([k for k in layout.indices(groups) if layout.names[k] not in fix.held], dtype=int)
+    evaluation = evaluate(moved, moved_poses, data, column_map(moved, kept))
+    weights = 1.0 / row_sigmas(geometry, sigma_encoder, sigma_sensor)
+    pose_jacobian = evaluation.pose_jacobian * weights[:, None]
+    parameter_jacobian = evaluation.parameter_jacobian * weights[:, None]
+    left, _, _ = np.linalg.svd(pose_jacobian, full_matrices=True)
+    complement = left[:, :, 6:]  # Q_k: orthogonal to the pose directions
+    factors = np.swapaxes(complement, 1, 2) @ parameter_jacobian
+    names = tuple(layout.names[k] for k in kept)
+    joints = {}
+    for side in ("base", "platform"):
+        if side in groups:
+            for limb in range(1, LIMBS + 1):
+                columns = [names.index(n) for n in (f"limb{limb}.{side}.{a}" for a in "xyz") if n in names]
+                joints[f"limb{limb}.{side}"] = np.array(columns, dtype=int)
+    return InformationFactors(factors=factors, parameters=names, joints=joints)
+
+
+def _with_each(covariance: np.ndarray, factors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each candidate: the covariance diagonal once it is added, and ``log det S`` (see above)."""
+    product = factors @ covariance  # G C, (k, r, c)
+    gain = product @ np.swapaxes(factors, 1, 2) + np.eye(factors.shape[1])  # S
+    solved = np.linalg.inv(gain) @ product  # for many small blocks, inv + matmul beats solve
+    diagonal = np.diag(covariance) - np.einsum("krc,krc->kc", product, solved)
+    return diagonal, np.linalg.slogdet(gain)[1]
+
+
+def _scores(criterion: str, covariance: np.ndarray, factors: np.ndarray, joints: list) -> np.ndarray:
+    """The criterion (lower is better) of the design with each candidate added, (k,)."""
+    diagonal, log_gain = _with_each(covariance, factors)
+    if criterion == "D":
+        return -log_gain
+    if criterion == "A":
+        return diagonal.sum(axis=1)
+    return np.sqrt(np.clip(np.stack([diagonal[:, j].sum(axis=1) for j in joints], axis=1), 0, None)).max(axis=1)
+
+
+def select_poses(information: InformationFactors, count: int, criterion: str = "worst-joint",
+                 passes: int = 5) -> np.ndarray:
+    """Indices of ``count`` distinct candidates chosen by greedy D-optimal selection then exchange.
+
+    Parameters
+    ----------
+    information : InformationFactors
+        Of the candidates.
+    count : int
+    criterion : {"worst-joint", "D", "A"}
+    passes : int
+        Largest number of exchange passes.
+
+    Returns
+    -------
+    numpy.ndarray of int, shape (count,)
+    """
+    if criterion not in CRITERIA:
+        raise UsageError(f"criterion: expected one of {', '.join(CRITERIA)}, got {criterion!r}")
+    joints = [c for c in information.joints.values() if c.size]
+    if criterion == "worst-joint" and not joints:
+        raise UsageError("the worst-joint criterion needs base or platform joints free; use D or A")
+    factors = information.factors
+    candidates, rank, width = factors.shape
+    if count > candidates:
+        raise UsageError(f"{count} poses asked for, but only {candidates} feasible candidates; "
+                         "draw more candidates")
+    needed = -(-width // rank)
+    if count < needed:
+        raise UsageError(f"{width} parameters need at least {needed} poses ({rank} readings each)")
+    # many small products: one BLAS thread is several times faster than contended threads
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _exchange(factors, joints, count, criterion, passes)
+
+
+def _exchange(factors: np.ndarray, joints: list, count: int, criterion: str, passes: int) -> np.ndarray:
+    """Greedy D-optimal selection, then exchange passes on ``criterion`` (see :func:`select_poses`)."""
+    candidates = len(factors)
+    per_pose = np.einsum("krc,krd->kcd", factors, factors)
+    prior = _PRIOR * np.diag(np.diag(per_pose.mean(axis=0)) + np.finfo(float).tiny)
+    chosen: list[int] = []
+    total = prior.copy()
+    available = np.ones(candidates, dtype=bool)
+    for _ in range(count):
+        scores = _scores("D", np.linalg.inv(total), factors, joints)
+        best = int(np.argmin(np.where(available, scores, np.inf)))
+        chosen.append(best)
+        available[best] = False
+        total += per_pose[best]
+    for _ in range(passes):
+        changed = False
+        for position, current in enumerate(chosen):
+            without = total - per_pose[current]
+            open_ = available.copy()
+            open_[current] = True
+            scores = np.where(open_, _scores(criterion, np.linalg.inv(without), factors, joints), np.inf)
+            best = int(np.argmin(scores))
+            if best != current and scores[best] < scores[current] - 1e-9 * abs(scores[current]):
+                chosen[position] = best
+                available[current], available[best] = True, False
+                total = without + per_pose[best]
+                changed = True
+        if not changed:
+            break
+    return np.array(chosen, dtype=int)
+
+
+def _travel_order(readings: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """A short motion through all rows: nearest neighbour in encoder space from ``start``."""
+    remaining = list(range(len(readings)))
+    order, here = [], start
+    while remaining:
+        distances = np.linalg.norm(readings[remaining] - here, axis=1)
+        order.append(remaining.pop(int(np.argmin(distances))))
+        here = readings[order[-1]]
+    return np.array(order, dtype=int)
+
+
+@dataclass(frozen=True, eq=False)
+class Design:
+    """Poses chosen for a calibration.
+
+    Attributes
+    ----------
+    poses : numpy.ndarray, shape (N, 6)
+        In a short travel order from the zero pose; length units and radians.
+    readings : numpy.ndarray, shape (N, 6)
+        The encoder targets, encoder units.
+    analysis : Analysis
+        Predicted identifiability and uncertainty with these poses.
+    criterion : str
+    candidates : int
+        Feasible candidates the poses were chosen from.
+    """
+
+    poses: np.ndarray
+    readings: np.ndarray
+    analysis: Analysis
+    criterion: str
+    candidates: int
+
+
+def design_poses(geometry: Geometry, count: int, free, sigma_encoder: float | None = None,
+                 sigma_sensor: float | None = None, rng=None, *, criterion: str = "worst-joint",
+                 candidates: int = 3000, max_condition: float = MAX_CONDITION,
+                 max_joint_angle: float | None = None) -> Design:
+    """Choose ``count`` feasible poses that make the calibration of ``free`` most precise.
+
+    Parameters
+    ----------
+    geometry : Geometry
+        The robot (nominal geometry), with its strokes.
+    count : int
+        Poses to choose.
+    free : str or sequence of str
+        Parameter groups to calibrate.
+    sigma_encoder, sigma_sensor : float, optional
+        Reading noise, length units (default: the geometry's, else 1 µm).
+    rng : int or numpy.random.Generator, optional
+        For the candidates.
+    criterion : {"worst-joint", "D", "A"}
+    candidates : int
+        Candidate poses drawn.
+    max_condition, max_joint_angle
+        Feasibility, as for :func:`check_poses`.
+
+    Returns
+    -------
+    Design
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry
+    >>> design = design_poses(example_geometry(), 20, "base", rng=1, candidates=300)
+    >>> design.poses.shape, design.analysis.identifiable
+    ((20, 6), 18)
+    """
+    if isinstance(count, bool) or not isinstance(count, int | np.integer) or count < 1:
+        raise UsageError(f"count: expected a positive integer, got {count!r}")
+    if isinstance(candidates, bool) or not isinstance(candidates, int | np.integer) or candidates < count:
+        raise UsageError(f"candidates: expected an integer >= count ({count}), got {candidates!r}")
+    pool = candidate_poses(geometry, int(candidates), rng, max_condition, max_joint_angle)
+    information = information_factors(geometry, pool, free, sigma_encoder, sigma_sensor)
+    chosen = pool[select_poses(information, int(count), criterion)]
+    readings = encoder_readings(geometry, chosen)
+    order = _travel_order(readings, encoder_readings(geometry, np.zeros(6)))
+    poses = chosen[order]
+    return Design(poses=poses, readings=readings[order],
+                  analysis=analyze(geometry, poses, free, sigma_encoder, sigma_sensor),
+                  criterion=criterion, candidates=len(pool))
+
