@@ -1,0 +1,156 @@
+"""Time ``hexcal.calibrate`` (both methods) against a naive finite-difference baseline.
+
+Run: ``python benchmarks/bench_calibrate.py [--repeats 5] [--profile]``.
+
+Data: the Free-Hex (paper Table 1) on the paper's 241-pose sequence, 1 µm Gaussian noise on every
+encoder and sensor reading; start: the paper's Table 2 estimate. Measured, each as the median of
+``--repeats`` in-process runs:
+
+* ``ml`` and ``paper`` with 18, 36, 54 and 60 free parameters (``paper`` is skipped with a note when
+  :mod:`hexcal.calibration.paper` cannot be imported);
+* the naive baseline, 36 parameters: ``scipy.optimize.least_squares`` with a ``'2-point'`` Jacobian over
+  the FK residuals (parameters -> batched forward kinematics of every pose -> sensor residuals);
+* ``ml`` with 36 parameters on 241, 2,410 and 24,100 poses (the sequence repeated, fresh noise).
+
+``--profile`` adds the ``cProfile`` top entries of one ``ml`` run at 241 and at 24,100 poses.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io as text_io
+import logging
+import pstats
+import statistics
+import time
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from hexcal.calibration import calibrate
+from hexcal.geometry import pack, unpack
+from hexcal.kinematics import forward_kinematics, sensor_distances
+from hexcal.simulation import example_geometry, paper_sequence, simulate
+
+SIGMA = 0.001  # mm
+PARAMETER_SETS = {18: "base", 36: "base,platform", 54: "base,platform,sensors,targets",
+                  60: "base,platform,offsets,sensors,targets"}
+TARGET_241 = 0.020  # s, ml, 36 parameters
+TARGET_24100 = 2.0  # s
+
+
+def median_seconds(function, repeats: int) -> tuple[float, float, object]:
+    """Median wall time and median process (CPU) time of ``repeats`` calls, and the last call's value.
+
+    The CPU time shows what the run itself costs on a machine shared with other work; it exceeds the
+    wall time when BLAS uses several threads.
+    """
+    walls, cpus = [], []
+    value = None
+    for _ in range(repeats):
+        began, began_cpu = time.perf_counter(), time.process_time()
+        value = function()
+        walls.append(time.perf_counter() - began)
+        cpus.append(time.process_time() - began_cpu)
+    return statistics.median(walls), statistics.median(cpus), value
+
+
+def readings(truth, repeats: int, rng):
+    """Noisy readings of the paper sequence repeated ``repeats`` times."""
+    poses = np.tile(paper_sequence(truth), (repeats, 1))
+    return simulate(truth, poses, noise_encoder=SIGMA, noise_sensor=SIGMA, rng=rng)
+
+
+def naive_baseline(start, data, groups):
+    """scipy least_squares, finite-difference Jacobian, FK inside the residual function."""
+    initial = pack(start, groups)
+
+    def residuals(values):
+        geometry = unpack(start, values, groups)
+        poses = forward_kinematics(geometry, data.encoders).poses
+        return ((sensor_distances(geometry, poses) - data.sensors) / SIGMA).ravel()
+
+    return least_squares(residuals, initial, jac="2-point", method="trf", xtol=1e-12, ftol=1e-12, gtol=1e-12)
+
+
+def paper_available() -> str | None:
+    """None when the paper method can run, else why not."""
+    try:
+        from hexcal.calibration import paper  # noqa: F401
+    except ImportError as error:
+        return f"paper method skipped: {error}"
+    return None
+
+
+def profile(function, lines: int = 18) -> str:
+    profiler = cProfile.Profile()
+    profiler.enable()
+    function()
+    profiler.disable()
+    stream = text_io.StringIO()
+    pstats.Stats(profiler, stream=stream).sort_stats("tottime").print_stats(lines)
+    return stream.getvalue()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5, help="timed runs per case (median reported)")
+    parser.add_argument("--profile", action="store_true", help="print cProfile top entries of ml runs")
+    args = parser.parse_args()
+    logging.getLogger("hexcal").setLevel(logging.ERROR)  # the paper sequence repeats its poses (a warning)
+    truth, start = example_geometry("reference"), example_geometry("start")
+    rng = np.random.default_rng(1)
+    data = readings(truth, 1, rng)
+
+    baseline_seconds, baseline_cpu, baseline = median_seconds(lambda: naive_baseline(start, data, "base,platform"),
+                                                max(1, args.repeats // 2))
+    rows = [("naive least_squares (2-point)", 36, data.count, baseline_seconds, baseline_cpu,
+             baseline.nfev + baseline.njev * 36)]
+    methods = ["ml"]
+    note = paper_available()
+    if note is None:
+        methods.append("paper")
+    for method in methods:
+        for count, groups in PARAMETER_SETS.items():
+            try:
+                seconds, cpu, result = median_seconds(
+                    lambda m=method, g=groups: calibrate(start, data, free=g, method=m), args.repeats)
+            except Exception as error:  # a method still being written must not stop the others
+                print(f"{method} {groups}: failed: {type(error).__name__}: {error}")
+                continue
+            rows.append((f"{method}{'' if result.converged else ' (NOT converged)'}", count, data.count,
+                         seconds, cpu, result.iterations))
+    for repeats in (10, 100):
+        many = readings(truth, repeats, rng)
+        seconds, cpu, result = median_seconds(lambda d=many: calibrate(start, d, free="base,platform"),
+                                         max(1, args.repeats if repeats == 10 else args.repeats // 2))
+        rows.append((f"ml{'' if result.converged else ' (NOT converged)'}", 36, many.count, seconds, cpu,
+                     result.iterations))
+
+    print(f"calibration, Free-Hex, paper sequence, start = paper Table 2, noise {SIGMA * 1000:g} um; "
+          f"median of {args.repeats} runs ({max(1, args.repeats // 2)} for the baseline and 24,100 poses)")
+    print(f"{'method':30s} {'params':>6s} {'poses':>6s} {'wall s':>9s} {'cpu s':>9s} {'iter':>6s} "
+          f"{'x faster':>9s}")
+    for name, count, poses, seconds, cpu, iterations in rows:
+        print(f"{name:30s} {count:6d} {poses:6d} {seconds:9.4f} {cpu:9.4f} {iterations:6d} "
+              f"{baseline_seconds / seconds:9.1f}")
+    error = float(np.max(np.abs(baseline.x - pack(truth, "base,platform"))))
+    print(f"baseline: {baseline.nfev} evaluations + {baseline.njev} finite-difference Jacobians "
+          f"(iter column: FK passes), {baseline.message.lower()} largest parameter error vs truth {error:.3g} mm")
+    if note:
+        print(note)
+    ml_241 = next(s for n, c, p, s, _, _ in rows if n.startswith("ml") and c == 36 and p == data.count)
+    ml_24100 = next(s for n, c, p, s, _, _ in rows if n.startswith("ml") and p == 100 * data.count)
+    print(f"targets: ml 36 parameters 241 poses {ml_241 * 1000:.1f} ms (target <= {TARGET_241 * 1000:.0f} ms, "
+          f"{baseline_seconds / ml_241:.0f}x the baseline, target >= 100x); "
+          f"24,100 poses {ml_24100:.2f} s (target <= {TARGET_24100:.0f} s)")
+    if args.profile:
+        for repeats in (1, 100):
+            profiled = readings(truth, repeats, rng)
+            print(f"\ncProfile, ml, 36 parameters, {profiled.count} poses (sorted by own time)")
+            print(profile(lambda d=profiled: calibrate(start, d, free="base,platform")))
+
+
+if __name__ == "__main__":
+    main()
