@@ -48,6 +48,7 @@ COMMAND_MODULES = [
     "hexcal.cli.kinematics_commands",
     "hexcal.cli.calibrate_command",
     "hexcal.cli.analysis_commands",
+    "hexcal.cli.validate_command",
 ]
 
 # Also a negative number in exponent notation, inf and nan: argparse's default pattern misses

@@ -14,7 +14,7 @@ from ..errors import UsageError
 from ..geometry import GROUPS
 from . import add_sigma_arguments, positive_float, positive_int, print_table
 
-__all__ = ["register", "run_calibrate"]
+__all__ = ["add_tracker_sigma_argument", "register", "run_calibrate", "tracker_sigma"]
 
 
 def _joints(text: str) -> tuple[int, int, int]:
@@ -25,6 +25,25 @@ def _joints(text: str) -> tuple[int, int, int]:
     if len(joints) != 3 or len(set(joints)) != 3 or not all(1 <= j <= 6 for j in joints):
         raise argparse.ArgumentTypeError(f"expected three different limb numbers in 1..6, got {text!r}")
     return joints
+
+
+def tracker_sigma(text: str) -> tuple[float, ...]:
+    """Argparse type for ``--sigma-tracker POS[,DEG]``: (position, orientation in radians)."""
+    try:
+        values = tuple(float(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected POS or POS,DEG (positive numbers), got {text!r}") from None
+    if len(values) not in (1, 2) or not all(np.isfinite(v) and v > 0 for v in values):
+        raise argparse.ArgumentTypeError(f"expected POS or POS,DEG (positive numbers), got {text!r}")
+    return values[:1] + tuple(np.radians(values[1:]).tolist())
+
+
+def add_tracker_sigma_argument(parser: argparse.ArgumentParser) -> None:
+    """Add ``--sigma-tracker POS[,DEG]`` (overrides the geometry file's tracker sigmas)."""
+    parser.add_argument("--sigma-tracker", type=tracker_sigma, metavar="POS[,DEG]",
+                        help="tracker noise: position standard deviation (length units) and, for pose "
+                             "trackers, orientation standard deviation (degrees); overrides the geometry "
+                             "file's tracker sigmas")
 
 
 def register(subparsers) -> None:
@@ -47,6 +66,11 @@ def register(subparsers) -> None:
                         help="ml: maximum likelihood with the poses as unknowns (default); "
                              "paper: the paper's algorithm (FK, then a pseudo-inverse correction)")
     add_sigma_arguments(parser)
+    add_tracker_sigma_argument(parser)
+    parser.add_argument("--per-session", metavar="GROUPS", default="",
+                        help="with several DATA files (sessions): groups that get one value per session; "
+                             "tracker-frames gives each session its own tracker frames (the instrument "
+                             "was set up again); default: all sessions share them")
     parser.add_argument("--loss", choices=LOSSES, default="linear",
                         help="robust loss for the ml method (readings far off are down-weighted); the "
                              "scale is --f-scale times each reading's sigma")
@@ -93,6 +117,9 @@ def _print_result(result, args) -> None:
           f"{result.rank} identifiable, {len(result.poses)} poses, {result.seconds:.3f} s")
     print(f"residuals: rms {summary['rms_residual']:.4g} {units}, max {summary['max_residual']:.4g} {units}")
     print(f"frame: {result.frame}")
+    for name, frames in summary.get("session_frames", {}).items():
+        for k, pose in enumerate(frames, start=1):
+            print(f"{name} frame in session {k}: " + " ".join(f"{v:.6g}" for v in pose) + " (x y z, degrees)")
     if result.unidentifiable and len(result.unidentifiable) <= 12:
         print(f"{len(result.unidentifiable)} direction(s) the data cannot see (fixed by the frame convention "
               "where it applies)")
@@ -126,7 +153,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
     start = io.load_geometry(args.geometry)
     sessions = [io.load_measurements(path, start) for path in args.data]
     result = calibrate(start, sessions, free=args.free, method=args.method,
-                       sigma_encoder=args.sigma_encoder, sigma_sensor=args.sigma_sensor, loss=args.loss,
+                       sigma_encoder=args.sigma_encoder, sigma_sensor=args.sigma_sensor,
+                       sigma_tracker=args.sigma_tracker, per_session=args.per_session, loss=args.loss,
                        f_scale=args.f_scale, frame=args.frame, frame_joints=args.frame_joints,
                        tolerance=args.tolerance, max_iterations=args.max_iterations,
                        progress=_progress_printer(args.quiet))

@@ -1,0 +1,256 @@
+"""How well a calibrated geometry predicts data it was not fitted to (``hexcal validate``).
+
+Two routes, each compared with what was measured:
+
+* **from the encoders**: the pose that forward kinematics gives from the encoder readings, then the
+  distance-sensor and tracker readings predicted there (per sensor and tracker component);
+* **from a pose tracker**: the platform pose the tracker measured, ``F * M * T^{-1}`` (tracker frame
+  ``F`` in the base frame, measured tool pose ``M`` in the tracker frame, tool ``T`` in the platform
+  frame), then the limb lengths predicted there, ``|h + R m_i - f_i|``, against the measured ones,
+  ``o_i + scale_i l_i`` (per limb).
+
+On a second day the instrument has usually been set up again while the robot did not change:
+``register=True`` first fits only the tracker frames to the data (a rigid fit of the tracked points to
+their FK positions, then a maximum-likelihood fit of the frames with the poses as unknowns), nothing
+else.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .calibration import CalibrationResult, calibrate
+from .calibration.frames import rigid_fit
+from .calibration.model import RowLayout, evaluate
+from .errors import UsageError
+from .geometry import Geometry, Tracker
+from .kinematics import forward_kinematics, leg_lengths
+from .measurements import Measurements
+from .rotation import angles_from_matrix, compose_poses, invert_poses, rotation_matrix
+
+__all__ = ["ValidationResult", "register_trackers", "tracker_platform_poses", "validate"]
+
+
+def _statistics(values: np.ndarray) -> dict[str, float | int]:
+    """rms, largest absolute value and count of the finite ``values``."""
+    values = np.asarray(values, dtype=float)
+    values = values[np.isfinite(values)]
+    if values.size == 0:
+        return {"rms": float("nan"), "max": float("nan"), "count": 0}
+    return {"rms": float(np.sqrt(np.mean(values**2))), "max": float(np.max(np.abs(values))),
+            "count": int(values.size)}
+
+
+@dataclass(frozen=True, eq=False)
+class ValidationResult:
+    """Prediction errors of a calibrated geometry on one data set.
+
+    Attributes
+    ----------
+    geometry : Geometry
+        The geometry validated (with the registered tracker frames when ``registration`` is set).
+    poses : numpy.ndarray, shape (n, 6)
+        Forward kinematics of the encoder readings (NaN where it failed).
+    fk_converged : numpy.ndarray of bool, shape (n,)
+    readings : dict
+        Per distance sensor and tracker component (``bb1``, ``mocap.x`` ... ``mocap.rz``): statistics of
+        predicted minus measured at the FK poses, length units (degrees for ``.rx/.ry/.rz``).
+    trackers : dict
+        Per tracker: ``position`` (distance between predicted and measured points, length units) and,
+        for a pose tracker, ``angle_deg`` (angle of the rotation between predicted and measured).
+    limbs : dict
+        Per pose tracker, per limb ``l1`` .. ``l6`` and ``all``: statistics of the limb length predicted
+        at the tracker's measured pose minus the measured limb length, length units.
+    registration : CalibrationResult or None
+        The fit of the tracker frames, when registered.
+    start : Geometry
+        The geometry given (before registration).
+    """
+
+    geometry: Geometry
+    poses: np.ndarray
+    fk_converged: np.ndarray
+    readings: dict
+    trackers: dict
+    limbs: dict
+    registration: CalibrationResult | None = None
+    start: Geometry | None = None
+    labels: tuple[str, ...] = field(default_factory=tuple)
+
+    def summary(self) -> dict:
+        """The ``--json`` object: every statistic above, plus the registration's frames."""
+        registration = None
+        if self.registration is not None:
+            registration = {"converged": self.registration.converged, "message": self.registration.message,
+                            "iterations": self.registration.iterations, "frames": {}, "moved": {}}
+            for before, after in zip(self.start.trackers, self.geometry.trackers, strict=True):
+                registration["frames"][after.name] = _file_pose(after.frame)
+                turn = rotation_matrix(before.frame[3:]).T @ rotation_matrix(after.frame[3:])
+                registration["moved"][after.name] = {
+                    "position": float(np.linalg.norm(after.frame[:3] - before.frame[:3])),
+                    "angle_deg": float(np.degrees(Rotation.from_matrix(turn).magnitude()))}
+        return {"units": self.geometry.units, "poses": len(self.poses),
+                "fk_failed": int(np.sum(~self.fk_converged)), "registered": self.registration is not None,
+                "registration": registration, "readings": self.readings, "trackers": self.trackers,
+                "limbs": self.limbs}
+
+
+def _file_pose(pose: np.ndarray) -> list[float]:
+    return [*map(float, pose[:3]), *map(float, np.degrees(pose[3:]))]
+
+
+def tracker_platform_poses(tracker: Tracker, readings: np.ndarray) -> np.ndarray:
+    """The platform poses a pose tracker measured: ``F * M * T^{-1}``.
+
+    Parameters
+    ----------
+    tracker : Tracker
+        A pose tracker.
+    readings : numpy.ndarray, shape (n, 7)
+        ``x, y, z, qx, qy, qz, qw`` in the tracker's frame; NaN rows are missing.
+
+    Returns
+    -------
+    numpy.ndarray, shape (n, 6)
+        Platform poses in the base frame (length units, radians); NaN where the reading is missing.
+
+    Examples
+    --------
+    >>> t = Tracker("mocap", "pose", np.zeros(6), [0, 0, 10.0, 0, 0, 0])
+    >>> tracker_platform_poses(t, np.array([[1.0, 2.0, 13.0, 0, 0, 0, 1.0]]))
+    array([[1., 2., 3., 0., 0., 0.]])
+    """
+    readings = np.array(readings, dtype=float)
+    poses = np.full((len(readings), 6), np.nan)
+    present = ~np.isnan(readings).any(axis=1)
+    if np.any(present):
+        angles = angles_from_matrix(Rotation.from_quat(readings[present, 3:]).as_matrix())
+        measured = np.concatenate([readings[present, :3], angles], axis=1)
+        poses[present] = compose_poses(compose_poses(tracker.frame, measured), invert_poses(tracker.tool))
+    return poses
+
+
+def _initial_frame(tracker: Tracker, poses: np.ndarray, readings: np.ndarray) -> np.ndarray:
+    """The frame that best maps the tracked points onto their FK positions (Kabsch), or the old one."""
+    present = ~np.isnan(readings).any(axis=1) & ~np.isnan(poses).any(axis=1)
+    points = readings[present, :3]
+    if len(points) < 3 or np.linalg.matrix_rank(points - points.mean(axis=0), tol=1e-9 * np.abs(points).max()) < 2:
+        return tracker.frame
+    rotation = rotation_matrix(poses[present, 3:])
+    base_points = poses[present, :3] + rotation @ tracker.tool[:3]
+    frame_rotation, frame_position = rigid_fit(points, base_points)
+    return np.concatenate([frame_position, angles_from_matrix(frame_rotation)])
+
+
+def register_trackers(geometry: Geometry, data: Measurements, **sigmas) -> CalibrationResult:
+    """Fit only the tracker frames of ``geometry`` to ``data`` (the instrument was set up again).
+
+    A rigid fit of each tracker's readings to the points predicted at the FK poses gives the start;
+    :func:`hexcal.calibrate` with ``free="tracker-frames"`` (poses as unknowns) refines it.
+
+    Parameters
+    ----------
+    geometry : Geometry
+        The calibrated robot; only its tracker frames change.
+    data : Measurements
+    **sigmas
+        ``sigma_encoder``, ``sigma_sensor``, ``sigma_tracker`` as for :func:`hexcal.calibrate`.
+
+    Returns
+    -------
+    CalibrationResult
+        ``.geometry`` has the registered frames.
+    """
+    if not geometry.trackers:
+        raise UsageError("registration fits the tracker frames, but the geometry has no trackers")
+    fk = forward_kinematics(geometry, data.encoders, sequence=True)
+    poses = np.where(fk.converged[:, None], fk.poses, np.nan)
+    trackers = tuple(dataclasses.replace(t, frame=_initial_frame(t, poses, data.trackers[t.name]))
+                     if t.name in data.trackers else t for t in geometry.trackers)
+    return calibrate(geometry.replace(trackers=trackers), data, free="tracker-frames", **sigmas)
+
+
+def _reading_statistics(geometry: Geometry, poses: np.ndarray, data: Measurements, converged: np.ndarray):
+    """Per sensor and tracker row, and per tracker, the errors of the readings predicted at ``poses``."""
+    layout = RowLayout.of(geometry)
+    rows = np.flatnonzero(converged)
+    evaluation = evaluate(geometry, poses[rows], data.subset(rows), jacobians=False)
+    errors = np.where(evaluation.valid, evaluation.residuals, np.nan)
+    readings = {}
+    for k, (name, kind) in enumerate(zip(layout.names, layout.kinds, strict=True)):
+        if kind == "encoder":
+            continue
+        readings[name] = _statistics(np.degrees(errors[:, k]) if kind == "tracker-orientation" else errors[:, k])
+    trackers = {}
+    for tracker in geometry.trackers:
+        first = layout.names.index(f"{tracker.name}.x")
+        entry = {"position": _statistics(np.linalg.norm(errors[:, first:first + 3], axis=1))}
+        if tracker.kind == "pose":
+            entry["angle_deg"] = _statistics(np.degrees(np.linalg.norm(errors[:, first + 3:first + 6], axis=1)))
+        trackers[tracker.name] = entry
+    return readings, trackers
+
+
+def _limb_statistics(geometry: Geometry, data: Measurements) -> dict:
+    """Per pose tracker: limb lengths predicted at the measured poses minus the measured ones."""
+    measured_lengths = geometry.offsets + geometry.encoder_scale * data.encoders
+    limbs = {}
+    for tracker in geometry.trackers:
+        readings = data.trackers.get(tracker.name)
+        if tracker.kind != "pose" or readings is None:
+            continue
+        poses = tracker_platform_poses(tracker, readings)
+        present = ~np.isnan(poses).any(axis=1)
+        errors = np.full(measured_lengths.shape, np.nan)
+        errors[present] = leg_lengths(geometry, poses[present]) - measured_lengths[present]
+        entry = {f"l{i + 1}": _statistics(errors[:, i]) for i in range(errors.shape[1])}
+        entry["all"] = _statistics(errors)
+        limbs[tracker.name] = entry
+    return limbs
+
+
+def validate(geometry: Geometry, data: Measurements, register: bool = False, *,
+             sigma_encoder: float | None = None, sigma_sensor: float | None = None,
+             sigma_tracker: tuple[float, float] | None = None) -> ValidationResult:
+    """Check a calibrated geometry on data it was not fitted to.
+
+    Parameters
+    ----------
+    geometry : Geometry
+        The calibrated geometry.
+    data : Measurements
+        Held-out readings (columns matching ``geometry``).
+    register : bool
+        First fit the tracker frames (only them) to ``data``, see :func:`register_trackers`.
+    sigma_encoder, sigma_sensor, sigma_tracker
+        Noise for the registration fit, as for :func:`hexcal.calibrate`.
+
+    Returns
+    -------
+    ValidationResult
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry, random_poses, simulate
+    >>> g = example_geometry()
+    >>> result = validate(g, simulate(g, random_poses(g, 10, rng=1), noise_sensor=0.001, rng=1))
+    >>> result.readings["bb1"]["count"], result.readings["bb1"]["rms"] < 0.01
+    (10, True)
+    """
+    data.check_matches(geometry)
+    registration = None
+    start = geometry
+    if register:
+        registration = register_trackers(geometry, data, sigma_encoder=sigma_encoder, sigma_sensor=sigma_sensor,
+                                         sigma_tracker=sigma_tracker)
+        geometry = registration.geometry
+    fk = forward_kinematics(geometry, data.encoders, sequence=True)
+    readings, trackers = _reading_statistics(geometry, fk.poses, data, fk.converged)
+    return ValidationResult(geometry=geometry, poses=np.where(fk.converged[:, None], fk.poses, np.nan),
+                            fk_converged=fk.converged, readings=readings, trackers=trackers,
+                            limbs=_limb_statistics(geometry, data), registration=registration, start=start,
+                            labels=data.labels)
