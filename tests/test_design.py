@@ -1,0 +1,141 @@
+"""Pose design: per-pose information, feasibility, selection, and the gain over the paper's sequence."""
+
+import numpy as np
+import pytest
+
+from hexcal.analysis import analyze
+from hexcal.calibration.model import column_map, evaluate, row_sigmas
+from hexcal.calibration.schur import reduce_poses
+from hexcal.design import (
+    candidate_poses,
+    check_poses,
+    design_poses,
+    information_factors,
+    leg_condition,
+    select_poses,
+)
+from hexcal.errors import UsageError
+from hexcal.kinematics import encoder_readings, leg_jacobian
+from hexcal.rotation import rotation_matrix
+from hexcal.simulation import outside_strokes, paper_sequence, random_poses, simulate
+
+
+@pytest.fixture(scope="module")
+def pool(freehex):
+    return candidate_poses(freehex, 800, rng=5)
+
+
+@pytest.fixture(scope="module")
+def paper_worst(freehex):
+    return analyze(freehex, paper_sequence(freehex), "base,platform").worst_joint[1]
+
+
+def test_factors_sum_to_the_reduced_information(freehex, rng):
+    poses = random_poses(freehex, 30, rng=rng, position_range=20.0, angle_range=0.1)
+    information = information_factors(freehex, poses, "base,platform")
+    assert information.factors.shape == (30, 3, 36)
+    data = simulate(freehex, poses)
+    indices = freehex.layout.indices(("base", "platform"))
+    evaluation = evaluate(freehex, poses, data, column_map(freehex, indices))
+    weights = 1.0 / row_sigmas(freehex)
+    reduced = reduce_poses(evaluation.pose_jacobian * weights[:, None],
+                           evaluation.parameter_jacobian * weights[:, None]).information
+    assert np.allclose(information.information, reduced, rtol=1e-9, atol=1e-9 * np.abs(reduced).max())
+
+
+def test_factors_leave_out_the_held_frame_coordinates(freehex, rng):
+    poses = random_poses(freehex, 40, rng=rng, position_range=20.0, angle_range=0.1)
+    information = information_factors(freehex, poses, "base,platform,sensors,targets")
+    assert len(information.parameters) == 54 - 12
+    assert "limb1.base.x" not in information.parameters
+    assert information.joints["limb1.base"].size == 0 and information.joints["limb3.base"].size == 2
+    analysis = analyze(freehex, poses, "base,platform,sensors,targets")
+    covariance = np.linalg.inv(information.information)
+    kept = [analysis.parameters.index(n) for n in information.parameters]
+    assert np.allclose(np.sqrt(np.diag(covariance)), analysis.std[kept], rtol=1e-6)
+
+
+def test_check_poses_strokes_and_joint_angles(freehex, rng):
+    poses = rng.uniform(-1, 1, size=(200, 6)) * [60, 60, 60, 0.3, 0.3, 0.3]
+    check = check_poses(freehex, poses)
+    assert np.array_equal(check.outside.any(axis=1), outside_strokes(freehex, encoder_readings(freehex, poses)))
+    assert np.allclose(check.readings, encoder_readings(freehex, poses))
+    # joint angles by hand: the limb vector against base Z and platform Z
+    k = 7
+    rotation = rotation_matrix(poses[k, 3:])
+    limbs = poses[k, :3] + freehex.platform_joints @ rotation.T - freehex.base_joints
+    limbs /= np.linalg.norm(limbs, axis=1, keepdims=True)
+    assert np.allclose(check.joint_angles[k, :, 0], np.degrees(np.arccos(limbs[:, 2])))
+    assert np.allclose(check.joint_angles[k, :, 1], np.degrees(np.arccos(limbs @ rotation[:, 2])))
+    messages = check.problems(freehex, [f"p{j}" for j in range(len(poses))])
+    assert len(messages) == int(np.sum(~check.ok))
+    first = int(np.flatnonzero(check.outside.any(axis=1))[0])
+    limb = int(np.flatnonzero(check.outside[first])[0])
+    assert any(m.startswith(f"pose p{first}: limb {limb + 1} reads") and "outside its stroke [0, 60]" in m
+               for m in messages)
+
+
+def test_leg_condition_is_unit_free(freehex):
+    poses = paper_sequence(freehex, steps=3, repeats=1)
+    lengths = ("base_joints", "platform_joints", "offsets", "sensor_platform_points", "sensor_base_points")
+    metres = freehex.replace(**{name: getattr(freehex, name) / 1000 for name in lengths}, strokes=None, units="m")
+    scaled = poses.copy()
+    scaled[:, :3] /= 1000
+    assert np.allclose(leg_condition(freehex, poses), leg_condition(metres, scaled))
+    jacobian = leg_jacobian(freehex, poses[0])
+    jacobian[:, 3:] /= freehex.size
+    assert leg_condition(freehex, poses[:1])[0] == pytest.approx(np.linalg.cond(jacobian))
+
+
+def test_candidates_are_feasible_and_reachable_from_home(freehex, pool):
+    assert len(pool) > 500
+    readings = encoder_readings(freehex, pool)
+    assert not np.any(outside_strokes(freehex, readings))
+    assert np.all(leg_condition(freehex, pool) <= 100.0)
+    assert np.array_equal(pool[0], np.zeros(6))
+    assert np.ptp(readings, axis=0).min() > 50  # spread over the strokes (0-60)
+
+
+def test_exchange_improves_on_greedy(freehex, pool):
+    information = information_factors(freehex, pool, "base,platform")
+    greedy = select_poses(information, 30, "worst-joint", passes=0)
+    exchanged = select_poses(information, 30, "worst-joint")
+    assert len(set(exchanged.tolist())) == 30
+    worst = [analyze(freehex, pool[s], "base,platform").worst_joint[1] for s in (greedy, exchanged)]
+    assert worst[1] < worst[0]
+
+
+def test_design_beats_the_paper_sequence_and_keeps_to_the_strokes(freehex, paper_worst):
+    design = design_poses(freehex, 60, "base,platform", rng=1)
+    assert design.poses.shape == (60, 6)
+    assert np.allclose(design.readings, encoder_readings(freehex, design.poses))
+    assert not np.any(outside_strokes(freehex, design.readings))
+    assert np.all(check_poses(freehex, design.poses).ok)
+    ratio = paper_worst / design.analysis.worst_joint[1]
+    assert ratio >= 5  # the issue's target; measured about 90 (0.0055 mm against 0.50 mm at 1 µm)
+
+
+@pytest.mark.parametrize("criterion", ["D", "A"])
+def test_other_criteria_also_beat_the_paper_sequence(freehex, paper_worst, criterion):
+    design = design_poses(freehex, 40, "base,platform", rng=2, criterion=criterion, candidates=800)
+    assert paper_worst / design.analysis.worst_joint[1] >= 5
+
+
+def test_joint_angle_limit_is_respected(freehex):
+    design = design_poses(freehex, 20, "base", rng=3, candidates=1500, max_joint_angle=45.0)
+    assert check_poses(freehex, design.poses).joint_angles.max() <= 45.0
+    assert design.analysis.identifiable == 18
+
+
+def test_design_errors(freehex, pool):
+    information = information_factors(freehex, pool, "base,platform")
+    with pytest.raises(UsageError, match="at least 12 poses"):
+        select_poses(information, 5)
+    with pytest.raises(UsageError, match="criterion"):
+        select_poses(information, 20, "E")
+    with pytest.raises(UsageError, match="worst-joint criterion needs"):
+        select_poses(information_factors(freehex, pool, "offsets"), 20)
+    with pytest.raises(UsageError, match="feasible candidates"):
+        select_poses(information, len(pool) + 1)
+    with pytest.raises(UsageError, match="count"):
+        design_poses(freehex, 0, "base")
