@@ -1,14 +1,17 @@
 """Several sessions in one calibration, with shared or per-session tracker frames."""
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
 
 from hexcal import calibrate
 from hexcal.calibration.frames import rigid_fit
+from hexcal.cli import main
 from hexcal.errors import UsageError
 from hexcal.geometry import pack
+from hexcal.io import load_geometry, save_geometry, save_measurements
 from hexcal.rotation import rotation_matrix
 from hexcal.simulation import perturb, random_poses, simulate
 from test_trackers import assert_recovered, random_frame, with_trackers
@@ -109,3 +112,22 @@ def test_per_session_checks(large_hexapod, freehex, rng):
     sensors_only = simulate(freehex, random_poses(freehex, 10, rng=rng))
     with pytest.raises(UsageError, match="no trackers"):
         calibrate(freehex, [sensors_only, sensors_only], free="base", per_session=("tracker-frames",))
+
+
+def test_calibrate_command_per_session(large_hexapod, rng, tmp_path, capsys):
+    truth = with_trackers(large_hexapod, rng, sensors=False, kinds=("pose",))
+    data, second = two_sessions(truth, rng, count=20)
+    paths = [tmp_path / "day1.csv", tmp_path / "day2.csv"]
+    for path, session in zip(paths, data, strict=True):
+        save_measurements(session, truth, path)
+    start, output, summary = tmp_path / "start.toml", tmp_path / "out.toml", tmp_path / "summary.json"
+    save_geometry(perturb(truth, "offsets", 5.0, rng=rng), start)
+    arguments = ["calibrate", str(start), *map(str, paths), "-o", str(output), "--free", "offsets,tracker-frames",
+                 "--summary", str(summary), "--sigma-tracker", "0.01,0.01"]
+    assert main([*arguments, "--per-session", "tracker-frames"]) == 0
+    assert "mocap frame in session 2" in capsys.readouterr().out
+    frames = json.loads(summary.read_text())["session_frames"]["mocap"]
+    assert np.allclose(frames[1][:3], second.trackers[0].frame[:3], atol=1e-6)
+    assert same_frame(load_geometry(output).trackers[0].frame, truth.trackers[0].frame, tolerance=1e-5)
+    assert main([*arguments, "--per-session", "tracker-tools"]) == 2
+    assert "only tracker-frames" in capsys.readouterr().err

@@ -203,3 +203,27 @@ def test_a_point_tracker_alone_cannot_orient_the_platform_frame(large_hexapod, r
     assert result.converged
     assert len(result.parameter_names) - result.rank == 3
     assert len(result.undetermined) == 3 and result.held == ()
+
+
+def revolution_hexapod(geometry, rng):
+    """``geometry`` with encoders in revolutions (about 70 mm each) and a pose tracker for the base frame."""
+    scale = 70.0 + rng.uniform(-1.5, 1.5, 6)
+    tool = [5.0, -12.0, 820.0, 0.02, -0.01, 0.5]
+    return geometry.replace(sensor_names=(), sensor_platform_points=np.zeros((0, 3)),
+                            sensor_base_points=np.zeros((0, 3)), sensor_sigmas=None, encoder_scale=scale,
+                            strokes=geometry.strokes / scale[:, None],
+                            trackers=(Tracker("mocap", "pose", np.zeros(6), tool),))
+
+
+def test_recovery_with_scale_free(large_hexapod, rng):
+    """Encoder scales and offsets together (the strokes vary), the 48 parameters of a motion-capture job."""
+    truth = revolution_hexapod(large_hexapod, rng)
+    poses = random_poses(truth, 80, rng=rng, position_range=60.0, angle_range=np.radians(8))
+    data = simulate(truth, poses)
+    free = ("base", "platform", "offsets", "scale")
+    start = perturb(perturb(truth, free[:3], 40.0, rng=rng), "scale", 2.0, rng=rng)
+    result = calibrate(start, data, free=free)
+    assert result.converged
+    assert result.rank == len(result.parameter_names) == 48
+    assert_recovered(result.geometry, truth, free)
+    assert np.abs(result.geometry.encoder_scale - truth.encoder_scale).max() < 1e-8
