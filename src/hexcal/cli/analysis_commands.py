@@ -10,6 +10,7 @@ columns): the encoder targets to command, with the sensor readings still to be t
 from __future__ import annotations
 
 import argparse
+import logging
 
 import numpy as np
 
@@ -26,6 +27,8 @@ from . import add_sigma_arguments, positive_float, positive_int, print_table
 from .kinematics_commands import POSE_COLUMNS, _read_table
 
 __all__ = ["register", "run_analyze", "run_design", "run_plan"]
+
+logger = logging.getLogger(__name__)
 
 _FREE_HELP = (f"comma-separated parameter groups to calibrate: {', '.join(GROUPS)} "
               "(the paper's runs: base; base,platform; base,platform,sensors,targets)")
@@ -161,8 +164,8 @@ def run_analyze(args: argparse.Namespace) -> int:
     if failed.size == data.count:
         raise DataError(f"{args.data}: forward kinematics failed for every pose ({fk.describe()})")
     if failed.size:
-        print(f"warning: forward kinematics failed for {failed.size} of {data.count} poses, left out: "
-              f"{where(data, failed)}")
+        logger.warning("forward kinematics failed for %d of %d poses, left out: %s", failed.size, data.count,
+                       where(data, failed))
     kept = fk.converged
     analysis = analyze(geometry, fk.poses[kept], args.free, args.sigma_encoder, args.sigma_sensor,
                        data=data.subset(kept))

@@ -1,0 +1,158 @@
+"""``hexcal analyze``, ``design`` and ``plan`` run in-process through ``hexcal.cli.main``."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from hexcal import io
+from hexcal.cli import main
+from hexcal.kinematics import encoder_readings
+from hexcal.measurements import Measurements
+from hexcal.simulation import example_geometry, outside_strokes, paper_sequence, paper_sequence_readings, simulate
+
+POSE_COLUMNS = ["x", "y", "z", "alpha_deg", "beta_deg", "gamma_deg"]
+ENCODERS = [f"l{i}" for i in range(1, 7)]
+
+
+@pytest.fixture
+def geometry_file(tmp_path):
+    path = tmp_path / "freehex.toml"
+    io.save_geometry(example_geometry(), path)
+    return path
+
+
+@pytest.fixture
+def data_file(tmp_path):
+    geometry = example_geometry()
+    path = tmp_path / "data.csv"
+    io.save_measurements(simulate(geometry, paper_sequence(geometry), 0.001, 0.001, rng=2), geometry, path)
+    return path
+
+
+def rows_of(path):
+    with open(path, newline="") as file:
+        return list(csv.DictReader(line for line in file if not line.startswith("#")))
+
+
+def columns(rows, names):
+    return np.array([[float(row[name]) for name in names] for row in rows])
+
+
+def run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_analyze_full_set_json(tmp_path, geometry_file, data_file, capsys):
+    output = tmp_path / "analysis.json"
+    code, out, err = run(capsys, "analyze", geometry_file, data_file, "--free", "base,platform,offsets,sensors,targets",
+                         "--json", output)
+    assert (code, err) == (0, "")
+    assert out.startswith("48 of 60 identifiable")
+    assert "unidentifiable: base frame rotation about z:" in out
+    summary = json.loads(output.read_text())
+    for key in ("parameters", "identifiable", "unidentifiable", "std", "singular_values", "condition_number",
+                "observability", "count_rule", "correlations", "worst_joint_std", "failed_poses"):
+        assert key in summary
+    assert (summary["identifiable"], len(summary["parameters"]), len(summary["unidentifiable"])) == (48, 60, 12)
+    assert summary["std"]["limb1.base.x"] == 0.0  # held by the paper convention
+    assert summary["count_rule"]["holds"] and summary["failed_poses"] == []
+    assert set(summary["observability"]) == {"O1", "O2", "O3", "O4"}
+
+
+def test_analyze_leaves_out_poses_that_fk_cannot_solve(tmp_path, geometry_file, capsys):
+    geometry = example_geometry()
+    data = simulate(geometry, paper_sequence(geometry, steps=5, repeats=1))
+    encoders = data.encoders.copy()
+    encoders[3, 0] = 500.0  # no pose has these limb lengths
+    path = tmp_path / "bad.csv"
+    io.save_measurements(Measurements(encoders=encoders, sensors=data.sensors), geometry, path)
+    output = tmp_path / "a.json"
+    code, _, err = run(capsys, "analyze", geometry_file, path, "--free", "base", "--json", output)
+    assert code == 0
+    assert err.startswith("hexcal: warning: forward kinematics failed for 1 of 61 poses")
+    assert "pose 4 (line 5)" in err
+    summary = json.loads(output.read_text())
+    assert summary["failed_poses"] == ["4"] and summary["count_rule"]["n_p"] == 60
+
+
+def test_analyze_bad_input(tmp_path, geometry_file, data_file, capsys):
+    code, _, err = run(capsys, "analyze", geometry_file, data_file, "--free", "elbows")
+    assert code == 2 and err.startswith("hexcal: error: unknown parameter group 'elbows'") and err.count("\n") == 1
+    code, _, err = run(capsys, "analyze", geometry_file, data_file, "--free", "base", "--json", data_file)
+    assert code == 2 and "refusing to overwrite" in err
+
+
+def test_design_writes_commandable_poses_and_compares_with_the_paper(tmp_path, geometry_file, capsys):
+    output = tmp_path / "poses.csv"
+    code, out, err = run(capsys, "design", geometry_file, "--count", 20, "--free", "base,platform", "--seed", 3,
+                         "--candidates", 600, "-o", output)
+    assert (code, err) == (0, "")
+    assert "wrote 20 poses" in out and "paper sequence (241 poses)" in out
+    ratio = float(out.split("worst joint std is ")[1].split(" times")[0])
+    assert ratio > 5
+    rows = rows_of(output)
+    assert list(rows[0]) == ["pose", *ENCODERS, "bb1", "bb2", "bb3", *POSE_COLUMNS]
+    assert {row["bb1"] for row in rows} == {""}  # to be measured
+    geometry = example_geometry()
+    poses = columns(rows, POSE_COLUMNS)
+    poses[:, 3:] = np.radians(poses[:, 3:])
+    readings = columns(rows, ENCODERS)
+    assert np.allclose(readings, encoder_readings(geometry, poses), atol=1e-9)
+    assert not np.any(outside_strokes(geometry, readings))
+    # the design's file is a valid measurement file and a valid plan input
+    program = tmp_path / "program.csv"
+    code, out, err = run(capsys, "plan", geometry_file, "--poses", output, "-o", program)
+    assert (code, err) == (0, "")
+    assert np.allclose(columns(rows_of(program), ENCODERS), readings, atol=1e-9)
+    assert io.load_measurements(output, geometry).count == 20
+
+
+def test_design_bad_input(tmp_path, geometry_file, capsys):
+    code, _, err = run(capsys, "design", geometry_file, "--count", 5, "--free", "base,platform", "--candidates", 100,
+                       "-o", tmp_path / "p.csv")
+    assert code == 2 and "at least 12 poses" in err
+    assert not (tmp_path / "p.csv").exists()
+    code, _, err = run(capsys, "design", geometry_file, "--count", 0, "--free", "base", "-o", tmp_path / "p.csv")
+    assert code == 2 and "--count" in err
+
+
+def test_plan_paper_sequence(tmp_path, geometry_file, capsys):
+    program = tmp_path / "program.csv"
+    code, out, err = run(capsys, "plan", geometry_file, "--poses", "paper", "-o", program)
+    assert (code, err) == (0, "")
+    assert out.startswith("wrote 241 poses (paper sequence)")
+    rows = rows_of(program)
+    geometry = example_geometry()
+    assert np.allclose(columns(rows, ENCODERS), paper_sequence_readings(geometry), atol=1e-9)
+    assert rows[0]["pose"] == "1" and len(rows) == 241
+
+
+def test_plan_names_every_pose_outside_the_strokes(tmp_path, geometry_file, capsys):
+    program = tmp_path / "program.csv"
+    code, _, err = run(capsys, "plan", geometry_file, "--poses", "paper", "--step", 4, "-o", program)
+    assert code == 2 and not program.exists()
+    error = err.strip().splitlines()[-1]
+    assert error.startswith("hexcal: error: paper sequence: 72 of 241 poses cannot be commanded")
+    assert "pose row 9: limb 1 reads 62, outside its stroke [0, 60]" in error
+    assert "pose row 241: limb 6 reads -10" in error
+    assert error.count("outside its stroke") == 72
+
+
+def test_plan_pose_file_errors_name_label_and_line(tmp_path, geometry_file, capsys):
+    poses = tmp_path / "poses.csv"
+    poses.write_text("# two poses\npose,x,y,z,alpha_deg,beta_deg,gamma_deg\n"
+                     "home,0,0,0,0,0,0\nhigh,0,0,45,0,0,0\n")
+    program = tmp_path / "program.csv"
+    code, _, err = run(capsys, "plan", geometry_file, "--poses", poses, "-o", program)
+    assert code == 2 and not program.exists()
+    assert "1 of 2 poses cannot be commanded" in err and "pose high (line 4): limb 1 reads" in err
+    code, _, err = run(capsys, "plan", geometry_file, "--poses", poses, "--max-joint-angle", 20, "-o", program)
+    assert code == 2 and "pose home (line 3): limb 1 at" in err and "deg to the base normal (limit 20)" in err
+    code, _, err = run(capsys, "plan", geometry_file, "--poses", poses, "--steps", 3, "-o", program)
+    assert code == 2 and "--steps applies to --poses paper only" in err
+    code, _, err = run(capsys, "plan", geometry_file, "--poses", poses, "-o", poses)
+    assert code == 2 and "refusing to overwrite" in err
