@@ -266,7 +266,7 @@ def frame_generators(geometry: Geometry) -> tuple[tuple[str, ...], np.ndarray]:
     >>> from hexcal.simulation import example_geometry
     >>> g = example_geometry()
     >>> labels, generators = frame_generators(g)
-    >>> labels[5], float(generators[g.layout.index("limb1.base.y"), 5]) == float(g.base_joints[0, 0])
+    >>> labels[5], bool(np.isclose(generators[g.layout.index("limb1.base.y"), 5], g.base_joints[0, 0]))
     ('base frame rotation about z', True)
     """
     labels, columns = [], []

@@ -183,9 +183,10 @@ def check_poses(geometry: Geometry, poses, max_condition: float = MAX_CONDITION,
     Examples
     --------
     >>> from hexcal.simulation import example_geometry
-    >>> check = check_poses(example_geometry(), [[0, 0, 0, 0, 0, 0], [0, 0, 40.0, 0, 0, 0]])
-    >>> check.ok.tolist(), check.problems(example_geometry(), ["home", "up"])[0][:33]
-    ([True, False], 'pose up: limb 1 reads 68.5, outsi')
+    >>> g = example_geometry()
+    >>> check = check_poses(g, [[0, 0, 0, 0, 0, 0], [0, 0, 40.0, 0, 0, 0]])
+    >>> check.ok.tolist(), check.problems(g, ["home", "up"])[0][:57]
+    ([True, False], 'pose up: limb 1 reads 65.7478, outside its stroke [0, 60]')
     """
     poses = np.atleast_2d(np.asarray(poses, dtype=float))
     readings = encoder_readings(geometry, poses)
