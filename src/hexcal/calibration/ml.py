@@ -19,8 +19,11 @@ both free) are never moved along. When even a tiny parameter step fails, the pos
 re-estimated (a damped per-pose Gauss-Newton) before the next attempt.
 
 Robust losses (``huber``, ``soft_l1``, ``cauchy``) are applied by iteratively reweighted least squares
-on the residuals normalised by their sigma, with the loss scale ``f_scale`` in sigma units; the fit is
-first converged with the linear loss, so gross errors cannot drag the start away.
+on the residuals normalised by their sigma, with the loss scale ``f_scale`` in sigma units (the poses
+are re-estimated with the same robust weights). ``huber`` and ``soft_l1`` start from the start
+estimate; ``cauchy`` (redescending, not convex) from the ``huber`` solution. A linear-loss fit is not
+used as the start: gross errors drag it far away. A robust stage has converged when its parameter
+step is below a thousandth of a standard deviation.
 """
 
 from __future__ import annotations
@@ -199,7 +202,10 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
     state = SolverState(parameters=pack(start), poses=np.array(initial_poses, dtype=float))
     base_weights = np.ones((data.count, len(sigmas))) / sigmas
     lengths = _length_equivalents(start, free_indices, data)
-    stages = ["linear"] if loss == "linear" else ["linear", loss]
+    # a linear-loss fit with gross errors is dragged far off (hundreds of sigma, mm on the Free-Hex),
+    # and a robust stage started there crawls or stays in a wrong minimum; the convex losses start
+    # from the start estimate, the redescending cauchy from the huber solution
+    stages = ["huber", "cauchy"] if loss == "cauchy" else [loss]
     for stage in stages:
         weights = _iterate(start, data, free_indices, columns, base_weights, stage, f_scale, tolerance,
                            max_iterations, state, lengths, session, progress)
@@ -248,7 +254,7 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
             if not linear_regime:
                 # one damped Gauss-Newton pass on the poses alone at the new parameters: the
                 # linearised pose steps are poor while the start is far off (two evaluations)
-                poses = refine_poses(unpack(start, parameters), poses, data, base_weights * evaluation.valid,
+                poses = refine_poses(unpack(start, parameters), poses, data, weights,
                                      iterations=1, session=session)
             trial = assess(parameters, poses)
             if np.isfinite(trial[3]) and trial[3] < cost:
@@ -269,7 +275,7 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
                     break
                 # even a tiny parameter step fails: the poses are far from their best; re-estimate them
                 state.poses = refine_poses(unpack(start, state.parameters), state.poses, data,
-                                           base_weights * evaluation.valid, session=session)
+                                           weights, session=session)
                 _, evaluation, weights, cost = assess(state.parameters, state.poses)
                 residuals, pose_jacobian, parameter_jacobian = _weighted(evaluation, weights)
                 reduced = reduce_poses(pose_jacobian, parameter_jacobian, residuals)
@@ -292,6 +298,10 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
             if progress is not None:
                 progress(state.iterations, cost)
             largest_step = float(np.max(np.abs(step) * lengths, initial=0.0))
+            # IRLS converges linearly: a robust stage stops once its step is a thousandth of a
+            # standard deviation (the length tolerance could take hundreds of iterations)
+            if loss != "linear" and float(step @ reduced.information @ step) < 1e-6:
+                outcome = "floor"
         if outcome == "floor" or largest_step < tolerance or previous_cost - cost <= 1e-14 * previous_cost:
             state.status = "converged"
             state.message = (f"converged in {state.iterations} iterations ({loss} loss): largest parameter "
