@@ -401,9 +401,11 @@ def _coincident_pairs(points: np.ndarray, tolerance: float) -> list[tuple[int, i
 
 
 def _is_collinear(points: np.ndarray, tolerance: float) -> bool:
+    if len(points) < 3:  # also no mean of an empty set (a geometry with trackers only)
+        return False
     centred = points - points.mean(axis=0)
     singular = np.linalg.svd(centred, compute_uv=False)
-    return len(points) >= 3 and singular.size > 1 and singular[1] <= tolerance
+    return singular[1] <= tolerance
 
 
 def degeneracy_warnings(geometry: Geometry, relative_tolerance: float = 1e-6) -> list[str]:
