@@ -131,3 +131,14 @@ def test_calibrate_command_per_session(large_hexapod, rng, tmp_path, capsys):
     assert same_frame(load_geometry(output).trackers[0].frame, truth.trackers[0].frame, tolerance=1e-5)
     assert main([*arguments, "--per-session", "tracker-tools"]) == 2
     assert "only tracker-frames" in capsys.readouterr().err
+
+
+def test_paper_method_with_per_session_frames(large_hexapod, rng):
+    truth = with_trackers(large_hexapod, rng, sensors=False, kinds=("pose",))
+    data, second = two_sessions(truth, rng)
+    free = ("offsets", "tracker-frames")
+    start = perturb(truth, free, 5.0, rng=rng, angle_magnitude=np.radians(2))
+    result = calibrate(start, data, free=free, method="paper", per_session=("tracker-frames",))
+    assert result.converged and result.method == "paper"
+    assert same_frame(result.session_geometries[1].trackers[0].frame, second.trackers[0].frame)
+    assert np.abs(result.geometry.offsets - truth.offsets).max() < 1e-6
