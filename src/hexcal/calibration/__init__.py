@@ -11,6 +11,7 @@ result (:mod:`~hexcal.calibration.result`):
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Callable, Sequence
@@ -106,7 +107,8 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
     sigma_tracker : (float, float), optional
         Tracker noise: position (length units), orientation (radians).
     loss : {"linear", "huber", "soft_l1", "cauchy"}
-        Robust loss (``ml`` only), applied after a linear-loss fit.
+        Robust loss (``ml`` only; see :mod:`hexcal.calibration.ml`). With ``linear``, readings
+        flagged as outliers are named in the message (they bias the estimate).
     f_scale : float
         Robust loss scale in sigma units.
     frame : {"paper", "start"}
@@ -202,4 +204,17 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
                         sigmas=sigmas, weights=weights, fix=fix, method=method, status=state.status,
                         message=state.message, iterations=state.iterations, history=state.history,
                         seconds=time.perf_counter() - began, session=session, extra=extra)
+    result = _note_outliers(result, loss)
     return result if expanded is None else expanded.merge(result)
+
+
+def _note_outliers(result: CalibrationResult, loss: str) -> CalibrationResult:
+    """With the linear loss, flagged outliers bias the estimate: say so in the message and the log."""
+    if loss != "linear" or not result.outliers:
+        return result
+    first = result.outliers[0]
+    note = (f"{len(result.outliers)} reading(s) flagged as outliers (first: pose {first['pose']} "
+            f"{first['sensor']}, {first['normalized']:.3g} sigma); with the linear loss they bias the "
+            "estimate: use a robust loss (--loss huber, method ml)")
+    logger.warning(note)
+    return dataclasses.replace(result, message=f"{result.message}; warning: {note}")
