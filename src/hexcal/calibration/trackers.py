@@ -198,57 +198,58 @@ def tracker_rows(geometry: Geometry, poses: np.ndarray, data: Measurements, layo
             tracker = replace(tracker, tool=owner.tool)
         width = 7 if tracker.kind == "pose" else 3
         measured = data.trackers.get(tracker.name, np.full((count, width), np.nan))
-        missing = np.isnan(measured).any(axis=1)
-        present = ~missing
+        present = ~np.isnan(measured).any(axis=1)
         first = layout.names.index(f"{tracker.name}.x")
-        position_rows = np.arange(first, first + 3)
+        rows = np.arange(first, first + tracker.readings_per_pose)
         predicted_position, predicted_rotation = predict_tracker(tracker, poses)
-        position_residual = np.where(missing[:, None], 0.0, predicted_position - np.nan_to_num(measured[:, :3]))
-        residuals[:, position_rows] = position_residual
-        valid[:, position_rows] = present[:, None]
-        orientation_rows = position_rows + 3
+        error = predicted_position - np.where(present[:, None], measured[:, :3], 0.0)
         if tracker.kind == "pose":
-            phi = _orientation_error(predicted_rotation, measured[:, 3:], present)
-            residuals[:, orientation_rows] = phi
-            valid[:, orientation_rows] = present[:, None]
+            error = np.concatenate([error, _orientation_error(predicted_rotation, measured[:, 3:], present)], axis=1)
+        residuals[:, rows] = np.where(present[:, None], error, 0.0)
+        valid[:, rows] = present[:, None]
         if not jacobians:
             continue
-        mask = present[:, None, None].astype(float)
-        frame_position, frame_rotation = split_pose(tracker.frame)
-        frame_rates = angular_velocity_matrix(tracker.frame[3:])
-        rotated_point = rotation @ tracker.tool[:3]                         # R u, (n, 3)
-        relative = poses[:, :3] + rotated_point - frame_position           # v, (n, 3)
-        # position rows
-        block = np.zeros((count, 3, 6))
-        block[:, :, :3] = frame_rotation.T
-        block[:, :, 3:] = -frame_rotation.T @ skew(rotated_point) @ rates
-        pose_jacobian[:, position_rows] = block * mask
+        pose_block, frame_block, tool_block = _position_blocks(tracker, poses[:, :3], rotation, rates)
         if tracker.kind == "pose":
-            tool_rotation = rotation_matrix(tracker.tool[3:])
-            # J_r^{-1}(phi) R_T^T R^T: body-frame change per base-frame rotation
-            body = inverse_right_jacobian(phi) @ tool_rotation.T @ np.swapaxes(rotation, 1, 2)
-            block = np.zeros((count, 3, 6))
-            block[:, :, 3:] = body @ rates
-            pose_jacobian[:, orientation_rows] = block * mask
+            blocks = _orientation_blocks(tracker, error[:, 3:], rotation, rates)
+            pose_block, frame_block, tool_block = (np.concatenate(pair, axis=1) for pair in zip(
+                (pose_block, frame_block, tool_block), blocks, strict=True))
+        mask = present[:, None, None]
+        pose_jacobian[:, rows] = np.where(mask, pose_block, 0.0)
         if columns is None:
             continue
         start = full.index(f"{tracker.name}.frame.x")
-        frame_columns = columns[start:start + 6]
-        tool_name = "tool" if tracker.kind == "pose" else "point"
-        tool_start = full.index(f"{owner.name}.{tool_name}.x")
-        tool_columns = columns[tool_start:tool_start + tracker.tool.size]
-        block = np.zeros((count, 3, 6))
-        block[:, :, :3] = -frame_rotation.T
-        block[:, :, 3:] = frame_rotation.T @ skew(relative) @ frame_rates
-        _put(parameter_jacobian, position_rows[:, None], frame_columns, block * mask)
-        block = np.zeros((count, 3, tracker.tool.size))
-        block[:, :, :3] = frame_rotation.T @ rotation
-        if tracker.kind == "pose":
-            orientation_block = np.zeros((count, 3, 6))
-            orientation_block[:, :, 3:] = -body @ frame_rates
-            _put(parameter_jacobian, orientation_rows[:, None], frame_columns, orientation_block * mask)
-            orientation_block = np.zeros((count, 3, 6))
-            orientation_block[:, :, 3:] = (inverse_right_jacobian(phi) @ tool_rotation.T
-                                           @ angular_velocity_matrix(tracker.tool[3:]))
-            _put(parameter_jacobian, orientation_rows[:, None], tool_columns, orientation_block * mask)
-        _put(parameter_jacobian, position_rows[:, None], tool_columns, block * mask)
+        _put(parameter_jacobian, rows[:, None], columns[start:start + 6], np.where(mask, frame_block, 0.0))
+        tool_start = full.index(f"{owner.name}.{'tool' if tracker.kind == 'pose' else 'point'}.x")
+        _put(parameter_jacobian, rows[:, None], columns[tool_start:tool_start + tracker.tool.size],
+             np.where(mask, tool_block, 0.0))
+
+
+def _position_blocks(tracker: Tracker, positions: np.ndarray, rotation: np.ndarray, rates: np.ndarray):
+    """Derivatives of the position rows (n, 3, .) by pose (6), frame (6) and tool or point (6 or 3)."""
+    count = len(positions)
+    frame_position, frame_rotation = split_pose(tracker.frame)
+    rotated_point = rotation @ tracker.tool[:3]                      # R u, (n, 3)
+    relative = positions + rotated_point - frame_position           # v, (n, 3)
+    pose_block = np.zeros((count, 3, 6))
+    pose_block[:, :, :3] = frame_rotation.T
+    pose_block[:, :, 3:] = -frame_rotation.T @ skew(rotated_point) @ rates
+    frame_block = np.zeros((count, 3, 6))
+    frame_block[:, :, :3] = -frame_rotation.T
+    frame_block[:, :, 3:] = frame_rotation.T @ skew(relative) @ angular_velocity_matrix(tracker.frame[3:])
+    tool_block = np.zeros((count, 3, tracker.tool.size))
+    tool_block[:, :, :3] = frame_rotation.T @ rotation
+    return pose_block, frame_block, tool_block
+
+
+def _orientation_blocks(tracker: Tracker, phi: np.ndarray, rotation: np.ndarray, rates: np.ndarray):
+    """Derivatives of a pose tracker's orientation rows (n, 3, 6) by pose, frame and tool."""
+    count = len(phi)
+    tool_rotation = rotation_matrix(tracker.tool[3:])
+    inverse = inverse_right_jacobian(phi)
+    body = inverse @ tool_rotation.T @ np.swapaxes(rotation, 1, 2)  # J_r^{-1} R_T^T R^T
+    blocks = np.zeros((3, count, 3, 6))
+    blocks[0, :, :, 3:] = body @ rates
+    blocks[1, :, :, 3:] = -body @ angular_velocity_matrix(tracker.frame[3:])
+    blocks[2, :, :, 3:] = inverse @ tool_rotation.T @ angular_velocity_matrix(tracker.tool[3:])
+    return blocks[0], blocks[1], blocks[2]
