@@ -44,7 +44,7 @@ def test_full_set_has_rank_48_and_twelve_frame_directions(freehex, paper_poses):
                                                              for n in analysis.held]] == 0)
     translation = next(e for e in analysis.unidentifiable if e["label"] == "base frame translation along x")
     assert all(p["parameter"].endswith("base.x") for p in translation["parameters"])
-    assert analysis.verdict().startswith("48 of 60 identifiable (12 frame direction(s)")
+    assert analysis.verdict().startswith("48 of 60 identifiable (12 rigid motions of the base and platform frames")
 
 
 def test_frame_directions_are_null_directions_of_the_information(freehex, paper_poses):

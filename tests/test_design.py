@@ -139,3 +139,11 @@ def test_design_errors(freehex, pool):
         select_poses(information, len(pool) + 1)
     with pytest.raises(UsageError, match="count"):
         design_poses(freehex, 0, "base")
+
+
+def test_unknown_strokes_fall_back_to_the_default_box(freehex, caplog):
+    robot = freehex.replace(strokes=None)
+    with caplog.at_level("WARNING", logger="hexcal"):
+        pool = candidate_poses(robot, 200, rng=4)
+    assert "stroke of limb(s) 1, 2, 3, 4, 5, 6 unknown" in caplog.text
+    assert len(pool) > 150 and np.abs(pool[:, 3:]).max() <= np.radians(5.0)

@@ -180,12 +180,11 @@ class Analysis:
         frames = [e["frame"] for e in self.unidentifiable if e["frame"]]
         if frames:
             sides = sorted(set(frames), key=("base", "platform").index)
-            parts[0] += (f" ({len(frames)} frame direction(s) of the {' and '.join(sides)} frame, "
-                         "fixed by the frame convention)")
-        other = len(self.unidentifiable) - len(frames)
-        if other or self.undetermined:
-            parts.append(f"{max(other, len(self.undetermined))} direction(s) not determined by these poses "
-                         "(see unidentifiable); their std is not meaningful")
+            parts[0] += (f" ({len(frames)} rigid motions of the {' and '.join(sides)} "
+                         f"frame{'s' if len(sides) > 1 else ''}, fixed by the frame convention)")
+        if self.undetermined:
+            parts.append(f"{len(self.undetermined)} direction(s) not determined by these poses "
+                         "(see unidentifiable); the std along them is not meaningful")
         noise = _noise(self.sigmas, self.units)
         if self.worst_joint is not None:
             name, value = self.worst_joint

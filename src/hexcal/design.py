@@ -44,6 +44,7 @@ normal, and between the limb and the platform normal).
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -69,6 +70,8 @@ __all__ = [
     "leg_condition",
     "select_poses",
 ]
+
+logger = logging.getLogger(__name__)
 
 CRITERIA = ("worst-joint", "D", "A")
 #: Default bound on the scaled leg Jacobian's condition number for a feasible pose.
@@ -240,6 +243,9 @@ def candidate_poses(geometry: Geometry, count: int, rng=None, max_condition: flo
         poses, solved = _poses_from_home(geometry, readings)
         poses = poses[solved]
     else:
+        unknown = ", ".join(str(k + 1) for k in np.flatnonzero(~strokes_known(geometry)))
+        logger.warning("stroke of limb(s) %s unknown: candidate poses drawn in the default box "
+                       "(5%% of the limb length, 5 degrees)", unknown)
         poses = random_poses(geometry, count, generator)
     poses = np.vstack([np.zeros(6), poses])
     return poses[check_poses(geometry, poses, max_condition, max_joint_angle).ok]
