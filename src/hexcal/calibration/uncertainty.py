@@ -68,6 +68,10 @@ def spectrum(information: np.ndarray, tolerance: float = RANK_TOLERANCE) -> Spec
     values, vectors = values[::-1], vectors[:, ::-1]
     largest = max(float(values[0]), 0.0) if values.size else 0.0
     rank = int(np.sum(values > tolerance * largest)) if largest > 0 else 0
+    # a parameter no reading depends on (e.g. the points of a sensor without readings) has an exactly
+    # zero row and column: its component in every kept eigenvector is zero, and the rounding noise
+    # eigh leaves there, divided by the floored scale, gave steps of kilometres
+    vectors[diagonal < floor, :rank] = 0.0
     return Spectrum(scale=scale, values=values, vectors=vectors, rank=rank)
 
 
