@@ -54,7 +54,7 @@ from .geometry import LENGTH_UNITS, LIMBS, Geometry, pack, parse_groups
 from .measurements import Measurements
 from .simulation import simulate
 
-__all__ = ["Analysis", "analyze", "frame_generators", "joint_std"]
+__all__ = ["Analysis", "analyze", "frame_generators", "joint_columns", "joint_std"]
 
 #: A rigid-motion generator counts as unidentifiable when at most this fraction of it (scaled
 #: coordinates) lies outside the numerical null space.
@@ -317,6 +317,33 @@ def _label_null_space(geometry: Geometry, free_indices: np.ndarray, rank_spectru
     return entries
 
 
+def joint_columns(names, groups) -> dict[str, np.ndarray]:
+    """Per free joint (``limb3.base``, ``limb3.platform``), the positions of its coordinates in ``names``.
+
+    Parameters
+    ----------
+    names : sequence of str
+        Parameter names; a coordinate that is not among them (e.g. held by a frame convention) is
+        left out of its joint.
+    groups : sequence of str
+        Free groups; joints of ``base`` and ``platform`` are listed.
+
+    Examples
+    --------
+    >>> joint_columns(["limb1.base.y", "limb1.base.z", "limb2.base.x"], ["base"])["limb1.base"]
+    array([0, 1])
+    """
+    names = list(names)
+    columns = {}
+    for side in ("base", "platform"):
+        if side in groups:
+            for limb in range(1, LIMBS + 1):
+                coordinates = (f"limb{limb}.{side}.{a}" for a in _AXES)
+                columns[f"limb{limb}.{side}"] = np.array([names.index(n) for n in coordinates if n in names],
+                                                         dtype=int)
+    return columns
+
+
 def joint_std(names, covariance: np.ndarray, groups) -> dict[str, float]:
     """``sqrt(trace)`` of each free joint's 3 x 3 position covariance, ``{"limb3.base": sigma}``.
 
@@ -328,15 +355,8 @@ def joint_std(names, covariance: np.ndarray, groups) -> dict[str, float]:
     groups : sequence of str
         Free groups; joints of ``base`` and ``platform`` are reported.
     """
-    names = list(names)
-    joints = {}
-    for side in ("base", "platform"):
-        if side not in groups:
-            continue
-        for limb in range(1, LIMBS + 1):
-            index = [names.index(f"limb{limb}.{side}.{a}") for a in _AXES]
-            joints[f"limb{limb}.{side}"] = float(np.sqrt(max(np.trace(covariance[np.ix_(index, index)]), 0.0)))
-    return joints
+    variances = np.clip(np.diag(covariance), 0.0, None)
+    return {joint: float(np.sqrt(variances[index].sum())) for joint, index in joint_columns(names, groups).items()}
 
 
 def _readings(geometry: Geometry, poses: np.ndarray, data: Measurements | None) -> Measurements:

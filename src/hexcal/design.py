@@ -50,7 +50,7 @@ from dataclasses import dataclass
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from .analysis import Analysis, analyze
+from .analysis import Analysis, analyze, joint_columns
 from .calibration.frames import FrameFix, apply_convention, free_frames
 from .calibration.model import column_map, evaluate, row_sigmas
 from .errors import UsageError
@@ -304,13 +304,7 @@ def information_factors(geometry: Geometry, poses, free, sigma_encoder: float | 
     complement = left[:, :, 6:]  # Q_k: orthogonal to the pose directions
     factors = np.swapaxes(complement, 1, 2) @ parameter_jacobian
     names = tuple(layout.names[k] for k in kept)
-    joints = {}
-    for side in ("base", "platform"):
-        if side in groups:
-            for limb in range(1, LIMBS + 1):
-                columns = [names.index(n) for n in (f"limb{limb}.{side}.{a}" for a in "xyz") if n in names]
-                joints[f"limb{limb}.{side}"] = np.array(columns, dtype=int)
-    return InformationFactors(factors=factors, parameters=names, joints=joints)
+    return InformationFactors(factors=factors, parameters=names, joints=joint_columns(names, groups))
 
 
 def _with_each(covariance: np.ndarray, factors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
