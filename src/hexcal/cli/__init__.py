@@ -49,6 +49,7 @@ COMMAND_MODULES = [
     "hexcal.cli.calibrate_command",
     "hexcal.cli.analysis_commands",
     "hexcal.cli.validate_command",
+    "hexcal.cli.reproduce_command",
 ]
 
 # Also a negative number in exponent notation, inf and nan: argparse's default pattern misses

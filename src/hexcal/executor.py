@@ -1,0 +1,181 @@
+"""Where the studies run: in this process, on a local process pool, or on a Dask cluster.
+
+Every study (:mod:`hexcal.reproduce`) is a list of independent tasks, each a pure module-level
+function of one picklable argument that carries its own seed (a child of
+:class:`numpy.random.SeedSequence`, see :func:`task_seeds`). So the results do not depend on which
+executor runs the tasks or in which order they finish: :func:`run_tasks` returns them in task order.
+
+:func:`make_executor` gives a :class:`concurrent.futures.Executor`:
+
+* ``workers=1``: :class:`InlineExecutor`, every task runs in the calling process when submitted
+  (no pool, easiest to debug and profile);
+* otherwise a :class:`~concurrent.futures.ProcessPoolExecutor` with ``workers`` processes (default:
+  every core this process may use);
+* ``scheduler="tcp://host:8786"``: a Dask distributed cluster, through ``Client(address).get_executor()``
+  (the optional extra ``hexcal[dask]``), so that a sweep that outgrows one machine runs through the same
+  code path.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import Executor, Future, ProcessPoolExecutor, as_completed
+
+import numpy as np
+
+from .errors import UsageError
+
+__all__ = ["InlineExecutor", "make_executor", "run_tasks", "task_seeds"]
+
+
+class InlineExecutor(Executor):
+    """An executor that runs each task in the calling process as soon as it is submitted.
+
+    Examples
+    --------
+    >>> with InlineExecutor() as executor:
+    ...     executor.submit(pow, 2, 10).result()
+    1024
+    """
+
+    def submit(self, fn, /, *args, **kwargs) -> Future:
+        future: Future = Future()
+        try:
+            future.set_result(fn(*args, **kwargs))
+        except BaseException as error:  # delivered by future.result(), as a pool would
+            future.set_exception(error)
+        return future
+
+
+class _DaskExecutor(Executor):
+    """A Dask client's executor that also closes the client on shutdown."""
+
+    def __init__(self, client):
+        self._client = client
+        self._executor = client.get_executor()
+
+    def submit(self, fn, /, *args, **kwargs) -> Future:
+        return self._executor.submit(fn, *args, **kwargs)
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        self._executor.shutdown(wait=wait)
+        self._client.close()
+
+
+def available_cores() -> int:
+    """Cores this process may run on (its CPU affinity where the platform tells it)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+def _dask_executor(address: str) -> Executor:
+    try:
+        from distributed import Client
+    except ImportError:
+        raise UsageError("--scheduler needs Dask distributed: pip install 'hexcal[dask]'") from None
+    try:
+        client = Client(address, timeout=30)
+    except (OSError, TimeoutError, ValueError) as error:
+        raise UsageError(f"cannot connect to the Dask scheduler at {address}: {error}") from None
+    return _DaskExecutor(client)
+
+
+def make_executor(workers: int | None = None, scheduler: str | None = None) -> Executor:
+    """The executor for a study.
+
+    Parameters
+    ----------
+    workers : int, optional
+        Local worker processes; default every available core; 1 runs the tasks in this process.
+    scheduler : str, optional
+        A Dask distributed scheduler address (``tcp://host:8786``); the tasks then run on its workers,
+        which need hexcal installed. Exclusive with ``workers``.
+
+    Returns
+    -------
+    concurrent.futures.Executor
+        Use it as a context manager (``with make_executor() as executor:``) so it is shut down.
+
+    Raises
+    ------
+    UsageError
+        For both arguments given, ``workers < 1``, Dask missing or the scheduler unreachable.
+
+    Examples
+    --------
+    >>> with make_executor(workers=1) as executor:
+    ...     type(executor).__name__
+    'InlineExecutor'
+    """
+    if scheduler is not None:
+        if workers is not None:
+            raise UsageError("give either workers (a local process pool) or a Dask scheduler, not both")
+        return _dask_executor(scheduler)
+    if workers is not None and (isinstance(workers, bool) or int(workers) != workers or workers < 1):
+        raise UsageError(f"workers: expected an integer >= 1, got {workers!r}")
+    count = available_cores() if workers is None else int(workers)
+    return InlineExecutor() if count == 1 else ProcessPoolExecutor(max_workers=count)
+
+
+def task_seeds(seed: int | np.random.SeedSequence, count: int) -> list[np.random.SeedSequence]:
+    """``count`` independent seeds, one per task, the same for the same ``seed`` on every executor.
+
+    Examples
+    --------
+    >>> [np.random.default_rng(s).integers(100) for s in task_seeds(7, 2)] == \\
+    ...     [np.random.default_rng(s).integers(100) for s in task_seeds(7, 2)]
+    True
+    """
+    parent = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
+    # spawn() advances the parent's counter: spawn from a copy so a SeedSequence gives the same children twice
+    return np.random.SeedSequence(parent.entropy, spawn_key=parent.spawn_key).spawn(count)
+
+
+def _progress_bar(total: int, description: str | None):
+    """A tqdm bar on stderr when tqdm is installed and stderr is a terminal, else None."""
+    if description is None or not sys.stderr.isatty():
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return None
+    return tqdm(total=total, desc=description, unit="task", leave=False, file=sys.stderr)
+
+
+def run_tasks(function: Callable, tasks: Iterable, executor: Executor, description: str | None = None) -> list:
+    """Run ``function(task)`` for every task on ``executor``; the results in task order.
+
+    Parameters
+    ----------
+    function : callable
+        A module-level (picklable) function of one argument.
+    tasks : iterable
+        Its arguments, each picklable.
+    executor : concurrent.futures.Executor
+    description : str, optional
+        Label of a progress bar (shown on a terminal, when tqdm is installed); None: no bar.
+
+    Returns
+    -------
+    list
+        ``[function(task) for task in tasks]``. The first task error is raised once all are submitted.
+
+    Examples
+    --------
+    >>> run_tasks(abs, [-1, 2, -3], InlineExecutor())
+    [1, 2, 3]
+    """
+    futures: Sequence[Future] = [executor.submit(function, task) for task in tasks]
+    bar = _progress_bar(len(futures), description)
+    try:
+        for future in as_completed(futures):
+            future.result()  # fail fast on the first error
+            if bar is not None:
+                bar.update()
+    finally:
+        if bar is not None:
+            bar.close()
+    return [future.result() for future in futures]

@@ -1,0 +1,75 @@
+"""Self-contained HTML: one page, inline CSS, images embedded as ``data:`` URIs, no script, no link.
+
+Building blocks only (:func:`page`, :func:`section`, :func:`table`, :func:`image`, :func:`paragraph`);
+:mod:`hexcal.report` assembles the calibration and reproduction pages from them.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import math
+from collections.abc import Iterable, Sequence
+
+__all__ = ["cell", "image", "page", "paragraph", "section", "table"]
+
+_CSS = """
+body { font-family: system-ui, sans-serif; margin: 2em auto; max-width: 1200px; padding: 0 1em; color: #212529; }
+h1 { font-size: 1.6em; } h2 { font-size: 1.25em; margin-top: 2em; border-bottom: 1px solid #dee2e6; }
+table { border-collapse: collapse; margin: 0.8em 0; font-size: 0.9em; }
+th, td { border: 1px solid #dee2e6; padding: 0.25em 0.6em; text-align: right; }
+th { background: #f1f3f5; } td:first-child, th:first-child { text-align: left; }
+figure { margin: 1em 0; } figure img { max-width: 100%; height: auto; }
+figcaption { font-size: 0.9em; color: #495057; }
+.bad { color: #c92a2a; font-weight: bold; } .good { color: #2b8a3e; font-weight: bold; }
+code { background: #f1f3f5; padding: 0 0.2em; }
+"""
+
+
+def cell(value) -> str:
+    """A table cell's text: floats to 4 significant digits, NaN empty, booleans yes/no (escaped)."""
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, float):
+        return "" if math.isnan(value) else f"{value:.4g}"
+    return html.escape(str(value))
+
+
+def table(headers: Sequence[str], rows: Iterable[Sequence]) -> str:
+    """An HTML table; cells formatted by :func:`cell`.
+
+    Examples
+    --------
+    >>> table(["a"], [[1.23456]])
+    '<table><tr><th>a</th></tr>\\n<tr><td>1.235</td></tr></table>'
+    """
+    head = "<tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in headers) + "</tr>"
+    body = ["<tr>" + "".join(f"<td>{cell(v)}</td>" for v in row) + "</tr>" for row in rows]
+    return "<table>" + "\n".join([head, *body]) + "</table>"
+
+
+def image(png: bytes, caption: str) -> str:
+    """A figure with the PNG embedded as a base64 ``data:`` URI and its caption (also the alt text)."""
+    data = base64.b64encode(png).decode("ascii")
+    text = html.escape(caption)
+    return (f'<figure><img src="data:image/png;base64,{data}" alt="{text}">'
+            f"<figcaption>{text}</figcaption></figure>")
+
+
+def paragraph(text: str, css_class: str | None = None) -> str:
+    """A paragraph of escaped text."""
+    attribute = f' class="{css_class}"' if css_class else ""
+    return f"<p{attribute}>{html.escape(text)}</p>"
+
+
+def section(title: str, *parts: str) -> str:
+    """A titled section of already-built HTML parts."""
+    return f"<section><h2>{html.escape(title)}</h2>\n" + "\n".join(parts) + "\n</section>"
+
+
+def page(title: str, sections: Sequence[str], subtitle: str = "") -> str:
+    """A complete HTML document of ``sections`` (no external resource)."""
+    lead = paragraph(subtitle) if subtitle else ""
+    return ("<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
+            f"<title>{html.escape(title)}</title>\n<style>{_CSS}</style>\n</head>\n<body>\n"
+            f"<h1>{html.escape(title)}</h1>\n{lead}\n" + "\n".join(sections) + "\n</body>\n</html>\n")
