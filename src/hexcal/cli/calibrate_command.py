@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 import numpy as np
@@ -144,9 +145,26 @@ def _write_residuals(path: str, result) -> None:
     io.write_text_atomic(path, "\n".join(lines) + "\n")
 
 
+def _check_writable(outputs) -> None:
+    """Refuse, before calibrating, an output that names a directory or lies in a missing one.
+
+    The outputs are written one after the other: a late failure would leave some written and not
+    the others.
+    """
+    for output in outputs:
+        if output is None:
+            continue
+        if os.path.isdir(output):
+            raise UsageError(f"{output}: cannot write: is a directory")
+        directory = os.path.dirname(os.path.abspath(output))
+        if not os.path.isdir(directory):
+            raise UsageError(f"{output}: cannot write: directory {directory} does not exist")
+
+
 def run_calibrate(args: argparse.Namespace) -> int:
     outputs = [args.output, args.summary, args.report, args.residuals]
     io.check_outputs(outputs, [args.geometry, *args.data])
+    _check_writable(outputs)
     named = [o for o in outputs if o]
     if len(set(named)) != len(named):
         raise UsageError("the output files must all be different")
