@@ -12,7 +12,7 @@ encoder and sensor reading; start: the paper's Table 2 estimate. Measured, each 
   the FK residuals (parameters -> batched forward kinematics of every pose -> sensor residuals);
 * ``ml`` with 36 parameters on 241, 2,410 and 24,100 poses (the sequence repeated, fresh noise).
 
-``--profile`` adds the ``cProfile`` top entries of one ``ml`` run at 241 and at 24,100 poses.
+``--profile`` adds the ``cProfile`` top entries (CPU time) of one ``ml`` run at 241 and at 24,100 poses.
 """
 
 from __future__ import annotations
@@ -84,7 +84,7 @@ def paper_available() -> str | None:
 
 
 def profile(function, lines: int = 18) -> str:
-    profiler = cProfile.Profile()
+    profiler = cProfile.Profile(time.process_time)  # CPU time: less disturbed by other work
     profiler.enable()
     function()
     profiler.disable()
