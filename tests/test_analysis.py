@@ -9,7 +9,7 @@ from hexcal.calibration.frames import FrameFix, apply_convention, free_frames
 from hexcal.calibration.model import column_map, evaluate, row_sigmas
 from hexcal.calibration.schur import reduce_poses
 from hexcal.design import information_factors
-from hexcal.geometry import pack, unpack
+from hexcal.geometry import Tracker, pack, unpack
 from hexcal.simulation import paper_sequence, random_poses, simulate
 
 FULL = "base,platform,offsets,sensors,targets"
@@ -71,6 +71,19 @@ def test_frame_generators_are_rigid_motions(freehex):
     moved = {layout.names[k] for k in np.flatnonzero(translation)}
     assert moved == {f"limb{i}.platform.y" for i in range(1, 7)} | {f"{s}.platform.y" for s in freehex.sensor_names}
     assert np.allclose(translation[translation != 0], 1.0)
+
+
+def test_tracker_frames_and_tools_are_labelled_as_rigid_motions(large_hexapod):
+    """A pose tracker whose angles lie outside the principal Euler branch (alpha beyond 90 degrees)."""
+    tracker = Tracker("mocap", "pose", frame=[-160.0, -100.0, 120.0, 2.6, -0.4, 0.5],
+                      tool=[-4.0, -68.0, 47.0, -2.4, -0.7, 0.1])
+    robot = large_hexapod.replace(trackers=(tracker,), sensor_names=(), sensor_platform_points=np.zeros((0, 3)),
+                                  sensor_base_points=np.zeros((0, 3)), sensor_sigmas=None)
+    poses = random_poses(robot, 60, rng=3)
+    analysis = analyze(robot, poses, "base,platform,offsets,tracker-frames,tracker-tools")
+    assert (analysis.identifiable, len(analysis.parameters)) == (42, 54)
+    assert {entry["label"] for entry in analysis.unidentifiable} == FRAME_LABELS
+    assert "tracker orientations 0.01 deg" in analysis.verdict()
 
 
 def test_base_and_platform_are_identifiable(freehex, paper_poses):

@@ -95,7 +95,10 @@ class Analysis:
     readings_per_pose : int
         Sensor and tracker equations per pose ``n_r`` (beside the six encoders).
     sigmas : dict of str to float
-        The noise assumed per equation (``l1`` .. ``l6``, sensor names), length units.
+        The noise assumed per equation (``l1`` .. ``l6``, sensor names, tracker components), length
+        units (radians for tracker orientations).
+    row_kinds : tuple of str
+        ``"encoder"``, ``"sensor"``, ``"tracker-position"``, ``"tracker-orientation"`` per equation.
     units : str
     joints : dict of str to float
         Per free joint (``limb3.base``, ``limb3.platform``): ``sqrt(trace)`` of its 3 x 3 position
@@ -113,6 +116,7 @@ class Analysis:
     poses: int
     readings_per_pose: int
     sigmas: dict
+    row_kinds: tuple[str, ...]
     units: str
     joints: dict
 
@@ -185,7 +189,7 @@ class Analysis:
         if self.undetermined:
             parts.append(f"{len(self.undetermined)} direction(s) not determined by these poses "
                          "(see unidentifiable); the std along them is not meaningful")
-        noise = _noise(self.sigmas, self.units)
+        noise = _noise(self.sigmas, self.row_kinds, self.units)
         if self.worst_joint is not None:
             name, value = self.worst_joint
             parts.append(f"worst joint {name} ±{value:.2g} {self.units} at {noise} noise")
@@ -229,18 +233,25 @@ class Analysis:
         }
 
 
-def _noise(sigmas: dict, units: str) -> str:
-    """``'1 µm'`` when all equations share one sigma, else ``'encoders 1 µm, sensors 2 µm'``."""
-    def show(value: float) -> str:
+_KIND_NAMES = {"encoder": "encoders", "sensor": "sensors", "tracker-position": "tracker positions",
+               "tracker-orientation": "tracker orientations"}
+
+
+def _noise(sigmas: dict, kinds: tuple[str, ...], units: str) -> str:
+    """``'1 µm'`` when every equation has that sigma, else ``'encoders 1 µm, sensors 2 µm, ...'``."""
+    def show(value: float, kind: str) -> str:
+        if kind == "tracker-orientation":
+            return f"{np.degrees(value):.3g} deg"
         millimetres = value * LENGTH_UNITS[units]
         return f"{millimetres * 1000:.3g} µm" if millimetres < 1 else f"{millimetres:.3g} mm"
 
-    encoder = {sigmas[f"l{i}"] for i in range(1, LIMBS + 1)}
-    others = {v for k, v in sigmas.items() if not (k.startswith("l") and k[1:].isdigit())}
-    if len(encoder | others) == 1:
-        return show(next(iter(encoder)))
-    return (f"encoders {'/'.join(show(v) for v in sorted(encoder))}, "
-            f"sensors {'/'.join(show(v) for v in sorted(others))}")
+    by_kind: dict[str, set] = {}
+    for value, kind in zip(sigmas.values(), kinds, strict=True):
+        by_kind.setdefault(kind, set()).add(value)
+    if len(set().union(*by_kind.values())) == 1 and "tracker-orientation" not in by_kind:
+        return show(next(iter(sigmas.values())), "encoder")
+    return ", ".join(f"{_KIND_NAMES[kind]} {'/'.join(show(v, kind) for v in sorted(values))}"
+                     for kind, values in by_kind.items())
 
 
 def frame_generators(geometry: Geometry) -> tuple[tuple[str, ...], np.ndarray]:
@@ -268,6 +279,8 @@ def frame_generators(geometry: Geometry) -> tuple[tuple[str, ...], np.ndarray]:
     >>> labels[5], bool(np.isclose(generators[g.layout.index("limb1.base.y"), 5], g.base_joints[0, 0]))
     ('base frame rotation about z', True)
     """
+    reference = pack(geometry)
+    triples = [k + np.arange(3) for k, name in enumerate(geometry.layout.names) if name.endswith(".alpha")]
     labels, columns = [], []
     for side, move in (("base", apply_base_transform), ("platform", apply_platform_transform)):
         for axis in range(6):
@@ -276,12 +289,31 @@ def frame_generators(geometry: Geometry) -> tuple[tuple[str, ...], np.ndarray]:
             step = 1e-6 * (geometry.size if axis < 3 else 1.0)
             delta = np.zeros(6)
             delta[axis] = step
-            plus, _ = move(geometry, None, delta)
-            minus, _ = move(geometry, None, -delta)
-            columns.append((pack(plus) - pack(minus)) / (2 * step))
+            plus, minus = (_nearest_angles(pack(move(geometry, None, d)[0]), reference, triples)
+                           for d in (delta, -delta))
+            columns.append((plus - minus) / (2 * step))
     generators = np.stack(columns, axis=1)
     generators[np.abs(generators) < 1e-9 * np.abs(generators).max()] = 0.0
     return tuple(labels), generators
+
+
+def _nearest_angles(values: np.ndarray, reference: np.ndarray, triples) -> np.ndarray:
+    """``values`` with each Euler triple replaced by its equivalent nearest to ``reference``.
+
+    ``(alpha, beta, gamma)`` and ``(pi - alpha, beta + pi, gamma + pi)`` give the same rotation (and
+    each angle is defined modulo 2 pi); a re-expressed tracker frame comes back in the principal
+    branch, which need not be the one the geometry uses.
+    """
+    def wrapped(angles):
+        return (angles + np.pi) % (2 * np.pi) - np.pi
+
+    values = values.copy()
+    for index in triples:
+        alpha, beta, gamma = values[index]
+        options = [wrapped(values[index] - reference[index]),
+                   wrapped(np.array([np.pi - alpha, beta + np.pi, gamma + np.pi]) - reference[index])]
+        values[index] = reference[index] + min(options, key=lambda change: float(np.abs(change).sum()))
+    return values
 
 
 def _label_null_space(geometry: Geometry, free_indices: np.ndarray, rank_spectrum: Spectrum) -> list[dict]:
@@ -430,5 +462,6 @@ def analyze(geometry: Geometry, poses, free, sigma_encoder: float | None = None,
         singular_values=np.sqrt(np.clip(rank_spectrum.values, 0.0, None)),
         covariance=fixed.covariance, held=fixed.held, frame=fixed.frame, poses=len(poses),
         readings_per_pose=len(rows) - LIMBS,
-        sigmas={n: float(s) for n, s in zip(rows.names, sigmas, strict=True)}, units=geometry.units,
+        sigmas={n: float(s) for n, s in zip(rows.names, sigmas, strict=True)}, row_kinds=rows.kinds,
+        units=geometry.units,
         joints=joint_std(names, fixed.covariance, groups))
