@@ -1,6 +1,8 @@
 """hexcal: calibration of Gough-Stewart hexapods from encoder and distance-sensor readings."""
 
+from .analysis import Analysis, analyze
 from .calibration import CalibrationResult, calibrate
+from .design import Design, design_poses
 from .diagnostics import diagnose
 from .errors import DataError, GeometryError, HexcalError, UsageError
 from .geometry import GROUPS, Geometry, Tracker, degeneracy_warnings, pack, parameter_layout, unpack
@@ -32,8 +34,10 @@ __version__ = "0.1.0"
 
 __all__ = [
     "GROUPS",
+    "Analysis",
     "CalibrationResult",
     "DataError",
+    "Design",
     "FKResult",
     "FKStatus",
     "Geometry",
@@ -42,9 +46,11 @@ __all__ = [
     "Measurements",
     "Tracker",
     "UsageError",
+    "analyze",
     "calibrate",
     "check_outputs",
     "degeneracy_warnings",
+    "design_poses",
     "diagnose",
     "encoder_readings",
     "forward_kinematics",
