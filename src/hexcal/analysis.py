@@ -193,8 +193,10 @@ class Analysis:
         if self.worst_joint is not None:
             name, value = self.worst_joint
             parts.append(f"worst joint {name} ±{value:.2g} {self.units} at {noise} noise")
-        std = self.std_by_name()
-        known = {n: v for n, v in std.items() if v > 0}
+        # compare like with like: lengths (the joints, offsets, sensor points), unless there are none
+        known = {n: v for n, v in self.std_by_name().items() if v > 0}
+        lengths = {n: v for n, v in known.items() if n.rsplit(".", 1)[-1] in (*_AXES, "offset")}
+        known = lengths or known
         if known:
             name = max(known, key=known.get)
             unit = "deg" if name.rsplit(".", 1)[-1] in ("alpha", "beta", "gamma") else self.units
