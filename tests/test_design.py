@@ -147,3 +147,23 @@ def test_unknown_strokes_fall_back_to_the_default_box(freehex, caplog):
         pool = candidate_poses(robot, 200, rng=4)
     assert "stroke of limb(s) 1, 2, 3, 4, 5, 6 unknown" in caplog.text
     assert len(pool) > 150 and np.abs(pool[:, 3:]).max() <= np.radians(5.0)
+
+
+def test_designed_poses_calibrate_better_in_practice(freehex, freehex_start):
+    """Realised, not only predicted: the joint errors of noisy calibrations, designed poses vs the paper's."""
+    from hexcal.calibration import calibrate
+    from hexcal.geometry import pack
+
+    rng = np.random.default_rng(8)
+    designed = design_poses(freehex, 60, "base,platform", rng=1, candidates=1000).poses
+    indices = freehex.layout.indices(["base", "platform"])
+    worst = []
+    for poses, start in ((paper_sequence(freehex), freehex), (designed, freehex_start)):
+        errors = []
+        for _ in range(15):
+            result = calibrate(start, simulate(freehex, poses, 0.001, 0.001, rng), free="base,platform")
+            assert result.converged
+            errors.append(pack(result.geometry)[indices] - pack(freehex)[indices])
+        joint_variance = np.mean(np.square(errors), axis=0).reshape(12, 3).sum(axis=1)
+        worst.append(np.sqrt(joint_variance.max()))
+    assert worst[0] / worst[1] >= 5  # measured 55 (0.41 mm against 0.0075 mm)
