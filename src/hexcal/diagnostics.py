@@ -47,7 +47,7 @@ def where(data: Measurements, rows) -> str:
 
 
 def diagnose(geometry: Geometry, data: Measurements) -> list[Finding]:
-    """Degenerate geometry, duplicate poses, readings outside the strokes, impossible distances.
+    """Degenerate geometry, duplicate poses, readings outside the strokes, impossible or infinite readings.
 
     Parameters
     ----------
@@ -104,6 +104,15 @@ def _impossible_distances(geometry: Geometry, data: Measurements) -> list[Findin
         if rows.size:
             findings.append(Finding("error", f"{where(data, rows)}: sensor {name} reads {readings[rows[0]]:.6g}; "
                                              "a distance must be positive"))
+        rows = np.flatnonzero(np.isinf(readings))
+        if rows.size:
+            findings.append(Finding("error", f"{where(data, rows)}: sensor {name} reads {readings[rows[0]]}; "
+                                             "a reading must be finite (nan for a missing one)"))
         if np.all(np.isnan(readings)) and data.count:
             findings.append(Finding("warning", f"{data.source or 'data'}: sensor {name} has no readings"))
+    for name, values in data.trackers.items():
+        rows = np.flatnonzero(np.isinf(values).any(axis=1))
+        if rows.size:
+            findings.append(Finding("error", f"{where(data, rows)}: tracker {name} reading is not finite "
+                                             "(nan for a missing one)"))
     return findings
