@@ -1,0 +1,445 @@
+"""The paper's calibration method (Russo & Dong, Section 3, Fig. 3): FK poses, then least squares.
+
+Each iteration of Fig. 3:
+
+1. forward kinematics (Fig. 2) of every pose from its encoder readings with the current parameters
+   ``p``, warm-started from the previous iteration's poses;
+2. the predicted readings ``rho_jk`` (Eq. 3.1) and the errors ``e_jk = r_jk - rho_jk`` (Eq. 3.2);
+3. the calibration matrix ``C = d rho / d p`` (Eqs. 3.3-3.16);
+4. the correction ``dp = C^+ e`` (least squares, pseudo-inverse), ``p <- p + dp``;
+
+until the largest ``|dp|`` is below the tolerance (1e-6 mm in the paper). The encoders are treated as
+exact: only the sensor (and tracker) rows are fitted, at the poses that FK gives.
+
+The calibration matrix by implicit differentiation
+--------------------------------------------------
+At pose ``k`` the limb equations ``g(q, p) = |h + R m_i - f_i| - o_i - scale_i l_i = 0`` define the
+FK pose ``q(p)`` and the sensor rows are ``h(q, p) = rho - r``. Differentiating ``g(q(p), p) = 0``
+gives ``dq/dp = -S^{-1} dg/dp`` with ``S = dg/dq`` the leg Jacobian (Eq. 2.4), hence
+
+    C_k = dh/dp = dh/dp|_q - B_k S_k^{-1} dg/dp|_q                      (true Eqs. 3.11, 3.15)
+
+with ``B_k = dh/dq`` the sensor Jacobian (Eq. 3.4). Every term is a row block of
+:func:`hexcal.calibration.model.evaluate` (limb rows 0..5, then sensor and tracker rows), so C is
+exact for every parameter group (offsets, encoder scales, trackers too) and batched over poses.
+
+The paper's printed C (:func:`published_calibration_matrix`) has the same structure,
+``C_jk = [B_jk S_jk^{-1} M_k, N_jk]``, with ``M_k = -dg/dp`` (Eq. 3.10: right) but ``S_jk`` of
+Eq. 3.8 taking the rotational columns about the sensor point (``m_i - s_j``) while ``B_jk`` (Eq. 3.4)
+takes them about ``H``, and ``N_jk`` (Eq. 3.6) with the sign of ``-d rho / d(t_j, s_j)``. Both
+differ from the derivative; the solver uses the true one (see the tests, which show the difference
+against finite differences through FK).
+
+The one deviation from the paper: step-length control
+-----------------------------------------------------
+The paper takes the full Gauss-Newton step every time. From the paper's own start (Table 2) that
+diverges or lands in a wrong local minimum for 36 parameters and more: the first steps move joints by
+hundreds of millimetres along directions the 241-pose sequence barely sees. So the direction stays
+the paper's, only its length is controlled: the correction is scaled so that no parameter moves by
+more than ``_LONGEST_STEP`` times the robot's size in one iteration, and then halved (up to
+``_HALVINGS`` times, a simple backtracking line search) while the cost grows, becomes non-finite, or
+FK fails for many more poses (a tenth of them). A pose whose FK fails (singular, unreachable,
+iteration limit) is left out of that iteration. Steps are minimum-norm (the pseudo-inverse, taken in
+the eigenbasis of the scaled ``C^T C``), so directions the data cannot see are never moved.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import UsageError
+from ..geometry import LIMBS, Geometry, degeneracy_warnings, pack, unpack
+from ..kinematics import FKResult, forward_kinematics, point_distances
+from ..measurements import Measurements
+from ..rotation import rotation_derivatives
+from .ml import SolverState, _length_equivalents
+from .model import Evaluation, column_map, evaluate
+from .uncertainty import Spectrum, covariance, spectrum
+
+__all__ = ["JACOBIANS", "calibration_matrix", "published_calibration_matrix", "solve_paper"]
+
+logger = logging.getLogger("hexcal")
+
+#: ``"implicit"``: the true derivative through FK; ``"published"``: Eqs. 3.4-3.11 as printed.
+JACOBIANS = ("implicit", "published")
+
+#: Groups that the published calibration matrix (Eqs. 3.11-3.16) has columns for.
+PUBLISHED_GROUPS = ("base", "platform", "sensors", "targets")
+
+#: No parameter moves by more than this fraction of the robot's size in one iteration.
+_LONGEST_STEP = 0.1
+#: At most this many halvings of one Gauss-Newton step.
+_HALVINGS = 10
+#: Cost growth per reading (in sigma^2) that counts as rounding, not as an increase.
+_ROUNDING_COST = 1e-6
+
+
+def _implicit_matrix(evaluation: Evaluation) -> np.ndarray:
+    """``dh/dp - B S^{-1} dg/dp`` on the non-limb rows of an evaluation at FK poses, (n, r, c)."""
+    leg = evaluation.pose_jacobian[:, :LIMBS]                      # S, Eq. 2.4
+    limb_parameters = evaluation.parameter_jacobian[:, :LIMBS]     # dg/dp = -M (Eq. 3.10)
+    try:
+        pose_sensitivity = np.linalg.solve(leg, limb_parameters)  # -dq/dp
+    except np.linalg.LinAlgError:  # an S exactly singular at a pose FK accepted: least squares there
+        pose_sensitivity = np.linalg.pinv(leg) @ limb_parameters
+    # Eq. 3.11 with the true S and N: C = dh/dp|_q + B (dq/dp)
+    return evaluation.parameter_jacobian[:, LIMBS:] - evaluation.pose_jacobian[:, LIMBS:] @ pose_sensitivity
+
+
+def calibration_matrix(geometry: Geometry, poses: np.ndarray, data: Measurements, free_indices: np.ndarray,
+                       session: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Reading errors and the true calibration matrix at forward-kinematics poses.
+
+    Parameters
+    ----------
+    geometry : Geometry
+    poses : numpy.ndarray, shape (n, 6)
+        The FK poses of the data rows for ``geometry`` (limb equations satisfied), length units and
+        radians.
+    data : Measurements
+        n rows.
+    free_indices : numpy.ndarray of int, shape (c,)
+        Full-layout indices of the parameters to differentiate by.
+    session : numpy.ndarray of int, shape (n,), optional
+
+    Returns
+    -------
+    residuals : numpy.ndarray, shape (n, r)
+        Predicted minus measured reading ``rho - r = -e`` (Eq. 3.2) of every non-limb row (sensors,
+        then tracker components), 0 where missing.
+    matrix : numpy.ndarray, shape (n, r, c)
+        ``d rho / d p`` through forward kinematics (the poses follow the parameters at fixed encoder
+        readings); zero rows where missing.
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry, paper_sequence, simulate
+    >>> g = example_geometry()
+    >>> data = simulate(g, paper_sequence(g)[:5])
+    >>> residuals, matrix = calibration_matrix(g, data.true_poses, data, g.layout.indices(["base"]))
+    >>> matrix.shape, bool(np.abs(residuals).max() < 1e-9)
+    ((5, 3, 18), True)
+    """
+    evaluation = evaluate(geometry, poses, data, column_map(geometry, free_indices), session=session)
+    return evaluation.residuals[:, LIMBS:], _implicit_matrix(evaluation)
+
+
+def published_calibration_matrix(geometry: Geometry, poses: np.ndarray, data: Measurements,
+                                 free_indices: np.ndarray) -> np.ndarray:
+    """The calibration matrix C exactly as the paper prints it (Eqs. 3.4, 3.6, 3.8, 3.10, 3.11, 3.15).
+
+    ``C_jk = [B_jk S_jk^{-1} M_k, N_jk]`` with
+
+    * ``B_jk = [v^T, v^T dR/dalpha s_j, v^T dR/dbeta s_j, v^T dR/dgamma s_j]`` (Eq. 3.4; the paper
+      writes ``m_j`` for the sensor point, which in context is ``s_j``);
+    * ``S_jk``: rows ``[u_i^T, u_i^T dR/d angle (m_i - s_j)]`` (Eq. 3.8; the paper writes
+      ``m_i - m_j``, where ``m_j`` is again the sensor point ``s_j``);
+    * ``M_k``: ``[u_i^T, -u_i^T R]`` for ``(f_i, m_i)`` (Eq. 3.10);
+    * ``N_jk = [v^T, -v^T R]`` for ``(t_j, s_j)`` (Eq. 3.6).
+
+    It is not the derivative of the readings (see the module notes); it is kept to show that.
+
+    Parameters
+    ----------
+    geometry : Geometry
+    poses : numpy.ndarray, shape (n, 6)
+        FK poses, length units and radians.
+    data : Measurements
+        n rows (only the missing sensor readings are used: their rows are zero).
+    free_indices : numpy.ndarray of int, shape (c,)
+        Full-layout indices, all in the groups ``base``, ``platform``, ``sensors``, ``targets``.
+
+    Returns
+    -------
+    numpy.ndarray, shape (n, n_r, c)
+        ``d r / d p`` as published (Eq. 3.12: ``dr_jk = C_jk dp``).
+
+    Raises
+    ------
+    UsageError
+        For a parameter outside those groups (the paper gives no columns for it).
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry, paper_sequence, simulate
+    >>> g = example_geometry()
+    >>> data = simulate(g, paper_sequence(g)[:5])
+    >>> published_calibration_matrix(g, data.true_poses, data, g.layout.indices(["base"])).shape
+    (5, 3, 18)
+    """
+    layout = geometry.layout
+    outside = sorted({layout.groups[k] for k in free_indices} - set(PUBLISHED_GROUPS))
+    if outside:
+        raise UsageError(f"the published calibration matrix (Eqs. 3.11-3.16) has no columns for the "
+                         f"group{'s' if len(outside) > 1 else ''} {', '.join(outside)}; "
+                         f"use the implicit one or free only {', '.join(PUBLISHED_GROUPS)}")
+    poses = np.asarray(poses, dtype=float)
+    count, n_r = len(poses), geometry.sensor_count
+    rotation, derivatives = rotation_derivatives(poses[:, 3:])           # (n,3,3), (n,3 angles,3,3)
+    _, limb_directions, _, _ = point_distances(geometry.platform_joints, geometry.base_joints, poses,
+                                               jacobian=True)             # u_i, (n, 6, 3)
+    _, sensor_directions, _, _ = point_distances(geometry.sensor_platform_points,
+                                                 geometry.sensor_base_points, poses, jacobian=True)  # v_j
+    points = geometry.sensor_platform_points
+    # Eq. 3.4: B_jk (n, r, 6)
+    sensor_angular = np.einsum("nrx,naxy,ry->nra", sensor_directions, derivatives, points)
+    sensor_pose = np.concatenate([sensor_directions, sensor_angular], axis=-1)
+    # Eq. 3.8: S_jk (n, r, 6, 6), rotational columns about the sensor point
+    arms = geometry.platform_joints[None, :, :] - points[:, None, :]     # m_i - s_j, (r, 6, 3)
+    leg_angular = np.einsum("nix,naxy,riy->nria", limb_directions, derivatives, arms)
+    leg_pose = np.concatenate([np.broadcast_to(limb_directions[:, None], (count, n_r, LIMBS, 3)),
+                               leg_angular], axis=-1)
+    # Eq. 3.10: M_k (n, 6, P) and Eq. 3.6: N_jk (n, r, P) over the full layout
+    full = len(layout)
+    limb_matrix = np.zeros((count, LIMBS, full))
+    base, platform = layout.index("limb1.base.x"), layout.index("limb1.platform.x")
+    for i in range(LIMBS):
+        limb_matrix[:, i, base + 3 * i:base + 3 * i + 3] = limb_directions[:, i]
+        limb_matrix[:, i, platform + 3 * i:platform + 3 * i + 3] = -np.einsum(
+            "nx,nxy->ny", limb_directions[:, i], rotation)
+    sensor_matrix = np.zeros((count, n_r, full))
+    first = geometry.sensor_names[0]
+    sensors, targets = layout.index(f"{first}.platform.x"), layout.index(f"{first}.base.x")
+    for j in range(n_r):
+        sensor_matrix[:, j, targets + 3 * j:targets + 3 * j + 3] = sensor_directions[:, j]
+        sensor_matrix[:, j, sensors + 3 * j:sensors + 3 * j + 3] = -np.einsum(
+            "nx,nxy->ny", sensor_directions[:, j], rotation)
+    # Eq. 3.11: B_jk S_jk^{-1} M_k + N_jk, the row vector B S^{-1} as S^{-T} B^T
+    chain = np.linalg.solve(np.swapaxes(leg_pose, -1, -2), sensor_pose[..., None])[..., 0]
+    matrix = np.einsum("nra,nap->nrp", chain, limb_matrix) + sensor_matrix
+    matrix[np.isnan(data.sensors)] = 0.0
+    return matrix[..., free_indices]
+
+
+@dataclass(frozen=True)
+class _Linearization:
+    """Everything one iteration needs at one parameter vector."""
+
+    parameters: np.ndarray     # full layout
+    poses: np.ndarray          # (n, 6), finite: the previous pose where FK failed
+    fk: FKResult
+    solved: np.ndarray         # (n,) bool, FK converged
+    row_weights: np.ndarray    # (n_ok, r) 1 / sigma, 0 for missing readings
+    residuals: np.ndarray      # (n_ok, r) weighted rho - r
+    matrix: np.ndarray         # (n_ok, r, c) weighted C
+    pose_jacobian: np.ndarray  # (n_ok, m, 6) unweighted: S and B
+    cost: float
+
+    @property
+    def failures(self) -> int:
+        return int(np.sum(~self.solved))
+
+    def step(self) -> tuple[np.ndarray, Spectrum]:
+        """The minimum-norm least-squares correction ``C^+ e`` (Fig. 3) and the spectrum of ``C^T C``."""
+        width = self.matrix.shape[-1]
+        flat = self.matrix.reshape(-1, width)
+        eigen = spectrum(flat.T @ flat)
+        return eigen.solve(flat.T @ self.residuals.ravel()), eigen
+
+
+def _linearize(start: Geometry, parameters: np.ndarray, warm: np.ndarray, data: Measurements,
+               free_indices: np.ndarray, sigmas: np.ndarray, session: np.ndarray,
+               jacobian: str) -> _Linearization:
+    """FK at ``parameters`` from ``warm`` poses, then errors and C on the poses that FK solved."""
+    geometry = unpack(start, parameters)
+    fk = forward_kinematics(geometry, data.encoders, warm, sequence=True)
+    solved = fk.converged
+    poses = np.where(solved[:, None], fk.poses, warm)
+    rows = np.flatnonzero(solved)
+    subset = data.subset(rows)
+    evaluation = evaluate(geometry, poses[rows], subset, column_map(geometry, free_indices),
+                          session=session[rows])
+    if jacobian == "implicit":
+        matrix = _implicit_matrix(evaluation)
+    else:
+        matrix = published_calibration_matrix(geometry, poses[rows], subset, free_indices)
+    row_weights = evaluation.valid[:, LIMBS:] / sigmas[LIMBS:]
+    residuals = evaluation.residuals[:, LIMBS:] * row_weights
+    with np.errstate(over="ignore", invalid="ignore"):
+        cost = 0.5 * float(np.sum(residuals**2)) if rows.size else np.nan
+    return _Linearization(parameters=parameters, poses=poses, fk=fk, solved=solved, row_weights=row_weights,
+                          residuals=residuals,
+                          matrix=matrix * row_weights[..., None], pose_jacobian=evaluation.pose_jacobian,
+                          cost=cost)
+
+
+def _acceptable(trial: _Linearization, current: _Linearization) -> bool:
+    """Whether a trial step keeps FK working for most poses and does not increase the cost."""
+    if not trial.solved.any() or not np.isfinite(trial.cost):
+        return False
+    if trial.failures > current.failures + max(1, len(trial.solved) // 10):
+        return False
+    # costs at rounding level (noise-free data near the solution) may grow a little
+    return trial.cost <= current.cost + _ROUNDING_COST * trial.residuals.size
+
+
+def _fk_failure_message(point: _Linearization, start: Geometry, iteration: int) -> str:
+    warnings = degeneracy_warnings(unpack(start, point.parameters))
+    which = "start geometry" if iteration == 1 else "geometry"
+    why = f"; {which}: {'; '.join(warnings)}" if warnings else ""
+    return (f"forward kinematics failed for {point.failures} of {len(point.solved)} poses at iteration "
+            f"{iteration} ({point.fk.describe()}){why}")
+
+
+def _paper_std(point: _Linearization, sigmas: np.ndarray, names) -> dict[str, float]:
+    """Sandwich std of the paper's estimator with the encoder noise propagated through FK.
+
+    The errors of pose k are ``e_k = eps_s - B S^{-1} eps_g`` (``eps_g``: limb-length noise from the
+    encoders), so ``Var(w e_k) = I + G_k G_k^T`` with ``G_k = w B S^{-1} diag(sigma_encoder)``; with
+    ``A = C^T C`` (weighted) the estimate's covariance is ``A^{-1} (A + sum K_k K_k^T) A^{-1}``,
+    ``K_k = C_k^T G_k``. Angles in degrees, like the summary's ``std``.
+    """
+    width = point.matrix.shape[-1]
+    flat = point.matrix.reshape(-1, width)
+    inverse = covariance(spectrum(flat.T @ flat))
+    leg = point.pose_jacobian[:, :LIMBS]
+    gain = point.row_weights[..., None] * (point.pose_jacobian[:, LIMBS:] @ np.linalg.pinv(leg)) * sigmas[:LIMBS]
+    coupling = np.swapaxes(point.matrix, 1, 2) @ gain                   # K_k, (n, c, 6)
+    propagated = np.einsum("nci,ndi->cd", coupling, coupling)
+    std = np.sqrt(np.clip(np.diag(inverse + inverse @ propagated @ inverse), 0.0, None))
+    return {name: float(np.degrees(s) if name.rsplit(".", 1)[-1] in ("alpha", "beta", "gamma") else s)
+            for name, s in zip(names, std, strict=True)}
+
+
+def solve_paper(start: Geometry, data: Measurements, free_indices: np.ndarray, sigmas: np.ndarray,
+                initial_poses: np.ndarray, *, tolerance: float | None = None, max_iterations: int = 500,
+                session: np.ndarray | None = None, progress: Callable[[int, float], None] | None = None,
+                jacobian: str = "implicit") -> tuple[SolverState, np.ndarray, dict]:
+    """Run the paper's calibration (Fig. 3) from ``start``.
+
+    Plain Gauss-Newton on the sensor (and tracker) errors at FK poses, with the one deviation from
+    the paper that a step which blows the cost up or breaks FK is halved (see the module notes).
+
+    Parameters
+    ----------
+    start : Geometry
+        Start estimate (its fixed parameters stay as they are).
+    data : Measurements
+        All rows (sessions stacked).
+    free_indices : numpy.ndarray of int, shape (c,)
+        Full-layout indices of the free parameters.
+    sigmas : numpy.ndarray, shape (m,)
+        Standard deviation of each residual row; the sensor rows are weighted by ``1 / sigma`` (one
+        sigma for all sensors, as in the paper, is its unweighted least squares).
+    initial_poses : numpy.ndarray, shape (n, 6)
+        Warm start of the first forward kinematics.
+    tolerance : float, optional
+        Stop when the largest correction ``|dp|`` is below this (length units; angles as arc length
+        at the robot's size, scales times the largest encoder reading). Default 1e-6 mm.
+    max_iterations : int
+    session : numpy.ndarray of int, shape (n,), optional
+    progress : callable, optional
+        ``progress(iteration, cost)`` after each iteration.
+    jacobian : {"implicit", "published"}
+        The calibration matrix: the true derivative through FK, or the paper's printed one
+        (:func:`published_calibration_matrix`, groups base/platform/sensors/targets only), to study how
+        that converges.
+
+    Returns
+    -------
+    state : SolverState
+        Status ``"converged"``, ``"iteration-limit"``, ``"fk-failed"`` (FK fails for every pose) or
+        ``"diverged"`` (no halving of the step keeps the cost finite and bounded).
+    weights : numpy.ndarray, shape (n, m)
+        ``1 / sigma`` where a reading exists, 0 otherwise (for the result's covariance and rank).
+    extra : dict
+        For the summary: ``jacobian``, ``fk_failures`` (per accepted iterate, the start first),
+        ``step_halvings`` (total), ``paper_rank`` (rank of ``C``) and, when ``C`` has full rank,
+        ``paper_std``: the std of this estimator per parameter with the encoder noise propagated
+        (it is larger than the maximum-likelihood ``std``, which the result reports).
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry, paper_sequence, simulate
+    >>> from hexcal.calibration.model import row_sigmas
+    >>> truth, start = example_geometry("reference"), example_geometry("start")
+    >>> data = simulate(truth, paper_sequence(truth))
+    >>> free = start.layout.indices(["base"])
+    >>> state, _, _ = solve_paper(start, data, free, row_sigmas(start), np.zeros((data.count, 6)))
+    >>> state.status, bool(np.abs(unpack(start, state.parameters).base_joints - truth.base_joints).max() < 1e-6)
+    ('converged', True)
+    """
+    if jacobian not in JACOBIANS:
+        raise UsageError(f"jacobian: expected one of {', '.join(JACOBIANS)}, got {jacobian!r}")
+    if max_iterations < 1:
+        raise UsageError(f"max_iterations: expected >= 1, got {max_iterations}")
+    began = time.perf_counter()
+    tolerance = 1e-6 / start.millimetres_per_unit if tolerance is None else tolerance
+    session = np.zeros(data.count, dtype=int) if session is None else session
+    lengths = _length_equivalents(start, free_indices, data)
+    state = SolverState(parameters=pack(start), poses=np.array(initial_poses, dtype=float))
+    extra = {"jacobian": "implicit (true derivative through FK)" if jacobian == "implicit"
+             else "published (Eqs. 3.4-3.11 as printed)", "fk_failures": [], "step_halvings": 0}
+
+    def linearize(parameters, warm):
+        return _linearize(start, parameters, warm, data, free_indices, sigmas, session, jacobian)
+
+    current = linearize(state.parameters, state.poses)
+    extra["fk_failures"].append(current.failures)
+    if not current.solved.any():
+        state.status, state.message = "fk-failed", _fk_failure_message(current, start, 1)
+        return _finish(state, current, data, sigmas, extra, start, free_indices)
+    state.poses = current.poses
+    state.history.append(current.cost)
+    while state.iterations < max_iterations:
+        step, eigen = current.step()
+        extra["paper_rank"] = eigen.rank
+        largest = float(np.max(np.abs(step) * lengths, initial=0.0))
+        factor, trial = min(1.0, _LONGEST_STEP * start.size / largest) if largest > 0 else 1.0, None
+        for _ in range(_HALVINGS + 1):
+            parameters = current.parameters.copy()
+            parameters[free_indices] += factor * step
+            trial = linearize(parameters, current.poses)
+            if _acceptable(trial, current):
+                break
+            factor *= 0.5
+            extra["step_halvings"] += 1
+        else:
+            if not trial.solved.any():
+                state.status = "fk-failed"
+                state.message = _fk_failure_message(trial, start, state.iterations + 1) + \
+                    f", even with the correction halved {_HALVINGS} times"
+            else:
+                state.status = "diverged"
+                state.message = (f"the correction at iteration {state.iterations + 1} makes the cost "
+                                 f"{trial.cost:.6g} (from {current.cost:.6g}) or breaks FK for "
+                                 f"{trial.failures} of {len(trial.solved)} poses, even halved "
+                                 f"{_HALVINGS} times")
+            break
+        state.iterations += 1
+        current = trial
+        state.parameters, state.poses = current.parameters, current.poses
+        state.history.append(current.cost)
+        extra["fk_failures"].append(current.failures)
+        if progress is not None:
+            progress(state.iterations, current.cost)
+        if largest < tolerance:
+            state.status = "converged"
+            left_out = f", FK failed for {current.failures} poses" if current.failures else ""
+            state.message = (f"converged in {state.iterations} iterations: largest correction {largest:.3g} "
+                             f"{start.units}, cost {current.cost:.6g}{left_out}, "
+                             f"{time.perf_counter() - began:.3g} s")
+            break
+    else:
+        state.status = "iteration-limit"
+        state.message = (f"iteration limit {max_iterations} reached before convergence "
+                         f"(cost {current.cost:.6g})")
+    logger.debug(state.message)
+    return _finish(state, current, data, sigmas, extra, start, free_indices)
+
+
+def _finish(state, current, data, sigmas, extra, start, free_indices):
+    """The result weights (``1 / sigma`` on every existing reading) and the estimator's own std."""
+    valid = evaluate(unpack(start, state.parameters), state.poses, data, jacobians=False).valid
+    if current.solved.any():
+        _, eigen = current.step()
+        extra["paper_rank"] = eigen.rank
+        if eigen.rank == len(free_indices):
+            names = [start.layout.names[k] for k in free_indices]
+            extra["paper_std"] = _paper_std(current, sigmas, names)
+    return state, valid / sigmas, extra

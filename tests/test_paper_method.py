@@ -1,0 +1,234 @@
+"""The paper's calibration method: its calibration matrix against finite differences through forward
+kinematics, the published matrix's errors, recovery of every parameter set, failure modes."""
+
+import dataclasses
+import logging
+
+import numpy as np
+import pytest
+
+from hexcal.calibration import calibrate
+from hexcal.calibration.frames import align_rigid
+from hexcal.calibration.model import evaluate, row_sigmas
+from hexcal.calibration.paper import calibration_matrix, published_calibration_matrix, solve_paper
+from hexcal.errors import UsageError
+from hexcal.geometry import LIMBS, pack, unpack
+from hexcal.kinematics import forward_kinematics
+from hexcal.simulation import paper_sequence, perturb, random_poses, simulate
+
+SETS = {
+    "base": 18,
+    "base,platform": 36,
+    "base,platform,sensors,targets": 36,       # + 6 n_r
+    "base,platform,offsets,sensors,targets": 42,  # + 6 n_r
+}
+ALL = "base,platform,offsets,sensors,targets"
+
+
+@pytest.fixture(autouse=True)
+def _quiet(caplog):
+    """The degenerate starts below log warnings on purpose."""
+    caplog.set_level(logging.ERROR, logger="hexcal")
+
+
+def _count(geometry, free):
+    return SETS[free] + (6 * geometry.sensor_count if "sensors" in free else 0)
+
+
+def _fk_readings(geometry, data, warm):
+    """Predicted minus measured sensor readings at the FK poses of ``geometry``."""
+    fk = forward_kinematics(geometry, data.encoders, warm, sequence=True)
+    assert fk.all_converged, fk.describe()
+    return evaluate(geometry, fk.poses, data, jacobians=False).residuals[:, LIMBS:]
+
+
+def _finite_differences(geometry, data, free_indices, step=1e-4):
+    """Central differences of the FK-implicit readings, (n, n_r, c); step in mm."""
+    poses = forward_kinematics(geometry, data.encoders, sequence=True).poses
+    values = pack(geometry)
+    columns = []
+    for k in free_indices:
+        plus, minus = values.copy(), values.copy()
+        plus[k] += step
+        minus[k] -= step
+        columns.append((_fk_readings(unpack(geometry, plus), data, poses)
+                        - _fk_readings(unpack(geometry, minus), data, poses)) / (2 * step))
+    return poses, np.stack(columns, axis=-1)
+
+
+def _relative(matrix, reference):
+    return float(np.abs(matrix - reference).max() / np.abs(reference).max())
+
+
+@pytest.fixture(scope="module", params=["start", "perturbed"])
+def linearization(request, freehex, freehex_start):
+    """A geometry, 25 poses of the paper sequence, FK poses and FD of every column of ``ALL``."""
+    geometry = freehex_start if request.param == "start" else perturb(freehex, ALL, 5.0, rng=3)
+    data = simulate(freehex, paper_sequence(freehex)[::10])
+    indices = geometry.layout.indices(ALL.split(","))
+    poses, differences = _finite_differences(geometry, data, indices)
+    return geometry, data, poses, indices, differences
+
+
+@pytest.mark.parametrize("free", list(SETS))
+def test_implicit_matrix_matches_finite_differences_through_fk(linearization, free):
+    geometry, data, poses, indices, differences = linearization
+    chosen = geometry.layout.indices(free.split(","))
+    residuals, matrix = calibration_matrix(geometry, poses, data, chosen)
+    reference = differences[..., np.searchsorted(indices, chosen)]
+    assert matrix.shape == (data.count, geometry.sensor_count, _count(geometry, free))
+    assert _relative(matrix, reference) < 1e-6
+    expected = evaluate(geometry, poses, data, jacobians=False).residuals[:, LIMBS:]
+    np.testing.assert_allclose(residuals, expected)
+
+
+def test_published_matrix_is_not_the_derivative(linearization):
+    """Eq. 3.8's rotational columns about the sensor point spoil the joint columns; Eq. 3.6 has the
+    wrong sign relative to the joint columns (which Eq. 3.10 gets right)."""
+    geometry, data, poses, indices, differences = linearization
+    groups = np.array(geometry.layout.groups)[indices]
+    published = published_calibration_matrix(geometry, poses, data, indices[groups != "offsets"])
+    reference = differences[..., groups != "offsets"]
+    implicit = calibration_matrix(geometry, poses, data, indices)[1][..., groups != "offsets"]
+    kept = groups[groups != "offsets"]
+    assert _relative(implicit, reference) < 1e-6
+    assert _relative(published, reference) > 1e-2
+    joints = np.isin(kept, ["base", "platform"])
+    assert _relative(published[..., joints], reference[..., joints]) > 1e-2      # Eq. 3.8
+    assert _relative(-published[..., ~joints], reference[..., ~joints]) < 1e-6   # Eq. 3.6: sign
+
+
+def test_published_joint_columns_are_right_when_the_sensor_points_sit_at_h(freehex):
+    """With every s_j = 0, Eq. 3.8's (m_i - s_j) is Eq. 2.4's m_i: then B S^-1 M is the derivative,
+    which pins the error of the joint columns on Eq. 3.8."""
+    geometry = perturb(freehex, ALL, 5.0, rng=4)
+    geometry = geometry.replace(sensor_platform_points=np.zeros_like(geometry.sensor_platform_points))
+    data = simulate(geometry, paper_sequence(geometry)[::20])
+    indices = geometry.layout.indices(["base", "platform"])
+    poses, differences = _finite_differences(geometry, data, indices)
+    published = published_calibration_matrix(geometry, poses, data, indices)
+    assert _relative(published, differences) < 1e-6
+
+
+def test_published_matrix_has_no_offset_columns(freehex):
+    data = simulate(freehex, paper_sequence(freehex)[:3])
+    with pytest.raises(UsageError, match="offsets"):
+        published_calibration_matrix(freehex, data.true_poses, data, freehex.layout.indices(["offsets"]))
+
+
+def _recovered_error(result, truth, free):
+    geometry = result.geometry
+    if "targets" in free:  # the set leaves both frames free: compare up to a rigid motion of each
+        geometry = align_rigid(geometry, truth)
+    return float(np.abs(pack(geometry) - pack(truth)).max())
+
+
+@pytest.fixture(scope="module")
+def freehex_data(freehex):
+    return simulate(freehex, paper_sequence(freehex))
+
+
+@pytest.mark.parametrize("free", list(SETS))
+def test_recovers_the_freehex_from_the_paper_start(freehex, freehex_start, freehex_data, free):
+    result = calibrate(freehex_start, freehex_data, free=free, method="paper")
+    assert result.converged, result.message
+    assert len(result.parameter_names) == _count(freehex, free)
+    assert _recovered_error(result, freehex, free) < 1e-6
+    assert 1 <= result.iterations < 500
+    assert result.extra["jacobian"].startswith("implicit")
+    history = result.history
+    assert len(history) == result.iterations + 1
+    assert history[-1] < 1e-12 * history[0]
+    # the backtracking keeps the cost from growing, up to rounding near zero
+    assert np.all(np.diff(history) <= 1e-6 * freehex_data.sensors.size)
+
+
+@pytest.mark.parametrize("free", list(SETS))
+def test_recovers_a_large_hexapod(large_hexapod, free):
+    data = simulate(large_hexapod, random_poses(large_hexapod, 60, rng=1))
+    start = perturb(large_hexapod, free, 5.0, rng=2)
+    result = calibrate(start, data, free=free, method="paper")
+    assert result.converged, result.message
+    assert len(result.parameter_names) == _count(large_hexapod, free)
+    assert _recovered_error(result, large_hexapod, free) < 1e-6
+
+
+def test_missing_sensor_readings_are_left_out(freehex, freehex_start, freehex_data, rng):
+    sensors = freehex_data.sensors.copy()
+    sensors[rng.random(sensors.shape) < 0.1] = np.nan
+    data = dataclasses.replace(freehex_data, sensors=sensors)
+    result = calibrate(freehex_start, data, free="base,platform", method="paper")
+    assert result.converged, result.message
+    assert _recovered_error(result, freehex, "base,platform") < 1e-6
+
+
+def test_identical_limbs_make_fk_fail_cleanly_where_ml_converges(freehex, freehex_start, freehex_data):
+    """Limbs 1 and 2 start on top of each other (both joints coincide): S is singular at every pose."""
+    base, platform = freehex_start.base_joints.copy(), freehex_start.platform_joints.copy()
+    base[1], platform[1] = base[0], platform[0]
+    start = freehex_start.replace(base_joints=base, platform_joints=platform)
+    paper = calibrate(start, freehex_data, free="base,platform", method="paper")
+    assert not paper.converged
+    assert paper.status == "fk-failed"
+    assert f"forward kinematics failed for {freehex_data.count} of {freehex_data.count} poses" in paper.message
+    assert "base joints of limbs 1 and 2 coincide" in paper.message
+    assert paper.iterations == 0
+    ml = calibrate(start, freehex_data, free="base,platform", method="ml")
+    assert ml.converged, ml.message
+    assert _recovered_error(ml, freehex, "base,platform") < 1e-6
+
+
+def test_two_coincident_base_joints_alone_do_not_stop_it(freehex, freehex_start, freehex_data):
+    """Unlike the paper's remark (Section 5), two base joints at one point leave S regular here."""
+    base = freehex_start.base_joints.copy()
+    base[1] = base[0]
+    result = calibrate(freehex_start.replace(base_joints=base), freehex_data, free="base", method="paper")
+    assert result.converged, result.message
+    assert _recovered_error(result, freehex, "base") < 1e-6
+
+
+def test_iteration_limit_and_progress(freehex, freehex_start, freehex_data):
+    calls = []
+    result = calibrate(freehex_start, freehex_data, free="base,platform", method="paper", max_iterations=2,
+                       progress=lambda iteration, cost: calls.append((iteration, cost)))
+    assert not result.converged
+    assert result.status == "iteration-limit"
+    assert result.iterations == 2
+    assert [c[0] for c in calls] == [1, 2]
+    np.testing.assert_allclose([c[1] for c in calls], result.history[1:])
+
+
+def test_published_jacobian_does_not_find_the_truth(freehex, freehex_start, freehex_data):
+    free = freehex_start.layout.indices(["base"])
+    poses = forward_kinematics(freehex_start, freehex_data.encoders, sequence=True).poses
+    state, _, extra = solve_paper(freehex_start, freehex_data, free, row_sigmas(freehex_start), poses,
+                                  max_iterations=50, jacobian="published")
+    assert extra["jacobian"].startswith("published")
+    error = np.abs(unpack(freehex_start, state.parameters).base_joints - freehex.base_joints).max()
+    assert state.status != "converged" or error > 1.0
+    with pytest.raises(UsageError, match="jacobian"):
+        solve_paper(freehex_start, freehex_data, free, row_sigmas(freehex_start), poses, jacobian="exact")
+
+
+def test_paper_std_is_reported_when_identifiable_and_not_below_the_ml_bound(freehex, freehex_data):
+    result = calibrate(freehex, freehex_data, free="base,platform", method="paper")
+    paper_std = np.array([result.extra["paper_std"][n] for n in result.parameter_names])
+    assert np.all(paper_std >= result.std * (1 - 1e-9))
+    free_frames = calibrate(freehex, freehex_data, free="base,platform,sensors,targets", method="paper")
+    assert "paper_std" not in free_frames.extra
+    assert free_frames.extra["paper_rank"] == 54 - 12
+
+
+def test_paper_std_matches_monte_carlo(freehex):
+    """Normalized errors of 40 noisy calibrations (1 um on encoders and ball-bars) have unit spread."""
+    poses = paper_sequence(freehex)
+    indices = freehex.layout.indices(["base"])
+    errors, std = [], None
+    for seed in range(40):
+        data = simulate(freehex, poses, noise_encoder=0.001, noise_sensor=0.001, rng=seed)
+        result = calibrate(freehex, data, free="base", method="paper")
+        assert result.converged, result.message
+        errors.append(result.parameters - pack(freehex)[indices])
+        std = np.array([result.extra["paper_std"][n] for n in result.parameter_names])
+    normalized = np.array(errors) / std
+    assert 0.8 < float(np.std(normalized)) < 1.25
