@@ -114,7 +114,12 @@ class Settings:
         Largest joint error (mm) for a multistart run to count as converged to the truth; default
         ``TRUTH_SIGMAS`` times the largest predicted σ of the Table-2-start ml calibration.
     max_iterations : int, optional
-        Iteration limit of every calibration (default: the library's per method).
+        Iteration limit of every calibration (default: the library's per method, and
+        ``multistart_iterations`` for the multistart).
+    multistart_iterations : int
+        Iteration limit of a multistart calibration when ``max_iterations`` is not given: the paper saw
+        at most 90 iterations to convergence from its 100 starts; a start that needs more is counted as
+        failed (and does not cost minutes).
     quick : bool
         Marks the reduced study (:data:`QUICK`).
     """
@@ -129,6 +134,7 @@ class Settings:
     subsets: int = 10
     truth_tolerance: float | None = None
     max_iterations: int | None = None
+    multistart_iterations: int = 100
     quick: bool = False
 
 
@@ -496,8 +502,9 @@ def _poses_summary(records: list[dict], method: str) -> list[dict]:
 def _check_settings(settings: Settings, sequence_poses: int) -> None:
     if not settings.methods or any(m not in ("ml", "paper") for m in settings.methods):
         raise UsageError(f"methods: expected some of ml, paper, got {settings.methods}")
-    if settings.starts < 1 or settings.subsets < 1:
-        raise UsageError(f"starts and subsets: expected >= 1, got {settings.starts} and {settings.subsets}")
+    if min(settings.starts, settings.subsets, settings.multistart_iterations) < 1:
+        raise UsageError(f"starts, subsets and multistart iterations: expected >= 1, got {settings.starts}, "
+                         f"{settings.subsets} and {settings.multistart_iterations}")
     bad = [n for n in settings.pose_counts if not 7 <= n <= sequence_poses]
     if bad or not settings.pose_counts:
         raise UsageError(f"pose counts: expected values in 7..{sequence_poses}, got {list(settings.pose_counts)}")
@@ -517,7 +524,7 @@ def _study_tasks(settings: Settings, context: Context, seeds) -> tuple[list[Task
               for k, free in enumerate(PAPER_SETS) for method in settings.methods]
     start_seeds = [*task_seeds(seeds[0], settings.starts), None]  # None: the coincident-joints start
     multistart = [Task("multistart", k, method, MULTISTART_SET, seed=s, displacement=settings.displacement,
-                       max_iterations=limit)
+                       max_iterations=limit or settings.multistart_iterations)
                   for k, s in enumerate(start_seeds) for method in settings.methods]
     counts = sorted(set(settings.pose_counts))
     subset_seeds = task_seeds(seeds[1], len(counts) * settings.subsets)

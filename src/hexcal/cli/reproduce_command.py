@@ -66,7 +66,8 @@ def register(subparsers) -> None:
                         help="largest joint error for a multistart run to count as converged (default 5 times "
                              "the largest σ of the Table-2-start ml calibration)")
     parser.add_argument("--max-iterations", type=positive_int, metavar="N",
-                        help="iteration limit of every calibration (default: the method's)")
+                        help="iteration limit of every calibration (default: the method's, and 100 for the multistart, "
+                             "where the paper saw at most 90)")
     parser.add_argument("--no-report", action="store_true", help="skip report.html and the figures")
     parser.add_argument("--quiet", action="store_true", help="print nothing but errors")
     parser.set_defaults(handler=run_reproduce)
