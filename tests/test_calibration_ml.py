@@ -11,10 +11,12 @@ import numpy as np
 import pytest
 
 from hexcal.calibration import calibrate
-from hexcal.calibration.frames import align_rigid, free_frames
+from hexcal.calibration.frames import align_rigid, free_frames, rigid_fit
 from hexcal.errors import DataError
 from hexcal.geometry import pack
+from hexcal.kinematics import encoder_readings, sensor_distances
 from hexcal.measurements import Measurements
+from hexcal.rotation import angles_from_matrix, split_pose
 from hexcal.simulation import example_geometry, paper_sequence, perturb, random_poses, simulate, symmetric_hexapod
 
 # free set -> (number of parameters, rank) as functions of the number of sensors n_r
@@ -182,6 +184,51 @@ def test_converges_from_starts_200_mm_off(freehex_data):
         assert aligned_error(result, truth, "base,platform") < MM
         iterations.append(result.iterations)
     assert len(iterations) == 20
+
+
+def mirror_through_targets(geometry, poses):
+    """The mirror image of robot and poses through the plane of the three targets, as a geometry and poses.
+
+    With three distance sensors the targets always span a plane. Reflecting the platform's motion through
+    it keeps every target in place and every distance unchanged; the reflected sensor triangle is a proper
+    rigid motion of the original one (a planar triangle and its mirror image are congruent), so the sensor
+    points keep their platform coordinates, and the base and platform joints move to fixed new places.
+    """
+    targets = geometry.sensor_base_points
+    normal = np.cross(targets[1] - targets[0], targets[2] - targets[0])
+    normal /= np.linalg.norm(normal)
+
+    def reflect(points):
+        return points - 2 * ((points - targets[0]) @ normal)[..., None] * normal
+
+    positions, rotations = split_pose(poses)
+    mirrored_poses, platform = [], []
+    for position, rotation in zip(positions, rotations, strict=True):
+        new_rotation, new_position = rigid_fit(geometry.sensor_platform_points,
+                                               reflect(position + geometry.sensor_platform_points @ rotation.T))
+        mirrored_poses.append(np.concatenate([new_position, angles_from_matrix(new_rotation)]))
+        platform.append((reflect(position + geometry.platform_joints @ rotation.T) - new_position) @ new_rotation)
+    platform = np.array(platform)
+    assert np.max(np.abs(platform - platform[0])) < 1e-9  # the reflected joints are fixed to the platform
+    return geometry.replace(base_joints=reflect(geometry.base_joints), platform_joints=platform[0]), \
+        np.array(mirrored_poses)
+
+
+def test_three_sensor_mirror_is_an_exact_second_solution(freehex_data):
+    """Why a far start can end elsewhere: base,platform with three sensors has two exact solutions.
+
+    The mirror robot (platform below the targets' plane, joints up to ~180 mm away) explains noise-free
+    data exactly, so a local solver whose start and poses are nearer to it can converge to it (one of the
+    200 mm starts of test_converges_from_starts_200_mm_off does, in 234 iterations); telling the two
+    apart needs a rule such as "the platform stays on the start's side of the base".
+    """
+    truth, data = freehex_data
+    mirror, mirror_poses = mirror_through_targets(truth, data.true_poses)
+    assert np.max(np.abs(pack(mirror) - pack(truth))) > 100.0
+    np.testing.assert_allclose(encoder_readings(mirror, mirror_poses), data.encoders, atol=1e-9)
+    np.testing.assert_allclose(sensor_distances(mirror, mirror_poses), data.sensors, atol=1e-9)
+    # the platform is on the other side of the targets' plane
+    assert np.all(mirror_poses[:, 2] < -150.0) and np.all(np.abs(data.true_poses[:, 2]) < 20.0)
 
 
 def coincident(geometry, side):
