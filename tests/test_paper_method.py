@@ -198,16 +198,30 @@ def test_iteration_limit_and_progress(freehex, freehex_start, freehex_data):
     np.testing.assert_allclose([c[1] for c in calls], result.history[1:])
 
 
-def test_published_jacobian_does_not_find_the_truth(freehex, freehex_start, freehex_data):
-    free = freehex_start.layout.indices(["base"])
-    poses = forward_kinematics(freehex_start, freehex_data.encoders, sequence=True).poses
-    state, _, extra = solve_paper(freehex_start, freehex_data, free, row_sigmas(freehex_start), poses,
-                                  max_iterations=50, jacobian="published")
+@pytest.mark.parametrize("free", ["base", "base,platform"])
+def test_published_jacobian_stalls_even_next_to_the_truth(freehex, freehex_data, free):
+    """Used as printed, the paper's C is not a descent direction: from a start 10 um off it stalls,
+    where the true C converges in a few iterations."""
+    start = perturb(freehex, free, 0.01, rng=1)
+    indices = start.layout.indices(free.split(","))
+    poses = forward_kinematics(start, freehex_data.encoders, sequence=True).poses
+    sigmas = row_sigmas(start)
+    published, _, extra = solve_paper(start, freehex_data, indices, sigmas, poses, max_iterations=50,
+                                      jacobian="published")
     assert extra["jacobian"].startswith("published")
-    error = np.abs(unpack(freehex_start, state.parameters).base_joints - freehex.base_joints).max()
-    assert state.status != "converged" or error > 1.0
+    assert published.status == "stalled"
+    assert "published calibration matrix is not the derivative" in published.message
+    assert np.abs(published.parameters[indices] - pack(freehex)[indices]).max() > 1e-3
+    implicit, _, _ = solve_paper(start, freehex_data, indices, sigmas, poses, max_iterations=50)
+    assert implicit.status == "converged" and implicit.iterations <= 5
+    assert np.abs(implicit.parameters[indices] - pack(freehex)[indices]).max() < 1e-6
+
+
+def test_unknown_jacobian_is_refused(freehex, freehex_data):
+    indices = freehex.layout.indices(["base"])
     with pytest.raises(UsageError, match="jacobian"):
-        solve_paper(freehex_start, freehex_data, free, row_sigmas(freehex_start), poses, jacobian="exact")
+        solve_paper(freehex, freehex_data, indices, row_sigmas(freehex), freehex_data.true_poses,
+                    jacobian="exact")
 
 
 def test_paper_std_is_reported_when_identifiable_and_not_below_the_ml_bound(freehex, freehex_data):

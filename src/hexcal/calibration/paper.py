@@ -32,9 +32,11 @@ against finite differences through FK).
 
 The one deviation from the paper: step-length control
 -----------------------------------------------------
-The paper takes the full Gauss-Newton step every time. From the paper's own start (Table 2) that
-diverges or lands in a wrong local minimum for 36 parameters and more: the first steps move joints by
-hundreds of millimetres along directions the 241-pose sequence barely sees. So the direction stays
+The paper takes the full Gauss-Newton step every time. From the paper's own start (Table 2) and
+noise-free data that diverges for 36 parameters and more: the first steps move joints by hundreds of
+millimetres along directions the 241-pose sequence barely sees. Halving alone brings the 36 back (in
+46 iterations) but lands the 54 in a wrong local minimum (joints 500 mm off, 20 um rms) and stalls the
+60. With a cap on the step as well, all four sets converge to the truth. So the direction stays
 the paper's, only its length is controlled: the correction is scaled so that no parameter moves by
 more than ``_LONGEST_STEP`` times the robot's size in one iteration, and then halved (up to
 ``_HALVINGS`` times, a simple backtracking line search) while the cost grows, becomes non-finite, or
@@ -268,14 +270,33 @@ def _linearize(start: Geometry, parameters: np.ndarray, warm: np.ndarray, data: 
                           cost=cost)
 
 
+def _breaks_fk(trial: _Linearization, current: _Linearization) -> bool:
+    """Whether FK fails for many more poses (a tenth of them) at the trial than at the current point."""
+    return trial.failures > current.failures + max(1, len(trial.solved) // 10)
+
+
 def _acceptable(trial: _Linearization, current: _Linearization) -> bool:
     """Whether a trial step keeps FK working for most poses and does not increase the cost."""
-    if not trial.solved.any() or not np.isfinite(trial.cost):
-        return False
-    if trial.failures > current.failures + max(1, len(trial.solved) // 10):
+    if not trial.solved.any() or not np.isfinite(trial.cost) or _breaks_fk(trial, current):
         return False
     # costs at rounding level (noise-free data near the solution) may grow a little
     return trial.cost <= current.cost + _ROUNDING_COST * trial.residuals.size
+
+
+def _failed_step(trial: _Linearization, current: _Linearization, start: Geometry, iteration: int,
+                 jacobian: str) -> tuple[str, str]:
+    """Status and message when no fraction of the correction is acceptable."""
+    halved = f", even with the correction halved {_HALVINGS} times"
+    if not trial.solved.any():
+        return "fk-failed", _fk_failure_message(trial, start, iteration) + halved
+    if not np.isfinite(trial.cost):
+        return "diverged", f"the cost becomes non-finite at iteration {iteration}{halved}"
+    if _breaks_fk(trial, current):
+        return "fk-failed", _fk_failure_message(trial, start, iteration) + halved
+    why = ("the start may be too far off" if jacobian == "implicit"
+           else "the published calibration matrix is not the derivative of the readings")
+    return "stalled", (f"no fraction of the correction down to 1/{2**_HALVINGS} reduces the cost at "
+                       f"iteration {iteration} (cost {current.cost:.6g}); {why}")
 
 
 def _fk_failure_message(point: _Linearization, start: Geometry, iteration: int) -> str:
@@ -313,7 +334,8 @@ def solve_paper(start: Geometry, data: Measurements, free_indices: np.ndarray, s
     """Run the paper's calibration (Fig. 3) from ``start``.
 
     Plain Gauss-Newton on the sensor (and tracker) errors at FK poses, with the one deviation from
-    the paper that a step which blows the cost up or breaks FK is halved (see the module notes).
+    the paper that the step length is controlled: capped, then halved while the cost grows or FK
+    breaks (see the module notes).
 
     Parameters
     ----------
@@ -343,8 +365,9 @@ def solve_paper(start: Geometry, data: Measurements, free_indices: np.ndarray, s
     Returns
     -------
     state : SolverState
-        Status ``"converged"``, ``"iteration-limit"``, ``"fk-failed"`` (FK fails for every pose) or
-        ``"diverged"`` (no halving of the step keeps the cost finite and bounded).
+        Status ``"converged"``, ``"iteration-limit"``, ``"fk-failed"`` (FK fails for every pose, or
+        for many more with every fraction of the correction), ``"diverged"`` (the cost becomes
+        non-finite) or ``"stalled"`` (no fraction of the correction reduces the cost).
     weights : numpy.ndarray, shape (n, m)
         ``1 / sigma`` where a reading exists, 0 otherwise (for the result's covariance and rank).
     extra : dict
@@ -390,7 +413,7 @@ def solve_paper(start: Geometry, data: Measurements, free_indices: np.ndarray, s
         step, eigen = current.step()
         extra["paper_rank"] = eigen.rank
         largest = float(np.max(np.abs(step) * lengths, initial=0.0))
-        factor, trial = min(1.0, _LONGEST_STEP * start.size / largest) if largest > 0 else 1.0, None
+        factor = min(1.0, _LONGEST_STEP * start.size / largest) if largest > 0 else 1.0
         for _ in range(_HALVINGS + 1):
             parameters = current.parameters.copy()
             parameters[free_indices] += factor * step
@@ -400,16 +423,7 @@ def solve_paper(start: Geometry, data: Measurements, free_indices: np.ndarray, s
             factor *= 0.5
             extra["step_halvings"] += 1
         else:
-            if not trial.solved.any():
-                state.status = "fk-failed"
-                state.message = _fk_failure_message(trial, start, state.iterations + 1) + \
-                    f", even with the correction halved {_HALVINGS} times"
-            else:
-                state.status = "diverged"
-                state.message = (f"the correction at iteration {state.iterations + 1} makes the cost "
-                                 f"{trial.cost:.6g} (from {current.cost:.6g}) or breaks FK for "
-                                 f"{trial.failures} of {len(trial.solved)} poses, even halved "
-                                 f"{_HALVINGS} times")
+            state.status, state.message = _failed_step(trial, current, start, state.iterations + 1, jacobian)
             break
         state.iterations += 1
         current = trial
