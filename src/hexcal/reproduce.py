@@ -29,6 +29,7 @@ import csv
 import io as _io
 import logging
 import math
+import threading
 import time
 from concurrent.futures import Executor
 from dataclasses import asdict, dataclass, field
@@ -342,23 +343,47 @@ def _task_inputs(task: Task, context: Context) -> tuple[Geometry, Measurements]:
     return context.start, context.data
 
 
-@contextlib.contextmanager
-def _collected_warnings():
-    """Collect the ``hexcal`` logger's messages instead of printing them (a study has many starts)."""
-    messages: list[str] = []
+class _Collector(logging.Handler):
+    """Appends each record to the list of the thread that is collecting (see :func:`_collected_warnings`)."""
 
-    class Collector(logging.Handler):
-        def emit(self, record: logging.LogRecord) -> None:
+    def __init__(self):
+        super().__init__(logging.WARNING)
+        self.local = threading.local()
+
+    def emit(self, record: logging.LogRecord) -> None:
+        messages = getattr(self.local, "messages", None)
+        if messages is not None:
             messages.append(record.getMessage())
 
-    handlers, propagate = logger.handlers[:], logger.propagate
-    logger.handlers[:] = [Collector(logging.WARNING)]
-    logger.propagate = False
+
+_COLLECTOR = _Collector()
+_COLLECTING = {"tasks": 0, "saved": ([], True)}
+_COLLECTING_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def _collected_warnings():
+    """Collect the ``hexcal`` logger's warnings instead of printing them (a study has hundreds of starts).
+
+    Thread-safe (a Dask worker runs several tasks at once in threads): the logger's handlers are
+    replaced by the collector while any task runs, and each thread collects its own messages.
+    """
+    with _COLLECTING_LOCK:
+        if _COLLECTING["tasks"] == 0:
+            _COLLECTING["saved"] = (logger.handlers[:], logger.propagate)
+            logger.handlers[:], logger.propagate = [_COLLECTOR], False
+        _COLLECTING["tasks"] += 1
+    messages: list[str] = []
+    _COLLECTOR.local.messages = messages
     try:
         yield messages
     finally:
-        logger.handlers[:] = handlers
-        logger.propagate = propagate
+        _COLLECTOR.local.messages = None
+        with _COLLECTING_LOCK:
+            _COLLECTING["tasks"] -= 1
+            if _COLLECTING["tasks"] == 0:
+                handlers, propagate = _COLLECTING["saved"]
+                logger.handlers[:], logger.propagate = handlers, propagate
 
 
 def run_task(item: tuple[Task, Context]) -> dict:
