@@ -89,7 +89,10 @@ def _implicit_matrix(evaluation: Evaluation) -> np.ndarray:
         pose_sensitivity = np.linalg.solve(leg, limb_parameters)  # -dq/dp
     except np.linalg.LinAlgError:  # an S exactly singular at a pose FK accepted: least squares there
         pose_sensitivity = np.linalg.pinv(leg) @ limb_parameters
-    # Eq. 3.11 with the true S and N: C = dh/dp|_q + B (dq/dp)
+    # Eq. 3.11 as the true derivative, C = dh/dp|_q + B dq/dp = N + B S^-1 M, which differs from the
+    # printed one in two places: S here is Eq. 2.4's (rotational columns about H, like B of Eq. 3.4),
+    # not Eq. 3.8's with (m_i - s_j); and N = +d rho / d(t_j, s_j) = [-v^T, v^T R], the opposite sign
+    # of Eq. 3.6 (which would contradict M of Eq. 3.10, whose sign is right).
     return evaluation.parameter_jacobian[:, LIMBS:] - evaluation.pose_jacobian[:, LIMBS:] @ pose_sensitivity
 
 
