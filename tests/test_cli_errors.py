@@ -145,7 +145,7 @@ def test_reader_error_names_file_and_place(files, freehex, capsys, damage):
     assert _digest(list(kept)) == kept
 
 
-@pytest.mark.parametrize("damage", [_bad_encoder_text, _infinite_encoder, _short_row],
+@pytest.mark.parametrize("damage", [_bad_encoder_text, _infinite_encoder, _short_row, _binary_data],
                          ids=lambda f: f.__name__.strip("_"))
 def test_fk_reader_error_names_file_and_place(files, freehex, capsys, damage):
     fragments = damage(freehex)

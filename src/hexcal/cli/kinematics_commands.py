@@ -212,9 +212,10 @@ def _single_or_table(args, command: str, names: str, columns: tuple[str, ...]) -
 
 def _read_table(path: str, columns: tuple[str, ...]) -> _Table:
     """Required numeric ``columns`` (and the optional ``pose`` label) of a CSV file."""
-    with open(path, newline="", encoding="utf-8") as file:
-        numbered = [(n, line) for n, line in enumerate(file, start=1)
-                    if line.strip() and not line.lstrip().startswith("#")]
+    # the measurement reader's text helper: a file that is not UTF-8 is a DataError naming the line
+    text = io._read_text(path, DataError)
+    numbered = [(n, line) for n, line in enumerate(text.splitlines(), start=1)
+                if line.strip() and not line.lstrip().startswith("#")]
     if not numbered:
         raise DataError(f"{path}: no header row")
     rows = list(csv.reader(line for _, line in numbered))
