@@ -14,7 +14,7 @@ import pytest
 
 from hexcal import calibrate
 from hexcal.cli import main
-from hexcal.io import save_geometry, save_measurements
+from hexcal.io import load_measurements, save_geometry, save_measurements
 from hexcal.simulation import paper_sequence, simulate
 
 SIGMA = 1e-3  # mm
@@ -50,7 +50,7 @@ def _flagged(result, geometry):
 
 @pytest.fixture(scope="module")
 def campaigns(freehex, freehex_start):
-    """Per seed: clean data, its calibration, corrupted data and the corrupted cells."""
+    """Per seed: the calibration of clean data, corrupted data, the corrupted cells, the clean data."""
     poses = paper_sequence(freehex)
     runs = []
     for seed in SEEDS:
@@ -60,7 +60,7 @@ def campaigns(freehex, freehex_start):
         assert reference.converged, reference.message
         assert reference.outliers == []  # no false flags on clean data
         bad, cells = _corrupt(clean, rng)
-        runs.append((reference, bad, cells))
+        runs.append((reference, bad, cells, clean))
     return runs
 
 
@@ -68,7 +68,7 @@ def campaigns(freehex, freehex_start):
 def test_robust_loss_resists_gross_errors(campaigns, freehex_start, loss):
     hits = bad_total = false_flags = good_total = 0
     worst = 0.0
-    for reference, bad, cells in campaigns:
+    for reference, bad, cells, _ in campaigns:
         result = calibrate(freehex_start, bad, free=FREE, sigma_encoder=SIGMA, sigma_sensor=SIGMA, loss=loss)
         assert result.converged, result.message
         std = reference.std
@@ -88,7 +88,7 @@ def test_robust_loss_resists_gross_errors(campaigns, freehex_start, loss):
 
 
 def test_linear_loss_flags_but_is_biased_and_says_so(campaigns, freehex_start, caplog):
-    reference, bad, cells = campaigns[0]
+    reference, bad, cells, _ = campaigns[0]
     with caplog.at_level(logging.WARNING, logger="hexcal"):
         result = calibrate(freehex_start, bad, free=FREE, sigma_encoder=SIGMA, sigma_sensor=SIGMA)
     sensors, _ = _flagged(result, freehex_start)
@@ -156,3 +156,28 @@ def test_paper_method_refuses_robust_loss(tmp_path, freehex, freehex_start, caps
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "robust loss" in err and "Traceback" not in err
     assert not (tmp_path / "out.toml").exists()
+
+
+
+@pytest.mark.parametrize("loss", ROBUST)
+def test_robust_loss_on_clean_data_agrees_with_linear(campaigns, freehex_start, loss):
+    """Without gross errors a robust loss flags nothing and stays within a fraction of a sigma."""
+    reference, _, _, clean = campaigns[1]
+    result = calibrate(freehex_start, clean, free=FREE, sigma_encoder=SIGMA, sigma_sensor=SIGMA, loss=loss)
+    assert result.converged, result.message
+    assert result.outliers == []
+    held = reference.std == 0
+    assert np.max(np.abs(result.parameters - reference.parameters)[~held] / reference.std[~held]) < 0.5
+
+
+def test_outlier_label_is_the_row_without_a_pose_column(tmp_path, freehex, freehex_start):
+    data = simulate(freehex, paper_sequence(freehex, steps=3, repeats=1), noise_encoder=SIGMA,
+                    noise_sensor=SIGMA, rng=8)
+    sensors = data.sensors.copy()
+    sensors[20, 2] += 0.6
+    save_measurements(replace(data, sensors=sensors), freehex, tmp_path / "with.csv")
+    lines = (tmp_path / "with.csv").read_text().splitlines()
+    (tmp_path / "without.csv").write_text("\n".join(line.split(",", 1)[1] for line in lines) + "\n")
+    loaded = load_measurements(tmp_path / "without.csv", freehex)
+    result = calibrate(freehex_start, loaded, free="base", sigma_encoder=SIGMA, sigma_sensor=SIGMA, loss="huber")
+    assert [(o["pose"], o["sensor"]) for o in result.outliers] == [("21", freehex.sensor_names[2])]
