@@ -194,6 +194,7 @@ def _stub_reproduce(monkeypatch):
 @pytest.mark.parametrize("command", _commands())
 def test_random_arguments(workdir, monkeypatch, command):
     root, pristine = workdir
+    monkeypatch.chdir(root)  # relative outputs ("0", "base" ...) land here and are cleaned up
     _stub_reproduce(monkeypatch)
 
     @FUZZ
@@ -207,6 +208,7 @@ def test_random_arguments(workdir, monkeypatch, command):
 def test_fuzz_reaches_successful_runs(workdir, monkeypatch):
     """The vocabulary can build valid calls: a fuzzer that only ever produced usage errors tests little."""
     root, _ = workdir
+    monkeypatch.chdir(root)
     calls = [
         ["simulate", str(root / "truth.toml"), "-o", str(root / "out/a.csv"), "--poses", "random", "--count", "7"],
         ["ik", str(root / "truth.toml"), "0", "0", "0", "0", "0", "0"],
