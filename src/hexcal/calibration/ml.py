@@ -162,7 +162,7 @@ def _length_equivalents(geometry: Geometry, free_indices: np.ndarray, data: Meas
 
 
 def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigmas: np.ndarray,
-             initial_poses: np.ndarray, *, loss: str = "linear", f_scale: float = 3.0,
+             initial_poses: np.ndarray, *, loss: str = "linear", f_scale: float = 2.0,
              tolerance: float | None = None, max_iterations: int = 200,
              session: np.ndarray | None = None,
              progress: Callable[[int, float], None] | None = None) -> tuple[SolverState, np.ndarray]:

@@ -75,8 +75,8 @@ def register(subparsers) -> None:
     parser.add_argument("--loss", choices=LOSSES, default="linear",
                         help="robust loss for the ml method (readings far off are down-weighted); the "
                              "scale is --f-scale times each reading's sigma")
-    parser.add_argument("--f-scale", type=positive_float, default=3.0, metavar="K",
-                        help="robust loss scale, in sigmas (default 3)")
+    parser.add_argument("--f-scale", type=positive_float, default=2.0, metavar="K",
+                        help="robust loss scale, in sigmas (default 2)")
     parser.add_argument("--frame", choices=CONVENTIONS, default="paper",
                         help="how to fix frames the data cannot see (base joints and targets both free, or "
                              "platform joints and sensor points both free): paper = Section 4 convention "
