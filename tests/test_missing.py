@@ -23,10 +23,11 @@ def noise_free(freehex):
     return simulate(freehex, paper_sequence(freehex))
 
 
-def test_twenty_percent_missing_recovers_truth(freehex, freehex_start, noise_free):
+@pytest.mark.parametrize("loss", ["linear", "huber", "cauchy"])
+def test_twenty_percent_missing_recovers_truth(freehex, freehex_start, noise_free, loss):
     data, mask = _drop(noise_free, 0.2, np.random.default_rng(11))
     assert 0.17 < mask.mean() < 0.23
-    result = calibrate(freehex_start, data, free="base,platform")
+    result = calibrate(freehex_start, data, free="base,platform", loss=loss)
     assert result.converged, result.message
     assert np.abs(result.geometry.base_joints - freehex.base_joints).max() < 1e-6
     assert np.abs(result.geometry.platform_joints - freehex.platform_joints).max() < 1e-6
