@@ -317,3 +317,23 @@ def test_nan_cells_in_sensor_columns_are_not_errors(files, freehex, capsys):
     header = residuals[0].split(",")
     assert residuals[3].split(",")[header.index(freehex.sensor_names[0])] == ""
     assert np.isfinite(float(residuals[3].split(",")[header.index("l1")]))
+
+
+# --------------------------------------------------------------------------------------------------
+# the same checks in the library
+
+
+@pytest.mark.parametrize("options,fragment", [
+    ({"method": "magic"}, "method"), ({"frame": "x"}, "frame"), ({"frame_joints": (1, 1, 2)}, "frame joints"),
+    ({"method": "paper", "loss": "huber"}, "robust loss"), ({"max_iterations": 0}, "max_iterations"),
+    ({"f_scale": float("nan")}, "f_scale"), ({"f_scale": -1.0}, "f_scale"), ({"loss": "tukey"}, "loss"),
+    ({"sigma_sensor": -1.0}, "sigma"), ({"sigma_encoder": 0.0}, "sigma"), ({"sigma_sensor": float("nan")}, "sigma"),
+    ({"tolerance": -1e-6}, "tolerance"), ({"tolerance": float("nan")}, "tolerance"), ({"free": "foo"}, "'foo'"),
+])
+def test_library_argument_errors(freehex, freehex_start, options, fragment):
+    from hexcal import UsageError, calibrate
+
+    data = simulate(freehex, paper_sequence(freehex, steps=2, repeats=1))
+    options = {"free": "base", **options}
+    with pytest.raises(UsageError, match=fragment):
+        calibrate(freehex_start, data, **options)

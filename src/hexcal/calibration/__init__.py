@@ -155,6 +155,8 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
         raise UsageError("the paper method has no robust loss; use --method ml for --loss " + loss)
     if max_iterations is not None and max_iterations < 1:
         raise UsageError(f"max_iterations: expected >= 1, got {max_iterations}")
+    if tolerance is not None and not (np.isfinite(tolerance) and tolerance > 0):
+        raise UsageError(f"tolerance: expected a positive length, got {tolerance}")
     sessions = [data] if isinstance(data, Measurements) else list(data)
     if not sessions:
         raise DataError("no measurements given")
