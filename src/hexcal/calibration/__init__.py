@@ -25,6 +25,7 @@ from ..geometry import Geometry, parse_groups, unpack
 from ..kinematics import FKResult, forward_kinematics
 from ..measurements import Measurements
 from .frames import CONVENTIONS, FrameFix, free_frames
+from .mirror import nearer_twin
 from .ml import LOSSES, solve_ml
 from .model import row_sigmas, stack_sessions
 from .result import CalibrationResult, finish
@@ -200,9 +201,12 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
             state, weights, extra = solve_paper(work, work_data, free_indices, sigmas, poses,
                                                 tolerance=tolerance, max_iterations=max_iterations or 500,
                                                 session=session, progress=progress)
-        solved = unpack(work, state.parameters)
+        solved, solved_poses, flipped = nearer_twin(work, unpack(work, state.parameters), state.poses, groups)
+        if flipped:
+            extra["mirror"] = ("the solver ended at the mirror image of this geometry, which explains the "
+                               "readings equally well; the image nearer the start estimate is reported")
         result = finish(start=work, geometry=solved if expanded is None else expanded.synchronized(solved),
-                        poses=state.poses, data=work_data, free=groups, free_indices=free_indices,
+                        poses=solved_poses, data=work_data, free=groups, free_indices=free_indices,
                         sigmas=sigmas, weights=weights, fix=fix, method=method, status=state.status,
                         message=state.message, iterations=state.iterations, history=state.history,
                         seconds=time.perf_counter() - began, session=session, extra=extra)

@@ -7,6 +7,7 @@ six held coordinates per free frame removed) and packs it all into a :class:`Cal
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,8 +28,13 @@ __all__ = [
     "std_by_name",
 ]
 
+logger = logging.getLogger("hexcal")
+
 #: A reading is flagged as an outlier beyond this many (robust) standard deviations.
 OUTLIER_THRESHOLD = 5.0
+
+#: Above this chi2/dof (residuals 10 times the stated noise) a converged fit is reported as suspect.
+INCONSISTENT_CHI2 = 100.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -82,6 +88,10 @@ class CalibrationResult:
     seconds : float
     labels : tuple of str
         Pose label of each row.
+    chi2_per_dof : float
+        Sum of squared normalized residuals over the degrees of freedom (readings minus pose
+        coordinates minus identifiable parameters): about 1 when the stated sigmas are right and the
+        fit is the right one; far above 1 for a wrong local minimum or sigmas too small.
     outliers : list of dict
         ``{"pose", "sensor", "residual", "normalized"}`` per flagged reading.
     """
@@ -112,6 +122,7 @@ class CalibrationResult:
     labels: tuple[str, ...]
     outliers: list = field(default_factory=list)
     extra: dict = field(default_factory=dict)
+    chi2_per_dof: float = float("nan")
 
     @property
     def std(self) -> np.ndarray:
@@ -166,6 +177,7 @@ class CalibrationResult:
             "rms_residual": float(np.sqrt(np.mean(values**2))) if values.size else 0.0,
             "max_residual": float(np.max(np.abs(values))) if values.size else 0.0,
             "seconds": self.seconds,
+            "chi2_per_dof": self.chi2_per_dof,
             "frame": self.frame,
             "held": list(self.held),
             "units": self.geometry.units,
@@ -230,6 +242,12 @@ def finish(*, start: Geometry, geometry: Geometry, poses: np.ndarray, data: Meas
     residuals = np.where(evaluation.valid, evaluation.residuals, np.nan)
     row_layout = RowLayout.of(start)
     outliers = _flag_outliers(residuals, sigmas, row_layout.names, data.labels, row_layout.kinds)
+    chi2 = _chi2_per_dof(evaluation, sigmas, rank_spectrum.rank)
+    if chi2 > INCONSISTENT_CHI2 and status == "converged":
+        warning = (f"the residuals are {np.sqrt(chi2):.3g} times the stated noise (chi2/dof {chi2:.3g}): "
+                   "a wrong local minimum (start too far off?) or sigmas too small")
+        logger.warning("calibration converged, but %s", warning)
+        message += "; warning: " + warning
     return CalibrationResult(
         geometry=final, start=start, converged=status == "converged", status=status, message=message,
         method=method, free=free, parameter_names=names, iterations=iterations,
@@ -237,7 +255,14 @@ def finish(*, start: Geometry, geometry: Geometry, poses: np.ndarray, data: Meas
         row_names=row_layout.names, row_kinds=row_layout.kinds, sigmas=sigmas, rank=rank_spectrum.rank,
         singular_values=np.sqrt(np.clip(rank_spectrum.values, 0.0, None)),
         unidentifiable=unidentifiable, undetermined=undetermined, covariance=full_covariance, frame=frame, held=held,
-        seconds=seconds, labels=data.labels, outliers=outliers, extra=extra or {})
+        seconds=seconds, labels=data.labels, outliers=outliers, extra=extra or {}, chi2_per_dof=chi2)
+
+
+def _chi2_per_dof(evaluation: Evaluation, sigmas: np.ndarray, rank: int) -> float:
+    """Normalized residual sum of squares over the degrees of freedom (NaN when there are none)."""
+    normalized = np.where(evaluation.valid, evaluation.residuals / sigmas, 0.0)
+    freedom = int(np.sum(evaluation.valid)) - 6 * len(normalized) - rank
+    return float(np.sum(normalized**2) / freedom) if freedom > 0 else float("nan")
 
 
 def information_spectrum(evaluation: Evaluation, weights: np.ndarray) -> Spectrum:

@@ -1,0 +1,118 @@
+"""The mirror twin: a second geometry that explains distance readings exactly.
+
+Distances are unchanged by reflections. Reflect every base-frame point through a plane (``x -> M x +
+c``) and every platform point through a plane of the platform frame (``p -> N p + d``), and move each
+pose to ``R' = M R N``, ``h' = M h + M R d + c`` (``R'`` is a proper rotation: two reflections). Then
+``h' + R' p' = M (h + R p) + c`` for every platform point, so every limb length and every sensor
+distance is the same as before. A parameter that is not free must not move, so the twin exists when
+the fixed base-frame points lie in one plane and the fixed platform points lie in one plane — always
+so with three distance sensors whose targets and points are fixed (three points span a plane), and
+always when both frames are free (then the twin is the mirror image of the whole set-up).
+
+The data cannot tell the twins apart; the start estimate can. :func:`nearer_twin` keeps whichever of
+the solution and its twin lies nearer the start.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..geometry import Geometry, parse_groups
+from .frames import align_rigid, free_frames
+
+__all__ = ["mirror_twin", "nearer_twin"]
+
+
+def _plane(points: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """Unit normal and a point of the plane through ``points`` (best fit), or None if they span 3-D."""
+    centre = points.mean(axis=0)
+    _, singular, vectors = np.linalg.svd(points - centre)
+    if len(points) >= 3 and singular.size == 3 and singular[2] > 1e-9 * scale * np.sqrt(len(points)):
+        return None
+    return vectors[-1], centre
+
+
+def _reflection(normal: np.ndarray, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``x -> M x + c``: reflection through the plane with ``normal`` through ``point``."""
+    matrix = np.eye(3) - 2.0 * np.outer(normal, normal)
+    return matrix, 2.0 * normal * (normal @ point)
+
+
+def _side_plane(fixed: list[np.ndarray], every: list[np.ndarray], scale: float):
+    """The mirror plane of one side: through the fixed points, or the best fit of all when none is fixed.
+
+    None when the fixed points do not determine a single plane (they span 3-D, or there are one or
+    two of them, which leaves a family of planes).
+    """
+    fixed_points = np.concatenate(fixed) if fixed else np.zeros((0, 3))
+    if len(fixed_points) == 0:
+        return _plane(np.concatenate(every), scale) or (np.array([0.0, 0.0, 1.0]), np.zeros(3))
+    if len(fixed_points) < 3:
+        return None
+    return _plane(fixed_points, scale)
+
+
+def mirror_twin(geometry: Geometry, poses: np.ndarray, free) -> tuple[Geometry, np.ndarray] | None:
+    """The mirror twin of a distance-sensor set-up, or None when the fixed parameters rule it out.
+
+    Parameters
+    ----------
+    geometry : Geometry
+    poses : numpy.ndarray, shape (n, 6)
+    free : str or sequence of str
+        Free parameter groups: the others must not move.
+
+    Returns
+    -------
+    (Geometry, numpy.ndarray (n, 6)) or None
+        None also for set-ups with trackers (they measure orientation or 3-D position in a frame,
+        which a reflection changes).
+    """
+    from ..rotation import angles_from_matrix, split_pose
+
+    if geometry.trackers:
+        return None
+    groups = set(parse_groups(free))
+    scale = geometry.size
+    base_fixed = ([] if "base" in groups else [geometry.base_joints]) + (
+        [] if "targets" in groups or not geometry.sensor_count else [geometry.sensor_base_points])
+    platform_fixed = ([] if "platform" in groups else [geometry.platform_joints]) + (
+        [] if "sensors" in groups or not geometry.sensor_count else [geometry.sensor_platform_points])
+    base_plane = _side_plane(base_fixed, [geometry.base_joints, geometry.sensor_base_points], scale)
+    platform_plane = _side_plane(platform_fixed, [geometry.platform_joints, geometry.sensor_platform_points],
+                                 scale)
+    if base_plane is None or platform_plane is None:
+        return None
+    base_matrix, base_shift = _reflection(*base_plane)
+    platform_matrix, platform_shift = _reflection(*platform_plane)
+    twin = geometry.replace(
+        base_joints=geometry.base_joints @ base_matrix.T + base_shift,
+        sensor_base_points=geometry.sensor_base_points @ base_matrix.T + base_shift,
+        platform_joints=geometry.platform_joints @ platform_matrix.T + platform_shift,
+        sensor_platform_points=geometry.sensor_platform_points @ platform_matrix.T + platform_shift)
+    position, rotation = split_pose(poses)
+    twin_rotation = base_matrix @ rotation @ platform_matrix
+    twin_position = (position @ base_matrix.T + (rotation @ platform_shift) @ base_matrix.T + base_shift)
+    return twin, np.concatenate([twin_position, angles_from_matrix(twin_rotation)], axis=1)
+
+
+def _distance_to(geometry: Geometry, start: Geometry, free) -> float:
+    """RMS distance of the free points to the start, after fitting the frames the data leave free."""
+    base_free, platform_free = free_frames(geometry, free)
+    aligned = align_rigid(geometry, start, base=base_free, platform=platform_free)
+    groups = set(parse_groups(free))
+    pairs = [("base", "base_joints"), ("platform", "platform_joints"), ("sensors", "sensor_platform_points"),
+             ("targets", "sensor_base_points")]
+    differences = [getattr(aligned, attribute) - getattr(start, attribute)
+                   for group, attribute in pairs if group in groups]
+    if not differences:
+        return 0.0
+    return float(np.sqrt(np.mean(np.concatenate(differences) ** 2)))
+
+
+def nearer_twin(start: Geometry, geometry: Geometry, poses: np.ndarray, free):
+    """``(geometry, poses, flipped)``: the solution or its mirror twin, whichever is nearer the start."""
+    twin = mirror_twin(geometry, poses, free)
+    if twin is None or _distance_to(twin[0], start, free) >= _distance_to(geometry, start, free):
+        return geometry, poses, False
+    return twin[0], twin[1], True
