@@ -44,7 +44,7 @@ def quick_run(tmp_path_factory):
 
 
 def test_a_1_mm_shift_in_x_is_a_mean_correction_of_1_mm(freehex):
-    shifted = freehex.replace(base_joints=freehex.base_joints + [1.0, 0.0, 0.0])
+    shifted = freehex.replace(base_joints=freehex.base_joints + np.array([1.0, 0.0, 0.0]))
     metrics = correction_metrics(shifted, freehex, "base")
     norms = np.linalg.norm(freehex.base_joints, axis=1)
     assert metrics["mean_correction_mm"] == pytest.approx(1.0, abs=1e-12)
@@ -53,7 +53,7 @@ def test_a_1_mm_shift_in_x_is_a_mean_correction_of_1_mm(freehex):
 
 
 def test_metrics_cover_only_the_points_of_the_free_groups(freehex):
-    moved = freehex.replace(platform_joints=freehex.platform_joints + [0.0, 0.0, 2.0],
+    moved = freehex.replace(platform_joints=freehex.platform_joints + np.array([0.0, 0.0, 2.0]),
                             offsets=freehex.offsets + 5.0)
     assert correction_metrics(moved, freehex, "base")["mean_correction_mm"] == 0.0
     assert correction_metrics(moved, freehex, "base,platform")["mean_correction_mm"] == pytest.approx(1.0)
@@ -64,7 +64,7 @@ def test_metrics_cover_only_the_points_of_the_free_groups(freehex):
 def test_metrics_in_metres_are_reported_in_mm(freehex):
     metres = freehex.replace(base_joints=freehex.base_joints / 1000, platform_joints=freehex.platform_joints / 1000,
                              offsets=freehex.offsets / 1000, units="m")
-    shifted = metres.replace(base_joints=metres.base_joints + [0.001, 0.0, 0.0])
+    shifted = metres.replace(base_joints=metres.base_joints + np.array([0.001, 0.0, 0.0]))
     assert correction_metrics(shifted, metres, "base")["mean_correction_mm"] == pytest.approx(1.0)
 
 
@@ -156,6 +156,8 @@ def test_settings_are_checked():
         reproduce(Settings(pose_counts=(3,)), progress=False)
     with pytest.raises(UsageError, match="methods"):
         reproduce(Settings(methods=("newton",)), progress=False)
+    with pytest.raises(UsageError, match="seed"):
+        reproduce(Settings(seed=-1), progress=False)
 
 
 def test_quick_run_writes_every_file_with_the_documented_keys(quick_run):
@@ -164,7 +166,7 @@ def test_quick_run_writes_every_file_with_the_documented_keys(quick_run):
         assert (directory / name).stat().st_size > 0, name
     assert len(summary["calibrations"]) == 6
     for calibration in summary["calibrations"]:
-        assert CALIBRATION_KEYS <= set(calibration)
+        assert set(calibration) >= CALIBRATION_KEYS
     assert sorted(c["parameters"] for c in summary["calibrations"]) == [18, 18, 36, 36, 54, 54]
     assert {"starts", "converged", "method"} <= set(summary["multistart"])
     assert summary["multistart"]["method"] == "ml"

@@ -42,9 +42,10 @@ from . import io
 from .calibration import CalibrationResult, calibrate
 from .calibration.frames import align_rigid, free_frames
 from .errors import UsageError
-from .executor import run_tasks, task_seeds
+from .executor import InlineExecutor, run_tasks, task_seeds
 from .geometry import Geometry, parse_groups
 from .measurements import Measurements
+from .report.html import text
 from .simulation import example_geometry, paper_sequence, perturb, simulate
 
 __all__ = [
@@ -53,6 +54,7 @@ __all__ = [
     "Reproduction",
     "Settings",
     "Task",
+    "coincident_start",
     "correction_metrics",
     "joint_errors",
     "paper_published",
@@ -172,7 +174,7 @@ def point_errors(geometry: Geometry, reference: Geometry, groups) -> tuple[np.nd
     --------
     >>> g = example_geometry()
     >>> errors, norms, names = point_errors(g.replace(base_joints=g.base_joints + [0, 3, 4]), g, "base")
-    >>> errors.tolist(), names[0]
+    >>> np.round(errors, 9).tolist(), names[0]
     ([5.0, 5.0, 5.0, 5.0, 5.0, 5.0], 'F1')
     """
     scale = reference.millimetres_per_unit
@@ -473,7 +475,7 @@ class Reproduction:
         multistart = {method: _multistart_summary(self.multistart, method, self.truth_tolerance, self.settings)
                       for method in self.settings.methods}
         poses = {method: _poses_summary(self.poses, method) for method in self.settings.methods}
-        first = self.settings.methods[0]
+        first = "ml" if "ml" in self.settings.methods else self.settings.methods[0]
         return {
             "settings": {**settings, "units": "mm", "sequence_poses": self.data.count,
                          "truth": "Free-Hex, paper Table 1", "start": "paper Table 2"},
@@ -525,6 +527,8 @@ def _poses_summary(records: list[dict], method: str) -> list[dict]:
 
 
 def _check_settings(settings: Settings, sequence_poses: int) -> None:
+    if settings.seed < 0:
+        raise UsageError(f"seed: expected an integer >= 0, got {settings.seed}")
     if not settings.methods or any(m not in ("ml", "paper") for m in settings.methods):
         raise UsageError(f"methods: expected some of ml, paper, got {settings.methods}")
     if min(settings.starts, settings.subsets, settings.multistart_iterations) < 1:
@@ -587,12 +591,10 @@ def reproduce(settings: Settings = Settings(), executor: Executor | None = None,
     -------
     Reproduction
     """
-    from .executor import InlineExecutor
-
     began = time.perf_counter()
+    _check_settings(settings, len(paper_sequence(example_geometry("reference"))))
     noise_seed, multistart_seed, poses_seed = task_seeds(settings.seed, 3)
     context = _simulated_context(settings, noise_seed)
-    _check_settings(settings, context.data.count)
     tables, multistart, poses = _study_tasks(settings, context, (multistart_seed, poses_seed))
     executor = executor or InlineExecutor()
     # one batch keeps every worker busy to the end; the records are split by study afterwards
@@ -638,16 +640,6 @@ def results_table(reproduction: Reproduction) -> list[dict]:
     return rows
 
 
-def _cell(value) -> str:
-    if isinstance(value, bool):
-        return "yes" if value else "no"
-    if isinstance(value, float):
-        if math.isnan(value):
-            return ""
-        return f"{value:.4g}" if abs(value) < 1000 else f"{value:.0f}"
-    return str(value)
-
-
 def csv_text(rows: list[dict], headers) -> str:
     """``rows`` as CSV text with the given columns (numbers in full precision, NaN empty)."""
     buffer = _io.StringIO()
@@ -661,7 +653,7 @@ def csv_text(rows: list[dict], headers) -> str:
 def markdown_table(rows: list[dict], headers) -> str:
     """``rows`` as a Markdown table (4 significant digits)."""
     lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
-    lines += ["| " + " | ".join(_cell(row[h]) for h in headers) + " |" for row in rows]
+    lines += ["| " + " | ".join(text(row[h]) for h in headers) + " |" for row in rows]
     return "\n".join(lines) + "\n"
 
 
@@ -673,7 +665,7 @@ STUDY_HEADERS = ("study", "index", "method", "parameters", "poses", "status", "c
 def study_rows(reproduction: Reproduction) -> list[dict]:
     """Every calibration of every study, one row each (columns :data:`STUDY_HEADERS`)."""
     records = reproduction.calibrations + reproduction.multistart + reproduction.poses
-    return [{**{h: record.get(h, "") for h in STUDY_HEADERS}} for record in records]
+    return [{h: record.get(h, "") for h in STUDY_HEADERS} for record in records]
 
 
 def markdown_report(reproduction: Reproduction) -> str:
@@ -682,7 +674,7 @@ def markdown_report(reproduction: Reproduction) -> str:
     headers = ("table", "parameters", "source", "method", "compared", "iterations", "seconds", "mean_correction_mm",
                "mean_relative_percent", "max_relative_percent")
     parts = ["## Tables 3-5\n", markdown_table(results_table(reproduction), headers), "\n## Multistart\n"]
-    multistart = [{**m, "starts": m["starts"]} for m in summary["multistart_by_method"].values()]
+    multistart = list(summary["multistart_by_method"].values())
     parts.append(markdown_table(multistart, ("method", "starts", "converged", "solver_converged",
                                              "coincident_joints_converged", "tolerance_mm", "max_iterations")))
     parts.append("\n## Poses vs error (36 parameters)\n")

@@ -18,7 +18,7 @@ from ..geometry import pack
 from . import plots
 from .html import image, page, paragraph, section, table
 
-__all__ = ["calibration_page", "calibration_report", "reproduction_figures", "reproduction_page",
+__all__ = ["calibration_figures", "calibration_page", "calibration_report", "reproduction_figures", "reproduction_page",
            "reproduction_report"]
 
 _ANGULAR = ("alpha", "beta", "gamma")

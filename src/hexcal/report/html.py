@@ -11,7 +11,7 @@ import html
 import math
 from collections.abc import Iterable, Sequence
 
-__all__ = ["cell", "image", "page", "paragraph", "section", "table"]
+__all__ = ["cell", "image", "page", "paragraph", "section", "table", "text"]
 
 _CSS = """
 body { font-family: system-ui, sans-serif; margin: 2em auto; max-width: 1200px; padding: 0 1em; color: #212529; }
@@ -26,13 +26,24 @@ code { background: #f1f3f5; padding: 0 0.2em; }
 """
 
 
-def cell(value) -> str:
-    """A table cell's text: floats to 4 significant digits, NaN empty, booleans yes/no (escaped)."""
+def text(value) -> str:
+    """A table cell's plain text: floats to 4 significant digits, NaN empty, booleans yes/no.
+
+    Examples
+    --------
+    >>> text(3.14159), text(float("nan")), text(False), text(7)
+    ('3.142', '', 'no', '7')
+    """
     if isinstance(value, bool):
         return "yes" if value else "no"
     if isinstance(value, float):
         return "" if math.isnan(value) else f"{value:.4g}"
-    return html.escape(str(value))
+    return str(value)
+
+
+def cell(value) -> str:
+    """A table cell's HTML: :func:`text`, escaped."""
+    return html.escape(text(value))
 
 
 def table(headers: Sequence[str], rows: Iterable[Sequence]) -> str:
