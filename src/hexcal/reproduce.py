@@ -619,6 +619,14 @@ def reproduce(settings: Settings = Settings(), executor: Executor | None = None,
 TABLE_HEADERS = ("table", "parameters", "source", "method", "compared", "converged", "iterations", "seconds",
                  "mean_correction_mm", "mean_relative_percent", "max_relative_percent", "max_error_mm")
 
+#: Readable column titles for the Markdown and HTML tables.
+LABELS = {"mean_correction_mm": "mean correction (mm)", "mean_relative_percent": "mean relative (%)",
+          "max_relative_percent": "max relative (%)", "max_error_mm": "max joint error (mm)",
+          "mean_error_mm": "mean joint error (mm)", "worst_max_error_mm": "worst subset's max (mm)",
+          "solver_converged": "solver converged", "coincident_joints_converged": "coincident joints ok",
+          "tolerance_mm": "tolerance (mm)", "max_iterations": "max iterations (converged)",
+          "median_seconds": "median seconds", "converged": "converged"}
+
 
 def results_table(reproduction: Reproduction) -> list[dict]:
     """Rows of Tables 3-5: the paper's reported values, the same recomputed from its tables, and hexcal's."""
@@ -626,15 +634,15 @@ def results_table(reproduction: Reproduction) -> list[dict]:
     for published in reproduction.paper:
         parameters = published["parameters"]
         base = {"table": published["table"], "parameters": parameters}
-        rows.append({**base, "source": "paper (real Free-Hex, MATLAB)", "method": "paper", "compared": "as reported",
+        rows.append({**base, "source": "paper, real Free-Hex", "method": "paper", "compared": "as reported",
                      "converged": True, "iterations": published["iterations"], "seconds": published["seconds"],
                      **{k: published[k] for k in TABLE_HEADERS[8:11]}, "max_error_mm": math.nan})
-        rows.append({**base, "source": "paper's table vs Table 1 (recomputed)", "method": "paper",
-                     "compared": "directly", "converged": True, "iterations": math.nan, "seconds": math.nan,
+        rows.append({**base, "source": "paper's table, recomputed", "method": "paper",
+                     "compared": "directly", "converged": "", "iterations": math.nan, "seconds": math.nan,
                      **published["recomputed"], "max_error_mm": math.nan})
         for record in reproduction.calibrations:
             if record["parameters"] == parameters:
-                rows.append({**base, "source": "hexcal (simulated, Table 1 = truth)", "method": record["method"],
+                rows.append({**base, "source": "hexcal, simulated", "method": record["method"],
                              "compared": "after align_rigid" if record["aligned"] else "directly",
                              **{k: record[k] for k in TABLE_HEADERS[5:]}})
     return rows
@@ -651,8 +659,8 @@ def csv_text(rows: list[dict], headers) -> str:
 
 
 def markdown_table(rows: list[dict], headers) -> str:
-    """``rows`` as a Markdown table (4 significant digits)."""
-    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    """``rows`` as a Markdown table (4 significant digits), columns titled by :data:`LABELS`."""
+    lines = ["| " + " | ".join(LABELS.get(h, h) for h in headers) + " |", "|" + "---|" * len(headers)]
     lines += ["| " + " | ".join(text(row[h]) for h in headers) + " |" for row in rows]
     return "\n".join(lines) + "\n"
 

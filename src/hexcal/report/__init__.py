@@ -178,7 +178,7 @@ def reproduction_figures(reproduction) -> dict[str, bytes]:
 
 def reproduction_page(reproduction, figures: dict[str, bytes]) -> str:
     """The HTML page of a reproduction (see :func:`reproduction_report`)."""
-    from ..reproduce import TABLE_HEADERS, results_table
+    from ..reproduce import LABELS, TABLE_HEADERS, results_table
 
     summary = reproduction.summary()
     settings = summary["settings"]
@@ -199,7 +199,7 @@ def reproduction_page(reproduction, figures: dict[str, bytes]) -> str:
                           "The paper's reference is its best measurement of the real robot; here it is the "
                           "simulated truth, so hexcal's 'correction' is its error. The 54-parameter set leaves "
                           "both frames free: it is compared after a rigid alignment to the truth (align_rigid)."),
-                table(TABLE_HEADERS, rows)),
+                table([LABELS.get(h, h) for h in TABLE_HEADERS], rows)),
         section("Fig. 7: convergence", image(figures["fig7_convergence.png"],
                                              "Cost against iteration (log scale) for each calibration, both methods")),
         section("Multistart",

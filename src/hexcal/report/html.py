@@ -18,7 +18,7 @@ body { font-family: system-ui, sans-serif; margin: 2em auto; max-width: 1200px; 
 h1 { font-size: 1.6em; } h2 { font-size: 1.25em; margin-top: 2em; border-bottom: 1px solid #dee2e6; }
 table { border-collapse: collapse; margin: 0.8em 0; font-size: 0.9em; }
 th, td { border: 1px solid #dee2e6; padding: 0.25em 0.6em; text-align: right; }
-th { background: #f1f3f5; } td:first-child, th:first-child { text-align: left; }
+th { background: #f1f3f5; } td:first-child, th:first-child, td.text { text-align: left; }
 figure { margin: 1em 0; } figure img { max-width: 100%; height: auto; }
 figcaption { font-size: 0.9em; color: #495057; }
 .bad { color: #c92a2a; font-weight: bold; } .good { color: #2b8a3e; font-weight: bold; }
@@ -51,11 +51,12 @@ def table(headers: Sequence[str], rows: Iterable[Sequence]) -> str:
 
     Examples
     --------
-    >>> table(["a"], [[1.23456]])
-    '<table><tr><th>a</th></tr>\\n<tr><td>1.235</td></tr></table>'
+    >>> table(["a", "b"], [[1.23456, "x"]])
+    '<table><tr><th>a</th><th>b</th></tr>\\n<tr><td>1.235</td><td class="text">x</td></tr></table>'
     """
     head = "<tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in headers) + "</tr>"
-    body = ["<tr>" + "".join(f"<td>{cell(v)}</td>" for v in row) + "</tr>" for row in rows]
+    body = ["<tr>" + "".join(f'<td class="text">{cell(v)}</td>' if isinstance(v, str) else f"<td>{cell(v)}</td>"
+                             for v in row) + "</tr>" for row in rows]
     return "<table>" + "\n".join([head, *body]) + "</table>"
 
 
