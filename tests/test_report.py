@@ -47,11 +47,11 @@ def test_calibration_page_embeds_four_figures_and_every_parameter(result):
     sizes = png_sizes(text)
     assert len(sizes) == 4 and all(w > 100 and h > 100 for w, h in sizes)
     for name in result.parameter_names:
-        assert f"<td>{name}</td>" in text
+        assert f">{name}</td>" in text
     assert "held by the frame" in text  # the 54-parameter set leaves both frames free
     assert html.escape(result.frame) in text
     for sensor in ("bb1", "bb2", "bb3", "l6"):
-        assert f"<td>{sensor}</td>" in text
+        assert f">{sensor}</td>" in text
 
 
 def test_calibration_report_is_written_atomically(result, tmp_path):
