@@ -79,7 +79,7 @@ def calibration_page(result: CalibrationResult) -> str:
     statistics = [[name, s["rms"], s["max"], s["count"]] for name, s in result.residual_statistics().items()]
     outliers = [[o["pose"], o["sensor"], o["residual"], o["normalized"]] for o in result.outliers[:100]]
     sections = [
-        section("Result", paragraph(state[1], state[0]), table(["", ""], overview)),
+        section("Result", paragraph(state[1], state[0]), table(["quantity", "value"], overview)),
         section("Convergence", image(figures["convergence"], "Cost against iteration (log scale)")),
         section("Geometry before and after",
                 image(figures["plan"], "Plan view: base joints F, platform joints M (zero pose), targets T; "
