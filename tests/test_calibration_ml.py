@@ -244,8 +244,6 @@ def test_start_with_two_coincident_base_joints(freehex_data, freehex_start):
     assert aligned_error(result, truth, "base,platform") < MM
 
 
-@pytest.mark.xfail(strict=True, reason="ml 'converges' to a wrong geometry from coincident platform joints "
-                                       "(issue 3); remove this mark once it does not")
 def test_start_with_two_coincident_platform_joints(freehex_data, freehex_start):
     truth, data = freehex_data
     result = calibrate(coincident(freehex_start, "platform_joints"), data, free="base,platform")

@@ -264,3 +264,14 @@ def column_map(geometry: Geometry, free_indices: np.ndarray) -> np.ndarray:
     columns = np.full(len(geometry.layout), -1, dtype=int)
     columns[free_indices] = np.arange(len(free_indices))
     return columns
+
+
+def chi2_per_dof(evaluation: Evaluation, sigmas: np.ndarray, parameters: int) -> float:
+    """Sum of squared normalized residuals over the degrees of freedom (NaN when there are none).
+
+    The degrees of freedom are the readings less the pose coordinates (6 per row) less the
+    ``parameters`` identified. About 1 when the sigmas are right and the fit is the right one.
+    """
+    normalized = np.where(evaluation.valid, evaluation.residuals / sigmas, 0.0)
+    freedom = int(np.sum(evaluation.valid)) - 6 * len(normalized) - parameters
+    return float(np.sum(normalized**2) / freedom) if freedom > 0 else float("nan")

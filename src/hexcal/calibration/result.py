@@ -15,7 +15,7 @@ import numpy as np
 from ..geometry import Geometry, pack
 from ..measurements import Measurements
 from .frames import FrameFix, apply_convention
-from .model import Evaluation, RowLayout, column_map, evaluate
+from .model import Evaluation, RowLayout, chi2_per_dof, column_map, evaluate
 from .schur import reduce_poses
 from .uncertainty import Spectrum, covariance, describe_direction, spectrum
 
@@ -242,7 +242,7 @@ def finish(*, start: Geometry, geometry: Geometry, poses: np.ndarray, data: Meas
     residuals = np.where(evaluation.valid, evaluation.residuals, np.nan)
     row_layout = RowLayout.of(start)
     outliers = _flag_outliers(residuals, sigmas, row_layout.names, data.labels, row_layout.kinds)
-    chi2 = _chi2_per_dof(evaluation, sigmas, rank_spectrum.rank)
+    chi2 = chi2_per_dof(evaluation, sigmas, rank_spectrum.rank)
     if chi2 > INCONSISTENT_CHI2 and status == "converged":
         warning = (f"the residuals are {np.sqrt(chi2):.3g} times the stated noise (chi2/dof {chi2:.3g}): "
                    "a wrong local minimum (start too far off?) or sigmas too small")
@@ -257,12 +257,6 @@ def finish(*, start: Geometry, geometry: Geometry, poses: np.ndarray, data: Meas
         unidentifiable=unidentifiable, undetermined=undetermined, covariance=full_covariance, frame=frame, held=held,
         seconds=seconds, labels=data.labels, outliers=outliers, extra=extra or {}, chi2_per_dof=chi2)
 
-
-def _chi2_per_dof(evaluation: Evaluation, sigmas: np.ndarray, rank: int) -> float:
-    """Normalized residual sum of squares over the degrees of freedom (NaN when there are none)."""
-    normalized = np.where(evaluation.valid, evaluation.residuals / sigmas, 0.0)
-    freedom = int(np.sum(evaluation.valid)) - 6 * len(normalized) - rank
-    return float(np.sum(normalized**2) / freedom) if freedom > 0 else float("nan")
 
 
 def information_spectrum(evaluation: Evaluation, weights: np.ndarray) -> Spectrum:
