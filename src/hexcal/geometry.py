@@ -265,7 +265,11 @@ class ParameterLayout:
     def indices(self, groups: Iterable[str]) -> np.ndarray:
         """Positions (in the full vector) of the parameters of ``groups``, in vector order."""
         wanted = set(parse_groups(groups))
-        return np.array([k for k, g in enumerate(self.groups) if g in wanted], dtype=int)
+        return np.flatnonzero(np.isin(self._group_array, list(wanted)))
+
+    @cached_property
+    def _group_array(self) -> np.ndarray:
+        return np.array(self.groups)
 
     def index(self, name: str) -> int:
         """Position of one parameter in the full vector."""

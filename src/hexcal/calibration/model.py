@@ -214,41 +214,32 @@ def evaluate(geometry: Geometry, poses: np.ndarray, data: Measurements, columns:
     full = geometry.layout
     scale = geometry.encoder_scale
 
-    # limbs (Eq. 2.2)
-    limb_rows = np.arange(LIMBS)
+    # limbs (Eq. 2.2) and distance sensors (Eq. 3.1) are both point-to-point distances: one pass
+    n_r = geometry.sensor_count
+    pairs = LIMBS + n_r
+    limb_rows, sensor_rows = np.arange(LIMBS), np.arange(LIMBS, pairs)
+    platform_points = np.concatenate([geometry.platform_joints, geometry.sensor_platform_points])
+    base_points = np.concatenate([geometry.base_joints, geometry.sensor_base_points])
+    measured = np.concatenate([geometry.offsets + scale * data.encoders, data.sensors], axis=1)
+    missing = np.isnan(measured)  # encoder readings are never missing
     if jacobians:
-        lengths, directions, leg_pose_jacobian, rotation = point_distances(
-            geometry.platform_joints, geometry.base_joints, poses, jacobian=True)
-        pose_jacobian[:, limb_rows] = leg_pose_jacobian
+        distances, directions, distance_pose_jacobian, rotation = point_distances(
+            platform_points, base_points, poses, jacobian=True)
+        directions = np.where(missing[..., None], 0.0, directions)
+        pose_jacobian[:, :pairs] = np.where(missing[..., None], 0.0, distance_pose_jacobian)
     else:
-        lengths = point_distances(geometry.platform_joints, geometry.base_joints, poses)
-    residuals[:, limb_rows] = lengths - geometry.offsets - scale * data.encoders
+        distances = point_distances(platform_points, base_points, poses)
+    residuals[:, :pairs] = np.where(missing, 0.0, distances - np.where(missing, 0.0, measured))
+    valid[:, :pairs] = ~missing
     if want_parameters:
-        platform_directions = np.einsum("nba,nkb->nka", rotation, directions)  # R^T u_i
-        _put_group(parameter_jacobian, limb_rows, columns, full, "base", -directions)
-        _put_group(parameter_jacobian, limb_rows, columns, full, "platform", platform_directions)
+        platform_directions = np.einsum("nba,nkb->nka", rotation, directions)  # R^T u_i, R^T v_j
+        _put_group(parameter_jacobian, limb_rows, columns, full, "base", -directions[:, :LIMBS])
+        _put_group(parameter_jacobian, limb_rows, columns, full, "platform", platform_directions[:, :LIMBS])
         _put_group(parameter_jacobian, limb_rows, columns, full, "offsets", np.full((count, LIMBS, 1), -1.0))
         _put_group(parameter_jacobian, limb_rows, columns, full, "scale", -data.encoders[..., None])
-
-    # distance sensors (Eq. 3.1)
-    n_r = geometry.sensor_count
-    if n_r:
-        sensor_rows = np.arange(LIMBS, LIMBS + n_r)
-        readings = data.sensors
-        missing = np.isnan(readings)
-        if jacobians:
-            distances, directions, sensor_pose_jacobian, rotation = point_distances(
-                geometry.sensor_platform_points, geometry.sensor_base_points, poses, jacobian=True)
-            pose_jacobian[:, sensor_rows] = np.where(missing[..., None], 0.0, sensor_pose_jacobian)
-        else:
-            distances = point_distances(geometry.sensor_platform_points, geometry.sensor_base_points, poses)
-        residuals[:, sensor_rows] = np.where(missing, 0.0, distances - np.where(missing, 0.0, readings))
-        valid[:, sensor_rows] = ~missing
-        if want_parameters:
-            directions = np.where(missing[..., None], 0.0, directions)
-            platform_directions = np.einsum("nba,nkb->nka", rotation, directions)  # R^T v_j
-            _put_group(parameter_jacobian, sensor_rows, columns, full, "sensors", platform_directions)
-            _put_group(parameter_jacobian, sensor_rows, columns, full, "targets", -directions)
+        if n_r:
+            _put_group(parameter_jacobian, sensor_rows, columns, full, "sensors", platform_directions[:, LIMBS:])
+            _put_group(parameter_jacobian, sensor_rows, columns, full, "targets", -directions[:, LIMBS:])
 
     if geometry.trackers:
         from .trackers import tracker_rows
