@@ -585,7 +585,7 @@ def reproduce(settings: Settings = Settings(), executor: Executor | None = None,
     describe : str
         What the executor is, for the summary.
     progress : bool
-        Show progress bars on a terminal.
+        Show a progress bar on a terminal (with tqdm installed).
 
     Returns
     -------
@@ -597,12 +597,12 @@ def reproduce(settings: Settings = Settings(), executor: Executor | None = None,
     context = _simulated_context(settings, noise_seed)
     tables, multistart, poses = _study_tasks(settings, context, (multistart_seed, poses_seed))
     executor = executor or InlineExecutor()
-    # one batch keeps every worker busy to the end; the records are split by study afterwards
-    everything = run_tasks(run_task, [(t, context) for t in tables + multistart + poses], executor,
+    # one batch keeps every worker busy to the end, the long multistart first; split by study afterwards
+    everything = run_tasks(run_task, [(t, context) for t in multistart + tables + poses], executor,
                            "reproduce" if progress else None)
-    calibrations = everything[:len(tables)]
-    multistart_records = everything[len(tables):len(tables) + len(multistart)]
-    poses_records = everything[len(tables) + len(multistart):]
+    multistart_records = everything[:len(multistart)]
+    calibrations = everything[len(multistart):len(multistart) + len(tables)]
+    poses_records = everything[len(multistart) + len(tables):]
     tolerance = _truth_tolerance(settings, calibrations)
     for record in multistart_records:
         record["at_truth"] = bool(record["max_error_mm"] <= tolerance)
