@@ -107,6 +107,13 @@ def test_run_tasks_keeps_the_task_order_on_a_process_pool():
         assert run_tasks(math.factorial, [7, 1, 5, 3, 0], executor) == [5040, 1, 120, 6, 1]
 
 
+def test_run_tasks_raises_the_first_task_error():
+    with pytest.raises(ValueError, match="math domain"):
+        run_tasks(math.sqrt, [1.0, -1.0, 4.0], InlineExecutor())
+    with ProcessPoolExecutor(max_workers=2) as executor, pytest.raises(ValueError, match="math domain"):
+        run_tasks(math.sqrt, [1.0, -1.0, 4.0], executor)
+
+
 def test_make_executor_checks_its_arguments():
     assert isinstance(make_executor(workers=1), InlineExecutor)
     with make_executor(workers=2) as executor:

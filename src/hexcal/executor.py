@@ -20,8 +20,8 @@ from __future__ import annotations
 
 import os
 import sys
-from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import Executor, Future, ProcessPoolExecutor, as_completed
+from collections.abc import Callable, Iterable
+from concurrent.futures import FIRST_EXCEPTION, Executor, Future, ProcessPoolExecutor, wait
 
 import numpy as np
 
@@ -161,21 +161,30 @@ def run_tasks(function: Callable, tasks: Iterable, executor: Executor, descripti
     Returns
     -------
     list
-        ``[function(task) for task in tasks]``. The first task error is raised once all are submitted.
+        ``[function(task) for task in tasks]``. The first task to fail raises its error; the tasks not
+        started yet are cancelled.
 
     Examples
     --------
     >>> run_tasks(abs, [-1, 2, -3], InlineExecutor())
     [1, 2, 3]
     """
-    futures: Sequence[Future] = [executor.submit(function, task) for task in tasks]
-    bar = _progress_bar(len(futures), description)
+    tasks = list(tasks)
+    bar = _progress_bar(len(tasks), description)
+    futures: list[Future] = []
     try:
-        for future in as_completed(futures):
-            future.result()  # fail fast on the first error
-            if bar is not None:
-                bar.update()
+        for task in tasks:
+            future = executor.submit(function, task)
+            if bar is not None:  # called at once when the future is done already (InlineExecutor)
+                future.add_done_callback(lambda _: bar.update())
+            futures.append(future)
+        _, pending = wait(futures, return_when=FIRST_EXCEPTION)
     finally:
         if bar is not None:
             bar.close()
+    failed = [f for f in futures if f.done() and not f.cancelled() and f.exception() is not None]
+    if failed:
+        for future in pending:
+            future.cancel()
+        raise failed[0].exception()
     return [future.result() for future in futures]
