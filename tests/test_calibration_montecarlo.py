@@ -30,7 +30,16 @@ FREE = "base,platform"
 @functools.cache
 def run_monte_carlo(sigma: float):
     """Errors (RUNS, 36), reported sigmas (RUNS, 36) and Mahalanobis distances (RUNS,) at noise ``sigma``."""
-    logging.getLogger("hexcal").setLevel(logging.ERROR)  # the paper sequence repeats its poses (a warning)
+    logger = logging.getLogger("hexcal")
+    level = logger.level
+    logger.setLevel(logging.ERROR)  # the paper sequence repeats its poses (a warning)
+    try:
+        return _monte_carlo(sigma)
+    finally:
+        logger.setLevel(level)
+
+
+def _monte_carlo(sigma: float):
     truth = example_geometry("reference")
     poses = paper_sequence(truth)
     rng = np.random.default_rng(77)
