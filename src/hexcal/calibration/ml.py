@@ -342,8 +342,9 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
                 outcome = "floor"
         if outcome == "floor" or largest_step < tolerance or previous_cost - cost <= 1e-14 * previous_cost:
             state.status = "converged"
-            state.message = (f"converged in {state.iterations} iterations ({loss} loss): largest parameter "
-                             f"step {largest_step:.3g} {start.units}, cost {cost:.6g}, "
+            why = ("no step can lower the cost beyond rounding" if outcome == "floor"
+                   else f"largest parameter step {largest_step:.3g} {start.units}")
+            state.message = (f"converged in {state.iterations} iterations ({loss} loss): {why}, cost {cost:.6g}, "
                              f"{time.perf_counter() - began:.3g} s")
             return weights
     else:
