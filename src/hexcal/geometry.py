@@ -358,8 +358,12 @@ def pack(geometry: Geometry, groups: str | Iterable[str] | None = None) -> np.nd
     return full[geometry.layout.indices(groups)]
 
 
-def unpack(geometry: Geometry, values, groups: str | Iterable[str] | None = None) -> Geometry:
+def unpack(geometry: Geometry, values, groups: str | Iterable[str] | None = None, *,
+           checked: bool = True) -> Geometry:
     """A copy of ``geometry`` whose parameters of ``groups`` (all when None) are taken from ``values``.
+
+    ``checked=False`` skips the validation of the new values (solvers use it for trial steps, whose
+    values may be non-finite); the public default validates like any new geometry.
 
     Examples
     --------
@@ -391,11 +395,27 @@ def unpack(geometry: Geometry, values, groups: str | Iterable[str] | None = None
     target_points = take(3 * n_r).reshape(n_r, 3)
     frames = [take(6) for _ in geometry.trackers]
     tools = [take(t.tool.size) for t in geometry.trackers]
+    changes = dict(base_joints=base, platform_joints=platform, offsets=offsets, encoder_scale=scale,
+                   sensor_platform_points=sensor_points, sensor_base_points=target_points)
+    if not checked:
+        trackers = tuple(_unchecked(t, frame=f, tool=u)
+                         for t, f, u in zip(geometry.trackers, frames, tools, strict=True))
+        return _unchecked(geometry, trackers=trackers, **changes)
     trackers = tuple(dataclasses.replace(t, frame=f, tool=u)
                      for t, f, u in zip(geometry.trackers, frames, tools, strict=True))
-    return geometry.replace(base_joints=base, platform_joints=platform, offsets=offsets,
-                            encoder_scale=scale, sensor_platform_points=sensor_points,
-                            sensor_base_points=target_points, trackers=trackers)
+    return geometry.replace(trackers=trackers, **changes)
+
+
+def _unchecked(instance, **changes):
+    """A copy of a frozen geometry or tracker with some fields replaced, without validation.
+
+    For solvers only: a trial step may hold non-finite values, which must give a non-finite cost
+    (a rejected step), not an exception. The parameter layout (names only) is kept.
+    """
+    copy = object.__new__(type(instance))
+    copy.__dict__.update(instance.__dict__)
+    copy.__dict__.update(changes)
+    return copy
 
 
 def _coincident_pairs(points: np.ndarray, tolerance: float) -> list[tuple[int, int]]:

@@ -213,7 +213,8 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
                                max_iterations, state, lengths, session, progress)
             if state.status != "converged":
                 break
-        final = evaluate(unpack(start, state.parameters), state.poses, data, jacobians=False, session=session)
+        final = evaluate(unpack(start, state.parameters, checked=False), state.poses, data, jacobians=False,
+                         session=session)
         chi2 = chi2_per_dof(final, sigmas, free_indices.size)
         if best is None or state.history[-1] < best[0].history[-1]:
             best = (state, weights, label)
@@ -258,7 +259,7 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
     began = time.perf_counter()
 
     def assess(parameters, poses, with_jacobians=True):
-        geometry = unpack(start, parameters)
+        geometry = unpack(start, parameters, checked=False)
         evaluation = evaluate(geometry, poses, data, columns if with_jacobians else None,
                               jacobians=with_jacobians, session=session)
         normalized = evaluation.residuals * base_weights * evaluation.valid
@@ -292,7 +293,7 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
             if not linear_regime:
                 # one damped Gauss-Newton pass on the poses alone at the new parameters: the
                 # linearised pose steps are poor while the start is far off (two evaluations)
-                poses = refine_poses(unpack(start, parameters), poses, data, weights,
+                poses = refine_poses(unpack(start, parameters, checked=False), poses, data, weights,
                                      iterations=1, session=session)
             trial = assess(parameters, poses)
             if np.isfinite(trial[3]) and trial[3] < cost:
@@ -312,7 +313,7 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
                     outcome = "stalled"
                     break
                 # even a tiny parameter step fails: the poses are far from their best; re-estimate them
-                state.poses = refine_poses(unpack(start, state.parameters), state.poses, data,
+                state.poses = refine_poses(unpack(start, state.parameters, checked=False), state.poses, data,
                                            weights, session=session)
                 _, evaluation, weights, cost = assess(state.parameters, state.poses)
                 residuals, pose_jacobian, parameter_jacobian = _weighted(evaluation, weights)

@@ -251,7 +251,7 @@ def _linearize(start: Geometry, parameters: np.ndarray, warm: np.ndarray, data: 
                free_indices: np.ndarray, sigmas: np.ndarray, session: np.ndarray,
                jacobian: str) -> _Linearization:
     """FK at ``parameters`` from ``warm`` poses, then errors and C on the poses that FK solved."""
-    geometry = unpack(start, parameters)
+    geometry = unpack(start, parameters, checked=False)
     fk = forward_kinematics(geometry, data.encoders, warm, sequence=True)
     solved = fk.converged
     poses = np.where(solved[:, None], fk.poses, warm)
