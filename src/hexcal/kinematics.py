@@ -286,6 +286,31 @@ def _newton_steps(jacobian: np.ndarray, residual: np.ndarray, damping: np.ndarra
     return steps
 
 
+def _first_step(geometry, targets, poses):
+    """Residuals and Jacobians at the poses, after a shared first Newton step when they all start equal.
+
+    From one common start every pose has the same leg Jacobian, so the first Newton step of all of
+    them costs one 6 x 6 solve; a pose for which that step does not lower the residual stays where
+    it was. ``poses`` is updated in place. The last value returned says whether the shared step was
+    taken (it counts as each pose's first iteration).
+    """
+    if len(poses) < 2 or np.any(poses != poses[0]):
+        return (*_leg_residuals(geometry, poses, targets), False)
+    start_residual, start_jacobian = _leg_residuals(geometry, poses[:1], targets[:1])
+    shared_jacobian = start_jacobian[0]
+    start_lengths = start_residual[0] + targets[0]
+    residual_at_start = start_lengths - targets
+    if not np.all(np.isfinite(shared_jacobian)) or np.linalg.cond(shared_jacobian) > _SINGULAR_CONDITION:
+        return residual_at_start, np.broadcast_to(shared_jacobian, (len(poses), 6, 6)).copy(), False
+    trial = poses - np.linalg.solve(shared_jacobian, residual_at_start.T).T
+    residual, jacobian = _leg_residuals(geometry, trial, targets)
+    better = np.sum(residual**2, axis=1) < np.sum(residual_at_start**2, axis=1)
+    poses[better] = trial[better]
+    residual[~better] = residual_at_start[~better]
+    jacobian[~better] = shared_jacobian
+    return residual, jacobian, True
+
+
 def _solve_batch(geometry, targets, poses, tolerance, max_iterations):
     """Damped Newton on every pose at once; returns poses, status, residuals, iterations.
 
@@ -294,13 +319,13 @@ def _solve_batch(geometry, targets, poses, tolerance, max_iterations):
     """
     count = len(poses)
     poses = poses.copy()
-    residual, jacobian = _leg_residuals(geometry, poses, targets)
+    residual, jacobian, shared = _first_step(geometry, targets, poses)
     cost = np.sum(residual**2, axis=1)
     damping = np.zeros(count)
     status = np.full(count, FKStatus.ITERATION_LIMIT, dtype=int)
-    iterations = np.zeros(count, dtype=int)
+    iterations = np.full(count, int(shared))
     active = np.all(np.isfinite(residual), axis=1)
-    for _ in range(max_iterations):
+    for _ in range(max_iterations - int(shared)):
         index = np.flatnonzero(active)
         if index.size == 0:
             break
