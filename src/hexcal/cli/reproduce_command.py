@@ -47,8 +47,8 @@ def register(subparsers) -> None:
     parser.add_argument("--scheduler", metavar="ADDRESS",
                         help="run the calibrations on a Dask distributed scheduler (tcp://host:8786; needs "
                              "pip install 'hexcal[dask]' here and hexcal on the workers)")
-    parser.add_argument("--seed", type=int, default=full.seed, metavar="N", help=f"seed of the noise, starts and subsets "
-                                                                     f"(default {full.seed})")
+    parser.add_argument("--seed", type=int, default=full.seed, metavar="N",
+                        help=f"seed of the noise, starts and subsets (default {full.seed})")
     parser.add_argument("--noise-sensor", type=nonnegative_float, default=full.noise_sensor, metavar="MM",
                         help=f"ball-bar noise σ in mm (default {full.noise_sensor:g}: 1 µm, the paper's ball-bar "
                              "accuracy)")
@@ -56,7 +56,8 @@ def register(subparsers) -> None:
                         help=f"encoder noise σ in mm (default {full.noise_encoder:g})")
     parser.add_argument("--methods", type=_methods, default=full.methods, metavar="LIST",
                         help="calibration methods to compare (default ml,paper)")
-    parser.add_argument("--starts", type=positive_int, metavar="N", help="random multistart starts, plus one with two coincident joints (overrides --quick)")
+    parser.add_argument("--starts", type=positive_int, metavar="N",
+                        help="random multistart starts, plus one with two coincident joints (overrides --quick)")
     parser.add_argument("--displacement", type=positive_float, default=full.displacement, metavar="MM",
                         help=f"largest multistart joint displacement, mm (default {full.displacement:g})")
     parser.add_argument("--pose-counts", type=_counts, metavar="LIST",
