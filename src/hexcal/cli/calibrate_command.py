@@ -133,8 +133,12 @@ def _print_result(result, args) -> None:
         print(f"{len(result.outliers)} reading(s) flagged as outliers, e.g. pose {result.outliers[0]['pose']} "
               f"{result.outliers[0]['sensor']}: {result.outliers[0]['residual']:.4g} {units}")
     std = result.std_by_name()
-    worst = sorted(std.items(), key=lambda item: -item[1])[:5]
-    print_table([[name, f"{value:.3g}"] for name, value in worst], ["least certain parameters", f"std ({units})"])
+    lengths = {name: value for name, value in std.items()
+               if not name.endswith(".scale") and name.rsplit(".", 1)[-1] not in ("alpha", "beta", "gamma")}
+    worst = sorted(lengths.items(), key=lambda item: -item[1])[:5]
+    if worst:
+        print_table([[name, f"{value:.3g}"] for name, value in worst],
+                    ["least certain lengths", f"std ({units})"])
 
 
 def _write_residuals(path: str, result) -> None:
