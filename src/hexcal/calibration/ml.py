@@ -38,7 +38,7 @@ import numpy as np
 from ..errors import UsageError
 from ..geometry import Geometry, pack, unpack
 from ..measurements import Measurements
-from .model import Evaluation, chi2_per_dof, column_map, evaluate
+from .model import Evaluation, chi2_per_dof, column_map, evaluate, length_equivalents
 from .schur import reduce_poses
 from .uncertainty import spectrum
 
@@ -150,17 +150,6 @@ def refine_poses(geometry: Geometry, poses: np.ndarray, data: Measurements, weig
     return poses
 
 
-def _length_equivalents(geometry: Geometry, free_indices: np.ndarray, data: Measurements) -> np.ndarray:
-    """Per free parameter, the length one unit of it moves a reading by (for the step tolerance)."""
-    groups = np.array(geometry.layout.groups)[free_indices]
-    names = np.array(geometry.layout.names)[free_indices]
-    factors = np.ones(len(free_indices))
-    factors[groups == "scale"] = max(float(np.max(np.abs(data.encoders))), 1.0)
-    angular = np.array([n.rsplit(".", 1)[-1] in ("alpha", "beta", "gamma") for n in names], dtype=bool)
-    factors[angular] = geometry.size
-    return factors
-
-
 def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigmas: np.ndarray,
              initial_poses: np.ndarray, *, loss: str = "linear", f_scale: float = 2.0,
              tolerance: float | None = None, max_iterations: int = 200,
@@ -200,7 +189,7 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
     tolerance = 1e-6 / start.millimetres_per_unit if tolerance is None else tolerance
     columns = column_map(start, free_indices)
     base_weights = np.ones((data.count, len(sigmas))) / sigmas
-    lengths = _length_equivalents(start, free_indices, data)
+    lengths = length_equivalents(start, free_indices, data)
     best = None
     for label, poses in _pose_starts(start, data, base_weights, initial_poses, session):
         state = SolverState(parameters=pack(start), poses=poses)

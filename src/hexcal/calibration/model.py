@@ -266,3 +266,18 @@ def chi2_per_dof(evaluation: Evaluation, sigmas: np.ndarray, parameters: int) ->
     normalized = np.where(evaluation.valid, evaluation.residuals / sigmas, 0.0)
     freedom = int(np.sum(evaluation.valid)) - 6 * len(normalized) - parameters
     return float(np.sum(normalized**2) / freedom) if freedom > 0 else float("nan")
+
+
+def length_equivalents(geometry: Geometry, free_indices: np.ndarray, data: Measurements) -> np.ndarray:
+    """Per free parameter, the length one unit of it moves a reading by (for step tolerances).
+
+    1 for lengths; the largest encoder reading for an encoder scale; the robot's size for an angle
+    (arc length). Shape (len(free_indices),).
+    """
+    groups = np.array(geometry.layout.groups)[free_indices]
+    names = np.array(geometry.layout.names)[free_indices]
+    factors = np.ones(len(free_indices))
+    factors[groups == "scale"] = max(float(np.max(np.abs(data.encoders))), 1.0)
+    angular = np.array([n.rsplit(".", 1)[-1] in ("alpha", "beta", "gamma") for n in names], dtype=bool)
+    factors[angular] = geometry.size
+    return factors

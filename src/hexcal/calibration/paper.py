@@ -59,8 +59,8 @@ from ..geometry import LIMBS, Geometry, degeneracy_warnings, pack, unpack
 from ..kinematics import FKResult, forward_kinematics, point_distances
 from ..measurements import Measurements
 from ..rotation import rotation_derivatives
-from .ml import SolverState, _length_equivalents
-from .model import Evaluation, column_map, evaluate
+from .ml import SolverState
+from .model import Evaluation, column_map, evaluate, length_equivalents
 from .uncertainty import Spectrum, covariance, spectrum
 
 __all__ = ["JACOBIANS", "calibration_matrix", "published_calibration_matrix", "solve_paper"]
@@ -397,7 +397,7 @@ def solve_paper(start: Geometry, data: Measurements, free_indices: np.ndarray, s
     began = time.perf_counter()
     tolerance = 1e-6 / start.millimetres_per_unit if tolerance is None else tolerance
     session = np.zeros(data.count, dtype=int) if session is None else session
-    lengths = _length_equivalents(start, free_indices, data)
+    lengths = length_equivalents(start, free_indices, data)
     state = SolverState(parameters=pack(start), poses=np.array(initial_poses, dtype=float))
     extra = {"jacobian": "implicit (true derivative through FK)" if jacobian == "implicit"
              else "published (Eqs. 3.4-3.11 as printed)", "fk_failures": [], "step_halvings": 0}
