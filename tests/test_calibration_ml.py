@@ -172,6 +172,16 @@ def far_starts(truth, count, rng):
     return [perturb(truth, "base,platform", 200.0, rng) for _ in range(count)]
 
 
+def test_converges_from_starts_50_mm_off(freehex_data):
+    # what holds today: every joint of the start moved by up to 50 mm (the 200 mm target is below)
+    truth, data = freehex_data
+    rng = np.random.default_rng(2025)
+    for start in [perturb(truth, "base,platform", 50.0, rng) for _ in range(20)]:
+        result = calibrate(start, data, free="base,platform")
+        assert result.converged, result.message
+        assert aligned_error(result, truth, "base,platform") < MM
+
+
 @pytest.mark.xfail(strict=True, reason="ml does not yet converge from every start 200 mm off (issue 3); "
                                        "remove this mark once it does")
 def test_converges_from_starts_200_mm_off(freehex_data):
