@@ -30,9 +30,11 @@ from collections.abc import Sequence
 
 from .. import __version__
 from ..errors import HexcalError
+from ..geometry import GROUPS
 
 __all__ = [
     "COMMAND_MODULES",
+    "add_free_argument",
     "add_sigma_arguments",
     "build_parser",
     "finite_float",
@@ -116,6 +118,13 @@ def positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
     return value
+
+
+def add_free_argument(parser: argparse.ArgumentParser) -> None:
+    """Add the required ``--free GROUPS`` (comma-separated parameter groups to calibrate)."""
+    parser.add_argument("--free", required=True, metavar="GROUPS",
+                        help=f"comma-separated parameter groups to calibrate: {', '.join(GROUPS)} "
+                             "(the paper's runs: base; base,platform; base,platform,sensors,targets)")
 
 
 def add_sigma_arguments(parser: argparse.ArgumentParser) -> None:

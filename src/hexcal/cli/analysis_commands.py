@@ -19,20 +19,16 @@ from ..analysis import Analysis, analyze
 from ..design import CRITERIA, MAX_CONDITION, check_poses, design_poses
 from ..diagnostics import where
 from ..errors import DataError, UsageError
-from ..geometry import GROUPS, Geometry
+from ..geometry import Geometry
 from ..kinematics import forward_kinematics
 from ..measurements import Measurements
 from ..simulation import paper_sequence
-from . import add_sigma_arguments, positive_float, positive_int, print_table
+from . import add_free_argument, add_sigma_arguments, positive_float, positive_int, print_table
 from .kinematics_commands import POSE_COLUMNS, _read_table
 
 __all__ = ["register", "run_analyze", "run_design", "run_plan"]
 
 logger = logging.getLogger(__name__)
-
-_FREE_HELP = (f"comma-separated parameter groups to calibrate: {', '.join(GROUPS)} "
-              "(the paper's runs: base; base,platform; base,platform,sensors,targets)")
-
 
 def register(subparsers) -> None:
     """Add the ``analyze``, ``design`` and ``plan`` commands."""
@@ -54,7 +50,7 @@ def _register_analyze(subparsers) -> None:
                     "convention as in calibrate). Lengths in the geometry's units, angles in degrees.")
     parser.add_argument("geometry", metavar="GEOMETRY", help="geometry file (TOML or JSON): nominal or calibrated")
     parser.add_argument("data", metavar="DATA", help="measurement CSV file whose poses are analysed")
-    parser.add_argument("--free", required=True, metavar="GROUPS", help=_FREE_HELP)
+    add_free_argument(parser)
     add_sigma_arguments(parser)
     parser.add_argument("--json", metavar="OUT.json", help="write the analysis as JSON")
     parser.set_defaults(handler=run_analyze)
@@ -81,7 +77,7 @@ def _register_design(subparsers) -> None:
     parser.add_argument("geometry", metavar="GEOMETRY", help="geometry file (TOML or JSON) with strokes")
     parser.add_argument("-o", "--output", required=True, metavar="POSES.csv", help="pose file to write")
     parser.add_argument("--count", required=True, type=positive_int, metavar="N", help="poses to choose")
-    parser.add_argument("--free", required=True, metavar="GROUPS", help=_FREE_HELP)
+    add_free_argument(parser)
     add_sigma_arguments(parser)
     parser.add_argument("--seed", type=int, metavar="N", help="random seed for the candidates")
     parser.add_argument("--criterion", choices=CRITERIA, default="worst-joint",

@@ -12,8 +12,7 @@ from .. import io
 from ..calibration import LOSSES, METHODS, calibrate
 from ..calibration.frames import CONVENTIONS
 from ..errors import UsageError
-from ..geometry import GROUPS
-from . import add_sigma_arguments, positive_float, positive_int, print_table
+from . import add_free_argument, add_sigma_arguments, positive_float, positive_int, print_table
 
 __all__ = ["add_tracker_sigma_argument", "register", "run_calibrate", "tracker_sigma"]
 
@@ -60,9 +59,7 @@ def register(subparsers) -> None:
                         help="measurement CSV file(s); several files are sessions sharing the geometry")
     parser.add_argument("-o", "--output", metavar="CALIBRATED", required=True,
                         help="calibrated geometry file to write (.toml or .json), same format as GEOMETRY")
-    parser.add_argument("--free", required=True, metavar="GROUPS",
-                        help=f"comma-separated parameter groups to calibrate: {', '.join(GROUPS)} "
-                             "(the paper's runs: base; base,platform; base,platform,sensors,targets)")
+    add_free_argument(parser)
     parser.add_argument("--method", choices=METHODS, default="ml",
                         help="ml: maximum likelihood with the poses as unknowns (default); "
                              "paper: the paper's algorithm (FK, then a pseudo-inverse correction)")
