@@ -190,8 +190,9 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
     columns = column_map(start, free_indices)
     base_weights = np.ones((data.count, len(sigmas))) / sigmas
     lengths = length_equivalents(start, free_indices, data)
-    best = None
+    best, attempts = None, 0
     for label, poses in _pose_starts(start, data, base_weights, initial_poses, session):
+        attempts += 1
         state = SolverState(parameters=pack(start), poses=poses)
         # a linear-loss fit with gross errors is dragged far off (hundreds of sigma, mm on the Free-Hex),
         # and a robust stage started there crawls or stays in a wrong minimum; the convex losses start
@@ -211,7 +212,9 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
             break
         logger.info("ml from %s: %s, chi2/dof %.3g; trying another start for the poses", label, state.status, chi2)
     state, weights, label = best
-    if label != _FIRST_START:
+    if state.status != "converged":
+        state.message += f" (best of {attempts} starts for the poses: {label})"
+    elif label != _FIRST_START:
         state.message += f" (poses started at {label}: the first start for the poses ended in a worse fit)"
     return state, weights
 
