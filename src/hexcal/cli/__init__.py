@@ -24,6 +24,7 @@ import argparse
 import importlib
 import logging
 import math
+import os
 import re
 import sys
 from collections.abc import Sequence
@@ -196,6 +197,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.handler(args) or 0)
     except HexcalError as error:
         print(f"hexcal: error: {_one_line(error)}", file=sys.stderr)
+    except BrokenPipeError:
+        # the reader of our output went away (e.g. `| head`): nothing is wrong with the input; keep
+        # Python from complaining again when it flushes stdout at exit
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except OSError as error:
         where = f"{error.filename}: " if error.filename else ""
         print(f"hexcal: error: {where}{_one_line(error.strerror or error)}", file=sys.stderr)
