@@ -264,12 +264,15 @@ class ParameterLayout:
 
     def indices(self, groups: Iterable[str]) -> np.ndarray:
         """Positions (in the full vector) of the parameters of ``groups``, in vector order."""
-        wanted = set(parse_groups(groups))
-        return np.flatnonzero(np.isin(self._group_array, list(wanted)))
+        wanted = parse_groups(groups)
+        if len(wanted) == 1:
+            return self._group_indices[wanted[0]]
+        return np.flatnonzero(np.isin(np.array(self.groups), wanted))
 
     @cached_property
-    def _group_array(self) -> np.ndarray:
-        return np.array(self.groups)
+    def _group_indices(self) -> dict[str, np.ndarray]:
+        groups = np.array(self.groups)
+        return {group: np.flatnonzero(groups == group) for group in GROUPS}
 
     def index(self, name: str) -> int:
         """Position of one parameter in the full vector."""

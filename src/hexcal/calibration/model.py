@@ -232,7 +232,7 @@ def evaluate(geometry: Geometry, poses: np.ndarray, data: Measurements, columns:
     residuals[:, :pairs] = np.where(missing, 0.0, distances - np.where(missing, 0.0, measured))
     valid[:, :pairs] = ~missing
     if want_parameters:
-        platform_directions = np.einsum("nba,nkb->nka", rotation, directions)  # R^T u_i, R^T v_j
+        platform_directions = directions @ rotation  # rows R^T u_i, R^T v_j
         _put_group(parameter_jacobian, limb_rows, columns, full, "base", -directions[:, :LIMBS])
         _put_group(parameter_jacobian, limb_rows, columns, full, "platform", platform_directions[:, :LIMBS])
         _put_group(parameter_jacobian, limb_rows, columns, full, "offsets", np.full((count, LIMBS, 1), -1.0))
