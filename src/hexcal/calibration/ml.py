@@ -222,6 +222,11 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
 #: Above this chi2/dof the fit from one start of the poses is taken for a wrong minimum and the next
 #: start is tried (the residuals are then 10 times the stated noise or more).
 RESTART_CHI2 = 100.0
+#: A predicted decrease of the cost below this (half a squared Mahalanobis step of 1.4e-3) is nothing.
+_STATISTICAL_FLOOR = 1e-6
+#: Damping divisor after a step whose gain the linearisation predicted well (ratio > 0.75); the noisy
+#: 60-parameter Free-Hex case takes 37 iterations with 10 and 10 with 100.
+_SHRINK_GOOD = 100.0
 _FIRST_START = "forward kinematics of the start geometry"
 
 
@@ -269,13 +274,14 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
         residuals, pose_jacobian, parameter_jacobian = _weighted(evaluation, weights)
         reduced = reduce_poses(pose_jacobian, parameter_jacobian, residuals)
         eigen = spectrum(reduced.information)
-        outcome, refined = None, False
+        outcome, refined, first_predicted = None, False, None
         while outcome is None:
             step = eigen.solve(reduced.gradient, damping)
             pose_steps = reduced.pose_steps(step)
             # predicted decrease of the linearised model: -(g.d) - |J d|^2 / 2
             linear = np.einsum("nmi,ni->nm", pose_jacobian, pose_steps) + parameter_jacobian @ step
             predicted = -(float(residuals.ravel() @ linear.ravel()) + 0.5 * float(np.sum(linear**2)))
+            first_predicted = predicted if first_predicted is None else first_predicted
             if predicted <= 1e-12 * cost:
                 outcome = "floor"  # nothing left to gain beyond rounding: converged where we stand
                 break
@@ -293,7 +299,10 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
                 linear_regime = ratio > 0.99
                 # shrink the damping fast: the weakly determined directions have scaled eigenvalues
                 # far below 1 and only move once the damping is below them
-                damping = damping / 10.0 if ratio > 0.25 else damping * (2.0 if ratio < 0.1 else 1.0)
+                if ratio > 0.25:
+                    damping /= _SHRINK_GOOD if ratio > 0.75 else 10.0
+                elif ratio < 0.1:
+                    damping *= 2.0
                 growth = 2.0
                 outcome = "accepted"
                 break
@@ -312,6 +321,10 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
                 reduced = reduce_poses(pose_jacobian, parameter_jacobian, residuals)
                 eigen = spectrum(reduced.information)
                 damping, growth, refined = 1e-3, 2.0, True
+        if outcome == "stalled" and first_predicted <= _STATISTICAL_FLOOR:
+            # no step lowers the cost, and the best one would have moved the parameters by less than
+            # 1e-3 of their standard deviation: the rounding of the cost is in the way, not a wrong start
+            outcome = "floor"
         if outcome == "stalled":
             state.iterations += 1
             state.history.append(cost)
