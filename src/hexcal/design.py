@@ -51,8 +51,9 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from .analysis import Analysis, analyze, joint_columns
-from .calibration.frames import FrameFix, apply_convention, free_frames
-from .calibration.model import column_map, evaluate, row_sigmas
+from .calibration.frames import FrameFix, free_frames
+from .calibration.model import row_sigmas
+from .calibration.result import convention_information
 from .errors import UsageError
 from .geometry import LIMBS, Geometry, parse_groups, strokes_known
 from .kinematics import encoder_readings, forward_kinematics, point_distances
@@ -293,17 +294,17 @@ def information_factors(geometry: Geometry, poses, free, sigma_encoder: float | 
     poses = np.atleast_2d(np.asarray(poses, dtype=float))
     data = simulate(geometry, poses)
     fix = FrameFix(*free_frames(geometry, groups), convention=frame, joints=tuple(frame_joints))
-    moved, moved_poses = apply_convention(geometry, poses, fix, geometry)
-    layout = geometry.layout
-    kept = np.array([k for k in layout.indices(groups) if layout.names[k] not in fix.held], dtype=int)
-    evaluation = evaluate(moved, moved_poses, data, column_map(moved, kept))
-    weights = 1.0 / row_sigmas(geometry, sigma_encoder, sigma_sensor)
-    pose_jacobian = evaluation.pose_jacobian * weights[:, None]
-    parameter_jacobian = evaluation.parameter_jacobian * weights[:, None]
+    row_weights = 1.0 / row_sigmas(geometry, sigma_encoder, sigma_sensor)
+    weights = np.broadcast_to(row_weights, (len(poses), len(row_weights)))
+    free_indices = geometry.layout.indices(groups)
+    # the same convention, held parameters and frames as the covariance analyze reports
+    fixed = convention_information(geometry, geometry, poses, data, free_indices, weights, fix)
+    pose_jacobian = fixed.evaluation.pose_jacobian * weights[..., None]
+    parameter_jacobian = fixed.evaluation.parameter_jacobian * weights[..., None]
     left, _, _ = np.linalg.svd(pose_jacobian, full_matrices=True)
     complement = left[:, :, 6:]  # Q_k: orthogonal to the pose directions
     factors = np.swapaxes(complement, 1, 2) @ parameter_jacobian
-    names = tuple(layout.names[k] for k in kept)
+    names = tuple(name for name in (geometry.layout.names[k] for k in free_indices) if name not in fixed.held)
     return InformationFactors(factors=factors, parameters=names, joints=joint_columns(names, groups))
 
 
