@@ -40,7 +40,7 @@ import numpy as np
 
 from . import io
 from .calibration import CalibrationResult, calibrate
-from .calibration.frames import align_rigid, free_frames
+from .calibration.frames import align_free_frames
 from .errors import UsageError
 from .executor import InlineExecutor, run_tasks, task_seeds
 from .geometry import Geometry, parse_groups
@@ -231,10 +231,7 @@ def joint_errors(geometry: Geometry, truth: Geometry) -> np.ndarray:
 
 def _comparable(result: CalibrationResult, truth: Geometry) -> tuple[Geometry, bool]:
     """The calibrated geometry in the truth's frames: rigidly aligned where the free set leaves a frame free."""
-    base_free, platform_free = free_frames(result.start, result.free)
-    if not (base_free or platform_free):
-        return result.geometry, False
-    return align_rigid(result.geometry, truth, base=base_free, platform=platform_free), True
+    return align_free_frames(result.geometry, truth, result.free)
 
 
 def _read_paper_tables() -> dict[int, dict[str, np.ndarray]]:

@@ -32,6 +32,7 @@ from ..rotation import angles_from_matrix, compose_poses, invert_poses, split_po
 
 __all__ = [
     "FrameFix",
+    "align_free_frames",
     "align_rigid",
     "apply_base_transform",
     "apply_platform_transform",
@@ -267,3 +268,14 @@ def align_rigid(geometry: Geometry, reference: Geometry, base: bool = True, plat
         rotation, translation = rigid_fit(_platform_points(geometry), _platform_points(reference))
         geometry, _ = apply_platform_transform(geometry, None, _as_pose(rotation, translation))
     return geometry
+
+
+def align_free_frames(geometry: Geometry, reference: Geometry, free) -> tuple[Geometry, bool]:
+    """``geometry`` with the frames that ``free`` leaves undetermined fitted to ``reference``.
+
+    Returns the geometry (unchanged when no frame is free) and whether any frame was moved.
+    """
+    base_free, platform_free = free_frames(geometry, free)
+    if not (base_free or platform_free):
+        return geometry, False
+    return align_rigid(geometry, reference, base=base_free, platform=platform_free), True

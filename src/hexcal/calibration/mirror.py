@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..geometry import Geometry, parse_groups
-from .frames import align_rigid, free_frames
+from .frames import align_free_frames
 
 __all__ = ["mirror_twin", "nearer_twin"]
 
@@ -98,8 +98,7 @@ def mirror_twin(geometry: Geometry, poses: np.ndarray, free) -> tuple[Geometry, 
 
 def _distance_to(geometry: Geometry, start: Geometry, free) -> float:
     """RMS distance of the free points to the start, after fitting the frames the data leave free."""
-    base_free, platform_free = free_frames(geometry, free)
-    aligned = align_rigid(geometry, start, base=base_free, platform=platform_free)
+    aligned, _ = align_free_frames(geometry, start, free)
     groups = set(parse_groups(free))
     pairs = [("base", "base_joints"), ("platform", "platform_joints"), ("sensors", "sensor_platform_points"),
              ("targets", "sensor_base_points")]

@@ -13,7 +13,7 @@ import numpy as np
 
 from .. import io
 from ..calibration import CalibrationResult
-from ..calibration.frames import align_rigid, free_frames
+from ..calibration.frames import align_free_frames, align_rigid
 from ..geometry import pack
 from . import plots
 from .html import image, page, paragraph, section, table
@@ -53,10 +53,10 @@ def _directions(directions: list) -> str:
 def calibration_figures(result: CalibrationResult) -> dict[str, bytes]:
     """The PNG figures of one calibration: convergence, plan view, 3D view, residuals per equation."""
     title = f"{result.method}, free {','.join(result.free)}"
-    base_free, platform_free = free_frames(result.start, result.free)
-    if base_free or platform_free:
-        # the result is in the frame convention's frames; drawn there it would not overlay the start
-        shown = align_rigid(result.geometry, result.start, base=base_free, platform=platform_free)
+    # a result whose frames were free is in the convention's frames: drawn there it would not
+    # overlay the start
+    shown, aligned = align_free_frames(result.geometry, result.start, result.free)
+    if aligned:
         geometries = {"start": result.start, "calibrated (frames aligned for display)": shown}
     else:
         geometries = {"start": result.start, "calibrated": result.geometry}
