@@ -30,6 +30,7 @@ __all__ = ["register", "run_analyze", "run_design", "run_plan"]
 
 logger = logging.getLogger(__name__)
 
+
 def register(subparsers) -> None:
     """Add the ``analyze``, ``design`` and ``plan`` commands."""
     _register_analyze(subparsers)
