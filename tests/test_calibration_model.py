@@ -7,8 +7,8 @@ Each is checked against an independent route: central finite differences of the 
 import numpy as np
 import pytest
 
-from hexcal.calibration.model import RowLayout, column_map, evaluate
-from hexcal.calibration.schur import reduce_poses
+from hexcal.calibration.model import ParameterJacobian, RowLayout, column_map, evaluate
+from hexcal.calibration.schur import _inverse_factor, reduce_poses
 from hexcal.calibration.uncertainty import covariance, spectrum
 from hexcal.geometry import GROUPS, pack, unpack
 from hexcal.measurements import Measurements
@@ -151,6 +151,55 @@ def test_schur_reduction_matches_dense_normal_equations(large_hexapod, rng):
     assert reduced.information.shape == (width, width)
     assert relative(reduced.information, schur) < 1e-9
     assert relative(np.linalg.inv(reduced.information), np.linalg.inv(normal)[6 * count:, 6 * count:]) < 1e-8
+
+
+@pytest.mark.parametrize("groups", ["base,platform", "base,platform,offsets,scale,sensors,targets", "targets"])
+def test_parameter_entries_products_match_the_dense_array(case, rng, groups):
+    """Every product of the entry form against the same product of the dense (n, m, c) array."""
+    geometry, poses, data = case
+    indices, columns = all_columns(geometry, groups)
+    entries = evaluate(geometry, poses, data, columns).parameters
+    dense = entries.dense()
+    count, height, width = dense.shape
+    assert width == indices.size and len(entries.rows) < height * width  # the entry form is smaller
+    weights = rng.uniform(0.5, 2.0, size=(count, height))
+    weighted = entries.scaled(weights)
+    dense_weighted = dense * weights[..., None]
+    step, residuals = rng.normal(size=width), rng.normal(size=(count, height))
+    matrices = rng.normal(size=(count, 6, height))
+
+    def close(a, b):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.max(np.abs(b)))
+
+    close(weighted.dense(), dense_weighted)
+    close(weighted.apply(step), dense_weighted @ step)
+    close(weighted.normal(), np.einsum("nmi,nmj->ij", dense_weighted, dense_weighted))
+    close(weighted.transpose_apply(residuals), np.einsum("nmi,nm->i", dense_weighted, residuals))
+    products = matrices @ dense_weighted
+    close(weighted.left_gram(matrices), np.einsum("nqi,nqj->ij", products, products))
+    # and the dense array converted back to entries gives the same reduced system
+    pose_jacobian = evaluate(geometry, poses, data).pose_jacobian * weights[..., None]
+    by_entries = reduce_poses(pose_jacobian, weighted, residuals)
+    by_dense = reduce_poses(pose_jacobian, ParameterJacobian.from_dense(dense_weighted), residuals)
+    close(by_entries.information, by_dense.information)
+    close(by_entries.gradient, by_dense.gradient)
+
+
+def test_inverse_factor_clips_an_inverse_that_rounding_made_indefinite(rng):
+    """F F^T = V^-1 for regular blocks; a block whose inverse is indefinite gets its PSD part."""
+    jacobians = rng.normal(size=(4, 9, 6))
+    normal = np.swapaxes(jacobians, 1, 2) @ jacobians
+    factor = _inverse_factor(normal)
+    np.testing.assert_allclose(factor @ np.swapaxes(factor, 1, 2), np.linalg.inv(normal), rtol=1e-10, atol=1e-14)
+    # what rounding does to a block singular to working precision: an eigenvalue of the wrong sign
+    basis, _ = np.linalg.qr(rng.normal(size=(6, 6)))
+    values = np.array([1.0, 2.0, 3.0, 4.0, 5.0, -1e-3])
+    normal[2] = basis @ np.diag(values) @ basis.T
+    factor = _inverse_factor(normal)
+    assert np.all(np.isfinite(factor))
+    expected = basis @ np.diag(np.clip(1 / values, 0.0, None)) @ basis.T
+    np.testing.assert_allclose(factor[2] @ factor[2].T, expected, atol=1e-12)
+    np.testing.assert_allclose(factor[0] @ factor[0].T, np.linalg.inv(normal[0]), rtol=1e-10, atol=1e-14)
 
 
 def known_null_space(rng, size=10, null=3):

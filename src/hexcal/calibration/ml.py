@@ -99,8 +99,7 @@ class SolverState:
 def _weighted(evaluation: Evaluation, weights: np.ndarray):
     residuals = evaluation.residuals * weights
     pose = None if evaluation.pose_jacobian is None else evaluation.pose_jacobian * weights[..., None]
-    parameter = (None if evaluation.parameter_jacobian is None
-                 else evaluation.parameter_jacobian * weights[..., None])
+    parameter = None if evaluation.parameters is None else evaluation.parameters.scaled(weights)
     return residuals, pose, parameter
 
 
@@ -279,7 +278,7 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
             step = eigen.solve(reduced.gradient, damping)
             pose_steps = reduced.pose_steps(step)
             # predicted decrease of the linearised model: -(g.d) - |J d|^2 / 2
-            linear = np.einsum("nmi,ni->nm", pose_jacobian, pose_steps) + parameter_jacobian @ step
+            linear = np.einsum("nmi,ni->nm", pose_jacobian, pose_steps) + parameter_jacobian.apply(step)
             predicted = -(float(residuals.ravel() @ linear.ravel()) + 0.5 * float(np.sum(linear**2)))
             first_predicted = predicted if first_predicted is None else first_predicted
             if predicted <= 1e-12 * cost:

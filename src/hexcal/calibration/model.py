@@ -13,14 +13,16 @@ A reading that is missing (NaN) gives a row of zeros and is masked out. Each row
 * sensor ``j``: ``d/d t_j = -v_j``, ``d/d s_j = R^T v_j``
 
 with ``u_i``, ``v_j`` the unit vectors along the limb and the sensor (base frame). The parameter
-Jacobian is returned only for the requested columns (the free parameters), as a dense
-``(n, rows, columns)`` array: each row touches at most 8 columns, but the methods need the dense
-products ``J^T J`` per pose block anyway.
+Jacobian is returned only for the requested columns (the free parameters), by its nonzero entries
+(:class:`ParameterJacobian`): a limb row touches at most 8 parameters and a sensor row 6, the same
+ones at every pose, so the entries take ``(n, E)`` numbers where the dense ``(n, rows, columns)``
+array would take 5-10 times more (and its products as many more operations).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -29,7 +31,7 @@ from ..geometry import LIMBS, Geometry
 from ..kinematics import point_distances
 from ..measurements import Measurements
 
-__all__ = ["Evaluation", "RowLayout", "evaluate", "row_sigmas", "stack_sessions"]
+__all__ = ["Evaluation", "ParameterJacobian", "RowLayout", "evaluate", "row_sigmas", "stack_sessions"]
 
 #: Default reading noise in millimetres (1 µm: a double ball-bar, a good linear encoder).
 DEFAULT_SIGMA_MM = 0.001
@@ -87,14 +89,102 @@ class Evaluation:
     valid : numpy.ndarray of bool, shape (n, m)
         False where the reading is missing.
     pose_jacobian : numpy.ndarray, shape (n, m, 6)
-    parameter_jacobian : numpy.ndarray, shape (n, m, c)
-        Derivatives with respect to the requested parameter columns.
+    parameters : ParameterJacobian
+        Derivatives with respect to the requested parameter columns, by nonzero entries.
     """
 
     residuals: np.ndarray
     valid: np.ndarray
     pose_jacobian: np.ndarray | None
-    parameter_jacobian: np.ndarray | None
+    parameters: ParameterJacobian | None
+
+    @property
+    def parameter_jacobian(self) -> np.ndarray | None:
+        """The parameter Jacobian as a dense array, shape (n, m, c)."""
+        return None if self.parameters is None else self.parameters.dense()
+
+
+@dataclass(frozen=True, eq=False)
+class ParameterJacobian:
+    """The parameter Jacobian of every pose block, stored by its nonzero entries.
+
+    Entry ``e`` is the derivative of residual row ``rows[e]`` by parameter column ``columns[e]``; it
+    has one value per pose. The (row, column) pairs are distinct and the same at every pose (a
+    reading that is missing at a pose has value 0 there). Every product the solvers need is a few
+    BLAS calls on the ``(n, E)`` values and two 0/1 matrices, never the dense ``(n, m, c)`` array.
+
+    Attributes
+    ----------
+    values : numpy.ndarray, shape (n, E)
+    rows : numpy.ndarray of int, shape (E,)
+        Residual row (in the pose block) of each entry.
+    columns : numpy.ndarray of int, shape (E,)
+        Parameter column of each entry.
+    shape : tuple of int
+        ``(n, m, c)``: poses, rows per pose block, parameter columns.
+    """
+
+    values: np.ndarray
+    rows: np.ndarray
+    columns: np.ndarray
+    shape: tuple[int, int, int]
+
+    @classmethod
+    def from_dense(cls, dense: np.ndarray) -> ParameterJacobian:
+        """Every entry of a dense ``(n, m, c)`` Jacobian (zeros included)."""
+        count, height, width = dense.shape
+        rows, columns = np.divmod(np.arange(height * width), width)
+        return cls(values=dense.reshape(count, height * width), rows=rows, columns=columns, shape=dense.shape)
+
+    def dense(self) -> np.ndarray:
+        """The dense array, shape (n, m, c)."""
+        array = np.zeros(self.shape)
+        array[:, self.rows, self.columns] = self.values
+        return array
+
+    @cached_property
+    def _row_matrix(self) -> np.ndarray:
+        """(E, m), 1 where entry e lies in row m."""
+        matrix = np.zeros((len(self.rows), self.shape[1]))
+        matrix[np.arange(len(self.rows)), self.rows] = 1.0
+        return matrix
+
+    @cached_property
+    def _column_matrix(self) -> np.ndarray:
+        """(E, c), 1 where entry e lies in column c."""
+        matrix = np.zeros((len(self.columns), self.shape[2]))
+        matrix[np.arange(len(self.columns)), self.columns] = 1.0
+        return matrix
+
+    def scaled(self, weights: np.ndarray) -> ParameterJacobian:
+        """Every row multiplied by its weight, ``weights`` (n, m)."""
+        return ParameterJacobian(values=self.values * weights[:, self.rows], rows=self.rows,
+                                 columns=self.columns, shape=self.shape)
+
+    def apply(self, step: np.ndarray) -> np.ndarray:
+        """``P_k dp`` for every pose, shape (n, m), from a parameter step (c,)."""
+        return (self.values * step[self.columns]) @ self._row_matrix
+
+    def left_gram(self, matrices: np.ndarray) -> np.ndarray:
+        """``sum_k (X_k P_k)^T (X_k P_k)``, shape (c, c), from ``matrices`` X (n, q, m)."""
+        count, height = matrices.shape[:2]
+        products = np.take(matrices, self.rows, axis=2)  # (n, q, E)
+        products *= self.values[:, None, :]
+        products = products.reshape(count * height, len(self.rows))
+        return self._column_matrix.T @ (products.T @ products) @ self._column_matrix
+
+    def normal(self) -> np.ndarray:
+        """``sum_k P_k^T P_k``, shape (c, c).
+
+        Entries ``e`` and ``f`` meet in ``P_k^T P_k`` only when they lie in the same row.
+        """
+        products = self.values.T @ self.values
+        products *= self.rows[:, None] == self.rows[None, :]
+        return self._column_matrix.T @ products @ self._column_matrix
+
+    def transpose_apply(self, residuals: np.ndarray) -> np.ndarray:
+        """``sum_k P_k^T r_k``, shape (c,), from residuals (n, m)."""
+        return np.einsum("ne,ne->e", self.values, residuals[:, self.rows]) @ self._column_matrix
 
 
 def stack_sessions(sessions: list[Measurements]) -> tuple[Measurements, np.ndarray]:
@@ -152,30 +242,41 @@ def row_sigmas(geometry: Geometry, sigma_encoder: float | None = None,
     return np.concatenate(sigmas)
 
 
-def _put(jacobian: np.ndarray, rows, columns: np.ndarray, values: np.ndarray) -> None:
-    """Write derivatives for full-layout ``columns`` into the requested ones (skipping the rest).
+def _limb_and_sensor_entries(geometry: Geometry, directions: np.ndarray, platform_directions: np.ndarray,
+                             encoders: np.ndarray, columns: np.ndarray):
+    """The parameter-Jacobian entries of the limb and sensor rows, as ``(rows, full indices, values)``.
 
-    ``columns`` maps each full-layout index to its position in ``jacobian`` or -1.
+    Only groups with a requested column are computed. ``values`` are (n, k) blocks.
     """
-    keep = columns >= 0
-    if np.any(keep):
-        jacobian[:, rows, columns[keep]] = values[..., keep]
+    count, n_r = len(directions), geometry.sensor_count
+    limb_point_rows, sensor_point_rows = np.repeat(np.arange(LIMBS), 3), LIMBS + np.repeat(np.arange(n_r), 3)
+    blocks = {
+        "base": (limb_point_rows, lambda: -directions[:, :LIMBS].reshape(count, 3 * LIMBS)),
+        "platform": (limb_point_rows, lambda: platform_directions[:, :LIMBS].reshape(count, 3 * LIMBS)),
+        "offsets": (np.arange(LIMBS), lambda: np.full((count, LIMBS), -1.0)),
+        "scale": (np.arange(LIMBS), lambda: -encoders),
+        "sensors": (sensor_point_rows, lambda: platform_directions[:, LIMBS:].reshape(count, 3 * n_r)),
+        "targets": (sensor_point_rows, lambda: -directions[:, LIMBS:].reshape(count, 3 * n_r)),
+    }
+    for group, (rows, values) in blocks.items():
+        indices = geometry.layout.indices([group])
+        if len(indices) and np.any(columns[indices] >= 0):
+            yield rows, indices, values()
 
 
-def _put_group(jacobian: np.ndarray, rows: np.ndarray, columns: np.ndarray, layout, group: str,
-               values: np.ndarray) -> None:
-    """Write one group's derivatives, ``values`` (n, len(rows), d), if that group is requested.
-
-    A group requested as a whole takes one fancy-indexed assignment; part of a group (the free set
-    less the coordinates a frame convention holds) is written element by element.
-    """
-    group_columns = columns[layout.indices([group])].reshape(len(rows), -1)
-    wanted = group_columns >= 0
-    if np.all(wanted):
-        jacobian[:, rows[:, None], group_columns] = values
-    elif np.any(wanted):
-        row, column = np.nonzero(wanted)
-        jacobian[:, rows[row], group_columns[row, column]] = values[:, row, column]
+def _select_entries(entries, columns: np.ndarray, shape: tuple[int, int, int]) -> ParameterJacobian:
+    """Keep the entries of requested columns, ``entries`` as from :func:`_limb_and_sensor_entries`."""
+    kept_rows, kept_columns, kept_values = [], [], []
+    for rows, indices, values in entries:
+        wanted = columns[indices] >= 0
+        kept_rows.append(rows[wanted])
+        kept_columns.append(columns[indices][wanted])
+        kept_values.append(values[:, wanted])
+    if not kept_rows:
+        return ParameterJacobian(values=np.zeros((shape[0], 0)), rows=np.zeros(0, int), columns=np.zeros(0, int),
+                                 shape=shape)
+    return ParameterJacobian(values=np.concatenate(kept_values, axis=1), rows=np.concatenate(kept_rows),
+                             columns=np.concatenate(kept_columns), shape=shape)
 
 
 def evaluate(geometry: Geometry, poses: np.ndarray, data: Measurements, columns: np.ndarray | None = None,
@@ -209,15 +310,10 @@ def evaluate(geometry: Geometry, poses: np.ndarray, data: Measurements, columns:
     valid = np.ones((count, rows), dtype=bool)
     want_parameters = jacobians and columns is not None
     pose_jacobian = np.zeros((count, rows, 6)) if jacobians else None
-    width = int(columns.max(initial=-1)) + 1 if want_parameters else 0
-    parameter_jacobian = np.zeros((count, rows, width)) if want_parameters else None
-    full = geometry.layout
     scale = geometry.encoder_scale
 
     # limbs (Eq. 2.2) and distance sensors (Eq. 3.1) are both point-to-point distances: one pass
-    n_r = geometry.sensor_count
-    pairs = LIMBS + n_r
-    limb_rows, sensor_rows = np.arange(LIMBS), np.arange(LIMBS, pairs)
+    pairs = LIMBS + geometry.sensor_count
     platform_points = np.concatenate([geometry.platform_joints, geometry.sensor_platform_points])
     base_points = np.concatenate([geometry.base_joints, geometry.sensor_base_points])
     measured = np.concatenate([geometry.offsets + scale * data.encoders, data.sensors], axis=1)
@@ -231,23 +327,20 @@ def evaluate(geometry: Geometry, poses: np.ndarray, data: Measurements, columns:
         distances = point_distances(platform_points, base_points, poses)
     residuals[:, :pairs] = np.where(missing, 0.0, distances - np.where(missing, 0.0, measured))
     valid[:, :pairs] = ~missing
+    entries = []
     if want_parameters:
         platform_directions = directions @ rotation  # rows R^T u_i, R^T v_j
-        _put_group(parameter_jacobian, limb_rows, columns, full, "base", -directions[:, :LIMBS])
-        _put_group(parameter_jacobian, limb_rows, columns, full, "platform", platform_directions[:, :LIMBS])
-        _put_group(parameter_jacobian, limb_rows, columns, full, "offsets", np.full((count, LIMBS, 1), -1.0))
-        _put_group(parameter_jacobian, limb_rows, columns, full, "scale", -data.encoders[..., None])
-        if n_r:
-            _put_group(parameter_jacobian, sensor_rows, columns, full, "sensors", platform_directions[:, LIMBS:])
-            _put_group(parameter_jacobian, sensor_rows, columns, full, "targets", -directions[:, LIMBS:])
+        entries.extend(_limb_and_sensor_entries(geometry, directions, platform_directions, data.encoders, columns))
 
     if geometry.trackers:
         from .trackers import tracker_rows
 
-        tracker_rows(geometry, poses, data, layout, columns if want_parameters else None, jacobians,
-                     residuals, valid, pose_jacobian, parameter_jacobian, session)
-    return Evaluation(residuals=residuals, valid=valid, pose_jacobian=pose_jacobian,
-                      parameter_jacobian=parameter_jacobian)
+        tracker_rows(geometry, poses, data, layout, want_parameters, jacobians, residuals, valid, pose_jacobian,
+                     entries, session)
+    parameters = None
+    if want_parameters:
+        parameters = _select_entries(entries, columns, (count, rows, int(columns.max(initial=-1)) + 1))
+    return Evaluation(residuals=residuals, valid=valid, pose_jacobian=pose_jacobian, parameters=parameters)
 
 
 def column_map(geometry: Geometry, free_indices: np.ndarray) -> np.ndarray:

@@ -265,8 +265,8 @@ def information_spectrum(evaluation: Evaluation, weights: np.ndarray) -> Spectru
     ``weights`` (n, m) multiply the rows (``1 / sigma`` where a reading exists, 0 where missing).
     """
     residuals = evaluation.residuals * weights
-    reduced = reduce_poses(evaluation.pose_jacobian * weights[..., None],
-                           evaluation.parameter_jacobian * weights[..., None], residuals)
+    reduced = reduce_poses(evaluation.pose_jacobian * weights[..., None], evaluation.parameters.scaled(weights),
+                           residuals)
     return spectrum(reduced.information)
 
 

@@ -23,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .model import ParameterJacobian
+
 __all__ = ["ReducedSystem", "reduce_poses"]
 
 
@@ -36,23 +38,31 @@ class ReducedSystem:
         ``H``.
     gradient : numpy.ndarray, shape (c,)
         ``b`` (zero vector when no residuals were given).
-    pose_gain : numpy.ndarray, shape (n, 6, c)
-        ``V_k^{-1} W_k^T``: how each pose follows a parameter step.
-    pose_offset : numpy.ndarray, shape (n, 6)
-        ``V_k^{-1} g_k``.
+    inverse_factor : numpy.ndarray, shape (n, 6, 6)
+        ``F_k`` with ``F_k F_k^T = V_k^{-1}``.
+    whitened_pose_jacobian : numpy.ndarray, shape (n, m, 6)
+        ``A_k F_k``: orthonormal columns spanning the residual changes the pose can make.
+    residuals : numpy.ndarray, shape (n, m)
+        The weighted ``r_k``.
+    parameter_jacobian : ParameterJacobian
+        The weighted ``P_k``.
     """
 
     information: np.ndarray
     gradient: np.ndarray
-    pose_gain: np.ndarray
-    pose_offset: np.ndarray
+    inverse_factor: np.ndarray
+    whitened_pose_jacobian: np.ndarray
+    residuals: np.ndarray
+    parameter_jacobian: ParameterJacobian
 
     def pose_steps(self, parameter_step: np.ndarray) -> np.ndarray:
-        """``dq_k = -V_k^{-1} (g_k + W_k^T dp)`` for every pose, shape (n, 6)."""
-        return -(self.pose_offset + self.pose_gain @ parameter_step)
+        """``dq_k = -V_k^{-1} (g_k + W_k^T dp) = -F_k (A_k F_k)^T (r_k + P_k dp)`` per pose, shape (n, 6)."""
+        target = self.residuals + self.parameter_jacobian.apply(parameter_step)
+        whitened = np.einsum("nmi,nm->ni", self.whitened_pose_jacobian, target)
+        return -np.einsum("nij,nj->ni", self.inverse_factor, whitened)
 
 
-def reduce_poses(pose_jacobian: np.ndarray, parameter_jacobian: np.ndarray,
+def reduce_poses(pose_jacobian: np.ndarray, parameter_jacobian: ParameterJacobian | np.ndarray,
                  residuals: np.ndarray | None = None, regularization: float = 1e-14) -> ReducedSystem:
     """Eliminate the poses from weighted Gauss-Newton normal equations.
 
@@ -60,7 +70,7 @@ def reduce_poses(pose_jacobian: np.ndarray, parameter_jacobian: np.ndarray,
     ----------
     pose_jacobian : numpy.ndarray, shape (n, m, 6)
         ``A_k``, rows already weighted (divided by their sigma; zero for missing readings).
-    parameter_jacobian : numpy.ndarray, shape (n, m, c)
+    parameter_jacobian : ParameterJacobian or numpy.ndarray of shape (n, m, c)
         ``P_k``, weighted the same way.
     residuals : numpy.ndarray, shape (n, m), optional
         Weighted residuals ``r_k``.
@@ -72,26 +82,44 @@ def reduce_poses(pose_jacobian: np.ndarray, parameter_jacobian: np.ndarray,
     Returns
     -------
     ReducedSystem
+
+    Notes
+    -----
+    With ``F_k F_k^T = V_k^{-1}`` and ``Y_k = A_k F_k``, the pose block's share of the Schur complement
+    is ``W_k V_k^{-1} W_k^T = (Y_k^T P_k)^T (Y_k^T P_k)``, and ``b = sum_k P_k^T (r_k - Y_k Y_k^T r_k)``:
+    the parameters see the residuals with the part a pose can absorb projected out. ``Y_k^T P_k`` is
+    a (6, m) matrix times the entries of ``P_k`` (:meth:`ParameterJacobian.left_gram`), so the cost is
+    linear in the poses and in the entries, not in ``m`` times the parameters.
     """
-    count, rows, width = parameter_jacobian.shape
-    normal_poses = np.matmul(np.swapaxes(pose_jacobian, 1, 2), pose_jacobian)  # V_k
+    if isinstance(parameter_jacobian, np.ndarray):
+        parameter_jacobian = ParameterJacobian.from_dense(parameter_jacobian)
+    count, rows, _ = parameter_jacobian.shape
+    normal_poses = np.swapaxes(pose_jacobian, 1, 2) @ pose_jacobian  # V_k
     diagonal = np.einsum("nii->ni", normal_poses)
     normal_poses[:, np.arange(6), np.arange(6)] += regularization * diagonal + np.finfo(float).tiny
-    coupling = np.matmul(np.swapaxes(pose_jacobian, 1, 2), parameter_jacobian)  # W_k^T, (n, 6, c)
-    flat = parameter_jacobian.reshape(count * rows, width)
-    information = flat.T @ flat
     if residuals is None:
         residuals = np.zeros((count, rows))
-        gradient = np.zeros(width)
-    else:
-        gradient = flat.T @ residuals.reshape(-1)
-    pose_gradient = np.einsum("nmi,nm->ni", pose_jacobian, residuals)
-    stacked = np.concatenate([coupling, pose_gradient[..., None]], axis=2)
-    # explicit inverses: for many 6 x 6 blocks, inv + matmul is several times faster than solve
-    solved = np.linalg.inv(normal_poses) @ stacked
-    pose_gain, pose_offset = solved[..., :width], solved[..., width]
-    information = information - coupling.reshape(count * 6, width).T @ pose_gain.reshape(count * 6, width)
-    gradient = gradient - coupling.reshape(count * 6, width).T @ pose_offset.reshape(-1)
+    factor = _inverse_factor(normal_poses)
+    whitened = pose_jacobian @ factor  # Y_k
+    absorbed = np.einsum("nmi,ni->nm", whitened, np.einsum("nmi,nm->ni", whitened, residuals))
+    information = parameter_jacobian.normal() - parameter_jacobian.left_gram(np.swapaxes(whitened, 1, 2))
+    gradient = parameter_jacobian.transpose_apply(residuals - absorbed)
     information = 0.5 * (information + information.T)
-    return ReducedSystem(information=information, gradient=gradient, pose_gain=pose_gain,
-                         pose_offset=pose_offset)
+    return ReducedSystem(information=information, gradient=gradient, inverse_factor=factor,
+                         whitened_pose_jacobian=whitened, residuals=residuals, parameter_jacobian=parameter_jacobian)
+
+
+def _inverse_factor(normal_poses: np.ndarray) -> np.ndarray:
+    """``F_k`` with ``F_k F_k^T = V_k^{-1}`` for every block, shape (n, 6, 6).
+
+    The Cholesky factor of the explicit inverse (for many 6 x 6 blocks, inv + cholesky is several
+    times faster than per-block triangular solves); a block so near singular that rounding makes its
+    inverse indefinite takes the eigen-decomposition instead, its negative eigenvalues clipped to 0.
+    """
+    inverse = np.linalg.inv(normal_poses)
+    inverse = 0.5 * (inverse + np.swapaxes(inverse, 1, 2))
+    try:
+        return np.linalg.cholesky(inverse)
+    except np.linalg.LinAlgError:
+        values, vectors = np.linalg.eigh(inverse)
+        return vectors * np.sqrt(np.clip(values, 0.0, None))[:, None, :]

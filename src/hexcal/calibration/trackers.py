@@ -47,7 +47,7 @@ from scipy.spatial.transform import Rotation
 from ..geometry import Geometry, Tracker
 from ..measurements import Measurements
 from ..rotation import angular_velocity_matrix, rotation_matrix, split_pose
-from .model import RowLayout, _put
+from .model import RowLayout
 
 __all__ = ["SESSION_SEPARATOR", "inverse_right_jacobian", "predict_tracker", "skew", "tracker_readings", "tracker_rows"]
 
@@ -161,8 +161,8 @@ def _orientation_error(predicted: np.ndarray, measured: np.ndarray, present: np.
 
 
 def tracker_rows(geometry: Geometry, poses: np.ndarray, data: Measurements, layout: RowLayout,
-                 columns: np.ndarray | None, jacobians: bool, residuals: np.ndarray, valid: np.ndarray,
-                 pose_jacobian: np.ndarray | None, parameter_jacobian: np.ndarray | None,
+                 want_parameters: bool, jacobians: bool, residuals: np.ndarray, valid: np.ndarray,
+                 pose_jacobian: np.ndarray | None, parameter_entries: list,
                  session: np.ndarray | None = None) -> None:
     """Fill the tracker rows of :func:`hexcal.calibration.model.evaluate`'s arrays, in place.
 
@@ -174,14 +174,14 @@ def tracker_rows(geometry: Geometry, poses: np.ndarray, data: Measurements, layo
         Tracker readings in ``data.trackers`` (a tracker without readings has all rows missing).
     layout : RowLayout
         Where each tracker's rows are (``name.x`` ... ``name.rz``).
-    columns : numpy.ndarray of int or None
-        Full-layout parameter index -> column of ``parameter_jacobian`` (-1: not wanted); None: no
-        parameter Jacobian.
+    want_parameters : bool
+        Append the parameter-Jacobian entries to ``parameter_entries``.
     jacobians : bool
-        Fill ``pose_jacobian`` (and ``parameter_jacobian`` when ``columns`` is given).
+        Fill ``pose_jacobian`` (and the parameter entries when ``want_parameters``).
     residuals, valid : numpy.ndarray, shape (n, m)
     pose_jacobian : numpy.ndarray, shape (n, m, 6), or None
-    parameter_jacobian : numpy.ndarray, shape (n, m, c), or None
+    parameter_entries : list
+        Receives ``(rows (k,), full-layout indices (k,), values (n, k))`` per tracker block.
     session : numpy.ndarray of int, shape (n,), optional
         Not needed here: per-session tracker frames are separate trackers of an expanded geometry
         (see :mod:`hexcal.calibration.sessions`), each with readings only in its own session's rows.
@@ -216,13 +216,14 @@ def tracker_rows(geometry: Geometry, poses: np.ndarray, data: Measurements, layo
                 (pose_block, frame_block, tool_block), blocks, strict=True))
         mask = present[:, None, None]
         pose_jacobian[:, rows] = np.where(mask, pose_block, 0.0)
-        if columns is None:
+        if not want_parameters:
             continue
-        start = full.index(f"{tracker.name}.frame.x")
-        _put(parameter_jacobian, rows[:, None], columns[start:start + 6], np.where(mask, frame_block, 0.0))
+        frame_start = full.index(f"{tracker.name}.frame.x")
         tool_start = full.index(f"{owner.name}.{'tool' if tracker.kind == 'pose' else 'point'}.x")
-        _put(parameter_jacobian, rows[:, None], columns[tool_start:tool_start + tracker.tool.size],
-             np.where(mask, tool_block, 0.0))
+        for first_parameter, block in ((frame_start, frame_block), (tool_start, tool_block)):
+            size = block.shape[2]
+            parameter_entries.append((np.repeat(rows, size), np.tile(first_parameter + np.arange(size), len(rows)),
+                                      np.where(mask, block, 0.0).reshape(count, len(rows) * size)))
 
 
 def _position_blocks(tracker: Tracker, positions: np.ndarray, rotation: np.ndarray, rates: np.ndarray):
