@@ -185,13 +185,13 @@ def test_parameter_entries_products_match_the_dense_array(case, rng, groups):
     close(by_entries.gradient, by_dense.gradient)
 
 
-def test_inverse_factor_clips_an_inverse_that_rounding_made_indefinite(rng):
-    """F F^T = V^-1 for regular blocks; a block whose inverse is indefinite gets its PSD part."""
+def test_inverse_factor_inverts_regular_blocks_and_pseudo_inverts_an_indefinite_one(rng):
+    """F F^T = V^-1 for regular blocks; a block that rounding left indefinite gets its PSD part's inverse."""
     jacobians = rng.normal(size=(4, 9, 6))
     normal = np.swapaxes(jacobians, 1, 2) @ jacobians
     factor = _inverse_factor(normal)
     np.testing.assert_allclose(factor @ np.swapaxes(factor, 1, 2), np.linalg.inv(normal), rtol=1e-10, atol=1e-14)
-    # what rounding does to a block singular to working precision: an eigenvalue of the wrong sign
+    # what rounding can do to a block singular to working precision: an eigenvalue of the wrong sign
     basis, _ = np.linalg.qr(rng.normal(size=(6, 6)))
     values = np.array([1.0, 2.0, 3.0, 4.0, 5.0, -1e-3])
     normal[2] = basis @ np.diag(values) @ basis.T

@@ -121,13 +121,24 @@ def refine_poses(geometry: Geometry, poses: np.ndarray, data: Measurements, weig
     -------
     numpy.ndarray, shape (n, 6)
     """
+    return _refined_poses(geometry, poses, data, weights, iterations, session)[0]
+
+
+def _refined_poses(geometry: Geometry, poses: np.ndarray, data: Measurements, weights: np.ndarray,
+                   iterations: int, session: np.ndarray | None, columns: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, Evaluation]:
+    """:func:`refine_poses`, and the evaluation at the refined poses (parameter entries of ``columns``).
+
+    Each pose keeps its step only when its own weighted cost falls, so the returned evaluation is,
+    pose by pose, the last evaluation at an accepted pose: nothing is evaluated twice.
+    """
     poses = poses.copy()
-    evaluation = evaluate(geometry, poses, data, session=session)
-    residuals, jacobian, _ = _weighted(evaluation, weights)
-    cost = np.sum(residuals**2, axis=1)
+    evaluation = evaluate(geometry, poses, data, columns, session=session)
+    cost = np.sum((evaluation.residuals * weights) ** 2, axis=1)
     damping = np.full(len(poses), 1e-3)
     identity = np.eye(6)
     for _ in range(iterations):
+        residuals, jacobian, _ = _weighted(evaluation, weights)
         normal = np.matmul(np.swapaxes(jacobian, 1, 2), jacobian)
         diagonal = np.einsum("nii->ni", normal)
         floor = 1e-12 * diagonal.max(axis=1, keepdims=True) + np.finfo(float).tiny
@@ -135,18 +146,17 @@ def refine_poses(geometry: Geometry, poses: np.ndarray, data: Measurements, weig
         gradient = np.einsum("nmi,nm->ni", jacobian, residuals)
         step = -np.linalg.solve(damped, gradient[..., None])[..., 0]
         trial = poses + step
-        trial_evaluation = evaluate(geometry, trial, data, session=session)
-        trial_residuals, trial_jacobian, _ = _weighted(trial_evaluation, weights)
-        trial_cost = np.sum(trial_residuals**2, axis=1)
+        trial_evaluation = evaluate(geometry, trial, data, columns, session=session)
+        trial_cost = np.sum((trial_evaluation.residuals * weights) ** 2, axis=1)
         better = np.isfinite(trial_cost) & (trial_cost < cost)
-        poses[better], residuals[better], jacobian[better] = trial[better], trial_residuals[better], \
-            trial_jacobian[better]
+        poses[better] = trial[better]
+        evaluation = evaluation.with_poses_from(trial_evaluation, better)
         gain = np.where(better, (cost - trial_cost) / np.maximum(cost, np.finfo(float).tiny), 0.0)
-        cost[better] = trial_cost[better]
+        cost = np.where(better, trial_cost, cost)
         damping = np.where(better, np.maximum(damping / 5.0, 1e-9), damping * 10.0)
         if np.all(~better | (gain < 1e-12)):
             break
-    return poses
+    return poses, evaluation
 
 
 def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigmas: np.ndarray,
@@ -254,16 +264,17 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
     """Levenberg-Marquardt iterations of one loss stage; updates ``state`` in place."""
     began = time.perf_counter()
 
-    def assess(parameters, poses, with_jacobians=True):
-        geometry = unpack(start, parameters, checked=False)
-        evaluation = evaluate(geometry, poses, data, columns if with_jacobians else None,
-                              jacobians=with_jacobians, session=session)
+    def score(evaluation):
+        """The evaluation, its row weights (robust loss included) and its cost."""
         normalized = evaluation.residuals * base_weights * evaluation.valid
         robust, costs = loss_weights(normalized, loss, f_scale)
         weights = base_weights * evaluation.valid * robust
-        return geometry, evaluation, weights, 0.5 * float(np.sum(costs))
+        return evaluation, weights, 0.5 * float(np.sum(costs))
 
-    _, evaluation, weights, cost = assess(state.parameters, state.poses)
+    def assess(parameters, poses):
+        return score(evaluate(unpack(start, parameters, checked=False), poses, data, columns, session=session))
+
+    evaluation, weights, cost = assess(state.parameters, state.poses)
     if not state.history:
         state.history.append(cost)
     damping = 1e-3
@@ -287,14 +298,16 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
             parameters = state.parameters.copy()
             parameters[free_indices] += step
             poses = state.poses + pose_steps
-            if not linear_regime:
+            if linear_regime:
+                trial = assess(parameters, poses)
+            else:
                 # one damped Gauss-Newton pass on the poses alone at the new parameters: the
                 # linearised pose steps are poor while the start is far off (two evaluations)
-                poses = refine_poses(unpack(start, parameters, checked=False), poses, data, weights,
-                                     iterations=1, session=session)
-            trial = assess(parameters, poses)
-            if np.isfinite(trial[3]) and trial[3] < cost:
-                ratio = (cost - trial[3]) / predicted
+                poses, refined_evaluation = _refined_poses(unpack(start, parameters, checked=False), poses, data,
+                                                           weights, 1, session, columns)
+                trial = score(refined_evaluation)
+            if np.isfinite(trial[2]) and trial[2] < cost:
+                ratio = (cost - trial[2]) / predicted
                 linear_regime = ratio > 0.99
                 # shrink the damping fast: the weakly determined directions have scaled eigenvalues
                 # far below 1 and only move once the damping is below them
@@ -315,7 +328,7 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
                 # even a tiny parameter step fails: the poses are far from their best; re-estimate them
                 state.poses = refine_poses(unpack(start, state.parameters, checked=False), state.poses, data,
                                            weights, session=session)
-                _, evaluation, weights, cost = assess(state.parameters, state.poses)
+                evaluation, weights, cost = assess(state.parameters, state.poses)
                 residuals, pose_jacobian, parameter_jacobian = _weighted(evaluation, weights)
                 reduced = reduce_poses(pose_jacobian, parameter_jacobian, residuals)
                 eigen = spectrum(reduced.information)
@@ -336,7 +349,7 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
             state.iterations += 1
             previous_cost = cost
             state.parameters, state.poses = parameters, poses
-            _geometry, evaluation, weights, cost = trial
+            evaluation, weights, cost = trial
             state.history.append(cost)
             if progress is not None:
                 progress(state.iterations, cost)

@@ -21,7 +21,7 @@ array would take 5-10 times more (and its products as many more operations).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
@@ -97,6 +97,23 @@ class Evaluation:
     valid: np.ndarray
     pose_jacobian: np.ndarray | None
     parameters: ParameterJacobian | None
+
+    def with_poses_from(self, other: Evaluation, chosen: np.ndarray) -> Evaluation:
+        """This evaluation with the blocks of the ``chosen`` poses (bool, (n,)) taken from ``other``.
+
+        Both must evaluate the same readings with the same geometry and columns (at other poses).
+        """
+
+        def pick(mine, theirs):
+            if mine is None:
+                return None
+            return np.where(chosen.reshape((-1,) + (1,) * (mine.ndim - 1)), theirs, mine)
+
+        parameters = self.parameters
+        if parameters is not None:
+            parameters = replace(parameters, values=pick(parameters.values, other.parameters.values))
+        return Evaluation(residuals=pick(self.residuals, other.residuals), valid=pick(self.valid, other.valid),
+                          pose_jacobian=pick(self.pose_jacobian, other.pose_jacobian), parameters=parameters)
 
     @property
     def parameter_jacobian(self) -> np.ndarray | None:

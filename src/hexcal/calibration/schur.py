@@ -112,14 +112,35 @@ def reduce_poses(pose_jacobian: np.ndarray, parameter_jacobian: ParameterJacobia
 def _inverse_factor(normal_poses: np.ndarray) -> np.ndarray:
     """``F_k`` with ``F_k F_k^T = V_k^{-1}`` for every block, shape (n, 6, 6).
 
-    The Cholesky factor of the explicit inverse (for many 6 x 6 blocks, inv + cholesky is several
-    times faster than per-block triangular solves); a block so near singular that rounding makes its
-    inverse indefinite takes the eigen-decomposition instead, its negative eigenvalues clipped to 0.
+    ``F_k = L_k^{-T}`` from the Cholesky factor ``V_k = L_k L_k^T``. A block so near singular that
+    rounding makes it indefinite takes ``U_k diag(lambda^-1/2)`` from its eigen-decomposition instead,
+    the directions of non-positive eigenvalues left out (a pseudo-inverse: the pose is not moved
+    along a direction the readings cannot see).
     """
-    inverse = np.linalg.inv(normal_poses)
-    inverse = 0.5 * (inverse + np.swapaxes(inverse, 1, 2))
     try:
-        return np.linalg.cholesky(inverse)
+        return np.swapaxes(_lower_triangular_inverse(np.linalg.cholesky(normal_poses)), 1, 2)
     except np.linalg.LinAlgError:
-        values, vectors = np.linalg.eigh(inverse)
-        return vectors * np.sqrt(np.clip(values, 0.0, None))[:, None, :]
+        values, vectors = np.linalg.eigh(normal_poses)
+        with np.errstate(divide="ignore"):
+            scales = np.where(values > 0, 1.0 / np.sqrt(np.where(values > 0, values, 1.0)), 0.0)
+        return vectors * scales[:, None, :]
+
+
+def _lower_triangular_inverse(lower: np.ndarray) -> np.ndarray:
+    """Inverses of lower-triangular matrices (n, s, s) by forward substitution, vectorised over n.
+
+    For thousands of 6 x 6 blocks one loop over the 15 sub-diagonal entries, each an operation on
+    n numbers, is three times faster than ``numpy.linalg.inv`` (which pivots and solves per block).
+    """
+    size = lower.shape[-1]
+    matrix = np.ascontiguousarray(np.moveaxis(lower, 0, -1))  # (s, s, n): each entry contiguous over n
+    inverse = np.zeros_like(matrix)
+    reciprocal = 1.0 / np.diagonal(matrix).T  # (s, n)
+    for i in range(size):
+        inverse[i, i] = reciprocal[i]
+        for j in range(i):
+            total = matrix[i, j] * inverse[j, j]
+            for k in range(j + 1, i):
+                total += matrix[i, k] * inverse[k, j]
+            inverse[i, j] = -reciprocal[i] * total
+    return np.moveaxis(inverse, -1, 0)
