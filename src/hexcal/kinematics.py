@@ -99,12 +99,13 @@ def point_distances(platform_points, base_points, poses, jacobian: bool = False)
         inverse = 1.0 / distances
     ux, uy, uz = vx * inverse, vy * inverse, vz * inverse
     rx, ry, rz = rotated[:, 0], rotated[:, 1], rotated[:, 2]
-    # angular columns E^T ((R p) x v), see rotation.angular_velocity_matrix
-    moments = (ry * uz - rz * uy, rz * ux - rx * uz, rx * uy - ry * ux)
-    rates = angular_velocity_matrix(poses[:, 3:])
-    angular = [sum(moments[a] * rates[:, a, c, None] for a in range(3)) for c in range(3)]
-    pose_jacobian = np.stack([ux, uy, uz, *angular], axis=-1)
+    pose_jacobian = np.empty((count, points, 6))
     directions = pose_jacobian[..., :3]
+    directions[..., 0], directions[..., 1], directions[..., 2] = ux, uy, uz
+    # angular columns E^T ((R p) x u), see rotation.angular_velocity_matrix
+    moments = np.empty((count, points, 3))
+    moments[..., 0], moments[..., 1], moments[..., 2] = ry * uz - rz * uy, rz * ux - rx * uz, rx * uy - ry * ux
+    pose_jacobian[..., 3:] = moments @ angular_velocity_matrix(poses[:, 3:])
     return distances, directions, pose_jacobian, rotation
 
 

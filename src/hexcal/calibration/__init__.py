@@ -12,12 +12,13 @@ result (:mod:`~hexcal.calibration.result`):
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import time
 from collections.abc import Callable, Sequence
 
 import numpy as np
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 from ..diagnostics import diagnose, where
 from ..errors import DataError, UsageError
@@ -79,6 +80,12 @@ def _check_counts(data: Measurements, free_count: int, method: str) -> None:
         unknowns = f"{free_count} parameters" + ("" if method == "paper" else f" + {6 * poses} pose coordinates")
         raise DataError(f"too few readings: {have} {what} for {needed} unknowns ({unknowns}, {poses} poses); "
                         "take more poses or free fewer parameters")
+
+
+@functools.cache
+def _threadpools() -> ThreadpoolController:
+    """The process's thread pools, inspected once (a fresh inspection costs a quarter millisecond)."""
+    return ThreadpoolController()
 
 
 def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
@@ -182,7 +189,7 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
     # The products here are thin (one block of 6 + n_r rows per pose, a few dozen columns): multi-threaded
     # BLAS gains little on them and loses badly when the cores are busy (measured 25x slower for
     # J^T J at 24,100 poses with the other core loaded), e.g. when studies run calibrations in parallel.
-    with threadpool_limits(limits=1, user_api="blas"):
+    with _threadpools().limit(limits=1, user_api="blas"):
         poses, fk = initial_poses(geometry, stacked)
         if not fk.all_converged:
             failed = np.flatnonzero(~fk.converged)

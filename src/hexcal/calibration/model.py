@@ -22,12 +22,12 @@ array would take 5-10 times more (and its products as many more operations).
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 
 from ..errors import DataError, UsageError
-from ..geometry import LIMBS, Geometry
+from ..geometry import LIMBS, Geometry, ParameterLayout
 from ..kinematics import point_distances
 from ..measurements import Measurements
 
@@ -259,41 +259,63 @@ def row_sigmas(geometry: Geometry, sigma_encoder: float | None = None,
     return np.concatenate(sigmas)
 
 
+@lru_cache(maxsize=64)
+def _entry_plan(layout: ParameterLayout, sensor_count: int, columns_key: bytes) -> tuple:
+    """Which limb and sensor entries the requested columns keep, worked out once per free set.
+
+    Returns ``(group, rows, columns, kept)`` per group with a requested column: the entries' rows in
+    the pose block and parameter columns, and the positions kept among the group's values (None: all).
+    """
+    columns = np.frombuffer(columns_key, dtype=np.int64)
+    point_rows = {"limbs": np.repeat(np.arange(LIMBS), 3), "sensors": LIMBS + np.repeat(np.arange(sensor_count), 3)}
+    group_rows = {"base": point_rows["limbs"], "platform": point_rows["limbs"], "offsets": np.arange(LIMBS),
+                  "scale": np.arange(LIMBS), "sensors": point_rows["sensors"], "targets": point_rows["sensors"]}
+    plan = []
+    for group, rows in group_rows.items():
+        indices = layout.indices([group])
+        wanted = columns[indices] >= 0
+        if np.any(wanted):
+            kept = None if wanted.all() else np.flatnonzero(wanted)
+            plan.append((group, rows[wanted], columns[indices][wanted], kept))
+    return tuple(plan)
+
+
 def _limb_and_sensor_entries(geometry: Geometry, directions: np.ndarray, platform_directions: np.ndarray,
                              encoders: np.ndarray, columns: np.ndarray):
-    """The parameter-Jacobian entries of the limb and sensor rows, as ``(rows, full indices, values)``.
+    """The requested parameter-Jacobian entries of the limb and sensor rows, as ``(rows, columns, values)``.
 
-    Only groups with a requested column are computed. ``values`` are (n, k) blocks.
+    ``values`` are (n, k) blocks; only groups with a requested column are computed.
     """
-    count, n_r = len(directions), geometry.sensor_count
-    limb_point_rows, sensor_point_rows = np.repeat(np.arange(LIMBS), 3), LIMBS + np.repeat(np.arange(n_r), 3)
-    blocks = {
-        "base": (limb_point_rows, lambda: -directions[:, :LIMBS].reshape(count, 3 * LIMBS)),
-        "platform": (limb_point_rows, lambda: platform_directions[:, :LIMBS].reshape(count, 3 * LIMBS)),
-        "offsets": (np.arange(LIMBS), lambda: np.full((count, LIMBS), -1.0)),
-        "scale": (np.arange(LIMBS), lambda: -encoders),
-        "sensors": (sensor_point_rows, lambda: platform_directions[:, LIMBS:].reshape(count, 3 * n_r)),
-        "targets": (sensor_point_rows, lambda: -directions[:, LIMBS:].reshape(count, 3 * n_r)),
+    count = len(directions)
+    sources = {
+        "base": lambda: -directions[:, :LIMBS].reshape(count, 3 * LIMBS),
+        "platform": lambda: platform_directions[:, :LIMBS].reshape(count, 3 * LIMBS),
+        "offsets": lambda: np.full((count, LIMBS), -1.0),
+        "scale": lambda: -encoders,
+        "sensors": lambda: platform_directions[:, LIMBS:].reshape(count, 3 * geometry.sensor_count),
+        "targets": lambda: -directions[:, LIMBS:].reshape(count, 3 * geometry.sensor_count),
     }
-    for group, (rows, values) in blocks.items():
-        indices = geometry.layout.indices([group])
-        if len(indices) and np.any(columns[indices] >= 0):
-            yield rows, indices, values()
+    plan = _entry_plan(geometry.layout, geometry.sensor_count, np.asarray(columns, dtype=np.int64).tobytes())
+    for group, rows, group_columns, kept in plan:
+        values = sources[group]()
+        yield rows, group_columns, values if kept is None else values[:, kept]
 
 
-def _select_entries(entries, columns: np.ndarray, shape: tuple[int, int, int]) -> ParameterJacobian:
-    """Keep the entries of requested columns, ``entries`` as from :func:`_limb_and_sensor_entries`."""
-    kept_rows, kept_columns, kept_values = [], [], []
-    for rows, indices, values in entries:
-        wanted = columns[indices] >= 0
-        kept_rows.append(rows[wanted])
-        kept_columns.append(columns[indices][wanted])
-        kept_values.append(values[:, wanted])
-    if not kept_rows:
+def _requested(rows: np.ndarray, indices: np.ndarray, values: np.ndarray, columns: np.ndarray):
+    """Entries ``(rows, full-layout indices, values (n, k))`` cut to the requested columns."""
+    wanted = columns[indices] >= 0
+    return rows[wanted], columns[indices][wanted], values[:, wanted]
+
+
+def _entries(blocks, shape: tuple[int, int, int]) -> ParameterJacobian:
+    """One :class:`ParameterJacobian` from ``(rows, columns, values)`` blocks."""
+    blocks = list(blocks)
+    if not blocks:
         return ParameterJacobian(values=np.zeros((shape[0], 0)), rows=np.zeros(0, int), columns=np.zeros(0, int),
                                  shape=shape)
-    return ParameterJacobian(values=np.concatenate(kept_values, axis=1), rows=np.concatenate(kept_rows),
-                             columns=np.concatenate(kept_columns), shape=shape)
+    rows, columns, values = zip(*blocks, strict=True)
+    return ParameterJacobian(values=np.concatenate(values, axis=1), rows=np.concatenate(rows),
+                             columns=np.concatenate(columns), shape=shape)
 
 
 def evaluate(geometry: Geometry, poses: np.ndarray, data: Measurements, columns: np.ndarray | None = None,
@@ -352,11 +374,13 @@ def evaluate(geometry: Geometry, poses: np.ndarray, data: Measurements, columns:
     if geometry.trackers:
         from .trackers import tracker_rows
 
+        tracker_entries = []
         tracker_rows(geometry, poses, data, layout, want_parameters, jacobians, residuals, valid, pose_jacobian,
-                     entries, session)
+                     tracker_entries, session)
+        entries.extend(_requested(*block, columns) for block in tracker_entries)
     parameters = None
     if want_parameters:
-        parameters = _select_entries(entries, columns, (count, rows, int(columns.max(initial=-1)) + 1))
+        parameters = _entries(entries, (count, rows, int(columns.max(initial=-1)) + 1))
     return Evaluation(residuals=residuals, valid=valid, pose_jacobian=pose_jacobian, parameters=parameters)
 
 
