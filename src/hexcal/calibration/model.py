@@ -127,8 +127,9 @@ class ParameterJacobian:
 
     Entry ``e`` is the derivative of residual row ``rows[e]`` by parameter column ``columns[e]``; it
     has one value per pose. The (row, column) pairs are distinct and the same at every pose (a
-    reading that is missing at a pose has value 0 there). Every product the solvers need is a few
-    BLAS calls on the ``(n, E)`` values and two 0/1 matrices, never the dense ``(n, m, c)`` array.
+    reading that is missing at a pose has value 0 there). Every product the solvers need is formed
+    over entries (a few BLAS calls on the ``(n, E)`` values) and then summed into parameter columns,
+    never through the dense ``(n, m, c)`` array.
 
     Attributes
     ----------
@@ -166,12 +167,13 @@ class ParameterJacobian:
         matrix[np.arange(len(self.rows)), self.rows] = 1.0
         return matrix
 
-    @cached_property
-    def _column_matrix(self) -> np.ndarray:
-        """(E, c), 1 where entry e lies in column c."""
-        matrix = np.zeros((len(self.columns), self.shape[2]))
-        matrix[np.arange(len(self.columns)), self.columns] = 1.0
-        return matrix
+    def _to_columns(self, by_entry: np.ndarray) -> np.ndarray:
+        """Sum a vector (E,) or matrix (E, E) over entries into parameter columns: (c,) or (c, c)."""
+        width = self.shape[2]
+        if by_entry.ndim == 1:
+            return np.bincount(self.columns, weights=by_entry, minlength=width)
+        pairs = (self.columns[:, None] * width + self.columns[None, :]).ravel()
+        return np.bincount(pairs, weights=by_entry.ravel(), minlength=width * width).reshape(width, width)
 
     def scaled(self, weights: np.ndarray) -> ParameterJacobian:
         """Every row multiplied by its weight, ``weights`` (n, m)."""
@@ -188,7 +190,7 @@ class ParameterJacobian:
         products = np.take(matrices, self.rows, axis=2)  # (n, q, E)
         products *= self.values[:, None, :]
         products = products.reshape(count * height, len(self.rows))
-        return self._column_matrix.T @ (products.T @ products) @ self._column_matrix
+        return self._to_columns(products.T @ products)
 
     def normal(self) -> np.ndarray:
         """``sum_k P_k^T P_k``, shape (c, c).
@@ -197,11 +199,11 @@ class ParameterJacobian:
         """
         products = self.values.T @ self.values
         products *= self.rows[:, None] == self.rows[None, :]
-        return self._column_matrix.T @ products @ self._column_matrix
+        return self._to_columns(products)
 
     def transpose_apply(self, residuals: np.ndarray) -> np.ndarray:
         """``sum_k P_k^T r_k``, shape (c,), from residuals (n, m)."""
-        return np.einsum("ne,ne->e", self.values, residuals[:, self.rows]) @ self._column_matrix
+        return self._to_columns(np.einsum("ne,ne->e", self.values, residuals[:, self.rows]))
 
 
 def stack_sessions(sessions: list[Measurements]) -> tuple[Measurements, np.ndarray]:
