@@ -39,7 +39,7 @@ from ..errors import UsageError
 from ..geometry import Geometry, pack, unpack
 from ..measurements import Measurements
 from .model import Evaluation, chi2_per_dof, column_map, evaluate, length_equivalents
-from .schur import reduce_poses
+from .schur import block_normals, reduce_poses
 from .uncertainty import spectrum
 
 __all__ = ["LOSSES", "SolverState", "loss_weights", "refine_poses", "solve_ml"]
@@ -139,7 +139,7 @@ def _refined_poses(geometry: Geometry, poses: np.ndarray, data: Measurements, we
     identity = np.eye(6)
     for _ in range(iterations):
         residuals, jacobian, _ = _weighted(evaluation, weights)
-        normal = np.matmul(np.swapaxes(jacobian, 1, 2), jacobian)
+        normal = block_normals(jacobian)
         diagonal = np.einsum("nii->ni", normal)
         floor = 1e-12 * diagonal.max(axis=1, keepdims=True) + np.finfo(float).tiny
         damped = normal + identity * (damping[:, None] * np.maximum(diagonal, floor) + floor)[:, None, :]

@@ -25,7 +25,7 @@ import numpy as np
 
 from .model import ParameterJacobian
 
-__all__ = ["ReducedSystem", "reduce_poses"]
+__all__ = ["ReducedSystem", "block_normals", "reduce_poses"]
 
 
 @dataclass(frozen=True)
@@ -94,7 +94,7 @@ def reduce_poses(pose_jacobian: np.ndarray, parameter_jacobian: ParameterJacobia
     if isinstance(parameter_jacobian, np.ndarray):
         parameter_jacobian = ParameterJacobian.from_dense(parameter_jacobian)
     count, rows, _ = parameter_jacobian.shape
-    normal_poses = np.swapaxes(pose_jacobian, 1, 2) @ pose_jacobian  # V_k
+    normal_poses = block_normals(pose_jacobian)  # V_k
     diagonal = np.einsum("nii->ni", normal_poses)
     normal_poses[:, np.arange(6), np.arange(6)] += regularization * diagonal + np.finfo(float).tiny
     if residuals is None:
@@ -107,6 +107,15 @@ def reduce_poses(pose_jacobian: np.ndarray, parameter_jacobian: ParameterJacobia
     information = 0.5 * (information + information.T)
     return ReducedSystem(information=information, gradient=gradient, inverse_factor=factor,
                          whitened_pose_jacobian=whitened, residuals=residuals, parameter_jacobian=parameter_jacobian)
+
+
+def block_normals(jacobian: np.ndarray) -> np.ndarray:
+    """``J_k^T J_k`` for every block of ``jacobian`` (n, m, q), shape (n, q, q).
+
+    The transposes are made contiguous first: numpy's batched matmul of a strided view is
+    several times slower than the copy and the product together.
+    """
+    return np.ascontiguousarray(np.swapaxes(jacobian, 1, 2)) @ jacobian
 
 
 def _inverse_factor(normal_poses: np.ndarray) -> np.ndarray:
