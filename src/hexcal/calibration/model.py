@@ -347,10 +347,7 @@ def evaluate(geometry: Geometry, poses: np.ndarray, data: Measurements, columns:
     count = len(poses)
     layout = RowLayout.of(geometry)
     rows = len(layout)
-    residuals = np.zeros((count, rows))
-    valid = np.ones((count, rows), dtype=bool)
     want_parameters = jacobians and columns is not None
-    pose_jacobian = np.zeros((count, rows, 6)) if jacobians else None
     scale = geometry.encoder_scale
 
     # limbs (Eq. 2.2) and distance sensors (Eq. 3.1) are both point-to-point distances: one pass
@@ -359,15 +356,26 @@ def evaluate(geometry: Geometry, poses: np.ndarray, data: Measurements, columns:
     base_points = np.concatenate([geometry.base_joints, geometry.sensor_base_points])
     measured = np.concatenate([geometry.offsets + scale * data.encoders, data.sensors], axis=1)
     missing = np.isnan(measured)  # encoder readings are never missing
+    any_missing = bool(missing.any())
     if jacobians:
         distances, directions, distance_pose_jacobian, rotation = point_distances(
             platform_points, base_points, poses, jacobian=True)
-        directions = np.where(missing[..., None], 0.0, directions)
-        pose_jacobian[:, :pairs] = np.where(missing[..., None], 0.0, distance_pose_jacobian)
+        if any_missing:
+            distance_pose_jacobian = np.where(missing[..., None], 0.0, distance_pose_jacobian)
+            directions = distance_pose_jacobian[..., :3]
     else:
         distances = point_distances(platform_points, base_points, poses)
-    residuals[:, :pairs] = np.where(missing, 0.0, distances - np.where(missing, 0.0, measured))
-    valid[:, :pairs] = ~missing
+    distance_residuals = distances - measured
+    if any_missing:
+        distance_residuals = np.where(missing, 0.0, distance_residuals)
+    # without trackers the limb and sensor rows are all the rows: no copy into larger arrays
+    residuals, valid, pose_jacobian = distance_residuals, ~missing, distance_pose_jacobian if jacobians else None
+    if rows > pairs:
+        residuals, valid = np.zeros((count, rows)), np.ones((count, rows), dtype=bool)
+        residuals[:, :pairs], valid[:, :pairs] = distance_residuals, ~missing
+        if jacobians:
+            pose_jacobian = np.zeros((count, rows, 6))
+            pose_jacobian[:, :pairs] = distance_pose_jacobian
     entries = []
     if want_parameters:
         platform_directions = directions @ rotation  # rows R^T u_i, R^T v_j
