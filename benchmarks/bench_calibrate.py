@@ -27,6 +27,7 @@ import time
 
 import numpy as np
 from scipy.optimize import least_squares
+from threadpoolctl import threadpool_limits
 
 from hexcal.calibration import calibrate
 from hexcal.geometry import pack, unpack
@@ -63,7 +64,11 @@ def readings(truth, repeats: int, rng):
 
 
 def naive_baseline(start, data, groups):
-    """scipy least_squares, finite-difference Jacobian, FK inside the residual function."""
+    """scipy least_squares, finite-difference Jacobian, FK inside the residual function.
+
+    Run with single-threaded BLAS, like ``calibrate``: the ratio then compares the algorithms, not
+    thread counts (and a busy second core does not slow the baseline down 3x).
+    """
     initial = pack(start, groups)
 
     def residuals(values):
@@ -71,7 +76,8 @@ def naive_baseline(start, data, groups):
         poses = forward_kinematics(geometry, data.encoders).poses
         return ((sensor_distances(geometry, poses) - data.sensors) / SIGMA).ravel()
 
-    return least_squares(residuals, initial, jac="2-point", method="trf", xtol=1e-12, ftol=1e-12, gtol=1e-12)
+    with threadpool_limits(limits=1, user_api="blas"):
+        return least_squares(residuals, initial, jac="2-point", method="trf", xtol=1e-12, ftol=1e-12, gtol=1e-12)
 
 
 def paper_available() -> str | None:
