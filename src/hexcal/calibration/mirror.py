@@ -68,8 +68,18 @@ def mirror_twin(geometry: Geometry, poses: np.ndarray, free) -> tuple[Geometry, 
         None also for set-ups with trackers (they measure orientation or 3-D position in a frame,
         which a reflection changes).
     """
-    from ..rotation import angles_from_matrix, split_pose
+    reflected = _reflected(geometry, free)
+    if reflected is None:
+        return None
+    twin, base_reflection, platform_reflection = reflected
+    return twin, _twin_poses(poses, base_reflection, platform_reflection)
 
+
+def _reflected(geometry: Geometry, free):
+    """``(twin geometry, base reflection, platform reflection)`` or None; see :func:`mirror_twin`.
+
+    Each reflection is ``(matrix, shift)``: ``x -> matrix x + shift`` in its own frame.
+    """
     if geometry.trackers:
         return None
     groups = set(parse_groups(free))
@@ -90,10 +100,18 @@ def mirror_twin(geometry: Geometry, poses: np.ndarray, free) -> tuple[Geometry, 
         sensor_base_points=geometry.sensor_base_points @ base_matrix.T + base_shift,
         platform_joints=geometry.platform_joints @ platform_matrix.T + platform_shift,
         sensor_platform_points=geometry.sensor_platform_points @ platform_matrix.T + platform_shift)
+    return twin, (base_matrix, base_shift), (platform_matrix, platform_shift)
+
+
+def _twin_poses(poses: np.ndarray, base_reflection, platform_reflection) -> np.ndarray:
+    """The poses of the mirror twin, (n, 6): the platform frame reflected, seen from the reflected base."""
+    from ..rotation import angles_from_matrix, split_pose
+
+    (base_matrix, base_shift), (platform_matrix, platform_shift) = base_reflection, platform_reflection
     position, rotation = split_pose(poses)
     twin_rotation = base_matrix @ rotation @ platform_matrix
     twin_position = (position @ base_matrix.T + (rotation @ platform_shift) @ base_matrix.T + base_shift)
-    return twin, np.concatenate([twin_position, angles_from_matrix(twin_rotation)], axis=1)
+    return np.concatenate([twin_position, angles_from_matrix(twin_rotation)], axis=1)
 
 
 def _distance_to(geometry: Geometry, start: Geometry, free) -> float:
@@ -111,7 +129,7 @@ def _distance_to(geometry: Geometry, start: Geometry, free) -> float:
 
 def nearer_twin(start: Geometry, geometry: Geometry, poses: np.ndarray, free):
     """``(geometry, poses, flipped)``: the solution or its mirror twin, whichever is nearer the start."""
-    twin = mirror_twin(geometry, poses, free)
-    if twin is None or _distance_to(twin[0], start, free) >= _distance_to(geometry, start, free):
+    reflected = _reflected(geometry, free)
+    if reflected is None or _distance_to(reflected[0], start, free) >= _distance_to(geometry, start, free):
         return geometry, poses, False
-    return twin[0], twin[1], True
+    return reflected[0], _twin_poses(poses, *reflected[1:]), True
