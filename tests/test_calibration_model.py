@@ -10,7 +10,7 @@ import pytest
 from hexcal.calibration.model import ParameterJacobian, RowLayout, column_map, evaluate
 from hexcal.calibration.schur import _inverse_factor, reduce_poses
 from hexcal.calibration.uncertainty import covariance, spectrum
-from hexcal.geometry import GROUPS, pack, unpack
+from hexcal.geometry import GROUPS, Tracker, pack, unpack
 from hexcal.measurements import Measurements
 from hexcal.simulation import perturb, random_poses, simulate
 
@@ -153,10 +153,21 @@ def test_schur_reduction_matches_dense_normal_equations(large_hexapod, rng):
     assert relative(np.linalg.inv(reduced.information), np.linalg.inv(normal)[6 * count:, 6 * count:]) < 1e-8
 
 
-@pytest.mark.parametrize("groups", ["base,platform", "base,platform,offsets,scale,sensors,targets", "targets"])
+def with_pose_tracker(geometry, rng):
+    """``geometry`` with a pose tracker: its frame and tool parameters each touch six rows."""
+    frame = np.concatenate([rng.uniform(-200, 200, 3), rng.uniform(-np.pi, np.pi, 3)])
+    tool = np.concatenate([rng.uniform(-100, 100, 3), rng.uniform(-np.pi, np.pi, 3)])
+    return geometry.replace(trackers=(Tracker("mocap", "pose", frame, tool),))
+
+
+@pytest.mark.parametrize("groups", ["base,platform", "base,platform,offsets,scale,sensors,targets", "targets",
+                                    "base,tracker-frames,tracker-tools"])
 def test_parameter_entries_products_match_the_dense_array(case, rng, groups):
     """Every product of the entry form against the same product of the dense (n, m, c) array."""
     geometry, poses, data = case
+    if "tracker" in groups:  # columns shared by several rows: the entries are summed into them
+        geometry = with_pose_tracker(geometry, rng)
+        data = simulate(geometry, poses)
     indices, columns = all_columns(geometry, groups)
     entries = evaluate(geometry, poses, data, columns).parameters
     dense = entries.dense()
