@@ -33,6 +33,9 @@ from ..measurements import Measurements
 
 __all__ = ["Evaluation", "ParameterJacobian", "RowLayout", "evaluate", "row_sigmas", "stack_sessions"]
 
+#: Poses per block where a product over all poses would need a large temporary array.
+POSE_BLOCK = 1024
+
 #: Default reading noise in millimetres (1 µm: a double ball-bar, a good linear encoder).
 DEFAULT_SIGMA_MM = 0.001
 
@@ -185,12 +188,21 @@ class ParameterJacobian:
         return (self.values * step[self.columns]) @ self._row_matrix
 
     def left_gram(self, matrices: np.ndarray) -> np.ndarray:
-        """``sum_k (X_k P_k)^T (X_k P_k)``, shape (c, c), from ``matrices`` X (n, q, m)."""
-        count, height = matrices.shape[:2]
-        products = np.take(matrices, self.rows, axis=2)  # (n, q, E)
-        products *= self.values[:, None, :]
-        products = products.reshape(count * height, len(self.rows))
-        return self._to_columns(products.T @ products)
+        """``sum_k (X_k P_k)^T (X_k P_k)``, shape (c, c), from ``matrices`` X (n, q, m).
+
+        Summed over blocks of :data:`POSE_BLOCK` poses: the ``(poses, q, E)`` products of all poses at
+        once would take tens of megabytes at 24,100 poses, memory the allocator maps and unmaps anew
+        at every call (measured 30% slower than the blocks).
+        """
+        count = len(matrices)
+        gram = np.zeros((len(self.rows), len(self.rows)))
+        for first in range(0, count, POSE_BLOCK):
+            block = slice(first, first + POSE_BLOCK)
+            products = np.take(matrices[block], self.rows, axis=2)  # (b, q, E)
+            products *= self.values[block, None, :]
+            products = products.reshape(-1, len(self.rows))
+            gram += products.T @ products
+        return self._to_columns(gram)
 
     def normal(self) -> np.ndarray:
         """``sum_k P_k^T P_k``, shape (c, c).
