@@ -7,6 +7,7 @@ Each is checked against an independent route: central finite differences of the 
 import numpy as np
 import pytest
 
+from hexcal.calibration import model
 from hexcal.calibration.model import ParameterJacobian, RowLayout, column_map, evaluate
 from hexcal.calibration.schur import _inverse_factor, reduce_poses
 from hexcal.calibration.uncertainty import covariance, spectrum
@@ -194,6 +195,17 @@ def test_parameter_entries_products_match_the_dense_array(case, rng, groups):
     by_dense = reduce_poses(pose_jacobian, ParameterJacobian.from_dense(dense_weighted), residuals)
     close(by_entries.information, by_dense.information)
     close(by_entries.gradient, by_dense.gradient)
+
+
+def test_left_gram_sums_its_pose_blocks(case, rng, monkeypatch):
+    """The blocked sum over poses equals the one-block sum (12 poses in blocks of 5: 5, 5, 2)."""
+    geometry, poses, data = case
+    _, columns = all_columns(geometry, "base,platform,sensors")
+    entries = evaluate(geometry, poses, data, columns).parameters
+    matrices = rng.normal(size=(len(poses), 6, entries.shape[1]))
+    whole = entries.left_gram(matrices)
+    monkeypatch.setattr(model, "POSE_BLOCK", 5)
+    np.testing.assert_allclose(entries.left_gram(matrices), whole, rtol=1e-12, atol=1e-12 * np.abs(whole).max())
 
 
 def test_inverse_factor_inverts_regular_blocks_and_pseudo_inverts_an_indefinite_one(rng):
