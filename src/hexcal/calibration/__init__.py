@@ -22,11 +22,10 @@ from threadpoolctl import threadpool_limits
 from ..diagnostics import diagnose, where
 from ..errors import DataError, UsageError
 from ..geometry import Geometry, parse_groups, unpack
-from ..kinematics import FKResult, forward_kinematics
 from ..measurements import Measurements
 from .frames import CONVENTIONS, FrameFix, free_frames
 from .mirror import nearer_twin
-from .ml import LOSSES, solve_ml
+from .ml import LOSSES, initial_poses, solve_ml
 from .model import row_sigmas, stack_sessions
 from .result import CalibrationResult, finish
 from .sessions import check_per_session, split_tracker_frames
@@ -36,23 +35,6 @@ __all__ = ["LOSSES", "METHODS", "CalibrationResult", "calibrate", "initial_poses
 logger = logging.getLogger("hexcal")
 
 METHODS = ("ml", "paper")
-
-
-def initial_poses(geometry: Geometry, data: Measurements) -> tuple[np.ndarray, FKResult]:
-    """Start poses by forward kinematics with the start geometry, along the data's sequence.
-
-    Poses that FK cannot solve (singular start geometry) start at the zero pose; unreachable ones at
-    their least-squares pose.
-
-    Returns
-    -------
-    poses : numpy.ndarray, shape (n, 6)
-    fk : FKResult
-        The forward kinematics behind them (its status says which poses failed and how).
-    """
-    result = forward_kinematics(geometry, data.encoders, sequence=True)
-    poses = np.where(np.isnan(result.poses), 0.0, result.poses)
-    return poses, result
 
 
 def _check_free(geometry: Geometry, free) -> tuple[str, ...]:

@@ -37,12 +37,14 @@ import numpy as np
 
 from ..errors import UsageError
 from ..geometry import Geometry, pack, unpack
+from ..kinematics import FKResult, forward_kinematics
 from ..measurements import Measurements
+from .first_order import first_order_start
 from .model import Evaluation, chi2_per_dof, column_map, evaluate, length_equivalents
 from .schur import reduce_poses
 from .uncertainty import spectrum
 
-__all__ = ["LOSSES", "SolverState", "loss_weights", "refine_poses", "solve_ml"]
+__all__ = ["LOSSES", "SolverState", "initial_poses", "loss_weights", "refine_poses", "solve_ml"]
 
 logger = logging.getLogger("hexcal")
 
@@ -101,6 +103,23 @@ def _weighted(evaluation: Evaluation, weights: np.ndarray):
     pose = None if evaluation.pose_jacobian is None else evaluation.pose_jacobian * weights[..., None]
     parameter = None if evaluation.parameters is None else evaluation.parameters.scaled(weights)
     return residuals, pose, parameter
+
+
+def initial_poses(geometry: Geometry, data: Measurements) -> tuple[np.ndarray, FKResult]:
+    """Start poses by forward kinematics with the start geometry, along the data's sequence.
+
+    Poses that FK cannot solve (singular start geometry) start at the zero pose; unreachable ones at
+    their least-squares pose.
+
+    Returns
+    -------
+    poses : numpy.ndarray, shape (n, 6)
+    fk : FKResult
+        The forward kinematics behind them (its status says which poses failed and how).
+    """
+    result = forward_kinematics(geometry, data.encoders, sequence=True)
+    poses = np.where(np.isnan(result.poses), 0.0, result.poses)
+    return poses, result
 
 
 def refine_poses(geometry: Geometry, poses: np.ndarray, data: Measurements, weights: np.ndarray,
@@ -190,9 +209,9 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
     base_weights = np.ones((data.count, len(sigmas))) / sigmas
     lengths = length_equivalents(start, free_indices, data)
     best, attempts = None, 0
-    for label, poses in _pose_starts(start, data, base_weights, initial_poses, session):
+    for label, geometry, poses in _starts(start, data, free_indices, base_weights, initial_poses, session):
         attempts += 1
-        state = SolverState(parameters=pack(start), poses=poses)
+        state = SolverState(parameters=pack(geometry), poses=poses)
         # a linear-loss fit with gross errors is dragged far off (hundreds of sigma, mm on the Free-Hex),
         # and a robust stage started there crawls or stays in a wrong minimum; the convex losses start
         # from the start estimate, the redescending cauchy from the huber solution
@@ -209,12 +228,12 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
             best = (state, weights, label)
         if state.status == "converged" and not chi2 > RESTART_CHI2:
             break
-        logger.info("ml from %s: %s, chi2/dof %.3g; trying another start for the poses", label, state.status, chi2)
+        logger.info("ml from %s: %s, chi2/dof %.3g; trying another start", label, state.status, chi2)
     state, weights, label = best
     if state.status != "converged":
-        state.message += f" (best of {attempts} starts for the poses: {label})"
+        state.message += f" (best of {attempts} starts: {label})"
     elif label != _FIRST_START:
-        state.message += f" (poses started at {label}: the first start for the poses ended in a worse fit)"
+        state.message += f" (started from {label}, start {attempts}: the first start ended in a worse fit)"
     return state, weights
 
 
@@ -227,26 +246,33 @@ _STATISTICAL_FLOOR = 1e-6
 #: 60-parameter Free-Hex case takes 37 iterations with 10 and 10 with 100.
 _SHRINK_GOOD = 100.0
 _FIRST_START = "forward kinematics of the start geometry"
+_FIRST_ORDER_START = "the start geometry matched to the readings to first order, with its forward kinematics"
 
 
-def _pose_starts(start: Geometry, data: Measurements, base_weights: np.ndarray, initial_poses: np.ndarray,
-                 session):
-    """Initial poses to try, in order, each as ``(label, poses (n, 6))``.
+def _starts(start: Geometry, data: Measurements, free_indices: np.ndarray, base_weights: np.ndarray,
+            given_poses: np.ndarray, session):
+    """Start estimates and poses to try, in order, each as ``(label, geometry, poses (n, 6))``.
 
-    First the given ones (forward kinematics with the start geometry). When the start geometry is far
-    off, those poses are far off too and the fit can end in a wrong minimum; then the poses are started
-    from what the distance sensors say alone: the poses nearest the zero pose that fit the sensor
-    readings (the encoders, which depend on the wrong geometry, weigh 100 times less), and finally the
-    zero pose itself. Measured on the Free-Hex paper sequence, from starts up to 100 mm off, this
-    raises the share of fits that reach the truth from 5 to 8 in 10.
+    First the given ones: the start geometry, with its forward kinematics. When the start geometry
+    is far off, the fit can end in a wrong minimum; then the start geometry is moved the least so that
+    it explains the readings to first order (:mod:`hexcal.calibration.first_order`) and started with
+    its own forward kinematics. Measured on the Free-Hex paper sequence with every joint up to 200 mm
+    off, this raises the share of fits that reach the truth from 1 in 5 to 9 in 10. After that the
+    start geometry is tried with the poses started from what the distance sensors say alone: the poses
+    nearest the zero pose that fit the sensor readings (the encoders, which depend on the wrong
+    geometry, weigh 100 times less), and finally the zero pose itself (from starts up to 100 mm off,
+    these two raised the share from 5 to 8 in 10 before the first-order start existed).
     """
-    yield _FIRST_START, np.array(initial_poses, dtype=float)
+    yield _FIRST_START, start, np.array(given_poses, dtype=float)
+    matched = first_order_start(start, data, free_indices)
+    if matched is not None:
+        yield _FIRST_ORDER_START, matched, initial_poses(matched, data)[0]
     weights = base_weights.copy()
     weights[:, :6] *= 1e-2
-    zero = np.zeros_like(initial_poses, dtype=float)
-    yield ("the poses nearest the zero pose that fit the sensor readings",
+    zero = np.zeros_like(given_poses, dtype=float)
+    yield ("the poses nearest the zero pose that fit the sensor readings", start,
            refine_poses(start, zero, data, weights, iterations=30, session=session))
-    yield "the zero pose", zero
+    yield "the zero pose", start, zero
 
 
 def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, tolerance, max_iterations,
