@@ -31,7 +31,7 @@ from .model import length_equivalents
 
 __all__ = ["PULL", "first_order_start"]
 
-#: Weight of the pull towards the start estimate (per unit of length moved), relative to the
+#: Default weight of the pull towards the start estimate (per unit of length moved), relative to the
 #: first-order equations (length units): it only picks one solution among the many that meet them.
 PULL = 1e-3
 #: Function evaluations of the least-squares fit (each a handful of 6 x 6 products).
@@ -93,7 +93,8 @@ def model_influence(geometry: Geometry, pose: np.ndarray) -> np.ndarray:
     return np.linalg.lstsq(legs.T, sensors.T, rcond=None)[0]
 
 
-def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndarray) -> Geometry | None:
+def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndarray,
+                      pull: float = PULL) -> Geometry | None:
     """The start estimate moved the least so that it explains the readings to first order.
 
     Parameters
@@ -103,6 +104,9 @@ def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndar
     data : Measurements
     free_indices : numpy.ndarray of int
         Full-layout indices of the free parameters.
+    pull : float
+        Weight of the pull towards ``start`` (see :data:`PULL`); a weaker pull lets the result move
+        further from ``start`` towards a closer fit of the equations.
 
     Returns
     -------
@@ -148,7 +152,7 @@ def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndar
             amplitude * (model_influence(geometry, pose) - influence).ravel(),
             leg_lengths(geometry, pose) - lengths_at_reference,
             sensor_distances(geometry, pose) - readings_at_reference,
-            PULL * units * (unknowns - initial)])
+            pull * units * (unknowns - initial)])
 
     with np.errstate(all="ignore"):
         if not np.all(np.isfinite(equations(initial))):

@@ -240,13 +240,14 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
 #: Above this chi2/dof the fit from one start of the poses is taken for a wrong minimum and the next
 #: start is tried (the residuals are then 10 times the stated noise or more).
 RESTART_CHI2 = 100.0
+#: The pulls towards the previous start of the successive first-order starts (see :func:`_starts`).
+FIRST_ORDER_PULLS = (1e-3, 1e-4, 1e-5)
 #: A predicted decrease of the cost below this (half a squared Mahalanobis step of 1.4e-3) is nothing.
 _STATISTICAL_FLOOR = 1e-6
 #: Damping divisor after a step whose gain the linearisation predicted well (ratio > 0.75); the noisy
 #: 60-parameter Free-Hex case takes 37 iterations with 10 and 10 with 100.
 _SHRINK_GOOD = 100.0
 _FIRST_START = "forward kinematics of the start geometry"
-_FIRST_ORDER_START = "the start geometry matched to the readings to first order, with its forward kinematics"
 
 
 def _starts(start: Geometry, data: Measurements, free_indices: np.ndarray, base_weights: np.ndarray,
@@ -256,17 +257,23 @@ def _starts(start: Geometry, data: Measurements, free_indices: np.ndarray, base_
     First the given ones: the start geometry, with its forward kinematics. When the start geometry
     is far off, the fit can end in a wrong minimum; then the start geometry is moved the least so that
     it explains the readings to first order (:mod:`hexcal.calibration.first_order`) and started with
-    its own forward kinematics. Measured on the Free-Hex paper sequence with every joint up to 200 mm
-    off, this raises the share of fits that reach the truth from 1 in 5 to 9 in 10. After that the
+    its own forward kinematics; if that fit fails too, the moved geometry is moved again with a pull
+    towards it ten times weaker, at most ``len(FIRST_ORDER_PULLS)`` times. Measured on the Free-Hex
+    paper sequence with every joint up to 200 mm off, the first pass raises the share of fits that
+    reach the truth from 1 in 5 to 9 in 10, the next two passes to MEASURED. After that the
     start geometry is tried with the poses started from what the distance sensors say alone: the poses
     nearest the zero pose that fit the sensor readings (the encoders, which depend on the wrong
     geometry, weigh 100 times less), and finally the zero pose itself (from starts up to 100 mm off,
     these two raised the share from 5 to 8 in 10 before the first-order start existed).
     """
     yield _FIRST_START, start, np.array(given_poses, dtype=float)
-    matched = first_order_start(start, data, free_indices)
-    if matched is not None:
-        yield _FIRST_ORDER_START, matched, initial_poses(matched, data)[0]
+    matched = start
+    for number, pull in enumerate(FIRST_ORDER_PULLS, start=1):
+        matched = first_order_start(matched, data, free_indices, pull)
+        if matched is None:
+            break
+        yield (f"the start geometry matched to the readings to first order (pass {number}), with its forward "
+               "kinematics"), matched, initial_poses(matched, data)[0]
     weights = base_weights.copy()
     weights[:, :6] *= 1e-2
     zero = np.zeros_like(given_poses, dtype=float)
