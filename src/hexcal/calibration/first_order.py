@@ -25,7 +25,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from ..geometry import Geometry, pack, unpack
-from ..kinematics import leg_jacobian, leg_lengths, sensor_distances, sensor_jacobian
+from ..kinematics import point_distances
 from ..measurements import Measurements
 from .model import length_equivalents
 
@@ -34,12 +34,8 @@ __all__ = ["PULL", "first_order_start"]
 #: Default weight of the pull towards the start estimate (per unit of length moved), relative to the
 #: first-order equations (length units): it only picks one solution among the many that meet them.
 PULL = 1e-3
-#: Function evaluations of the least-squares fit (each a handful of 6 x 6 products).
+#: Iterations of the least-squares fit (each one batched evaluation of the equations and their Jacobian).
 _EVALUATIONS = 300
-
-
-def _leg_lengths_from_readings(geometry: Geometry, encoders: np.ndarray) -> np.ndarray:
-    return geometry.offsets + geometry.encoder_scale * encoders
 
 
 def _reference_row(data: Measurements) -> int | None:
@@ -71,7 +67,7 @@ def measured_influence(geometry: Geometry, data: Measurements, reference: int) -
     None
         When some sensor has too few readings for the fit (6 linear and 21 quadratic terms).
     """
-    changes = _leg_lengths_from_readings(geometry, data.encoders)
+    changes = geometry.offsets + geometry.encoder_scale * data.encoders
     changes = changes - changes[reference]
     upper = np.triu_indices(6)
     design = np.concatenate([changes, (changes[:, :, None] * changes[:, None, :])[:, upper[0], upper[1]]], axis=1)
@@ -86,11 +82,34 @@ def measured_influence(geometry: Geometry, data: Measurements, reference: int) -
     return influence, float(np.sqrt(np.mean(changes[valid] ** 2)))
 
 
-def model_influence(geometry: Geometry, pose: np.ndarray) -> np.ndarray:
-    """``d reading_j / d length_i = (B S^{-1})^T`` at ``pose``, shape (6, n_r) (least squares when S is singular)."""
-    legs = leg_jacobian(geometry, pose)
-    sensors = sensor_jacobian(geometry, pose)
-    return np.linalg.lstsq(legs.T, sensors.T, rcond=None)[0]
+_POINT_ARRAYS = ("base_joints", "platform_joints", "sensor_platform_points", "sensor_base_points")
+
+
+def _packed_positions(geometry: Geometry) -> dict[str, np.ndarray]:
+    """Where each point array, the offsets and the encoder scales sit in the packed parameter vector."""
+    positions = unpack(geometry, np.arange(pack(geometry).size, dtype=float), checked=False)
+    return {name: getattr(positions, name).astype(int) for name in (*_POINT_ARRAYS, "offsets", "encoder_scale")}
+
+
+def _paired(platform_points: np.ndarray, base_points: np.ndarray, poses: np.ndarray):
+    """Distances and their pose Jacobians of point set ``k`` at pose ``k``, for a batch of ``k``.
+
+    Parameters
+    ----------
+    platform_points, base_points : numpy.ndarray, shape (k, p, 3)
+    poses : numpy.ndarray, shape (k, 6)
+
+    Returns
+    -------
+    distances : numpy.ndarray, shape (k, p)
+    pose_jacobian : numpy.ndarray, shape (k, p, 6)
+    """
+    count, per = platform_points.shape[:2]
+    distances, _, jacobian, _ = point_distances(platform_points.reshape(-1, 3), base_points.reshape(-1, 3), poses,
+                                                jacobian=True)
+    rows = np.arange(count)[:, None]
+    own = rows * per + np.arange(per)
+    return distances[rows, own], jacobian[rows, own]
 
 
 def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndarray,
@@ -122,7 +141,9 @@ def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndar
     >>> free = truth.layout.indices(["base", "platform"])
     >>> start = perturb(truth, "base,platform", 200.0, rng=1)
     >>> moved = first_order_start(start, data, free)
-    >>> bool(np.sqrt(np.mean((pack(moved) - pack(truth)) ** 2)) < np.sqrt(np.mean((pack(start) - pack(truth)) ** 2)))
+    >>> def rms(geometry):
+    ...     return np.sqrt(np.mean((pack(geometry) - pack(truth)) ** 2))
+    >>> bool(rms(moved) < rms(start))
     True
     """
     if not start.sensor_count or start.trackers:
@@ -134,28 +155,42 @@ def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndar
     if measured is None:
         return None
     influence, amplitude = measured
-    lengths_at_reference = _leg_lengths_from_readings(start, data.encoders[reference])
     readings_at_reference = data.sensors[reference]
+    positions = _packed_positions(start)
     # every unknown as a length: parameters by their length equivalents, angles of q0 as arc length
     units = np.concatenate([length_equivalents(start, free_indices, data), np.ones(3), np.full(3, start.size)])
     values = pack(start)
     initial = np.concatenate([values[free_indices], np.zeros(6)])
 
-    def geometry_at(unknowns: np.ndarray) -> Geometry:
-        moved = values.copy()
-        moved[free_indices] = unknowns[:-6]
-        return unpack(start, moved, checked=False)
-
     def equations(unknowns: np.ndarray) -> np.ndarray:
-        geometry, pose = geometry_at(unknowns), unknowns[-6:]
-        return np.concatenate([
-            amplitude * (model_influence(geometry, pose) - influence).ravel(),
-            leg_lengths(geometry, pose) - lengths_at_reference,
-            sensor_distances(geometry, pose) - readings_at_reference,
-            pull * units * (unknowns - initial)])
+        """The weighted equations for a batch of unknown vectors, shape (k, c + 6) -> (k, equations)."""
+        full = np.tile(values, (len(unknowns), 1))
+        full[:, free_indices] = unknowns[:, :-6]
+        points = {name: full[:, positions[name]] for name in _POINT_ARRAYS}
+        poses = unknowns[:, -6:]
+        lengths, legs = _paired(points["platform_joints"], points["base_joints"], poses)
+        distances, sensors = _paired(points["sensor_platform_points"], points["sensor_base_points"], poses)
+        # d reading_j / d length_i = (B S^{-1})^T; the pseudo-inverse keeps a singular S finite
+        modelled = np.linalg.pinv(np.swapaxes(legs, 1, 2)) @ np.swapaxes(sensors, 1, 2)
+        lengths_at_reference = (full[:, positions["offsets"]]
+                                + full[:, positions["encoder_scale"]] * data.encoders[reference])
+        return np.concatenate([amplitude * (modelled - influence).reshape(len(unknowns), -1),
+                               lengths - lengths_at_reference, distances - readings_at_reference,
+                               pull * units * (unknowns - initial)], axis=1)
+
+    def jacobian(unknowns: np.ndarray) -> np.ndarray:
+        """Forward differences, every column in one batch."""
+        steps = np.sqrt(np.finfo(float).eps) * np.maximum(1.0, np.abs(unknowns))
+        shifted = equations(unknowns + np.diag(steps))
+        return ((shifted - equations(unknowns[None])) / steps[:, None]).T
 
     with np.errstate(all="ignore"):
-        if not np.all(np.isfinite(equations(initial))):
+        if not np.all(np.isfinite(equations(initial[None]))):
             return None
-        fit = least_squares(equations, initial, method="trf", x_scale=1.0 / units, max_nfev=_EVALUATIONS)
-    return geometry_at(fit.x) if np.all(np.isfinite(fit.x)) else None
+        fit = least_squares(lambda unknowns: equations(unknowns[None])[0], initial, jac=jacobian, method="trf",
+                            x_scale=1.0 / units, max_nfev=_EVALUATIONS)
+    if not np.all(np.isfinite(fit.x)):
+        return None
+    moved = values.copy()
+    moved[free_indices] = fit.x[:-6]
+    return unpack(start, moved, checked=False)
