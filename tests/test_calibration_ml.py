@@ -53,10 +53,15 @@ def large_robot(units):
 
 
 def aligned_error(result, truth, free) -> float:
+    """Largest parameter difference of a result to the truth, in mm, after aligning the free frames."""
+    return geometry_error(result.geometry, truth, free)
+
+
+def geometry_error(geometry, truth, free) -> float:
     """Largest parameter difference to the truth, in mm, after aligning the free frames."""
     base, platform = free_frames(truth, free)
-    geometry = align_rigid(result.geometry, truth, base=base, platform=platform) if base or platform \
-        else result.geometry
+    if base or platform:
+        geometry = align_rigid(geometry, truth, base=base, platform=platform)
     return float(np.max(np.abs(pack(geometry) - pack(truth)))) * truth.millimetres_per_unit
 
 
@@ -102,7 +107,7 @@ def test_noise_free_recovery_large_hexapod(free, units, rng):
     truth, data = large_robot(units)
     magnitude = 20.0 / truth.millimetres_per_unit
     start = perturbed(truth, free.split(","), magnitude, rng)
-    assert aligned_error(calibrate(start, data, free=free, max_iterations=1), truth, free) > 1e-3
+    assert geometry_error(start, truth, free) > 1.0
     result = calibrate(start, data, free=free, method="ml")
     check_recovery(result, truth, free)
     assert result.geometry.units == units
@@ -182,8 +187,7 @@ def test_converges_from_starts_50_mm_off(freehex_data):
         assert aligned_error(result, truth, "base,platform") < MM
 
 
-@pytest.mark.xfail(strict=True, reason="ml does not yet converge from every start 200 mm off (issue 3); "
-                                       "remove this mark once it does")
+@pytest.mark.slow  # about 50 s: most of these starts need the first-order restart (calibration/first_order.py)
 def test_converges_from_starts_200_mm_off(freehex_data):
     truth, data = freehex_data
     rng = np.random.default_rng(2024)

@@ -198,7 +198,6 @@ def test_quick_run_calibrations_from_table_2_recover_the_truth(quick_run):
     assert summary["calibrations"][-1]["compared"].startswith("after align_rigid")
 
 
-@pytest.mark.xfail(strict=True, reason="the ml method does not yet converge from every 200 mm start (issue 3)")
 def test_quick_run_ml_multistart_converges_from_every_start(quick_run):
     _, summary = quick_run
     multistart = summary["multistart_by_method"]["ml"]

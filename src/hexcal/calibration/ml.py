@@ -18,6 +18,11 @@ cannot see (eigenvalue below the rank tolerance, e.g. the base frame when base j
 both free) are never moved along. When even a tiny parameter step fails, the poses alone are
 re-estimated (a damped per-pose Gauss-Newton) before the next attempt.
 
+A fit that ends statistically inconsistent (chi2/dof above :data:`RESTART_CHI2`) is taken for a wrong
+local minimum and restarted, from a bounded list of other starts (:func:`_starts`): first the start
+geometry moved to explain the readings to first order (:mod:`hexcal.calibration.first_order`), then
+other starts for the poses. The lowest cost wins; the message says which start it came from.
+
 Robust losses (``huber``, ``soft_l1``, ``cauchy``) are applied by iteratively reweighted least squares
 on the residuals normalised by their sigma, with the loss scale ``f_scale`` in sigma units (the poses
 are re-estimated with the same robust weights). ``huber`` and ``soft_l1`` start from the start
@@ -259,8 +264,9 @@ def _starts(start: Geometry, data: Measurements, free_indices: np.ndarray, base_
     it explains the readings to first order (:mod:`hexcal.calibration.first_order`) and started with
     its own forward kinematics; if that fit fails too, the moved geometry is moved again with a pull
     towards it ten times weaker, at most ``len(FIRST_ORDER_PULLS)`` times. Measured on the Free-Hex
-    paper sequence with every joint up to 200 mm off, the first pass raises the share of fits that
-    reach the truth from 1 in 5 to 9 in 10, the next two passes to MEASURED. After that the
+    paper sequence from 50 starts with every joint up to 200 mm off (two seeds), 9 reached the truth
+    without these starts, 46 with the first pass and 49 with all three; from 30 starts up to 100 mm
+    off, 25 without and 30 with. After that the
     start geometry is tried with the poses started from what the distance sensors say alone: the poses
     nearest the zero pose that fit the sensor readings (the encoders, which depend on the wrong
     geometry, weigh 100 times less), and finally the zero pose itself (from starts up to 100 mm off,

@@ -1,0 +1,81 @@
+"""The first-order start: the measured influence of the legs on the sensors, and the start it gives."""
+
+import logging
+
+import numpy as np
+import pytest
+
+from hexcal.calibration import calibrate
+from hexcal.calibration.first_order import first_order_start, measured_influence
+from hexcal.geometry import Tracker, pack
+from hexcal.kinematics import forward_kinematics, sensor_distances
+from hexcal.measurements import Measurements
+from hexcal.simulation import example_geometry, paper_sequence, perturb, simulate
+
+FREE = "base,platform"
+
+
+@pytest.fixture(scope="module")
+def freehex_data():
+    truth = example_geometry("reference")
+    return truth, simulate(truth, paper_sequence(truth))
+
+
+def test_measured_influence_matches_forward_kinematics(freehex_data):
+    # independent route: lengthen one leg by a micrometre at the zero pose, solve FK, read the sensors
+    truth, data = freehex_data
+    influence, amplitude = measured_influence(truth, data, reference=0)
+    step = 1e-3
+    expected = np.empty((6, truth.sensor_count))
+    for limb in range(6):
+        encoders = data.encoders[0].copy()
+        encoders[limb] += step
+        pose = forward_kinematics(truth, encoders[None, :]).poses[0]
+        expected[limb] = (sensor_distances(truth, pose) - data.sensors[0]) / step
+    assert amplitude > 1.0
+    # the fit sees motions of up to 10 mm, so third-order terms bias it by a few per cent; a transposed
+    # or sign-flipped influence would be off by the size of the entries
+    np.testing.assert_allclose(influence, expected, rtol=0, atol=2e-2 * np.max(np.abs(expected)))
+
+
+def test_the_truth_barely_moves(freehex_data):
+    # the truth meets the first-order equations up to the curvature the influence fit leaves; a wrong
+    # model of the influence (transposed, a sign) would move it by tens of millimetres
+    truth, data = freehex_data
+    moved = first_order_start(truth, data, truth.layout.indices(FREE.split(",")))
+    assert np.max(np.abs(pack(moved) - pack(truth))) < 5.0
+
+
+def test_a_far_start_is_moved_towards_the_truth(freehex_data):
+    truth, data = freehex_data
+    rng = np.random.default_rng(11)
+    free = truth.layout.indices(FREE.split(","))
+    for _ in range(3):
+        start = perturb(truth, FREE, 200.0, rng)
+        moved = first_order_start(start, data, free)
+        errors = [np.sqrt(np.mean((pack(g) - pack(truth)) ** 2)) for g in (start, moved)]
+        assert errors[1] < 0.85 * errors[0], errors
+
+
+def test_ml_restarts_from_the_first_order_start(freehex_data, caplog):
+    # a start 200 mm off whose first fit ends in a wrong minimum (chi2/dof in the thousands)
+    truth, data = freehex_data
+    rng = np.random.default_rng(2024)
+    start = [perturb(truth, FREE, 200.0, rng) for _ in range(2)][1]
+    with caplog.at_level(logging.INFO, logger="hexcal"):
+        result = calibrate(start, data, free=FREE)
+    assert "ml from forward kinematics of the start geometry" in caplog.text
+    assert result.converged, result.message
+    assert "matched to the readings to first order" in result.message
+    assert np.max(np.abs(pack(result.geometry) - pack(truth))) < 1e-6
+
+
+def test_no_first_order_start_with_trackers_or_without_distance_sensors(freehex_data):
+    truth, data = freehex_data
+    free = truth.layout.indices(["base"])
+    tracked = truth.replace(trackers=(Tracker("lt", "point", np.zeros(6), np.zeros(3)),))
+    assert first_order_start(tracked, data, free) is None
+    tracker_only = tracked.replace(sensor_names=(), sensor_platform_points=np.zeros((0, 3)),
+                                   sensor_base_points=np.zeros((0, 3)), sensor_sigmas=None)
+    assert first_order_start(tracker_only, Measurements(encoders=data.encoders, sensors=np.zeros((data.count, 0))),
+                             free) is None
