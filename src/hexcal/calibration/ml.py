@@ -213,7 +213,7 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
     columns = column_map(start, free_indices)
     base_weights = np.ones((data.count, len(sigmas))) / sigmas
     lengths = length_equivalents(start, free_indices, data)
-    best, attempts = None, 0
+    best, attempts, first = None, 0, None
     for label, geometry, poses in _starts(start, data, free_indices, base_weights, initial_poses, session):
         attempts += 1
         state = SolverState(parameters=pack(geometry), poses=poses)
@@ -230,16 +230,31 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
                          session=session)
         chi2 = chi2_per_dof(final, sigmas, free_indices.size)
         if best is None or state.history[-1] < best[0].history[-1]:
-            best = (state, weights, label)
+            best = (state, weights, label, attempts)
         if state.status == "converged" and not chi2 > RESTART_CHI2:
             break
+        if first is None:
+            first = state
+        elif _same_minimum(first, state):
+            # a far-moved start converging where the first did says the misfit is in the data or the
+            # stated sigmas, not in the start: more starts would only find it again
+            logger.info("ml from %s: the minimum of the first start again (chi2/dof %.3g); no more starts",
+                        label, chi2)
+            break
         logger.info("ml from %s: %s, chi2/dof %.3g; trying another start", label, state.status, chi2)
-    state, weights, label = best
+    state, weights, label, number = best
     if state.status != "converged":
         state.message += f" (best of {attempts} starts: {label})"
-    elif label != _FIRST_START:
-        state.message += f" (started from {label}, start {attempts}: the first start ended in a worse fit)"
+    elif number > 1:
+        state.message += (f" (started from {label}, start {number} of {attempts} tried: the first start ended "
+                          "in a worse fit)")
     return state, weights
+
+
+def _same_minimum(first: SolverState, other: SolverState) -> bool:
+    """Both fits converged, to costs equal to a millionth (a different minimum differs far more)."""
+    return (first.status == other.status == "converged"
+            and abs(first.history[-1] - other.history[-1]) <= _SAME_COST * first.history[-1])
 
 
 #: Above this chi2/dof the fit from one start of the poses is taken for a wrong minimum and the next
@@ -247,6 +262,8 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
 RESTART_CHI2 = 100.0
 #: The pulls towards the previous start of the successive first-order starts (see :func:`_starts`).
 FIRST_ORDER_PULLS = (1e-3, 1e-4, 1e-5)
+#: Relative difference of two fits' costs below which they ended in the same minimum.
+_SAME_COST = 1e-6
 #: A predicted decrease of the cost below this (half a squared Mahalanobis step of 1.4e-3) is nothing.
 _STATISTICAL_FLOOR = 1e-6
 #: Damping divisor after a step whose gain the linearisation predicted well (ratio > 0.75); the noisy
