@@ -16,7 +16,10 @@ wrong local minimum: on the Free-Hex paper sequence, starts with every joint up 
 the truth 1 time in 5; the same starts with only their error in the 18 best-determined directions of
 the information matrix removed (an experiment that knows the truth) reach it 11 times in 12. The
 start returned here is the start estimate moved the least (a weak pull towards it, relative weight
-:data:`PULL`) so that it meets the first-order equations, with ``q0`` started at the zero pose.
+:data:`PULL`) so that it meets the first-order equations, with ``q0`` started at the zero pose (it
+moves as the equations need: tens of millimetres and a few tenths of a radian on the Free-Hex). Used
+as the ml method's restart (:func:`hexcal.calibration.ml.solve_ml`), it takes those starts to the
+truth 78 times in 80.
 """
 
 from __future__ import annotations
@@ -29,12 +32,12 @@ from ..kinematics import point_distances
 from ..measurements import Measurements
 from .model import length_equivalents
 
-__all__ = ["PULL", "first_order_start"]
+__all__ = ["PULL", "first_order_start", "measured_influence"]
 
 #: Default weight of the pull towards the start estimate (per unit of length moved), relative to the
 #: first-order equations (length units): it only picks one solution among the many that meet them.
 PULL = 1e-3
-#: Iterations of the least-squares fit (each one batched evaluation of the equations and their Jacobian).
+#: Function evaluations of the least-squares fit (each Jacobian is one more, batched, evaluation).
 _EVALUATIONS = 300
 
 
@@ -61,7 +64,7 @@ def measured_influence(geometry: Geometry, data: Measurements, reference: int) -
     Returns
     -------
     influence : numpy.ndarray, shape (6, n_r)
-        ``d reading_j / d length_i``.
+        ``d reading_j / d length_i``, the transpose of ``B S^{-1}``.
     amplitude : float
         RMS leg-length change over the rows (length units): the size of the motions the fit saw.
     None
@@ -187,8 +190,11 @@ def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndar
     with np.errstate(all="ignore"):
         if not np.all(np.isfinite(equations(initial[None]))):
             return None
-        fit = least_squares(lambda unknowns: equations(unknowns[None])[0], initial, jac=jacobian, method="trf",
-                            x_scale=1.0 / units, max_nfev=_EVALUATIONS)
+        try:
+            fit = least_squares(lambda unknowns: equations(unknowns[None])[0], initial, jac=jacobian,
+                                method="trf", x_scale=1.0 / units, max_nfev=_EVALUATIONS)
+        except (ValueError, np.linalg.LinAlgError):  # a degenerate trial geometry: no start from here
+            return None
     if not np.all(np.isfinite(fit.x)):
         return None
     moved = values.copy()

@@ -281,13 +281,14 @@ def _starts(start: Geometry, data: Measurements, free_indices: np.ndarray, base_
     it explains the readings to first order (:mod:`hexcal.calibration.first_order`) and started with
     its own forward kinematics; if that fit fails too, the moved geometry is moved again with a pull
     towards it ten times weaker, at most ``len(FIRST_ORDER_PULLS)`` times. Measured on the Free-Hex
-    paper sequence from 50 starts with every joint up to 200 mm off (two seeds), 9 reached the truth
-    without these starts, 46 with the first pass and 49 with all three; from 30 starts up to 100 mm
-    off, 25 without and 30 with. After that the
-    start geometry is tried with the poses started from what the distance sensors say alone: the poses
-    nearest the zero pose that fit the sensor readings (the encoders, which depend on the wrong
-    geometry, weigh 100 times less), and finally the zero pose itself (from starts up to 100 mm off,
-    these two raised the share from 5 to 8 in 10 before the first-order start existed).
+    paper sequence from 80 starts with every joint up to 200 mm off (three seeds), 16 reached the
+    truth without these starts and 78 with them (on 50 of them: 46 with the first pass alone); from
+    30 starts up to 100 mm off, 25 without and 30 with. After that the start geometry is tried with
+    the poses started from what the distance sensors say alone: the poses nearest the zero pose that
+    fit the sensor readings (the encoders, which depend on the wrong geometry, weigh 100 times less),
+    and finally the zero pose itself (from starts up to 100 mm off, these two raised the share from 5
+    to 8 in 10 before the first-order start existed). At most ``3 + len(FIRST_ORDER_PULLS)`` starts in
+    all, each with the full iteration limit; everything is deterministic.
     """
     yield _FIRST_START, start, np.array(given_poses, dtype=float)
     matched = start
