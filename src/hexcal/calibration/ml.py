@@ -285,12 +285,18 @@ def _starts(start: Geometry, data: Measurements, free_indices: np.ndarray, base_
     truth without these starts and 78 with them (on 50 of them: 46 with the first pass alone); from
     30 starts up to 100 mm off, 25 without and 30 with. After that the start geometry is tried with
     the poses started from what the distance sensors say alone: the poses nearest the zero pose that
-    fit the sensor readings (the encoders, which depend on the wrong geometry, weigh 100 times less),
-    and finally the zero pose itself (from starts up to 100 mm off, these two raised the share from 5
-    to 8 in 10 before the first-order start existed). At most ``3 + len(FIRST_ORDER_PULLS)`` starts in
+    fit the sensor readings (the encoders, which depend on the wrong geometry, weigh 100 times less;
+    this start comes before the first-order ones when six sensors or more fix the poses), and finally
+    the zero pose itself (from starts up to 100 mm off, these two raised the share from 5 to 8 in 10
+    before the first-order start existed). At most ``3 + len(FIRST_ORDER_PULLS)`` starts in
     all, each with the full iteration limit; everything is deterministic.
     """
     yield _FIRST_START, start, np.array(given_poses, dtype=float)
+    # six distance sensors or more fix every pose by themselves: then the sensors' poses are the
+    # cheaper and surer restart (on a 1 m hexapod with 6 sensors, 10 of 10 starts 400 mm off)
+    sensors_fix_poses = start.sensor_count >= 6
+    if sensors_fix_poses:
+        yield _sensor_pose_start(start, data, base_weights, session)
     matched = start
     for number, pull in enumerate(FIRST_ORDER_PULLS, start=1):
         matched = first_order_start(matched, data, free_indices, pull)
@@ -298,12 +304,17 @@ def _starts(start: Geometry, data: Measurements, free_indices: np.ndarray, base_
             break
         yield (f"the start geometry matched to the readings to first order (pass {number}), with its forward "
                "kinematics"), matched, initial_poses(matched, data)[0]
+    if not sensors_fix_poses:
+        yield _sensor_pose_start(start, data, base_weights, session)
+    yield "the zero pose", start, np.zeros_like(given_poses, dtype=float)
+
+
+def _sensor_pose_start(start: Geometry, data: Measurements, base_weights: np.ndarray, session):
+    """``(label, start, poses)``: the poses nearest the zero pose that fit the sensor readings."""
     weights = base_weights.copy()
     weights[:, :6] *= 1e-2
-    zero = np.zeros_like(given_poses, dtype=float)
-    yield ("the poses nearest the zero pose that fit the sensor readings", start,
-           refine_poses(start, zero, data, weights, iterations=30, session=session))
-    yield "the zero pose", start, zero
+    poses = refine_poses(start, np.zeros((data.count, 6)), data, weights, iterations=30, session=session)
+    return "the poses nearest the zero pose that fit the sensor readings", start, poses
 
 
 def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, tolerance, max_iterations,
