@@ -69,6 +69,14 @@ def measured_influence(geometry: Geometry, data: Measurements, reference: int) -
         RMS leg-length change over the rows (length units): the size of the motions the fit saw.
     None
         When some sensor has too few readings for the fit (6 linear and 21 quadratic terms).
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry, paper_sequence, simulate
+    >>> truth = example_geometry("reference")
+    >>> influence, amplitude = measured_influence(truth, simulate(truth, paper_sequence(truth)), reference=0)
+    >>> influence.shape, round(amplitude, 1)
+    ((6, 3), 2.5)
     """
     changes = geometry.offsets + geometry.encoder_scale * data.encoders
     changes = changes - changes[reference]
