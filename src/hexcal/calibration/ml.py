@@ -18,6 +18,11 @@ cannot see (eigenvalue below the rank tolerance, e.g. the base frame when base j
 both free) are never moved along. When even a tiny parameter step fails, the poses alone are
 re-estimated (a damped per-pose Gauss-Newton) before the next attempt.
 
+A fit that ends statistically inconsistent (chi2/dof above :data:`RESTART_CHI2`) is taken for a wrong
+local minimum and restarted, from a bounded list of other starts (:func:`_starts`): first the start
+geometry moved to explain the readings to first order (:mod:`hexcal.calibration.first_order`), then
+other starts for the poses. The lowest cost wins; the message says which start it came from.
+
 Robust losses (``huber``, ``soft_l1``, ``cauchy``) are applied by iteratively reweighted least squares
 on the residuals normalised by their sigma, with the loss scale ``f_scale`` in sigma units (the poses
 are re-estimated with the same robust weights). ``huber`` and ``soft_l1`` start from the start
@@ -37,12 +42,14 @@ import numpy as np
 
 from ..errors import UsageError
 from ..geometry import Geometry, pack, unpack
+from ..kinematics import FKResult, forward_kinematics
 from ..measurements import Measurements
+from .first_order import first_order_start
 from .model import Evaluation, chi2_per_dof, column_map, evaluate, length_equivalents
 from .schur import block_normals, reduce_poses
 from .uncertainty import spectrum
 
-__all__ = ["LOSSES", "SolverState", "loss_weights", "refine_poses", "solve_ml"]
+__all__ = ["LOSSES", "SolverState", "initial_poses", "loss_weights", "refine_poses", "solve_ml"]
 
 logger = logging.getLogger("hexcal")
 
@@ -101,6 +108,23 @@ def _weighted(evaluation: Evaluation, weights: np.ndarray):
     pose = None if evaluation.pose_jacobian is None else evaluation.pose_jacobian * weights[..., None]
     parameter = None if evaluation.parameters is None else evaluation.parameters.scaled(weights)
     return residuals, pose, parameter
+
+
+def initial_poses(geometry: Geometry, data: Measurements) -> tuple[np.ndarray, FKResult]:
+    """Start poses by forward kinematics with the start geometry, along the data's sequence.
+
+    Poses that FK cannot solve (singular start geometry) start at the zero pose; unreachable ones at
+    their least-squares pose.
+
+    Returns
+    -------
+    poses : numpy.ndarray, shape (n, 6)
+    fk : FKResult
+        The forward kinematics behind them (its status says which poses failed and how).
+    """
+    result = forward_kinematics(geometry, data.encoders, sequence=True)
+    poses = np.where(np.isnan(result.poses), 0.0, result.poses)
+    return poses, result
 
 
 def refine_poses(geometry: Geometry, poses: np.ndarray, data: Measurements, weights: np.ndarray,
@@ -199,10 +223,10 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
     columns = column_map(start, free_indices)
     base_weights = np.ones((data.count, len(sigmas))) / sigmas
     lengths = length_equivalents(start, free_indices, data)
-    best, attempts = None, 0
-    for label, poses in _pose_starts(start, data, base_weights, initial_poses, session):
+    best, attempts, first = None, 0, None
+    for label, geometry, poses in _starts(start, data, free_indices, base_weights, initial_poses, session):
         attempts += 1
-        state = SolverState(parameters=pack(start), poses=poses)
+        state = SolverState(parameters=pack(geometry), poses=poses)
         # a linear-loss fit with gross errors is dragged far off (hundreds of sigma, mm on the Free-Hex),
         # and a robust stage started there crawls or stays in a wrong minimum; the convex losses start
         # from the start estimate, the redescending cauchy from the huber solution
@@ -216,21 +240,40 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
                          session=session)
         chi2 = chi2_per_dof(final, sigmas, free_indices.size)
         if best is None or state.history[-1] < best[0].history[-1]:
-            best = (state, weights, label)
+            best = (state, weights, label, attempts)
         if state.status == "converged" and not chi2 > RESTART_CHI2:
             break
-        logger.info("ml from %s: %s, chi2/dof %.3g; trying another start for the poses", label, state.status, chi2)
-    state, weights, label = best
+        if first is None:
+            first = state
+        elif _same_minimum(first, state):
+            # a far-moved start converging where the first did says the misfit is in the data or the
+            # stated sigmas, not in the start: more starts would only find it again
+            logger.info("ml from %s: the minimum of the first start again (chi2/dof %.3g); no more starts",
+                        label, chi2)
+            break
+        logger.info("ml from %s: %s, chi2/dof %.3g; trying another start", label, state.status, chi2)
+    state, weights, label, number = best
     if state.status != "converged":
-        state.message += f" (best of {attempts} starts for the poses: {label})"
-    elif label != _FIRST_START:
-        state.message += f" (poses started at {label}: the first start for the poses ended in a worse fit)"
+        state.message += f" (best of {attempts} starts: {label})"
+    elif number > 1:
+        state.message += (f" (started from {label}, start {number} of {attempts} tried: the first start ended "
+                          "in a worse fit)")
     return state, weights
+
+
+def _same_minimum(first: SolverState, other: SolverState) -> bool:
+    """Both fits converged, to costs equal to a millionth (a different minimum differs far more)."""
+    return (first.status == other.status == "converged"
+            and abs(first.history[-1] - other.history[-1]) <= _SAME_COST * first.history[-1])
 
 
 #: Above this chi2/dof the fit from one start of the poses is taken for a wrong minimum and the next
 #: start is tried (the residuals are then 10 times the stated noise or more).
 RESTART_CHI2 = 100.0
+#: The pulls towards the previous start of the successive first-order starts (see :func:`_starts`).
+FIRST_ORDER_PULLS = (1e-3, 1e-4, 1e-5)
+#: Relative difference of two fits' costs below which they ended in the same minimum.
+_SAME_COST = 1e-6
 #: A predicted decrease of the cost below this (half a squared Mahalanobis step of 1.4e-3) is nothing.
 _STATISTICAL_FLOOR = 1e-6
 #: Damping divisor after a step whose gain the linearisation predicted well (ratio > 0.75); the noisy
@@ -239,24 +282,49 @@ _SHRINK_GOOD = 100.0
 _FIRST_START = "forward kinematics of the start geometry"
 
 
-def _pose_starts(start: Geometry, data: Measurements, base_weights: np.ndarray, initial_poses: np.ndarray,
-                 session):
-    """Initial poses to try, in order, each as ``(label, poses (n, 6))``.
+def _starts(start: Geometry, data: Measurements, free_indices: np.ndarray, base_weights: np.ndarray,
+            given_poses: np.ndarray, session):
+    """Start estimates and poses to try, in order, each as ``(label, geometry, poses (n, 6))``.
 
-    First the given ones (forward kinematics with the start geometry). When the start geometry is far
-    off, those poses are far off too and the fit can end in a wrong minimum; then the poses are started
-    from what the distance sensors say alone: the poses nearest the zero pose that fit the sensor
-    readings (the encoders, which depend on the wrong geometry, weigh 100 times less), and finally the
-    zero pose itself. Measured on the Free-Hex paper sequence, from starts up to 100 mm off, this
-    raises the share of fits that reach the truth from 5 to 8 in 10.
+    First the given ones: the start geometry, with its forward kinematics. When the start geometry
+    is far off, the fit can end in a wrong minimum; then the start geometry is moved the least so that
+    it explains the readings to first order (:mod:`hexcal.calibration.first_order`) and started with
+    its own forward kinematics; if that fit fails too, the moved geometry is moved again with a pull
+    towards it ten times weaker, at most ``len(FIRST_ORDER_PULLS)`` times. Measured on the Free-Hex
+    paper sequence from 80 starts with every joint up to 200 mm off (three seeds), 16 reached the
+    truth without these starts and 78 with them (on 50 of them: 46 with the first pass alone); from
+    30 starts up to 100 mm off, 25 without and 30 with. After that the start geometry is tried with
+    the poses started from what the distance sensors say alone: the poses nearest the zero pose that
+    fit the sensor readings (the encoders, which depend on the wrong geometry, weigh 100 times less;
+    this start comes before the first-order ones when six sensors or more fix the poses), and finally
+    the zero pose itself (from starts up to 100 mm off, these two raised the share from 5 to 8 in 10
+    before the first-order start existed). At most ``3 + len(FIRST_ORDER_PULLS)`` starts in
+    all, each with the full iteration limit; everything is deterministic.
     """
-    yield _FIRST_START, np.array(initial_poses, dtype=float)
+    yield _FIRST_START, start, np.array(given_poses, dtype=float)
+    # six distance sensors or more fix every pose by themselves: then the sensors' poses are the
+    # cheaper and surer restart (on a 1 m hexapod with 6 sensors, 10 of 10 starts 400 mm off)
+    sensors_fix_poses = start.sensor_count >= 6
+    if sensors_fix_poses:
+        yield _sensor_pose_start(start, data, base_weights, session)
+    matched = start
+    for number, pull in enumerate(FIRST_ORDER_PULLS, start=1):
+        matched = first_order_start(matched, data, free_indices, pull)
+        if matched is None:
+            break
+        yield (f"the start geometry matched to the readings to first order (pass {number}), with its forward "
+               "kinematics"), matched, initial_poses(matched, data)[0]
+    if not sensors_fix_poses:
+        yield _sensor_pose_start(start, data, base_weights, session)
+    yield "the zero pose", start, np.zeros_like(given_poses, dtype=float)
+
+
+def _sensor_pose_start(start: Geometry, data: Measurements, base_weights: np.ndarray, session):
+    """``(label, start, poses)``: the poses nearest the zero pose that fit the sensor readings."""
     weights = base_weights.copy()
     weights[:, :6] *= 1e-2
-    zero = np.zeros_like(initial_poses, dtype=float)
-    yield ("the poses nearest the zero pose that fit the sensor readings",
-           refine_poses(start, zero, data, weights, iterations=30, session=session))
-    yield "the zero pose", zero
+    poses = refine_poses(start, np.zeros((data.count, 6)), data, weights, iterations=30, session=session)
+    return "the poses nearest the zero pose that fit the sensor readings", start, poses
 
 
 def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, tolerance, max_iterations,

@@ -1,0 +1,210 @@
+"""A start estimate that explains the readings to first order: the ml method's fallback for far starts.
+
+For small motions about a reference pose ``q0`` the leg lengths and the sensor readings change
+linearly with the pose: ``dL = S dq`` (leg Jacobian, Eq. 2.4) and ``dd = B dq`` (sensor Jacobian,
+Eq. 3.4). Eliminating ``dq`` gives ``dd = B S^{-1} dL``: how each sensor reading responds to each leg
+length. That ``n_r x 6`` influence matrix is a property of the geometry at ``q0``, and the data measure
+it without knowing any pose: it is the least-squares fit of the sensor changes on the leg-length
+changes between the rows (quadratic terms of ``dL`` included so that the curvature of larger motions
+does not bias it). With the leg lengths and sensor readings at the reference row, this gives
+``6 n_r + 6 + n_r`` equations in the free parameters and ``q0``.
+
+These are the best-determined combinations of the parameters: the data fix them to first order in
+the motion, while everything else (where each joint sits along its limb, the second-order effects)
+only shows through the curvature. A start that is wrong in them is what makes the ml fit end in a
+wrong local minimum: on the Free-Hex paper sequence, starts with every joint up to 200 mm off reach
+the truth 1 time in 5; the same starts with only their error in the 18 best-determined directions of
+the information matrix removed (an experiment that knows the truth) reach it 11 times in 12. The
+start returned here is the start estimate moved the least (a weak pull towards it, relative weight
+:data:`PULL`) so that it meets the first-order equations, with ``q0`` started at the zero pose (it
+moves as the equations need: tens of millimetres and a few tenths of a radian on the Free-Hex). Used
+as the ml method's restart (:func:`hexcal.calibration.ml.solve_ml`), it takes those starts to the
+truth 78 times in 80.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from ..geometry import Geometry, pack, unpack
+from ..kinematics import point_distances
+from ..measurements import Measurements
+from .model import length_equivalents
+
+__all__ = ["PULL", "first_order_start", "measured_influence"]
+
+#: Default weight of the pull towards the start estimate (per unit of length moved), relative to the
+#: first-order equations (length units): it only picks one solution among the many that meet them.
+PULL = 1e-3
+#: Function evaluations of the least-squares fit (each Jacobian is one more, batched, evaluation).
+_EVALUATIONS = 300
+
+
+def _reference_row(data: Measurements) -> int | None:
+    """The complete row whose encoders are nearest the median reading of every limb, or None."""
+    complete = np.flatnonzero(np.all(np.isfinite(data.sensors), axis=1) & np.all(np.isfinite(data.encoders), axis=1))
+    if complete.size == 0:
+        return None
+    spread = np.abs(data.encoders[complete] - np.median(data.encoders[complete], axis=0))
+    return int(complete[np.argmin(np.sum(spread**2, axis=1))])
+
+
+def measured_influence(geometry: Geometry, data: Measurements, reference: int) -> tuple[np.ndarray, float] | None:
+    """The sensors' response to the leg lengths, fitted on the data about ``reference``.
+
+    Parameters
+    ----------
+    geometry : Geometry
+        Supplies the offsets and encoder scales that turn readings into leg lengths.
+    data : Measurements
+    reference : int
+        Row the changes are taken from.
+
+    Returns
+    -------
+    influence : numpy.ndarray, shape (6, n_r)
+        ``d reading_j / d length_i``, the transpose of ``B S^{-1}``.
+    amplitude : float
+        RMS leg-length change over the rows (length units): the size of the motions the fit saw.
+    None
+        When some sensor has too few readings for the fit (6 linear and 21 quadratic terms).
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry, paper_sequence, simulate
+    >>> truth = example_geometry("reference")
+    >>> influence, amplitude = measured_influence(truth, simulate(truth, paper_sequence(truth)), reference=0)
+    >>> influence.shape, round(amplitude, 1)
+    ((6, 3), 2.5)
+    """
+    changes = geometry.offsets + geometry.encoder_scale * data.encoders
+    changes = changes - changes[reference]
+    upper = np.triu_indices(6)
+    design = np.concatenate([changes, (changes[:, :, None] * changes[:, None, :])[:, upper[0], upper[1]]], axis=1)
+    influence = np.empty((6, data.sensors.shape[1]))
+    for sensor, readings in enumerate(data.sensors.T):
+        rows = np.isfinite(readings) & np.all(np.isfinite(design), axis=1)
+        if np.sum(rows) <= design.shape[1]:
+            return None
+        coefficients, *_ = np.linalg.lstsq(design[rows], readings[rows] - readings[reference], rcond=None)
+        influence[:, sensor] = coefficients[:6]
+    valid = np.all(np.isfinite(changes), axis=1)
+    return influence, float(np.sqrt(np.mean(changes[valid] ** 2)))
+
+
+_POINT_ARRAYS = ("base_joints", "platform_joints", "sensor_platform_points", "sensor_base_points")
+
+
+def _packed_positions(geometry: Geometry) -> dict[str, np.ndarray]:
+    """Where each point array, the offsets and the encoder scales sit in the packed parameter vector."""
+    positions = unpack(geometry, np.arange(pack(geometry).size, dtype=float), checked=False)
+    return {name: getattr(positions, name).astype(int) for name in (*_POINT_ARRAYS, "offsets", "encoder_scale")}
+
+
+def _paired(platform_points: np.ndarray, base_points: np.ndarray, poses: np.ndarray):
+    """Distances and their pose Jacobians of point set ``k`` at pose ``k``, for a batch of ``k``.
+
+    Parameters
+    ----------
+    platform_points, base_points : numpy.ndarray, shape (k, p, 3)
+    poses : numpy.ndarray, shape (k, 6)
+
+    Returns
+    -------
+    distances : numpy.ndarray, shape (k, p)
+    pose_jacobian : numpy.ndarray, shape (k, p, 6)
+    """
+    count, per = platform_points.shape[:2]
+    distances, _, jacobian, _ = point_distances(platform_points.reshape(-1, 3), base_points.reshape(-1, 3), poses,
+                                                jacobian=True)
+    rows = np.arange(count)[:, None]
+    own = rows * per + np.arange(per)
+    return distances[rows, own], jacobian[rows, own]
+
+
+def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndarray,
+                      pull: float = PULL) -> Geometry | None:
+    """The start estimate moved the least so that it explains the readings to first order.
+
+    Parameters
+    ----------
+    start : Geometry
+        The start estimate; its parameters outside ``free_indices`` are kept.
+    data : Measurements
+    free_indices : numpy.ndarray of int
+        Full-layout indices of the free parameters.
+    pull : float
+        Weight of the pull towards ``start`` (see :data:`PULL`); a weaker pull lets the result move
+        further from ``start`` towards a closer fit of the equations.
+
+    Returns
+    -------
+    Geometry or None
+        None when the first-order equations do not apply: no distance sensors, trackers (their
+        readings are not distances), or too few complete rows for the influence fit.
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry, paper_sequence, perturb, simulate
+    >>> truth = example_geometry("reference")
+    >>> data = simulate(truth, paper_sequence(truth))
+    >>> free = truth.layout.indices(["base", "platform"])
+    >>> start = perturb(truth, "base,platform", 200.0, rng=1)
+    >>> moved = first_order_start(start, data, free)
+    >>> def rms(geometry):
+    ...     return np.sqrt(np.mean((pack(geometry) - pack(truth)) ** 2))
+    >>> bool(rms(moved) < rms(start))
+    True
+    """
+    if not start.sensor_count or start.trackers:
+        return None
+    reference = _reference_row(data)
+    if reference is None:
+        return None
+    measured = measured_influence(start, data, reference)
+    if measured is None:
+        return None
+    influence, amplitude = measured
+    readings_at_reference = data.sensors[reference]
+    positions = _packed_positions(start)
+    # every unknown as a length: parameters by their length equivalents, angles of q0 as arc length
+    units = np.concatenate([length_equivalents(start, free_indices, data), np.ones(3), np.full(3, start.size)])
+    values = pack(start)
+    initial = np.concatenate([values[free_indices], np.zeros(6)])
+
+    def equations(unknowns: np.ndarray) -> np.ndarray:
+        """The weighted equations for a batch of unknown vectors, shape (k, c + 6) -> (k, equations)."""
+        full = np.tile(values, (len(unknowns), 1))
+        full[:, free_indices] = unknowns[:, :-6]
+        points = {name: full[:, positions[name]] for name in _POINT_ARRAYS}
+        poses = unknowns[:, -6:]
+        lengths, legs = _paired(points["platform_joints"], points["base_joints"], poses)
+        distances, sensors = _paired(points["sensor_platform_points"], points["sensor_base_points"], poses)
+        # d reading_j / d length_i = (B S^{-1})^T; the pseudo-inverse keeps a singular S finite
+        modelled = np.linalg.pinv(np.swapaxes(legs, 1, 2)) @ np.swapaxes(sensors, 1, 2)
+        lengths_at_reference = (full[:, positions["offsets"]]
+                                + full[:, positions["encoder_scale"]] * data.encoders[reference])
+        return np.concatenate([amplitude * (modelled - influence).reshape(len(unknowns), -1),
+                               lengths - lengths_at_reference, distances - readings_at_reference,
+                               pull * units * (unknowns - initial)], axis=1)
+
+    def jacobian(unknowns: np.ndarray) -> np.ndarray:
+        """Forward differences, every column in one batch."""
+        steps = np.sqrt(np.finfo(float).eps) * np.maximum(1.0, np.abs(unknowns))
+        shifted = equations(unknowns + np.diag(steps))
+        return ((shifted - equations(unknowns[None])) / steps[:, None]).T
+
+    with np.errstate(all="ignore"):
+        if not np.all(np.isfinite(equations(initial[None]))):
+            return None
+        try:
+            fit = least_squares(lambda unknowns: equations(unknowns[None])[0], initial, jac=jacobian,
+                                method="trf", x_scale=1.0 / units, max_nfev=_EVALUATIONS)
+        except (ValueError, np.linalg.LinAlgError):  # a degenerate trial geometry: no start from here
+            return None
+    if not np.all(np.isfinite(fit.x)):
+        return None
+    moved = values.copy()
+    moved[free_indices] = fit.x[:-6]
+    return unpack(start, moved, checked=False)
