@@ -106,6 +106,10 @@ class Evaluation:
 
         Both must evaluate the same readings with the same geometry and columns (at other poses).
         """
+        if np.all(chosen):
+            return other
+        if not np.any(chosen):
+            return self
 
         def pick(mine, theirs):
             if mine is None:

@@ -127,7 +127,8 @@ def _inverse_factor(normal_poses: np.ndarray) -> np.ndarray:
     along a direction the readings cannot see).
     """
     try:
-        return np.swapaxes(_lower_triangular_inverse(np.linalg.cholesky(normal_poses)), 1, 2)
+        # contiguous: the batched products with F that follow are several times slower on a strided view
+        return np.ascontiguousarray(np.swapaxes(_lower_triangular_inverse(np.linalg.cholesky(normal_poses)), 1, 2))
     except np.linalg.LinAlgError:
         values, vectors = np.linalg.eigh(normal_poses)
         with np.errstate(divide="ignore"):
