@@ -232,9 +232,9 @@ def test_three_sensor_mirror_is_an_exact_second_solution(freehex_data):
     """Why a far start can end elsewhere: base,platform with three sensors has two exact solutions.
 
     The mirror robot (platform below the targets' plane, joints up to ~180 mm away) explains noise-free
-    data exactly, so a local solver whose start and poses are nearer to it can converge to it (one of the
-    200 mm starts of test_converges_from_starts_200_mm_off does, in 234 iterations); telling the two
-    apart needs a rule such as "the platform stays on the start's side of the base".
+    data exactly, so a local solver whose start and poses are nearer to it can converge to it; telling
+    the two apart needs a rule such as "the platform stays on the start's side of the base" (hexcal
+    reports the twin on the start's side, :mod:`hexcal.calibration.mirror`).
     """
     truth, data = freehex_data
     mirror, mirror_poses = mirror_through_targets(truth, data.true_poses)
