@@ -114,7 +114,8 @@ def initial_poses(geometry: Geometry, data: Measurements) -> tuple[np.ndarray, F
     """Start poses by forward kinematics with the start geometry, along the data's sequence.
 
     Poses that FK cannot solve (singular start geometry) start at the zero pose; unreachable ones at
-    their least-squares pose.
+    their least-squares pose. They are solved to :data:`INITIAL_POSE_TOLERANCE` times the robot's
+    size, not to rounding: the fit moves every pose anyway, and the last Newton step of each is saved.
 
     Returns
     -------
@@ -122,7 +123,8 @@ def initial_poses(geometry: Geometry, data: Measurements) -> tuple[np.ndarray, F
     fk : FKResult
         The forward kinematics behind them (its status says which poses failed and how).
     """
-    result = forward_kinematics(geometry, data.encoders, sequence=True)
+    result = forward_kinematics(geometry, data.encoders, sequence=True,
+                                tolerance=INITIAL_POSE_TOLERANCE * geometry.size)
     poses = np.where(np.isnan(result.poses), 0.0, result.poses)
     return poses, result
 
@@ -267,6 +269,9 @@ def _same_minimum(first: SolverState, other: SolverState) -> bool:
             and abs(first.history[-1] - other.history[-1]) <= _SAME_COST * first.history[-1])
 
 
+#: Leg-length error, relative to the robot's size, to which the initial poses are solved (0.2 µm on the
+#: Free-Hex; the fit starts from them and moves every pose anyway).
+INITIAL_POSE_TOLERANCE = 1e-6
 #: Above this chi2/dof the fit from one start of the poses is taken for a wrong minimum and the next
 #: start is tried (the residuals are then 10 times the stated noise or more).
 RESTART_CHI2 = 100.0
