@@ -12,6 +12,10 @@ import pytest
 
 from hexcal.calibration import calibrate
 from hexcal.calibration.frames import align_rigid, free_frames, rigid_fit
+from hexcal.calibration.ml import loss_weights
+from hexcal.calibration.model import column_map, evaluate
+from hexcal.calibration.result import information_spectrum
+from hexcal.calibration.uncertainty import covariance
 from hexcal.errors import DataError
 from hexcal.geometry import pack
 from hexcal.kinematics import encoder_readings, sensor_distances
@@ -281,6 +285,27 @@ def test_missing_sensor_readings_still_recover(freehex_data, freehex_start, rng)
 SPEC_KEYS = {"converged": bool, "method": str, "free": list, "iterations": int, "parameters": int,
              "identifiable": int, "rms_residual": float, "max_residual": float, "seconds": float,
              "frame": str, "std": dict, "outliers": list}
+
+
+@pytest.mark.parametrize("loss", ["linear", "huber"])
+def test_reported_uncertainty_is_that_of_the_final_estimate(freehex, freehex_start, loss):
+    """The result's rank and covariance equal those computed afresh at its geometry and poses.
+
+    (The solver hands its last reduction to the result when it stopped where it stood.)
+    """
+    data = simulate(freehex, paper_sequence(freehex), noise_encoder=1e-3, noise_sensor=1e-3,
+                    rng=np.random.default_rng(8))
+    result = calibrate(freehex_start, data, free="base,platform", loss=loss)
+    assert result.converged and result.held == ()
+    indices = freehex.layout.indices(["base", "platform"])
+    evaluation = evaluate(result.geometry, result.poses, data, column_map(result.geometry, indices))
+    row_weights = evaluation.valid / result.sigmas
+    if loss == "huber":
+        row_weights = row_weights * loss_weights(evaluation.residuals * row_weights, loss, 2.0)[0]
+    fresh = information_spectrum(evaluation, row_weights)
+    assert result.rank == fresh.rank == 36
+    np.testing.assert_allclose(result.covariance, covariance(fresh), rtol=1e-6,
+                               atol=1e-9 * np.abs(result.covariance).max())
 
 
 def test_summary_has_every_spec_key(freehex_data, freehex_start):

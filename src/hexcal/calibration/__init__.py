@@ -198,7 +198,8 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
                         poses=solved_poses, data=work_data, free=groups, free_indices=free_indices,
                         sigmas=sigmas, weights=weights, fix=fix, method=method, status=state.status,
                         message=state.message, iterations=state.iterations, history=state.history,
-                        seconds=time.perf_counter() - began, session=session, extra=extra)
+                        seconds=time.perf_counter() - began, session=session, extra=extra,
+                        analysis=state.analysis if expanded is None and not flipped else None)
     result = _note_outliers(result, loss)
     return result if expanded is None else expanded.merge(result)
 

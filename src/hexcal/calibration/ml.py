@@ -47,7 +47,7 @@ from ..measurements import Measurements
 from .first_order import first_order_start
 from .model import Evaluation, chi2_per_dof, column_map, evaluate, length_equivalents
 from .schur import block_normals, reduce_poses
-from .uncertainty import spectrum
+from .uncertainty import Spectrum, spectrum
 
 __all__ = ["LOSSES", "SolverState", "initial_poses", "loss_weights", "refine_poses", "solve_ml"]
 
@@ -101,6 +101,9 @@ class SolverState:
     iterations: int = 0
     status: str = "iteration-limit"
     message: str = ""
+    #: ``(evaluation, spectrum)`` at the final parameters and poses when the solver stopped where it
+    #: stood (the result reuses them instead of evaluating and reducing again); None otherwise.
+    analysis: tuple[Evaluation, Spectrum] | None = None
 
 
 def _weighted(evaluation: Evaluation, weights: np.ndarray):
@@ -336,6 +339,7 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
              state: SolverState, lengths, session, progress):
     """Levenberg-Marquardt iterations of one loss stage; updates ``state`` in place."""
     began = time.perf_counter()
+    state.analysis = None
 
     def score(evaluation):
         """The evaluation, its row weights (robust loss included) and its cost."""
@@ -418,7 +422,8 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
                              f"(cost {cost:.6g}); the start may be too far off or the data inconsistent")
             break
         largest_step = 0.0
-        if outcome == "accepted":
+        moved = outcome == "accepted"
+        if moved:
             state.iterations += 1
             previous_cost = cost
             state.parameters, state.poses = parameters, poses
@@ -437,6 +442,8 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
                    else f"largest parameter step {largest_step:.3g} {start.units}")
             state.message = (f"converged in {state.iterations} iterations ({loss} loss): {why}, cost {cost:.6g}, "
                              f"{time.perf_counter() - began:.3g} s")
+            if not moved:  # the evaluation and its reduction are those of the final state
+                state.analysis = (evaluation, eigen)
             return weights
     else:
         state.status = "iteration-limit"

@@ -219,18 +219,23 @@ def _flag_outliers(residuals: np.ndarray, sigmas: np.ndarray, names, labels, kin
 def finish(*, start: Geometry, geometry: Geometry, poses: np.ndarray, data: Measurements,
            free: tuple[str, ...], free_indices: np.ndarray, sigmas: np.ndarray, weights: np.ndarray | None,
            fix: FrameFix, method: str, status: str, message: str, iterations: int, history,
-           seconds: float, session: np.ndarray | None = None, extra: dict | None = None
-           ) -> CalibrationResult:
+           seconds: float, session: np.ndarray | None = None, extra: dict | None = None,
+           analysis: tuple[Evaluation, Spectrum] | None = None) -> CalibrationResult:
     """Apply the frame convention and compute everything a result reports.
 
     ``weights`` are the final row weights (None: ``1 / sigmas`` where a reading exists).
+    ``analysis``: the evaluation (all free columns) and information spectrum at ``geometry`` and
+    ``poses`` with these ``weights``, when the solver has them (None: computed here).
     """
     layout = start.layout
     names = tuple(layout.names[k] for k in free_indices)
-    evaluation = evaluate(geometry, poses, data, column_map(geometry, free_indices), session=session)
-    if weights is None:
-        weights = evaluation.valid / sigmas
-    rank_spectrum = information_spectrum(evaluation, weights)
+    if analysis is None:
+        evaluation = evaluate(geometry, poses, data, column_map(geometry, free_indices), session=session)
+        if weights is None:
+            weights = evaluation.valid / sigmas
+        rank_spectrum = information_spectrum(evaluation, weights)
+    else:
+        evaluation, rank_spectrum = analysis
     fixed = convention_information(start, geometry, poses, data, free_indices, weights, fix, session,
                                    unmoved=(evaluation, rank_spectrum))
     final, final_poses, held, frame = fixed.geometry, fixed.poses, fixed.held, fixed.frame
