@@ -241,8 +241,8 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
                                max_iterations, state, lengths, session, progress)
             if state.status != "converged":
                 break
-        final = evaluate(unpack(start, state.parameters, checked=False), state.poses, data, jacobians=False,
-                         session=session)
+        final = state.analysis[0] if state.analysis is not None else evaluate(
+            unpack(start, state.parameters, checked=False), state.poses, data, jacobians=False, session=session)
         chi2 = chi2_per_dof(final, sigmas, free_indices.size)
         if best is None or state.history[-1] < best[0].history[-1]:
             best = (state, weights, label, attempts)
@@ -364,9 +364,10 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
         outcome, refined, first_predicted = None, False, None
         while outcome is None:
             step = eigen.solve(reduced.gradient, damping)
-            pose_steps = reduced.pose_steps(step)
+            parameter_change = parameter_jacobian.apply(step)
+            pose_steps = reduced.pose_steps(step, parameter_change)
             # predicted decrease of the linearised model: -(g.d) - |J d|^2 / 2
-            linear = np.einsum("nmi,ni->nm", pose_jacobian, pose_steps) + parameter_jacobian.apply(step)
+            linear = np.einsum("nmi,ni->nm", pose_jacobian, pose_steps) + parameter_change
             predicted = -(float(residuals.ravel() @ linear.ravel()) + 0.5 * float(np.sum(linear**2)))
             first_predicted = predicted if first_predicted is None else first_predicted
             if predicted <= 1e-12 * cost:

@@ -55,9 +55,14 @@ class ReducedSystem:
     residuals: np.ndarray
     parameter_jacobian: ParameterJacobian
 
-    def pose_steps(self, parameter_step: np.ndarray) -> np.ndarray:
-        """``dq_k = -V_k^{-1} (g_k + W_k^T dp) = -F_k (A_k F_k)^T (r_k + P_k dp)`` per pose, shape (n, 6)."""
-        target = self.residuals + self.parameter_jacobian.apply(parameter_step)
+    def pose_steps(self, parameter_step: np.ndarray, residual_change: np.ndarray | None = None) -> np.ndarray:
+        """``dq_k = -V_k^{-1} (g_k + W_k^T dp) = -F_k (A_k F_k)^T (r_k + P_k dp)`` per pose, shape (n, 6).
+
+        ``residual_change``: ``P_k dp`` (n, m) when the caller has it already.
+        """
+        if residual_change is None:
+            residual_change = self.parameter_jacobian.apply(parameter_step)
+        target = self.residuals + residual_change
         whitened = np.einsum("nmi,nm->ni", self.whitened_pose_jacobian, target)
         return -np.einsum("nij,nj->ni", self.inverse_factor, whitened)
 
