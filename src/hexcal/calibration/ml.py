@@ -165,13 +165,13 @@ def _refined_poses(geometry: Geometry, poses: np.ndarray, data: Measurements, we
     evaluation = evaluate(geometry, poses, data, columns, session=session)
     cost = np.sum((evaluation.residuals * weights) ** 2, axis=1)
     damping = np.full(len(poses), 1e-3)
-    identity = np.eye(6)
     for _ in range(iterations):
-        residuals, jacobian, _ = _weighted(evaluation, weights)
-        normal = block_normals(jacobian)
-        diagonal = np.einsum("nii->ni", normal)
+        residuals = evaluation.residuals * weights
+        jacobian = evaluation.pose_jacobian * weights[..., None]
+        damped = block_normals(jacobian)
+        diagonal = damped.reshape(len(damped), 36)[:, ::7]  # a view of the six diagonals
         floor = 1e-12 * diagonal.max(axis=1, keepdims=True) + np.finfo(float).tiny
-        damped = normal + identity * (damping[:, None] * np.maximum(diagonal, floor) + floor)[:, None, :]
+        diagonal += damping[:, None] * np.maximum(diagonal, floor) + floor
         gradient = np.einsum("nmi,nm->ni", jacobian, residuals)
         step = -np.linalg.solve(damped, gradient[..., None])[..., 0]
         trial = poses + step

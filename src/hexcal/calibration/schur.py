@@ -100,8 +100,8 @@ def reduce_poses(pose_jacobian: np.ndarray, parameter_jacobian: ParameterJacobia
         parameter_jacobian = ParameterJacobian.from_dense(parameter_jacobian)
     count, rows, _ = parameter_jacobian.shape
     normal_poses = block_normals(pose_jacobian)  # V_k
-    diagonal = np.einsum("nii->ni", normal_poses)
-    normal_poses[:, np.arange(6), np.arange(6)] += regularization * diagonal + np.finfo(float).tiny
+    diagonal = normal_poses.reshape(count, 36)[:, ::7]  # a view of the six diagonals
+    diagonal += regularization * diagonal + np.finfo(float).tiny
     if residuals is None:
         residuals = np.zeros((count, rows))
     factor = _inverse_factor(normal_poses)
