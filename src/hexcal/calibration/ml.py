@@ -272,9 +272,9 @@ def _same_minimum(first: SolverState, other: SolverState) -> bool:
             and abs(first.history[-1] - other.history[-1]) <= _SAME_COST * first.history[-1])
 
 
-#: Leg-length error, relative to the robot's size, to which the initial poses are solved (0.2 µm on the
-#: Free-Hex; the fit starts from them and moves every pose anyway).
-INITIAL_POSE_TOLERANCE = 1e-6
+#: Leg-length error, relative to the robot's size, to which the initial poses are solved (23 µm on the
+#: Free-Hex, far below what a start estimate is off by; the fit moves every pose anyway).
+INITIAL_POSE_TOLERANCE = 1e-4
 #: Above this chi2/dof the fit from one start of the poses is taken for a wrong minimum and the next
 #: start is tried (the residuals are then 10 times the stated noise or more).
 RESTART_CHI2 = 100.0
