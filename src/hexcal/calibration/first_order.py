@@ -93,13 +93,17 @@ def measured_influence(geometry: Geometry, data: Measurements, reference: int) -
     return influence, float(np.sqrt(np.mean(changes[valid] ** 2)))
 
 
-_POINT_ARRAYS = ("base_joints", "platform_joints", "sensor_platform_points", "sensor_base_points")
+#: The parameter group of each point array of a geometry.
+_POINT_GROUPS = {"base_joints": "base", "platform_joints": "platform", "sensor_platform_points": "sensors",
+                 "sensor_base_points": "targets"}
 
 
 def _packed_positions(geometry: Geometry) -> dict[str, np.ndarray]:
-    """Where each point array, the offsets and the encoder scales sit in the packed parameter vector."""
-    positions = unpack(geometry, np.arange(pack(geometry).size, dtype=float), checked=False)
-    return {name: getattr(positions, name).astype(int) for name in (*_POINT_ARRAYS, "offsets", "encoder_scale")}
+    """Where each point array (k, 3), the offsets and the encoder scales sit in the packed parameter vector."""
+    layout = geometry.layout
+    positions = {name: layout.indices([group]).reshape(-1, 3) for name, group in _POINT_GROUPS.items()}
+    positions.update(offsets=layout.indices(["offsets"]), encoder_scale=layout.indices(["scale"]))
+    return positions
 
 
 def _paired(platform_points: np.ndarray, base_points: np.ndarray, poses: np.ndarray):
@@ -177,7 +181,7 @@ def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndar
         """The weighted equations for a batch of unknown vectors, shape (k, c + 6) -> (k, equations)."""
         full = np.tile(values, (len(unknowns), 1))
         full[:, free_indices] = unknowns[:, :-6]
-        points = {name: full[:, positions[name]] for name in _POINT_ARRAYS}
+        points = {name: full[:, positions[name]] for name in _POINT_GROUPS}
         poses = unknowns[:, -6:]
         lengths, legs = _paired(points["platform_joints"], points["base_joints"], poses)
         distances, sensors = _paired(points["sensor_platform_points"], points["sensor_base_points"], poses)
