@@ -229,13 +229,11 @@ def finish(*, start: Geometry, geometry: Geometry, poses: np.ndarray, data: Meas
     """
     layout = start.layout
     names = tuple(layout.names[k] for k in free_indices)
-    if analysis is None:
-        evaluation = evaluate(geometry, poses, data, column_map(geometry, free_indices), session=session)
-        if weights is None:
-            weights = evaluation.valid / sigmas
-        rank_spectrum = information_spectrum(evaluation, weights)
-    else:
-        evaluation, rank_spectrum = analysis
+    evaluation = (evaluate(geometry, poses, data, column_map(geometry, free_indices), session=session)
+                  if analysis is None else analysis[0])
+    if weights is None:
+        weights = evaluation.valid / sigmas
+    rank_spectrum = information_spectrum(evaluation, weights) if analysis is None else analysis[1]
     fixed = convention_information(start, geometry, poses, data, free_indices, weights, fix, session,
                                    unmoved=(evaluation, rank_spectrum))
     final, final_poses, held, frame = fixed.geometry, fixed.poses, fixed.held, fixed.frame
