@@ -61,9 +61,9 @@ def diagnose(geometry: Geometry, data: Measurements) -> list[Finding]:
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry, paper_sequence, simulate
+    >>> from hexcal.simulation import example_geometry, random_poses, simulate
     >>> g = example_geometry()
-    >>> [f.message for f in diagnose(g, simulate(g, paper_sequence(g)))]
+    >>> [f.message for f in diagnose(g, simulate(g, random_poses(g, 30, rng=1)))]
     []
     """
     findings = [Finding("warning", f"start geometry: {w}") for w in degeneracy_warnings(geometry)]

@@ -137,10 +137,10 @@ def angular_velocity_matrix(angles) -> np.ndarray:
     Examples
     --------
     >>> import numpy as np
-    >>> angular_velocity_matrix([0.0, 0.0, 0.0])
-    array([[1., 0., 0.],
-           [0., 1., 0.],
-           [0., 0., 1.]])
+    >>> bool(np.allclose(angular_velocity_matrix([0.0, 0.0, 0.0]), np.eye(3)))  # at zero: the unit axes
+    True
+    >>> angular_velocity_matrix([np.pi / 2, 0.0, 0.0])[:, 2].round(12) + 0.0  # gamma's axis after alpha = 90 deg
+    array([ 0., -1.,  0.])
     """
     angles = np.asarray(angles, dtype=float)
     ca, sa = np.cos(angles[..., 0]), np.sin(angles[..., 0])

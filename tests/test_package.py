@@ -1,0 +1,36 @@
+"""The root package: lazy, yet every public name reachable from it."""
+
+import subprocess
+import sys
+
+import pytest
+
+import hexcal
+
+
+def _loaded_after(statement: str) -> set[str]:
+    """The hexcal modules a fresh interpreter has loaded after running ``statement``."""
+    code = f"import sys; {statement}; print(' '.join(m for m in sys.modules if m.startswith('hexcal')))"
+    return set(subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
+                              text=True).stdout.split())
+
+
+def test_importing_a_leaf_module_loads_nothing_else():
+    assert _loaded_after("import hexcal.rotation") == {"hexcal", "hexcal.rotation"}
+
+
+def test_a_root_name_loads_its_module_on_first_use():
+    loaded = _loaded_after("import hexcal; hexcal.Geometry")
+    assert "hexcal.geometry" in loaded
+    assert "hexcal.calibration" not in loaded
+
+
+@pytest.mark.parametrize("name", hexcal.__all__)
+def test_every_public_name_resolves_to_its_definition(name):
+    value = getattr(hexcal, name)
+    assert getattr(value, "__name__", name) == name or name.isupper()
+
+
+def test_an_unknown_name_is_an_attribute_error():
+    with pytest.raises(AttributeError, match="no attribute 'calibrat'"):
+        hexcal.calibrat  # noqa: B018
