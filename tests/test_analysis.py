@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from conftest import central_differences
 from hexcal.analysis import analyze, frame_generators
 from hexcal.calibration import calibrate
 from hexcal.calibration.frames import FrameFix, apply_convention, free_frames
@@ -120,12 +121,7 @@ def test_fisher_information_matches_finite_difference_schur_complement(freehex, 
         return (evaluate(geometry, moved, data).residuals * weights).ravel()
 
     variables = np.concatenate([start, poses.ravel()])
-    step = 1e-4
-    jacobian = np.empty((data.count * weights.size, variables.size))
-    for k in range(variables.size):
-        delta = np.zeros(variables.size)
-        delta[k] = step
-        jacobian[:, k] = (residuals(variables + delta) - residuals(variables - delta)) / (2 * step)
+    jacobian = central_differences(residuals, variables, 1e-4)
     parameters, pose_part = jacobian[:, :start.size], jacobian[:, start.size:]
     projector = pose_part @ np.linalg.solve(pose_part.T @ pose_part, pose_part.T)
     dense = parameters.T @ parameters - parameters.T @ projector @ parameters

@@ -43,9 +43,8 @@ def _quiet(caplog):
 
 
 @pytest.fixture(scope="module")
-def freehex_data():
-    truth = example_geometry("reference")
-    return truth, simulate(truth, paper_sequence(truth))
+def freehex_data(freehex, freehex_paper_data):
+    return freehex, freehex_paper_data
 
 
 def large_robot(units):
@@ -201,7 +200,8 @@ def test_converges_from_starts_200_mm_off(freehex_data):
         assert result.converged, result.message
         assert aligned_error(result, truth, "base,platform") < MM
         iterations.append(result.iterations)
-    assert len(iterations) == 20
+    # the reported iterations respect the default budget (200), however many restarts the far starts took
+    assert 0 < min(iterations) and max(iterations) <= 200, iterations
 
 
 def mirror_through_targets(geometry, poses):

@@ -7,6 +7,7 @@ Each is checked against an independent route: central finite differences of the 
 import numpy as np
 import pytest
 
+from conftest import central_differences
 from hexcal.calibration import model
 from hexcal.calibration.model import ParameterJacobian, RowLayout, column_map, evaluate
 from hexcal.calibration.schur import _inverse_factor, reduce_poses
@@ -52,16 +53,10 @@ def test_parameter_jacobian_matches_central_differences(case):
     evaluation = evaluate(geometry, poses, data, columns)
     analytic = evaluation.parameter_jacobian
     assert analytic.shape == (len(poses), len(RowLayout.of(geometry)), indices.size)
-    values = pack(geometry)
-    numeric = np.empty_like(analytic)
-    for column, index in enumerate(indices):
-        step = 1e-6 if geometry.layout.groups[index] == "scale" else 1e-4 * geometry.size
-        plus, minus = values.copy(), values.copy()
-        plus[index] += step
-        minus[index] -= step
-        difference = (evaluate(unpack(geometry, plus), poses, data, jacobians=False).residuals
-                      - evaluate(unpack(geometry, minus), poses, data, jacobians=False).residuals)
-        numeric[..., column] = difference / (2 * step)
+    steps = np.where(np.array(geometry.layout.groups) == "scale", 1e-6, 1e-4 * geometry.size)
+    numeric = central_differences(
+        lambda values: evaluate(unpack(geometry, values), poses, data, jacobians=False).residuals,
+        pack(geometry), steps, indices)
     groups = np.array(geometry.layout.groups)[indices]
     for group in GEOMETRY_GROUPS:
         block = groups == group
@@ -73,12 +68,8 @@ def test_pose_jacobian_matches_central_differences(case):
     geometry, poses, data = case
     analytic = evaluate(geometry, poses, data).pose_jacobian
     steps = np.array([1e-4 * geometry.size] * 3 + [1e-5] * 3)
-    numeric = np.empty_like(analytic)
-    for axis in range(6):
-        delta = np.zeros(6)
-        delta[axis] = steps[axis]
-        numeric[..., axis] = (evaluate(geometry, poses + delta, data, jacobians=False).residuals
-                              - evaluate(geometry, poses - delta, data, jacobians=False).residuals) / (2 * steps[axis])
+    numeric = central_differences(lambda moved: evaluate(geometry, moved, data, jacobians=False).residuals,
+                                  poses, steps)
     scale = np.array([1.0] * 3 + [geometry.size] * 3)  # angular columns in length per radian
     error = np.max(np.abs(analytic - numeric) / scale)
     assert error < 1e-6 * np.max(np.abs(analytic) / scale)

@@ -10,15 +10,14 @@ from hexcal.calibration.first_order import first_order_start, measured_influence
 from hexcal.geometry import Tracker, pack
 from hexcal.kinematics import forward_kinematics, sensor_distances
 from hexcal.measurements import Measurements
-from hexcal.simulation import example_geometry, paper_sequence, perturb, simulate
+from hexcal.simulation import perturb
 
 FREE = "base,platform"
 
 
 @pytest.fixture(scope="module")
-def freehex_data():
-    truth = example_geometry("reference")
-    return truth, simulate(truth, paper_sequence(truth))
+def freehex_data(freehex, freehex_paper_data):
+    return freehex, freehex_paper_data
 
 
 def test_measured_influence_matches_forward_kinematics(freehex_data):

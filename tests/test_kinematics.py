@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from conftest import central_differences
 from hexcal.kinematics import (
     FKStatus,
     encoder_readings,
@@ -20,16 +21,6 @@ def random_geometries(freehex, large_hexapod, rng):
     return [freehex, large_hexapod,
             perturb(freehex, "base,platform,sensors,targets", 50.0, rng),
             perturb(large_hexapod, "base,platform,sensors,targets", 150.0, rng)]
-
-
-def central_differences(function, poses, step):
-    """d function / d pose, shape (n, k, 6), by central differences."""
-    columns = []
-    for axis in range(6):
-        delta = np.zeros(6)
-        delta[axis] = step[axis]
-        columns.append((function(poses + delta) - function(poses - delta)) / (2 * step[axis]))
-    return np.stack(columns, axis=-1)
 
 
 @pytest.mark.parametrize(("jacobian", "distances"), [(leg_jacobian, leg_lengths),

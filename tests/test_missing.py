@@ -18,14 +18,9 @@ def _drop(data, fraction, rng):
     return replace(data, sensors=np.where(mask, np.nan, data.sensors)), mask
 
 
-@pytest.fixture(scope="module")
-def noise_free(freehex):
-    return simulate(freehex, paper_sequence(freehex))
-
-
 @pytest.mark.parametrize("loss", ["linear", "huber", "cauchy"])
-def test_twenty_percent_missing_recovers_truth(freehex, freehex_start, noise_free, loss):
-    data, mask = _drop(noise_free, 0.2, np.random.default_rng(11))
+def test_twenty_percent_missing_recovers_truth(freehex, freehex_start, freehex_paper_data, loss):
+    data, mask = _drop(freehex_paper_data, 0.2, np.random.default_rng(11))
     assert 0.17 < mask.mean() < 0.23
     result = calibrate(freehex_start, data, free="base,platform", loss=loss)
     assert result.converged, result.message
@@ -36,21 +31,21 @@ def test_twenty_percent_missing_recovers_truth(freehex, freehex_start, noise_fre
     assert result.residual_statistics()[freehex.sensor_names[0]]["count"] == int(np.sum(~mask[:, 0]))
 
 
-def test_missing_cell_is_left_out_not_zero(freehex, freehex_start, noise_free):
+def test_missing_cell_is_left_out_not_zero(freehex, freehex_start, freehex_paper_data):
     """A wrong reading moves the result; the same reading marked missing does not."""
-    sensors = noise_free.sensors.copy()
+    sensors = freehex_paper_data.sensors.copy()
     sensors[5:40, 1] += 0.2
-    wrong = calibrate(freehex_start, replace(noise_free, sensors=sensors), free="base")
+    wrong = calibrate(freehex_start, replace(freehex_paper_data, sensors=sensors), free="base")
     sensors[5:40, 1] = np.nan
-    missing = calibrate(freehex_start, replace(noise_free, sensors=sensors), free="base")
+    missing = calibrate(freehex_start, replace(freehex_paper_data, sensors=sensors), free="base")
     assert missing.converged, missing.message
     assert np.abs(missing.geometry.base_joints - freehex.base_joints).max() < 1e-6
     assert np.abs(wrong.geometry.base_joints - freehex.base_joints).max() > 1e-3
 
 
-def test_missing_cells_from_file(tmp_path, freehex, freehex_start, noise_free):
+def test_missing_cells_from_file(tmp_path, freehex, freehex_start, freehex_paper_data):
     """Empty and ``nan`` cells in a CSV file both read as missing and calibrate like NaN in memory."""
-    save_measurements(noise_free, freehex, tmp_path / "full.csv")
+    save_measurements(freehex_paper_data, freehex, tmp_path / "full.csv")
     lines = (tmp_path / "full.csv").read_text().splitlines()
     header = lines[0].split(",")
     column = header.index(freehex.sensor_names[2])
@@ -60,7 +55,7 @@ def test_missing_cells_from_file(tmp_path, freehex, freehex_start, noise_free):
         lines[row] = ",".join(cells)
     (tmp_path / "holes.csv").write_text("\n".join(lines) + "\n")
     data = load_measurements(tmp_path / "holes.csv", freehex)
-    expected = np.zeros(noise_free.count, dtype=bool)
+    expected = np.zeros(freehex_paper_data.count, dtype=bool)
     expected[0::3] = True
     assert np.array_equal(np.isnan(data.sensors[:, 2]), expected)
     assert not np.isnan(data.sensors[:, :2]).any()
@@ -69,12 +64,12 @@ def test_missing_cells_from_file(tmp_path, freehex, freehex_start, noise_free):
     assert np.abs(result.geometry.base_joints - freehex.base_joints).max() < 1e-6
 
 
-def test_sensor_without_any_reading(freehex, freehex_start, noise_free, caplog):
+def test_sensor_without_any_reading(freehex, freehex_start, freehex_paper_data, caplog):
     """With one of the three sensors silent, the base joints lose one direction: said, not hidden."""
-    sensors = noise_free.sensors.copy()
+    sensors = freehex_paper_data.sensors.copy()
     sensors[:, 0] = np.nan
     with caplog.at_level(logging.WARNING, logger="hexcal"):
-        result = calibrate(freehex_start, replace(noise_free, sensors=sensors), free="base")
+        result = calibrate(freehex_start, replace(freehex_paper_data, sensors=sensors), free="base")
     name = freehex.sensor_names[0]
     assert any(f"sensor {name} has no readings" in r.getMessage() for r in caplog.records)
     assert result.converged, result.message
@@ -85,11 +80,11 @@ def test_sensor_without_any_reading(freehex, freehex_start, noise_free, caplog):
     assert np.nanmax(np.abs(result.residuals)) < 1e-8
 
 
-def test_sensor_without_readings_makes_its_points_unidentifiable(freehex, freehex_start, noise_free):
+def test_sensor_without_readings_makes_its_points_unidentifiable(freehex, freehex_start, freehex_paper_data):
     """Freeing the points of a sensor that never read anything: reported, not silently 'calibrated'."""
-    sensors = noise_free.sensors.copy()
+    sensors = freehex_paper_data.sensors.copy()
     sensors[:, 0] = np.nan
-    result = calibrate(freehex_start, replace(noise_free, sensors=sensors), free="base,sensors")
+    result = calibrate(freehex_start, replace(freehex_paper_data, sensors=sensors), free="base,sensors")
     name = freehex.sensor_names[0]
     assert result.rank < len(result.parameter_names)
     named = {entry["parameter"] for direction in result.unidentifiable for entry in direction}

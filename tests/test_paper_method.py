@@ -123,14 +123,9 @@ def _recovered_error(result, truth, free):
     return float(np.abs(pack(geometry) - pack(truth)).max())
 
 
-@pytest.fixture(scope="module")
-def freehex_data(freehex):
-    return simulate(freehex, paper_sequence(freehex))
-
-
 @pytest.mark.parametrize("free", list(SETS))
-def test_recovers_the_freehex_from_the_paper_start(freehex, freehex_start, freehex_data, free):
-    result = calibrate(freehex_start, freehex_data, free=free, method="paper")
+def test_recovers_the_freehex_from_the_paper_start(freehex, freehex_start, freehex_paper_data, free):
+    result = calibrate(freehex_start, freehex_paper_data, free=free, method="paper")
     assert result.converged, result.message
     assert len(result.parameter_names) == _count(freehex, free)
     assert _recovered_error(result, freehex, free) < 1e-6
@@ -140,7 +135,7 @@ def test_recovers_the_freehex_from_the_paper_start(freehex, freehex_start, freeh
     assert len(history) == result.iterations + 1
     assert history[-1] < 1e-12 * history[0]
     # the backtracking keeps the cost from growing, up to rounding near zero
-    assert np.all(np.diff(history) <= 1e-6 * freehex_data.sensors.size)
+    assert np.all(np.diff(history) <= 1e-6 * freehex_paper_data.sensors.size)
 
 
 @pytest.mark.parametrize("free", list(SETS))
@@ -153,43 +148,44 @@ def test_recovers_a_large_hexapod(large_hexapod, free):
     assert _recovered_error(result, large_hexapod, free) < 1e-6
 
 
-def test_missing_sensor_readings_are_left_out(freehex, freehex_start, freehex_data, rng):
-    sensors = freehex_data.sensors.copy()
+def test_missing_sensor_readings_are_left_out(freehex, freehex_start, freehex_paper_data, rng):
+    sensors = freehex_paper_data.sensors.copy()
     sensors[rng.random(sensors.shape) < 0.1] = np.nan
-    data = dataclasses.replace(freehex_data, sensors=sensors)
+    data = dataclasses.replace(freehex_paper_data, sensors=sensors)
     result = calibrate(freehex_start, data, free="base,platform", method="paper")
     assert result.converged, result.message
     assert _recovered_error(result, freehex, "base,platform") < 1e-6
 
 
-def test_identical_limbs_make_fk_fail_cleanly_where_ml_converges(freehex, freehex_start, freehex_data):
+def test_identical_limbs_make_fk_fail_cleanly_where_ml_converges(freehex, freehex_start, freehex_paper_data):
     """Limbs 1 and 2 start on top of each other (both joints coincide): S is singular at every pose."""
     base, platform = freehex_start.base_joints.copy(), freehex_start.platform_joints.copy()
     base[1], platform[1] = base[0], platform[0]
     start = freehex_start.replace(base_joints=base, platform_joints=platform)
-    paper = calibrate(start, freehex_data, free="base,platform", method="paper")
+    paper = calibrate(start, freehex_paper_data, free="base,platform", method="paper")
     assert not paper.converged
     assert paper.status == "fk-failed"
-    assert f"forward kinematics failed for {freehex_data.count} of {freehex_data.count} poses" in paper.message
+    count = freehex_paper_data.count
+    assert f"forward kinematics failed for {count} of {count} poses" in paper.message
     assert "base joints of limbs 1 and 2 coincide" in paper.message
     assert paper.iterations == 0
-    ml = calibrate(start, freehex_data, free="base,platform", method="ml")
+    ml = calibrate(start, freehex_paper_data, free="base,platform", method="ml")
     assert ml.converged, ml.message
     assert _recovered_error(ml, freehex, "base,platform") < 1e-6
 
 
-def test_two_coincident_base_joints_alone_do_not_stop_it(freehex, freehex_start, freehex_data):
+def test_two_coincident_base_joints_alone_do_not_stop_it(freehex, freehex_start, freehex_paper_data):
     """Unlike the paper's remark (Section 5), two base joints at one point leave S regular here."""
     base = freehex_start.base_joints.copy()
     base[1] = base[0]
-    result = calibrate(freehex_start.replace(base_joints=base), freehex_data, free="base", method="paper")
+    result = calibrate(freehex_start.replace(base_joints=base), freehex_paper_data, free="base", method="paper")
     assert result.converged, result.message
     assert _recovered_error(result, freehex, "base") < 1e-6
 
 
-def test_iteration_limit_and_progress(freehex, freehex_start, freehex_data):
+def test_iteration_limit_and_progress(freehex, freehex_start, freehex_paper_data):
     calls = []
-    result = calibrate(freehex_start, freehex_data, free="base,platform", method="paper", max_iterations=2,
+    result = calibrate(freehex_start, freehex_paper_data, free="base,platform", method="paper", max_iterations=2,
                        progress=lambda iteration, cost: calls.append((iteration, cost)))
     assert not result.converged
     assert result.status == "iteration-limit"
@@ -199,36 +195,36 @@ def test_iteration_limit_and_progress(freehex, freehex_start, freehex_data):
 
 
 @pytest.mark.parametrize("free", ["base", "base,platform"])
-def test_published_jacobian_stalls_even_next_to_the_truth(freehex, freehex_data, free):
+def test_published_jacobian_stalls_even_next_to_the_truth(freehex, freehex_paper_data, free):
     """Used as printed, the paper's C is not a descent direction: from a start 10 um off it stalls,
     where the true C converges in a few iterations."""
     start = perturb(freehex, free, 0.01, rng=1)
     indices = start.layout.indices(free.split(","))
-    poses = forward_kinematics(start, freehex_data.encoders, sequence=True).poses
+    poses = forward_kinematics(start, freehex_paper_data.encoders, sequence=True).poses
     sigmas = row_sigmas(start)
-    published, _, extra = solve_paper(start, freehex_data, indices, sigmas, poses, max_iterations=50,
+    published, _, extra = solve_paper(start, freehex_paper_data, indices, sigmas, poses, max_iterations=50,
                                       jacobian="published")
     assert extra["jacobian"].startswith("published")
     assert published.status == "stalled"
     assert "published calibration matrix is not the derivative" in published.message
     assert np.abs(published.parameters[indices] - pack(freehex)[indices]).max() > 1e-3
-    implicit, _, _ = solve_paper(start, freehex_data, indices, sigmas, poses, max_iterations=50)
+    implicit, _, _ = solve_paper(start, freehex_paper_data, indices, sigmas, poses, max_iterations=50)
     assert implicit.status == "converged" and implicit.iterations <= 5
     assert np.abs(implicit.parameters[indices] - pack(freehex)[indices]).max() < 1e-6
 
 
-def test_unknown_jacobian_is_refused(freehex, freehex_data):
+def test_unknown_jacobian_is_refused(freehex, freehex_paper_data):
     indices = freehex.layout.indices(["base"])
     with pytest.raises(UsageError, match="jacobian"):
-        solve_paper(freehex, freehex_data, indices, row_sigmas(freehex), freehex_data.true_poses,
+        solve_paper(freehex, freehex_paper_data, indices, row_sigmas(freehex), freehex_paper_data.true_poses,
                     jacobian="exact")
 
 
-def test_paper_std_is_reported_when_identifiable_and_not_below_the_ml_bound(freehex, freehex_data):
-    result = calibrate(freehex, freehex_data, free="base,platform", method="paper")
+def test_paper_std_is_reported_when_identifiable_and_not_below_the_ml_bound(freehex, freehex_paper_data):
+    result = calibrate(freehex, freehex_paper_data, free="base,platform", method="paper")
     paper_std = np.array([result.extra["paper_std"][n] for n in result.parameter_names])
     assert np.all(paper_std >= result.std * (1 - 1e-9))
-    free_frames = calibrate(freehex, freehex_data, free="base,platform,sensors,targets", method="paper")
+    free_frames = calibrate(freehex, freehex_paper_data, free="base,platform,sensors,targets", method="paper")
     assert "paper_std" not in free_frames.extra
     assert free_frames.extra["paper_rank"] == 54 - 12
 

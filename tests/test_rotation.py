@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from conftest import central_differences
 from hexcal.rotation import (
     angles_from_matrix,
     angular_velocity_matrix,
@@ -48,12 +49,9 @@ def test_derivatives_match_central_differences(rng):
     angles = random_angles(rng, 20)
     rotation, derivatives = rotation_derivatives(angles)
     np.testing.assert_allclose(rotation, rotation_matrix(angles), atol=0)
-    step = 1e-6
+    numeric = central_differences(rotation_matrix, angles, 1e-6)  # (n, 3, 3, angle)
     for axis in range(3):
-        delta = np.zeros(3)
-        delta[axis] = step
-        numeric = (rotation_matrix(angles + delta) - rotation_matrix(angles - delta)) / (2 * step)
-        error = np.max(np.abs(derivatives[:, axis] - numeric)) / np.max(np.abs(numeric))
+        error = np.max(np.abs(derivatives[:, axis] - numeric[..., axis])) / np.max(np.abs(numeric[..., axis]))
         assert error < 1e-6, f"dR/d angle {axis}: relative error {error:.2e}"
 
 

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from conftest import central_differences
 from hexcal import calibrate
 from hexcal.calibration.frames import align_rigid
 from hexcal.calibration.model import RowLayout, column_map, evaluate
@@ -93,26 +94,19 @@ def test_jacobians_match_central_differences(freehex, rng, degrees):
     evaluation = evaluate(geometry, poses, data, column_map(geometry, free))
     if degrees:
         assert np.degrees(np.abs(evaluation.residuals[:, -3:]).max()) > 0.5 * degrees
-    step = 1e-6
-    for column in range(6):
-        shift = np.zeros(6)
-        shift[column] = step
-        plus = evaluate(geometry, poses + shift, data, jacobians=False).residuals
-        minus = evaluate(geometry, poses - shift, data, jacobians=False).residuals
-        numeric = (plus - minus)[:, tracker_rows] / (2 * step)
-        analytic = evaluation.pose_jacobian[:, tracker_rows, column]
-        assert np.abs(analytic - numeric).max() < 1e-6 * max(1.0, np.abs(numeric).max())
-    values = pack(geometry)
-    for column, index in enumerate(free):
-        changed = []
-        for sign in (1.0, -1.0):
-            shifted = values.copy()
-            shifted[index] += sign * step
-            changed.append(evaluate(unpack(geometry, shifted), poses, data, jacobians=False).residuals)
-        numeric = (changed[0] - changed[1])[:, tracker_rows] / (2 * step)
-        analytic = evaluation.parameter_jacobian[:, tracker_rows, column]
-        assert np.abs(analytic - numeric).max() < 1e-6 * max(1.0, np.abs(numeric).max()), \
-            geometry.layout.names[index]
+    def tracker_residuals(moved_geometry, moved_poses):
+        return evaluate(moved_geometry, moved_poses, data, jacobians=False).residuals[:, tracker_rows]
+
+    by_pose = central_differences(lambda moved: tracker_residuals(geometry, moved), poses, 1e-6)
+    by_parameter = central_differences(lambda values: tracker_residuals(unpack(geometry, values), poses),
+                                       pack(geometry), 1e-6, free)
+    pose_names = [f"pose coordinate {k}" for k in range(6)]
+    parameter_names = [geometry.layout.names[index] for index in free]
+    for analytic, numeric, names in [(evaluation.pose_jacobian[:, tracker_rows], by_pose, pose_names),
+                                     (evaluation.parameter_jacobian[:, tracker_rows], by_parameter, parameter_names)]:
+        error = np.abs(analytic - numeric).max(axis=(0, 1))
+        wrong = error >= 1e-6 * np.maximum(1.0, np.abs(numeric).max(axis=(0, 1)))
+        assert not wrong.any(), [name for name, bad in zip(names, wrong, strict=True) if bad]
 
 
 def test_missing_readings_give_invalid_zero_rows(freehex, rng):
