@@ -31,11 +31,16 @@ FILES = ("summary.json", "tables.csv", "tables.md", "studies.csv", "report.html"
          "fig8_poses.png", "geometry_plan.png", "geometry_3d.png", "residuals.png")
 
 
+#: Random multistart starts of the tests' reproduction (far starts are most of its time).
+QUICK_RUN_STARTS = 3
+
+
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
-    """``hexcal reproduce --quick`` in this process (two workers), its directory and summary."""
+    """``hexcal reproduce --quick`` with fewer far starts, in this process (two workers): directory, summary."""
     directory = tmp_path_factory.mktemp("reproduce")
-    status = main(["reproduce", "-o", str(directory), "--quick", "--workers", "2", "--quiet"])
+    status = main(["reproduce", "-o", str(directory), "--quick", "--starts", str(QUICK_RUN_STARTS),
+                   "--subsets", "2", "--workers", "2", "--quiet"])
     assert status == 0
     return directory, json.loads((directory / "summary.json").read_text())
 
@@ -178,7 +183,7 @@ def test_quick_run_writes_every_file_with_the_documented_keys(quick_run):
     assert {"starts", "converged", "method"} <= set(summary["multistart"])
     assert summary["multistart"]["method"] == "ml"
     assert set(summary["multistart_by_method"]) == {"ml", "paper"}
-    assert summary["multistart"]["starts"] == QUICK.starts + 1
+    assert summary["multistart"]["starts"] == QUICK_RUN_STARTS + 1
     assert [row["poses"] for row in summary["poses_study"]] == sorted(QUICK.pose_counts)
     for row in summary["poses_study"]:
         assert {"poses", "mean_error_mm", "max_error_mm"} <= set(row)
