@@ -201,7 +201,7 @@ def test_converges_from_starts_200_mm_off(freehex_data):
         assert aligned_error(result, truth, "base,platform") < MM
         iterations.append(result.iterations)
     # the reported iterations respect the default budget (200), however many restarts the far starts took
-    assert 0 < min(iterations) and max(iterations) <= 200, iterations
+    assert min(iterations) > 0 and max(iterations) <= 200, iterations
 
 
 def mirror_through_targets(geometry, poses):
