@@ -8,10 +8,10 @@ from conftest import central_differences
 from hexcal import calibrate
 from hexcal.calibration.frames import align_rigid
 from hexcal.calibration.model import RowLayout, column_map, evaluate
-from hexcal.calibration.trackers import inverse_right_jacobian, tracker_readings
+from hexcal.calibration.trackers import tracker_readings
 from hexcal.geometry import Tracker, pack, unpack
 from hexcal.measurements import Measurements
-from hexcal.rotation import rotation_matrix
+from hexcal.rotation import inverse_right_jacobian, rotation_matrix
 from hexcal.simulation import perturb, random_poses, simulate
 
 

@@ -6,6 +6,9 @@ first, then about X by alpha, then about Y by beta, all about fixed axes). This 
 ``scipy.spatial.transform.Rotation.from_euler("zxy", [gamma, alpha, beta])``. Angles are radians here;
 files and the command line use degrees.
 
+It also holds the generic SO(3) helpers the Jacobians need: the cross-product matrix :func:`skew` and
+the inverse right Jacobian :func:`inverse_right_jacobian`.
+
 Everything is batched: angles of shape ``(..., 3)`` ordered ``(alpha, beta, gamma)`` give matrices of
 shape ``(..., 3, 3)``.
 """
@@ -21,9 +24,11 @@ __all__ = [
     "angles_from_matrix",
     "angular_velocity_matrix",
     "compose_poses",
+    "inverse_right_jacobian",
     "invert_poses",
     "rotation_derivatives",
     "rotation_matrix",
+    "skew",
     "split_pose",
 ]
 
@@ -204,3 +209,47 @@ def invert_poses(poses) -> np.ndarray:
     rotation_t = np.swapaxes(rotation, -1, -2)
     inverse_position = -np.einsum("...ij,...j->...i", rotation_t, position)
     return np.concatenate([inverse_position, angles_from_matrix(rotation_t)], axis=-1)
+
+
+def skew(vectors: np.ndarray) -> np.ndarray:
+    """Cross-product matrices ``[v]x`` (``[v]x w = v x w``), shape (..., 3, 3)."""
+    vectors = np.asarray(vectors, dtype=float)
+    matrix = np.zeros((*vectors.shape[:-1], 3, 3))
+    x, y, z = vectors[..., 0], vectors[..., 1], vectors[..., 2]
+    matrix[..., 0, 1], matrix[..., 0, 2] = -z, y
+    matrix[..., 1, 0], matrix[..., 1, 2] = z, -x
+    matrix[..., 2, 0], matrix[..., 2, 1] = -y, x
+    return matrix
+
+
+def inverse_right_jacobian(rotation_vectors: np.ndarray) -> np.ndarray:
+    """The inverse right Jacobian ``J_r^{-1}(phi)`` of SO(3), shape (..., 3, 3).
+
+    It maps a small body-frame rotation onto the change of a rotation vector:
+    ``exp(phi) exp(d theta) = exp(phi + J_r^{-1}(phi) d theta)`` to first order.
+
+    Parameters
+    ----------
+    rotation_vectors : numpy.ndarray, shape (..., 3)
+        ``phi`` in radians, ``|phi| < pi``.
+
+    Notes
+    -----
+    ``J_r^{-1}(phi) = I + [phi]x / 2 + (1 / theta^2 - (1 + cos theta) / (2 theta sin theta)) [phi]x^2``
+    with ``theta = |phi|``; the coefficient tends to 1/12 as theta -> 0 (series used below 1e-4 rad).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> bool(np.allclose(inverse_right_jacobian(np.zeros(3)), np.eye(3)))
+    True
+    """
+    phi = np.asarray(rotation_vectors, dtype=float)
+    theta = np.linalg.norm(phi, axis=-1)
+    small = theta < 1e-4
+    safe = np.where(small, 1.0, theta)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        exact = 1.0 / safe**2 - (1.0 + np.cos(safe)) / (2.0 * safe * np.sin(safe))
+    coefficient = np.where(small, 1.0 / 12.0 + theta**2 / 720.0, exact)
+    matrix = skew(phi)
+    return np.eye(3) + 0.5 * matrix + coefficient[..., None, None] * (matrix @ matrix)

@@ -20,7 +20,7 @@ Let ``v = h + R u - p_F``. Then
   ``d/dp_F = -R_F^T``,  ``d/d(frame angles) = R_F^T [v]x E_F``,  ``d/du = R_F^T R``;
 * orientation rows: a body-frame change ``dR_pred = R_pred [d theta]x`` moves the residual by
   ``d phi = J_r^{-1}(phi) d theta``, because ``exp(phi) exp(d theta) = exp(phi + J_r^{-1}(phi) d theta)``
-  to first order, with the inverse right Jacobian of SO(3)
+  to first order, with the inverse right Jacobian of SO(3) (:func:`hexcal.rotation.inverse_right_jacobian`)
 
       J_r^{-1}(phi) = I + [phi]x / 2 + (1 / theta^2 - (1 + cos theta) / (2 theta sin theta)) [phi]x^2,
 
@@ -46,49 +46,14 @@ from scipy.spatial.transform import Rotation
 
 from ..geometry import Geometry, Tracker
 from ..measurements import Measurements
-from ..rotation import angular_velocity_matrix, rotation_matrix, split_pose
+from ..rotation import angular_velocity_matrix, inverse_right_jacobian, rotation_matrix, skew, split_pose
 from .model import RowLayout
 
-__all__ = ["SESSION_SEPARATOR", "inverse_right_jacobian", "predict_tracker", "skew", "tracker_readings", "tracker_rows"]
+__all__ = ["SESSION_SEPARATOR", "predict_tracker", "tracker_readings", "tracker_rows"]
 
 
 #: Joins a tracker's name and a session number in the name of its per-session copy (``mocap~2``).
 SESSION_SEPARATOR = "~"
-
-
-def skew(vectors: np.ndarray) -> np.ndarray:
-    """Cross-product matrices ``[v]x`` (``[v]x w = v x w``), shape (..., 3, 3)."""
-    vectors = np.asarray(vectors, dtype=float)
-    matrix = np.zeros((*vectors.shape[:-1], 3, 3))
-    x, y, z = vectors[..., 0], vectors[..., 1], vectors[..., 2]
-    matrix[..., 0, 1], matrix[..., 0, 2] = -z, y
-    matrix[..., 1, 0], matrix[..., 1, 2] = z, -x
-    matrix[..., 2, 0], matrix[..., 2, 1] = -y, x
-    return matrix
-
-
-def inverse_right_jacobian(rotation_vectors: np.ndarray) -> np.ndarray:
-    """``J_r^{-1}(phi)`` of SO(3) (see the module docstring), shape (..., 3, 3).
-
-    Parameters
-    ----------
-    rotation_vectors : numpy.ndarray, shape (..., 3)
-        ``phi`` in radians, ``|phi| < pi``.
-
-    Examples
-    --------
-    >>> bool(np.allclose(inverse_right_jacobian(np.zeros(3)), np.eye(3)))
-    True
-    """
-    phi = np.asarray(rotation_vectors, dtype=float)
-    theta = np.linalg.norm(phi, axis=-1)
-    small = theta < 1e-4
-    safe = np.where(small, 1.0, theta)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        exact = 1.0 / safe**2 - (1.0 + np.cos(safe)) / (2.0 * safe * np.sin(safe))
-    coefficient = np.where(small, 1.0 / 12.0 + theta**2 / 720.0, exact)
-    matrix = skew(phi)
-    return np.eye(3) + 0.5 * matrix + coefficient[..., None, None] * (matrix @ matrix)
 
 
 def predict_tracker(tracker: Tracker, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
