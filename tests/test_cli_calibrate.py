@@ -100,3 +100,17 @@ def test_unknown_group_is_named(files, tmp_path, capsys):
     _, start, data = files
     code, _, err = run(capsys, "calibrate", start, data, "-o", tmp_path / "c.toml", "--free", "base,elbows")
     assert code == 2 and "elbows" in err
+
+
+def test_start_frame_leaves_nothing_undetermined(files, tmp_path, capsys):
+    # both frames free: the fit to the start fixes the 12 directions the data cannot see
+    _, start, data = files
+    summary = tmp_path / "summary.json"
+    code, out, _ = run(capsys, "calibrate", start, data, "-o", tmp_path / "c.toml", "--summary", summary,
+                       "--free", "base,platform,sensors,targets", "--frame", "start")
+    assert code == 0
+    assert "12 direction(s) the data cannot see (fixed by the frame convention" in out
+    assert "undetermined" not in out
+    report = json.loads(summary.read_text())
+    assert report["undetermined"] == [] and report["held"] == [] and report["identifiable"] == 42
+    assert all(value > 0 for value in report["std"].values())

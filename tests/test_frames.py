@@ -10,9 +10,10 @@ from hexcal.calibration.frames import (
     apply_convention,
     apply_platform_transform,
     convention_transform,
+    fit_conditions,
     rigid_fit,
 )
-from hexcal.geometry import pack
+from hexcal.geometry import pack, unpack
 from hexcal.kinematics import leg_lengths, sensor_distances
 from hexcal.rotation import rotation_matrix
 from hexcal.simulation import random_poses
@@ -104,3 +105,57 @@ def test_rigid_fit_recovers_rotation_and_translation(rng):
     found_rotation, found_translation = rigid_fit(points, points @ rotation.T + translation)
     np.testing.assert_allclose(found_rotation, rotation, atol=1e-12)
     np.testing.assert_allclose(found_translation, translation, atol=1e-9)
+
+
+def test_fit_conditions_hold_for_a_change_the_start_fit_leaves_in_place(freehex, rng):
+    # a non-rigid change of the base points, minus its best rigid part, refits to the identity;
+    # the rigid motions themselves do not meet the conditions
+    fix = FrameFix(base_free=True, platform_free=False, convention="start", joints=(1, 2, 3))
+    names = freehex.layout.names
+    conditions = fit_conditions(freehex, fix, names)
+    change = pack(freehex) * 0.0
+    moved_names = [n for n in names if ".base." in n]
+    change[[names.index(n) for n in moved_names]] = rng.normal(size=len(moved_names)) * 1e-4
+    changed = unpack(freehex, pack(freehex) + change)
+    refitted = align_rigid(changed, freehex, platform=False)
+    residual_change = pack(refitted) - pack(freehex)
+    # zero to first order (the change is 1e-4 mm, what remains of second order)
+    np.testing.assert_allclose(conditions.T @ residual_change, 0.0, atol=1e-6 * np.linalg.norm(conditions.T @ change))
+    assert np.linalg.matrix_rank(conditions.T @ conditions) == 6
+    transform = random_transform(rng, 1e-6)
+    rigid = pack(apply_base_transform(freehex, None, transform)[0]) - pack(freehex)
+    assert np.linalg.norm(conditions.T @ rigid) > 1e-3 * np.linalg.norm(conditions.T @ conditions)
+
+
+def test_start_frame_covariance_matches_the_spread_of_the_estimates():
+    """Both frames free, ``frame="start"``: the reported std is the spread of fits from noisy data.
+
+    Nothing is held and nothing is left undetermined: the rigid fit to the start fixes the 12
+    directions. (The covariance used to be the pseudo-inverse, whose gauge is not the fit's: per
+    parameter the spread was 0.3 to 2.9 times the reported std.)
+    """
+    from hexcal.analysis import analyze
+    from hexcal.calibration import calibrate
+    from hexcal.simulation import example_geometry, paper_sequence, simulate
+
+    truth = example_geometry("reference")
+    poses = paper_sequence(truth, steps=5, repeats=1)
+    noise = np.random.default_rng(5)
+    errors, stds = [], []
+    for _ in range(20):
+        data = simulate(truth, poses, noise_encoder=1e-4, noise_sensor=1e-4, rng=noise)
+        result = calibrate(truth, data, free="base,platform,sensors,targets", frame="start",
+                           sigma_encoder=1e-4, sigma_sensor=1e-4)
+        assert result.converged and result.held == () and result.undetermined == []
+        assert result.rank == 42 and np.all(result.std > 0)
+        true_values = pack(truth)[[truth.layout.index(n) for n in result.parameter_names]]
+        errors.append(result.parameters - true_values)
+        stds.append(result.std)
+    z = np.array(errors) / np.array(stds)
+    assert 0.8 < float(np.std(z)) < 1.25
+    per_parameter = np.std(z, axis=0)
+    assert np.all((per_parameter > 0.55) & (per_parameter < 1.6)), per_parameter
+    # the prediction before measuring agrees
+    predicted = analyze(truth, poses, "base,platform,sensors,targets", 1e-4, 1e-4, frame="start")
+    assert predicted.undetermined == [] and "fixed by the frame convention" in predicted.verdict()
+    np.testing.assert_allclose(predicted.std, np.mean(stds, axis=0), rtol=0.05)

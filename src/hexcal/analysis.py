@@ -460,7 +460,7 @@ def analyze(geometry: Geometry, poses, free, sigma_encoder: float | None = None,
     return Analysis(
         parameters=names, identifiable=rank_spectrum.rank,
         unidentifiable=_label_null_space(geometry, free_indices, rank_spectrum),
-        undetermined=[describe_direction(d, kept_names) for d in fixed.spectrum.null_directions.T],
+        undetermined=[describe_direction(d, kept_names) for d in fixed.undetermined.T],
         singular_values=np.sqrt(np.clip(rank_spectrum.values, 0.0, None)),
         covariance=fixed.covariance, held=fixed.held, frame=fixed.frame, poses=len(poses),
         readings_per_pose=len(rows) - LIMBS,

@@ -16,8 +16,13 @@ pseudo-inverse); once converged, the result is moved into the frame the conventi
 * ``"start"``: each free frame is placed where its points best fit (least squares, all free points
   of that frame) the start estimate: the result stays as close as possible to the user's frame.
 
-Those six coordinates then carry no information (their variance is zero by construction), and the
-covariance is computed with them held fixed.
+With the paper's convention six coordinates per free frame carry no information (their variance is
+zero by construction), and the covariance is computed with them held fixed. With ``"start"`` nothing
+is held: the fit fixes the frame by six conditions on all its points together. To first order a
+change ``dx_i`` of the points ``x_i`` leaves the fitted frame where it is when it has no net
+translation and no net rotation, ``sum_i dx_i = 0`` and ``sum_i x_i x dx_i = 0``
+(:func:`fit_conditions`), and the covariance is that of the parameters restricted to the changes
+that meet them: ``C = S (S^T H S)^{-1} S^T``, the columns of ``S`` a basis of those changes.
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ __all__ = [
     "apply_base_transform",
     "apply_platform_transform",
     "convention_transform",
+    "fit_conditions",
     "free_frames",
     "rigid_fit",
 ]
@@ -211,6 +217,64 @@ def _platform_points(geometry: Geometry) -> np.ndarray:
     tools = [t.tool[:3] for t in geometry.trackers]
     return np.concatenate([geometry.platform_joints, geometry.sensor_platform_points,
                            np.array(tools).reshape(-1, 3)])
+
+
+def _point_prefixes(geometry: Geometry, side: str) -> list[str]:
+    """Parameter-name stems of :func:`_base_points` (``side="base"``) or :func:`_platform_points`, in order."""
+    joints = [f"limb{i}.{side}" for i in range(1, len(geometry.base_joints) + 1)]
+    sensors = [f"{name}.{side}" for name in geometry.sensor_names]
+    if side == "base":
+        trackers = [f"{t.name}.frame" for t in geometry.trackers]
+    else:
+        trackers = [f"{t.name}.{'tool' if t.kind == 'pose' else 'point'}" for t in geometry.trackers]
+    return joints + sensors + trackers
+
+
+def fit_conditions(geometry: Geometry, fix: FrameFix, names) -> np.ndarray:
+    """The first-order conditions under which the ``"start"`` convention's rigid fit does not move.
+
+    Parameters
+    ----------
+    geometry : Geometry
+        Where the conditions are taken (the points ``x_i`` of each free frame).
+    fix : FrameFix
+        Which frames are free.
+    names : sequence of str
+        The parameters (columns of a covariance): every point coordinate of a free frame must be
+        among them.
+
+    Returns
+    -------
+    numpy.ndarray, shape (len(names), 6 k)
+        For ``k`` free frames, six columns each: a change ``dp`` of the parameters leaves the fit in
+        place when ``conditions.T @ dp = 0``, i.e. its points have no net translation
+        (``sum_i dx_i = 0``, columns 1-3) and no net rotation (``sum_i x_i x dx_i = 0``, columns 4-6).
+        The columns are the rigid motions of that frame's points, so they also span what the
+        readings cannot see.
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry
+    >>> g = example_geometry()
+    >>> fix = FrameFix(base_free=True, platform_free=False, convention="start", joints=(1, 2, 3))
+    >>> fit_conditions(g, fix, g.layout.names).shape == (len(g.layout), 6)
+    True
+    """
+    names = list(names)
+    columns = []
+    for side, free, points in (("base", fix.base_free, _base_points), ("platform", fix.platform_free,
+                                                                       _platform_points)):
+        if not free:
+            continue
+        block = np.zeros((len(names), 6))
+        for stem, point in zip(_point_prefixes(geometry, side), points(geometry), strict=True):
+            rows = [names.index(f"{stem}.{axis}") for axis in "xyz"]
+            block[rows, :3] = np.eye(3)
+            # rotation about axis a moves the point by e_a x x: column a of the cross-product matrix -[x]_x
+            block[rows, 3:] = -np.array([[0.0, -point[2], point[1]], [point[2], 0.0, -point[0]],
+                                         [-point[1], point[0], 0.0]])
+        columns.append(block)
+    return np.concatenate(columns, axis=1) if columns else np.zeros((len(names), 0))
 
 
 def convention_transform(geometry: Geometry, fix: FrameFix, start: Geometry | None = None):

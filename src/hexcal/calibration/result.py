@@ -14,7 +14,7 @@ import numpy as np
 
 from ..geometry import Geometry, pack
 from ..measurements import Measurements
-from .frames import FrameFix, apply_convention
+from .frames import FrameFix, apply_convention, fit_conditions
 from .model import Evaluation, RowLayout, chi2_per_dof, column_map, evaluate
 from .schur import reduce_poses
 from .uncertainty import Spectrum, covariance, describe_direction, spectrum
@@ -240,7 +240,7 @@ def finish(*, start: Geometry, geometry: Geometry, poses: np.ndarray, data: Meas
     full_covariance = fixed.covariance
     unidentifiable = [describe_direction(d, names) for d in rank_spectrum.null_directions.T]
     kept_names = [n for n in names if n not in held]
-    undetermined = [describe_direction(d, kept_names) for d in fixed.spectrum.null_directions.T]
+    undetermined = [describe_direction(d, kept_names) for d in fixed.undetermined.T]
     evaluation = fixed.evaluation
     residuals = np.where(evaluation.valid, evaluation.residuals, np.nan)
     row_layout = RowLayout.of(start)
@@ -262,15 +262,17 @@ def finish(*, start: Geometry, geometry: Geometry, poses: np.ndarray, data: Meas
 
 
 
-def information_spectrum(evaluation: Evaluation, weights: np.ndarray) -> Spectrum:
-    """Spectrum of the errors-in-variables information (poses eliminated) of an evaluation.
+def reduced_information(evaluation: Evaluation, weights: np.ndarray) -> np.ndarray:
+    """The errors-in-variables information (poses eliminated) of an evaluation, (c, c).
 
     ``weights`` (n, m) multiply the rows (``1 / sigma`` where a reading exists, 0 where missing).
     """
-    residuals = evaluation.residuals * weights
-    reduced = reduce_poses(evaluation.pose_jacobian * weights[..., None], evaluation.parameters.scaled(weights),
-                           residuals)
-    return spectrum(reduced.information)
+    return reduce_poses(evaluation.pose_jacobian * weights[..., None], evaluation.parameters.scaled(weights)).information
+
+
+def information_spectrum(evaluation: Evaluation, weights: np.ndarray) -> Spectrum:
+    """Spectrum of :func:`reduced_information`."""
+    return spectrum(reduced_information(evaluation, weights))
 
 
 @dataclass(frozen=True, eq=False)
@@ -289,8 +291,9 @@ class ConventionInformation:
         How the frames were fixed.
     evaluation : Evaluation
         At ``geometry`` and ``poses``, Jacobian columns of the kept (not held) free parameters.
-    spectrum : Spectrum
-        Of the kept parameters' information.
+    undetermined : numpy.ndarray, shape (c_kept, k)
+        Directions of the kept parameters that neither the data nor the convention determine
+        (normally none: ``k = 0``), unit columns, parameter units.
     covariance : numpy.ndarray, shape (c, c)
         Of all free parameters, parameter units; zero rows and columns for the held ones.
     """
@@ -300,7 +303,7 @@ class ConventionInformation:
     held: tuple[str, ...]
     frame: str
     evaluation: Evaluation
-    spectrum: Spectrum
+    undetermined: np.ndarray
     covariance: np.ndarray
 
 
@@ -317,25 +320,37 @@ def convention_information(start: Geometry, geometry: Geometry, poses: np.ndarra
     if unmoved is not None and not (fix.base_free or fix.platform_free):
         evaluation, unmoved_spectrum = unmoved
         return ConventionInformation(geometry=geometry, poses=poses, held=(), frame=fix.describe(),
-                                     evaluation=evaluation, spectrum=unmoved_spectrum,
+                                     evaluation=evaluation, undetermined=unmoved_spectrum.null_directions,
                                      covariance=covariance(unmoved_spectrum))
     layout = start.layout
     names = [layout.names[k] for k in free_indices]
+    fitted = fix.convention == "start" and (fix.base_free or fix.platform_free)
     try:
         final, final_poses = apply_convention(geometry, poses, fix, start)
         held = fix.held
         frame = fix.describe()
     except ValueError as error:  # the convention's joints are degenerate in the result
-        final, final_poses, held = geometry, poses, ()
+        final, final_poses, held, fitted = geometry, poses, (), False
         frame = f"not fixed: {error}"
     kept = np.array([k for k, n in zip(free_indices, names, strict=True) if n not in held], dtype=int)
     evaluation = evaluate(final, final_poses, data, column_map(final, kept), session=session)
-    kept_spectrum = information_spectrum(evaluation, weights)
+    information = reduced_information(evaluation, weights)
+    basis = None
+    if fitted:
+        # the "start" convention holds nothing: the parameters change only as its rigid fit allows
+        # (orthonormal basis of the changes that meet its conditions, see hexcal.calibration.frames)
+        conditions = fit_conditions(final, fix, [layout.names[k] for k in kept])
+        basis = np.linalg.svd(conditions, full_matrices=True)[0][:, conditions.shape[1]:]
+        information = basis.T @ information @ basis
+    kept_spectrum = spectrum(information)
+    undetermined, kept_covariance = kept_spectrum.null_directions, covariance(kept_spectrum)
+    if basis is not None:
+        undetermined, kept_covariance = basis @ undetermined, basis @ kept_covariance @ basis.T
     full_covariance = np.zeros((len(names), len(names)))
     position = [names.index(layout.names[k]) for k in kept]
-    full_covariance[np.ix_(position, position)] = covariance(kept_spectrum)
+    full_covariance[np.ix_(position, position)] = kept_covariance
     return ConventionInformation(geometry=final, poses=final_poses, held=held, frame=frame,
-                                 evaluation=evaluation, spectrum=kept_spectrum, covariance=full_covariance)
+                                 evaluation=evaluation, undetermined=undetermined, covariance=full_covariance)
 
 
 def std_by_name(names, std: np.ndarray) -> dict[str, float]:
