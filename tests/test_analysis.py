@@ -1,5 +1,7 @@
 """Identifiability analysis: rank and frame directions, Fisher information, predicted std vs Monte Carlo."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -10,7 +12,9 @@ from hexcal.calibration.frames import FrameFix, apply_convention, free_frames
 from hexcal.calibration.model import column_map, evaluate, row_sigmas
 from hexcal.calibration.schur import reduce_poses
 from hexcal.design import information_factors
+from hexcal.errors import UsageError
 from hexcal.geometry import Tracker, pack, unpack
+from hexcal.measurements import Measurements
 from hexcal.simulation import paper_sequence, random_poses, simulate
 
 FULL = "base,platform,offsets,sensors,targets"
@@ -210,3 +214,34 @@ def test_predicted_std_matches_monte_carlo_scatter(freehex, free):
     ratio = empirical[known] / analysis.std[known]
     assert 0.8 < np.median(ratio) < 1.2
     assert np.all((ratio > 0.5) & (ratio < 1.6))
+
+
+def test_analyze_takes_measurements_as_calibrate_does(freehex):
+    from hexcal.kinematics import forward_kinematics
+
+    poses = paper_sequence(freehex, steps=5, repeats=1)
+    data = simulate(freehex, poses, noise_encoder=1e-3, noise_sensor=1e-3, rng=4)
+    sensors = np.array(data.sensors)
+    sensors[7, 1] = np.nan
+    data = Measurements(encoders=data.encoders, sensors=sensors)
+    result = analyze(freehex, data, free=("base", "platform"))
+    fk = forward_kinematics(freehex, data.encoders, sequence=True)
+    expected = analyze(freehex, fk.poses, ("base", "platform"), data=data)
+    np.testing.assert_allclose(result.covariance, expected.covariance, rtol=1e-9, atol=1e-15)
+    assert result.poses == 61 and result.failed_poses == () and not result.planned
+
+
+def test_analyze_names_the_bad_argument(freehex):
+    poses = paper_sequence(freehex, steps=2, repeats=1)
+    data = simulate(freehex, poses)
+    cases = [
+        (lambda: analyze("freehex.toml", poses, "base"), "geometry: expected a Geometry"),
+        (lambda: analyze(freehex, "poses.csv", "base"), "poses: expected an array of shape (n, 6) or Measurements"),
+        (lambda: analyze(freehex, data, "base", data=data), "poses: Measurements given both as poses and as data"),
+        (lambda: analyze(freehex, poses, "base", data=[1, 2]), "data: expected Measurements"),
+        (lambda: analyze(freehex, poses, "base", frame="mine"), "frame: expected one of paper, start"),
+        (lambda: analyze(freehex, poses, "base", frame_joints=(1, 1, 2)), "frame joints: expected three different"),
+    ]
+    for call, message in cases:
+        with pytest.raises(UsageError, match=re.escape(message)):
+            call()

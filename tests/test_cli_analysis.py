@@ -8,6 +8,7 @@ import pytest
 
 from hexcal import io
 from hexcal.cli import main
+from hexcal.design import design_poses
 from hexcal.kinematics import encoder_readings
 from hexcal.measurements import Measurements
 from hexcal.simulation import example_geometry, outside_strokes, paper_sequence, paper_sequence_readings, simulate
@@ -156,3 +157,40 @@ def test_plan_pose_file_errors_name_label_and_line(tmp_path, geometry_file, caps
     assert code == 2 and "--steps applies to --poses paper only" in err
     code, _, err = run(capsys, "plan", geometry_file, "--poses", poses, "-o", poses)
     assert code == 2 and "refusing to overwrite" in err
+
+
+def test_analyze_on_a_plan_predicts_what_design_predicted(tmp_path, geometry_file, capsys):
+    # the plan's sensor cells are readings still to be taken, not missing ones
+    plan, output = tmp_path / "plan.csv", tmp_path / "analysis.json"
+    code, out, _ = run(capsys, "design", geometry_file, "--count", 20, "--free", "base,platform", "--seed", 3,
+                       "--candidates", 600, "-o", plan)
+    assert code == 0
+    predicted = design_poses(example_geometry(), 20, "base,platform", rng=3, candidates=600).analysis
+    assert f"{predicted.worst_joint[1]:.3g}" in out  # what the design command printed
+    code, out, err = run(capsys, "analyze", geometry_file, plan, "--free", "base,platform", "--json", output)
+    assert (code, err) == (0, "")
+    assert "has no sensor reading at all" in out and "predicted as if every" in out
+    summary = json.loads(output.read_text())
+    assert summary["planned"] is True and summary["identifiable"] == 36
+    assert summary["worst_joint_std"] == pytest.approx(predicted.worst_joint[1], rel=1e-6)
+    np.testing.assert_allclose(list(summary["std"].values()), list(predicted.std_by_name().values()), rtol=1e-6)
+    # and calibrating the plan as it is says what is wrong with it
+    code, _, err = run(capsys, "calibrate", geometry_file, plan, "--free", "base,platform", "-o", tmp_path / "c.toml")
+    assert code == 2 and "no sensor or tracker reading at all" in err and "take more poses" not in err
+
+
+def test_analyze_leaves_out_the_missing_readings_of_a_partly_measured_plan(tmp_path, geometry_file, capsys):
+    geometry = example_geometry()
+    poses = paper_sequence(geometry, steps=5, repeats=1)
+    data = simulate(geometry, poses)
+    sensors = np.array(data.sensors)
+    sensors[30:] = np.nan  # half measured
+    path, output = tmp_path / "half.csv", tmp_path / "a.json"
+    io.save_measurements(Measurements(encoders=data.encoders, sensors=sensors), geometry, path)
+    code, out, _ = run(capsys, "analyze", geometry_file, path, "--free", "base,platform", "--json", output)
+    assert code == 0 and "no sensor reading" not in out
+    half = json.loads(output.read_text())
+    io.save_measurements(data, geometry, path)
+    run(capsys, "analyze", geometry_file, path, "--free", "base,platform", "--json", output)
+    full = json.loads(output.read_text())
+    assert half["planned"] is False and half["worst_joint_std"] > 1.5 * full["worst_joint_std"]

@@ -36,6 +36,7 @@ combinations.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,17 +45,23 @@ from .calibration.frames import (
     FrameFix,
     apply_base_transform,
     apply_platform_transform,
+    check_convention,
     free_frames,
 )
 from .calibration.model import RowLayout, column_map, evaluate, row_sigmas
 from .calibration.result import convention_information, information_spectrum, std_by_name
 from .calibration.uncertainty import Spectrum, describe_direction
+from .diagnostics import where
 from .errors import DataError, UsageError
 from .geometry import LENGTH_UNITS, LIMBS, Geometry, pack, parse_groups
+from .kinematics import forward_kinematics
 from .measurements import Measurements
 from .simulation import simulate
 
-__all__ = ["Analysis", "analyze", "frame_generators", "joint_columns", "joint_std"]
+__all__ = ["Analysis", "analyze", "frame_generators", "has_no_readings", "joint_columns", "joint_std",
+           "measured_poses"]
+
+logger = logging.getLogger(__name__)
 
 #: A rigid-motion generator counts as unidentifiable when at most this fraction of it (scaled
 #: coordinates) lies outside the numerical null space.
@@ -103,6 +110,12 @@ class Analysis:
     joints : dict of str to float
         Per free joint (``limb3.base``, ``limb3.platform``): ``sqrt(trace)`` of its 3 x 3 position
         covariance, length units.
+    planned : bool
+        The data had no sensor or tracker reading at all (a plan, as ``design`` and ``plan`` write
+        it): the prediction is for every reading at its poses taken.
+    failed_poses : tuple of str
+        Labels of the data's rows left out because forward kinematics failed (when the poses came
+        from a Measurements).
     """
 
     parameters: tuple[str, ...]
@@ -119,6 +132,8 @@ class Analysis:
     row_kinds: tuple[str, ...]
     units: str
     joints: dict
+    planned: bool = False
+    failed_poses: tuple[str, ...] = ()
 
     @property
     def std(self) -> np.ndarray:
@@ -207,6 +222,8 @@ class Analysis:
         if not self.count_rule["holds"]:
             parts.append(f"the paper's count rule {self.count_rule['rule']} fails "
                          f"({self.count_rule['value']})")
+        if self.planned:
+            parts.append("no sensor reading yet: predicted as if every one at these poses will be taken")
         return "; ".join(parts)
 
     def to_dict(self) -> dict:
@@ -231,6 +248,8 @@ class Analysis:
             "poses": self.poses,
             "units": self.units,
             "sigmas": dict(self.sigmas),
+            "planned": self.planned,
+            "failed_poses": list(self.failed_poses),
             "verdict": self.verdict(),
         }
 
@@ -393,14 +412,44 @@ def joint_std(names, covariance: np.ndarray, groups) -> dict[str, float]:
     return {joint: float(np.sqrt(variances[index].sum())) for joint, index in joint_columns(names, groups).items()}
 
 
-def _readings(geometry: Geometry, poses: np.ndarray, data: Measurements | None) -> Measurements:
-    """The data as given (its missing readings masked), or noise-free readings at ``poses``."""
+def has_no_readings(data: Measurements) -> bool:
+    """Whether ``data`` holds encoder readings only: every sensor and tracker cell empty (a plan)."""
+    return not (np.any(np.isfinite(data.sensors)) or any(np.any(np.isfinite(v)) for v in data.trackers.values()))
+
+
+def measured_poses(geometry: Geometry, data: Measurements) -> tuple[np.ndarray, Measurements, np.ndarray]:
+    """The poses of the data's rows: forward kinematics of their encoder readings, along the sequence.
+
+    Returns
+    -------
+    poses : numpy.ndarray, shape (k, 6)
+        Of the rows whose forward kinematics converged; length units and radians.
+    kept : Measurements
+        Those rows of ``data``.
+    failed : numpy.ndarray of int
+        The rows left out (DataError when that is every row).
+    """
+    fk = forward_kinematics(geometry, data.encoders, sequence=True)
+    failed = np.flatnonzero(~fk.converged)
+    if failed.size == data.count:
+        raise DataError(f"{data.source or 'data'}: forward kinematics failed for every pose ({fk.describe()})")
+    return fk.poses[fk.converged], data.subset(fk.converged), failed
+
+
+def _readings(geometry: Geometry, poses: np.ndarray, data: Measurements | None) -> tuple[Measurements, bool]:
+    """The data as given (its missing readings masked), or every reading at ``poses`` and whether planned.
+
+    Data without any sensor or tracker reading is a plan whose readings are still to be taken:
+    leaving all of them out would leave nothing to predict.
+    """
     if data is None:
-        return simulate(geometry, poses)
+        return simulate(geometry, poses), False
     data.check_matches(geometry)
     if data.count != len(poses):
         raise DataError(f"{data.source or 'data'}: {data.count} rows for {len(poses)} poses")
-    return data
+    if has_no_readings(data):
+        return simulate(geometry, poses), True
+    return data, False
 
 
 def analyze(geometry: Geometry, poses, free, sigma_encoder: float | None = None,
@@ -412,15 +461,19 @@ def analyze(geometry: Geometry, poses, free, sigma_encoder: float | None = None,
     ----------
     geometry : Geometry
         The robot (its nominal or calibrated geometry): where the Jacobians are evaluated.
-    poses : array_like, shape (n, 6)
-        The poses, length units and radians (e.g. forward kinematics of the data's encoders).
+    poses : array_like, shape (n, 6), or Measurements
+        The poses, length units and radians (e.g. forward kinematics of the data's encoders). A
+        :class:`Measurements` (as :func:`hexcal.calibrate` takes it) stands for its readings at the
+        poses forward kinematics gives from its encoders (rows where it fails are left out, with a
+        warning), as ``hexcal analyze`` does.
     free : str or sequence of str
         Parameter groups to calibrate, as for :func:`hexcal.calibrate`.
     sigma_encoder, sigma_sensor : float, optional
         Reading noise in length units; default: the geometry's stated sigma, else 1 µm.
     data : Measurements, optional
         The readings taken at ``poses``: only which of them are missing matters (those equations
-        are left out). Default: every reading present (tracker geometries need ``data``).
+        are left out). Default: every reading present. Data with no sensor or tracker reading at
+        all is a plan: predicted with every reading taken (``Analysis.planned``).
     frame : {"paper", "start"}
         Frame convention for the std, as in :func:`hexcal.calibrate` (``"start"``: frames kept
         where ``geometry`` has them).
@@ -439,20 +492,41 @@ def analyze(geometry: Geometry, poses, free, sigma_encoder: float | None = None,
     >>> result.identifiable, len(result.parameters), result.count_rule["holds"]
     (36, 36, True)
     """
-    poses = np.asarray(poses, dtype=float)
+    if not isinstance(geometry, Geometry):
+        raise UsageError(f"geometry: expected a Geometry (hexcal.load_geometry), got {type(geometry).__name__}")
+    if data is not None and not isinstance(data, Measurements):
+        raise UsageError(f"data: expected Measurements (hexcal.load_measurements) or None, got "
+                         f"{type(data).__name__}")
+    joints = check_convention(frame, frame_joints)
+    failed_labels = ()
+    if isinstance(poses, Measurements):
+        if data is not None:
+            raise UsageError("poses: Measurements given both as poses and as data; give them once")
+        measured = poses
+        measured.check_matches(geometry)
+        poses, data, failed = measured_poses(geometry, measured)
+        if failed.size:
+            logger.warning("forward kinematics failed for %d of %d poses, left out: %s", failed.size,
+                           measured.count, where(measured, failed))
+        failed_labels = tuple(measured.labels[k] for k in failed)
+    try:
+        poses = np.asarray(poses, dtype=float)
+    except (TypeError, ValueError) as error:
+        raise UsageError(f"poses: expected an array of shape (n, 6) or Measurements, got "
+                         f"{type(poses).__name__}") from error
     if poses.ndim != 2 or poses.shape[1] != 6 or not np.all(np.isfinite(poses)) or not len(poses):
         raise UsageError(f"poses: expected finite values of shape (n, 6), n >= 1, got shape {poses.shape}")
     groups = parse_groups(free)
     empty = [g for g in groups if geometry.layout.indices([g]).size == 0]
     if empty:
         raise UsageError(f"free group {empty[0]!r} has no parameters in this geometry")
-    readings = _readings(geometry, poses, data)
+    readings, planned = _readings(geometry, poses, data)
     free_indices = geometry.layout.indices(groups)
     sigmas = row_sigmas(geometry, sigma_encoder, sigma_sensor)
     evaluation = evaluate(geometry, poses, readings, column_map(geometry, free_indices))
     weights = evaluation.valid / sigmas
     rank_spectrum = information_spectrum(evaluation, weights)
-    fix = FrameFix(*free_frames(geometry, groups), convention=frame, joints=tuple(frame_joints))
+    fix = FrameFix(*free_frames(geometry, groups), convention=frame, joints=joints)
     fixed = convention_information(geometry, geometry, poses, readings, free_indices, weights, fix)
     names = tuple(geometry.layout.names[k] for k in free_indices)
     kept_names = [n for n in names if n not in fixed.held]
@@ -466,4 +540,5 @@ def analyze(geometry: Geometry, poses, free, sigma_encoder: float | None = None,
         readings_per_pose=len(rows) - LIMBS,
         sigmas={n: float(s) for n, s in zip(rows.names, sigmas, strict=True)}, row_kinds=rows.kinds,
         units=geometry.units,
-        joints=joint_std(names, fixed.covariance, groups))
+        joints=joint_std(names, fixed.covariance, groups), planned=planned,
+        failed_poses=failed_labels)

@@ -24,7 +24,7 @@ from ..diagnostics import diagnose, where
 from ..errors import DataError, UsageError
 from ..geometry import Geometry, parse_groups, unpack
 from ..measurements import Measurements
-from .frames import CONVENTIONS, FrameFix, free_frames
+from .frames import FrameFix, check_convention, free_frames
 from .mirror import nearer_twin
 from .ml import LOSSES, initial_poses, solve_ml
 from .model import row_sigmas, stack_sessions
@@ -52,6 +52,10 @@ def _check_counts(data: Measurements, free_count: int, method: str) -> None:
     sensor_equations = int(np.sum(~np.isnan(data.sensors))) + sum(
         int(np.sum(~np.isnan(v[:, 0]))) * (6 if v.shape[1] == 7 else 3) for v in data.trackers.values())
     poses = data.count
+    if sensor_equations == 0:
+        raise DataError(f"{data.source or 'data'}: no sensor or tracker reading at all, only encoder readings "
+                        "(every sensor cell is empty: a plan from design or plan, still to be measured? fill "
+                        "in the readings taken at its poses)")
     if method == "paper":
         needed, have = free_count, sensor_equations
         what = "sensor and tracker readings"
@@ -136,11 +140,7 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
     began = time.perf_counter()
     if method not in METHODS:
         raise UsageError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
-    if frame not in CONVENTIONS:
-        raise UsageError(f"frame: expected one of {', '.join(CONVENTIONS)}, got {frame!r}")
-    joints = tuple(int(j) for j in frame_joints)
-    if len(joints) != 3 or len(set(joints)) != 3 or not all(1 <= j <= 6 for j in joints):
-        raise UsageError(f"frame joints: expected three different limbs in 1..6, got {frame_joints}")
+    joints = check_convention(frame, frame_joints)
     if method == "paper" and loss != "linear":
         raise UsageError("the paper method has no robust loss; use --method ml for --loss " + loss)
     if max_iterations is not None and max_iterations < 1:

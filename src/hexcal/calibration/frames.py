@@ -41,6 +41,7 @@ __all__ = [
     "align_rigid",
     "apply_base_transform",
     "apply_platform_transform",
+    "check_convention",
     "convention_transform",
     "fit_conditions",
     "free_frames",
@@ -98,6 +99,19 @@ class FrameFix:
             else:
                 parts.append(f"{side} frame placed at the least-squares fit to the start estimate")
         return "; ".join(parts)
+
+
+def check_convention(frame, frame_joints) -> tuple[int, int, int]:
+    """Check a ``frame`` convention name and its ``frame_joints``; the joints as ints (UsageError if bad)."""
+    if frame not in CONVENTIONS:
+        raise UsageError(f"frame: expected one of {', '.join(CONVENTIONS)}, got {frame!r}")
+    try:
+        joints = tuple(int(j) for j in frame_joints)
+    except (TypeError, ValueError):
+        joints = ()
+    if len(joints) != 3 or len(set(joints)) != 3 or not all(1 <= j <= 6 for j in joints):
+        raise UsageError(f"frame joints: expected three different limbs in 1..6, got {frame_joints}")
+    return joints
 
 
 def free_frames(geometry: Geometry, free) -> tuple[bool, bool]:

@@ -267,7 +267,8 @@ def reduced_information(evaluation: Evaluation, weights: np.ndarray) -> np.ndarr
 
     ``weights`` (n, m) multiply the rows (``1 / sigma`` where a reading exists, 0 where missing).
     """
-    return reduce_poses(evaluation.pose_jacobian * weights[..., None], evaluation.parameters.scaled(weights)).information
+    pose_jacobian = evaluation.pose_jacobian * weights[..., None]
+    return reduce_poses(pose_jacobian, evaluation.parameters.scaled(weights)).information
 
 
 def information_spectrum(evaluation: Evaluation, weights: np.ndarray) -> Spectrum:

@@ -17,10 +17,8 @@ import numpy as np
 from .. import io
 from ..analysis import Analysis, analyze
 from ..design import CRITERIA, MAX_CONDITION, check_poses, design_poses
-from ..diagnostics import where
-from ..errors import DataError, UsageError
+from ..errors import UsageError
 from ..geometry import Geometry
-from ..kinematics import forward_kinematics
 from ..measurements import Measurements
 from ..simulation import paper_sequence
 from . import add_free_argument, add_sigma_arguments, positive_float, positive_int, print_table
@@ -156,19 +154,13 @@ def run_analyze(args: argparse.Namespace) -> int:
     io.check_outputs([args.json], [args.geometry, args.data])
     geometry = io.load_geometry(args.geometry)
     data = io.load_measurements(args.data, geometry)
-    fk = forward_kinematics(geometry, data.encoders, sequence=True)
-    failed = np.flatnonzero(~fk.converged)
-    if failed.size == data.count:
-        raise DataError(f"{args.data}: forward kinematics failed for every pose ({fk.describe()})")
-    if failed.size:
-        logger.warning("forward kinematics failed for %d of %d poses, left out: %s", failed.size, data.count,
-                       where(data, failed))
-    kept = fk.converged
-    analysis = analyze(geometry, fk.poses[kept], args.free, args.sigma_encoder, args.sigma_sensor,
-                       data=data.subset(kept))
+    analysis = analyze(geometry, data, args.free, args.sigma_encoder, args.sigma_sensor)
+    if analysis.planned:
+        print(f"{args.data} has no sensor reading at all (a plan, as design and plan write it): predicted as "
+              "if every sensor reading at its poses will be taken")
     _print_analysis(analysis)
     if args.json:
-        io.write_json(args.json, {**analysis.to_dict(), "failed_poses": [data.labels[k] for k in failed]})
+        io.write_json(args.json, analysis.to_dict())
     return 0
 
 
