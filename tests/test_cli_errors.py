@@ -257,6 +257,10 @@ def test_converged_writes_every_output(files, capsys):
 BAD_ARGUMENTS = [
     (["--free", "base,foo"], ("unknown parameter group", "'foo'")),
     (["--free", ""], ("no parameter group",)),
+    (["--free", "base,limb3.platfrom.z"], ("'limb3.platfrom.z'", "did you mean 'limb3.platform.z'")),
+    (["--free", "base", "--fix", "limb1.platform.z"], ("fix", "'limb1.platform.z' is not free")),
+    (["--free", "base", "--fix", "limb1.base.zz"], ("fix", "did you mean 'limb1.base.z'")),
+    (["--free", "limb1.base.z", "--fix", "limb1.base.z"], ("every free parameter is fixed",)),
     (["--free", "base", "--method", "magic"], ("--method", "magic")),
     (["--free", "base", "--sigma-sensor", "-1"], ("--sigma-sensor", "-1")),
     (["--free", "base", "--sigma-sensor", "0"], ("--sigma-sensor",)),

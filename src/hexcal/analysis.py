@@ -41,6 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .calibration import check_free
 from .calibration.frames import (
     FrameFix,
     apply_base_transform,
@@ -53,7 +54,7 @@ from .calibration.result import convention_information, information_spectrum, st
 from .calibration.uncertainty import Spectrum, describe_direction
 from .diagnostics import where
 from .errors import DataError, UsageError
-from .geometry import LENGTH_UNITS, LIMBS, Geometry, pack, parse_groups
+from .geometry import LENGTH_UNITS, LIMBS, Geometry, pack
 from .kinematics import forward_kinematics
 from .measurements import Measurements
 from .simulation import simulate
@@ -453,7 +454,7 @@ def _readings(geometry: Geometry, poses: np.ndarray, data: Measurements | None) 
 
 
 def analyze(geometry: Geometry, poses, free, sigma_encoder: float | None = None,
-            sigma_sensor: float | None = None, data: Measurements | None = None, *,
+            sigma_sensor: float | None = None, data: Measurements | None = None, *, fix=(),
             frame: str = "paper", frame_joints: tuple[int, int, int] = (1, 2, 3)) -> Analysis:
     """Identifiability and predicted uncertainty of calibrating ``free`` from readings at ``poses``.
 
@@ -467,13 +468,15 @@ def analyze(geometry: Geometry, poses, free, sigma_encoder: float | None = None,
         poses forward kinematics gives from its encoders (rows where it fails are left out, with a
         warning), as ``hexcal analyze`` does.
     free : str or sequence of str
-        Parameter groups to calibrate, as for :func:`hexcal.calibrate`.
+        Parameter groups (and single parameters) to calibrate, as for :func:`hexcal.calibrate`.
     sigma_encoder, sigma_sensor : float, optional
         Reading noise in length units; default: the geometry's stated sigma, else 1 µm.
     data : Measurements, optional
         The readings taken at ``poses``: only which of them are missing matters (those equations
         are left out). Default: every reading present. Data with no sensor or tracker reading at
         all is a plan: predicted with every reading taken (``Analysis.planned``).
+    fix : str or sequence of str
+        Groups or single parameters of ``free`` held fixed, as for :func:`hexcal.calibrate`.
     frame : {"paper", "start"}
         Frame convention for the std, as in :func:`hexcal.calibrate` (``"start"``: frames kept
         where ``geometry`` has them).
@@ -516,18 +519,15 @@ def analyze(geometry: Geometry, poses, free, sigma_encoder: float | None = None,
                          f"{type(poses).__name__}") from error
     if poses.ndim != 2 or poses.shape[1] != 6 or not np.all(np.isfinite(poses)) or not len(poses):
         raise UsageError(f"poses: expected finite values of shape (n, 6), n >= 1, got shape {poses.shape}")
-    groups = parse_groups(free)
-    empty = [g for g in groups if geometry.layout.indices([g]).size == 0]
-    if empty:
-        raise UsageError(f"free group {empty[0]!r} has no parameters in this geometry")
+    _, _, free_indices = check_free(geometry, free, fix)
     readings, planned = _readings(geometry, poses, data)
-    free_indices = geometry.layout.indices(groups)
     sigmas = row_sigmas(geometry, sigma_encoder, sigma_sensor)
     evaluation = evaluate(geometry, poses, readings, column_map(geometry, free_indices))
     weights = evaluation.valid / sigmas
     rank_spectrum = information_spectrum(evaluation, weights)
-    fix = FrameFix(*free_frames(geometry, groups), convention=frame, joints=joints)
-    fixed = convention_information(geometry, geometry, poses, readings, free_indices, weights, fix)
+    frames = FrameFix(*free_frames(geometry, geometry.layout.complete_groups(free_indices)), convention=frame,
+                      joints=joints)
+    fixed = convention_information(geometry, geometry, poses, readings, free_indices, weights, frames)
     names = tuple(geometry.layout.names[k] for k in free_indices)
     kept_names = [n for n in names if n not in fixed.held]
     rows = RowLayout.of(geometry)
@@ -540,5 +540,5 @@ def analyze(geometry: Geometry, poses, free, sigma_encoder: float | None = None,
         readings_per_pose=len(rows) - LIMBS,
         sigmas={n: float(s) for n, s in zip(rows.names, sigmas, strict=True)}, row_kinds=rows.kinds,
         units=geometry.units,
-        joints=joint_std(names, fixed.covariance, groups), planned=planned,
+        joints=joint_std(names, fixed.covariance, geometry.layout.groups_of(free_indices)), planned=planned,
         failed_poses=failed_labels)

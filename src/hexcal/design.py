@@ -51,11 +51,12 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from .analysis import Analysis, analyze, joint_columns
+from .calibration import check_free
 from .calibration.frames import FrameFix, free_frames
 from .calibration.model import row_sigmas
 from .calibration.result import convention_information
 from .errors import UsageError
-from .geometry import LIMBS, Geometry, parse_groups, strokes_known
+from .geometry import LIMBS, Geometry, strokes_known
 from .kinematics import encoder_readings, forward_kinematics, point_distances
 from .simulation import random_poses, simulate
 
@@ -278,7 +279,7 @@ class InformationFactors:
 
 
 def information_factors(geometry: Geometry, poses, free, sigma_encoder: float | None = None,
-                        sigma_sensor: float | None = None, *, frame: str = "paper",
+                        sigma_sensor: float | None = None, *, fix=(), frame: str = "paper",
                         frame_joints: tuple[int, int, int] = (1, 2, 3)) -> InformationFactors:
     """The factors ``G_k`` of every pose's reduced information, all readings present.
 
@@ -290,22 +291,23 @@ def information_factors(geometry: Geometry, poses, free, sigma_encoder: float | 
     -------
     InformationFactors
     """
-    groups = parse_groups(free)
+    _, _, free_indices = check_free(geometry, free, fix)
     poses = np.atleast_2d(np.asarray(poses, dtype=float))
     data = simulate(geometry, poses)
-    fix = FrameFix(*free_frames(geometry, groups), convention=frame, joints=tuple(frame_joints))
+    frames = FrameFix(*free_frames(geometry, geometry.layout.complete_groups(free_indices)), convention=frame,
+                      joints=tuple(frame_joints))
     row_weights = 1.0 / row_sigmas(geometry, sigma_encoder, sigma_sensor)
     weights = np.broadcast_to(row_weights, (len(poses), len(row_weights)))
-    free_indices = geometry.layout.indices(groups)
     # the same convention, held parameters and frames as the covariance analyze reports
-    fixed = convention_information(geometry, geometry, poses, data, free_indices, weights, fix)
+    fixed = convention_information(geometry, geometry, poses, data, free_indices, weights, frames)
     pose_jacobian = fixed.evaluation.pose_jacobian * weights[..., None]
     parameter_jacobian = fixed.evaluation.parameter_jacobian * weights[..., None]
     left, _, _ = np.linalg.svd(pose_jacobian, full_matrices=True)
     complement = left[:, :, 6:]  # Q_k: orthogonal to the pose directions
     factors = np.swapaxes(complement, 1, 2) @ parameter_jacobian
     names = tuple(name for name in (geometry.layout.names[k] for k in free_indices) if name not in fixed.held)
-    return InformationFactors(factors=factors, parameters=names, joints=joint_columns(names, groups))
+    return InformationFactors(factors=factors, parameters=names,
+                              joints=joint_columns(names, geometry.layout.groups_of(free_indices)))
 
 
 def _with_each(covariance: np.ndarray, factors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -430,7 +432,7 @@ class Design:
 
 
 def design_poses(geometry: Geometry, count: int, free, sigma_encoder: float | None = None,
-                 sigma_sensor: float | None = None, rng=None, *, criterion: str = "worst-joint",
+                 sigma_sensor: float | None = None, rng=None, *, fix=(), criterion: str = "worst-joint",
                  candidates: int = 3000, max_condition: float = MAX_CONDITION,
                  max_joint_angle: float | None = None) -> Design:
     """Choose ``count`` feasible poses that make the calibration of ``free`` most precise.
@@ -442,12 +444,14 @@ def design_poses(geometry: Geometry, count: int, free, sigma_encoder: float | No
     count : int
         Poses to choose.
     free : str or sequence of str
-        Parameter groups to calibrate.
+        Parameter groups (and single parameters) to calibrate.
     sigma_encoder, sigma_sensor : float, optional
         Reading noise, length units (default: the geometry's, else 1 µm).
     rng : int or numpy.random.Generator, optional
         For the candidates.
     criterion : {"worst-joint", "D", "A"}
+    fix : str or sequence of str
+        Groups or single parameters of ``free`` held fixed, as for :func:`hexcal.calibrate`.
     candidates : int
         Candidate poses drawn.
     max_condition, max_joint_angle
@@ -469,12 +473,12 @@ def design_poses(geometry: Geometry, count: int, free, sigma_encoder: float | No
     if isinstance(candidates, bool) or not isinstance(candidates, int | np.integer) or candidates < count:
         raise UsageError(f"candidates: expected an integer >= count ({count}), got {candidates!r}")
     pool = candidate_poses(geometry, int(candidates), rng, max_condition, max_joint_angle)
-    information = information_factors(geometry, pool, free, sigma_encoder, sigma_sensor)
+    information = information_factors(geometry, pool, free, sigma_encoder, sigma_sensor, fix=fix)
     chosen = pool[select_poses(information, int(count), criterion)]
     readings = encoder_readings(geometry, chosen)
     order = _travel_order(readings, encoder_readings(geometry, np.zeros(6)))
     poses = chosen[order]
     return Design(poses=poses, readings=readings[order],
-                  analysis=analyze(geometry, poses, free, sigma_encoder, sigma_sensor),
+                  analysis=analyze(geometry, poses, free, sigma_encoder, sigma_sensor, fix=fix),
                   criterion=criterion, candidates=len(pool))
 

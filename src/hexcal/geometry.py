@@ -17,11 +17,16 @@ Every calibratable quantity has a name (``limb3.base.x``, ``limb3.platform.z``, 
 ``targets``, ``tracker-frames``, ``tracker-tools``). :func:`parameter_layout` lists them in one fixed
 order; :func:`pack` and :func:`unpack` move between a geometry and a flat vector of any subset of
 groups.
+
+What is calibrated may also be named parameter by parameter: :meth:`ParameterLayout.select` takes
+groups and single names (``"base,limb3.platform.z"``) to free, and groups or names to hold fixed
+(``"limb1.base.z"``); an unknown name is refused with the closest known one.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -40,6 +45,7 @@ __all__ = [
     "pack",
     "parameter_layout",
     "parse_groups",
+    "split_items",
     "unpack",
 ]
 
@@ -262,12 +268,92 @@ class ParameterLayout:
     names: tuple[str, ...]
     groups: tuple[str, ...]
 
-    def indices(self, groups: Iterable[str]) -> np.ndarray:
-        """Positions (in the full vector) of the parameters of ``groups``, in vector order."""
-        wanted = parse_groups(groups)
-        if len(wanted) == 1:
-            return self._group_indices[wanted[0]]
-        return np.flatnonzero(np.isin(np.array(self.groups), wanted))
+    def indices(self, groups: str | Iterable[str]) -> np.ndarray:
+        """Positions (in the full vector) of the parameters of ``groups``, in vector order.
+
+        ``groups`` may also hold single parameter names (``["base", "limb3.platform.z"]``).
+        """
+        if isinstance(groups, (list, tuple)) and len(groups) == 1 and groups[0] in GROUPS:
+            return self._group_indices[groups[0]]  # the solvers' frequent case
+        items = self.parse(groups)
+        wanted = np.isin(np.array(self.groups), items) | np.isin(np.array(self.names), items)
+        return np.flatnonzero(wanted)
+
+    def parse(self, items: str | Iterable[str], what: str = "free") -> tuple[str, ...]:
+        """Validate groups and parameter names (``"base, limb3.platform.z"`` or a sequence).
+
+        ``what`` names the option in error messages (``"fix"``, ``"prior"``; none for ``"free"``).
+
+        Returns them in canonical order: the groups in :data:`GROUPS` order, then the names not in
+        one of those groups, in vector order. An unknown item is a UsageError naming the closest
+        known group or parameter.
+
+        Examples
+        --------
+        >>> from hexcal.simulation import example_geometry
+        >>> example_geometry().layout.parse("limb3.platform.z, base, limb1.base.x")
+        ('base', 'limb3.platform.z')
+        """
+        items = split_items(items)
+        prefix = "" if what == "free" else f"{what}: "
+        known = set(GROUPS) | set(self.names)
+        unknown = [item for item in items if item not in known]
+        if unknown:
+            close = difflib.get_close_matches(unknown[0], [*GROUPS, *self.names], n=1, cutoff=0.6)
+            hint = f"did you mean {close[0]!r}? " if close else ""
+            raise UsageError(f"{prefix}unknown parameter group {unknown[0]!r} (nor a parameter of this geometry); "
+                             f"{hint}groups: {', '.join(GROUPS)}; parameters are named like {self.names[0]}")
+        if not items:
+            raise UsageError(f"{prefix}no parameter group given; expected some of {', '.join(GROUPS)}")
+        groups = tuple(g for g in GROUPS if g in items)
+        names = tuple(n for n, g in zip(self.names, self.groups, strict=True) if n in items and g not in groups)
+        return groups + names
+
+    def select(self, free: str | Iterable[str], fix: str | Iterable[str] = ()) -> np.ndarray:
+        """Positions of the parameters to calibrate: those of ``free`` less those of ``fix``.
+
+        Both take groups and parameter names. Fixing a name (or a group) none of which is free, or
+        fixing everything, is a UsageError.
+
+        Examples
+        --------
+        >>> from hexcal.simulation import example_geometry
+        >>> layout = example_geometry().layout
+        >>> layout.select("base,limb3.platform.z", fix="limb1.base.z").size
+        18
+        """
+        chosen = self.indices(self.parse(free))
+        if not split_items(fix):
+            return chosen
+        fixed_items = self.parse(fix, "fix")
+        stray = [item for item in fixed_items if not np.isin(self.indices([item]), chosen).any()]
+        if stray:
+            raise UsageError(f"fix: {stray[0]!r} is not free (free it with --free, or leave it out)")
+        fixed = self.indices(fixed_items)
+        kept = np.setdiff1d(chosen, fixed)
+        if not kept.size:
+            raise UsageError("fix: every free parameter is fixed; nothing is left to calibrate")
+        return kept
+
+    def complete_groups(self, indices: Iterable[int]) -> tuple[str, ...]:
+        """The groups all of whose parameters are among ``indices`` (full-vector positions).
+
+        Examples
+        --------
+        >>> from hexcal.simulation import example_geometry
+        >>> layout = example_geometry().layout
+        >>> layout.complete_groups(layout.select("base,platform", fix="limb1.platform.x"))
+        ('base',)
+        """
+        chosen = np.zeros(len(self.names), dtype=bool)
+        chosen[np.asarray(list(indices), dtype=int)] = True
+        return tuple(g for g in GROUPS
+                     if self._group_indices[g].size and chosen[self._group_indices[g]].all())
+
+    def groups_of(self, indices: Iterable[int]) -> tuple[str, ...]:
+        """The groups with at least one parameter among ``indices``, in :data:`GROUPS` order."""
+        present = {self.groups[k] for k in indices}
+        return tuple(g for g in GROUPS if g in present)
 
     @cached_property
     def _group_indices(self) -> dict[str, np.ndarray]:
@@ -285,21 +371,36 @@ class ParameterLayout:
         return len(self.names)
 
 
-def parse_groups(groups: str | Iterable[str]) -> tuple[str, ...]:
+def split_items(items: str | Iterable[str] | None) -> list[str]:
+    """A comma-separated string (or a sequence, or None) as a list of stripped, non-empty items.
+
+    Examples
+    --------
+    >>> split_items(" base, limb3.platform.z,")
+    ['base', 'limb3.platform.z']
+    """
+    if items is None:
+        return []
+    if isinstance(items, str):
+        items = items.split(",")
+    return [item.strip() for item in items if item.strip()]
+
+
+def parse_groups(groups: str | Iterable[str], allow_empty: bool = False) -> tuple[str, ...]:
     """Validate parameter groups, given as ``"base,platform"`` or as a sequence; canonical order.
+
+    ``allow_empty``: no group is then no error (what a set of single parameters leaves complete).
 
     Examples
     --------
     >>> parse_groups("platform, base")
     ('base', 'platform')
     """
-    if isinstance(groups, str):
-        groups = [g.strip() for g in groups.split(",") if g.strip()]
-    groups = list(groups)
+    groups = split_items(groups)
     unknown = [g for g in groups if g not in GROUPS]
     if unknown:
         raise UsageError(f"unknown parameter group {unknown[0]!r}; expected some of {', '.join(GROUPS)}")
-    if not groups:
+    if not groups and not allow_empty:
         raise UsageError(f"no parameter group given; expected some of {', '.join(GROUPS)}")
     return tuple(g for g in GROUPS if g in groups)
 

@@ -231,7 +231,7 @@ def joint_errors(geometry: Geometry, truth: Geometry) -> np.ndarray:
 
 def _comparable(result: CalibrationResult, truth: Geometry) -> tuple[Geometry, bool]:
     """The calibrated geometry in the truth's frames: rigidly aligned where the free set leaves a frame free."""
-    return align_free_frames(result.geometry, truth, result.free)
+    return align_free_frames(result.geometry, truth, result.free_groups)
 
 
 def _read_paper_tables() -> dict[int, dict[str, np.ndarray]]:

@@ -22,7 +22,7 @@ from threadpoolctl import ThreadpoolController
 
 from ..diagnostics import diagnose, where
 from ..errors import DataError, UsageError
-from ..geometry import Geometry, parse_groups, unpack
+from ..geometry import GROUPS, Geometry, split_items, unpack
 from ..measurements import Measurements
 from .frames import FrameFix, check_convention, free_frames
 from .mirror import nearer_twin
@@ -31,20 +31,27 @@ from .model import row_sigmas, stack_sessions
 from .result import CalibrationResult, finish
 from .sessions import check_per_session, split_tracker_frames
 
-__all__ = ["LOSSES", "METHODS", "CalibrationResult", "calibrate", "initial_poses"]
+__all__ = ["LOSSES", "METHODS", "CalibrationResult", "calibrate", "check_free", "initial_poses"]
 
 logger = logging.getLogger("hexcal")
 
 METHODS = ("ml", "paper")
 
 
-def _check_free(geometry: Geometry, free) -> tuple[str, ...]:
-    groups = parse_groups(free)
-    empty = [g for g in groups if geometry.layout.indices([g]).size == 0]
+def check_free(geometry: Geometry, free, fix=()) -> tuple[tuple[str, ...], tuple[str, ...], np.ndarray]:
+    """Validate what to calibrate: ``(free items, fixed items, full-layout indices of the free parameters)``.
+
+    ``free`` and ``fix`` hold groups and single parameter names (see
+    :meth:`hexcal.geometry.ParameterLayout.select`); the items come back in canonical order.
+    """
+    layout = geometry.layout
+    items = layout.parse(free)
+    empty = [g for g in items if g in GROUPS and layout.indices([g]).size == 0]
     if empty:
         raise UsageError(f"free group {empty[0]!r} has no parameters in this geometry "
                          f"({geometry.sensor_count} sensors, {len(geometry.trackers)} trackers)")
-    return groups
+    fixed = layout.parse(fix, "fix") if split_items(fix) else ()
+    return items, fixed, layout.select(items, fixed)
 
 
 def _check_counts(data: Measurements, free_count: int, method: str) -> None:
@@ -75,7 +82,7 @@ def _threadpools() -> ThreadpoolController:
 
 
 def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
-              free=("base", "platform"), method: str = "ml", *,
+              free=("base", "platform"), method: str = "ml", *, fix=(),
               sigma_encoder: float | None = None, sigma_sensor: float | None = None,
               sigma_tracker: tuple[float, float] | None = None,
               loss: str = "linear", f_scale: float = 2.0,
@@ -94,8 +101,14 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
     free : str or sequence of str
         Parameter groups to calibrate (``"base"``, ``"platform"``, ``"offsets"``, ``"scale"``,
         ``"sensors"``, ``"targets"``, ``"tracker-frames"``, ``"tracker-tools"``). The paper's runs are
-        ``base``; ``base,platform``; ``base,platform,sensors,targets``.
+        ``base``; ``base,platform``; ``base,platform,sensors,targets``. Single parameters may be
+        named beside the groups: ``("base", "limb3.platform.z")``.
     method : {"ml", "paper"}
+    fix : str or sequence of str
+        Groups or single parameters among ``free`` to hold at the start estimate's value
+        (``("limb1.base.z",)``). A frame convention applies only to a frame whose quantities are all
+        free; with one of them fixed, the frame is fixed by it (what it leaves undetermined, if
+        anything, is reported as ``undetermined``).
     sigma_encoder, sigma_sensor : float, optional
         Reading noise in length units; default: the geometry's stated sigma, else 1 µm.
     sigma_tracker : (float, float), optional
@@ -152,14 +165,16 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
         raise DataError("no measurements given")
     for session_data in sessions:
         session_data.check_matches(geometry)
-    groups = _check_free(geometry, free)
+    items, fixed, original_indices = check_free(geometry, free, fix)
+    # the frame conventions, the mirror image and the per-session copies concern whole groups
+    groups = geometry.layout.complete_groups(original_indices)
     stacked, session = stack_sessions(sessions)
     expanded = None
     if check_per_session(per_session, geometry, groups) and len(sessions) > 1:
         expanded = split_tracker_frames(geometry, stacked, session, len(sessions))
     work, work_data = (geometry, stacked) if expanded is None else (expanded.geometry, expanded.data)
     sigmas = row_sigmas(work, sigma_encoder, sigma_sensor, sigma_tracker)
-    free_indices = work.layout.indices(groups) if expanded is None else expanded.free_indices(groups)
+    free_indices = original_indices if expanded is None else expanded.free_indices(original_indices)
     _check_counts(work_data, free_indices.size, method)
     for session_data in sessions:
         findings = diagnose(geometry, session_data)
@@ -195,7 +210,7 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
             extra["mirror"] = ("the solver ended at the mirror image of this geometry, which explains the "
                                "readings equally well; the image nearer the start estimate is reported")
         result = finish(start=work, geometry=solved if expanded is None else expanded.synchronized(solved),
-                        poses=solved_poses, data=work_data, free=groups, free_indices=free_indices,
+                        poses=solved_poses, data=work_data, free=items, fixed=fixed, free_indices=free_indices,
                         sigmas=sigmas, weights=weights, fix=fix, method=method, status=state.status,
                         message=state.message, iterations=state.iterations, history=state.history,
                         seconds=time.perf_counter() - began, session=session, extra=extra,

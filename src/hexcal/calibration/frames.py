@@ -129,7 +129,7 @@ def free_frames(geometry: Geometry, free) -> tuple[bool, bool]:
     >>> free_frames(example_geometry(), "base,platform")
     (False, False)
     """
-    groups = set(parse_groups(free))
+    groups = set(parse_groups(free, allow_empty=True))
     sensors = geometry.sensor_count > 0
     trackers = bool(geometry.trackers)
     base = ("base" in groups and (not sensors or "targets" in groups)

@@ -82,7 +82,7 @@ def _reflected(geometry: Geometry, free):
     """
     if geometry.trackers:
         return None
-    groups = set(parse_groups(free))
+    groups = set(parse_groups(free, allow_empty=True))
     scale = geometry.size
     base_fixed = ([] if "base" in groups else [geometry.base_joints]) + (
         [] if "targets" in groups or not geometry.sensor_count else [geometry.sensor_base_points])
@@ -117,7 +117,7 @@ def _twin_poses(poses: np.ndarray, base_reflection, platform_reflection) -> np.n
 def _distance_to(geometry: Geometry, start: Geometry, free) -> float:
     """RMS distance of the free points to the start, after fitting the frames the data leave free."""
     aligned, _ = align_free_frames(geometry, start, free)
-    groups = set(parse_groups(free))
+    groups = set(parse_groups(free, allow_empty=True))
     pairs = [("base", "base_joints"), ("platform", "platform_joints"), ("sensors", "sensor_platform_points"),
              ("targets", "sensor_base_points")]
     differences = [getattr(aligned, attribute) - getattr(start, attribute)

@@ -54,7 +54,7 @@ class CalibrationResult:
         Why it stopped, in words.
     method : str
     free : tuple of str
-        Free parameter groups.
+        Free parameter groups and single parameters, as asked for (canonical order).
     parameter_names : tuple of str
         Names of the free parameters (covariance order).
     iterations : int
@@ -94,6 +94,8 @@ class CalibrationResult:
         fit is the right one; far above 1 for a wrong local minimum or sigmas too small.
     outliers : list of dict
         ``{"pose", "sensor", "residual", "normalized"}`` per flagged reading.
+    fixed : tuple of str
+        Groups and single parameters of ``free`` held at the start estimate's values.
     """
 
     geometry: Geometry
@@ -123,6 +125,14 @@ class CalibrationResult:
     outliers: list = field(default_factory=list)
     extra: dict = field(default_factory=dict)
     chi2_per_dof: float = float("nan")
+    fixed: tuple[str, ...] = ()
+
+    @property
+    def free_groups(self) -> tuple[str, ...]:
+        """The groups all of whose parameters were calibrated (what frame alignments look at)."""
+        layout = self.start.layout
+        names = set(self.parameter_names)
+        return layout.complete_groups([k for k, n in enumerate(layout.names) if n in names])
 
     @property
     def std(self) -> np.ndarray:
@@ -169,6 +179,7 @@ class CalibrationResult:
             "message": self.message,
             "method": self.method,
             "free": list(self.free),
+            **({"fixed": list(self.fixed)} if self.fixed else {}),
             "iterations": self.iterations,
             "parameters": len(self.parameter_names),
             "identifiable": self.rank,
@@ -220,7 +231,7 @@ def finish(*, start: Geometry, geometry: Geometry, poses: np.ndarray, data: Meas
            free: tuple[str, ...], free_indices: np.ndarray, sigmas: np.ndarray, weights: np.ndarray | None,
            fix: FrameFix, method: str, status: str, message: str, iterations: int, history,
            seconds: float, session: np.ndarray | None = None, extra: dict | None = None,
-           analysis: tuple[Evaluation, Spectrum] | None = None) -> CalibrationResult:
+           analysis: tuple[Evaluation, Spectrum] | None = None, fixed: tuple[str, ...] = ()) -> CalibrationResult:
     """Apply the frame convention and compute everything a result reports.
 
     ``weights`` are the final row weights (None: ``1 / sigmas`` where a reading exists).
@@ -234,14 +245,14 @@ def finish(*, start: Geometry, geometry: Geometry, poses: np.ndarray, data: Meas
     if weights is None:
         weights = evaluation.valid / sigmas
     rank_spectrum = information_spectrum(evaluation, weights) if analysis is None else analysis[1]
-    fixed = convention_information(start, geometry, poses, data, free_indices, weights, fix, session,
+    convention = convention_information(start, geometry, poses, data, free_indices, weights, fix, session,
                                    unmoved=(evaluation, rank_spectrum))
-    final, final_poses, held, frame = fixed.geometry, fixed.poses, fixed.held, fixed.frame
-    full_covariance = fixed.covariance
+    final, final_poses, held, frame = convention.geometry, convention.poses, convention.held, convention.frame
+    full_covariance = convention.covariance
     unidentifiable = [describe_direction(d, names) for d in rank_spectrum.null_directions.T]
     kept_names = [n for n in names if n not in held]
-    undetermined = [describe_direction(d, kept_names) for d in fixed.undetermined.T]
-    evaluation = fixed.evaluation
+    undetermined = [describe_direction(d, kept_names) for d in convention.undetermined.T]
+    evaluation = convention.evaluation
     residuals = np.where(evaluation.valid, evaluation.residuals, np.nan)
     row_layout = RowLayout.of(start)
     outliers = _flag_outliers(residuals, sigmas, row_layout.names, data.labels, row_layout.kinds)
@@ -253,7 +264,7 @@ def finish(*, start: Geometry, geometry: Geometry, poses: np.ndarray, data: Meas
         message += "; warning: " + warning
     return CalibrationResult(
         geometry=final, start=start, converged=status == "converged", status=status, message=message,
-        method=method, free=free, parameter_names=names, iterations=iterations,
+        method=method, free=free, fixed=fixed, parameter_names=names, iterations=iterations,
         history=np.asarray(history, dtype=float), poses=final_poses, residuals=residuals,
         row_names=row_layout.names, row_kinds=row_layout.kinds, sigmas=sigmas, rank=rank_spectrum.rank,
         singular_values=np.sqrt(np.clip(rank_spectrum.values, 0.0, None)),

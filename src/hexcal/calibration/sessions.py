@@ -105,13 +105,16 @@ class SessionFrames:
     session: np.ndarray
     count: int
 
-    def free_indices(self, groups: tuple[str, ...]) -> np.ndarray:
-        """Full-layout indices of ``groups`` in the working geometry, without the copies' tools."""
+    def free_indices(self, original: np.ndarray) -> np.ndarray:
+        """Full-layout indices in the working geometry of the parameters free in the original.
+
+        ``original``: full-layout indices in the original geometry. A free tracker frame parameter
+        is free in every session's copy; the copies' tools are never free (they share the tool).
+        """
         layout = self.geometry.layout
-        copies = {f"{t.name}." for t in self.geometry.trackers if SESSION_SEPARATOR in t.name}
-        return np.array([k for k in layout.indices(groups)
-                         if not (layout.groups[k] == "tracker-tools"
-                                 and any(layout.names[k].startswith(c) for c in copies))], dtype=int)
+        selected = {self.original.layout.names[k] for k in original}
+        return np.array([k for k, name in enumerate(layout.names) if _original_row(name) in selected
+                         and not (layout.groups[k] == "tracker-tools" and SESSION_SEPARATOR in name)], dtype=int)
 
     def synchronized(self, geometry: Geometry) -> Geometry:
         """A working geometry whose copies carry the shared tool of their first-session tracker."""
@@ -152,7 +155,7 @@ class SessionFrames:
 
 
 def _original_row(name: str) -> str:
-    """``mocap~2.x`` -> ``mocap.x``."""
+    """The name of a copy's row or parameter in the original: ``mocap~2.x`` -> ``mocap.x``."""
     stem, _, axis = name.partition(".")
     return f"{stem.split(SESSION_SEPARATOR)[0]}.{axis}" if axis else name
 

@@ -122,10 +122,14 @@ def positive_int(text: str) -> int:
 
 
 def add_free_argument(parser: argparse.ArgumentParser) -> None:
-    """Add the required ``--free GROUPS`` (comma-separated parameter groups to calibrate)."""
+    """Add the required ``--free GROUPS`` and the optional ``--fix NAMES`` (groups or single parameters)."""
     parser.add_argument("--free", required=True, metavar="GROUPS",
                         help=f"comma-separated parameter groups to calibrate: {', '.join(GROUPS)} "
-                             "(the paper's runs: base; base,platform; base,platform,sensors,targets)")
+                             "(the paper's runs: base; base,platform; base,platform,sensors,targets), "
+                             "and single parameters such as limb3.platform.z")
+    parser.add_argument("--fix", default="", metavar="NAMES",
+                        help="comma-separated parameters (or groups) among --free to hold at the "
+                             "geometry file's values, e.g. limb1.base.z")
 
 
 def add_sigma_arguments(parser: argparse.ArgumentParser) -> None:

@@ -154,7 +154,7 @@ def run_analyze(args: argparse.Namespace) -> int:
     io.check_outputs([args.json], [args.geometry, args.data])
     geometry = io.load_geometry(args.geometry)
     data = io.load_measurements(args.data, geometry)
-    analysis = analyze(geometry, data, args.free, args.sigma_encoder, args.sigma_sensor)
+    analysis = analyze(geometry, data, args.free, args.sigma_encoder, args.sigma_sensor, fix=args.fix)
     if analysis.planned:
         print(f"{args.data} has no sensor reading at all (a plan, as design and plan write it): predicted as "
               "if every sensor reading at its poses will be taken")
@@ -178,7 +178,8 @@ def _write_program(path: str, geometry: Geometry, readings: np.ndarray, poses: n
 def _paper_analysis(geometry: Geometry, args) -> Analysis | str:
     """The analysis of the paper's sequence on this robot, or why there is none."""
     try:
-        return analyze(geometry, paper_sequence(geometry), args.free, args.sigma_encoder, args.sigma_sensor)
+        return analyze(geometry, paper_sequence(geometry), args.free, args.sigma_encoder, args.sigma_sensor,
+                       fix=args.fix)
     except UsageError as error:
         return str(error)
 
@@ -188,7 +189,7 @@ def run_design(args: argparse.Namespace) -> int:
     io.check_outputs([args.output], [args.geometry])
     geometry = io.load_geometry(args.geometry)
     design = design_poses(geometry, args.count, args.free, args.sigma_encoder, args.sigma_sensor,
-                          rng=args.seed, criterion=args.criterion, candidates=args.candidates,
+                          rng=args.seed, fix=args.fix, criterion=args.criterion, candidates=args.candidates,
                           max_condition=args.max_condition, max_joint_angle=args.max_joint_angle)
     _write_program(args.output, geometry, design.readings, design.poses,
                    [str(k) for k in range(1, args.count + 1)])

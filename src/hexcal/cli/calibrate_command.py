@@ -111,7 +111,8 @@ def _print_result(result, args) -> None:
     units = result.geometry.units
     state = "converged" if result.converged else "NOT converged"
     print(f"{state}: {result.message}")
-    print(f"method {result.method}, free {','.join(result.free)}: {summary['parameters']} parameters, "
+    fixed = f" less {','.join(result.fixed)}" if result.fixed else ""
+    print(f"method {result.method}, free {','.join(result.free)}{fixed}: {summary['parameters']} parameters, "
           f"{result.rank} identifiable, {len(result.poses)} poses, {result.seconds:.3f} s")
     print(f"residuals: rms {summary['rms_residual']:.4g} {units}, max {summary['max_residual']:.4g} {units}")
     print(f"frame: {result.frame}")
@@ -171,7 +172,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
         raise UsageError("the output files must all be different")
     start = io.load_geometry(args.geometry)
     sessions = [io.load_measurements(path, start) for path in args.data]
-    result = calibrate(start, sessions, free=args.free, method=args.method,
+    result = calibrate(start, sessions, free=args.free, fix=args.fix, method=args.method,
                        sigma_encoder=args.sigma_encoder, sigma_sensor=args.sigma_sensor,
                        sigma_tracker=args.sigma_tracker, per_session=args.per_session, loss=args.loss,
                        f_scale=args.f_scale, frame=args.frame, frame_joints=args.frame_joints,
@@ -180,7 +181,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
     if _progress_printer(args.quiet):
         print(file=sys.stderr)
     if result.converged or args.write_unconverged:
-        header = (f"Calibrated by hexcal ({result.method}, free {','.join(result.free)}) from {args.geometry} "
+        fixed = f", fixed {','.join(result.fixed)}" if result.fixed else ""
+        header = (f"Calibrated by hexcal ({result.method}, free {','.join(result.free)}{fixed}) from {args.geometry} "
                   f"and {', '.join(args.data)}; frame: {result.frame}")
         io.save_geometry(result.geometry, args.output, header=header)
     if args.summary:

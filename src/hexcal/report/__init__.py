@@ -55,7 +55,7 @@ def calibration_figures(result: CalibrationResult) -> dict[str, bytes]:
     title = f"{result.method}, free {','.join(result.free)}"
     # a result whose frames were free is in the convention's frames: drawn there it would not
     # overlay the start
-    shown, aligned = align_free_frames(result.geometry, result.start, result.free)
+    shown, aligned = align_free_frames(result.geometry, result.start, result.free_groups)
     if aligned:
         geometries = {"start": result.start, "calibrated (frames aligned for display)": shown}
     else:
@@ -76,7 +76,8 @@ def calibration_page(result: CalibrationResult) -> str:
     figures = calibration_figures(result)
     state = ("good", "converged") if result.converged else ("bad", "NOT converged")
     overview = [["status", result.status], ["message", result.message], ["method", result.method],
-                ["free groups", ", ".join(result.free)], ["parameters", summary["parameters"]],
+                ["free", ", ".join(result.free)], ["fixed", ", ".join(result.fixed) or "none"],
+                ["parameters", summary["parameters"]],
                 ["identifiable (rank)", result.rank], ["poses", len(result.poses)],
                 ["iterations", result.iterations], ["seconds", result.seconds],
                 [f"rms residual ({units})", summary["rms_residual"]],
