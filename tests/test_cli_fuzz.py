@@ -50,6 +50,8 @@ NUMBERS = ["0", "1", "2", "3", "7", "30", "-1", "-0.5", "0.001", "1e-3", "-1e-3"
            "nan", "-nan", "inf", "-inf", "2.5", "1,2,3", "1,1,2", "3,2,1", "4,5,6", "0,1,2", "12", "60"]
 #: Destinations of the options that name files to write.
 OUTPUT_DESTS = {"output", "summary", "report", "residuals", "json"}
+#: Destinations of the options that name files to read.
+INPUT_DESTS = {"input", "poses"}
 #: Values that most typed options accept.
 PLAUSIBLE = ["1", "2", "3", "0.001", "0.01", "10", "30"]
 WORDS = ["base", "platform", "offsets", "sensors", "targets", "scale", "base,platform",
@@ -95,12 +97,17 @@ def _restore(root: Path, pristine: dict[str, bytes]) -> None:
 
 
 def _writable(argv, command: str) -> set[str]:
-    """Paths the call may write: named after an output option and nowhere else (not an input too)."""
-    flags = {flag for action in _subparser(command)._actions if action.dest in OUTPUT_DESTS
-             for flag in action.option_strings}
-    named = {k + 1 for k, token in enumerate(argv[:-1]) if token in flags}
+    """Paths the call may write: named after an output option and nowhere else (not an input too).
+
+    A token that is the value of an option that names no file (``--free start.json``) is no input.
+    """
+    actions = {flag: action for action in _subparser(command)._actions for flag in action.option_strings}
+    value_of = {k + 1: actions[token].dest for k, token in enumerate(argv[:-1])
+                if token in actions and actions[token].nargs != 0}
+    named = {k for k, dest in value_of.items() if dest in OUTPUT_DESTS}
     outputs = {argv[k] for k in named}
-    elsewhere = {token for k, token in enumerate(argv) if k not in named}
+    elsewhere = {token for k, token in enumerate(argv)
+                 if k not in named and value_of.get(k) in (None, *INPUT_DESTS)}
     return {Path(path).name for path in outputs - elsewhere}
 
 
