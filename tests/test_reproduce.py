@@ -3,6 +3,7 @@
 import json
 import logging
 import math
+import re
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
@@ -28,7 +29,8 @@ from hexcal.simulation import paper_sequence, simulate
 CALIBRATION_KEYS = {"parameters", "method", "iterations", "seconds", "mean_correction_mm", "mean_relative_percent",
                     "max_relative_percent", "converged", "free"}
 FILES = ("summary.json", "tables.csv", "tables.md", "studies.csv", "report.html", "fig7_convergence.png",
-         "fig8_poses.png", "geometry_plan.png", "geometry_3d.png", "residuals.png")
+         "fig8_poses.png", "geometry_plan.png", "joint_errors.png", "geometry_3d.png", "residuals.png",
+         "residuals_by_pose.png")
 
 
 #: Random multistart starts of the tests' reproduction (far starts are most of its time).
@@ -207,6 +209,25 @@ def test_quick_run_ml_multistart_converges_from_every_start(quick_run):
     _, summary = quick_run
     multistart = summary["multistart_by_method"]["ml"]
     assert multistart["converged"] == multistart["starts"]
+
+
+def test_the_report_counts_starts_by_where_they_ended_and_why_they_stopped(quick_run):
+    """Reaching the truth and the solver's own convergence test are different things: the report says
+    how many starts had one without the other, counted here from studies.csv."""
+    directory, _ = quick_run
+    text = (directory / "report.html").read_text()
+    assert "truth, stopped by the budget" in text and "Solver converged: the solver stopped on its own" in text
+    lines = (directory / "studies.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    rows = [dict(zip(header, line.split(","), strict=False)) for line in lines[1:]]
+    for method in ("ml", "paper"):
+        mine = [r for r in rows if r["study"] == "multistart" and r["method"] == method]
+        expected = [len(mine), sum(r["at_truth"] == "True" for r in mine), sum(r["converged"] == "True" for r in mine),
+                    sum(r["at_truth"] == "True" and r["converged"] == "False" for r in mine),
+                    sum(r["at_truth"] == "False" and r["converged"] == "True" for r in mine)]
+        row = re.search(rf'<tr><td class="text">{method}</td>((?:<td>\d+</td>){{5}})', text)
+        assert row, method
+        assert [int(v) for v in re.findall(r"\d+", row.group(1))] == expected
 
 
 def test_reproduce_rejects_bad_arguments(tmp_path, capsys):

@@ -192,7 +192,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
     if args.report:
         from ..report import calibration_report
 
-        calibration_report(result, args.report)
+        calibration_report(result, args.report, inputs=[args.geometry, *args.data])
     if not args.quiet:
         _print_result(result, args)
         if not result.converged and not args.write_unconverged:

@@ -7,21 +7,30 @@ The figures need matplotlib (the ``plot`` extra), imported only when a report is
 
 from __future__ import annotations
 
+import datetime
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from .. import io
+from .. import __version__, io
 from ..calibration import CalibrationResult
 from ..calibration.frames import align_free_frames, align_rigid
-from ..geometry import pack
+from ..geometry import LIMBS, Geometry, pack
 from . import plots
-from .html import image, page, paragraph, section, table
+from .html import Number, decimals_for, image, page, paragraph, section, table
 
-__all__ = ["calibration_figures", "calibration_page", "calibration_report", "reproduction_figures", "reproduction_page",
-           "reproduction_report"]
+__all__ = ["calibration_figures", "calibration_header", "calibration_page", "calibration_report", "point_changes",
+           "reproduction_figures", "reproduction_page", "reproduction_report", "residual_panels"]
 
 _ANGULAR = ("alpha", "beta", "gamma")
+
+#: How residuals and noise are shown: lengths in µm, tracker orientations (radians inside) in mdeg.
+_LENGTH_UNIT, _ANGLE_UNIT = "µm", "mdeg"
+
+#: Summary keys of estimated noise, rendered beside the σ used when a summary has them.
+_ESTIMATE_KEYS = {"estimated_sigmas": "estimated σ", "estimated_sigmas_std": "± (std of the estimate)",
+                  "replicate_sigmas": "from repeated poses"}
 
 
 def _file_value(name: str, value: float) -> float:
@@ -29,7 +38,18 @@ def _file_value(name: str, value: float) -> float:
     return float(np.degrees(value)) if name.rsplit(".", 1)[-1] in _ANGULAR else float(value)
 
 
+def _parameter_unit(name: str, units: str) -> str:
+    last = name.rsplit(".", 1)[-1]
+    return "deg" if last in _ANGULAR else "" if last == "scale" else units
+
+
+def _fixed(value: float, decimals: int | None) -> Number:
+    """``value`` to ``decimals`` (None: 10 significant digits, a file's value in full)."""
+    return Number(f"{value:.10g}" if decimals is None else f"{value:.{decimals}f}")
+
+
 def _parameter_rows(result: CalibrationResult) -> list[list]:
+    """One row per free parameter: the calibrated value to its σ's second significant digit."""
     layout = result.start.layout
     start, calibrated = pack(result.start), pack(result.geometry)
     std = result.std_by_name()
@@ -38,7 +58,10 @@ def _parameter_rows(result: CalibrationResult) -> list[list]:
     for name in result.parameter_names:
         k = layout.index(name)
         before, after = _file_value(name, start[k]), _file_value(name, calibrated[k])
-        rows.append([name, before, after, after - before, "held by the frame" if name in held else std[name]])
+        decimals = None if name in held else decimals_for(std[name])
+        sigma = "held by the frame" if name in held else _fixed(std[name], decimals)
+        rows.append([name, _parameter_unit(name, result.geometry.units), _fixed(before, None),
+                     _fixed(after, decimals), sigma, _fixed(after - before, decimals)])
     return rows
 
 
@@ -50,55 +73,206 @@ def _directions(directions: list) -> str:
     return table(["direction", "dominant parameters"], rows)
 
 
+def _display(kind: str, geometry: Geometry) -> tuple[float, str]:
+    """Factor and unit that show a reading of ``kind`` (file units, radians for orientations)."""
+    if kind == "tracker-orientation":
+        return float(np.degrees(1.0)) * 1000.0, _ANGLE_UNIT
+    return 1000.0 * geometry.millimetres_per_unit, _LENGTH_UNIT
+
+
+def residual_panels(title: str, result: CalibrationResult) -> list[plots.ResidualPanel]:
+    """The residuals of ``result`` in display units: one panel of lengths, one of orientations if any."""
+    panels = []
+    for unit in (_LENGTH_UNIT, _ANGLE_UNIT):
+        columns = [k for k, kind in enumerate(result.row_kinds) if _display(kind, result.geometry)[1] == unit]
+        if not columns:
+            continue
+        factors = np.array([_display(result.row_kinds[k], result.geometry)[0] for k in columns])
+        name = title if unit == _LENGTH_UNIT else f"{title}, orientations"
+        panels.append(plots.ResidualPanel(name, [result.row_names[k] for k in columns],
+                                          result.residuals[:, columns] * factors, result.sigmas[columns] * factors,
+                                          unit))
+    return panels
+
+
+def _instrument(name: str, kind: str) -> str:
+    """The instrument group of an equation, as the summary's noise keys name it."""
+    if kind == "encoder":
+        return "encoder"
+    if kind.startswith("tracker"):
+        return name.split(".")[0]
+    return "sensor"
+
+
+def _sigma_text(value: float, kind: str, geometry: Geometry, degrees: bool) -> str:
+    """A σ of ``kind`` in display units; orientations given in degrees when ``degrees``, else radians."""
+    factor, unit = _display(kind, geometry)
+    if kind == "tracker-orientation" and degrees:
+        factor = 1000.0
+    return f"{value * factor:.3g} {unit}"
+
+
+def _estimate_text(value, kinds: Sequence[str], geometry: Geometry) -> str:
+    """A summary's noise estimate of one instrument group: a length, or ``[position, degrees]``."""
+    values = list(value) if isinstance(value, list | tuple) else [value]
+    if not all(v is None or isinstance(v, int | float) for v in values):
+        return str(value)
+    return ", ".join("n/a" if v is None else _sigma_text(float(v), kind, geometry, degrees=True)
+                     for v, kind in zip(values, kinds, strict=False))
+
+
+def _noise_rows(result: CalibrationResult, summary: dict) -> tuple[list[str], list[list]]:
+    """The σ used per instrument group, with the estimated σ where the summary has them."""
+    groups: dict[str, dict[str, set[float]]] = {}
+    for name, kind, sigma in zip(result.row_names, result.row_kinds, result.sigmas, strict=True):
+        groups.setdefault(_instrument(name, kind), {}).setdefault(kind, set()).add(float(sigma))
+    estimates = [key for key in _ESTIMATE_KEYS if isinstance(summary.get(key), dict)]
+    rows = []
+    for group, by_kind in groups.items():
+        used = [" to ".join(dict.fromkeys(_sigma_text(s, kind, result.geometry, degrees=False)
+                                          for s in (min(sigmas), max(sigmas))))
+                for kind, sigmas in by_kind.items()]
+        row = [group, ", ".join(used)]
+        row += [_estimate_text(summary[key][group], list(by_kind), result.geometry) if group in summary[key] else ""
+                for key in estimates]
+        rows.append(row)
+    return ["instrument", "σ used", *(_ESTIMATE_KEYS[key] for key in estimates)], rows
+
+
+def _overview(result: CalibrationResult, summary: dict, inputs: Sequence[str], created: str) -> list[list]:
+    factor = _display("encoder", result.geometry)[0]
+    rows = [["status", result.status], ["message", result.message], ["method", result.method],
+            ["free", ", ".join(result.free)], ["fixed", ", ".join(result.fixed) or "none"],
+            ["parameters (identifiable)", f"{summary['parameters']} ({result.rank})"],
+            ["poses", len(result.poses)], ["iterations", result.iterations], ["seconds", f"{result.seconds:.3g}"],
+            ["χ²/dof (about 1 when the σ used are right)", f"{result.chi2_per_dof:.4g}"],
+            [f"rms residual, lengths ({_LENGTH_UNIT})", f"{summary['rms_residual'] * factor:.3g}"],
+            [f"max residual, lengths ({_LENGTH_UNIT})", f"{summary['max_residual'] * factor:.3g}"],
+            ["frame", result.frame], ["outliers flagged", len(result.outliers)],
+            ["inputs", ", ".join(inputs) if inputs else "not given (made from Python)"],
+            ["hexcal", __version__], ["made", created]]
+    return [[name, str(value)] for name, value in rows]  # a list of facts: left-aligned
+
+
+def _residual_rows(panels: Sequence[plots.ResidualPanel]) -> list[list]:
+    rows = []
+    for panel in panels:
+        for name, column, sigma in zip(panel.names, panel.values.T, panel.sigmas, strict=True):
+            column = column[~np.isnan(column)]
+            if column.size:
+                rows.append([name, panel.unit, Number(f"{np.sqrt(np.mean(column**2)):.3g}"),
+                             Number(f"{np.max(np.abs(column)):.3g}"), Number(f"{sigma:.3g}"), column.size])
+    return rows
+
+
+def _points(geometry: Geometry) -> list[tuple[str, str, np.ndarray]]:
+    """``(label, parameter stem, point (3,))`` of every joint and distance-sensor end."""
+    points = [(f"F{i + 1}", f"limb{i + 1}.base", geometry.base_joints[i]) for i in range(LIMBS)]
+    points += [(f"M{i + 1}", f"limb{i + 1}.platform", geometry.platform_joints[i]) for i in range(LIMBS)]
+    for j, name in enumerate(geometry.sensor_names):
+        points += [(f"S {name}", f"{name}.platform", geometry.sensor_platform_points[j]),
+                   (f"T {name}", f"{name}.base", geometry.sensor_base_points[j])]
+    return points
+
+
+def point_changes(reference: Geometry, moved: Geometry, std: dict[str, float]):
+    """The free points' change from ``reference`` to ``moved`` beside their σ.
+
+    Parameters
+    ----------
+    reference, moved : Geometry
+        Same layout, same frames.
+    std : {name: float}
+        The free parameters' std (``CalibrationResult.std_by_name``): a point is free when its
+        ``.x`` is there.
+
+    Returns
+    -------
+    names : list of str
+        ``F1`` … ``M6``, ``S bb1``, ``T bb1`` ...
+    changes, sigmas : numpy.ndarray, shape (k,)
+        ``|moved - reference|`` and the root-sum-square of the point's three std, length units.
+    """
+    names, changes, sigmas = [], [], []
+    for (label, stem, before), (_, _, after) in zip(_points(reference), _points(moved), strict=True):
+        if f"{stem}.x" not in std:
+            continue
+        names.append(label)
+        changes.append(float(np.linalg.norm(after - before)))
+        sigmas.append(float(np.sqrt(sum(std.get(f"{stem}.{axis}", 0.0) ** 2 for axis in "xyz"))))
+    return names, np.array(changes), np.array(sigmas)
+
+
 def calibration_figures(result: CalibrationResult) -> dict[str, bytes]:
-    """The PNG figures of one calibration: convergence, plan view, 3D view, residuals per equation."""
+    """The PNG figures of one calibration: convergence, plan view, corrections, 3D view, residuals."""
     title = f"{result.method}, free {','.join(result.free)}"
     # a result whose frames were free is in the convention's frames: drawn there it would not
     # overlay the start
     shown, aligned = align_free_frames(result.geometry, result.start, result.free_groups)
-    if aligned:
-        geometries = {"start": result.start, "calibrated (frames aligned for display)": shown}
-    else:
-        geometries = {"start": result.start, "calibrated": result.geometry}
-    scale = 1000.0 * result.geometry.millimetres_per_unit
+    label = "calibrated (frames aligned for display)" if aligned else "calibrated"
+    names, changes, sigmas = point_changes(result.start, shown, result.std_by_name())
+    residuals = residual_panels(title, result)
     return {
         "convergence": plots.convergence_figure([(title, {result.method: result.history})]),
-        "plan": plots.plan_figure([("Plan view (XY)", geometries)]),
-        "3d": plots.geometry_3d_figure(geometries),
-        "residuals": plots.residuals_figure([(title, result.row_names, result.residuals, scale)]),
+        "plan": plots.plan_figure([plots.PlanView(title, ("start", result.start), (label, shown))]),
+        "corrections": plots.corrections_figure(
+            [(f"{title}: change of each free point from the start", names, changes, sigmas,
+              f"|calibrated − start| ({result.geometry.units})")]),
+        "3d": plots.geometry_3d_figure({"start": result.start, label: shown}),
+        "residuals": plots.residuals_figure(residuals),
+        **{f"residuals by pose {k}": plots.residuals_by_pose_figure(panel) for k, panel in enumerate(residuals)},
     }
 
 
-def calibration_page(result: CalibrationResult) -> str:
-    """The HTML page of one calibration (see :func:`calibration_report`)."""
+def _now() -> str:
+    return datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
+
+
+def calibration_header(result: CalibrationResult, inputs: Sequence[str] = (), created: str | None = None) -> str:
+    """The first section of a calibration's page: status, χ²/dof, residuals, the σ used (and
+    estimated, when the summary has them), the input files, hexcal's version, the date (``created``,
+    default now)."""
     summary = result.summary()
+    state = ("good", "converged") if result.converged else ("bad", "NOT converged")
+    noise_headers, noise_rows = _noise_rows(result, summary)
+    return section("Result", paragraph(state[1], state[0]),
+                   table(["quantity", "value"], _overview(result, summary, inputs, created or _now())),
+                   table(noise_headers, noise_rows))
+
+
+def calibration_page(result: CalibrationResult, inputs: Sequence[str] = (), created: str | None = None) -> str:
+    """The HTML page of one calibration (see :func:`calibration_report`)."""
     units = result.geometry.units
     figures = calibration_figures(result)
-    state = ("good", "converged") if result.converged else ("bad", "NOT converged")
-    overview = [["status", result.status], ["message", result.message], ["method", result.method],
-                ["free", ", ".join(result.free)], ["fixed", ", ".join(result.fixed) or "none"],
-                ["parameters", summary["parameters"]],
-                ["identifiable (rank)", result.rank], ["poses", len(result.poses)],
-                ["iterations", result.iterations], ["seconds", result.seconds],
-                [f"rms residual ({units})", summary["rms_residual"]],
-                [f"max residual ({units})", summary["max_residual"]], ["frame", result.frame],
-                ["outliers flagged", len(result.outliers)]]
-    statistics = [[name, s["rms"], s["max"], s["count"]] for name, s in result.residual_statistics().items()]
-    outliers = [[o["pose"], o["sensor"], o["residual"], o["normalized"]] for o in result.outliers[:100]]
+    residuals = residual_panels("", result)
+    outliers = [[o["pose"], o["sensor"], Number(f"{o['residual'] * _display('sensor', result.geometry)[0]:.3g}"),
+                 o["normalized"]] for o in result.outliers[:100]]
+    by_pose = [image(png, "Residual (predicted minus measured) against pose, per equation; the grey band is ±2σ "
+                          "of the σ used: noise fills it evenly, a model error shows as a trend or steps")
+               for name, png in figures.items() if name.startswith("residuals by pose")]
     sections = [
-        section("Result", paragraph(state[1], state[0]), table(["quantity", "value"], overview)),
+        calibration_header(result, inputs, created),
         section("Convergence", image(figures["convergence"], "Cost against iteration (log scale)")),
         section("Geometry before and after",
-                image(figures["plan"], "Plan view: base joints F, platform joints M (zero pose), targets T; "
-                                       "start and calibrated"),
+                image(figures["plan"], "Plan view at the zero pose, start and calibrated: each point's in-plane "
+                                       "correction is an arrow from the start, magnified by the factor in the "
+                                       "panel's title (the vertical part is in the bars below)"),
+                image(figures["corrections"], "Length of each free point's 3D correction (log scale) beside its σ: "
+                                              "a correction well above σ is what the data moved"),
                 image(figures["3d"], "3D view at the zero pose, start and calibrated")),
-        section("Residuals per sensor",
-                image(figures["residuals"], "Residual (predicted minus measured) per encoder and sensor"),
-                table(["equation", f"rms ({units})", f"max |residual| ({units})", "readings"], statistics)),
+        section("Residuals",
+                paragraph(f"Residuals are predicted minus measured readings, in {_LENGTH_UNIT} for lengths and "
+                          f"{_ANGLE_UNIT} for tracker orientations (the summary JSON and the residuals CSV keep "
+                          f"the geometry's unit, {units}, and radians).", "note"),
+                image(figures["residuals"], "Residuals per encoder and sensor"),
+                table(["equation", "unit", "rms", "max |residual|", "σ used", "readings"],
+                      _residual_rows(residuals)),
+                *by_pose),
         section("Parameters and standard deviations",
                 paragraph(f"Lengths in {units}, angles in degrees; σ from the errors-in-variables covariance "
-                          "at the stated noise."),
-                table(["parameter", "start", "calibrated", "change", "σ"], _parameter_rows(result))),
+                          "at the σ used; calibrated values and changes are rounded to the second significant "
+                          "digit of their σ.", "note"),
+                table(["parameter", "unit", "start", "calibrated", "σ", "change"], _parameter_rows(result))),
         section("What the data cannot see",
                 paragraph(f"Frame: {result.frame}. Directions of the free set the data cannot see "
                           f"({len(result.unidentifiable)}):"),
@@ -107,18 +281,27 @@ def calibration_page(result: CalibrationResult) -> str:
                 _directions(result.undetermined)),
     ]
     if outliers:
-        sections.append(section("Outliers", table(["pose", "sensor", f"residual ({units})", "normalized"],
+        sections.append(section("Outliers", table(["pose", "sensor", f"residual ({_LENGTH_UNIT})", "normalized"],
                                                   outliers)))
     return page(f"hexcal calibration: {result.start.name or 'hexapod'}", sections,
                 subtitle=f"{result.method} method, free {','.join(result.free)}, {len(result.poses)} poses")
 
 
-def calibration_report(result: CalibrationResult, path) -> None:
+def calibration_report(result: CalibrationResult, path, inputs: Sequence[str] = ()) -> None:
     """Write the HTML report of one calibration to ``path`` (atomically).
 
-    The page holds the status, the convergence plot, the geometry before and after (plan and 3D
-    views), the residuals per encoder and sensor, every free parameter with its change and σ, the
-    frame convention and the directions the data cannot see.
+    The page holds the status with χ²/dof, the σ used (and estimated, when the summary has them),
+    the input files, hexcal's version and the date; the convergence plot; the geometry before and
+    after (plan view with magnified correction arrows, each point's correction beside its σ, 3D
+    view); the residuals per equation and against pose; every free parameter with its σ, rounded to
+    it; the frame convention and the directions the data cannot see.
+
+    Parameters
+    ----------
+    result : CalibrationResult
+    path : str or os.PathLike
+    inputs : sequence of str
+        The files the calibration read (geometry, data), named in the header.
 
     Examples
     --------
@@ -128,11 +311,11 @@ def calibration_report(result: CalibrationResult, path) -> None:
     >>> truth = example_geometry()
     >>> result = calibrate(example_geometry("start"), simulate(truth, paper_sequence(truth)), free="base")
     >>> target = pathlib.Path(tempfile.mkdtemp()) / "report.html"
-    >>> calibration_report(result, target)
+    >>> calibration_report(result, target, inputs=["start.toml", "data.csv"])
     >>> "data:image/png;base64," in target.read_text()
     True
     """
-    io.write_text_atomic(path, calibration_page(result))
+    io.write_text_atomic(path, calibration_page(result, inputs))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -151,9 +334,11 @@ def reproduction_figures(reproduction) -> dict[str, bytes]:
     """The PNG figures of a reproduction, by file name.
 
     ``fig7_convergence.png`` (cost per iteration of each calibration, both methods), ``fig8_poses.png``
-    (joint error against the number of poses), ``geometry_plan.png`` (truth, start and calibrated, one
-    panel per calibration of the first method), ``geometry_3d.png`` (the 36-parameter calibration)
-    and ``residuals.png`` (per encoder and sensor, 36 parameters, each method).
+    (joint error against the number of poses), ``geometry_plan.png`` (truth, start and calibrated, a
+    row per calibration of the first method, the errors as magnified arrows), ``joint_errors.png``
+    (each calibrated point's error beside its σ), ``geometry_3d.png`` (the 36-parameter calibration),
+    ``residuals.png`` (per encoder and sensor, 36 parameters, each method) and
+    ``residuals_by_pose.png`` (36 parameters, the first method).
     """
     sets = _by_set(reproduction)
     first = reproduction.settings.methods[0]
@@ -165,40 +350,59 @@ def reproduction_figures(reproduction) -> dict[str, bytes]:
 
     convergence = [(f"{n} parameters", {m: r["result"].history for m, r in records.items()})
                    for n, records in sets.items()]
-    plan = [(f"{n} parameters ({first})",
-             {"truth": truth, "start": reproduction.start, "calibrated": calibrated(records[first])})
+    plan = [plots.PlanView(f"{n} parameters ({first})", ("truth", truth), ("calibrated", calibrated(records[first])),
+                           arrows="error", context={"start (Table 2)": reproduction.start})
             for n, records in sets.items()]
+    errors = [(f"{n} parameters ({first}): error of each calibrated point",
+               *point_changes(truth, calibrated(records[first]), records[first]["result"].std_by_name()),
+               f"|calibrated − truth| ({truth.units})") for n, records in sets.items()]
     middle = sets[36] if 36 in sets else next(iter(sets.values()))
-    scale = 1000.0 * truth.millimetres_per_unit
-    residuals = [(f"{m}, 36 parameters", r["result"].row_names, r["result"].residuals, scale)
-                 for m, r in middle.items()]
+    residuals = [panel for m, r in middle.items() for panel in residual_panels(f"{m}, 36 parameters", r["result"])]
     poses = reproduction.summary()["poses_study_by_method"]
     return {
         "fig7_convergence.png": plots.convergence_figure(convergence),
         "fig8_poses.png": plots.poses_figure(poses),
         "geometry_plan.png": plots.plan_figure(plan),
+        "joint_errors.png": plots.corrections_figure(errors, bars="error"),
         "geometry_3d.png": plots.geometry_3d_figure({"truth": truth, "start": reproduction.start,
                                                      "calibrated": calibrated(middle[first])}),
         "residuals.png": plots.residuals_figure(residuals),
+        "residuals_by_pose.png": plots.residuals_by_pose_figure(
+            residual_panels(f"{first}, 36 parameters", middle[first]["result"])[0]),
     }
+
+
+def _multistart_rows(reproduction) -> list[list]:
+    """Per method: how many starts reached the truth, how many the solver called converged, and both."""
+    rows = []
+    for method, summary in reproduction.summary()["multistart_by_method"].items():
+        records = [r for r in reproduction.multistart if r["method"] == method]
+        budget = sum(r["at_truth"] and not r["converged"] for r in records)
+        elsewhere = sum(r["converged"] and not r["at_truth"] for r in records)
+        rows.append([method, summary["starts"], summary["converged"], summary["solver_converged"], budget, elsewhere,
+                     summary["coincident_joints_converged"], summary["max_iterations"],
+                     Number(f"{summary['median_seconds']:.3g}")])
+    return rows
 
 
 def reproduction_page(reproduction, figures: dict[str, bytes]) -> str:
     """The HTML page of a reproduction (see :func:`reproduction_report`)."""
-    from ..reproduce import LABELS, TABLE_HEADERS, results_table
+    from ..reproduce import LABELS, TABLE_HEADERS, TRUTH_SIGMAS, results_table
 
     summary = reproduction.summary()
     settings = summary["settings"]
     count = len(reproduction.calibrations) + len(reproduction.multistart) + len(reproduction.poses)
     rows = [[row[h] for h in TABLE_HEADERS] for row in results_table(reproduction)]
-    multistart = list(summary["multistart_by_method"].values())
     poses = [[m, r["poses"], r["subsets"], r["converged"], r["mean_error_mm"], r["max_error_mm"],
               r["worst_max_error_mm"]] for m, rows_ in summary["poses_study_by_method"].items() for r in rows_]
     setup = (f"Truth: the paper's Table 1 (Free-Hex); start: its Table 2; {settings['sequence_poses']} poses of "
              f"the paper's sequence; simulated noise σ {1000 * settings['noise_sensor']:g} µm on the ball-bars and "
              f"{1000 * settings['noise_encoder']:g} µm on the encoders; seed {settings['seed']}"
              f"{' (quick run)' if settings['quick'] else ''}. {count} calibrations in {summary['seconds']:.1f} s "
-             f"on {summary['executor']}.")
+             f"on {summary['executor']}; hexcal {__version__}, {_now()}.")
+    tolerance = f"{reproduction.truth_tolerance:.3g} mm"
+    if settings["truth_tolerance"] is None:
+        tolerance += f" ({TRUTH_SIGMAS:g} times the largest σ of the Table-2 calibration)"
     sections = [
         section("Tables 3-5",
                 paragraph("Corrections are |calibrated − reference| per calibrated point (mean, in mm) and the "
@@ -212,22 +416,35 @@ def reproduction_page(reproduction, figures: dict[str, bytes]) -> str:
         section("Multistart",
                 paragraph(f"{settings['starts']} starts with base and platform joints displaced up to "
                           f"{settings['displacement']:g} mm from the truth, plus one start with two base joints at "
-                          f"one point; converged = every joint within {reproduction.truth_tolerance:.3g} mm of the "
-                          "truth at the end."),
-                table(["method", "starts", "converged to the truth", "solver converged", "coincident joints ok",
-                       "max iterations (converged)", "median seconds"],
-                      [[m["method"], m["starts"], m["converged"], m["solver_converged"],
-                        m["coincident_joints_converged"], m["max_iterations"], m["median_seconds"]]
-                       for m in multistart])),
+                          f"one point, each run for at most {settings['multistart_iterations']} iterations."),
+                paragraph(f"Reached the truth: every joint ends within {tolerance} of the truth. Solver "
+                          "converged: the solver stopped on its own convergence test "
+                          "(its step fell below the tolerance), not on the iteration budget or a failure. The two "
+                          "differ: a start can reach the truth while still taking small steps when the budget "
+                          "ends (counted in 'truth, stopped by the budget'), and a solver can converge in a wrong "
+                          "minimum ('converged elsewhere'). Max iterations: the most any start that reached the "
+                          "truth took.", "note"),
+                table(["method", "starts", "reached the truth", "solver converged", "truth, stopped by the budget",
+                       "converged elsewhere", "coincident joints reached the truth", "max iterations",
+                       "median seconds"], _multistart_rows(reproduction))),
         section("Fig. 8: number of poses",
                 image(figures["fig8_poses.png"], "Mean and maximum joint error against the number of poses"),
                 table(["method", "poses", "subsets", "converged", "mean error (mm)", "max error (mm)",
                        "worst subset's max (mm)"], poses)),
         section("Geometry before and after",
-                image(figures["geometry_plan.png"], "Plan view (XY): truth, start (Table 2) and calibrated"),
+                image(figures["geometry_plan.png"],
+                      "Plan view at the zero pose: truth, start (Table 2, faint) and calibrated; each point's "
+                      "in-plane error (calibrated − truth) is an arrow from the truth, magnified by the factor in "
+                      "the panel's title"),
+                image(figures["joint_errors.png"], "Error of each calibrated point (3D length, log scale) beside its "
+                                                   "σ: errors of about σ are what the noise allows"),
                 image(figures["geometry_3d.png"], "3D view at the zero pose, 36 parameters")),
-        section("Residuals per sensor", image(figures["residuals.png"],
-                                              "Residuals per encoder and ball-bar, 36 parameters")),
+        section("Residuals",
+                paragraph(f"Predicted minus measured readings, in {_LENGTH_UNIT}.", "note"),
+                image(figures["residuals.png"], "Residuals per encoder and ball-bar, 36 parameters"),
+                image(figures["residuals_by_pose.png"],
+                      "Residual against pose, 36 parameters: the paper's sequence moves one motor at a time, so "
+                      "a model error would show as a pattern repeating in each motor's sweep")),
     ]
     return page("hexcal: the paper's Section 5 reproduced", sections, subtitle=setup)
 
