@@ -36,7 +36,7 @@ def reference_geometry():
 
 
 def full_geometry_dict() -> dict:
-    """The Free-Hex reference with every optional field set: strokes, sigmas, scale, trackers."""
+    """The Free-Hex reference with every optional field set: strokes, sigmas, scale, trackers, tolerances."""
     data = geometry_to_dict(reference_geometry())
     data["limb"][2]["stroke"] = [-5.25, 61.0]
     del data["limb"][4]["stroke"]
@@ -49,6 +49,7 @@ def full_geometry_dict() -> dict:
         {"name": "lt", "kind": "point", "frame": [1000.0, 0.0, 0.0, 0.0, 0.0, 12.345],
          "point": [0.0, 0.1, 250.0], "sigma": 0.02},
     ]
+    data["tolerance"] = {"base": 0.5, "limb1.base.z": 0.1, "tracker-frames": [2.0, 0.1], "mocap.frame.gamma": 0.05}
     return data
 
 
@@ -64,6 +65,7 @@ def assert_same_geometry(first, second):
     assert np.array_equal(first.sensor_sigmas, second.sensor_sigmas, equal_nan=True)
     assert (first.units, first.name, first.sensor_names, first.encoder_sigma) == \
         (second.units, second.name, second.sensor_names, second.encoder_sigma)
+    assert first.tolerances == second.tolerances
     assert len(first.trackers) == len(second.trackers)
     for a, b in zip(first.trackers, second.trackers, strict=True):
         assert (a.name, a.kind, a.sigma) == (b.name, b.kind, b.sigma)
@@ -175,7 +177,15 @@ BAD_GEOMETRIES = [
     (_set(("units",), "cm"), "units: expected one of mm, m, um, got 'cm'"),
     (_set(("units",), 1), "key 'units': expected a string, got 1"),
     (_set(("name",), ["x"]), "key 'name': expected a string"),
-    (_set(("foo",), 1), "unknown key 'foo' (expected units, name, limb, sensor, encoder, tracker)"),
+    (_set(("foo",), 1), "unknown key 'foo' (expected units, name, limb, sensor, encoder, tracker, tolerance)"),
+    (_set(("tolerance",), 3), "[tolerance]: expected a table, got 3"),
+    (_set(("tolerance", "limb1.base.zz"), 0.1),
+     "[tolerance]: unknown parameter group 'limb1.base.zz' (nor a parameter of this geometry); did you mean "
+     "'limb1.base.z'?"),
+    (_set(("tolerance", "base"), -0.5), "[tolerance]: tolerance.base: expected a positive number"),
+    (_set(("tolerance", "base"), "0.5"), "[tolerance]: key 'base': expected a number, got '0.5'"),
+    (_set(("tolerance", "tracker-frames"), 0.5),
+     "tolerance.tracker-frames: the group has lengths and angles: give [length, degrees]"),
     (_set(("limb", 0, "offset"), True), "[[limb]] 1: key 'offset': expected a number, got true"),
     (_set(("limb", 0, "offset"), "180"), "[[limb]] 1: key 'offset': expected a number, got '180'"),
     (_set(("limb", 1, "base"), [1.0, 2.0]),

@@ -37,7 +37,8 @@ combinations.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -50,7 +51,8 @@ from .calibration.frames import (
     free_frames,
 )
 from .calibration.model import RowLayout, column_map, evaluate, row_sigmas
-from .calibration.result import convention_information, information_spectrum, std_by_name
+from .calibration.priors import prior_for
+from .calibration.result import convention_information, information_spectrum, prior_summary, std_by_name
 from .calibration.uncertainty import Spectrum, describe_direction
 from .diagnostics import where
 from .errors import DataError, UsageError
@@ -117,6 +119,10 @@ class Analysis:
     failed_poses : tuple of str
         Labels of the data's rows left out because forward kinematics failed (when the poses came
         from a Measurements).
+    priors : dict
+        Per free parameter with a prior: ``{"tolerance", "std", "share"}``, as in a calibration's
+        summary (:func:`hexcal.calibration.result.prior_summary`); ``covariance`` is then the
+        posterior one, ``identifiable`` and ``unidentifiable`` still the data's alone.
     """
 
     parameters: tuple[str, ...]
@@ -135,6 +141,7 @@ class Analysis:
     joints: dict
     planned: bool = False
     failed_poses: tuple[str, ...] = ()
+    priors: dict = field(default_factory=dict)
 
     @property
     def std(self) -> np.ndarray:
@@ -251,6 +258,7 @@ class Analysis:
             "sigmas": dict(self.sigmas),
             "planned": self.planned,
             "failed_poses": list(self.failed_poses),
+            **({"priors": self.priors} if self.priors else {}),
             "verdict": self.verdict(),
         }
 
@@ -455,7 +463,8 @@ def _readings(geometry: Geometry, poses: np.ndarray, data: Measurements | None) 
 
 def analyze(geometry: Geometry, poses, free, sigma_encoder: float | None = None,
             sigma_sensor: float | None = None, data: Measurements | None = None, *, fix=(),
-            frame: str = "paper", frame_joints: tuple[int, int, int] = (1, 2, 3)) -> Analysis:
+            prior: Mapping | None = None, frame: str = "paper",
+            frame_joints: tuple[int, int, int] = (1, 2, 3)) -> Analysis:
     """Identifiability and predicted uncertainty of calibrating ``free`` from readings at ``poses``.
 
     Parameters
@@ -477,6 +486,9 @@ def analyze(geometry: Geometry, poses, free, sigma_encoder: float | None = None,
         all is a plan: predicted with every reading taken (``Analysis.planned``).
     fix : str or sequence of str
         Groups or single parameters of ``free`` held fixed, as for :func:`hexcal.calibrate`.
+    prior : mapping, optional
+        Tolerances beside or over the geometry's ``tolerances``, as for :func:`hexcal.calibrate`: the
+        covariance is then the posterior one (``priors`` says how much each prior decided).
     frame : {"paper", "start"}
         Frame convention for the std, as in :func:`hexcal.calibrate` (``"start"``: frames kept
         where ``geometry`` has them).
@@ -527,7 +539,9 @@ def analyze(geometry: Geometry, poses, free, sigma_encoder: float | None = None,
     rank_spectrum = information_spectrum(evaluation, weights)
     frames = FrameFix(*free_frames(geometry, geometry.layout.complete_groups(free_indices)), convention=frame,
                       joints=joints)
-    fixed = convention_information(geometry, geometry, poses, readings, free_indices, weights, frames)
+    equations = prior_for(geometry, free_indices, prior)
+    fixed = convention_information(geometry, geometry, poses, readings, free_indices, weights, frames,
+                                   prior_precision=None if equations is None else equations.precision)
     names = tuple(geometry.layout.names[k] for k in free_indices)
     kept_names = [n for n in names if n not in fixed.held]
     rows = RowLayout.of(geometry)
@@ -541,4 +555,4 @@ def analyze(geometry: Geometry, poses, free, sigma_encoder: float | None = None,
         sigmas={n: float(s) for n, s in zip(rows.names, sigmas, strict=True)}, row_kinds=rows.kinds,
         units=geometry.units,
         joints=joint_std(names, fixed.covariance, geometry.layout.groups_of(free_indices)), planned=planned,
-        failed_poses=failed_labels)
+        failed_poses=failed_labels, priors=prior_summary(names, equations, fixed.covariance))

@@ -42,10 +42,12 @@ __all__ = [
     "ParameterLayout",
     "Tracker",
     "degeneracy_warnings",
+    "is_angular",
     "pack",
     "parameter_layout",
     "parse_groups",
     "split_items",
+    "tolerance_values",
     "unpack",
 ]
 
@@ -152,6 +154,11 @@ class Geometry:
         Encoder noise in length units, if stated.
     sensor_sigmas : numpy.ndarray, shape (n_r,)
         Distance-sensor noise in length units, NaN where not stated.
+    tolerances : tuple of (str, (float, float))
+        The drawing's tolerances (the geometry file's ``[tolerance]`` table): per group or parameter
+        name, ``(length, angle)``: the tolerance of its lengths (length units; encoder scales
+        unitless) and of its angles (radians). Given as a mapping ``{key: number or (length,
+        angle)}``; empty when the file has none. See :mod:`hexcal.calibration.priors`.
 
     Examples
     --------
@@ -178,6 +185,7 @@ class Geometry:
     name: str = ""
     encoder_sigma: float | None = None
     sensor_sigmas: np.ndarray | None = None
+    tolerances: tuple = ()
 
     def __post_init__(self):
         setter = object.__setattr__
@@ -227,6 +235,11 @@ class Geometry:
             raise GeometryError(f"sensor sigmas: expected {count} positive numbers or NaN, got {sigmas}")
         sigmas.flags.writeable = False
         setter(self, "sensor_sigmas", sigmas)
+        try:
+            tolerances = tolerance_values(self, dict(self.tolerances), "tolerance")
+        except UsageError as error:
+            raise GeometryError(str(error)) from None
+        setter(self, "tolerances", tuple(tolerances.items()))
 
     @property
     def sensor_count(self) -> int:
@@ -369,6 +382,44 @@ class ParameterLayout:
 
     def __len__(self) -> int:
         return len(self.names)
+
+
+def is_angular(name: str) -> bool:
+    """Whether the parameter ``name`` is an angle (a tracker frame's or tool's alpha, beta, gamma)."""
+    return name.rsplit(".", 1)[-1] in _POSE_AXES[3:]
+
+
+def tolerance_values(geometry: Geometry, entries: dict, what: str) -> dict[str, tuple[float, float]]:
+    """Validated tolerances ``{group or parameter name: (length, angle)}`` of ``geometry``'s parameters.
+
+    Each value is a positive number, or ``(length, angle)`` for a key whose parameters are lengths
+    and angles both (a tracker's frame); a single number for such a key is an error. Angles in
+    radians. ``what`` names the source in messages (``"tolerance"``, ``"prior"``).
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry
+    >>> tolerance_values(example_geometry(), {"base": 0.5, "limb1.base.z": 0.1}, "prior")
+    {'base': (0.5, 0.5), 'limb1.base.z': (0.1, 0.1)}
+    """
+    layout = geometry.layout
+    values = {}
+    for key, value in entries.items():
+        if not isinstance(key, str):
+            raise UsageError(f"{what}: keys are groups or parameter names, got {key!r}")
+        layout.parse([key], what)
+        kinds = {is_angular(layout.names[k]) for k in layout.indices([key])}
+        numbers = value if isinstance(value, tuple | list | np.ndarray) else (value,)
+        try:
+            numbers = tuple(float(v) for v in numbers)
+        except (TypeError, ValueError):
+            raise UsageError(f"{what}.{key}: expected a positive number, got {value!r}") from None
+        if len(numbers) not in (1, 2) or not all(np.isfinite(v) and v > 0 for v in numbers):
+            raise UsageError(f"{what}.{key}: expected a positive number or [length, angle], got {value!r}")
+        if len(numbers) == 1 and len(kinds) == 2:
+            raise UsageError(f"{what}.{key}: the group has lengths and angles: give [length, degrees]")
+        values[key] = numbers * 2 if len(numbers) == 1 else numbers
+    return values
 
 
 def split_items(items: str | Iterable[str] | None) -> list[str]:

@@ -11,8 +11,12 @@ numbers), optional ``sigma``: ``[length, degrees]`` for a pose tracker, ``length
 point tracker). Reading is strict: an unknown or missing key, a wrong count, a non-number (TOML
 ``true`` is not a number) is a :class:`~hexcal.errors.GeometryError` naming the file, table and key.
 
+An optional ``[tolerance]`` table gives the drawing's tolerances, per group or parameter name
+(``base = 0.5``, ``"limb1.base.z" = 0.1``; a key whose parameters are lengths and angles, such as
+``tracker-frames``, takes ``[length, degrees]``); see :mod:`hexcal.calibration.priors`.
+
 Lengths are in ``units`` everywhere. Angles (tracker ``frame`` and ``tool`` orientations, the pose
-tracker's orientation sigma) are degrees in files and radians in memory.
+tracker's orientation sigma, angle tolerances) are degrees in files and radians in memory.
 
 Measurement files (CSV)
 -----------------------
@@ -50,7 +54,7 @@ import numpy as np
 import tomli_w
 
 from .errors import DataError, GeometryError, UsageError
-from .geometry import LIMBS, Geometry, Tracker
+from .geometry import LIMBS, Geometry, Tracker, is_angular
 from .measurements import Measurements
 
 __all__ = [
@@ -61,6 +65,7 @@ __all__ = [
     "load_measurements",
     "save_geometry",
     "save_measurements",
+    "tolerances_from_file",
     "write_bytes_atomic",
     "write_json",
     "write_text_atomic",
@@ -68,7 +73,7 @@ __all__ = [
 
 logger = logging.getLogger("hexcal")
 
-_TOP_KEYS = ("units", "name", "limb", "sensor", "encoder", "tracker")
+_TOP_KEYS = ("units", "name", "limb", "sensor", "encoder", "tracker", "tolerance")
 _LIMB_KEYS = ("base", "platform", "offset", "stroke")
 _SENSOR_KEYS = ("name", "platform", "base", "sigma")
 _ENCODER_KEYS = ("scale", "sigma")
@@ -343,11 +348,70 @@ def geometry_from_dict(data: dict, source: str = "") -> Geometry:
     trackers = tuple(_read_tracker(t, f"{prefix}[[tracker]] {i}", source)
                      for i, t in enumerate(_tables(data, "tracker", top), start=1))
     with _prefixed(source):
-        return Geometry(base_joints=base, platform_joints=platform, offsets=offsets,
-                        sensor_names=sensor_names, sensor_platform_points=sensor_points,
-                        sensor_base_points=target_points, encoder_scale=scale, strokes=strokes,
-                        trackers=trackers, units=units, name=name, encoder_sigma=encoder_sigma,
-                        sensor_sigmas=np.array(sensor_sigmas, dtype=float))
+        geometry = Geometry(base_joints=base, platform_joints=platform, offsets=offsets,
+                            sensor_names=sensor_names, sensor_platform_points=sensor_points,
+                            sensor_base_points=target_points, encoder_scale=scale, strokes=strokes,
+                            trackers=trackers, units=units, name=name, encoder_sigma=encoder_sigma,
+                            sensor_sigmas=np.array(sensor_sigmas, dtype=float))
+    if "tolerance" not in data:
+        return geometry
+    return _read_tolerances(geometry, data["tolerance"], f"{prefix}[tolerance]")
+
+
+def _read_tolerances(geometry: Geometry, table, where: str) -> Geometry:
+    """``geometry`` with the ``[tolerance]`` table."""
+    try:
+        return geometry.replace(tolerances=tolerances_from_file(geometry, table, where))
+    except GeometryError as error:
+        raise GeometryError(f"{where}: {error}") from None
+
+
+def tolerances_from_file(geometry: Geometry, table, where: str) -> dict[str, tuple[float, ...]]:
+    """Tolerances as written in files (``{key: number or [length, degrees]}``) with angles in radians.
+
+    A single number for a key whose parameters are all angles is in degrees. ``where`` names the
+    source in the GeometryError of a bad entry (``start.toml: [tolerance]``, ``--prior``).
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry
+    >>> tolerances_from_file(example_geometry(), {"base": 0.5}, "--prior")
+    {'base': (0.5,)}
+    """
+    if not isinstance(table, dict):
+        raise GeometryError(f"{where}: expected a table, got {_show(table)}")
+    entries = {}
+    for key, value in table.items():
+        numbers = (_numbers(table, key, 2, where) if isinstance(value, list)
+                   else [_as_number(value, where, f"key {key!r}")])
+        angular = _angular_kinds(geometry, key, where)
+        if len(numbers) == 2:
+            numbers[1] = math.radians(numbers[1])
+        elif angular == {True}:
+            numbers[0] = math.radians(numbers[0])
+        entries[key] = tuple(numbers)
+    return entries
+
+
+def _angular_kinds(geometry: Geometry, key: str, where: str) -> set[bool]:
+    """Whether the parameters of a tolerance key are angles: ``{False}``, ``{True}`` or both."""
+    try:
+        indices = geometry.layout.indices([key])
+    except UsageError as error:
+        raise GeometryError(f"{where}: {error}") from None
+    return {is_angular(geometry.layout.names[k]) for k in indices}
+
+
+def _tolerances_to_dict(geometry: Geometry) -> dict:
+    """The ``[tolerance]`` table of ``geometry``: one number per key, ``[length, degrees]`` for mixed keys."""
+    table = {}
+    for key, (length, angle) in geometry.tolerances:
+        kinds = _angular_kinds(geometry, key, "tolerance")
+        if kinds == {False, True}:
+            table[key] = [length, float(_degrees(angle))]
+        else:
+            table[key] = float(_degrees(angle)) if kinds == {True} else length
+    return table
 
 
 def _tracker_to_dict(tracker: Tracker) -> dict:
@@ -368,7 +432,7 @@ def geometry_to_dict(geometry: Geometry) -> dict:
 
     Optional entries are written only when they carry information: ``name`` when non-empty,
     ``stroke`` when known, sensor ``sigma`` when stated, ``[encoder]`` ``scale`` when not all 1 and
-    ``sigma`` when stated, trackers when there are any.
+    ``sigma`` when stated, trackers and tolerances when there are any.
     """
     data: dict = {"units": geometry.units}
     if geometry.name:
@@ -398,6 +462,8 @@ def geometry_to_dict(geometry: Geometry) -> dict:
         data["encoder"] = encoder
     if geometry.trackers:
         data["tracker"] = [_tracker_to_dict(t) for t in geometry.trackers]
+    if geometry.tolerances:
+        data["tolerance"] = _tolerances_to_dict(geometry)
     return data
 
 

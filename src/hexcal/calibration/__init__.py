@@ -15,7 +15,7 @@ import dataclasses
 import functools
 import logging
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 from threadpoolctl import ThreadpoolController
@@ -28,8 +28,9 @@ from .frames import FrameFix, check_convention, free_frames
 from .mirror import nearer_twin
 from .ml import LOSSES, initial_poses, solve_ml
 from .model import row_sigmas, stack_sessions
+from .priors import prior_for
 from .result import CalibrationResult, finish
-from .sessions import check_per_session, split_tracker_frames
+from .sessions import check_per_session, original_name, split_tracker_frames
 
 __all__ = ["LOSSES", "METHODS", "CalibrationResult", "calibrate", "check_free", "initial_poses"]
 
@@ -89,7 +90,7 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
               frame: str = "paper", frame_joints: tuple[int, int, int] = (1, 2, 3),
               tolerance: float | None = None, max_iterations: int | None = None,
               progress: Callable[[int, float], None] | None = None,
-              per_session: Sequence[str] = ()) -> CalibrationResult:
+              per_session: Sequence[str] = (), prior: Mapping | None = None) -> CalibrationResult:
     """Calibrate a hexapod: the geometry that best explains the readings.
 
     Parameters
@@ -135,6 +136,13 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
         first session's frames; ``session_geometries`` each session's; the summary's
         ``session_frames`` lists them, their std are named ``mocap~2.frame.x`` ...). Default: all
         sessions share one frame.
+    prior : mapping, optional
+        Tolerances from the drawing, ``{group or parameter name: tolerance}`` (length units,
+        radians; ``(length, angle)`` for a group with both), beside or over the geometry's own
+        ``tolerances`` (its file's ``[tolerance]`` table): each free parameter with one gets the
+        equation ``(p - start) / tolerance`` (:mod:`hexcal.calibration.priors`; ``ml`` only: the
+        paper method refuses ``prior`` and ignores the file's table with a warning).
+        ``result.priors`` says, per parameter, how much the prior rather than the data decided it.
 
     Returns
     -------
@@ -175,6 +183,7 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
     work, work_data = (geometry, stacked) if expanded is None else (expanded.geometry, expanded.data)
     sigmas = row_sigmas(work, sigma_encoder, sigma_sensor, sigma_tracker)
     free_indices = original_indices if expanded is None else expanded.free_indices(original_indices)
+    equations = _prior_equations(geometry, work, free_indices, prior, method)
     _check_counts(work_data, free_indices.size, method)
     for session_data in sessions:
         findings = diagnose(geometry, session_data)
@@ -197,7 +206,7 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
         if method == "ml":
             state, weights = solve_ml(work, work_data, free_indices, sigmas, poses, loss=loss, f_scale=f_scale,
                                       tolerance=tolerance, max_iterations=max_iterations or 200,
-                                      session=session, progress=progress)
+                                      session=session, progress=progress, prior=equations)
             extra = {}
         else:
             from .paper import solve_paper
@@ -213,10 +222,26 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
                         poses=solved_poses, data=work_data, free=items, fixed=fixed, free_indices=free_indices,
                         sigmas=sigmas, weights=weights, fix=fix, method=method, status=state.status,
                         message=state.message, iterations=state.iterations, history=state.history,
-                        seconds=time.perf_counter() - began, session=session, extra=extra,
-                        analysis=state.analysis if expanded is None and not flipped else None)
+                        seconds=time.perf_counter() - began, session=session, extra=extra, prior=equations,
+                        analysis=state.analysis if expanded is None and not flipped and equations is None else None)
     result = _note_outliers(result, loss)
     return result if expanded is None else expanded.merge(result)
+
+
+def _prior_equations(geometry: Geometry, work: Geometry, free_indices: np.ndarray, prior, method: str):
+    """The :class:`~hexcal.calibration.priors.Prior` of the free parameters (None without tolerances).
+
+    ``work`` is the working geometry (per-session copies), ``free_indices`` in its layout; the
+    copies take their original's tolerance.
+    """
+    names = tuple(original_name(work.layout.names[k]) for k in free_indices)
+    if method == "paper":
+        if prior:
+            raise UsageError("the paper method has no prior equations; use --method ml with --prior")
+        if prior_for(geometry, free_indices, names=names) is not None:
+            logger.warning("the paper method ignores the geometry's [tolerance] table (use --method ml)")
+        return None
+    return prior_for(geometry, free_indices, prior, names=names)
 
 
 def _note_outliers(result: CalibrationResult, loss: str) -> CalibrationResult:

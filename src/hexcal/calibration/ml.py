@@ -46,6 +46,7 @@ from ..kinematics import FKResult, forward_kinematics
 from ..measurements import Measurements
 from .first_order import first_order_start
 from .model import Evaluation, chi2_per_dof, column_map, evaluate, length_equivalents
+from .priors import Prior, add_prior
 from .schur import block_normals, reduce_poses
 from .uncertainty import Spectrum, spectrum
 
@@ -192,7 +193,8 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
              initial_poses: np.ndarray, *, loss: str = "linear", f_scale: float = 2.0,
              tolerance: float | None = None, max_iterations: int = 200,
              session: np.ndarray | None = None,
-             progress: Callable[[int, float], None] | None = None) -> tuple[SolverState, np.ndarray]:
+             progress: Callable[[int, float], None] | None = None,
+             prior: Prior | None = None) -> tuple[SolverState, np.ndarray]:
     """Run the maximum-likelihood calibration from ``start``.
 
     Parameters
@@ -213,6 +215,9 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
     max_iterations : int
     progress : callable, optional
         Called as ``progress(iteration, cost)`` after each iteration.
+    prior : Prior, optional
+        Prior equations of the free parameters (:mod:`hexcal.calibration.priors`), centred on the
+        user's start whichever start the fit runs from; their cost is part of ``history``.
 
     Returns
     -------
@@ -238,7 +243,7 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
         stages = ["huber", "cauchy"] if loss == "cauchy" else [loss]
         for stage in stages:
             weights = _iterate(start, data, free_indices, columns, base_weights, stage, f_scale, tolerance,
-                               max_iterations, state, lengths, session, progress)
+                               max_iterations, state, lengths, session, progress, prior)
             if state.status != "converged":
                 break
         final = state.analysis[0] if state.analysis is not None else evaluate(
@@ -336,20 +341,22 @@ def _sensor_pose_start(start: Geometry, data: Measurements, base_weights: np.nda
 
 
 def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, tolerance, max_iterations,
-             state: SolverState, lengths, session, progress):
+             state: SolverState, lengths, session, progress, prior=None):
     """Levenberg-Marquardt iterations of one loss stage; updates ``state`` in place."""
     began = time.perf_counter()
     state.analysis = None
 
-    def score(evaluation):
-        """The evaluation, its row weights (robust loss included) and its cost."""
+    def score(evaluation, parameters):
+        """The evaluation, its row weights (robust loss included) and its cost (priors included)."""
         normalized = evaluation.residuals * base_weights * evaluation.valid
         robust, costs = loss_weights(normalized, loss, f_scale)
         weights = base_weights * evaluation.valid * robust
-        return evaluation, weights, 0.5 * float(np.sum(costs))
+        prior_cost = 0.0 if prior is None else prior.cost(parameters[free_indices])
+        return evaluation, weights, 0.5 * float(np.sum(costs)) + prior_cost
 
     def assess(parameters, poses):
-        return score(evaluate(unpack(start, parameters, checked=False), poses, data, columns, session=session))
+        return score(evaluate(unpack(start, parameters, checked=False), poses, data, columns, session=session),
+                     parameters)
 
     evaluation, weights, cost = assess(state.parameters, state.poses)
     if not state.history:
@@ -359,7 +366,8 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
     linear_regime = False  # the linearisation predicted the last step's gain well
     for _ in range(max_iterations - state.iterations):
         residuals, pose_jacobian, parameter_jacobian = _weighted(evaluation, weights)
-        reduced = reduce_poses(pose_jacobian, parameter_jacobian, residuals)
+        reduced = add_prior(reduce_poses(pose_jacobian, parameter_jacobian, residuals), prior,
+                            state.parameters[free_indices])
         eigen = spectrum(reduced.information)
         outcome, refined, first_predicted = None, False, None
         while outcome is None:
@@ -369,6 +377,8 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
             # predicted decrease of the linearised model: -(g.d) - |J d|^2 / 2
             linear = np.einsum("nmi,ni->nm", pose_jacobian, pose_steps) + parameter_change
             predicted = -(float(residuals.ravel() @ linear.ravel()) + 0.5 * float(np.sum(linear**2)))
+            if prior is not None:
+                predicted += prior.predicted_decrease(state.parameters[free_indices], step)
             first_predicted = predicted if first_predicted is None else first_predicted
             if predicted <= 1e-12 * cost:
                 outcome = "floor"  # nothing left to gain beyond rounding: converged where we stand
@@ -383,7 +393,7 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
                 # linearised pose steps are poor while the start is far off (two evaluations)
                 poses, refined_evaluation = _refined_poses(unpack(start, parameters, checked=False), poses, data,
                                                            weights, 1, session, columns)
-                trial = score(refined_evaluation)
+                trial = score(refined_evaluation, parameters)
             if np.isfinite(trial[2]) and trial[2] < cost:
                 ratio = (cost - trial[2]) / predicted
                 linear_regime = ratio > 0.99
@@ -408,7 +418,8 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
                                            weights, session=session)
                 evaluation, weights, cost = assess(state.parameters, state.poses)
                 residuals, pose_jacobian, parameter_jacobian = _weighted(evaluation, weights)
-                reduced = reduce_poses(pose_jacobian, parameter_jacobian, residuals)
+                reduced = add_prior(reduce_poses(pose_jacobian, parameter_jacobian, residuals), prior,
+                                    state.parameters[free_indices])
                 eigen = spectrum(reduced.information)
                 damping, growth, refined = 1e-3, 2.0, True
         if outcome == "stalled" and first_predicted <= _STATISTICAL_FLOOR:

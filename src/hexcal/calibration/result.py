@@ -16,6 +16,7 @@ from ..geometry import Geometry, pack
 from ..measurements import Measurements
 from .frames import FrameFix, apply_convention, fit_conditions
 from .model import Evaluation, RowLayout, chi2_per_dof, column_map, evaluate
+from .priors import Prior
 from .schur import reduce_poses
 from .uncertainty import Spectrum, covariance, describe_direction, spectrum
 
@@ -96,6 +97,9 @@ class CalibrationResult:
         ``{"pose", "sensor", "residual", "normalized"}`` per flagged reading.
     fixed : tuple of str
         Groups and single parameters of ``free`` held at the start estimate's values.
+    priors : dict
+        Per free parameter with a prior (a tolerance): ``{"tolerance", "std", "share"}`` in file
+        units, ``share`` the prior's part of its posterior information (:func:`prior_summary`).
     """
 
     geometry: Geometry
@@ -126,6 +130,7 @@ class CalibrationResult:
     extra: dict = field(default_factory=dict)
     chi2_per_dof: float = float("nan")
     fixed: tuple[str, ...] = ()
+    priors: dict = field(default_factory=dict)
 
     @property
     def free_groups(self) -> tuple[str, ...]:
@@ -180,6 +185,7 @@ class CalibrationResult:
             "method": self.method,
             "free": list(self.free),
             **({"fixed": list(self.fixed)} if self.fixed else {}),
+            **({"priors": self.priors} if self.priors else {}),
             "iterations": self.iterations,
             "parameters": len(self.parameter_names),
             "identifiable": self.rank,
@@ -231,12 +237,15 @@ def finish(*, start: Geometry, geometry: Geometry, poses: np.ndarray, data: Meas
            free: tuple[str, ...], free_indices: np.ndarray, sigmas: np.ndarray, weights: np.ndarray | None,
            fix: FrameFix, method: str, status: str, message: str, iterations: int, history,
            seconds: float, session: np.ndarray | None = None, extra: dict | None = None,
-           analysis: tuple[Evaluation, Spectrum] | None = None, fixed: tuple[str, ...] = ()) -> CalibrationResult:
+           analysis: tuple[Evaluation, Spectrum] | None = None, fixed: tuple[str, ...] = (),
+           prior: Prior | None = None) -> CalibrationResult:
     """Apply the frame convention and compute everything a result reports.
 
     ``weights`` are the final row weights (None: ``1 / sigmas`` where a reading exists).
     ``analysis``: the evaluation (all free columns) and information spectrum at ``geometry`` and
-    ``poses`` with these ``weights``, when the solver has them (None: computed here).
+    ``poses`` with these ``weights``, when the solver has them, data only (None: computed here).
+    ``prior``: the prior equations of the free parameters: the covariance is then the posterior one,
+    while the rank and the unidentifiable directions are the data's.
     """
     layout = start.layout
     names = tuple(layout.names[k] for k in free_indices)
@@ -246,7 +255,8 @@ def finish(*, start: Geometry, geometry: Geometry, poses: np.ndarray, data: Meas
         weights = evaluation.valid / sigmas
     rank_spectrum = information_spectrum(evaluation, weights) if analysis is None else analysis[1]
     convention = convention_information(start, geometry, poses, data, free_indices, weights, fix, session,
-                                   unmoved=(evaluation, rank_spectrum))
+                                        unmoved=(evaluation, rank_spectrum),
+                                        prior_precision=None if prior is None else prior.precision)
     final, final_poses, held, frame = convention.geometry, convention.poses, convention.held, convention.frame
     full_covariance = convention.covariance
     unidentifiable = [describe_direction(d, names) for d in rank_spectrum.null_directions.T]
@@ -269,7 +279,23 @@ def finish(*, start: Geometry, geometry: Geometry, poses: np.ndarray, data: Meas
         row_names=row_layout.names, row_kinds=row_layout.kinds, sigmas=sigmas, rank=rank_spectrum.rank,
         singular_values=np.sqrt(np.clip(rank_spectrum.values, 0.0, None)),
         unidentifiable=unidentifiable, undetermined=undetermined, covariance=full_covariance, frame=frame, held=held,
-        seconds=seconds, labels=data.labels, outliers=outliers, extra=extra or {}, chi2_per_dof=chi2)
+        seconds=seconds, labels=data.labels, outliers=outliers, extra=extra or {}, chi2_per_dof=chi2,
+        priors=prior_summary(names, prior, full_covariance))
+
+
+def prior_summary(names, prior: Prior | None, posterior: np.ndarray) -> dict[str, dict[str, float]]:
+    """Per free parameter with a prior: ``{"tolerance", "std", "share"}`` (file units; degrees for angles).
+
+    ``share`` is the prior's share of the parameter's posterior information (see
+    :mod:`hexcal.calibration.priors`): near 1 when the drawing, not the data, decided it.
+    """
+    if prior is None:
+        return {}
+    std = std_by_name(names, np.sqrt(np.clip(np.diag(posterior), 0.0, None)))
+    tolerance = std_by_name(names, np.nan_to_num(prior.tolerance))
+    shares = prior.shares(posterior)
+    return {name: {"tolerance": tolerance[name], "std": std[name], "share": float(share)}
+            for name, share, t in zip(names, shares, prior.tolerance, strict=True) if not np.isnan(t)}
 
 
 
@@ -322,14 +348,17 @@ class ConventionInformation:
 def convention_information(start: Geometry, geometry: Geometry, poses: np.ndarray, data: Measurements,
                            free_indices: np.ndarray, weights: np.ndarray, fix: FrameFix,
                            session: np.ndarray | None = None,
-                           unmoved: tuple[Evaluation, Spectrum] | None = None) -> ConventionInformation:
+                           unmoved: tuple[Evaluation, Spectrum] | None = None,
+                           prior_precision: np.ndarray | None = None) -> ConventionInformation:
     """Move ``geometry`` and ``poses`` into the convention of ``fix``; the covariance there.
 
     ``start`` is the reference of the ``"start"`` convention; ``weights`` as for
     :func:`information_spectrum`. ``unmoved``: the evaluation (all free columns) and spectrum at
     ``geometry`` and ``poses``, reused when no frame is free (nothing moves, nothing is held).
+    ``prior_precision`` (c,): ``1 / tolerance²`` of each free parameter's prior (0 without), added to
+    the information (:mod:`hexcal.calibration.priors`): the covariance is then the posterior one.
     """
-    if unmoved is not None and not (fix.base_free or fix.platform_free):
+    if unmoved is not None and not (fix.base_free or fix.platform_free) and prior_precision is None:
         evaluation, unmoved_spectrum = unmoved
         return ConventionInformation(geometry=geometry, poses=poses, held=(), frame=fix.describe(),
                                      evaluation=evaluation, undetermined=unmoved_spectrum.null_directions,
@@ -347,6 +376,8 @@ def convention_information(start: Geometry, geometry: Geometry, poses: np.ndarra
     kept = np.array([k for k, n in zip(free_indices, names, strict=True) if n not in held], dtype=int)
     evaluation = evaluate(final, final_poses, data, column_map(final, kept), session=session)
     information = reduced_information(evaluation, weights)
+    if prior_precision is not None:
+        information = information + np.diag([prior_precision[names.index(layout.names[k])] for k in kept])
     basis = None
     if fitted:
         # the "start" convention holds nothing: the parameters change only as its rigid fit allows

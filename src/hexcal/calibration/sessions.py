@@ -30,7 +30,7 @@ from .result import CalibrationResult
 from .trackers import SESSION_SEPARATOR
 
 __all__ = ["PER_SESSION_GROUPS", "SessionCalibrationResult", "SessionFrames", "check_per_session",
-           "split_tracker_frames"]
+           "original_name", "split_tracker_frames"]
 
 #: Parameter groups that can be given one value per session.
 PER_SESSION_GROUPS = ("tracker-frames",)
@@ -113,7 +113,7 @@ class SessionFrames:
         """
         layout = self.geometry.layout
         selected = {self.original.layout.names[k] for k in original}
-        return np.array([k for k, name in enumerate(layout.names) if _original_row(name) in selected
+        return np.array([k for k, name in enumerate(layout.names) if original_name(name) in selected
                          and not (layout.groups[k] == "tracker-tools" and SESSION_SEPARATOR in name)], dtype=int)
 
     def synchronized(self, geometry: Geometry) -> Geometry:
@@ -143,7 +143,7 @@ class SessionFrames:
                 rows = self.session == k
                 residuals[rows, column] = result.residuals[rows, copy]
         keep = [row_names.index(n) for n in original_rows]
-        outliers = [dict(o, sensor=_original_row(o["sensor"])) for o in result.outliers]
+        outliers = [dict(o, sensor=original_name(o["sensor"])) for o in result.outliers]
         frames = {t.name: [_file_pose(g.trackers[i].frame) for g in geometries]
                   for i, t in enumerate(self.original.trackers)}
         extra = dict(result.extra, per_session=["tracker-frames"], sessions=self.count, session_frames=frames)
@@ -154,7 +154,7 @@ class SessionFrames:
         return SessionCalibrationResult(**fields, session_geometries=geometries, expanded=result.geometry)
 
 
-def _original_row(name: str) -> str:
+def original_name(name: str) -> str:
     """The name of a copy's row or parameter in the original: ``mocap~2.x`` -> ``mocap.x``."""
     stem, _, axis = name.partition(".")
     return f"{stem.split(SESSION_SEPARATOR)[0]}.{axis}" if axis else name

@@ -36,6 +36,7 @@ from ..geometry import GROUPS
 __all__ = [
     "COMMAND_MODULES",
     "add_free_argument",
+    "add_prior_argument",
     "add_sigma_arguments",
     "build_parser",
     "finite_float",
@@ -43,7 +44,9 @@ __all__ = [
     "nonnegative_float",
     "positive_float",
     "positive_int",
+    "print_priors",
     "print_table",
+    "prior_entries",
 ]
 
 #: Modules that each add subcommands through ``register(subparsers)``, in the order ``--help`` lists them.
@@ -132,6 +135,32 @@ def add_free_argument(parser: argparse.ArgumentParser) -> None:
                              "geometry file's values, e.g. limb1.base.z")
 
 
+def prior_entries(text: str) -> dict[str, list[float]]:
+    """Argparse type for ``--prior KEY=T[/DEG],...``: ``{key: [tolerance]}`` or ``{key: [length, degrees]}``."""
+    entries = {}
+    for item in (part.strip() for part in text.split(",")):
+        key, equals, value = item.partition("=")
+        try:
+            numbers = [float(v) for v in value.split("/")]
+        except ValueError:
+            numbers = []
+        if not (equals and key.strip() and len(numbers) in (1, 2)
+                and all(math.isfinite(v) and v > 0 for v in numbers)):
+            raise argparse.ArgumentTypeError(f"expected NAME=TOLERANCE entries such as base=0.5,limb1.base.z=0.1 "
+                                             f"(LENGTH/DEGREES for a tracker's frame), got {item!r}")
+        entries[key.strip()] = numbers if len(numbers) == 2 else numbers[0]
+    return entries
+
+
+def add_prior_argument(parser: argparse.ArgumentParser) -> None:
+    """Add ``--prior KEY=TOLERANCE,...`` (the drawing's tolerances; over the geometry file's table)."""
+    parser.add_argument("--prior", type=prior_entries, default={}, metavar="NAME=T,...",
+                        help="tolerances from the drawing, per group or parameter (base=0.5,limb1.base.z=0.1; "
+                             "length units, degrees for angles, LENGTH/DEGREES for tracker-frames): each "
+                             "free parameter is pulled to its GEOMETRY value within its tolerance (ml "
+                             "method); over the geometry file's [tolerance] table, key by key")
+
+
 def add_sigma_arguments(parser: argparse.ArgumentParser) -> None:
     """Add ``--sigma-encoder S`` and ``--sigma-sensor S`` (noise standard deviations, length units).
 
@@ -161,6 +190,18 @@ def print_table(rows: Sequence[Sequence], headers: Sequence[str], file=None) -> 
     for row in table:
         print("  ".join(cell.ljust(width) for cell, width in zip(row, widths, strict=True)).rstrip(),
               file=file or sys.stdout)
+
+
+def print_priors(priors: dict, units: str, count: int = 5) -> None:
+    """The parameters that their prior rather than the data decided most, with their shares."""
+    if not priors:
+        return
+    decided = sorted(priors.items(), key=lambda item: -item[1]["share"])
+    strong = sum(entry["share"] > 0.5 for entry in priors.values())
+    print(f"priors on {len(priors)} parameter(s); {strong} decided more by the prior than by the data")
+    print_table([[name, f"{entry['tolerance']:.3g}", f"{entry['std']:.3g}", f"{100 * entry['share']:.0f}%"]
+                 for name, entry in decided[:count]],
+                ["most decided by the prior", f"tolerance ({units}/deg)", "std", "prior's share"])
 
 
 def build_parser() -> ArgumentParser:

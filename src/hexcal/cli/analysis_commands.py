@@ -21,7 +21,15 @@ from ..errors import UsageError
 from ..geometry import Geometry
 from ..measurements import Measurements
 from ..simulation import paper_sequence
-from . import add_free_argument, add_sigma_arguments, positive_float, positive_int, print_table
+from . import (
+    add_free_argument,
+    add_prior_argument,
+    add_sigma_arguments,
+    positive_float,
+    positive_int,
+    print_priors,
+    print_table,
+)
 from .kinematics_commands import POSE_COLUMNS, _read_table
 
 __all__ = ["register", "run_analyze", "run_design", "run_plan"]
@@ -51,6 +59,7 @@ def _register_analyze(subparsers) -> None:
     parser.add_argument("data", metavar="DATA", help="measurement CSV file whose poses are analysed")
     add_free_argument(parser)
     add_sigma_arguments(parser)
+    add_prior_argument(parser)
     parser.add_argument("--json", metavar="OUT.json", help="write the analysis as JSON")
     parser.set_defaults(handler=run_analyze)
 
@@ -143,6 +152,7 @@ def _print_analysis(analysis: Analysis) -> None:
     for direction in analysis.undetermined:
         terms = " ".join(f"{e['coefficient']:+.3f} {e['parameter']}" for e in direction)
         print(f"undetermined after the frame convention: {terms}")
+    print_priors(analysis.priors, analysis.units)
     correlations = analysis.correlations(5)
     if correlations:
         print("strongest correlations: " + ", ".join(f"{c['a']} ~ {c['b']} {c['correlation']:+.3f}"
@@ -154,7 +164,8 @@ def run_analyze(args: argparse.Namespace) -> int:
     io.check_outputs([args.json], [args.geometry, args.data])
     geometry = io.load_geometry(args.geometry)
     data = io.load_measurements(args.data, geometry)
-    analysis = analyze(geometry, data, args.free, args.sigma_encoder, args.sigma_sensor, fix=args.fix)
+    prior = io.tolerances_from_file(geometry, args.prior, "--prior") if args.prior else None
+    analysis = analyze(geometry, data, args.free, args.sigma_encoder, args.sigma_sensor, fix=args.fix, prior=prior)
     if analysis.planned:
         print(f"{args.data} has no sensor reading at all (a plan, as design and plan write it): predicted as "
               "if every sensor reading at its poses will be taken")

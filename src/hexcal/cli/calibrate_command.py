@@ -12,7 +12,15 @@ from .. import io
 from ..calibration import LOSSES, METHODS, calibrate
 from ..calibration.frames import CONVENTIONS
 from ..errors import UsageError
-from . import add_free_argument, add_sigma_arguments, positive_float, positive_int, print_table
+from . import (
+    add_free_argument,
+    add_prior_argument,
+    add_sigma_arguments,
+    positive_float,
+    positive_int,
+    print_priors,
+    print_table,
+)
 
 __all__ = ["add_tracker_sigma_argument", "register", "run_calibrate", "tracker_sigma"]
 
@@ -65,6 +73,7 @@ def register(subparsers) -> None:
                              "paper: the paper's algorithm (FK, then a pseudo-inverse correction)")
     add_sigma_arguments(parser)
     add_tracker_sigma_argument(parser)
+    add_prior_argument(parser)
     parser.add_argument("--per-session", metavar="GROUPS", default="",
                         help="with several DATA files (sessions): groups that get one value per session; "
                              "tracker-frames gives each session its own tracker frames (the instrument "
@@ -127,6 +136,7 @@ def _print_result(result, args) -> None:
               "the start estimate:")
         for direction in result.undetermined:
             print("  " + " ".join(f"{e['coefficient']:+.2f} {e['parameter']}" for e in direction))
+    print_priors(result.priors, units)
     if result.outliers:
         print(f"{len(result.outliers)} reading(s) flagged as outliers, e.g. pose {result.outliers[0]['pose']} "
               f"{result.outliers[0]['sensor']}: {result.outliers[0]['residual']:.4g} {units}")
@@ -172,7 +182,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
         raise UsageError("the output files must all be different")
     start = io.load_geometry(args.geometry)
     sessions = [io.load_measurements(path, start) for path in args.data]
-    result = calibrate(start, sessions, free=args.free, fix=args.fix, method=args.method,
+    prior = io.tolerances_from_file(start, args.prior, "--prior") if args.prior else None
+    result = calibrate(start, sessions, free=args.free, fix=args.fix, prior=prior, method=args.method,
                        sigma_encoder=args.sigma_encoder, sigma_sensor=args.sigma_sensor,
                        sigma_tracker=args.sigma_tracker, per_session=args.per_session, loss=args.loss,
                        f_scale=args.f_scale, frame=args.frame, frame_joints=args.frame_joints,
