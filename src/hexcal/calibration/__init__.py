@@ -26,11 +26,12 @@ from ..geometry import GROUPS, Geometry, split_items, unpack
 from ..measurements import Measurements
 from .frames import FrameFix, check_convention, free_frames
 from .mirror import nearer_twin
-from .ml import LOSSES, initial_poses, solve_ml
-from .model import row_sigmas, stack_sessions
+from .ml import LOSSES, initial_poses, refine_poses, resume_ml, solve_ml
+from .model import column_map, evaluate, stack_sessions
 from .priors import prior_for
 from .result import CalibrationResult, finish
 from .sessions import check_per_session, original_name, split_tracker_frames
+from .variance import instrument_values, misfit, noise_model, settle
 
 __all__ = ["LOSSES", "METHODS", "CalibrationResult", "calibrate", "check_free", "initial_poses"]
 
@@ -84,8 +85,8 @@ def _threadpools() -> ThreadpoolController:
 
 def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
               free=("base", "platform"), method: str = "ml", *, fix=(),
-              sigma_encoder: float | None = None, sigma_sensor: float | None = None,
-              sigma_tracker: tuple[float, float] | None = None,
+              sigma_encoder: float | str | None = None, sigma_sensor: float | str | None = None,
+              sigma_tracker: tuple[float, float] | str | None = None,
               loss: str = "linear", f_scale: float = 2.0,
               frame: str = "paper", frame_joints: tuple[int, int, int] = (1, 2, 3),
               tolerance: float | None = None, max_iterations: int | None = None,
@@ -110,10 +111,14 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
         (``("limb1.base.z",)``). A frame convention applies only to a frame whose quantities are all
         free; with one of them fixed, the frame is fixed by it (what it leaves undetermined, if
         anything, is reported as ``undetermined``).
-    sigma_encoder, sigma_sensor : float, optional
-        Reading noise in length units; default: the geometry's stated sigma, else 1 µm.
-    sigma_tracker : (float, float), optional
-        Tracker noise: position (length units), orientation (radians).
+    sigma_encoder, sigma_sensor : float or "auto", optional
+        Reading noise in length units; default: the geometry's stated sigma, else estimated from the
+        data (``"auto"``: estimated even where the geometry states one), see
+        :mod:`hexcal.calibration.variance`. The summary's ``estimated_sigmas`` (with
+        ``estimated_sigmas_std``) gives what the data say for every instrument, ``replicate_sigmas``
+        the scatter of poses read twice with the same encoder readings.
+    sigma_tracker : (float or "auto", float or "auto") or "auto", optional
+        Tracker noise: position (length units), orientation (radians); default as above.
     loss : {"linear", "huber", "soft_l1", "cauchy"}
         Robust loss (``ml`` only; see :mod:`hexcal.calibration.ml`). With ``linear``, readings
         flagged as outliers are named in the message (they bias the estimate).
@@ -181,7 +186,8 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
     if check_per_session(per_session, geometry, groups) and len(sessions) > 1:
         expanded = split_tracker_frames(geometry, stacked, session, len(sessions))
     work, work_data = (geometry, stacked) if expanded is None else (expanded.geometry, expanded.data)
-    sigmas = row_sigmas(work, sigma_encoder, sigma_sensor, sigma_tracker)
+    noise = noise_model(work, work_data, sigma_encoder, sigma_sensor, sigma_tracker)
+    sigmas = noise.sigmas
     free_indices = original_indices if expanded is None else expanded.free_indices(original_indices)
     equations = _prior_equations(geometry, work, free_indices, prior, method)
     _check_counts(work_data, free_indices.size, method)
@@ -203,17 +209,62 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
                            fk.describe(), where(stacked, failed), method,
                            "their least-squares pose" if method == "ml" else "the nearest solved pose")
         fix = FrameFix(*free_frames(geometry, groups), convention=frame, joints=joints)
+        columns = column_map(work, free_indices)
+
+        def evaluated(parameters, fitted_poses):
+            return evaluate(unpack(work, parameters, checked=False), fitted_poses, work_data, columns, session=session)
+
         if method == "ml":
+            budget = max_iterations or 200
             state, weights = solve_ml(work, work_data, free_indices, sigmas, poses, loss=loss, f_scale=f_scale,
-                                      tolerance=tolerance, max_iterations=max_iterations or 200,
-                                      session=session, progress=progress, prior=equations)
+                                      tolerance=tolerance, max_iterations=budget, session=session,
+                                      progress=progress, prior=equations)
             extra = {}
+
+            def refit(new_sigmas, fitted):
+                return resume_ml(work, work_data, free_indices, new_sigmas, fitted, loss=loss, f_scale=f_scale,
+                                 tolerance=tolerance, max_iterations=budget, session=session, progress=progress,
+                                 prior=equations)
+
+            def assess(fitted, fitted_weights):
+                return evaluated(fitted.parameters, fitted.poses), fitted_weights
         else:
             from .paper import solve_paper
 
-            state, weights, extra = solve_paper(work, work_data, free_indices, sigmas, poses,
-                                                tolerance=tolerance, max_iterations=max_iterations or 500,
-                                                session=session, progress=progress)
+            budget = max_iterations or 500
+            state, weights, extra = solve_paper(work, work_data, free_indices, sigmas, poses, tolerance=tolerance,
+                                                max_iterations=budget, session=session, progress=progress)
+
+            def refit(new_sigmas, fitted):
+                refitted, refitted_weights, refitted_extra = solve_paper(
+                    unpack(work, fitted.parameters), work_data, free_indices, new_sigmas, fitted.poses,
+                    tolerance=tolerance, max_iterations=budget, session=session, progress=progress)
+                refitted.iterations += fitted.iterations
+                refitted.history = fitted.history + refitted.history[1:]
+                extra.update(refitted_extra)
+                return refitted, refitted_weights
+
+            def assess(fitted, fitted_weights):
+                # the paper's fit leaves the encoders exact; the noise is judged in the errors-in-variables
+                # model at its geometry, every pose moved to its best for the current sigmas
+                geometry_now = unpack(work, fitted.parameters, checked=False)
+                refined = refine_poses(geometry_now, fitted.poses, work_data, fitted_weights, session=session)
+                return evaluated(fitted.parameters, refined), fitted_weights
+
+        # a prior's equations do not scale with the sigmas: then a common factor moves the solution too
+        state, weights, settled = settle(noise, state, weights, refit, assess, work.units,
+                                         scale_invariant=loss == "linear" and equations is None,
+                                         precision=None if equations is None else equations.precision)
+        sigmas = settled.sigmas
+        extra.update(_noise_summary(noise, settled))
+        final_evaluation, _ = assess(state, weights)
+        verdict = misfit(noise, settled.estimate, final_evaluation, work, state.confirmed) \
+            if state.status == "converged" else None
+        if verdict is not None:
+            logger.warning(verdict)
+            state.status, state.message = "misfit", f"{verdict} ({state.message})"
+        elif settled.notes:
+            state.message += "; " + "; ".join(settled.notes)
         solved, solved_poses, flipped = nearer_twin(work, unpack(work, state.parameters), state.poses, groups)
         if flipped:
             extra["mirror"] = ("the solver ended at the mirror image of this geometry, which explains the "
@@ -242,6 +293,32 @@ def _prior_equations(geometry: Geometry, work: Geometry, free_indices: np.ndarra
             logger.warning("the paper method ignores the geometry's [tolerance] table (use --method ml)")
         return None
     return prior_for(geometry, free_indices, prior, names=names)
+
+
+def _noise_summary(noise, settled) -> dict:
+    """The summary keys of the noise model: estimated and replicate sigmas, per instrument and group."""
+    estimate = settled.estimate
+    # an estimated group reports the sigma the final fit used (floored at rounding for noise-free data)
+    values = {g.name: float(settled.sigmas[g.rows[0]]) if g.estimated else estimate.sigmas[g.name]
+              for g in noise.groups}
+    summary = {"estimated_sigmas": instrument_values(noise, values),
+               "estimated_sigmas_std": instrument_values(noise, estimate.std),
+               "sigma_sources": {group.name: group.source for group in noise.groups},
+               "noise_rounds": settled.rounds}
+    if noise.replicates:
+        summary["replicate_sigmas"] = instrument_values(noise, noise.replicates)
+
+    def degrees(group, value):
+        return None if value is None or not np.isfinite(value) else float(
+            np.degrees(value) if group.angular else value)
+
+    summary["noise_groups"] = [
+        {"group": g.name, "unit": "degrees" if g.angular else "length", "source": g.source,
+         "sigma": degrees(g, float(np.sqrt(np.mean(settled.sigmas[g.rows] ** 2)))),
+         "estimate": degrees(g, values[g.name]), "std": degrees(g, estimate.std[g.name]),
+         "replicate": degrees(g, noise.replicates.get(g.name)), "redundancy": estimate.redundancy[g.name],
+         "readings": estimate.readings[g.name]} for g in noise.groups]
+    return summary
 
 
 def _note_outliers(result: CalibrationResult, loss: str) -> CalibrationResult:

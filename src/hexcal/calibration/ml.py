@@ -50,7 +50,7 @@ from .priors import Prior, add_prior
 from .schur import block_normals, reduce_poses
 from .uncertainty import Spectrum, spectrum
 
-__all__ = ["LOSSES", "SolverState", "initial_poses", "loss_weights", "refine_poses", "solve_ml"]
+__all__ = ["LOSSES", "SolverState", "initial_poses", "loss_weights", "refine_poses", "resume_ml", "solve_ml"]
 
 logger = logging.getLogger("hexcal")
 
@@ -105,6 +105,8 @@ class SolverState:
     #: ``(evaluation, spectrum)`` at the final parameters and poses when the solver stopped where it
     #: stood (the result reuses them instead of evaluating and reducing again); None otherwise.
     analysis: tuple[Evaluation, Spectrum] | None = None
+    #: Another start converged to the same minimum (the misfit, if any, is not the start's).
+    confirmed: bool = False
 
 
 def _weighted(evaluation: Evaluation, weights: np.ndarray):
@@ -237,15 +239,8 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
     for label, geometry, poses in _starts(start, data, free_indices, base_weights, initial_poses, session):
         attempts += 1
         state = SolverState(parameters=pack(geometry), poses=poses)
-        # a linear-loss fit with gross errors is dragged far off (hundreds of sigma, mm on the Free-Hex),
-        # and a robust stage started there crawls or stays in a wrong minimum; the convex losses start
-        # from the start estimate, the redescending cauchy from the huber solution
-        stages = ["huber", "cauchy"] if loss == "cauchy" else [loss]
-        for stage in stages:
-            weights = _iterate(start, data, free_indices, columns, base_weights, stage, f_scale, tolerance,
-                               max_iterations, state, lengths, session, progress, prior)
-            if state.status != "converged":
-                break
+        weights = _fit_stages(start, data, free_indices, columns, base_weights, loss, f_scale, tolerance,
+                              max_iterations, state, lengths, session, progress, prior)
         final = state.analysis[0] if state.analysis is not None else evaluate(
             unpack(start, state.parameters, checked=False), state.poses, data, jacobians=False, session=session)
         chi2 = chi2_per_dof(final, sigmas, free_indices.size)
@@ -260,6 +255,7 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
             # stated sigmas, not in the start: more starts would only find it again
             logger.info("ml from %s: the minimum of the first start again (chi2/dof %.3g); no more starts",
                         label, chi2)
+            first.confirmed = state.confirmed = True
             break
         logger.info("ml from %s: %s, chi2/dof %.3g; trying another start", label, state.status, chi2)
     state, weights, label, number = best
@@ -269,6 +265,43 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
         state.message += (f" (started from {label}, start {number} of {attempts} tried: the first start ended "
                           "in a worse fit)")
     return state, weights
+
+
+def _fit_stages(start, data, free_indices, columns, base_weights, loss, f_scale, tolerance, max_iterations,
+                state: SolverState, lengths, session, progress, prior=None) -> np.ndarray:
+    """The loss stages of one fit from ``state`` (updated in place); the final row weights."""
+    # a linear-loss fit with gross errors is dragged far off (hundreds of sigma, mm on the Free-Hex),
+    # and a robust stage started there crawls or stays in a wrong minimum; the convex losses start
+    # from the start estimate, the redescending cauchy from the huber solution
+    stages = ["huber", "cauchy"] if loss == "cauchy" else [loss]
+    for stage in stages:
+        weights = _iterate(start, data, free_indices, columns, base_weights, stage, f_scale, tolerance,
+                           max_iterations, state, lengths, session, progress, prior)
+        if state.status != "converged":
+            break
+    return weights
+
+
+def resume_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigmas: np.ndarray,
+              state: SolverState, *, loss: str = "linear", f_scale: float = 2.0, tolerance: float | None = None,
+              max_iterations: int = 200, session: np.ndarray | None = None,
+              progress: Callable[[int, float], None] | None = None,
+              prior: Prior | None = None) -> tuple[SolverState, np.ndarray]:
+    """The fit continued from a solution ``state`` with other ``sigmas`` (no restarts), as :func:`solve_ml`.
+
+    ``max_iterations`` more iterations are allowed; the returned state continues ``state``'s count and
+    cost history (the cost jumps where the weights change).
+    """
+    tolerance = 1e-6 / start.millimetres_per_unit if tolerance is None else tolerance
+    resumed = SolverState(parameters=state.parameters.copy(), poses=state.poses.copy(), history=list(state.history),
+                          iterations=state.iterations, confirmed=state.confirmed)
+    weights = _fit_stages(start, data, free_indices, column_map(start, free_indices),
+                          np.ones((data.count, len(sigmas))) / sigmas, loss, f_scale, tolerance,
+                          state.iterations + max_iterations, resumed, length_equivalents(start, free_indices, data),
+                          session, progress, prior)
+    if state.message and resumed.status == state.status:
+        resumed.message = state.message
+    return resumed, weights
 
 
 def _same_minimum(first: SolverState, other: SolverState) -> bool:

@@ -43,6 +43,7 @@ __all__ = [
     "main",
     "nonnegative_float",
     "positive_float",
+    "positive_float_or_auto",
     "positive_int",
     "print_priors",
     "print_table",
@@ -161,17 +162,31 @@ def add_prior_argument(parser: argparse.ArgumentParser) -> None:
                              "method); over the geometry file's [tolerance] table, key by key")
 
 
-def add_sigma_arguments(parser: argparse.ArgumentParser) -> None:
+def positive_float_or_auto(text: str) -> float | str:
+    """Argparse type: a finite number > 0, or ``auto`` (estimate it from the data)."""
+    if text.strip().lower() == "auto":
+        return "auto"
+    value = _number(text, "a positive number or auto")
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number or auto, got {text!r}")
+    return value
+
+
+def add_sigma_arguments(parser: argparse.ArgumentParser, auto: bool = False) -> None:
     """Add ``--sigma-encoder S`` and ``--sigma-sensor S`` (noise standard deviations, length units).
 
-    Both default to None: the geometry file's ``sigma`` values, or the library's defaults.
+    Both default to None: the geometry file's ``sigma`` values, or the library's defaults. With
+    ``auto`` (commands that fit data) each also takes ``auto``: estimated from the data, the default
+    where the geometry file states nothing.
     """
-    parser.add_argument("--sigma-encoder", type=positive_float, metavar="S",
+    kind, metavar = (positive_float_or_auto, "S|auto") if auto else (positive_float, "S")
+    default = ("; default: the geometry file's, else estimated from the data (auto)" if auto else "")
+    parser.add_argument("--sigma-encoder", type=kind, metavar=metavar,
                         help="encoder noise standard deviation, in the geometry's length units "
-                             "(overrides the geometry file's [encoder] sigma)")
-    parser.add_argument("--sigma-sensor", type=positive_float, metavar="S",
+                             "(overrides the geometry file's [encoder] sigma)" + default)
+    parser.add_argument("--sigma-sensor", type=kind, metavar=metavar,
                         help="distance-sensor noise standard deviation, in the geometry's length units "
-                             "(overrides the geometry file's sensor sigmas)")
+                             "(overrides the geometry file's sensor sigmas)" + default)
 
 
 def print_table(rows: Sequence[Sequence], headers: Sequence[str], file=None) -> None:

@@ -22,7 +22,7 @@ from . import (
     print_table,
 )
 
-__all__ = ["add_tracker_sigma_argument", "register", "run_calibrate", "tracker_sigma"]
+__all__ = ["add_tracker_sigma_argument", "noise_lines", "register", "run_calibrate", "tracker_sigma"]
 
 
 def _joints(text: str) -> tuple[int, int, int]:
@@ -35,23 +35,34 @@ def _joints(text: str) -> tuple[int, int, int]:
     return joints
 
 
-def tracker_sigma(text: str) -> tuple[float, ...]:
-    """Argparse type for ``--sigma-tracker POS[,DEG]``: (position, orientation in radians)."""
+def tracker_sigma(text: str) -> tuple[float, ...] | str:
+    """Argparse type for ``--sigma-tracker POS[,DEG]``: (position, orientation in radians), or ``auto``."""
+    if text.strip().lower() == "auto":
+        return "auto"
     try:
         values = tuple(float(part) for part in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected POS or POS,DEG (positive numbers), got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected POS or POS,DEG (positive numbers) or auto, got {text!r}") from None
     if len(values) not in (1, 2) or not all(np.isfinite(v) and v > 0 for v in values):
-        raise argparse.ArgumentTypeError(f"expected POS or POS,DEG (positive numbers), got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected POS or POS,DEG (positive numbers) or auto, got {text!r}")
     return values[:1] + tuple(np.radians(values[1:]).tolist())
 
 
-def add_tracker_sigma_argument(parser: argparse.ArgumentParser) -> None:
-    """Add ``--sigma-tracker POS[,DEG]`` (overrides the geometry file's tracker sigmas)."""
-    parser.add_argument("--sigma-tracker", type=tracker_sigma, metavar="POS[,DEG]",
+def add_tracker_sigma_argument(parser: argparse.ArgumentParser, auto: bool = False) -> None:
+    """Add ``--sigma-tracker POS[,DEG]`` (overrides the geometry file's tracker sigmas); ``auto`` too if asked."""
+    parser.add_argument("--sigma-tracker", type=tracker_sigma if auto else _stated_tracker_sigma,
+                        metavar="POS[,DEG]|auto" if auto else "POS[,DEG]",
                         help="tracker noise: position standard deviation (length units) and, for pose "
                              "trackers, orientation standard deviation (degrees); overrides the geometry "
-                             "file's tracker sigmas")
+                             "file's tracker sigmas" + ("; auto: estimated from the data (the default where "
+                                                       "the file states none)" if auto else ""))
+
+
+def _stated_tracker_sigma(text: str) -> tuple[float, ...]:
+    value = tracker_sigma(text)
+    if isinstance(value, str):
+        raise argparse.ArgumentTypeError("expected POS or POS,DEG (positive numbers), got 'auto'")
+    return value
 
 
 def register(subparsers) -> None:
@@ -71,8 +82,8 @@ def register(subparsers) -> None:
     parser.add_argument("--method", choices=METHODS, default="ml",
                         help="ml: maximum likelihood with the poses as unknowns (default); "
                              "paper: the paper's algorithm (FK, then a pseudo-inverse correction)")
-    add_sigma_arguments(parser)
-    add_tracker_sigma_argument(parser)
+    add_sigma_arguments(parser, auto=True)
+    add_tracker_sigma_argument(parser, auto=True)
     add_prior_argument(parser)
     parser.add_argument("--per-session", metavar="GROUPS", default="",
                         help="with several DATA files (sessions): groups that get one value per session; "
@@ -118,13 +129,16 @@ def _progress_printer(quiet: bool):
 def _print_result(result, args) -> None:
     summary = result.summary()
     units = result.geometry.units
-    state = "converged" if result.converged else "NOT converged"
+    state = "converged" if result.converged else ("MISFIT" if result.status == "misfit" else "NOT converged")
     print(f"{state}: {result.message}")
     fixed = f" less {','.join(result.fixed)}" if result.fixed else ""
     print(f"method {result.method}, free {','.join(result.free)}{fixed}: {summary['parameters']} parameters, "
           f"{result.rank} identifiable, {len(result.poses)} poses, {result.seconds:.3f} s")
     print(f"residuals: rms {summary['rms_residual']:.4g} {units}, max {summary['max_residual']:.4g} {units}")
     print(f"frame: {result.frame}")
+    noise = noise_lines(summary, units)
+    if noise:
+        print("noise: " + "; ".join(noise))
     for name, frames in summary.get("session_frames", {}).items():
         for k, pose in enumerate(frames, start=1):
             print(f"{name} frame in session {k}: " + " ".join(f"{v:.6g}" for v in pose) + " (x y z, degrees)")
@@ -147,6 +161,27 @@ def _print_result(result, args) -> None:
     if worst:
         print_table([[name, f"{value:.3g}"] for name, value in worst],
                     ["least certain lengths", f"std ({units})"])
+
+
+def noise_lines(summary: dict, units: str) -> list[str]:
+    """Per instrument group, in words: the sigma used and where from, the data's estimate, the replicates."""
+    lines = []
+    for group in summary.get("noise_groups", []):
+        unit = "deg" if group["unit"] == "degrees" else units
+
+        def show(value, unit=unit):
+            return "n/a" if value is None else f"{value:.3g} {unit}"
+
+        if group["source"] == "estimated":
+            text = f"{group['group']} {show(group['sigma'])} estimated"
+            if group["std"] is not None:
+                text += f" (± {group['std']:.2g})"
+        else:
+            text = f"{group['group']} {show(group['sigma'])} stated in the {group['source']} (data: {show(group['estimate'])})"
+        if group["replicate"] is not None:
+            text += f", replicate scatter {show(group['replicate'])}"
+        lines.append(text)
+    return lines
 
 
 def _write_residuals(path: str, result) -> None:

@@ -233,7 +233,8 @@ def calibration_header(result: CalibrationResult, inputs: Sequence[str] = (), cr
     estimated, when the summary has them), the input files, hexcal's version, the date (``created``,
     default now)."""
     summary = result.summary()
-    state = ("good", "converged") if result.converged else ("bad", "NOT converged")
+    state = ("good", "converged") if result.converged else ("bad", "misfit" if result.status == "misfit"
+                                                             else "NOT converged")
     noise_headers, noise_rows = _noise_rows(result, summary)
     return section("Result", paragraph(state[1], state[0]),
                    table(["quantity", "value"], _overview(result, summary, inputs, created or _now())),

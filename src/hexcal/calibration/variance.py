@@ -1,0 +1,785 @@
+"""Unknown noise: each instrument's sigma estimated from the data (variance components).
+
+The readings fall into instrument groups: the encoders (limb rows ``l1 .. l6``), the distance
+sensors, and per tracker its position rows and (pose tracker) its orientation rows. A group whose
+sigma neither the command line nor the geometry file states is *estimated* (``auto``).
+
+Variance-component estimation (Helmert, Förstner)
+-------------------------------------------------
+At a least-squares solution with row weights ``w_i = 1 / sigma_i`` the weighted residuals
+``e_i = w_i v_i`` of a group ``g`` have, when the weights are right, ``E[sum_g e_i^2] = r_g`` with the
+group's *redundancy* ``r_g = n_g - sum_{i in g} h_ii``: its readings less its share of the hat
+matrix ``J (J^T J)^+ J^T`` (``J`` the weighted Jacobian of all unknowns, poses and parameters). So
+
+    sigma_g^2  <-  sigma_g^2 * (sum_{i in g} e_i^2) / r_g
+
+and the fit is repeated with the new weights until the sigmas settle. With the poses eliminated
+(:mod:`hexcal.calibration.schur`) the hat matrix splits into orthogonal parts: the pose part
+``Y_k Y_k^T`` (``Y_k`` the whitened pose Jacobian of pose ``k``, orthonormal columns) and the
+parameter part ``P~ H^+ P~^T`` with ``P~_k = (I - Y_k Y_k^T) P_k``, whose ``P~^T P~`` is the reduced
+information ``H``. A group's share of the leverage is therefore
+
+    sum_{i in g} |Y_k,i|^2  +  trace(H^+ G_g),    G_g = sum_k P~_k^T S_g P~_k
+
+(``S_g`` selects the group's rows), formed like ``H`` itself, linear in the poses. The shares of all
+groups add up to the unknowns the data determine (6 per pose plus the rank), so the redundancies
+add up to the degrees of freedom of ``chi2_per_dof``. The std of an estimate is
+``sigma_g / sqrt(2 r_g)`` (a chi-square variable with ``r_g`` degrees of freedom).
+
+Floors. Noise-free (simulated) data leave residuals at rounding: an estimate is never below
+:data:`ROUNDING_FLOOR` times the robot's size (radians for orientations), so no weight is infinite and
+nothing divides by zero. A group whose redundancy is below :data:`MINIMUM_REDUNDANCY` cannot be
+estimated: it keeps its start value (the replicate scatter, else the 1 µm default) and the message says
+so.
+
+Replicates (pure error)
+-----------------------
+Poses commanded twice with the same encoder readings (the paper's sequence runs twice) read the same
+true pose: the scatter of every reading within such a set is the instrument's noise, whatever the
+model (:func:`replicate_sigmas`). It is the start value of an estimated group and, beside a stated
+sigma, the reference against which a misfit is judged (:func:`misfit`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from ..errors import UsageError
+from ..geometry import LIMBS, Geometry
+from ..measurements import Measurements
+from .model import DEFAULT_SIGMA_MM, Evaluation, RowLayout
+from .schur import reduce_poses
+from .trackers import SESSION_SEPARATOR
+from .uncertainty import covariance, spectrum
+
+__all__ = [
+    "AUTO",
+    "MINIMUM_REDUNDANCY",
+    "NoiseEstimate",
+    "NoiseGroup",
+    "NoiseModel",
+    "ROUNDING_FLOOR",
+    "group_redundancies",
+    "noise_model",
+    "replicate_sets",
+    "replicate_sigmas",
+    "variance_components",
+]
+
+#: The value that asks for a sigma estimated from the data.
+AUTO = "auto"
+#: No estimated sigma is below this times the robot's size (lengths) or this many radians.
+ROUNDING_FLOOR = 1e-9
+#: A group needs at least this redundancy (readings less their share of the unknowns) to be estimated.
+MINIMUM_REDUNDANCY = 2.0
+#: The estimates have settled when no sigma changes by more than this fraction in one round.
+SETTLED = 1e-3
+#: At most this many re-fits with updated sigmas.
+MAX_ROUNDS = 20
+#: Default orientation sigma of a tracker (radians) where nothing is stated and nothing estimated.
+DEFAULT_ORIENTATION_SIGMA = float(np.radians(0.01))
+#: Rows whose encoder readings all agree to this fraction of the readings' range are replicates.
+REPLICATE_TOLERANCE = 1e-2
+
+
+@dataclass(frozen=True)
+class NoiseGroup:
+    """The readings of one instrument that share a sigma.
+
+    Attributes
+    ----------
+    name : str
+        ``"encoder"``, ``"sensor"``, ``"<tracker>.position"`` or ``"<tracker>.orientation"``.
+    instrument : str
+        ``"encoder"``, ``"sensor"`` or the tracker's name (per-session copies share their instrument).
+    rows : numpy.ndarray of int
+        Rows of the pose block (:class:`~hexcal.calibration.model.RowLayout`) in the group.
+    estimated : bool
+        The sigma is estimated from the data (nothing stated, or ``auto``).
+    source : str
+        Where the sigma comes from: ``"estimated"``, ``"command line"``, ``"geometry file"``.
+    angular : bool
+        Orientation rows (radians).
+    """
+
+    name: str
+    instrument: str
+    rows: np.ndarray
+    estimated: bool
+    source: str
+    angular: bool = False
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """The sigma of every residual row and how each group's is found.
+
+    Attributes
+    ----------
+    sigmas : numpy.ndarray, shape (m,)
+        Start value per row: the stated sigma, else (estimated groups) the replicate scatter when
+        there are replicates, else the 1 µm / 0.01 degree default. Length units, radians.
+    groups : tuple of NoiseGroup
+    floor : float
+        :data:`ROUNDING_FLOOR` times the robot's size (length units).
+    replicates : dict of str to float
+        The replicate (pure-error) sigma per group name where replicates exist.
+    replicate_freedom : dict of str to int
+        Its degrees of freedom.
+    """
+
+    sigmas: np.ndarray
+    groups: tuple[NoiseGroup, ...]
+    floor: float
+    replicates: dict = field(default_factory=dict)
+    replicate_freedom: dict = field(default_factory=dict)
+
+    @property
+    def estimated(self) -> tuple[NoiseGroup, ...]:
+        """The groups whose sigma is estimated from the data."""
+        return tuple(g for g in self.groups if g.estimated)
+
+    def group_floor(self, group: NoiseGroup) -> float:
+        """The lowest sigma an estimate of ``group`` may take."""
+        return ROUNDING_FLOOR if group.angular else self.floor
+
+
+@dataclass(frozen=True)
+class NoiseEstimate:
+    """The variance components at one solution.
+
+    Attributes
+    ----------
+    sigmas : dict of str to float
+        Per group name, the sigma the data give (``sqrt(sum v^2 / r_g)``; for a group whose rows carry
+        different stated sigmas, their rms times the group's variance factor). Length units, radians.
+    std : dict of str to float
+        Std of each estimate, ``sigma / sqrt(2 r_g)``.
+    redundancy : dict of str to float
+        ``r_g`` per group.
+    readings : dict of str to int
+        Readings per group.
+    squares : dict of str to float
+        ``e^T S_g e``, the weighted squared residuals per group.
+    """
+
+    sigmas: dict
+    std: dict
+    redundancy: dict
+    readings: dict
+    squares: dict = field(default_factory=dict)
+
+
+def _stated(value, what: str):
+    """None, :data:`AUTO` or a positive number; anything else is a usage error naming ``what``."""
+    if value is None or (isinstance(value, str) and value == AUTO):
+        return value
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise UsageError(f"{what}: expected a positive number or 'auto', got {value!r}") from None
+    if not (np.isfinite(number) and number > 0):
+        raise UsageError(f"{what}: expected a positive number or 'auto', got {value!r}")
+    return number
+
+
+def _tracker_sigmas(sigma_tracker) -> tuple:
+    """``(position, orientation)``, each None, :data:`AUTO` or a number, from the argument."""
+    if sigma_tracker is None:
+        return None, None
+    if isinstance(sigma_tracker, str):
+        value = _stated(sigma_tracker, "sigma of the trackers")
+        return value, value
+    values = tuple(sigma_tracker)
+    if len(values) not in (1, 2):
+        raise UsageError(f"sigma of the trackers: expected (position[, orientation]), got {sigma_tracker!r}")
+    position = _stated(values[0], "sigma of the tracker positions")
+    orientation = _stated(values[1], "sigma of the tracker orientations") if len(values) > 1 else None
+    return position, orientation
+
+
+def _choose(argument, stated, what_stated: str):
+    """``(sigma or None, source)``: the command line first, then the file, else estimated."""
+    if isinstance(argument, float):
+        return argument, "command line"
+    if argument is None and stated is not None:
+        return stated, what_stated
+    return None, "estimated"
+
+
+def noise_model(geometry: Geometry, data: Measurements, sigma_encoder=None, sigma_sensor=None,
+                sigma_tracker=None, geometry_source: str = "geometry file") -> NoiseModel:
+    """Which sigma every residual row starts from, and which groups are estimated.
+
+    Parameters
+    ----------
+    geometry : Geometry
+        Its stated sigmas (``[encoder] sigma``, sensor and tracker ``sigma``) apply where the
+        arguments are None.
+    data : Measurements
+        The readings (for the replicate scatter).
+    sigma_encoder, sigma_sensor : float or "auto", optional
+        Length units. None: the geometry's, else estimated; ``"auto"``: estimated even when the
+        geometry states one.
+    sigma_tracker : (float or "auto", float or "auto") or "auto", optional
+        Position (length units) and orientation (radians) of every tracker.
+
+    Returns
+    -------
+    NoiseModel
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry, paper_sequence, simulate
+    >>> g = example_geometry()
+    >>> model = noise_model(g, simulate(g, paper_sequence(g)), sigma_sensor=0.002)
+    >>> [(group.name, group.source) for group in model.groups]
+    [('encoder', 'estimated'), ('sensor', 'command line')]
+    """
+    encoder_argument = _stated(sigma_encoder, "sigma of the encoders")
+    sensor_argument = _stated(sigma_sensor, "sigma of the distance sensors")
+    position_argument, orientation_argument = _tracker_sigmas(sigma_tracker)
+    layout = RowLayout.of(geometry)
+    default = DEFAULT_SIGMA_MM / geometry.millimetres_per_unit
+    sigmas = np.full(len(layout), default)
+    groups = []
+
+    def add(name, instrument, rows, value, source, angular=False):
+        rows = np.asarray(rows, dtype=int)
+        if value is not None:
+            sigmas[rows] = value
+        elif angular:
+            sigmas[rows] = DEFAULT_ORIENTATION_SIGMA
+        groups.append(NoiseGroup(name, instrument, rows, value is None, source, angular))
+
+    add("encoder", "encoder", np.arange(LIMBS), *_choose(encoder_argument, geometry.encoder_sigma, geometry_source))
+    if geometry.sensor_count:
+        sensor_rows = LIMBS + np.arange(geometry.sensor_count)
+        stated = geometry.sensor_sigmas
+        if isinstance(sensor_argument, float) or (sensor_argument is None and not np.isnan(stated).any()):
+            value, source = _choose(sensor_argument, 1.0, geometry_source)
+            add("sensor", "sensor", sensor_rows, value, source)
+            if sensor_argument is None:
+                sigmas[sensor_rows] = stated
+        elif sensor_argument is None and not np.isnan(stated).all():
+            # some sensors stated, the others estimated: two groups of one instrument kind
+            known = ~np.isnan(stated)
+            add("sensor", "sensor", sensor_rows[~known], None, "estimated")
+            add("sensor (stated)", "sensor", sensor_rows[known], 1.0, geometry_source)
+            sigmas[sensor_rows[known]] = stated[known]
+        else:
+            add("sensor", "sensor", sensor_rows, None, "estimated")
+    instruments = {}
+    for tracker in geometry.trackers:
+        instrument = tracker.name.split(SESSION_SEPARATOR)[0]
+        rows = [k for k, name in enumerate(layout.names) if name.split(".")[0] == tracker.name]
+        instruments.setdefault(instrument, {"tracker": tracker, "position": [], "orientation": []})
+        instruments[instrument]["position"] += [k for k in rows if layout.kinds[k] == "tracker-position"]
+        instruments[instrument]["orientation"] += [k for k in rows if layout.kinds[k] == "tracker-orientation"]
+    for instrument, parts in instruments.items():
+        stated = parts["tracker"].sigma or ()
+        add(f"{instrument}.position", instrument, parts["position"],
+            *_choose(position_argument, stated[0] if stated else None, geometry_source))
+        if parts["orientation"]:
+            add(f"{instrument}.orientation", instrument, parts["orientation"],
+                *_choose(orientation_argument, stated[1] if len(stated) > 1 else None, geometry_source),
+                angular=True)
+    model = NoiseModel(sigmas=sigmas, groups=tuple(groups), floor=ROUNDING_FLOOR * geometry.size)
+    replicates = replicate_sigmas(geometry, data, model)
+    for group in model.estimated:
+        if replicates.get(group.name, (0.0, 0))[0] > model.group_floor(group):
+            sigmas[group.rows] = replicates[group.name][0]
+    return NoiseModel(sigmas=sigmas, groups=model.groups, floor=model.floor,
+                      replicates={name: value[0] for name, value in replicates.items()},
+                      replicate_freedom={name: value[1] for name, value in replicates.items()})
+
+
+def replicate_sets(encoders: np.ndarray) -> np.ndarray:
+    """Which rows repeat another row's encoder readings: a set number per row (-1: no replicate).
+
+    Two rows are replicates when every encoder reading agrees to :data:`REPLICATE_TOLERANCE` of the
+    largest range of one encoder over the data (the commanded readings are the same; the noise is far
+    below a step of the sequence); sets are the connected groups of such pairs.
+
+    Parameters
+    ----------
+    encoders : numpy.ndarray, shape (n, 6)
+
+    Returns
+    -------
+    numpy.ndarray of int, shape (n,)
+
+    Examples
+    --------
+    >>> replicate_sets(np.array([[0.0] * 6, [5.0] * 6, [1e-4] * 6]))
+    array([ 0, -1,  0])
+    """
+    encoders = np.asarray(encoders, dtype=float)
+    sets = np.full(len(encoders), -1)
+    if len(encoders) < 2:
+        return sets
+    tolerance = REPLICATE_TOLERANCE * float(np.max(np.ptp(encoders, axis=0)))
+    pairs = cKDTree(encoders).query_pairs(tolerance, p=np.inf, output_type="ndarray")
+    if not len(pairs):
+        return sets
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(encoders),) * 2)
+    _, components = connected_components(graph, directed=False)
+    repeated = np.bincount(components)[components] > 1
+    _, numbers = np.unique(components[repeated], return_inverse=True)
+    sets[repeated] = numbers
+    return sets
+
+
+def _pooled_std(values: np.ndarray, sets: np.ndarray) -> tuple[float, int]:
+    """Pooled within-set std of ``values`` (n, k) (NaN = missing) and its degrees of freedom."""
+    member = sets >= 0
+    values, sets = values[member], sets[member]
+    present = np.isfinite(values)
+    filled = np.where(present, values, 0.0)
+    count = len(np.unique(sets)) if sets.size else 0
+    total, freedom = 0.0, 0
+    for column, known in zip(filled.T, present.T, strict=True):
+        counts = np.bincount(sets, weights=known, minlength=count)
+        sums = np.bincount(sets, weights=column, minlength=count)
+        means = np.divide(sums, counts, out=np.zeros(count), where=counts > 0)
+        total += float(np.sum(((column - means[sets]) * known) ** 2))
+        freedom += int(np.sum(np.maximum(counts - 1, 0)))
+    return (float(np.sqrt(total / freedom)) if freedom else 0.0), freedom
+
+
+def replicate_sigmas(geometry: Geometry, data: Measurements, model: NoiseModel) -> dict[str, tuple[float, int]]:
+    """The pure-error sigma of every group from poses repeated with the same encoder readings.
+
+    Encoders in length units (times their scale); tracker orientations as the rotation from each
+    set's first reading, per axis, radians. A group whose readings are identical within every set
+    (e.g. encoders that a servo brought to the same count) has no pure-error estimate and is left out.
+
+    Returns
+    -------
+    dict of str to (float, int)
+        Per group name, the sigma and its degrees of freedom; empty when no pose repeats.
+    """
+    sets = replicate_sets(data.encoders)
+    if not np.any(sets >= 0):
+        return {}
+    columns = {"encoder": data.encoders * geometry.encoder_scale}
+    layout = RowLayout.of(geometry)
+    sensor_names = list(geometry.sensor_names)
+    values = {}
+    for group in model.groups:
+        if group.instrument == "encoder":
+            block = columns["encoder"]
+        elif group.instrument == "sensor":
+            block = data.sensors[:, [sensor_names.index(layout.names[k]) for k in group.rows]]
+        else:
+            block = _tracker_block(data, group, sets)
+        sigma, freedom = _pooled_std(block, sets)
+        if freedom and sigma > 0:
+            values[group.name] = (sigma, freedom)
+    return values
+
+
+def _tracker_block(data: Measurements, group: NoiseGroup, sets: np.ndarray) -> np.ndarray:
+    """A tracker's position readings, or its orientations as rotation vectors from each set's first."""
+    readings = data.trackers[group.instrument]
+    if not group.angular:
+        return readings[:, :3]
+    vectors = np.full((len(readings), 3), np.nan)
+    for number in range(int(sets.max(initial=-1)) + 1):
+        members = np.flatnonzero((sets == number) & np.isfinite(readings[:, 3]))
+        if members.size > 1:
+            rotations = Rotation.from_quat(readings[members, 3:])
+            vectors[members] = (rotations[0].inv() * rotations).as_rotvec()
+    return vectors
+
+
+def _projectors(evaluation: Evaluation, weights: np.ndarray, precision: np.ndarray | None = None):
+    """The weighted, pose-reduced pieces of the hat matrix at a solution.
+
+    Returns ``(present, residual_projector, parameters, inverse)``: which readings exist (n, m); per pose
+    ``D_k (I - Y_k Y_k^T)`` (n, m, m), the part of the residual space a pose cannot absorb (rows of
+    missing readings zero); the weighted parameter Jacobian; and ``(H + diag(precision))^+`` (c, c), the
+    prior equations' information (:mod:`hexcal.calibration.priors`) taking their share of the unknowns.
+    """
+    pose_jacobian = evaluation.pose_jacobian * weights[..., None]
+    parameters = evaluation.parameters.scaled(weights)
+    reduced = reduce_poses(pose_jacobian, parameters)
+    information = reduced.information if precision is None else reduced.information + np.diag(precision)
+    inverse = covariance(spectrum(information))
+    whitened = reduced.whitened_pose_jacobian  # (n, m, 6)
+    present = (weights != 0) & evaluation.valid
+    projector = np.eye(whitened.shape[1]) - whitened @ np.swapaxes(whitened, 1, 2)
+    projector *= present[:, :, None]
+    return present, projector, parameters, inverse
+
+
+def helmert_matrix(evaluation: Evaluation, weights: np.ndarray, groups,
+                   precision: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Helmert's matrix ``T_gj = trace(S_g R S_j R)`` and the redundancies ``r_g = trace(S_g R)``.
+
+    ``R = I - J (J^T J)^+ J^T`` is the residual projector of the weighted problem (poses and free
+    parameters); ``S_g`` selects group ``g``'s readings. With the weighted residuals ``e``,
+    ``E[e^T S_g e] = sum_j T_gj f_j`` where ``f_j`` is the ratio of group ``j``'s true variance to the
+    one behind ``weights``; the rows of ``T`` add up to ``r``. With ``R = M - P~ H^+ P~^T`` (``M`` the
+    per-pose projectors ``I - Y_k Y_k^T``, ``P~ = M P``):
+    ``T_gj = |S_g M S_j|^2 - 2 trace(H^+ P^T M S_g M S_j M P) + trace(H^+ G_g H^+ G_j)`` with
+    ``G_g = P~^T S_g P~``, each formed per pose (:meth:`ParameterJacobian.left_gram`).
+
+    Parameters
+    ----------
+    evaluation : Evaluation
+        At the solution, with the parameter Jacobian of the free (fitted) columns.
+    weights : numpy.ndarray, shape (n, m)
+        Row weights of the fit (``1 / sigma``, 0 where a reading is missing).
+    groups : sequence of NoiseGroup
+    precision : numpy.ndarray, shape (c,), optional
+        Prior equations' weights ``1 / tolerance^2`` of the free parameters (0: none).
+
+    Returns
+    -------
+    matrix : numpy.ndarray, shape (G, G)
+    redundancies : numpy.ndarray, shape (G,)
+        ``n_g`` less the group's share of the hat matrix's trace (computed apart from ``matrix``).
+    """
+    _, projector, parameters, inverse = _projectors(evaluation, weights, precision)
+    blocks = [projector[:, group.rows, :] for group in groups]  # rows of M S_g, (n, |g|, m)
+    grams = [parameters.left_gram(block) for block in blocks]
+    # a reading's share of the pose part of the hat matrix is 1 - M_ii (0 for a missing one)
+    diagonal = np.diagonal(projector, axis1=1, axis2=2)
+    redundancies = np.array([float(np.sum(diagonal[:, g.rows])) - float(np.sum(inverse * gram))
+                             for g, gram in zip(groups, grams, strict=True)])
+    matrix = np.zeros((len(groups), len(groups)))
+    for a, (group, block, gram) in enumerate(zip(groups, blocks, grams, strict=True)):
+        for b, other in enumerate(groups):
+            corner = block[:, :, other.rows]                       # S_g M S_j
+            through = corner @ projector[:, other.rows, :]          # S_g M S_j M
+            # trace(H^+ K) of K = sum (X P)^T (Z P) needs only K's symmetric part: a difference of grams
+            cross = (parameters.left_gram(block + through) - parameters.left_gram(block - through)) / 4.0
+            matrix[a, b] = (float(np.sum(corner**2)) - 2.0 * float(np.sum(inverse * cross))
+                            + float(np.sum((inverse @ gram) * (inverse @ grams[b]).T)))
+    return matrix, redundancies
+
+
+def _helmert_solve(system: np.ndarray, right: np.ndarray, fallback: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Variance factors from Helmert's equations, and ``2 diag(system^-1)`` (their variances).
+
+    A factor the joint solution makes zero or negative (the data cannot tell that group's noise from
+    another's at the current weights, or it is at rounding) takes the group's own estimate ``q_g / r_g``
+    (``fallback``, Förstner's simplified step), which is never negative and moves towards the
+    solution from any start.
+    """
+    factors = np.linalg.solve(system, right)
+    factors = np.where(factors > 0, factors, fallback)
+    return factors, 2.0 * np.diag(np.linalg.inv(system))
+
+
+def variance_components(evaluation: Evaluation, weights: np.ndarray, model: NoiseModel,
+                        sigmas: np.ndarray | None = None, use_replicates: bool = True,
+                        precision: np.ndarray | None = None) -> NoiseEstimate:
+    """The sigma of every group at a solution: one Fisher-scoring (Helmert) step of REML.
+
+    The estimated groups' variance factors ``f`` solve ``(T_EE + D) f = q_E - T_ES 1 + D f_0``
+    (:func:`helmert_matrix`; ``q_g = e^T S_g e``; the stated groups' factors held at 1), where the
+    prior ``D f_0`` is the pure-error information of the replicates (``D = dof``, ``f_0`` their
+    variance over the current one) or, without replicates, a ridge of 1e-3 of ``T``'s largest diagonal
+    towards the current ratio: the fit alone may hardly tell two groups apart (on the paper's
+    sequence the encoders' and the ball-bars' factors correlate at 0.96 and the ball-bars' alone has a
+    std near 1), the replicates do. A stated group gets its a-posteriori sigma ``sigma sqrt(q_g / r_g)``.
+
+    Parameters
+    ----------
+    evaluation : Evaluation
+        At the solution (residuals, pose and free-parameter Jacobians).
+    weights : numpy.ndarray, shape (n, m)
+        The fit's row weights (``1 / sigma``, times a robust loss's weight; 0 where missing).
+    model : NoiseModel
+    sigmas : numpy.ndarray, shape (m,), optional
+        The sigma behind ``weights`` per row (default ``model.sigmas``).
+    use_replicates : bool
+        Take the replicate scatter into the estimate.
+    precision : numpy.ndarray, shape (c,), optional
+        Prior equations' weights (see :func:`helmert_matrix`).
+
+    Returns
+    -------
+    NoiseEstimate
+        ``sigmas``: the updated sigma per group (estimated groups unclamped).
+    """
+    sigmas = model.sigmas if sigmas is None else sigmas
+    groups = model.groups
+    matrix, redundancies = helmert_matrix(evaluation, weights, groups, precision)
+    weighted = evaluation.residuals * weights
+    squares = np.array([float(np.sum(weighted[:, g.rows] ** 2)) for g in groups])
+    current = np.array([float(np.sqrt(np.mean(sigmas[g.rows] ** 2))) for g in groups])
+    factors = np.where(redundancies > 0, squares / np.where(redundancies > 0, redundancies, 1.0), np.nan)
+    variance = np.where(redundancies > 0, 2.0 / np.where(redundancies > 0, redundancies, 1.0), np.nan)
+    estimated = np.array([g.estimated and redundancies[k] >= MINIMUM_REDUNDANCY for k, g in enumerate(groups)])
+    if estimated.any():
+        chosen = np.flatnonzero(estimated)
+        held = np.flatnonzero(~estimated)
+        system = matrix[np.ix_(chosen, chosen)]
+        right = squares[chosen] - matrix[np.ix_(chosen, held)].sum(axis=1)
+        prior = np.full(len(chosen), 1e-3 * float(np.max(np.diag(system))))
+        centre = np.ones(len(chosen))
+        for position, k in enumerate(chosen):
+            freedom = model.replicate_freedom.get(groups[k].name, 0) if use_replicates else 0
+            if freedom and model.replicates[groups[k].name] > model.group_floor(groups[k]):
+                prior[position] = freedom
+                centre[position] = (model.replicates[groups[k].name] / current[k]) ** 2
+        system = system + np.diag(prior)
+        factors[chosen], variance[chosen] = _helmert_solve(system, right + prior * centre, factors[chosen])
+    estimate, std, redundancy, readings = {}, {}, {}, {}
+    for k, group in enumerate(groups):
+        factor = max(float(factors[k]), 0.0) if np.isfinite(factors[k]) else float("nan")
+        sigma = current[k] * np.sqrt(factor)
+        estimate[group.name] = sigma
+        # delta method: sigma = current sqrt(f), so std(sigma) = current std(f) / (2 sqrt(f))
+        std[group.name] = (current[k] * np.sqrt(variance[k]) / (2.0 * np.sqrt(factor))
+                           if factor > 0 else float("nan"))
+        redundancy[group.name] = float(redundancies[k])
+        readings[group.name] = int(np.sum(evaluation.valid[:, group.rows] & (weights[:, group.rows] != 0)))
+    return NoiseEstimate(sigmas=estimate, std=std, redundancy=redundancy, readings=readings,
+                         squares={g.name: float(squares[k]) for k, g in enumerate(groups)})
+
+
+@dataclass(frozen=True)
+class SettledNoise:
+    """Where the variance-component iteration ended.
+
+    Attributes
+    ----------
+    sigmas : numpy.ndarray, shape (m,)
+        The sigma used per row in the final fit.
+    estimate : NoiseEstimate
+        The components at the final fit (every group, stated ones too: a stated sigma's check).
+    rounds : int
+        Re-fits with updated sigmas.
+    notes : tuple of str
+        Fallbacks (too little redundancy) and an iteration that did not settle, in words.
+    """
+
+    sigmas: np.ndarray
+    estimate: NoiseEstimate
+    rounds: int
+    notes: tuple[str, ...] = ()
+
+
+def _sigma_text(value: float, group: NoiseGroup, units: str) -> str:
+    return f"{np.degrees(value):.3g} degrees" if group.angular else f"{value:.3g} {units}"
+
+
+def _at_rounding(model: NoiseModel, estimate: NoiseEstimate, sigmas: np.ndarray) -> bool:
+    """Whether the estimated groups' pooled residual sigma is within 100 times the rounding floor.
+
+    Then (noise-free data) every estimated group takes the floor: telling rounding errors apart by
+    instrument means nothing.
+    """
+    groups = [g for g in model.estimated if estimate.redundancy[g.name] >= MINIMUM_REDUNDANCY]
+    if not groups:
+        return False
+    pooled = sum(estimate.squares[g.name] * sigmas[g.rows[0]] ** 2 / model.group_floor(g) ** 2 for g in groups)
+    return pooled / sum(estimate.redundancy[g.name] for g in groups) <= 100.0**2
+
+
+def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: str = "mm",
+           max_rounds: int | None = None, scale_invariant: bool = True, precision: np.ndarray | None = None):
+    """Re-estimate the estimated groups' sigmas and re-fit until they settle.
+
+    Parameters
+    ----------
+    model : NoiseModel
+        The start sigmas (those of the fit ``state``) and the groups.
+    state
+        The fit with ``model.sigmas`` (a :class:`~hexcal.calibration.ml.SolverState`).
+    weights : numpy.ndarray, shape (n, m)
+        Its row weights.
+    refit : callable
+        ``refit(sigmas, state) -> (state, weights)``: the fit continued with other sigmas.
+    assess : callable
+        ``assess(state, weights) -> (evaluation, weights)``: the evaluation at a fit (residuals, pose
+        and free-parameter Jacobians) and the weights to judge it with.
+    units : str
+        For messages.
+    max_rounds : int, optional
+        Default :data:`MAX_ROUNDS`.
+    scale_invariant : bool
+        Scaling every sigma alike leaves the fit's solution as it is (least squares; not so with a
+        robust loss, whose weights depend on the residuals in sigmas): then no re-fit is needed for it.
+    precision : numpy.ndarray, shape (c,), optional
+        The fit's prior equations' weights (see :func:`helmert_matrix`).
+
+    Returns
+    -------
+    state, weights, SettledNoise
+        The final fit, its weights and the sigmas behind it.
+    """
+    max_rounds = MAX_ROUNDS if max_rounds is None else max_rounds
+    sigmas = model.sigmas.copy()
+    notes, kept = [], set()
+    rounds = 0
+    while True:
+        estimate = variance_components(*assess(state, weights), model, sigmas, precision=precision)
+        updated = sigmas.copy()
+        for group in model.estimated:
+            freedom = estimate.redundancy[group.name]
+            if not freedom >= MINIMUM_REDUNDANCY:
+                if group.name not in kept:
+                    kept.add(group.name)
+                    where = ("its start value (the replicate scatter)" if group.name in model.replicates and rounds == 0
+                             else "its start value (the 1 µm default)" if rounds == 0
+                             else "where the estimation left it: the other instruments' readings take up its share")
+                    notes.append(f"too little redundancy to estimate the {group.name} sigma ({freedom:.2g} of "
+                                 f"{estimate.readings[group.name]} readings, {MINIMUM_REDUNDANCY:g} needed): kept at "
+                                 f"{_sigma_text(sigmas[group.rows[0]], group, units)}, {where}; state it if known")
+                continue
+            updated[group.rows] = max(estimate.sigmas[group.name], model.group_floor(group))
+        if _at_rounding(model, estimate, sigmas):
+            for group in model.estimated:
+                updated[group.rows] = model.group_floor(group)
+        ratio = updated / sigmas
+        common = float(np.median(ratio))
+        if scale_invariant and float(np.max(np.abs(ratio / common - 1.0))) <= SETTLED:
+            # every sigma scaled alike (to the settling tolerance): the fit's solution does not change,
+            # only its weights; one common factor keeps the weights exactly those of the sigmas
+            ratio = np.full_like(ratio, common)
+            weights = weights / common
+            sigmas = sigmas * common
+            state.analysis = None  # the solver's information was for the old weights
+            if float(np.max(np.abs(ratio - 1.0))) > SETTLED:
+                estimate = variance_components(*assess(state, weights), model, sigmas, precision=precision)
+            break
+        if float(np.max(np.abs(ratio - 1.0))) <= SETTLED or getattr(state, "status", "converged") != "converged":
+            break
+        # at most a factor 10 per round: the first estimates, at weights far from the truth, may be wild
+        updated = sigmas * np.clip(ratio, 0.1, 10.0)
+        change = float(np.max(np.abs(updated / sigmas - 1.0)))
+        if rounds == max_rounds:
+            notes.append(f"the estimated sigmas had not settled after {max_rounds} re-fits (last change "
+                         f"{100 * change:.2g}%)")
+            break
+        sigmas = updated
+        state, weights = refit(sigmas, state)
+        rounds += 1
+    return state, weights, SettledNoise(sigmas=sigmas, estimate=estimate, rounds=rounds, notes=tuple(notes))
+
+
+#: A group whose residuals are more than this many times its reference sigma (the stated one, or the
+#: replicate scatter) makes the fit a misfit, unless another start reached the same minimum.
+MISFIT_RATIO = 30.0
+#: An estimated sigma above this fraction of the robot's size (lengths) is not an instrument's noise.
+IMPLAUSIBLE_LENGTH = 1e-2
+#: An estimated orientation sigma above this (radians, 1 degree) is not a tracker's noise.
+IMPLAUSIBLE_ANGLE = float(np.radians(1.0))
+
+
+def reference_sigmas(model: NoiseModel) -> dict[str, tuple[float, str]]:
+    """Per group, the sigma its residuals are judged against and what it is.
+
+    A stated group's stated sigma (rms over its rows); an estimated group's replicate scatter where
+    replicates exist (above the rounding floor). Groups without either have no reference.
+    """
+    references = {}
+    for group in model.groups:
+        if not group.estimated:
+            references[group.name] = (float(np.sqrt(np.mean(model.sigmas[group.rows] ** 2))),
+                                      f"stated sigma ({group.source})")
+        elif model.replicates.get(group.name, 0.0) > model.group_floor(group):
+            references[group.name] = (model.replicates[group.name], "replicate scatter")
+    return references
+
+
+def misfit(model: NoiseModel, estimate: NoiseEstimate, evaluation: Evaluation, geometry: Geometry,
+           confirmed: bool) -> str | None:
+    """Why the final fit explains the readings far worse than the noise allows, or None.
+
+    A misfit: a group's residual sigma (from :func:`variance_components`) more than
+    :data:`MISFIT_RATIO` times its reference (:func:`reference_sigmas`) while no second start reached
+    the same minimum (``confirmed`` False: a wrong local minimum is the likely cause); or an estimated
+    sigma that no instrument has (above :data:`IMPLAUSIBLE_LENGTH` times the robot's size, or
+    :data:`IMPLAUSIBLE_ANGLE`). The message names the readings that dominate and what to try.
+
+    Parameters
+    ----------
+    model : NoiseModel
+    estimate : NoiseEstimate
+        At the final fit.
+    evaluation : Evaluation
+        At the final fit (residuals).
+    geometry : Geometry
+        Its size and units, and its row names.
+    confirmed : bool
+        Another start converged to the same minimum.
+    """
+    units = geometry.units
+    problems = []
+    for name, (reference, what) in reference_sigmas(model).items():
+        sigma = estimate.sigmas.get(name, float("nan"))
+        if not confirmed and sigma > MISFIT_RATIO * reference:
+            group = next(g for g in model.groups if g.name == name)
+            problems.append(f"the {name} residuals are {sigma / reference:.3g} times the {what} "
+                            f"({_sigma_text(sigma, group, units)} against {_sigma_text(reference, group, units)})")
+    for group in model.estimated:
+        sigma = estimate.sigmas.get(group.name, float("nan"))
+        limit = IMPLAUSIBLE_ANGLE if group.angular else IMPLAUSIBLE_LENGTH * geometry.size
+        if group.name not in model.replicates and sigma > limit:
+            problems.append(f"the {group.name} sigma the residuals give, {_sigma_text(sigma, group, units)}, is "
+                            f"above any such instrument's noise ({_sigma_text(limit, group, units)})")
+    if not problems:
+        return None
+    advice = ("a start estimate nearer the robot, more iterations (--max-iterations) or the ml method's restarts"
+              if not confirmed else "the model or the data (units, sensor kinds, the pose labels of each file)")
+    return (f"misfit: {'; '.join(problems)}; largest residuals: {dominant_rows(evaluation, geometry)}; "
+            f"try {advice}, and check the stated sigmas ('auto' estimates them)")
+
+
+def dominant_rows(evaluation: Evaluation, geometry: Geometry, count: int = 3) -> str:
+    """The readings with the largest rms residual relative to the others of their kind, in words.
+
+    A sensor whose residuals are mostly one constant (a displacement sensor read as a distance, or
+    the reverse: its zero is missing or extra) is said so.
+    """
+    layout = RowLayout.of(geometry)
+    residuals = np.where(evaluation.valid, evaluation.residuals, np.nan)
+    with np.errstate(invalid="ignore"):
+        rms = np.sqrt(np.nanmean(residuals**2, axis=0))
+        mean = np.nanmean(residuals, axis=0)
+    kinds = np.array(layout.kinds)
+    typical = np.array([np.nanmedian(rms[kinds == kind]) for kind in kinds])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        share = np.nan_to_num(rms / np.where(typical > 0, typical, 1.0))
+    words = []
+    for row in np.argsort(-share, kind="stable")[:count]:
+        angular = layout.kinds[row] == "tracker-orientation"
+        size = f"{np.degrees(rms[row]):.3g} degrees" if angular else f"{rms[row]:.3g} {geometry.units}"
+        text = f"{layout.names[row]} rms {size}"
+        if layout.kinds[row] == "sensor" and abs(mean[row]) > 0.9 * rms[row] and share[row] > 3:
+            text += (f" (mostly a constant {mean[row]:+.4g} {geometry.units}: a displacement sensor given as a "
+                     "distance, or the reverse? check its kind and zero)")
+        words.append(text)
+    return ", ".join(words)
+
+
+def instrument_values(model: NoiseModel, values: dict[str, float]) -> dict:
+    """Per-group values in the summary's per-instrument form, orientations in degrees.
+
+    ``{"encoder": float, "sensor": float, "<tracker>": [position, degrees]}`` (a point tracker:
+    ``[position]``); groups without a value are left out, a tracker's missing part is None.
+    """
+    table = {}
+    for group in model.groups:
+        if group.name not in values or group.name == "sensor (stated)":
+            continue
+        value = float(values[group.name])
+        if group.instrument in ("encoder", "sensor"):
+            table[group.instrument] = value
+            continue
+        parts = table.setdefault(group.instrument, [None] * (2 if any(
+            g.angular and g.instrument == group.instrument for g in model.groups) else 1))
+        parts[1 if group.angular else 0] = float(np.degrees(value)) if group.angular else value
+    return table

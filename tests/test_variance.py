@@ -1,0 +1,196 @@
+"""Noise estimated from the data: Helmert's matrix against the dense hat matrix, recovery of known sigmas,
+replicates, noise-free data, too little redundancy, the CLI and the report."""
+
+import json
+import logging
+
+import numpy as np
+import pytest
+
+from hexcal import io
+from hexcal.calibration import calibrate
+from hexcal.calibration.model import column_map, evaluate
+from hexcal.calibration.variance import (
+    helmert_matrix,
+    noise_model,
+    replicate_sets,
+    replicate_sigmas,
+    variance_components,
+)
+from hexcal.cli import main
+from hexcal.geometry import pack
+from hexcal.simulation import example_geometry, paper_sequence, random_poses, simulate
+
+FREE = "base,platform"
+
+
+@pytest.fixture(autouse=True)
+def _quiet(caplog):
+    caplog.set_level(logging.ERROR, logger="hexcal")  # the paper sequence's repeated poses
+
+
+def dense_residual_projector(evaluation, weights):
+    """``I - J J^+`` of the full weighted Jacobian (poses and parameters), built densely."""
+    count, rows = weights.shape
+    parameters = evaluation.parameter_jacobian * weights[..., None]
+    poses = evaluation.pose_jacobian * weights[..., None]
+    jacobian = np.zeros((count * rows, 6 * count + parameters.shape[2]))
+    for k in range(count):
+        jacobian[k * rows:(k + 1) * rows, 6 * k:6 * k + 6] = poses[k]
+        jacobian[k * rows:(k + 1) * rows, 6 * count:] = parameters[k]
+    return np.eye(count * rows) - jacobian @ np.linalg.pinv(jacobian)
+
+
+def test_helmert_matrix_and_redundancies_equal_those_of_the_dense_hat_matrix(freehex):
+    poses = random_poses(freehex, 30, rng=3)
+    data = simulate(freehex, poses, noise_encoder=0.001, noise_sensor=0.001, rng=1)
+    free = freehex.layout.indices(["base", "platform"])
+    evaluation = evaluate(freehex, poses, data, column_map(freehex, free))
+    weights = np.ones((30, 9)) / np.array([0.001] * 6 + [0.003] * 3)
+    groups = noise_model(freehex, data).groups
+    matrix, redundancies = helmert_matrix(evaluation, weights, groups)
+    projector = dense_residual_projector(evaluation, weights)
+    member = np.tile(np.r_[np.zeros(6), np.ones(3)], 30).astype(int)
+    expected = np.array([[np.sum(projector[np.ix_(member == a, member == b)] ** 2) for b in (0, 1)] for a in (0, 1)])
+    np.testing.assert_allclose(matrix, expected, rtol=1e-6)
+    np.testing.assert_allclose(redundancies, [np.trace(projector[np.ix_(member == a, member == a)]) for a in (0, 1)],
+                               rtol=1e-6)  # (the pose blocks are regularised by 1e-14)
+    # the rows of Helmert's matrix add up to the redundancies, which add up to the degrees of freedom
+    np.testing.assert_allclose(matrix.sum(axis=1), redundancies, rtol=1e-6)
+    assert redundancies.sum() == pytest.approx(30 * 9 - 6 * 30 - free.size, rel=1e-6)
+
+
+def test_redundancies_leave_out_missing_readings(freehex):
+    poses = random_poses(freehex, 30, rng=4)
+    data = simulate(freehex, poses, rng=1)
+    sensors = data.sensors.copy()
+    sensors[::3, 1] = np.nan
+    data = type(data)(encoders=data.encoders, sensors=sensors)
+    free = freehex.layout.indices(["base"])
+    evaluation = evaluate(freehex, poses, data, column_map(freehex, free))
+    weights = evaluation.valid / 0.001
+    groups = noise_model(freehex, data).groups
+    _, redundancies = helmert_matrix(evaluation, weights, groups)
+    assert redundancies.sum() == pytest.approx(int(evaluation.valid.sum()) - 6 * 30 - free.size, rel=1e-6)
+
+
+@pytest.fixture(scope="module")
+def pure_noise():
+    """The paper's target: the paper sequence, 5 µm encoders, 2 µm ball-bars."""
+    truth = example_geometry("reference")
+    return truth, [simulate(truth, paper_sequence(truth), noise_encoder=0.005, noise_sensor=0.002, rng=seed)
+                   for seed in range(4)]
+
+
+def test_pure_noise_sigmas_within_20_percent_and_errors_at_the_cramer_rao_bound(pure_noise, freehex_start):
+    truth, draws = pure_noise
+    normalized, ratios = [], []
+    for data in draws:
+        estimated = calibrate(freehex_start, data, free=FREE)
+        stated = calibrate(freehex_start, data, free=FREE, sigma_encoder=0.005, sigma_sensor=0.002)
+        assert estimated.converged and stated.converged
+        sigmas = estimated.summary()["estimated_sigmas"]
+        assert sigmas["encoder"] == pytest.approx(0.005, rel=0.2)
+        assert sigmas["sensor"] == pytest.approx(0.002, rel=0.2)
+        # the same estimate and the same predicted std as with the true sigmas stated ...
+        ratios.append(estimated.std / stated.std)
+        shift = (estimated.parameters - stated.parameters) / stated.std
+        assert np.max(np.abs(shift)) < 0.2
+        # ... and errors the size of that std (the Cramér-Rao bound, the inverse Fisher information)
+        normalized.append((estimated.parameters - pack(truth)[truth.layout.indices(["base", "platform"])])
+                          / stated.std)
+    assert np.all(np.abs(np.array(ratios) - 1.0) < 0.15)
+    mean_square = float(np.mean(np.square(normalized)))
+    assert 0.5 < mean_square < 1.6  # 144 normalized errors: chi-square / dof within its spread
+
+
+def test_replicates_of_the_paper_sequence_give_the_pure_error(pure_noise):
+    truth, draws = pure_noise
+    sets = replicate_sets(draws[0].encoders)
+    assert np.bincount(sets[sets >= 0]).min() == 2 and np.sum(sets >= 0) == 240  # the zero pose is read once
+    values = replicate_sigmas(truth, draws[0], noise_model(truth, draws[0]))
+    assert values["encoder"][0] == pytest.approx(0.005, rel=0.1) and values["encoder"][1] == 720
+    assert values["sensor"][0] == pytest.approx(0.002, rel=0.1) and values["sensor"][1] == 360
+    random = simulate(truth, random_poses(truth, 40, rng=2), noise_encoder=0.005, rng=1)
+    assert np.all(replicate_sets(random.encoders) == -1)
+    assert replicate_sigmas(truth, random, noise_model(truth, random)) == {}
+
+
+def test_stated_sigmas_are_kept_and_checked(pure_noise, freehex_start):
+    _, draws = pure_noise
+    result = calibrate(freehex_start, draws[0], free=FREE, sigma_encoder=0.005)
+    summary = result.summary()
+    assert summary["sigma_sources"] == {"encoder": "command line", "sensor": "estimated"}
+    assert np.all(result.sigmas[:6] == 0.005)
+    assert summary["estimated_sigmas"]["sensor"] == pytest.approx(0.002, rel=0.2)
+    # the encoders' own estimate is reported beside the stated value
+    assert summary["estimated_sigmas"]["encoder"] == pytest.approx(0.005, rel=0.2)
+    assert json.dumps(summary)  # no NaN or numpy type in the summary
+
+
+def test_noise_free_data_estimate_at_the_rounding_floor(freehex, freehex_start):
+    data = simulate(freehex, paper_sequence(freehex))
+    result = calibrate(freehex_start, data, free=FREE)
+    assert result.converged, result.message
+    assert np.max(np.abs(pack(result.geometry) - pack(freehex))) < 1e-6
+    summary = result.summary()
+    for value in summary["estimated_sigmas"].values():
+        assert value == pytest.approx(1e-9 * freehex.size)
+    assert np.all(np.isfinite(result.std)) and np.isfinite(result.chi2_per_dof)
+
+
+def test_too_little_redundancy_keeps_the_start_value_and_says_so(freehex, freehex_start):
+    poses = random_poses(freehex, 30, rng=5)
+    data = simulate(freehex, poses, noise_encoder=0.001, noise_sensor=0.001, rng=2)
+    sensors = np.full_like(data.sensors, np.nan)
+    sensors[:2] = data.sensors[:2]  # six sensor readings: almost all taken up by their poses
+    data = type(data)(encoders=data.encoders, sensors=sensors)
+    result = calibrate(freehex, data, free="offsets")
+    assert "too little redundancy to estimate the sensor sigma" in result.message
+    summary = result.summary()
+    assert summary["estimated_sigmas"]["sensor"] == pytest.approx(0.001)  # the 1 µm default, said so
+    assert "default" in result.message
+    assert all(np.isfinite(v) for v in summary["estimated_sigmas"].values())
+
+
+def test_variance_components_iterated_at_the_truth_recover_the_sigmas(freehex):
+    """Helmert steps at the true geometry (poses re-fitted each time) from sigmas 3 times off each way."""
+    from hexcal.calibration.ml import refine_poses
+
+    poses = random_poses(freehex, 200, rng=6)
+    data = simulate(freehex, poses, noise_encoder=0.004, noise_sensor=0.001, rng=3)
+    model = noise_model(freehex, data)
+    free = freehex.layout.indices(["base"])
+    sigmas = np.array([0.004 / 3] * 6 + [0.003] * 3)
+    for _ in range(15):
+        fitted = refine_poses(freehex, poses, data, np.ones((200, 9)) / sigmas)
+        evaluation = evaluate(freehex, fitted, data, column_map(freehex, free))
+        estimate = variance_components(evaluation, evaluation.valid / sigmas, model, sigmas)
+        sigmas = np.array([estimate.sigmas["encoder"]] * 6 + [estimate.sigmas["sensor"]] * 3)
+    assert estimate.sigmas["encoder"] == pytest.approx(0.004, rel=0.2)
+    assert estimate.sigmas["sensor"] == pytest.approx(0.001, rel=0.2)
+
+
+def test_cli_auto_sigmas_terminal_summary_and_report(tmp_path, capsys):
+    truth = example_geometry("reference")
+    data = simulate(truth, paper_sequence(truth), noise_encoder=0.005, noise_sensor=0.002, rng=7)
+    path = tmp_path / "data.csv"
+    io.save_measurements(data, truth, path)
+    start = str(tmp_path / "start.toml")
+    io.save_geometry(example_geometry("start"), start)
+    summary, report = tmp_path / "summary.json", tmp_path / "report.html"
+    code = main(["calibrate", start, str(path), "-o", str(tmp_path / "out.toml"), "--free", FREE,
+                 "--sigma-encoder", "auto", "--summary", str(summary), "--report", str(report)])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "noise: encoder" in out and "estimated" in out and "replicate scatter" in out
+    values = json.loads(summary.read_text())
+    assert set(values["estimated_sigmas"]) == set(values["estimated_sigmas_std"]) == {"encoder", "sensor"}
+    assert values["replicate_sigmas"]["encoder"] == pytest.approx(0.005, rel=0.1)
+    assert values["estimated_sigmas"]["encoder"] == pytest.approx(0.005, rel=0.2)
+    text = report.read_text()
+    assert "<h2>Noise</h2>" in text and "replicate scatter" in text
+    assert main(["calibrate", start, str(path), "-o", str(tmp_path / "x.toml"), "--free", FREE,
+                 "--sigma-sensor", "fast"]) == 2
+    assert "auto" in capsys.readouterr().err
+    assert not (tmp_path / "x.toml").exists()
