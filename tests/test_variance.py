@@ -194,3 +194,11 @@ def test_cli_auto_sigmas_terminal_summary_and_report(tmp_path, capsys):
                  "--sigma-sensor", "fast"]) == 2
     assert "auto" in capsys.readouterr().err
     assert not (tmp_path / "x.toml").exists()
+
+
+def test_a_stated_sigma_far_below_the_replicate_scatter_is_named(pure_noise, freehex_start):
+    _, draws = pure_noise
+    result = calibrate(freehex_start, draws[0], free=FREE, sigma_encoder=0.001)
+    assert result.converged
+    assert "the encoder readings repeat only to 0.00" in result.message and "'auto' estimates it" in result.message
+    assert "repeat only" not in calibrate(freehex_start, draws[0], free=FREE, sigma_encoder=0.005).message

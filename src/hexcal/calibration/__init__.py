@@ -31,7 +31,7 @@ from .model import column_map, evaluate, stack_sessions
 from .priors import prior_for
 from .result import CalibrationResult, finish
 from .sessions import check_per_session, original_name, split_tracker_frames
-from .variance import instrument_values, misfit, noise_model, settle
+from .variance import instrument_values, misfit, noise_model, settle, stated_below_replicates
 
 __all__ = ["LOSSES", "METHODS", "CalibrationResult", "calibrate", "check_free", "initial_poses"]
 
@@ -219,7 +219,7 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
             state, weights = solve_ml(work, work_data, free_indices, sigmas, poses, loss=loss, f_scale=f_scale,
                                       tolerance=tolerance, max_iterations=budget, session=session,
                                       progress=progress, prior=equations)
-            extra = {}
+            extra = {"minimum_confirmed": state.confirmed}
 
             def refit(new_sigmas, fitted):
                 return resume_ml(work, work_data, free_indices, new_sigmas, fitted, loss=loss, f_scale=f_scale,
@@ -258,13 +258,17 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
         sigmas = settled.sigmas
         extra.update(_noise_summary(noise, settled))
         final_evaluation, _ = assess(state, weights)
-        verdict = misfit(noise, settled.estimate, final_evaluation, work, state.confirmed) \
-            if state.status == "converged" else None
+        verdict = misfit(noise, settled.estimate, final_evaluation, work,
+                         state.confirmed if method == "ml" else None) if state.status == "converged" else None
         if verdict is not None:
             logger.warning(verdict)
             state.status, state.message = "misfit", f"{verdict} ({state.message})"
-        elif settled.notes:
-            state.message += "; " + "; ".join(settled.notes)
+        else:
+            notes = [*settled.notes, *stated_below_replicates(noise, work.units)]
+            for note in notes:
+                logger.warning(note)
+            if notes:
+                state.message += "; warning: " + "; ".join(notes)
         solved, solved_poses, flipped = nearer_twin(work, unpack(work, state.parameters), state.poses, groups)
         if flipped:
             extra["mirror"] = ("the solver ended at the mirror image of this geometry, which explains the "

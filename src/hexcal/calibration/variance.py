@@ -695,14 +695,16 @@ def reference_sigmas(model: NoiseModel) -> dict[str, tuple[float, str]]:
 
 
 def misfit(model: NoiseModel, estimate: NoiseEstimate, evaluation: Evaluation, geometry: Geometry,
-           confirmed: bool) -> str | None:
+           confirmed: bool | None) -> str | None:
     """Why the final fit explains the readings far worse than the noise allows, or None.
 
     A misfit: a group's residual sigma (from :func:`variance_components`) more than
     :data:`MISFIT_RATIO` times its reference (:func:`reference_sigmas`) while no second start reached
-    the same minimum (``confirmed`` False: a wrong local minimum is the likely cause); or an estimated
-    sigma that no instrument has (above :data:`IMPLAUSIBLE_LENGTH` times the robot's size, or
-    :data:`IMPLAUSIBLE_ANGLE`). The message names the readings that dominate and what to try.
+    the same minimum (``confirmed`` False: a wrong local minimum is the likely cause; with one, the
+    misfit is the model's or the data's, and a good fit of real data with unmodelled errors of a few
+    tenths of a millimetre is not called one); or an estimated sigma that no instrument has (above
+    :data:`IMPLAUSIBLE_LENGTH` times the robot's size, or :data:`IMPLAUSIBLE_ANGLE`). The message
+    names the readings that dominate and what to try.
 
     Parameters
     ----------
@@ -713,27 +715,28 @@ def misfit(model: NoiseModel, estimate: NoiseEstimate, evaluation: Evaluation, g
         At the final fit (residuals).
     geometry : Geometry
         Its size and units, and its row names.
-    confirmed : bool
-        Another start converged to the same minimum.
+    confirmed : bool or None
+        Another start converged to the same minimum; None for a method without restarts (the paper's),
+        which is then judged by plausibility alone.
     """
     units = geometry.units
     problems = []
     for name, (reference, what) in reference_sigmas(model).items():
         sigma = estimate.sigmas.get(name, float("nan"))
-        if not confirmed and sigma > MISFIT_RATIO * reference:
+        if confirmed is False and sigma > MISFIT_RATIO * reference:
             group = next(g for g in model.groups if g.name == name)
             problems.append(f"the {name} residuals are {sigma / reference:.3g} times the {what} "
                             f"({_sigma_text(sigma, group, units)} against {_sigma_text(reference, group, units)})")
     for group in model.estimated:
         sigma = estimate.sigmas.get(group.name, float("nan"))
         limit = IMPLAUSIBLE_ANGLE if group.angular else IMPLAUSIBLE_LENGTH * geometry.size
-        if group.name not in model.replicates and sigma > limit:
+        if sigma > limit:
             problems.append(f"the {group.name} sigma the residuals give, {_sigma_text(sigma, group, units)}, is "
                             f"above any such instrument's noise ({_sigma_text(limit, group, units)})")
     if not problems:
         return None
-    advice = ("a start estimate nearer the robot, more iterations (--max-iterations) or the ml method's restarts"
-              if not confirmed else "the model or the data (units, sensor kinds, the pose labels of each file)")
+    advice = ("a start estimate nearer the robot, or more iterations (--max-iterations)" if confirmed is False
+              else "the model and the data (units, sensor kinds and zeros, which file holds which session)")
     return (f"misfit: {'; '.join(problems)}; largest residuals: {dominant_rows(evaluation, geometry)}; "
             f"try {advice}, and check the stated sigmas ('auto' estimates them)")
 
@@ -783,3 +786,25 @@ def instrument_values(model: NoiseModel, values: dict[str, float]) -> dict:
             g.angular and g.instrument == group.instrument for g in model.groups) else 1))
         parts[1 if group.angular else 0] = float(np.degrees(value)) if group.angular else value
     return table
+
+
+#: A stated sigma this many times below its group's replicate scatter is said to be too small.
+STATED_TOO_SMALL = 3.0
+
+
+def stated_below_replicates(model: NoiseModel, units: str = "mm") -> list[str]:
+    """Notes on stated sigmas far below the scatter of the same readings taken twice.
+
+    Such a sigma makes the fit trust that instrument more than its own repeatability allows.
+    """
+    notes = []
+    for group in model.groups:
+        scatter = model.replicates.get(group.name)
+        if group.estimated or scatter is None:
+            continue
+        stated = float(np.sqrt(np.mean(model.sigmas[group.rows] ** 2)))
+        if scatter > STATED_TOO_SMALL * stated:
+            notes.append(f"the {group.name} readings repeat only to {_sigma_text(scatter, group, units)} at replicate "
+                         f"poses, {scatter / stated:.3g} times the stated sigma {_sigma_text(stated, group, units)}: "
+                         "'auto' estimates it")
+    return notes
