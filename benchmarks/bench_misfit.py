@@ -20,7 +20,6 @@ and the worst joint error against the truth.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import sys
 from pathlib import Path
@@ -33,7 +32,10 @@ import bench_real_like  # noqa: E402
 from hexcal.calibration import calibrate  # noqa: E402
 from hexcal.calibration.frames import align_rigid  # noqa: E402
 from hexcal.calibration.variance import reference_sigmas  # noqa: E402
-from hexcal.simulation import example_geometry, paper_sequence, perturb, simulate  # noqa: E402
+from hexcal.simulation import example_geometry, paper_sequence, perturb, simulate, with_joint_play  # noqa: E402
+
+#: The Free-Hex's payload: off the axis (platform frame, mm) with a sideways pull.
+FREEHEX_LOAD = {"centre": (40.0, -20.0, 260.0), "force": (0.4, 0.2, -1.0)}
 
 
 def worst_ratio(result) -> float:
@@ -60,11 +62,6 @@ def row(label, result, truth) -> str:
             f"{result.seconds:.2f}")
 
 
-def with_play(truth, data, play):
-    forces = bench_real_like.leg_forces(truth, data.true_poses)
-    return dataclasses.replace(data, encoders=data.encoders - play * np.tanh(forces / np.std(forces)))
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--starts", type=int, default=20)
@@ -81,7 +78,7 @@ def main() -> None:
         label = f"far start {k + 1}" if k < len(starts) else "coincident start"
         print(row(label, calibrate(start, data, free="base,platform"), truth))
     for play in (0.1, 0.2, 0.3):
-        played = with_play(truth, data, play)
+        played = with_joint_play(truth, data, play, **FREEHEX_LOAD)
         print(row(f"Free-Hex, play {play} mm, nothing stated", calibrate(table2, played, free="base,platform"),
                   truth))
         print(row(f"Free-Hex, play {play} mm, 1 µm stated",

@@ -8,11 +8,12 @@ motor revolutions (about 70 mm per revolution, one scale per limb), its pose mea
 (a pose tracker whose frame defines the base frame). Noise: encoders 5 µm, tracker 0.05 mm and 0.02
 degree per axis. On top, errors that are not white noise, a few tenths of a millimetre:
 
-* joint play: each leg is longer than its encoder says by ``0.15 mm tanh(f_i / f_0)``, ``f_i`` the leg's
-  force under a payload (its centre of mass off the platform's axis, plus a sideways pull), so the sign
-  follows the force direction and changes over the workspace;
-* a tracker bias that varies smoothly over the tracker's volume (0.12 mm, wavelength 400 mm per axis;
-  0.01 degree in orientation), fixed to the tracker: it moves with it.
+* joint play (:func:`hexcal.simulation.with_joint_play`): each leg is longer than its encoder says by
+  ``0.15 mm tanh(f_i / f_0)``, ``f_i`` the leg's force under a payload (its centre of mass off the
+  platform's axis, plus a sideways pull), so the sign follows the force direction and changes over the
+  workspace;
+* a tracker bias that varies smoothly over the tracker's volume (:func:`hexcal.simulation.with_tracker_bias`:
+  0.12 mm, wavelength 400 mm per axis; 0.01 degree in orientation), fixed to the tracker: it moves with it.
 
 Session 1: 108 random poses (+-60 mm, +-8 degrees). Session 2: 60 other poses, the tracker set up again
 50 mm and 17 degrees elsewhere. Free: base, platform, offsets, scale (48 parameters); the start: every
@@ -34,7 +35,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_mocap import least_squares_baseline  # noqa: E402  (the baseline is bench_mocap's)
@@ -42,8 +42,14 @@ from bench_mocap import least_squares_baseline  # noqa: E402  (the baseline is b
 from hexcal import io  # noqa: E402
 from hexcal.calibration import calibrate  # noqa: E402
 from hexcal.geometry import LIMBS, Tracker, pack  # noqa: E402
-from hexcal.kinematics import point_distances  # noqa: E402
-from hexcal.simulation import perturb, random_poses, simulate, symmetric_hexapod  # noqa: E402
+from hexcal.simulation import (  # noqa: E402
+    perturb,
+    random_poses,
+    simulate,
+    symmetric_hexapod,
+    with_joint_play,
+    with_tracker_bias,
+)
 from hexcal.validate import validate  # noqa: E402
 
 FREE = ("base", "platform", "offsets", "scale")
@@ -67,15 +73,7 @@ def robot(rng) -> object:
                             name="real-like hexapod (simulated): encoders in revolutions, motion capture")
 
 
-def leg_forces(geometry, poses: np.ndarray) -> np.ndarray:
-    """Each leg's axial force (n, 6) holding a payload: 1 N down at a centre of mass off the axis, 0.4 N sideways."""
-    _, directions, _, rotation = point_distances(geometry.platform_joints, geometry.base_joints, poses, jacobian=True)
-    joints = poses[:, None, :3] + geometry.platform_joints @ np.swapaxes(rotation, 1, 2)
-    centre = poses[:, :3] + np.array([120.0, -60.0, 900.0]) @ np.swapaxes(rotation, 1, 2)
-    force = np.array([0.4, 0.2, -1.0])
-    wrench = np.concatenate([np.broadcast_to(force, centre.shape), np.cross(centre, force)], axis=1)
-    statics = np.concatenate([directions, np.cross(joints, directions)], axis=2)  # rows: legs
-    return np.linalg.solve(np.swapaxes(statics, 1, 2), wrench[..., None])[..., 0]
+LOAD = {"centre": (120.0, -60.0, 900.0), "force": (0.4, 0.2, -1.0)}  # off the axis, and a sideways pull
 
 
 def session(truth, poses, rng, frame=None):
@@ -83,25 +81,16 @@ def session(truth, poses, rng, frame=None):
     tracker = truth.trackers[0] if frame is None else dataclasses.replace(truth.trackers[0], frame=frame)
     robot_now = truth.replace(trackers=(tracker,))
     data = simulate(robot_now, poses, noise_encoder=ENCODER_SIGMA, noise_tracker=TRACKER_SIGMA, rng=rng)
-    forces = leg_forces(truth, poses)
-    play = PLAY * np.tanh(forces / np.std(forces))
-    encoders = data.encoders - play / truth.encoder_scale  # the legs are longer than the encoders say
-    readings = data.trackers["mocap"].copy()
-    phases = np.array([0.3, 1.9, 4.1])
-    wave = np.sin(2 * np.pi * readings[:, :3] / WAVELENGTH + phases)
-    readings[:, :3] += BIAS * wave
-    tilt = Rotation.from_rotvec(BIAS_ANGLE * np.roll(wave, 1, axis=1))
-    quaternions = (Rotation.from_quat(readings[:, 3:]) * tilt).as_quat()
-    readings[:, 3:] = quaternions * np.where(quaternions[:, 3:] < 0, -1.0, 1.0)
-    return dataclasses.replace(data, encoders=encoders, trackers={"mocap": readings}), robot_now
+    data = with_joint_play(truth, data, PLAY, **LOAD)
+    return with_tracker_bias(data, "mocap", BIAS, WAVELENGTH, BIAS_ANGLE)
 
 
 def case(seed: int):
     """The truth, the start estimate and the two sessions of one seed."""
     rng = np.random.default_rng(seed)
     truth = robot(rng)
-    first, _ = session(truth, poses(truth, 108, rng), rng)
-    second, _ = session(truth, poses(truth, 60, rng), rng, frame=SECOND_FRAME)
+    first = session(truth, poses(truth, 108, rng), rng)
+    second = session(truth, poses(truth, 60, rng), rng, frame=SECOND_FRAME)
     start = perturb(perturb(truth, FREE[:3], 5.0, rng=rng), "scale", 0.3, rng=rng)
     return truth, start, first, second
 

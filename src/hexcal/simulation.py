@@ -9,6 +9,7 @@ Poses are ``(x, y, z, alpha, beta, gamma)`` in the geometry's length units and r
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from importlib import resources
 
@@ -18,11 +19,12 @@ from scipy.spatial.transform import Rotation
 from .calibration.trackers import tracker_readings
 from .errors import UsageError
 from .geometry import LENGTH_UNITS, LIMBS, Geometry, pack, parse_groups, strokes_known, unpack
-from .kinematics import FKStatus, encoder_readings, forward_kinematics, leg_lengths, sensor_distances
+from .kinematics import FKStatus, encoder_readings, forward_kinematics, leg_lengths, point_distances, sensor_distances
 from .measurements import Measurements
 
 __all__ = [
     "example_geometry",
+    "leg_forces",
     "outside_strokes",
     "paper_sequence",
     "paper_sequence_readings",
@@ -30,6 +32,8 @@ __all__ = [
     "random_poses",
     "simulate",
     "symmetric_hexapod",
+    "with_joint_play",
+    "with_tracker_bias",
 ]
 
 logger = logging.getLogger(__name__)
@@ -452,3 +456,107 @@ def perturb(geometry: Geometry, groups, magnitude: float, rng=None, angle_magnit
     scalars = np.setdiff1d(index, np.concatenate([points.ravel(), angles]))
     values[scalars] += generator.uniform(-magnitude, magnitude, scalars.size)
     return unpack(geometry, values)
+
+
+def leg_forces(geometry: Geometry, poses, centre=(0.0, 0.0, 0.0), force=(0.0, 0.0, -1.0)) -> np.ndarray:
+    """Each leg's axial force holding a load: ``force`` applied at ``centre`` (platform frame).
+
+    Statics of the six two-force legs: ``sum_i f_i u_i = F`` and ``sum_i f_i (p_i x u_i) = c x F``,
+    with ``u_i`` the leg's unit vector and ``p_i`` its platform joint (base frame).
+
+    Parameters
+    ----------
+    geometry : Geometry
+    poses : numpy.ndarray, shape (n, 6)
+    centre : array_like, shape (3,)
+        Where the load acts, platform frame, length units.
+    force : array_like, shape (3,)
+        The load, base frame (any force unit).
+
+    Returns
+    -------
+    numpy.ndarray, shape (n, 6)
+        Tension positive, in the unit of ``force``.
+
+    Examples
+    --------
+    >>> g = symmetric_hexapod(600.0, 350.0, 800.0)
+    >>> forces = leg_forces(g, np.zeros((1, 6)), force=(0.0, 0.0, -6.0))
+    >>> bool(np.all(forces < 0))  # a weight on the platform's axis compresses every leg
+    True
+    """
+    poses = np.atleast_2d(np.asarray(poses, dtype=float))
+    _, directions, _, rotation = point_distances(geometry.platform_joints, geometry.base_joints, poses, jacobian=True)
+    joints = poses[:, None, :3] + geometry.platform_joints @ np.swapaxes(rotation, 1, 2)
+    where = poses[:, :3] + np.asarray(centre, dtype=float) @ np.swapaxes(rotation, 1, 2)
+    load = np.broadcast_to(np.asarray(force, dtype=float), where.shape)
+    wrench = np.concatenate([load, np.cross(where, load)], axis=1)
+    statics = np.concatenate([directions, np.cross(joints, directions)], axis=2)  # one row per leg
+    # a tension t_i pulls the platform along -u_i (u_i points from the base joint to the platform
+    # joint): balance with the load is sum t_i u_i = F, and the same for the moments
+    return np.linalg.solve(np.swapaxes(statics, 1, 2), wrench[..., None])[..., 0]
+
+
+def with_joint_play(geometry: Geometry, data: Measurements, play: float, centre=(0.0, 0.0, 0.0),
+                    force=(0.0, 0.0, -1.0)) -> Measurements:
+    """The readings of a robot whose joints have play: not white noise, a function of the load.
+
+    Each leg's joint-to-joint length exceeds what its encoder says by ``play tanh(f_i / f_0)``
+    (``f_i`` its force under the load, :func:`leg_forces`, at the data's true poses; ``f_0`` the std
+    of all the forces): the sign follows the force direction, so it changes over the workspace, and
+    the same pose always plays the same way (replicates do not see it).
+
+    Parameters
+    ----------
+    geometry : Geometry
+        The robot the data were simulated with (its encoder scales).
+    data : Measurements
+        Simulated readings with ``true_poses``.
+    play : float
+        Length units.
+    centre, force : see :func:`leg_forces`.
+
+    Returns
+    -------
+    Measurements
+    """
+    if data.true_poses is None:
+        raise UsageError("joint play: the readings need their true poses (simulated data)")
+    forces = leg_forces(geometry, data.true_poses, centre, force)
+    lengths = _positive(play, "play", allow_zero=True) * np.tanh(forces / max(float(np.std(forces)), 1e-300))
+    return dataclasses.replace(data, encoders=data.encoders - lengths / geometry.encoder_scale)
+
+
+def with_tracker_bias(data: Measurements, name: str, amplitude: float, wavelength: float,
+                      angle: float = 0.0, phases=(0.3, 1.9, 4.1)) -> Measurements:
+    """The readings of a tracker whose error varies smoothly over its volume (a calibration error).
+
+    Position ``y`` read as ``y + amplitude sin(2 pi y / wavelength + phases)`` per axis (tracker
+    coordinates: the bias moves with the tracker when it is set up again); a pose tracker's orientation
+    turned by the rotation vector ``angle`` times the same waves, axes rolled by one.
+
+    Parameters
+    ----------
+    data : Measurements
+    name : str
+        The tracker.
+    amplitude, wavelength : float
+        Length units.
+    angle : float
+        Radians.
+    phases : array_like, shape (3,)
+
+    Returns
+    -------
+    Measurements
+    """
+    if name not in data.trackers:
+        raise UsageError(f"tracker bias: no tracker {name!r} in the readings")
+    readings = data.trackers[name].copy()
+    wave = np.sin(2 * np.pi * readings[:, :3] / _positive(wavelength, "wavelength") + np.asarray(phases))
+    readings[:, :3] += _positive(amplitude, "amplitude", allow_zero=True) * wave
+    if readings.shape[1] == 7:
+        quaternions = (Rotation.from_quat(readings[:, 3:]) * Rotation.from_rotvec(angle * np.roll(wave, 1, axis=1))
+                       ).as_quat()
+        readings[:, 3:] = quaternions * np.where(quaternions[:, 3:] < 0, -1.0, 1.0)
+    return dataclasses.replace(data, trackers={**data.trackers, name: readings})
