@@ -40,7 +40,9 @@ def assert_self_contained(text: str) -> None:
 def result():
     truth = example_geometry("reference")
     data = simulate(truth, paper_sequence(truth), noise_encoder=0.001, noise_sensor=0.001, rng=5)
-    return calibrate(example_geometry("start"), data, free="base,platform,sensors,targets")
+    # the true noise stated: the sigma used is then 1 µm exactly (unstated, it would be estimated)
+    return calibrate(example_geometry("start"), data, free="base,platform,sensors,targets", sigma_encoder=0.001,
+                     sigma_sensor=0.001)
 
 
 @pytest.fixture(scope="module")
@@ -107,8 +109,10 @@ def test_the_header_states_fit_noise_version_and_date(result):
     assert cells(text, "inputs") == ["start.toml, day1.csv"]
     assert cells(text, "hexcal") == [__version__]
     assert _MADE.fullmatch(cells(text, "made")[0])
-    assert cells(text, "encoder") == ["1 µm"] and cells(text, "sensor") == ["1 µm"]  # the default σ, 0.001 mm
-    assert "estimated σ" not in text
+    # the stated σ, 0.001 mm, beside the data's own estimate of it, its std and the replicate scatter
+    assert cells(text, "encoder")[0] == "1 µm" and cells(text, "sensor")[0] == "1 µm"
+    estimated = result.summary()["estimated_sigmas"]
+    assert cells(text, "encoder")[1] == f"{1000 * estimated['encoder']:.3g} µm"
 
 
 def test_estimated_sigmas_are_shown_when_the_summary_has_them(result):

@@ -189,7 +189,7 @@ def test_cli_auto_sigmas_terminal_summary_and_report(tmp_path, capsys):
     assert values["replicate_sigmas"]["encoder"] == pytest.approx(0.005, rel=0.1)
     assert values["estimated_sigmas"]["encoder"] == pytest.approx(0.005, rel=0.2)
     text = report.read_text()
-    assert "<h2>Noise</h2>" in text and "replicate scatter" in text
+    assert "estimated σ" in text and "from repeated poses" in text
     assert main(["calibrate", start, str(path), "-o", str(tmp_path / "x.toml"), "--free", FREE,
                  "--sigma-sensor", "fast"]) == 2
     assert "auto" in capsys.readouterr().err
