@@ -12,6 +12,7 @@ from hexcal.calibration import calibrate
 from hexcal.calibration.model import column_map, evaluate
 from hexcal.calibration.variance import (
     helmert_matrix,
+    misfit,
     noise_model,
     replicate_sets,
     replicate_sigmas,
@@ -19,7 +20,7 @@ from hexcal.calibration.variance import (
 )
 from hexcal.cli import main
 from hexcal.geometry import pack
-from hexcal.simulation import example_geometry, paper_sequence, random_poses, simulate
+from hexcal.simulation import example_geometry, paper_sequence, random_poses, simulate, with_joint_play
 
 FREE = "base,platform"
 
@@ -202,3 +203,51 @@ def test_a_stated_sigma_far_below_the_replicate_scatter_is_named(pure_noise, fre
     assert result.converged
     assert "the encoder readings repeat only to 0.00" in result.message and "'auto' estimates it" in result.message
     assert "repeat only" not in calibrate(freehex_start, draws[0], free=FREE, sigma_encoder=0.005).message
+
+
+def test_a_misfit_exits_1_and_writes_no_geometry(tmp_path, capsys, monkeypatch):
+    """The misfit path end to end, its threshold lowered below this good fit's residual ratio (about 1)."""
+    from hexcal.calibration import variance
+
+    truth = example_geometry("reference")
+    data = simulate(truth, paper_sequence(truth), noise_encoder=0.001, noise_sensor=0.001, rng=1)
+    path, start_path, output = tmp_path / "data.csv", tmp_path / "start.toml", tmp_path / "out.toml"
+    io.save_measurements(data, truth, path)
+    io.save_geometry(example_geometry("start"), start_path)
+    monkeypatch.setattr(variance, "MISFIT_RATIO", 0.5)
+    assert main(["calibrate", str(start_path), str(path), "-o", str(output), "--free", FREE]) == 1
+    out = capsys.readouterr().out
+    assert out.startswith("MISFIT: misfit: the encoder residuals are") and "times the replicate scatter" in out
+    assert "largest residuals: l" in out and "not written" in out and not output.exists()
+    assert main(["calibrate", str(start_path), str(path), "-o", str(output), "--free", FREE,
+                 "--write-unconverged", "--quiet"]) == 1
+    assert output.exists()
+
+
+def test_unmodelled_joint_play_of_tenths_of_a_mm_is_not_a_misfit(pure_noise, freehex_start):
+    """Each leg longer than its encoder says by up to 0.3 mm, following its force: a slightly wrong model."""
+    truth, draws = pure_noise
+    played = with_joint_play(truth, draws[1], 0.3, centre=(40.0, -20.0, 260.0), force=(0.4, 0.2, -1.0))
+    result = calibrate(freehex_start, played, free=FREE)
+    assert result.converged, result.message
+    stated = calibrate(freehex_start, played, free=FREE, sigma_encoder=0.005, sigma_sensor=0.002)
+    assert stated.converged, stated.message
+
+
+def test_misfit_rule(pure_noise):
+    """Far above a reference without a confirming start: misfit; confirmed: not; implausible: always."""
+    truth, draws = pure_noise
+    model = noise_model(truth, draws[0])
+    evaluation = evaluate(truth, draws[0].true_poses, draws[0], column_map(truth, truth.layout.indices(["base"])))
+    replicate = model.replicates["encoder"]
+
+    def estimate(encoder, sensor):
+        return type(variance_components(evaluation, evaluation.valid / model.sigmas, model))(
+            sigmas={"encoder": encoder, "sensor": sensor}, std={}, redundancy={}, readings={})
+
+    assert misfit(model, estimate(40 * replicate, 0.002), evaluation, truth, confirmed=False) is not None
+    assert misfit(model, estimate(20 * replicate, 0.002), evaluation, truth, confirmed=False) is None
+    assert misfit(model, estimate(40 * replicate, 0.002), evaluation, truth, confirmed=True) is None
+    assert misfit(model, estimate(40 * replicate, 0.002), evaluation, truth, confirmed=None) is None
+    implausible = misfit(model, estimate(0.005, 0.02 * truth.size), evaluation, truth, confirmed=True)
+    assert implausible is not None and "above any such instrument's noise" in implausible
