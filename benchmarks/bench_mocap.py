@@ -51,9 +51,8 @@ def robot(rng) -> object:
     scale = 70.0 + rng.uniform(-1.5, 1.5, 6)
     mocap = Tracker("mocap", "pose", np.zeros(6), [5.0, -12.0, 820.0, 0.02, -0.01, 0.5],
                     sigma=(0.1, np.radians(0.05)))
-    return geometry.replace(sensor_names=(), sensor_platform_points=np.zeros((0, 3)),
-                            sensor_base_points=np.zeros((0, 3)), sensor_sigmas=None, encoder_scale=scale,
-                            strokes=geometry.strokes / scale[:, None], trackers=(mocap,), encoder_sigma=0.01)
+    return geometry.without_sensors(encoder_scale=scale, strokes=geometry.strokes / scale[:, None],
+                                    trackers=(mocap,), encoder_sigma=0.01)
 
 
 def poses(geometry, count, rng):

@@ -82,8 +82,7 @@ def test_tracker_frames_and_tools_are_labelled_as_rigid_motions(large_hexapod):
     """A pose tracker whose angles lie outside the principal Euler branch (alpha beyond 90 degrees)."""
     tracker = Tracker("mocap", "pose", frame=[-160.0, -100.0, 120.0, 2.6, -0.4, 0.5],
                       tool=[-4.0, -68.0, 47.0, -2.4, -0.7, 0.1])
-    robot = large_hexapod.replace(trackers=(tracker,), sensor_names=(), sensor_platform_points=np.zeros((0, 3)),
-                                  sensor_base_points=np.zeros((0, 3)), sensor_sigmas=None)
+    robot = large_hexapod.without_sensors(trackers=(tracker,))
     poses = random_poses(robot, 60, rng=3)
     analysis = analyze(robot, poses, "base,platform,offsets,tracker-frames,tracker-tools")
     assert (analysis.identifiable, len(analysis.parameters)) == (42, 54)

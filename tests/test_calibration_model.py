@@ -20,9 +20,16 @@ GEOMETRY_GROUPS = [g for g in GROUPS if not g.startswith("tracker")]  # base ...
 
 
 def distorted(geometry, rng):
-    """``geometry`` with every point moved up to 5 % of its size and scales off by up to 2 %."""
+    """``geometry`` with every point moved up to 5 % of its size and scales off by up to 2 %.
+
+    Every other sensor (the first, third, ...) is made a displacement sensor with a zero of 60 % of
+    its length, so the ``sensor-zeros`` columns are checked too.
+    """
     moved = perturb(geometry, "base,platform,offsets,sensors,targets", 0.05 * geometry.size, rng)
-    return perturb(moved, "scale", 0.02, rng)
+    kinds = tuple("displacement" if j % 2 == 0 else "distance" for j in range(moved.sensor_count))
+    lengths = np.linalg.norm(moved.sensor_platform_points - moved.sensor_base_points, axis=1)
+    zeros = np.where(np.array(kinds) == "displacement", 0.6 * lengths, 0.0)
+    return perturb(moved.replace(sensor_kinds=kinds, sensor_zeros=zeros), "scale", 0.02, rng)
 
 
 def readings_with_gaps(geometry, poses, rng, fraction=0.2):

@@ -74,7 +74,6 @@ def test_no_first_order_start_with_trackers_or_without_distance_sensors(freehex_
     free = truth.layout.indices(["base"])
     tracked = truth.replace(trackers=(Tracker("lt", "point", np.zeros(6), np.zeros(3)),))
     assert first_order_start(tracked, data, free) is None
-    tracker_only = tracked.replace(sensor_names=(), sensor_platform_points=np.zeros((0, 3)),
-                                   sensor_base_points=np.zeros((0, 3)), sensor_sigmas=None)
+    tracker_only = tracked.without_sensors()
     assert first_order_start(tracker_only, Measurements(encoders=data.encoders, sensors=np.zeros((data.count, 0))),
                              free) is None

@@ -197,7 +197,7 @@ BAD_GEOMETRIES = [
     (_set(("limb", 0, "stroke"), [60.0, 0.0]), "limb 1 stroke: expected [min, max] with min < max"),
     (_set(("limb", 0, "stroke"), [0.0, 1.0, 2.0]), "[[limb]] 1: key 'stroke': expected a list of 2 numbers"),
     (_set(("sensor", 1, "targt"), [0, 0, 0]),
-     "[[sensor]] 2: unknown key 'targt' (expected name, platform, base, sigma)"),
+     "[[sensor]] 2: unknown key 'targt' (expected name, platform, base, sigma, kind, zero)"),
     (_delete(("sensor", 0, "name")), "[[sensor]] 1: missing key 'name'"),
     (_set(("sensor", 0, "name"), "b b"), "[[sensor]] 1: key 'name': 'b b' cannot name a data column"),
     (_set(("sensor", 0, "name"), "l3"), "[[sensor]] 1: key 'name': 'l3' cannot name a data column"),

@@ -24,10 +24,7 @@ def with_trackers(geometry, rng, sensors=True, kinds=("pose", "point")):
     trackers = {"pose": Tracker("mocap", "pose", random_frame(rng), random_frame(rng, 100.0)),
                 "point": Tracker("lt", "point", random_frame(rng), rng.uniform(-100, 100, 3))}
     changes = {"trackers": tuple(trackers[kind] for kind in kinds)}
-    if not sensors:
-        changes.update(sensor_names=(), sensor_platform_points=np.zeros((0, 3)),
-                       sensor_base_points=np.zeros((0, 3)), sensor_sigmas=None)
-    return geometry.replace(**changes)
+    return geometry.replace(**changes) if sensors else geometry.without_sensors(**changes)
 
 
 def assert_recovered(result, truth, groups, tolerance=1e-6):
@@ -203,10 +200,8 @@ def revolution_hexapod(geometry, rng):
     """``geometry`` with encoders in revolutions (about 70 mm each) and a pose tracker for the base frame."""
     scale = 70.0 + rng.uniform(-1.5, 1.5, 6)
     tool = [5.0, -12.0, 820.0, 0.02, -0.01, 0.5]
-    return geometry.replace(sensor_names=(), sensor_platform_points=np.zeros((0, 3)),
-                            sensor_base_points=np.zeros((0, 3)), sensor_sigmas=None, encoder_scale=scale,
-                            strokes=geometry.strokes / scale[:, None],
-                            trackers=(Tracker("mocap", "pose", np.zeros(6), tool),))
+    return geometry.without_sensors(encoder_scale=scale, strokes=geometry.strokes / scale[:, None],
+                                    trackers=(Tracker("mocap", "pose", np.zeros(6), tool),))
 
 
 def test_recovery_with_scale_free(large_hexapod, rng):

@@ -25,7 +25,7 @@ _EXPORTS = {
     "write_bytes_atomic": "io", "write_json": "io", "write_text_atomic": "io",
     "FKResult": "kinematics", "FKStatus": "kinematics", "encoder_readings": "kinematics",
     "forward_kinematics": "kinematics", "leg_jacobian": "kinematics", "leg_lengths": "kinematics",
-    "sensor_distances": "kinematics", "sensor_jacobian": "kinematics",
+    "sensor_distances": "kinematics", "sensor_jacobian": "kinematics", "sensor_readings": "kinematics",
     "Measurements": "measurements",
 }
 

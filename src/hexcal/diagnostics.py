@@ -98,12 +98,14 @@ def _outside_strokes(geometry: Geometry, data: Measurements) -> list[Finding]:
 
 def _impossible_distances(geometry: Geometry, data: Measurements) -> list[Finding]:
     findings = []
-    for column, name in enumerate(geometry.sensor_names):
+    for column, (name, kind) in enumerate(zip(geometry.sensor_names, geometry.sensor_kinds, strict=True)):
         readings = data.sensors[:, column]
-        rows = np.flatnonzero(readings <= 0)
+        # a displacement sensor reads a length less its zero: zero or negative is fine
+        rows = np.flatnonzero(readings <= 0) if kind == "distance" else np.zeros(0, int)
         if rows.size:
             findings.append(Finding("error", f"{where(data, rows)}: sensor {name} reads {readings[rows[0]]:.6g}; "
-                                             "a distance must be positive"))
+                                             "a distance must be positive (a displacement sensor, "
+                                             "which reads a length less its zero? kind = \"displacement\")"))
         rows = np.flatnonzero(np.isinf(readings))
         if rows.size:
             findings.append(Finding("error", f"{where(data, rows)}: sensor {name} reads {readings[rows[0]]}; "

@@ -7,16 +7,19 @@ Frames and units
   (``sensor_platform_points``) are in the platform frame, which coincides with the base frame at the
   zero pose.
 * Limb ``i`` has length ``o_i + scale_i * l_i`` (offset, encoder scale, encoder reading).
+* Sensor ``j`` reads ``|h + R s_j - t_j| - zero_j``: ``zero_j`` is 0 for a ``"distance"`` sensor (an
+  absolute length, a ball-bar) and a calibratable unknown for a ``"displacement"`` sensor (a draw-wire
+  sensor, an LVDT, a dial gauge: the same length less a zero the instrument does not know).
 * All lengths are in ``units`` (``"mm"``, ``"m"`` or ``"um"``); angles are radians in memory.
 
 Parameters
 ----------
 Every calibratable quantity has a name (``limb3.base.x``, ``limb3.platform.z``, ``limb3.offset``,
-``limb2.scale``, ``bb1.platform.y``, ``bb1.base.x``, ``mocap.frame.gamma``, ``mocap.tool.z``,
-``lt.point.y``) and belongs to a group (``base``, ``platform``, ``offsets``, ``scale``, ``sensors``,
-``targets``, ``tracker-frames``, ``tracker-tools``). :func:`parameter_layout` lists them in one fixed
-order; :func:`pack` and :func:`unpack` move between a geometry and a flat vector of any subset of
-groups.
+``limb2.scale``, ``bb1.platform.y``, ``bb1.base.x``, ``d1.zero``, ``mocap.frame.gamma``,
+``mocap.tool.z``, ``lt.point.y``) and belongs to a group (``base``, ``platform``, ``offsets``, ``scale``,
+``sensors``, ``targets``, ``sensor-zeros``, ``tracker-frames``, ``tracker-tools``).
+:func:`parameter_layout` lists them in one fixed order; :func:`pack` and :func:`unpack` move between a
+geometry and a flat vector of any subset of groups.
 
 What is calibrated may also be named parameter by parameter: :meth:`ParameterLayout.select` takes
 groups and single names (``"base,limb3.platform.z"``) to free, and groups or names to hold fixed
@@ -38,6 +41,7 @@ from .errors import GeometryError, UsageError
 __all__ = [
     "GROUPS",
     "LENGTH_UNITS",
+    "SENSOR_KINDS",
     "Geometry",
     "ParameterLayout",
     "Tracker",
@@ -55,7 +59,11 @@ __all__ = [
 LENGTH_UNITS = {"mm": 1.0, "m": 1000.0, "um": 0.001}
 
 #: Parameter groups, in the order they appear in a parameter vector.
-GROUPS = ("base", "platform", "offsets", "scale", "sensors", "targets", "tracker-frames", "tracker-tools")
+GROUPS = ("base", "platform", "offsets", "scale", "sensors", "targets", "sensor-zeros", "tracker-frames",
+          "tracker-tools")
+
+#: Kinds of ``[[sensor]]``: an absolute length, or a length less an unknown zero.
+SENSOR_KINDS = ("distance", "displacement")
 
 _AXES = ("x", "y", "z")
 _POSE_AXES = ("x", "y", "z", "alpha", "beta", "gamma")
@@ -159,6 +167,10 @@ class Geometry:
         name, ``(length, angle)``: the tolerance of its lengths (length units; encoder scales
         unitless) and of its angles (radians). Given as a mapping ``{key: number or (length,
         angle)}``; empty when the file has none. See :mod:`hexcal.calibration.priors`.
+    sensor_kinds : tuple of str, length n_r
+        ``"distance"`` (default) or ``"displacement"`` per sensor.
+    sensor_zeros : numpy.ndarray, shape (n_r,)
+        ``zero_j`` in length units: what a sensor reads less than the distance; 0 for distance sensors.
 
     Examples
     --------
@@ -186,6 +198,8 @@ class Geometry:
     encoder_sigma: float | None = None
     sensor_sigmas: np.ndarray | None = None
     tolerances: tuple = ()
+    sensor_kinds: tuple[str, ...] | None = None
+    sensor_zeros: np.ndarray | None = None
 
     def __post_init__(self):
         setter = object.__setattr__
@@ -235,11 +249,33 @@ class Geometry:
             raise GeometryError(f"sensor sigmas: expected {count} positive numbers or NaN, got {sigmas}")
         sigmas.flags.writeable = False
         setter(self, "sensor_sigmas", sigmas)
+        self._set_sensor_kinds(count)
         try:
             tolerances = tolerance_values(self, dict(self.tolerances), "tolerance")
         except UsageError as error:
             raise GeometryError(str(error)) from None
         setter(self, "tolerances", tuple(tolerances.items()))
+
+    def _set_sensor_kinds(self, count: int) -> None:
+        kinds = ("distance",) * count if self.sensor_kinds is None else tuple(self.sensor_kinds)
+        if len(kinds) != count:
+            raise GeometryError(f"sensor kinds: expected {count} (one per sensor), got {len(kinds)}")
+        for name, kind in zip(self.sensor_names, kinds, strict=True):
+            if kind not in SENSOR_KINDS:
+                raise GeometryError(f"sensor {name!r} kind: expected one of {', '.join(SENSOR_KINDS)}, got {kind!r}")
+        object.__setattr__(self, "sensor_kinds", kinds)
+        zeros = np.zeros(count) if self.sensor_zeros is None else self.sensor_zeros
+        zeros = _array(zeros, (count,), "sensor zeros")
+        for name, kind, zero in zip(self.sensor_names, kinds, zeros, strict=True):
+            if kind == "distance" and zero != 0:
+                raise GeometryError(f"sensor {name!r} zero: only a displacement sensor has a zero "
+                                    f"(kind = \"displacement\"), got {zero!r} for a distance sensor")
+        object.__setattr__(self, "sensor_zeros", zeros)
+
+    @cached_property
+    def displacement_sensors(self) -> np.ndarray:
+        """Indices (among the sensors) of the displacement sensors, whose zero is a parameter."""
+        return np.array([j for j, kind in enumerate(self.sensor_kinds) if kind == "displacement"], dtype=int)
 
     @property
     def sensor_count(self) -> int:
@@ -260,6 +296,12 @@ class Geometry:
     def replace(self, **changes) -> Geometry:
         """A copy with some attributes replaced (validated like a new geometry)."""
         return dataclasses.replace(self, **changes)
+
+    def without_sensors(self, **changes) -> Geometry:
+        """A copy without sensors (a tracker-only set-up), with other attributes replaced as in :meth:`replace`."""
+        empty = np.zeros((0, 3))
+        return self.replace(sensor_names=(), sensor_platform_points=empty, sensor_base_points=empty,
+                            sensor_sigmas=None, sensor_kinds=None, sensor_zeros=None, **changes)
 
     @cached_property
     def layout(self) -> ParameterLayout:
@@ -474,6 +516,7 @@ def parameter_layout(geometry: Geometry) -> ParameterLayout:
     entries += [(f"limb{i}.scale", "scale") for i in limbs]
     entries += [(f"{n}.platform.{a}", "sensors") for n in geometry.sensor_names for a in _AXES]
     entries += [(f"{n}.base.{a}", "targets") for n in geometry.sensor_names for a in _AXES]
+    entries += [(f"{geometry.sensor_names[j]}.zero", "sensor-zeros") for j in geometry.displacement_sensors]
     entries += [(f"{t.name}.frame.{a}", "tracker-frames") for t in geometry.trackers for a in _POSE_AXES]
     for tracker in geometry.trackers:
         if tracker.kind == "pose":
@@ -492,6 +535,7 @@ def _full_vector(geometry: Geometry) -> np.ndarray:
         geometry.encoder_scale,
         geometry.sensor_platform_points.ravel(),
         geometry.sensor_base_points.ravel(),
+        geometry.sensor_zeros[geometry.displacement_sensors],
         *[t.frame for t in geometry.trackers],
         *[t.tool for t in geometry.trackers],
     ]
@@ -548,10 +592,12 @@ def unpack(geometry: Geometry, values, groups: str | Iterable[str] | None = None
     scale = take(LIMBS)
     sensor_points = take(3 * n_r).reshape(n_r, 3)
     target_points = take(3 * n_r).reshape(n_r, 3)
+    zeros = np.zeros(n_r)
+    zeros[geometry.displacement_sensors] = take(len(geometry.displacement_sensors))
     frames = [take(6) for _ in geometry.trackers]
     tools = [take(t.tool.size) for t in geometry.trackers]
     changes = dict(base_joints=base, platform_joints=platform, offsets=offsets, encoder_scale=scale,
-                   sensor_platform_points=sensor_points, sensor_base_points=target_points)
+                   sensor_platform_points=sensor_points, sensor_base_points=target_points, sensor_zeros=zeros)
     if not checked:
         trackers = tuple(_unchecked(t, frame=f, tool=u)
                          for t, f, u in zip(geometry.trackers, frames, tools, strict=True))

@@ -4,7 +4,8 @@ Geometry files (TOML, or the same structure as JSON)
 ----------------------------------------------------
 ``units`` (required: a wrong unit would silently ruin a calibration), ``name`` (optional), exactly six
 ``[[limb]]`` tables (``base``, ``platform``: 3 numbers; ``offset``: a number; optional ``stroke``:
-``[min, max]``), ``[[sensor]]`` tables (``name``, ``platform``, ``base``, optional ``sigma``), an optional
+``[min, max]``), ``[[sensor]]`` tables (``name``, ``platform``, ``base``, optional ``sigma``, optional
+``kind`` = ``"distance"`` (default) | ``"displacement"`` and, for a displacement sensor, ``zero``), an optional
 ``[encoder]`` table (``scale``: 6 numbers, ``sigma``) and ``[[tracker]]`` tables (``name``, ``kind`` =
 ``"pose"`` | ``"point"``, ``frame``: 6 numbers, ``tool`` (pose: 6 numbers) or ``point`` (point: 3
 numbers), optional ``sigma``: ``[length, degrees]`` for a pose tracker, ``length`` or ``[length]`` for a
@@ -54,7 +55,7 @@ import numpy as np
 import tomli_w
 
 from .errors import DataError, GeometryError, UsageError
-from .geometry import LIMBS, Geometry, Tracker, is_angular
+from .geometry import LIMBS, SENSOR_KINDS, Geometry, Tracker, is_angular
 from .measurements import Measurements
 
 __all__ = [
@@ -75,7 +76,7 @@ logger = logging.getLogger("hexcal")
 
 _TOP_KEYS = ("units", "name", "limb", "sensor", "encoder", "tracker", "tolerance")
 _LIMB_KEYS = ("base", "platform", "offset", "stroke")
-_SENSOR_KEYS = ("name", "platform", "base", "sigma")
+_SENSOR_KEYS = ("name", "platform", "base", "sigma", "kind", "zero")
 _ENCODER_KEYS = ("scale", "sigma")
 _TRACKER_ANY_KEYS = ("name", "kind", "frame", "tool", "point", "sigma")
 _TRACKER_KEYS = {"pose": ("name", "kind", "frame", "tool", "sigma"),
@@ -266,11 +267,18 @@ def _read_limb(table: dict, where: str) -> tuple[list[float], list[float], float
             _number(table, "offset", where), stroke)
 
 
-def _read_sensor(table: dict, where: str) -> tuple[str, list[float], list[float], float]:
+def _read_sensor(table: dict, where: str) -> tuple[str, list[float], list[float], float, str, float]:
+    """``(name, platform point, target, sigma (NaN: not stated), kind, zero)`` of one ``[[sensor]]``."""
     _check_table(table, where, _SENSOR_KEYS, ("name", "platform", "base"))
     sigma = _number(table, "sigma", where) if "sigma" in table else math.nan
+    kind = _string(table, "kind", where) if "kind" in table else "distance"
+    if kind not in SENSOR_KINDS:
+        raise GeometryError(f"{where}: key 'kind': expected {' or '.join(map(repr, SENSOR_KINDS))}, got {kind!r}")
+    if "zero" in table and kind != "displacement":
+        raise GeometryError(f"{where}: key 'zero': only a displacement sensor has a zero (kind = \"displacement\")")
+    zero = _number(table, "zero", where) if "zero" in table else 0.0
     return (_instrument_name(table, where), _numbers(table, "platform", 3, where),
-            _numbers(table, "base", 3, where), sigma)
+            _numbers(table, "base", 3, where), sigma, kind, zero)
 
 
 def _read_encoder(table, where: str) -> tuple[list[float] | None, float | None]:
@@ -342,8 +350,8 @@ def geometry_from_dict(data: dict, source: str = "") -> Geometry:
         *(_read_limb(t, f"{prefix}[[limb]] {i}") for i, t in enumerate(limbs, start=1)), strict=True)
     sensors = [_read_sensor(t, f"{prefix}[[sensor]] {i}")
                for i, t in enumerate(_tables(data, "sensor", top), start=1)]
-    sensor_names, sensor_points, target_points, sensor_sigmas = (
-        zip(*sensors, strict=True) if sensors else ((), np.zeros((0, 3)), np.zeros((0, 3)), ()))
+    sensor_names, sensor_points, target_points, sensor_sigmas, sensor_kinds, sensor_zeros = (
+        zip(*sensors, strict=True) if sensors else ((), np.zeros((0, 3)), np.zeros((0, 3)), (), (), ()))
     scale, encoder_sigma = _read_encoder(data.get("encoder", {}), f"{prefix}[encoder]")
     trackers = tuple(_read_tracker(t, f"{prefix}[[tracker]] {i}", source)
                      for i, t in enumerate(_tables(data, "tracker", top), start=1))
@@ -352,7 +360,8 @@ def geometry_from_dict(data: dict, source: str = "") -> Geometry:
                             sensor_names=sensor_names, sensor_platform_points=sensor_points,
                             sensor_base_points=target_points, encoder_scale=scale, strokes=strokes,
                             trackers=trackers, units=units, name=name, encoder_sigma=encoder_sigma,
-                            sensor_sigmas=np.array(sensor_sigmas, dtype=float))
+                            sensor_sigmas=np.array(sensor_sigmas, dtype=float), sensor_kinds=sensor_kinds,
+                            sensor_zeros=np.array(sensor_zeros, dtype=float))
     if "tolerance" not in data:
         return geometry
     return _read_tolerances(geometry, data["tolerance"], f"{prefix}[tolerance]")
@@ -431,8 +440,9 @@ def geometry_to_dict(geometry: Geometry) -> dict:
     """The structure of a geometry file for ``geometry``: plain floats, tracker angles in degrees.
 
     Optional entries are written only when they carry information: ``name`` when non-empty,
-    ``stroke`` when known, sensor ``sigma`` when stated, ``[encoder]`` ``scale`` when not all 1 and
-    ``sigma`` when stated, trackers and tolerances when there are any.
+    ``stroke`` when known, sensor ``sigma`` when stated, ``kind`` and ``zero`` for displacement
+    sensors, ``[encoder]`` ``scale`` when not all 1 and ``sigma`` when stated, trackers and tolerances when
+    there are any.
     """
     data: dict = {"units": geometry.units}
     if geometry.name:
@@ -450,6 +460,9 @@ def geometry_to_dict(geometry: Geometry) -> dict:
                   "base": geometry.sensor_base_points[j].tolist()}
         if not np.isnan(geometry.sensor_sigmas[j]):
             sensor["sigma"] = float(geometry.sensor_sigmas[j])
+        if geometry.sensor_kinds[j] == "displacement":
+            sensor["kind"] = "displacement"
+            sensor["zero"] = float(geometry.sensor_zeros[j])
         sensors.append(sensor)
     if sensors:
         data["sensor"] = sensors

@@ -41,6 +41,7 @@ __all__ = [
     "point_distances",
     "sensor_distances",
     "sensor_jacobian",
+    "sensor_readings",
 ]
 
 
@@ -172,6 +173,30 @@ def sensor_distances(geometry: Geometry, poses) -> np.ndarray:
     poses, single = _as_poses(poses)
     distances = point_distances(geometry.sensor_platform_points, geometry.sensor_base_points, poses)
     return distances[0] if single else distances
+
+
+def sensor_readings(geometry: Geometry, poses) -> np.ndarray:
+    """What the sensors read: ``|h + R s_j - t_j| - zero_j`` (the distance for a distance sensor).
+
+    Parameters
+    ----------
+    geometry : Geometry
+    poses : array_like, shape (n, 6) or (6,)
+
+    Returns
+    -------
+    numpy.ndarray, shape (n, n_r) or (n_r,)
+        In the geometry's length units.
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry
+    >>> g = example_geometry()
+    >>> dial = g.replace(sensor_kinds=("displacement", "distance", "distance"), sensor_zeros=[120.0, 0, 0])
+    >>> bool(np.isclose(sensor_distances(g, np.zeros(6))[0] - sensor_readings(dial, np.zeros(6))[0], 120.0))
+    True
+    """
+    return sensor_distances(geometry, poses) - geometry.sensor_zeros
 
 
 def leg_jacobian(geometry: Geometry, poses) -> np.ndarray:

@@ -19,7 +19,7 @@ from scipy.spatial.transform import Rotation
 from .calibration.trackers import tracker_readings
 from .errors import UsageError
 from .geometry import LENGTH_UNITS, LIMBS, Geometry, pack, parse_groups, strokes_known, unpack
-from .kinematics import FKStatus, encoder_readings, forward_kinematics, leg_lengths, point_distances, sensor_distances
+from .kinematics import FKStatus, encoder_readings, forward_kinematics, leg_lengths, point_distances, sensor_readings
 from .measurements import Measurements
 
 __all__ = [
@@ -392,7 +392,7 @@ def simulate(geometry: Geometry, poses, noise_encoder: float = 0.0, noise_sensor
         raise UsageError(f"poses: expected finite values of shape (n, 6), got shape {poses.shape}")
     generator = _generator(rng)
     encoders = encoder_readings(geometry, poses)
-    sensors = sensor_distances(geometry, poses)
+    sensors = sensor_readings(geometry, poses)
     if noise_encoder > 0:
         encoders = encoders + generator.normal(0.0, noise_encoder, encoders.shape) / geometry.encoder_scale
     if noise_sensor > 0:

@@ -102,9 +102,9 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
         One data set, or several sessions sharing the robot's geometry.
     free : str or sequence of str
         Parameter groups to calibrate (``"base"``, ``"platform"``, ``"offsets"``, ``"scale"``,
-        ``"sensors"``, ``"targets"``, ``"tracker-frames"``, ``"tracker-tools"``). The paper's runs are
-        ``base``; ``base,platform``; ``base,platform,sensors,targets``. Single parameters may be
-        named beside the groups: ``("base", "limb3.platform.z")``.
+        ``"sensors"``, ``"targets"``, ``"sensor-zeros"``, ``"tracker-frames"``, ``"tracker-tools"``). The
+        paper's runs are ``base``; ``base,platform``; ``base,platform,sensors,targets``. Single
+        parameters may be named beside the groups: ``("base", "limb3.platform.z")``.
     method : {"ml", "paper"}
     fix : str or sequence of str
         Groups or single parameters among ``free`` to hold at the start estimate's value

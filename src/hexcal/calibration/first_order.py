@@ -99,10 +99,11 @@ _POINT_GROUPS = {"base_joints": "base", "platform_joints": "platform", "sensor_p
 
 
 def _packed_positions(geometry: Geometry) -> dict[str, np.ndarray]:
-    """Where each point array (k, 3), the offsets and the encoder scales sit in the packed parameter vector."""
+    """Where each point array (k, 3), the offsets, encoder scales and sensor zeros sit in the packed vector."""
     layout = geometry.layout
     positions = {name: layout.indices([group]).reshape(-1, 3) for name, group in _POINT_GROUPS.items()}
-    positions.update(offsets=layout.indices(["offsets"]), encoder_scale=layout.indices(["scale"]))
+    positions.update(offsets=layout.indices(["offsets"]), encoder_scale=layout.indices(["scale"]),
+                     sensor_zeros=layout.indices(["sensor-zeros"]))
     return positions
 
 
@@ -185,6 +186,7 @@ def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndar
         poses = unknowns[:, -6:]
         lengths, legs = _paired(points["platform_joints"], points["base_joints"], poses)
         distances, sensors = _paired(points["sensor_platform_points"], points["sensor_base_points"], poses)
+        distances[:, start.displacement_sensors] -= full[:, positions["sensor_zeros"]]  # readings, not lengths
         # d reading_j / d length_i = (B S^{-1})^T; the pseudo-inverse keeps a singular S finite
         modelled = np.linalg.pinv(np.swapaxes(legs, 1, 2)) @ np.swapaxes(sensors, 1, 2)
         lengths_at_reference = (full[:, positions["offsets"]]

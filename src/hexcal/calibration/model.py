@@ -3,14 +3,15 @@
 At pose ``k`` the readings give one residual row per equation, in length units:
 
 * limb ``i`` (rows ``l1 .. l6``):  ``|h + R m_i - f_i| - o_i - scale_i l_i``         (Eq. 2.2)
-* distance sensor ``j``:          ``|h + R s_j - t_j| - r_j``                        (Eq. 3.1, 3.2)
+* sensor ``j``:                   ``|h + R s_j - t_j| - zero_j - r_j``               (Eq. 3.1, 3.2)
+  (``zero_j`` is 0 for a distance sensor, a parameter for a displacement sensor)
 * trackers: see :mod:`hexcal.calibration.trackers`.
 
 A reading that is missing (NaN) gives a row of zeros and is masked out. Each row depends on the pose
 (6 columns, the "pose Jacobian") and on a few geometry parameters (the "parameter Jacobian"):
 
 * limb ``i``:   ``d/d f_i = -u_i``, ``d/d m_i = R^T u_i``, ``d/d o_i = -1``, ``d/d scale_i = -l_i``
-* sensor ``j``: ``d/d t_j = -v_j``, ``d/d s_j = R^T v_j``
+* sensor ``j``: ``d/d t_j = -v_j``, ``d/d s_j = R^T v_j``, ``d/d zero_j = -1`` (displacement sensors)
 
 with ``u_i``, ``v_j`` the unit vectors along the limb and the sensor (base frame). The parameter
 Jacobian is returned only for the requested columns (the free parameters), by its nonzero entries
@@ -278,16 +279,18 @@ def row_sigmas(geometry: Geometry, sigma_encoder: float | None = None,
 
 
 @lru_cache(maxsize=64)
-def _entry_plan(layout: ParameterLayout, sensor_count: int, columns_key: bytes) -> tuple:
+def _entry_plan(layout: ParameterLayout, sensor_count: int, displacement_key: bytes, columns_key: bytes) -> tuple:
     """Which limb and sensor entries the requested columns keep, worked out once per free set.
 
     Returns ``(group, rows, columns, kept)`` per group with a requested column: the entries' rows in
     the pose block and parameter columns, and the positions kept among the group's values (None: all).
     """
     columns = np.frombuffer(columns_key, dtype=np.int64)
+    displacement_sensors = np.frombuffer(displacement_key, dtype=np.int64)
     point_rows = {"limbs": np.repeat(np.arange(LIMBS), 3), "sensors": LIMBS + np.repeat(np.arange(sensor_count), 3)}
     group_rows = {"base": point_rows["limbs"], "platform": point_rows["limbs"], "offsets": np.arange(LIMBS),
-                  "scale": np.arange(LIMBS), "sensors": point_rows["sensors"], "targets": point_rows["sensors"]}
+                  "scale": np.arange(LIMBS), "sensors": point_rows["sensors"], "targets": point_rows["sensors"],
+                  "sensor-zeros": LIMBS + displacement_sensors}
     plan = []
     for group, rows in group_rows.items():
         indices = layout.indices([group])
@@ -299,10 +302,11 @@ def _entry_plan(layout: ParameterLayout, sensor_count: int, columns_key: bytes) 
 
 
 def _limb_and_sensor_entries(geometry: Geometry, directions: np.ndarray, platform_directions: np.ndarray,
-                             encoders: np.ndarray, columns: np.ndarray):
+                             encoders: np.ndarray, missing: np.ndarray, columns: np.ndarray):
     """The requested parameter-Jacobian entries of the limb and sensor rows, as ``(rows, columns, values)``.
 
-    ``values`` are (n, k) blocks; only groups with a requested column are computed.
+    ``values`` are (n, k) blocks; only groups with a requested column are computed. ``missing`` (n,
+    6 + n_r) marks the readings whose entries are 0 (``directions`` are 0 there already).
     """
     count = len(directions)
     sources = {
@@ -312,8 +316,11 @@ def _limb_and_sensor_entries(geometry: Geometry, directions: np.ndarray, platfor
         "scale": lambda: -encoders,
         "sensors": lambda: platform_directions[:, LIMBS:].reshape(count, 3 * geometry.sensor_count),
         "targets": lambda: -directions[:, LIMBS:].reshape(count, 3 * geometry.sensor_count),
+        "sensor-zeros": lambda: np.where(missing[:, LIMBS + geometry.displacement_sensors], 0.0, -1.0),
     }
-    plan = _entry_plan(geometry.layout, geometry.sensor_count, np.asarray(columns, dtype=np.int64).tobytes())
+    plan = _entry_plan(geometry.layout, geometry.sensor_count,
+                       geometry.displacement_sensors.astype(np.int64).tobytes(),
+                       np.asarray(columns, dtype=np.int64).tobytes())
     for group, rows, group_columns, kept in plan:
         values = sources[group]()
         yield rows, group_columns, values if kept is None else values[:, kept]
@@ -370,7 +377,8 @@ def evaluate(geometry: Geometry, poses: np.ndarray, data: Measurements, columns:
     pairs = LIMBS + geometry.sensor_count
     platform_points = np.concatenate([geometry.platform_joints, geometry.sensor_platform_points])
     base_points = np.concatenate([geometry.base_joints, geometry.sensor_base_points])
-    measured = np.concatenate([geometry.offsets + scale * data.encoders, data.sensors], axis=1)
+    measured = np.concatenate([geometry.offsets + scale * data.encoders, data.sensors + geometry.sensor_zeros],
+                              axis=1)
     missing = np.isnan(measured)  # encoder readings are never missing
     any_missing = bool(missing.any())
     if jacobians:
@@ -395,7 +403,8 @@ def evaluate(geometry: Geometry, poses: np.ndarray, data: Measurements, columns:
     entries = []
     if want_parameters:
         platform_directions = directions @ rotation  # rows R^T u_i, R^T v_j
-        entries.extend(_limb_and_sensor_entries(geometry, directions, platform_directions, data.encoders, columns))
+        entries.extend(_limb_and_sensor_entries(geometry, directions, platform_directions, data.encoders, missing,
+                                                columns))
 
     if geometry.trackers:
         from .trackers import tracker_rows

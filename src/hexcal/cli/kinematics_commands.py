@@ -16,7 +16,7 @@ import numpy as np
 
 from .. import io
 from ..errors import DataError, UsageError
-from ..kinematics import FKStatus, encoder_readings, forward_kinematics, sensor_distances
+from ..kinematics import FKStatus, encoder_readings, forward_kinematics, sensor_readings
 from ..simulation import outside_strokes, paper_sequence, random_poses, simulate
 from . import finite_float, nonnegative_float, positive_float, positive_int
 
@@ -143,7 +143,7 @@ def run_ik(args: argparse.Namespace) -> int:
     poses = table.values.copy()
     poses[:, 3:] = np.radians(poses[:, 3:])
     readings = encoder_readings(geometry, poses)
-    sensors = sensor_distances(geometry, poses)
+    sensors = sensor_readings(geometry, poses)
     _warn_outside_strokes(geometry, readings, table)
     if args.input is None:
         print(" ".join(f"{value:.9f}" for value in readings[0]))
