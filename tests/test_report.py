@@ -15,6 +15,8 @@ from hexcal.cli import main
 from hexcal.report import calibration_header, calibration_page, calibration_report, plots, point_changes
 from hexcal.report.html import page, table
 from hexcal.simulation import example_geometry, paper_sequence, simulate
+from test_sessions import two_sessions
+from test_trackers import with_trackers
 
 _IMAGE = re.compile(r'<img src="data:image/png;base64,([A-Za-z0-9+/=]+)"')
 
@@ -138,6 +140,19 @@ def test_parameters_are_shown_to_their_sigma(result, text):
         assert abs(float(sigma) - std[name]) <= std[name] / 20
         assert abs(float(change) - (calibrated[name] - float(start))) <= std[name] / 20
         assert unit == "mm"
+
+
+def test_per_session_parameters_are_shown_with_their_session(freehex):
+    rng = np.random.default_rng(4)
+    truth = with_trackers(freehex, rng, kinds=("pose",))
+    data, second = two_sessions(truth, rng, count=20)
+    result = calibrate(truth, data, free="tracker-frames", per_session=("tracker-frames",))
+    text = calibration_page(result)
+    for session, name in enumerate(("mocap.frame.x", "mocap~2.frame.x")):
+        unit, start, shown, _sigma, _change = cells(text, name)
+        assert unit == "mm" and float(start) == pytest.approx(truth.trackers[0].frame[0])
+        assert float(shown) == pytest.approx(result.session_geometries[session].trackers[0].frame[0], abs=1e-3)
+    assert float(cells(text, "mocap~2.frame.x")[2]) == pytest.approx(second.trackers[0].frame[0], abs=1e-3)
 
 
 def test_residuals_are_in_micrometres_in_the_table(result, text):

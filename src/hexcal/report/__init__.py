@@ -16,6 +16,7 @@ import numpy as np
 from .. import __version__, io
 from ..calibration import CalibrationResult
 from ..calibration.frames import align_free_frames, align_rigid
+from ..calibration.trackers import SESSION_SEPARATOR
 from ..geometry import LIMBS, Geometry, pack
 from . import plots
 from .html import Number, decimals_for, image, page, paragraph, section, table
@@ -44,20 +45,50 @@ def _parameter_unit(name: str, units: str) -> str:
 
 
 def _fixed(value: float, decimals: int | None) -> Number:
-    """``value`` to ``decimals`` (None: 10 significant digits, a file's value in full)."""
-    return Number(f"{value:.10g}" if decimals is None else f"{value:.{decimals}f}")
+    """``value`` to ``decimals`` (None: 10 significant digits, a file's value in full); no ``-0``.
+
+    Examples
+    --------
+    >>> _fixed(212.664, 2), _fixed(-0.00003, 4), _fixed(-105.2505, None)
+    ('212.66', '0.0000', '-105.2505')
+    """
+    text = f"{value:.10g}" if decimals is None else f"{value:.{decimals}f}"
+    return Number(text[1:] if text.startswith("-") and not text.strip("-0.") else text)
+
+
+def _session_parameter(name: str) -> tuple[str, int]:
+    """``(name in the geometry's layout, 0-based session)`` of a parameter name.
+
+    A per-session parameter carries its session: ``mocap~2.frame.x`` (a tracker set up again) or
+    ``limb1.base.x~2`` (a layout).
+
+    Examples
+    --------
+    >>> _session_parameter("mocap~2.frame.x"), _session_parameter("limb1.base.x~3"), _session_parameter("lt.point.y")
+    (('mocap.frame.x', 1), ('limb1.base.x', 2), ('lt.point.y', 0))
+    """
+    stem, dot, rest = name.partition(".")
+    if SESSION_SEPARATOR in stem:
+        instrument, session = stem.split(SESSION_SEPARATOR)
+        return f"{instrument}{dot}{rest}", int(session) - 1
+    if SESSION_SEPARATOR in name:
+        parameter, session = name.rsplit(SESSION_SEPARATOR, 1)
+        return parameter, int(session) - 1
+    return name, 0
 
 
 def _parameter_rows(result: CalibrationResult) -> list[list]:
     """One row per free parameter: the calibrated value to its σ's second significant digit."""
     layout = result.start.layout
-    start, calibrated = pack(result.start), pack(result.geometry)
+    start = pack(result.start)
+    calibrated = [pack(g) for g in getattr(result, "session_geometries", None) or (result.geometry,)]
     std = result.std_by_name()
     held = set(result.held)
     rows = []
     for name in result.parameter_names:
-        k = layout.index(name)
-        before, after = _file_value(name, start[k]), _file_value(name, calibrated[k])
+        parameter, session = _session_parameter(name)
+        k = layout.index(parameter)
+        before, after = _file_value(name, start[k]), _file_value(name, calibrated[session][k])
         decimals = None if name in held else decimals_for(std[name])
         sigma = "held by the frame" if name in held else _fixed(std[name], decimals)
         rows.append([name, _parameter_unit(name, result.geometry.units), _fixed(before, None),

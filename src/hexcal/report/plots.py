@@ -230,7 +230,7 @@ def _plan_panel(axis, view: PlanView, frame: str) -> None:
         scale = f"{view.arrows} × {factor:g}" if factor > 1 else f"{view.arrows} to scale"
     units = reference.units
     name = "base frame: joints F, targets T" if frame == "base" else "platform frame: joints M, sensor points S"
-    axis.set(title=f"{view.title}\n{name}; arrows: {scale}", xlabel=f"x ({units})", ylabel=f"y ({units})",
+    axis.set(title=f"{view.title}\n{name}\narrows: {scale}", xlabel=f"x ({units})", ylabel=f"y ({units})",
              aspect="equal")
     axis.margins(0.12)
     axis.grid(True, alpha=0.3)
@@ -279,6 +279,11 @@ def corrections_figure(panels: Sequence[tuple[str, Sequence[str], np.ndarray, np
     figure = _figure(3.6 * len(panels))
     axes = figure.subplots(len(panels), 1, squeeze=False)[:, 0]
     for axis, (title, names, changes, sigmas, ylabel) in zip(axes, panels, strict=True):
+        if not len(names):
+            axis.set_axis_off()
+            axis.set_title(title)
+            axis.text(0.5, 0.5, "no joint or sensor point was free", ha="center", va="center", transform=axis.transAxes)
+            continue
         positions = np.arange(len(names))
         positive = np.concatenate([changes[changes > 0], sigmas[sigmas > 0]])
         floor = float(np.min(positive)) / 3 if positive.size else 1e-6
@@ -390,7 +395,7 @@ def residuals_by_pose_figure(panel: ResidualPanel) -> bytes:
     count = len(panel.names)
     height = 0.9 + 1.05 * count
     figure = _figure(height, layout=None)  # many strips: a fixed layout is much faster than a solved one
-    figure.subplots_adjust(left=0.08, right=0.98, top=1 - 0.45 / height, bottom=0.5 / height, hspace=0.12)
+    figure.subplots_adjust(left=0.1, right=0.98, top=1 - 0.45 / height, bottom=0.5 / height, hspace=0.12)
     axes = figure.subplots(count, 1, sharex=True, squeeze=False)[:, 0]
     rows = np.arange(1, len(panel.values) + 1)
     for k, (axis, name) in enumerate(zip(axes, panel.names, strict=True)):
