@@ -1,6 +1,7 @@
 """docs/formats.md is the reference of every file hexcal reads and writes: every key the code reads or
 writes is documented there, and its examples load."""
 
+import inspect
 import json
 import re
 from pathlib import Path
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 
 from hexcal import calibrate, io
+from hexcal.calibration import CalibrationResult
 from hexcal.kinematics import encoder_readings
 from hexcal.simulation import paper_sequence, simulate
 from test_sessions import two_sessions
@@ -48,8 +50,9 @@ def code_blocks(text: str, language: str) -> list[str]:
 
 
 def _extra_keys() -> set[str]:
-    """Summary keys the solvers add through ``extra`` (some only in rare cases), read from the source."""
-    keys = set()
+    """Summary keys written only in some cases (through ``extra``, or conditionally by ``summary()``),
+    read from the source."""
+    keys = set(re.findall(r'\*\*\(\{"(\w+)":', inspect.getsource(CalibrationResult.summary)))
     for path in (ROOT / "src" / "hexcal").rglob("*.py"):
         source = path.read_text(encoding="utf-8")
         keys.update(re.findall(r'extra\["(\w+)"\]', source))
@@ -78,6 +81,7 @@ def test_every_summary_key_is_documented(summaries):
     documented = table_keys(part("Summary JSON"))
     written = set().union(*(set(summary) for summary in summaries))
     assert {"session_frames", "paper_std", "fixed", "cost_history"} <= written  # each kind of run did run
+    assert {"priors", "fixed", "mirror", "step_halvings"} <= _extra_keys()  # the source scan sees the rare ones
     missing = sorted((written | _extra_keys()) - documented)
     assert not missing, f"summary keys not documented in docs/formats.md: {missing}"
 
@@ -102,20 +106,16 @@ def test_the_summary_example_is_json_with_documented_keys(summaries):
 
 
 @pytest.mark.parametrize(("title", "keys"), [
-    ("Geometry file (TOML or JSON)", {*io._TOP_KEYS} - {"limb", "sensor", "encoder", "tracker"}),
+    ("Geometry file (TOML or JSON)", set(io._TOP_KEYS)),
     ("`[[limb]]`", set(io._LIMB_KEYS)),
     ("`[[sensor]]`", set(io._SENSOR_KEYS)),
     ("`[encoder]`", set(io._ENCODER_KEYS)),
     ("`[[tracker]]`", set(io._TRACKER_ANY_KEYS)),
 ])
 def test_every_geometry_key_is_documented(title, keys):
-    missing = sorted(keys - table_keys(part(title)))
+    documented = {key.strip("[]") for key in table_keys(part(title))}  # tables are written `[[limb]]`
+    missing = sorted(keys - documented)
     assert not missing, f"geometry keys not documented in docs/formats.md ({title}): {missing}"
-
-
-def test_the_geometry_tables_are_documented():
-    tables = {key.strip("[]") for key in table_keys(part("Geometry file (TOML or JSON)"))}
-    assert set(io._TOP_KEYS) <= tables
 
 
 # -- the worked example -------------------------------------------------------------------------------
