@@ -115,6 +115,7 @@ def test_the_header_states_fit_noise_version_and_date(result):
     assert cells(text, "encoder")[0] == "1 µm" and cells(text, "sensor")[0] == "1 µm"
     estimated = result.summary()["estimated_sigmas"]
     assert cells(text, "encoder")[1] == f"{1000 * estimated['encoder']:.3g} µm"
+    assert cells(text, "encoder")[-1] == cells(text, "sensor")[-1] == "command line"  # the σ stated in calibrate()
 
 
 def test_estimated_sigmas_are_shown_when_the_summary_has_them(result):

@@ -158,6 +158,10 @@ def _noise_rows(result: CalibrationResult, summary: dict) -> tuple[list[str], li
     for name, kind, sigma in zip(result.row_names, result.row_kinds, result.sigmas, strict=True):
         groups.setdefault(_instrument(name, kind), {}).setdefault(kind, set()).add(float(sigma))
     estimates = [key for key in _ESTIMATE_KEYS if isinstance(summary.get(key), dict)]
+    # noise groups ("mocap.position", "sensor (stated)") by instrument: where each σ used came from
+    sources: dict[str, dict[str, None]] = {}
+    for name, source in summary.get("sigma_sources", {}).items():
+        sources.setdefault(name.split(".")[0].split(" ")[0], {})[source] = None
     rows = []
     for group, by_kind in groups.items():
         used = [" to ".join(dict.fromkeys(_sigma_text(s, kind, result.geometry, degrees=False)
@@ -166,8 +170,9 @@ def _noise_rows(result: CalibrationResult, summary: dict) -> tuple[list[str], li
         row = [group, ", ".join(used)]
         row += [_estimate_text(summary[key][group], list(by_kind), result.geometry) if group in summary[key] else ""
                 for key in estimates]
-        rows.append(row)
-    return ["instrument", "σ used", *(_ESTIMATE_KEYS[key] for key in estimates)], rows
+        rows.append(row + ([", ".join(sources.get(group, {}))] if sources else []))
+    headers = ["instrument", "σ used", *(_ESTIMATE_KEYS[key] for key in estimates)]
+    return headers + (["σ from"] if sources else []), rows
 
 
 def _overview(result: CalibrationResult, summary: dict, inputs: Sequence[str], created: str) -> list[list]:
