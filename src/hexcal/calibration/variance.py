@@ -47,7 +47,6 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from ..errors import UsageError
@@ -303,9 +302,11 @@ def noise_model(geometry: Geometry, data: Measurements, sigma_encoder=None, sigm
 def replicate_sets(encoders: np.ndarray) -> np.ndarray:
     """Which rows repeat another row's encoder readings: a set number per row (-1: no replicate).
 
-    Two rows are replicates when every encoder reading agrees to :data:`REPLICATE_TOLERANCE` of the
-    largest range of one encoder over the data (the commanded readings are the same; the noise is far
-    below a step of the sequence); sets are the connected groups of such pairs.
+    Two rows are replicates when their encoder readings fall in the same cell of a grid whose spacing
+    is :data:`REPLICATE_TOLERANCE` of the largest range of one encoder over the data (the commanded
+    readings are the same; the noise is far below a step of the sequence), in either of two grids
+    shifted by half a cell: a set that a boundary of one grid cuts lies inside a cell of the other.
+    Linear in the rows (sorts), whatever the number of repetitions.
 
     Parameters
     ----------
@@ -322,17 +323,19 @@ def replicate_sets(encoders: np.ndarray) -> np.ndarray:
     """
     encoders = np.asarray(encoders, dtype=float)
     sets = np.full(len(encoders), -1)
-    if len(encoders) < 2:
+    spread = float(np.max(np.ptp(encoders, axis=0))) if len(encoders) else 0.0
+    if len(encoders) < 2 or spread == 0:
         return sets
-    tolerance = REPLICATE_TOLERANCE * float(np.max(np.ptp(encoders, axis=0)))
-    pairs = cKDTree(encoders).query_pairs(tolerance, p=np.inf, output_type="ndarray")
-    if not len(pairs):
-        return sets
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(encoders),) * 2)
-    _, components = connected_components(graph, directed=False)
-    repeated = np.bincount(components)[components] > 1
-    _, numbers = np.unique(components[repeated], return_inverse=True)
-    sets[repeated] = numbers
+    scaled = (encoders - encoders.min(axis=0)) / (REPLICATE_TOLERANCE * spread)
+    first = np.unique(np.floor(scaled).astype(np.int64), axis=0, return_inverse=True)[1].ravel()
+    second = np.unique(np.floor(scaled + 0.5).astype(np.int64), axis=0, return_inverse=True)[1].ravel()
+    # rows joined when they share a cell of either grid: components of the cells' bipartite graph
+    count = int(first.max()) + 1
+    graph = coo_matrix((np.ones(len(first)), (first, count + second)), shape=(count + int(second.max()) + 1,) * 2)
+    component = connected_components(graph, directed=False)[1][first]
+    repeated = np.bincount(component)[component] > 1
+    _, numbers = np.unique(component[repeated], return_inverse=True)
+    sets[repeated] = numbers.ravel()
     return sets
 
 
@@ -419,8 +422,8 @@ def _projectors(evaluation: Evaluation, weights: np.ndarray, precision: np.ndarr
     return present, projector, parameters, inverse
 
 
-def helmert_matrix(evaluation: Evaluation, weights: np.ndarray, groups,
-                   precision: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def helmert_matrix(evaluation: Evaluation, weights: np.ndarray, groups, precision: np.ndarray | None = None,
+                   cross_terms: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Helmert's matrix ``T_gj = trace(S_g R S_j R)`` and the redundancies ``r_g = trace(S_g R)``.
 
     ``R = I - J (J^T J)^+ J^T`` is the residual projector of the weighted problem (poses and free
@@ -440,6 +443,8 @@ def helmert_matrix(evaluation: Evaluation, weights: np.ndarray, groups,
     groups : sequence of NoiseGroup
     precision : numpy.ndarray, shape (c,), optional
         Prior equations' weights ``1 / tolerance^2`` of the free parameters (0: none).
+    cross_terms : bool
+        Form ``T``; False: only the redundancies (``T`` returned as zeros).
 
     Returns
     -------
@@ -455,14 +460,17 @@ def helmert_matrix(evaluation: Evaluation, weights: np.ndarray, groups,
     redundancies = np.array([float(np.sum(diagonal[:, g.rows])) - float(np.sum(inverse * gram))
                              for g, gram in zip(groups, grams, strict=True)])
     matrix = np.zeros((len(groups), len(groups)))
-    for a, (group, block, gram) in enumerate(zip(groups, blocks, grams, strict=True)):
-        for b, other in enumerate(groups):
+    if not cross_terms:
+        return matrix, redundancies
+    for a, (block, gram) in enumerate(zip(blocks, grams, strict=True)):
+        for b in range(a, len(groups)):  # T is symmetric
+            other = groups[b]
             corner = block[:, :, other.rows]                       # S_g M S_j
             through = corner @ projector[:, other.rows, :]          # S_g M S_j M
             # trace(H^+ K) of K = sum (X P)^T (Z P) needs only K's symmetric part: a difference of grams
             cross = (parameters.left_gram(block + through) - parameters.left_gram(block - through)) / 4.0
-            matrix[a, b] = (float(np.sum(corner**2)) - 2.0 * float(np.sum(inverse * cross))
-                            + float(np.sum((inverse @ gram) * (inverse @ grams[b]).T)))
+            matrix[a, b] = matrix[b, a] = (float(np.sum(corner**2)) - 2.0 * float(np.sum(inverse * cross))
+                                           + float(np.sum((inverse @ gram) * (inverse @ grams[b]).T)))
     return matrix, redundancies
 
 
@@ -513,7 +521,8 @@ def variance_components(evaluation: Evaluation, weights: np.ndarray, model: Nois
     """
     sigmas = model.sigmas if sigmas is None else sigmas
     groups = model.groups
-    matrix, redundancies = helmert_matrix(evaluation, weights, groups, precision)
+    matrix, redundancies = helmert_matrix(evaluation, weights, groups, precision,
+                                          cross_terms=any(g.estimated for g in groups))
     weighted = evaluation.residuals * weights
     squares = np.array([float(np.sum(weighted[:, g.rows] ** 2)) for g in groups])
     current = np.array([float(np.sqrt(np.mean(sigmas[g.rows] ** 2))) for g in groups])
