@@ -190,18 +190,29 @@ def test_converges_from_starts_50_mm_off(freehex_data):
         assert aligned_error(result, truth, "base,platform") < MM
 
 
-@pytest.mark.slow  # about 50 s: most of these starts need the first-order restart (calibration/first_order.py)
-def test_converges_from_starts_200_mm_off(freehex_data):
+@pytest.mark.slow  # about 20 s: every one of these starts takes the first-order start (calibration/first_order.py)
+def test_converges_from_starts_200_mm_off_in_the_papers_budget(freehex_data):
     truth, data = freehex_data
     rng = np.random.default_rng(2024)
     iterations = []
     for start in far_starts(truth, 20, rng):
-        result = calibrate(start, data, free="base,platform")
+        result = calibrate(start, data, free="base,platform", max_iterations=100)
         assert result.converged, result.message
         assert aligned_error(result, truth, "base,platform") < MM
         iterations.append(result.iterations)
-    # the reported iterations respect the default budget (200), however many restarts the far starts took
-    assert min(iterations) > 0 and max(iterations) <= 200, iterations
+    # the paper's budget of 100 iterations holds over all the restarts of a calibration
+    assert min(iterations) > 0 and max(iterations) <= 100, iterations
+
+
+def test_the_iteration_budget_counts_every_start(freehex_data):
+    truth, data = freehex_data
+    start = far_starts(truth, 1, np.random.default_rng(2024))[0]
+    tried = []
+    result = calibrate(start, data, free="base,platform", max_iterations=12,
+                       progress=lambda iteration, cost: tried.append(iteration))
+    assert not result.converged and result.status == "iteration-limit"
+    assert result.iterations == len(tried) == 12
+    assert "over all starts" in result.message
 
 
 def mirror_through_targets(geometry, poses):

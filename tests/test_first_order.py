@@ -57,13 +57,14 @@ def test_a_far_start_is_moved_towards_the_truth(freehex_data):
 
 
 def test_ml_restarts_from_the_first_order_start(freehex_data, caplog):
-    # a start 200 mm off whose first fit ends in a wrong minimum (chi2/dof in the thousands)
+    # a start 200 mm off whose own fit ends in a wrong minimum (chi2/dof in the thousands): it is seen
+    # to be far off (its forward kinematics fails on every pose), so the first-order start goes first
     truth, data = freehex_data
     rng = np.random.default_rng(2024)
     start = [perturb(truth, FREE, 200.0, rng) for _ in range(2)][1]
     with caplog.at_level(logging.INFO, logger="hexcal"):
         result = calibrate(start, data, free=FREE)
-    assert "ml from forward kinematics of the start geometry" in caplog.text
+    assert "the start is far off, the first-order start goes first" in caplog.text
     assert result.converged, result.message
     assert "matched to the readings to first order" in result.message
     assert np.max(np.abs(pack(result.geometry) - pack(truth))) < 1e-6

@@ -7,6 +7,7 @@ from conftest import central_differences
 from hexcal.kinematics import (
     FKStatus,
     encoder_readings,
+    fitted_start,
     forward_kinematics,
     leg_jacobian,
     leg_lengths,
@@ -85,7 +86,6 @@ def test_unreachable_lengths_give_the_least_squares_pose(freehex):
     assert not result.all_converged
 
 
-@pytest.mark.xfail(strict=True, reason="known: Gauss-Newton crawls on a large-residual unreachable pose")
 def test_grossly_unreachable_lengths_are_flagged_within_the_default_iterations(freehex):
     readings = encoder_readings(freehex, np.zeros(6)) + np.array([500.0, 0, 0, 0, 0, 0])
     assert forward_kinematics(freehex, readings).status[0] == FKStatus.UNREACHABLE
@@ -127,10 +127,10 @@ def test_sequence_helps_a_pose_that_fails_from_the_zero_start(freehex):
     target = np.array([15.0, -12.0, 20.0, 0.25, -0.2, 0.5])
     path = np.linspace(0.0, 1.0, 30)[:, None] * target
     readings = encoder_readings(freehex, path)
-    alone = forward_kinematics(freehex, readings, max_iterations=4)
+    alone = forward_kinematics(freehex, readings, np.zeros(6), max_iterations=4)
     assert alone.status[-1] != FKStatus.CONVERGED
     assert alone.status[-1] == FKStatus.ITERATION_LIMIT
-    chained = forward_kinematics(freehex, readings, max_iterations=4, sequence=True)
+    chained = forward_kinematics(freehex, readings, np.zeros(6), max_iterations=4, sequence=True)
     assert chained.all_converged, chained.describe()
     np.testing.assert_allclose(chained.poses, path, atol=1e-9)
 
@@ -150,3 +150,50 @@ def test_fk_rejects_bad_input(freehex):
         forward_kinematics(freehex, [[30.0] * 6, [np.nan] * 6])
     with pytest.raises(ValueError, match="max_iterations"):
         forward_kinematics(freehex, [30.0] * 6, max_iterations=0)
+
+
+def flat_robot(below: bool = False):
+    """A robot whose zero pose has its platform in the base plane (every leg horizontal: singular).
+
+    It works 565 mm up (``below``: 565 mm down, hanging): its platform frame sits in the plane of its
+    platform joints, not at the working height.
+    """
+    upright = symmetric_hexapod(400.0, 250.0, 565.0, sensors=3)
+    drop = np.array([0.0, 0.0, 565.0])
+    return upright.replace(platform_joints=upright.platform_joints - drop,
+                           sensor_platform_points=upright.sensor_platform_points - drop)
+
+
+def working_poses(rng, count, height):
+    poses = np.zeros((count, 6))
+    poses[:, :3] = rng.uniform(-30.0, 30.0, (count, 3)) + [0.0, 0.0, height]
+    poses[:, 3:] = rng.uniform(-np.radians(5.0), np.radians(5.0), (count, 3))
+    return poses
+
+
+def test_fk_of_a_robot_whose_zero_pose_is_singular_starts_where_the_legs_fit(rng):
+    robot = flat_robot()
+    assert np.linalg.cond(leg_jacobian(robot, np.zeros(6))) > 1e12  # the zero pose is singular
+    poses = working_poses(rng, 50, 565.0)
+    readings = encoder_readings(robot, poses)
+    from_zero = forward_kinematics(robot, readings, np.zeros(6))
+    assert np.all(from_zero.status == FKStatus.SINGULAR)  # what starting at the zero pose blindly says
+    result = forward_kinematics(robot, readings)
+    assert result.all_converged, result.describe()
+    np.testing.assert_allclose(result.poses, poses, atol=1e-8)
+    start = fitted_start(robot, readings)
+    np.testing.assert_allclose(start[:, 2], poses[:, 2], atol=40.0)  # the height search, before Newton
+
+
+def test_fitted_start_takes_the_candidate_that_fits_the_legs(rng):
+    robot = flat_robot()
+    hanging = working_poses(rng, 4, -565.0)
+    readings = encoder_readings(robot, hanging)
+    # the legs alone cannot tell a hanging platform from its mirror image above: the height is taken
+    # on the platform's side at the zero pose (above, for joints in the base plane)...
+    assert np.all(fitted_start(robot, readings)[:, 2] > 0)
+    # ...unless a candidate, e.g. a tracker's reading, fits the legs better
+    near = hanging + rng.uniform(-5.0, 5.0, hanging.shape) * [1, 1, 1, 0.01, 0.01, 0.01]
+    np.testing.assert_array_equal(fitted_start(robot, readings, near), near)
+    result = forward_kinematics(robot, readings, fitted_start(robot, readings, near))
+    np.testing.assert_allclose(result.poses, hanging, atol=1e-8)

@@ -8,11 +8,12 @@ from conftest import central_differences
 from hexcal import calibrate
 from hexcal.calibration.frames import align_rigid
 from hexcal.calibration.model import RowLayout, column_map, evaluate
-from hexcal.calibration.trackers import tracker_readings
+from hexcal.calibration.ml import initial_poses
+from hexcal.calibration.trackers import tracked_poses, tracker_readings
 from hexcal.geometry import Tracker, pack, unpack
 from hexcal.measurements import Measurements
 from hexcal.rotation import inverse_right_jacobian, rotation_matrix
-from hexcal.simulation import perturb, random_poses, simulate
+from hexcal.simulation import perturb, random_poses, simulate, symmetric_hexapod
 
 
 def random_frame(rng, position=200.0, angle=np.pi):
@@ -216,3 +217,33 @@ def test_recovery_with_scale_free(large_hexapod, rng):
     assert result.rank == len(result.parameter_names) == 48
     assert_recovered(result.geometry, truth, free)
     assert np.abs(result.geometry.encoder_scale - truth.encoder_scale).max() < 1e-8
+
+
+def test_tracked_poses_invert_the_readings(freehex, rng):
+    geometry = with_trackers(freehex, rng)
+    poses = random_poses(geometry, 12, rng)
+    data = simulate(geometry, poses)
+    np.testing.assert_allclose(tracked_poses(geometry, data), poses, atol=1e-9)
+    readings = data.trackers["mocap"].copy()
+    readings[3] = np.nan
+    missing = Measurements(data.encoders, data.sensors, {"mocap": readings})
+    assert np.all(np.isnan(tracked_poses(geometry, missing)[3]))
+
+
+def test_initial_poses_start_on_the_trackers_side(rng):
+    # a hanging robot whose platform joints lie in the base plane at the zero pose: the legs alone
+    # cannot tell its poses from their mirror images above the base; a pose tracker can
+    upright = symmetric_hexapod(400.0, 250.0, 565.0, sensors=3)
+    drop = np.array([0.0, 0.0, 565.0])
+    robot = upright.replace(platform_joints=upright.platform_joints - drop,
+                            sensor_platform_points=upright.sensor_platform_points - drop)
+    robot = robot.replace(trackers=(Tracker("mocap", "pose", random_frame(rng), random_frame(rng, 100.0)),))
+    poses = np.zeros((20, 6))
+    poses[:, :3] = rng.uniform(-30.0, 30.0, (20, 3)) + [0.0, 0.0, -565.0]
+    poses[:, 3:] = rng.uniform(-0.05, 0.05, (20, 3))
+    data = simulate(robot, poses)
+    started, fk = initial_poses(robot, data)
+    assert fk.all_converged
+    np.testing.assert_allclose(started, poses, atol=1e-6)
+    untracked, _ = initial_poses(robot.replace(trackers=()), Measurements(data.encoders, data.sensors, {}))
+    assert np.all(untracked[:, 2] > 0)  # the mirror image: what the legs alone give

@@ -26,15 +26,17 @@ import enum
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg
 
 from .errors import UsageError
 from .geometry import Geometry
-from .rotation import angular_velocity_matrix, rotation_matrix
+from .rotation import rotation_matrix
 
 __all__ = [
     "FKResult",
     "FKStatus",
     "encoder_readings",
+    "fitted_start",
     "forward_kinematics",
     "leg_jacobian",
     "leg_lengths",
@@ -103,11 +105,21 @@ def point_distances(platform_points, base_points, poses, jacobian: bool = False)
     pose_jacobian = np.empty((count, points, 6))
     directions = pose_jacobian[..., :3]
     directions[..., 0], directions[..., 1], directions[..., 2] = ux, uy, uz
-    # angular columns E^T ((R p) x u), see rotation.angular_velocity_matrix
-    moments = np.empty((count, points, 3))
-    moments[..., 0], moments[..., 1], moments[..., 2] = ry * uz - rz * uy, rz * ux - rx * uz, rx * uy - ry * ux
-    pose_jacobian[..., 3:] = moments @ angular_velocity_matrix(poses[:, 3:])
+    pose_jacobian[..., 3], pose_jacobian[..., 4], pose_jacobian[..., 5] = _angular_columns(
+        ry * uz - rz * uy, rz * ux - rx * uz, rx * uy - ry * ux, poses[:, 3, None], poses[:, 4, None])
     return distances, directions, pose_jacobian, rotation
+
+
+def _angular_columns(moment_x, moment_y, moment_z, alpha, beta):
+    """The angular columns ``E^T ((R p) x u)`` of a distance's pose Jacobian, written out.
+
+    ``E`` is :func:`hexcal.rotation.angular_velocity_matrix` (its gamma column ``R e_z`` depends on
+    alpha and beta only); the moments ``(R p) x u`` come as three arrays of one shape, with which the
+    angles ``alpha``, ``beta`` broadcast. Returns the d/d alpha, d/d beta and d/d gamma arrays.
+    """
+    cos_alpha, sin_alpha, cos_beta, sin_beta = np.cos(alpha), np.sin(alpha), np.cos(beta), np.sin(beta)
+    return (cos_beta * moment_x - sin_beta * moment_z, moment_y,
+            cos_alpha * (sin_beta * moment_x + cos_beta * moment_z) - sin_alpha * moment_y)
 
 
 def leg_lengths(geometry: Geometry, poses) -> np.ndarray:
@@ -278,116 +290,293 @@ class FKResult:
         return ", ".join(f"{count} {s.name.lower().replace('_', ' ')}" for s, count in counts if count)
 
 
+#: A pose not solved whose leg Jacobian's condition number exceeds this at its last iterate is SINGULAR.
 _SINGULAR_CONDITION = 1e12
 _MAX_DAMPING = 1e12
+#: A pose whose cost falls by less than the fraction :data:`_STALL_GAIN` over :data:`_STALL_STEPS` accepted
+#: steps is creeping towards a least-squares pose that misses the lengths (Gauss-Newton slows to a crawl
+#: there, its Jacobian turning singular): it is UNREACHABLE, and goes on towards that pose while
+#: iterations are left. Newton on reachable lengths gains orders of magnitude in as many steps.
+_STALL_STEPS = 5
+_STALL_GAIN = 0.01
+#: Gauss-Newton passes of the height fit in :func:`fitted_start`.
+_HEIGHT_PASSES = 3
 
 
-def _leg_residuals(geometry: Geometry, poses: np.ndarray, targets: np.ndarray):
-    lengths, _, jacobian, _ = point_distances(geometry.platform_joints, geometry.base_joints, poses,
-                                              jacobian=True)
-    return lengths - targets, jacobian
+class _LegEquations:
+    """The six leg equations ``|h + R m_i - f_i| - L_i`` of forward kinematics, poses last.
+
+    Every array has the poses on its last axis (poses (6, n), residuals (6, n), Jacobians (6 legs, 6, n)),
+    so each operation runs over contiguous rows of n numbers, and the rotated platform joints of all
+    poses are one (18, 9) @ (9, n) product. The Jacobian is taken in twist coordinates,
+    ``d length_i = u_i . dh + ((R m_i) x u_i) . omega`` with ``omega`` the platform's small rotation
+    (base frame): no angle enters it, and a step in ``omega`` becomes a step in the angles by
+    ``E^{-1}`` (:func:`_pose_steps`). A Newton step is the same in either coordinates.
+    """
+
+    def __init__(self, geometry: Geometry):
+        self.base = geometry.base_joints[:, :, None]
+        mixing = np.zeros((len(geometry.platform_joints), 3, 3, 3))
+        for axis in range(3):
+            mixing[:, axis, axis, :] = geometry.platform_joints  # rotated[l, a] = sum_b R[a, b] m[l, b]
+        self.mixing = mixing.reshape(-1, 9)
+
+    def residuals(self, poses: np.ndarray, targets: np.ndarray):
+        """Leg-length errors (6, n) at ``poses`` (6, n), and the parts :meth:`jacobian` takes."""
+        count = poses.shape[1]
+        rotation = rotation_matrix(poses[3:].T).reshape(count, 9).T
+        rotated = (self.mixing @ rotation).reshape(len(self.base), 3, count)
+        vectors = rotated + poses[None, :3] - self.base
+        lengths = np.sqrt(np.sum(vectors * vectors, axis=1))
+        return lengths - targets, (rotated, vectors, lengths)
+
+    @staticmethod
+    def jacobian(parts, chosen: np.ndarray | None = None) -> np.ndarray:
+        """``d length / d (h, omega)`` (6, 6, m) of the poses ``chosen`` (all when None) of :meth:`residuals`."""
+        rotated, vectors, lengths = parts if chosen is None else (part[..., chosen] for part in parts)
+        jacobian = np.empty((len(lengths), 6, lengths.shape[1]))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            units = np.divide(vectors, lengths[:, None], out=jacobian[:, :3])
+        for axis, (first, second) in enumerate(((1, 2), (2, 0), (0, 1))):  # (R m) x u
+            np.multiply(rotated[:, first], units[:, second], out=jacobian[:, 3 + axis])
+            jacobian[:, 3 + axis] -= rotated[:, second] * units[:, first]
+        return jacobian
 
 
-def _newton_steps(jacobian: np.ndarray, residual: np.ndarray, damping: np.ndarray) -> np.ndarray:
-    """Steps ``-(S^T S + damping diag(S^T S))^{-1} S^T g``; plain Newton ``-S^{-1} g`` where undamped."""
-    steps = np.full(residual.shape, np.nan)
-    plain = damping == 0
-    if np.any(plain):
-        with np.errstate(all="ignore"):
-            try:
-                steps[plain] = -np.linalg.solve(jacobian[plain], residual[plain][..., None])[..., 0]
-            except np.linalg.LinAlgError:  # some S exactly singular: those poses need damping
-                steps[plain] = -np.einsum("nij,nj->ni", np.linalg.pinv(jacobian[plain]), residual[plain])
-    damped = ~plain
-    if np.any(damped):
-        s, g = jacobian[damped], residual[damped]
-        normal = np.matmul(np.swapaxes(s, 1, 2), s)
-        diagonal = np.diagonal(normal, axis1=1, axis2=2)
-        # a floor on the diagonal keeps the system solvable when a column of S vanishes
-        floor = 1e-12 * np.max(diagonal, axis=1, keepdims=True)
-        normal[:, np.arange(6), np.arange(6)] += damping[damped, None] * np.maximum(diagonal, floor)
-        gradient = np.einsum("nki,nk->ni", s, g)
-        with np.errstate(all="ignore"):
-            steps[damped] = -np.linalg.solve(normal, gradient[..., None])[..., 0]
+def _pose_steps(twists: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """Pose steps (6, m) from steps ``(dh, omega)`` (6, m) at ``angles`` (3, m): ``d angles = E^{-1} omega``.
+
+    ``E`` (:func:`hexcal.rotation.angular_velocity_matrix`) inverted in closed form; it is singular
+    only at alpha = +-90 degrees, where the angles themselves are.
+    """
+    cos_alpha, sin_alpha, cos_beta, sin_beta = np.cos(angles[0]), np.sin(angles[0]), np.cos(angles[1]), np.sin(angles[1])
+    steps = np.empty_like(twists)
+    steps[:3] = twists[:3]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        gamma = (sin_beta * twists[3] + cos_beta * twists[5]) / cos_alpha
+    steps[3] = cos_beta * twists[3] - sin_beta * twists[5]
+    steps[4] = twists[4] + sin_alpha * gamma
+    steps[5] = gamma
     return steps
 
 
-def _first_step(geometry, targets, poses):
-    """Residuals and Jacobians at the poses, after a shared first Newton step when they all start equal.
+def _damped_steps(jacobian: np.ndarray, residual: np.ndarray, damping: np.ndarray) -> np.ndarray:
+    """Steps ``-(S^T S + damping diag(S^T S))^{-1} S^T g``, poses first: S (m, 6, 6), g and result (m, 6)."""
+    normal = np.matmul(np.swapaxes(jacobian, 1, 2), jacobian)
+    diagonal = np.diagonal(normal, axis1=1, axis2=2)
+    # a floor on the diagonal keeps the system solvable when a column of S vanishes
+    floor = 1e-12 * np.max(diagonal, axis=1, keepdims=True)
+    normal[:, np.arange(6), np.arange(6)] += damping[:, None] * np.maximum(diagonal, floor)
+    gradient = np.einsum("nki,nk->ni", jacobian, residual)
+    with np.errstate(all="ignore"):
+        return -np.linalg.solve(normal, gradient[..., None])[..., 0]
+
+
+def _steps(jacobian: np.ndarray, residual: np.ndarray, damping: np.ndarray) -> np.ndarray:
+    """Newton steps ``-S^{-1} g`` where undamped, damped least-squares steps elsewhere.
+
+    ``jacobian`` (6, 6, m) in twist coordinates, ``residual`` (6, m); returns (6, m). A singular S gives
+    a non-finite step.
+    """
+    blocks, right = np.moveaxis(jacobian, -1, 0), residual.T
+    steps = np.empty_like(right)
+    plain = damping == 0
+    with np.errstate(all="ignore"):
+        if np.any(plain):
+            try:
+                steps[plain] = -np.linalg.solve(blocks[plain], right[plain][..., None])[..., 0]
+            except np.linalg.LinAlgError:  # some S exactly singular: those poses need damping
+                steps[plain] = -np.einsum("nij,nj->ni", np.linalg.pinv(blocks[plain]), right[plain])
+    if not np.all(plain):
+        steps[~plain] = _damped_steps(blocks[~plain], right[~plain], damping[~plain])
+    return steps.T
+
+
+def _first_step(equations: _LegEquations, targets: np.ndarray, poses: np.ndarray):
+    """Poses, residuals and Jacobians after a shared first Newton step when all poses start equal.
 
     From one common start every pose has the same leg Jacobian, so the first Newton step of all of
-    them costs one 6 x 6 solve; a pose for which that step does not lower the residual stays where
-    it was. ``poses`` is updated in place. The last value returned says whether the shared step was
-    taken (it counts as each pose's first iteration).
+    them costs one 6 x 6 factorisation; a pose for which that step does not lower the residual stays
+    where it was. Returns ``(poses, residual, jacobian, shared)``, poses last; ``shared`` says whether
+    the step was taken (it counts as each pose's first iteration).
     """
-    if len(poses) < 2 or np.any(poses != poses[0]):
-        return (*_leg_residuals(geometry, poses, targets), False)
-    start_residual, start_jacobian = _leg_residuals(geometry, poses[:1], targets[:1])
-    shared_jacobian = start_jacobian[0]
-    start_lengths = start_residual[0] + targets[0]
-    residual_at_start = start_lengths - targets
-    if not np.all(np.isfinite(shared_jacobian)) or np.linalg.cond(shared_jacobian) > _SINGULAR_CONDITION:
-        return residual_at_start, np.broadcast_to(shared_jacobian, (len(poses), 6, 6)).copy(), False
-    trial = poses - np.linalg.solve(shared_jacobian, residual_at_start.T).T
-    residual, jacobian = _leg_residuals(geometry, trial, targets)
-    better = np.sum(residual**2, axis=1) < np.sum(residual_at_start**2, axis=1)
-    poses[better] = trial[better]
-    residual[~better] = residual_at_start[~better]
-    jacobian[~better] = shared_jacobian
-    return residual, jacobian, True
+    poses = poses.copy()
+    if poses.shape[1] < 2 or np.any(poses != poses[:, :1]):
+        residual, parts = equations.residuals(poses, targets)
+        return poses, residual, equations.jacobian(parts), False
+    start_residual, start_parts = equations.residuals(poses[:, :1], targets[:, :1])
+    shared = equations.jacobian(start_parts)[..., 0]
+    residual_at_start = start_residual + targets[:, :1] - targets
+    if not np.all(np.isfinite(shared)) or np.linalg.cond(shared) > _SINGULAR_CONDITION:
+        return poses, residual_at_start, np.repeat(shared[..., None], poses.shape[1], axis=2), False
+    trial = poses + _pose_steps(-np.linalg.solve(shared, residual_at_start), poses[3:])
+    residual, parts = equations.residuals(trial, targets)
+    better = np.sum(residual**2, axis=0) < np.sum(residual_at_start**2, axis=0)
+    jacobian = np.repeat(shared[..., None], poses.shape[1], axis=2)
+    chosen = np.flatnonzero(better)
+    poses[:, chosen], jacobian[..., chosen] = trial[:, chosen], equations.jacobian(parts, chosen)
+    residual[:, ~better] = residual_at_start[:, ~better]
+    return poses, residual, jacobian, True
 
 
-def _solve_batch(geometry, targets, poses, tolerance, max_iterations):
-    """Damped Newton on every pose at once; returns poses, status, residuals, iterations.
+def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarray, tolerance: float,
+                 max_iterations: int):
+    """Damped Newton on every pose at once, poses last (targets, poses (6, n)).
 
     A pose whose residual is within ``tolerance`` takes one more (polishing) step, which brings a
-    quadratically converging Newton iteration to rounding level, and then stops.
+    quadratically converging Newton iteration to rounding level, and then stops. The Jacobian is
+    formed only at the accepted poses that go on.
+
+    Returns
+    -------
+    poses (6, n), status (n,), residuals (n,), iterations (n,)
     """
-    count = len(poses)
-    poses = poses.copy()
-    residual, jacobian, shared = _first_step(geometry, targets, poses)
-    cost = np.sum(residual**2, axis=1)
+    count = poses.shape[1]
+    poses, residual, jacobian, shared = _first_step(equations, targets, poses)
+    largest = np.max(np.abs(residual), axis=0)
+    cost = np.sum(residual**2, axis=0)
     damping = np.zeros(count)
     status = np.full(count, FKStatus.ITERATION_LIMIT, dtype=int)
     iterations = np.full(count, int(shared))
-    active = np.all(np.isfinite(residual), axis=1)
+    accepted_steps = np.zeros(count, dtype=int)
+    window_cost = cost.copy()
+    creeping = np.zeros(count, dtype=bool)
+    active = np.all(np.isfinite(residual), axis=0)
     for _ in range(max_iterations - int(shared)):
         index = np.flatnonzero(active)
         if index.size == 0:
             break
+        everything = index.size == count
+
+        def take(array, index=index, everything=everything):
+            return array if everything else array[..., index]
+
         iterations[index] += 1
-        within = np.max(np.abs(residual[index]), axis=1) <= tolerance
-        steps = _newton_steps(jacobian[index], residual[index], damping[index])
-        trial = poses[index] + steps
-        trial_residual, trial_jacobian = _leg_residuals(geometry, trial, targets[index])
-        trial_cost = np.sum(trial_residual**2, axis=1)
+        current, start = take(residual), take(poses)
+        within = largest[index] <= tolerance
+        twists = _steps(take(jacobian), current, damping[index])
+        # a singular S gives no Newton step: the pose stays, which counts as a failed step (damped next)
+        trial = start + _pose_steps(np.where(np.isfinite(twists), twists, 0.0), start[3:])
+        trial_residual, trial_parts = equations.residuals(trial, take(targets))
+        trial_cost = np.sum(trial_residual**2, axis=0)
         better = np.isfinite(trial_cost) & (trial_cost < cost[index])
         # a step that gains nothing measurable means the least-squares pose has been reached
         stationary = better & ~within & (cost[index] - trial_cost <= 1e-15 * cost[index])
         accepted = index[better]
-        poses[accepted] = trial[better]
-        residual[accepted] = trial_residual[better]
-        jacobian[accepted] = trial_jacobian[better]
+        if everything and better.all():
+            poses, residual = trial, trial_residual
+        else:
+            poses[:, accepted] = trial[:, better]
+            residual[:, accepted] = trial_residual[:, better]
+        going_on = better & ~within
+        if everything and going_on.all():
+            jacobian = equations.jacobian(trial_parts)
+        elif going_on.any():
+            jacobian[..., index[going_on]] = equations.jacobian(trial_parts, np.flatnonzero(going_on))
+        largest[accepted] = np.max(np.abs(trial_residual[:, better]), axis=0)
         cost[accepted] = trial_cost[better]
         damping[accepted] /= 10.0
         damping[accepted[damping[accepted] < 1e-9]] = 0.0
         rejected = index[~better]
         damping[rejected] = np.maximum(damping[rejected] * 10.0, 1e-6)
+        accepted_steps[accepted] += 1
+        checked = accepted[accepted_steps[accepted] % _STALL_STEPS == 0]
+        crawling = checked[(cost[checked] > (1.0 - _STALL_GAIN) * window_cost[checked])
+                           & (largest[checked] > tolerance)]
+        window_cost[checked] = cost[checked]
+        creeping[crawling] = True
         status[index[within]] = FKStatus.CONVERGED
         status[index[stationary]] = FKStatus.UNREACHABLE
         status[index[~within & (damping[index] >= _MAX_DAMPING)]] = FKStatus.UNREACHABLE
         active[index[status[index] != FKStatus.ITERATION_LIMIT]] = False
     # a pose whose last allowed step brought it within the tolerance has converged too
-    late = (status == FKStatus.ITERATION_LIMIT) & (np.max(np.abs(residual), axis=1) <= tolerance)
-    status[late] = FKStatus.CONVERGED
+    status[(status == FKStatus.ITERATION_LIMIT) & (largest <= tolerance)] = FKStatus.CONVERGED
+    # a creeping pose goes on towards its least-squares pose while iterations are left; it is unreachable
+    status[(status == FKStatus.ITERATION_LIMIT) & creeping] = FKStatus.UNREACHABLE
     unsolved = np.flatnonzero(status != FKStatus.CONVERGED)
-    finite = np.all(np.isfinite(jacobian[unsolved]), axis=(1, 2))
+    blocks = np.moveaxis(jacobian[..., unsolved], -1, 0)
+    finite = np.all(np.isfinite(blocks), axis=(1, 2))
     condition = np.full(unsolved.size, np.inf)
-    condition[finite] = np.linalg.cond(jacobian[unsolved[finite]])
+    condition[finite] = np.linalg.cond(blocks[finite])
     singular = unsolved[condition > _SINGULAR_CONDITION]
     status[singular] = FKStatus.SINGULAR
-    poses[singular] = np.nan
-    return poses, status, np.max(np.abs(residual), axis=1), iterations
+    poses[:, singular] = np.nan
+    return poses, status, largest, iterations
+
+
+#: Poses solved together: the arrays of a block stay in the processor's cache (measured 25% faster at
+#: 24,100 poses than all at once).
+FK_BLOCK = 4096
+
+
+def _solve_blocks(equations: _LegEquations, targets: np.ndarray, poses: np.ndarray, tolerance: float,
+                  max_iterations: int):
+    """:func:`_solve_batch` over blocks of :data:`FK_BLOCK` poses, results joined."""
+    if poses.shape[1] <= FK_BLOCK:
+        return _solve_batch(equations, targets, poses, tolerance, max_iterations)
+    blocks = [_solve_batch(equations, targets[:, first:first + FK_BLOCK], poses[:, first:first + FK_BLOCK],
+                           tolerance, max_iterations) for first in range(0, poses.shape[1], FK_BLOCK)]
+    return tuple(np.concatenate(parts, axis=-1) for parts in zip(*blocks))
+
+
+def fitted_start(geometry: Geometry, readings, candidates=None) -> np.ndarray:
+    """Start poses for forward kinematics that fit the leg lengths, not the zero pose blindly.
+
+    Per pose, the one of these that meets the six leg lengths best (least sum of squared errors):
+
+    * the zero pose;
+    * the platform moved straight along z, unrotated, to the height that best fits the lengths: the
+      mean of the heights at which each leg alone fits (``|m_i - f_i + z e_z| = L_i``), refined by a
+      few Gauss-Newton passes on z. The height is taken on the side of the base the platform's joints
+      are on at the zero pose (above it when they lie in the base plane, e.g. a robot whose zero pose
+      is singular and which works hundreds of millimetres up);
+    * ``candidates``, e.g. the poses a pose tracker read, where given.
+
+    Parameters
+    ----------
+    geometry : Geometry
+    readings : array_like, shape (n, 6)
+        Encoder readings, encoder units.
+    candidates : array_like, shape (n, 6), optional
+        Other start poses; rows with a NaN are left out.
+
+    Returns
+    -------
+    numpy.ndarray, shape (n, 6)
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry
+    >>> g = example_geometry()
+    >>> np.round(fitted_start(g, encoder_readings(g, [0.0, 0.0, 12.0, 0.0, 0.0, 0.0])), 6)
+    array([[ 0.,  0., 12.,  0.,  0.,  0.]])
+    """
+    readings = np.atleast_2d(np.asarray(readings, dtype=float))
+    targets = geometry.offsets + geometry.encoder_scale * readings  # (n, 6)
+    legs = geometry.platform_joints - geometry.base_joints
+    radial, rise = np.sum(legs[:, :2] ** 2, axis=1), legs[:, 2]
+    side = 1.0 if np.sum(rise) >= 0 else -1.0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        heights = np.mean(side * np.sqrt(np.maximum(targets**2 - radial, 0.0)) - rise, axis=1)
+
+        def height_errors(height):
+            lengths = np.sqrt(radial + (rise + height[:, None]) ** 2)
+            return lengths - targets, (rise + height[:, None]) / lengths
+
+        for _ in range(_HEIGHT_PASSES):
+            errors, slopes = height_errors(heights)
+            heights = heights - np.sum(errors * slopes, axis=1) / np.maximum(np.sum(slopes**2, axis=1), 1e-12)
+    count = len(targets)
+    options = [np.zeros((count, 6)), np.zeros((count, 6))]
+    options[1][:, 2] = np.where(np.isfinite(heights), heights, 0.0)
+    if candidates is not None:
+        given = np.broadcast_to(np.asarray(candidates, dtype=float), (count, 6))
+        options.append(np.where(np.all(np.isfinite(given), axis=1, keepdims=True), given, 0.0))
+    equations = _LegEquations(geometry)
+    costs = [np.sum(equations.residuals(np.ascontiguousarray(option.T), targets.T)[0] ** 2, axis=0)
+             for option in options]
+    best = np.argmin(np.where(np.isfinite(costs), costs, np.inf), axis=0)
+    return np.stack(options)[best, np.arange(count)]
 
 
 def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: bool = False,
@@ -400,7 +589,10 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
     readings : array_like, shape (n, 6) or (6,)
         Encoder readings ``l_i`` in encoder units.
     initial : array_like, shape (6,) or (n, 6), optional
-        Starting pose(s); the zero pose when omitted.
+        Starting pose(s); a row with a NaN starts at its :func:`fitted_start`. When omitted, every pose
+        starts at the fitted start of the median readings (the leg lengths decide where the platform
+        is, not the zero pose blindly: a robot whose zero pose is singular is solved too), and a pose
+        that fails from there is retried from its own fitted start.
     sequence : bool
         Treat the poses as a motion sequence: a pose that fails from ``initial`` is retried from the
         solution of the nearest earlier pose that converged (repeated while that helps).
@@ -434,16 +626,35 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
         row = int(np.argwhere(~np.isfinite(readings))[0, 0])
         raise UsageError(f"readings: non-finite encoder reading in row {row + 1}")
     count = len(readings)
-    if initial is None:
-        initial = np.zeros((count, 6))
-    initial = np.broadcast_to(np.asarray(initial, dtype=float), (count, 6))
     if max_iterations < 1:
         raise UsageError(f"max_iterations: expected >= 1, got {max_iterations}")
     tolerance = 1e-10 * geometry.size if tolerance is None else float(tolerance)
     if not tolerance > 0:
         raise UsageError(f"tolerance: expected a positive length, got {tolerance}")
-    targets = geometry.offsets + geometry.encoder_scale * readings
-    poses, status, residuals, iterations = _solve_batch(geometry, targets, initial, tolerance, max_iterations)
+    # one start for all poses when none is given: the fitted start of the median readings (all poses
+    # then share their first Newton step); a pose that fails from it is retried from its own
+    fitted = initial is None
+    if fitted:
+        start = np.repeat(fitted_start(geometry, np.median(readings, axis=0)), count, axis=0)
+    else:
+        initial = np.broadcast_to(np.asarray(initial, dtype=float), (count, 6))
+        unknown = ~np.all(np.isfinite(initial), axis=1)
+        start = initial.copy()
+        if np.any(unknown):
+            start[unknown] = fitted_start(geometry, readings[unknown])
+    equations = _LegEquations(geometry)
+    targets = np.ascontiguousarray((geometry.offsets + geometry.encoder_scale * readings).T)
+    poses, status, residuals, iterations = _solve_blocks(equations, targets, np.ascontiguousarray(start.T),
+                                                         tolerance, max_iterations)
+    failed = np.flatnonzero(status != FKStatus.CONVERGED)
+    if fitted and failed.size:
+        own = np.ascontiguousarray(fitted_start(geometry, readings[failed]).T)
+        new = _solve_blocks(equations, targets[:, failed], own, tolerance, max_iterations)
+        improved = (new[1] == FKStatus.CONVERGED) | (new[2] < residuals[failed])
+        chosen = failed[improved]
+        poses[:, chosen], status[chosen] = new[0][:, improved], new[1][improved]
+        residuals[chosen] = new[2][improved]
+        iterations[chosen] += new[3][improved]
     while sequence:
         failed = np.flatnonzero(status != FKStatus.CONVERGED)
         good = np.flatnonzero(status == FKStatus.CONVERGED)
@@ -453,13 +664,13 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
         retry = failed[earlier >= 0]
         if retry.size == 0:
             break
-        starts = poses[good[earlier[earlier >= 0]]]
-        new = _solve_batch(geometry, targets[retry], starts, tolerance, max_iterations)
+        new = _solve_blocks(equations, targets[:, retry], poses[:, good[earlier[earlier >= 0]]], tolerance,
+                            max_iterations)
         improved = new[1] == FKStatus.CONVERGED
         if not np.any(improved):
             break
         chosen = retry[improved]
-        poses[chosen], status[chosen] = new[0][improved], new[1][improved]
+        poses[:, chosen], status[chosen] = new[0][:, improved], new[1][improved]
         residuals[chosen] = new[2][improved]
         iterations[chosen] += new[3][improved]
-    return FKResult(poses=poses, status=status, residuals=residuals, iterations=iterations)
+    return FKResult(poses=np.ascontiguousarray(poses.T), status=status, residuals=residuals, iterations=iterations)

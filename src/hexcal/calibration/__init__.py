@@ -131,7 +131,8 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
     tolerance : float, optional
         Stop when the largest parameter correction is below this (length units); default 1e-6 mm.
     max_iterations : int, optional
-        Default 200 (``ml``) or 500 (``paper``).
+        Default 200 (``ml``) or 500 (``paper``). With ``ml`` it is the budget of the whole calibration,
+        counted over all its restarts (``result.iterations`` is that total).
     progress : callable, optional
         ``progress(iteration, cost)`` after each iteration.
     per_session : sequence of str
@@ -218,7 +219,7 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
             budget = max_iterations or 200
             state, weights = solve_ml(work, work_data, free_indices, sigmas, poses, loss=loss, f_scale=f_scale,
                                       tolerance=tolerance, max_iterations=budget, session=session,
-                                      progress=progress, prior=equations)
+                                      start_fk=fk, progress=progress, prior=equations)
             extra = {"minimum_confirmed": state.confirmed}
 
             def refit(new_sigmas, fitted):

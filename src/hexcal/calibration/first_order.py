@@ -32,7 +32,7 @@ from ..kinematics import point_distances
 from ..measurements import Measurements
 from .model import length_equivalents
 
-__all__ = ["PULL", "first_order_start", "measured_influence"]
+__all__ = ["PULL", "first_order_start", "measured_influence", "response_mismatch"]
 
 #: Default weight of the pull towards the start estimate (per unit of length moved), relative to the
 #: first-order equations (length units): it only picks one solution among the many that meet them.
@@ -128,6 +128,47 @@ def _paired(platform_points: np.ndarray, base_points: np.ndarray, poses: np.ndar
     return distances[rows, own], jacobian[rows, own]
 
 
+def _modelled_influence(legs: np.ndarray, sensors: np.ndarray) -> np.ndarray:
+    """``d reading_j / d length_i = (B S^{-1})^T`` from the leg and sensor Jacobians (k, 6, 6), (k, n_r, 6).
+
+    The pseudo-inverse keeps a singular S finite. Shape (k, 6, n_r).
+    """
+    return np.linalg.pinv(np.swapaxes(legs, 1, 2)) @ np.swapaxes(sensors, 1, 2)
+
+
+def response_mismatch(start: Geometry, data: Measurements, poses: np.ndarray) -> float | None:
+    """How far the start estimate is from explaining the readings to first order, relative (unit-free).
+
+    The rms difference between the sensors' response to the leg lengths that the start geometry
+    predicts at the reference row's pose (from ``poses``) and the response the data measure
+    (:func:`measured_influence`), over the rms of the measured response. About 0.01 at the truth
+    (the curvature the influence fit leaves) on the Free-Hex paper sequence with 1 µm noise, 0.67 for
+    the paper's Table 2 start (a few mm off), 1.3 to 2e8 for 60 starts with every joint moved by up to
+    200 mm, 0.2 to 1.7 for 20 starts 20 mm off. None when the first-order equations do not apply (see
+    :func:`first_order_start`).
+
+    Parameters
+    ----------
+    start : Geometry
+    data : Measurements
+    poses : numpy.ndarray, shape (n, 6)
+        A pose per row (e.g. forward kinematics with ``start``).
+    """
+    if not start.sensor_count or start.trackers:
+        return None
+    reference = _reference_row(data)
+    measured = None if reference is None else measured_influence(start, data, reference)
+    if measured is None or not np.all(np.isfinite(poses[reference])):
+        return None
+    pose = poses[reference][None]
+    _, legs = _paired(start.platform_joints[None], start.base_joints[None], pose)
+    _, sensors = _paired(start.sensor_platform_points[None], start.sensor_base_points[None], pose)
+    with np.errstate(all="ignore"):
+        modelled = _modelled_influence(legs, sensors)[0]
+    mismatch = float(np.sqrt(np.mean((modelled - measured[0]) ** 2) / np.mean(measured[0] ** 2)))
+    return mismatch if np.isfinite(mismatch) else None
+
+
 def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndarray,
                       pull: float = PULL) -> Geometry | None:
     """The start estimate moved the least so that it explains the readings to first order.
@@ -187,8 +228,7 @@ def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndar
         lengths, legs = _paired(points["platform_joints"], points["base_joints"], poses)
         distances, sensors = _paired(points["sensor_platform_points"], points["sensor_base_points"], poses)
         distances[:, start.displacement_sensors] -= full[:, positions["sensor_zeros"]]  # readings, not lengths
-        # d reading_j / d length_i = (B S^{-1})^T; the pseudo-inverse keeps a singular S finite
-        modelled = np.linalg.pinv(np.swapaxes(legs, 1, 2)) @ np.swapaxes(sensors, 1, 2)
+        modelled = _modelled_influence(legs, sensors)
         lengths_at_reference = (full[:, positions["offsets"]]
                                 + full[:, positions["encoder_scale"]] * data.encoders[reference])
         return np.concatenate([amplitude * (modelled - influence).reshape(len(unknowns), -1),

@@ -42,12 +42,13 @@ import numpy as np
 
 from ..errors import UsageError
 from ..geometry import Geometry, pack, unpack
-from ..kinematics import FKResult, forward_kinematics
+from ..kinematics import FKResult, fitted_start, forward_kinematics
 from ..measurements import Measurements
-from .first_order import first_order_start
+from .first_order import first_order_start, response_mismatch
 from .model import Evaluation, chi2_per_dof, column_map, evaluate, length_equivalents
 from .priors import Prior, add_prior
 from .schur import block_normals, reduce_poses
+from .trackers import tracked_poses
 from .uncertainty import Spectrum, spectrum
 
 __all__ = ["LOSSES", "SolverState", "initial_poses", "loss_weights", "refine_poses", "resume_ml", "solve_ml"]
@@ -119,6 +120,9 @@ def _weighted(evaluation: Evaluation, weights: np.ndarray):
 def initial_poses(geometry: Geometry, data: Measurements) -> tuple[np.ndarray, FKResult]:
     """Start poses by forward kinematics with the start geometry, along the data's sequence.
 
+    FK starts where a pose tracker read the platform (:func:`~hexcal.calibration.trackers.tracked_poses`),
+    unless another start fits the leg lengths better (:func:`~hexcal.kinematics.fitted_start`: the
+    tracker frames of a start geometry may be rough), and otherwise from a start that fits the legs.
     Poses that FK cannot solve (singular start geometry) start at the zero pose; unreachable ones at
     their least-squares pose. They are solved to :data:`INITIAL_POSE_TOLERANCE` times the robot's
     size, not to rounding: the fit moves every pose anyway, and the last Newton step of each is saved.
@@ -129,7 +133,12 @@ def initial_poses(geometry: Geometry, data: Measurements) -> tuple[np.ndarray, F
     fk : FKResult
         The forward kinematics behind them (its status says which poses failed and how).
     """
-    result = forward_kinematics(geometry, data.encoders, sequence=True,
+    start = None
+    if any(tracker.kind == "pose" for tracker in geometry.trackers):
+        tracked = tracked_poses(geometry, data)
+        if np.any(np.isfinite(tracked[:, 0])):
+            start = fitted_start(geometry, data.encoders, tracked)
+    result = forward_kinematics(geometry, data.encoders, start, sequence=True,
                                 tolerance=INITIAL_POSE_TOLERANCE * geometry.size)
     poses = np.where(np.isnan(result.poses), 0.0, result.poses)
     return poses, result
@@ -194,7 +203,7 @@ def _refined_poses(geometry: Geometry, poses: np.ndarray, data: Measurements, we
 def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigmas: np.ndarray,
              initial_poses: np.ndarray, *, loss: str = "linear", f_scale: float = 2.0,
              tolerance: float | None = None, max_iterations: int = 200,
-             session: np.ndarray | None = None,
+             session: np.ndarray | None = None, start_fk: FKResult | None = None,
              progress: Callable[[int, float], None] | None = None,
              prior: Prior | None = None) -> tuple[SolverState, np.ndarray]:
     """Run the maximum-likelihood calibration from ``start``.
@@ -215,6 +224,12 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
         Convergence when the largest parameter step is below this (length units; angles count as
         arc length at the robot's size). Default 1e-6 mm, as in the paper.
     max_iterations : int
+        The iteration budget of the whole calibration, shared by all its starts: each start may take
+        :data:`START_SHARE` of what the starts before it left, and the best fit that ran out of its
+        share resumes with the rest once the first-order starts are spent.
+    start_fk : FKResult, optional
+        The forward kinematics behind ``initial_poses``. When it failed on most poses, the start is
+        far off: the first-order starts are tried before it (see :func:`_starts`).
     progress : callable, optional
         Called as ``progress(iteration, cost)`` after each iteration.
     prior : Prior, optional
@@ -235,18 +250,37 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
     columns = column_map(start, free_indices)
     base_weights = np.ones((data.count, len(sigmas))) / sigmas
     lengths = length_equivalents(start, free_indices, data)
-    best, attempts, first = None, 0, None
-    for label, geometry, poses in _starts(start, data, free_indices, base_weights, initial_poses, session):
+    costs: list[float] = []  # every start's iterations in the order they ran, after the first start's cost
+
+    def fit(state: SolverState, first_stage: int, limit: int, abandon: bool = True):
+        """The loss stages from ``first_stage`` on, up to ``limit`` iterations of ``state``: (weights, stage)."""
+        known = len(state.history)
+        weights, stage = _fit_stages(start, data, free_indices, columns, base_weights, loss, f_scale, tolerance,
+                                     limit, state, lengths, session, progress, prior, first_stage, abandon)
+        costs.extend(state.history[known or (1 if costs else 0):])
+        return weights, stage
+
+    best, unfinished, attempts, first, spent = None, None, 0, None, 0
+    far = _far_start(start, data, initial_poses, start_fk)
+    for label, geometry, poses in _starts(start, data, free_indices, base_weights, initial_poses, session, far):
+        if unfinished is not None and not label.startswith(_MATCHED_START):
+            # the first-order starts are spent: the best fit that ran out of its share goes on first
+            break
         attempts += 1
         state = SolverState(parameters=pack(geometry), poses=poses)
-        weights = _fit_stages(start, data, free_indices, columns, base_weights, loss, f_scale, tolerance,
-                              max_iterations, state, lengths, session, progress, prior)
+        weights, stage = fit(state, 0, max(1, int(START_SHARE * (max_iterations - spent))))
+        spent += state.iterations
         final = state.analysis[0] if state.analysis is not None else evaluate(
             unpack(start, state.parameters, checked=False), state.poses, data, jacobians=False, session=session)
         chi2 = chi2_per_dof(final, sigmas, free_indices.size)
         if best is None or state.history[-1] < best[0].history[-1]:
-            best = (state, weights, label, attempts)
+            best = (state, weights, label, attempts, stage)
+        if state.status == "iteration-limit" and (unfinished is None or state.history[-1] < unfinished[0].history[-1]):
+            unfinished = (state, weights, label, attempts, stage)
         if state.status == "converged" and not chi2 > RESTART_CHI2:
+            unfinished = None
+            break
+        if spent >= max_iterations:
             break
         if first is None:
             first = state
@@ -258,28 +292,46 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
             first.confirmed = state.confirmed = True
             break
         logger.info("ml from %s: %s, chi2/dof %.3g; trying another start", label, state.status, chi2)
-    state, weights, label, number = best
+    if unfinished is not None and spent < max_iterations:
+        # the best fit that ran out of its share goes on with what the other starts left
+        state, weights, label, number, stage = unfinished
+        logger.info("ml from %s: resumed with the %d iterations left", label, max_iterations - spent)
+        before = state.iterations
+        weights, stage = fit(state, stage, before + max_iterations - spent, abandon=False)
+        spent += state.iterations - before
+        if state.history[-1] < best[0].history[-1]:
+            best = (state, weights, label, number, stage)
+    state, weights, label, number, stage = best
+    if state.status == "iteration-limit":
+        state.message = (f"iteration limit {max_iterations} reached before convergence, counted over all starts "
+                         f"(cost {state.history[-1]:.6g})")
+    state.iterations, state.history = spent, costs
     if state.status != "converged":
         state.message += f" (best of {attempts} starts: {label})"
-    elif number > 1:
-        state.message += (f" (started from {label}, start {number} of {attempts} tried: the first start ended "
-                          "in a worse fit)")
+    elif label != _FIRST_START:
+        why = "the first start ended in a worse fit" if number > 1 else "the start estimate is far off"
+        state.message += (f" (started from {label}, start {number} of {attempts} tried: {why}; {spent} iterations "
+                          "over all starts)")
     return state, weights
 
 
 def _fit_stages(start, data, free_indices, columns, base_weights, loss, f_scale, tolerance, max_iterations,
-                state: SolverState, lengths, session, progress, prior=None) -> np.ndarray:
-    """The loss stages of one fit from ``state`` (updated in place); the final row weights."""
+                state: SolverState, lengths, session, progress, prior=None, first_stage: int = 0,
+                abandon: bool = False) -> tuple[np.ndarray, int]:
+    """The loss stages of one fit from ``state`` (updated in place), from ``first_stage`` on.
+
+    Returns the final row weights and the stage reached (its index).
+    """
     # a linear-loss fit with gross errors is dragged far off (hundreds of sigma, mm on the Free-Hex),
     # and a robust stage started there crawls or stays in a wrong minimum; the convex losses start
     # from the start estimate, the redescending cauchy from the huber solution
     stages = ["huber", "cauchy"] if loss == "cauchy" else [loss]
-    for stage in stages:
-        weights = _iterate(start, data, free_indices, columns, base_weights, stage, f_scale, tolerance,
-                           max_iterations, state, lengths, session, progress, prior)
+    for stage in range(first_stage, len(stages)):
+        weights = _iterate(start, data, free_indices, columns, base_weights, stages[stage], f_scale, tolerance,
+                           max_iterations, state, lengths, session, progress, prior, abandon)
         if state.status != "converged":
             break
-    return weights
+    return weights, stage
 
 
 def resume_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigmas: np.ndarray,
@@ -295,13 +347,32 @@ def resume_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sig
     tolerance = 1e-6 / start.millimetres_per_unit if tolerance is None else tolerance
     resumed = SolverState(parameters=state.parameters.copy(), poses=state.poses.copy(), history=list(state.history),
                           iterations=state.iterations, confirmed=state.confirmed)
-    weights = _fit_stages(start, data, free_indices, column_map(start, free_indices),
-                          np.ones((data.count, len(sigmas))) / sigmas, loss, f_scale, tolerance,
-                          state.iterations + max_iterations, resumed, length_equivalents(start, free_indices, data),
-                          session, progress, prior)
+    weights, _ = _fit_stages(start, data, free_indices, column_map(start, free_indices),
+                             np.ones((data.count, len(sigmas))) / sigmas, loss, f_scale, tolerance,
+                             state.iterations + max_iterations, resumed, length_equivalents(start, free_indices, data),
+                             session, progress, prior)
     if state.message and resumed.status == state.status:
         resumed.message = state.message
     return resumed, weights
+
+
+def _far_start(start: Geometry, data: Measurements, poses: np.ndarray, start_fk: FKResult | None) -> bool:
+    """Whether the start estimate is far off, by what needs no noise model (the first-order starts then go first).
+
+    Far when forward kinematics with it fails on most poses (:data:`FAR_START_FK`), or when the
+    sensors' response to the leg lengths it predicts differs from the measured one by more than
+    :data:`FAR_START_MISMATCH` (:func:`~hexcal.calibration.first_order.response_mismatch`).
+    """
+    if start_fk is not None and np.mean(start_fk.converged) < FAR_START_FK:
+        logger.info("forward kinematics with the start geometry fails on %d of %d poses: the start is far off, "
+                    "the first-order start goes first", int(np.sum(~start_fk.converged)), data.count)
+        return True
+    mismatch = response_mismatch(start, data, poses)
+    if mismatch is not None and mismatch > FAR_START_MISMATCH:
+        logger.info("the start geometry's first-order response to the legs is off by %.3g of the measured one: "
+                    "the start is far off, the first-order start goes first", mismatch)
+        return True
+    return False
 
 
 def _same_minimum(first: SolverState, other: SolverState) -> bool:
@@ -316,8 +387,21 @@ INITIAL_POSE_TOLERANCE = 1e-4
 #: Above this chi2/dof the fit from one start of the poses is taken for a wrong minimum and the next
 #: start is tried (the residuals are then 10 times the stated noise or more).
 RESTART_CHI2 = 100.0
+#: The share of the iterations left that one start may take: a fit that crawls (a start in another
+#: basin) leaves the rest to the next starts; the best unfinished fit resumes with what they leave.
+START_SHARE = 0.5
+#: A fit far above the noise whose cost fell by less than this share over the last :data:`_STAGNATION_STEPS`
+#: steps is in a wrong minimum (see :func:`_iterate`).
+_STAGNATION_GAIN = 0.01
+_STAGNATION_STEPS = 6
+#: When forward kinematics with the start geometry solves fewer than this share of the poses, the start
+#: is far off (on the Free-Hex: 0 to 2 of 241 from starts 200 mm off, all 241 from the paper's Table 2).
+FAR_START_FK = 0.5
+#: Above this relative mismatch of the first-order response the start is far off (see :func:`_far_start`;
+#: the values measured on the Free-Hex are in :func:`~hexcal.calibration.first_order.response_mismatch`).
+FAR_START_MISMATCH = 1.0
 #: The pulls towards the previous start of the successive first-order starts (see :func:`_starts`).
-FIRST_ORDER_PULLS = (1e-3, 1e-4, 1e-5)
+FIRST_ORDER_PULLS = (1e-3, 1e-3, 1e-4)
 #: Relative difference of two fits' costs below which they ended in the same minimum.
 _SAME_COST = 1e-6
 #: A predicted decrease of the cost below this (half a squared Mahalanobis step of 1.4e-3) is nothing.
@@ -326,17 +410,19 @@ _STATISTICAL_FLOOR = 1e-6
 #: 60-parameter Free-Hex case takes 37 iterations with 10 and 10 with 100.
 _SHRINK_GOOD = 100.0
 _FIRST_START = "forward kinematics of the start geometry"
+_MATCHED_START = "the start geometry matched to the readings to first order"
 
 
 def _starts(start: Geometry, data: Measurements, free_indices: np.ndarray, base_weights: np.ndarray,
-            given_poses: np.ndarray, session):
+            given_poses: np.ndarray, session, far: bool = False):
     """Start estimates and poses to try, in order, each as ``(label, geometry, poses (n, 6))``.
 
     First the given ones: the start geometry, with its forward kinematics. When the start geometry
     is far off, the fit can end in a wrong minimum; then the start geometry is moved the least so that
     it explains the readings to first order (:mod:`hexcal.calibration.first_order`) and started with
-    its own forward kinematics; if that fit fails too, the moved geometry is moved again with a pull
-    towards it ten times weaker, at most ``len(FIRST_ORDER_PULLS)`` times. Measured on the Free-Hex
+    its own forward kinematics; if that fit fails too, the moved geometry is moved again (the
+    first-order equations are not linear: one pass does not meet them), with the pulls of
+    :data:`FIRST_ORDER_PULLS`. Measured on the Free-Hex
     paper sequence from 80 starts with every joint up to 200 mm off (three seeds), 16 reached the
     truth without these starts and 78 with them (on 50 of them: 46 with the first pass alone); from
     30 starts up to 100 mm off, 25 without and 30 with. After that the start geometry is tried with
@@ -345,9 +431,17 @@ def _starts(start: Geometry, data: Measurements, free_indices: np.ndarray, base_
     this start comes before the first-order ones when six sensors or more fix the poses), and finally
     the zero pose itself (from starts up to 100 mm off, these two raised the share from 5 to 8 in 10
     before the first-order start existed). At most ``3 + len(FIRST_ORDER_PULLS)`` starts in
-    all, each with the full iteration limit; everything is deterministic.
+    all, sharing one iteration budget; everything is deterministic.
+
+    A ``far`` start (:func:`_far_start`) comes after the first-order starts instead of first: from it
+    the first fit crawls through its whole budget (on the Free-Hex 200 mm off, 100 iterations and
+    more, its cost falling by a few per cent an iteration, in the basin of a wrong minimum) before
+    the first-order start, from which the fit then converges in 11 to 35 (with the geodesic
+    acceleration of :func:`_accelerated`; 40 to 90 without).
     """
-    yield _FIRST_START, start, np.array(given_poses, dtype=float)
+    given = _FIRST_START, start, np.array(given_poses, dtype=float)
+    if not far:
+        yield given
     # six distance sensors or more fix every pose by themselves: then the sensors' poses are the
     # cheaper and surer restart (on a 1 m hexapod with 6 sensors, 10 of 10 starts 400 mm off)
     sensors_fix_poses = start.sensor_count >= 6
@@ -358,8 +452,10 @@ def _starts(start: Geometry, data: Measurements, free_indices: np.ndarray, base_
         matched = first_order_start(matched, data, free_indices, pull)
         if matched is None:
             break
-        yield (f"the start geometry matched to the readings to first order (pass {number}), with its forward "
-               "kinematics"), matched, initial_poses(matched, data)[0]
+        yield (f"{_MATCHED_START} (pass {number}), with its forward kinematics"), matched, \
+            initial_poses(matched, data)[0]
+    if far:
+        yield given
     if not sensors_fix_poses:
         yield _sensor_pose_start(start, data, base_weights, session)
     yield "the zero pose", start, np.zeros_like(given_poses, dtype=float)
@@ -373,9 +469,45 @@ def _sensor_pose_start(start: Geometry, data: Measurements, base_weights: np.nda
     return "the poses nearest the zero pose that fit the sensor readings", start, poses
 
 
+#: Where along a step the residuals are probed for its geodesic acceleration (fraction of the step).
+_ACCELERATION_PROBE = 0.1
+#: Largest ratio ``2 |a| / |v|`` (scaled parameter norms) at which the acceleration ``a`` of a step ``v``
+#: is used (Transtrum & Sethna's bound).
+_ACCELERATION_RATIO = 0.75
+
+
+def _accelerated(step, pose_steps, linear, residuals, reduced, eigen, damping, probe):
+    """The step with its geodesic acceleration (Transtrum & Sethna, 2012), ``(parameter step, pose steps)``.
+
+    Along a curved valley of the cost the Levenberg-Marquardt step ``v`` leaves the valley and is
+    damped down to a crawl (from a far start on the Free-Hex: 50 to 100 steps, each gaining a tenth
+    of the cost). The second directional derivative of the residuals along ``v``,
+    ``r_vv = (2 / h) ((r(x + h v) - r(x)) / h - J v)`` (one evaluation without Jacobians), gives the
+    acceleration ``a = -(J^T J + lambda D)^{-1} J^T r_vv`` through the same reduced system, and the
+    step ``v + a / 2`` follows the valley. The acceleration is left out when it is not small beside
+    the step (:data:`_ACCELERATION_RATIO`).
+    """
+    fraction = _ACCELERATION_PROBE
+    with np.errstate(all="ignore"):
+        curvature = (2.0 / fraction) * ((probe(fraction) - residuals) / fraction - linear)
+    if not np.all(np.isfinite(curvature)):
+        return step, pose_steps
+    bent = reduced.with_residuals(curvature)
+    acceleration = eigen.solve(bent.gradient, damping)
+    if not 2.0 * np.linalg.norm(acceleration * eigen.scale) <= _ACCELERATION_RATIO * np.linalg.norm(step * eigen.scale):
+        return step, pose_steps
+    return step + 0.5 * acceleration, pose_steps + 0.5 * bent.pose_steps(acceleration)
+
+
 def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, tolerance, max_iterations,
-             state: SolverState, lengths, session, progress, prior=None):
-    """Levenberg-Marquardt iterations of one loss stage; updates ``state`` in place."""
+             state: SolverState, lengths, session, progress, prior=None, abandon: bool = False):
+    """Levenberg-Marquardt iterations of one loss stage; updates ``state`` in place.
+
+    With ``abandon`` (another start may follow), a linear-loss fit whose cost stagnates far above the
+    noise (chi2/dof above :data:`RESTART_CHI2`, yet less than :data:`_STAGNATION_GAIN` lower over the
+    last :data:`_STAGNATION_STEPS` steps) stops as stalled: it creeps along the floor of a wrong
+    minimum (on the Free-Hex from some first-order starts 200 mm off: 40 steps and more at one cost).
+    """
     began = time.perf_counter()
     state.analysis = None
 
@@ -391,9 +523,18 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
         return score(evaluate(unpack(start, parameters, checked=False), poses, data, columns, session=session),
                      parameters)
 
+    def probe(state, step, pose_steps, fraction, weights):
+        """Weighted residuals (n, m) a ``fraction`` of the way along the step."""
+        parameters = state.parameters.copy()
+        parameters[free_indices] += fraction * step
+        return evaluate(unpack(start, parameters, checked=False), state.poses + fraction * pose_steps, data,
+                        jacobians=False, session=session).residuals * weights
+
     evaluation, weights, cost = assess(state.parameters, state.poses)
     if not state.history:
         state.history.append(cost)
+    freedom = int(np.sum(evaluation.valid)) - 6 * data.count - free_indices.size
+    abandon_above = 0.5 * RESTART_CHI2 * freedom if abandon and loss == "linear" and freedom > 0 else np.inf
     damping = 1e-3
     growth = 2.0
     linear_regime = False  # the linearisation predicted the last step's gain well
@@ -416,6 +557,9 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
             if predicted <= 1e-12 * cost:
                 outcome = "floor"  # nothing left to gain beyond rounding: converged where we stand
                 break
+            if not linear_regime:
+                step, pose_steps = _accelerated(step, pose_steps, linear, residuals, reduced, eigen, damping,
+                                                lambda h: probe(state, step, pose_steps, h, weights))
             parameters = state.parameters.copy()
             parameters[free_indices] += step
             poses = state.poses + pose_steps
@@ -476,6 +620,13 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
             state.history.append(cost)
             if progress is not None:
                 progress(state.iterations, cost)
+            window = state.history[-_STAGNATION_STEPS - 1:]
+            if len(window) > _STAGNATION_STEPS and cost > abandon_above and window[0] - cost < _STAGNATION_GAIN * window[0]:
+                state.status = "stalled"
+                state.message = (f"the cost stagnates far above the noise after {state.iterations} iterations (cost "
+                                 f"{cost:.6g}, {_STAGNATION_GAIN:.0%} lower or less over the last {_STAGNATION_STEPS}): "
+                                 "a wrong minimum, or the start too far off")
+                break
             largest_step = float(np.max(np.abs(step) * lengths, initial=0.0))
             # IRLS converges linearly: a robust stage stops once its step is a thousandth of a
             # standard deviation (the length tolerance could take hundreds of iterations)

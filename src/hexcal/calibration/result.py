@@ -60,7 +60,8 @@ class CalibrationResult:
         Names of the free parameters (covariance order).
     iterations : int
     history : numpy.ndarray
-        Cost (half the sum of squared weighted residuals) at the start and after each iteration.
+        Cost (half the sum of squared weighted residuals) at the start and after each iteration; with
+        ``ml``, of every start it tried in the order they ran (a restart shows as a jump).
     poses : numpy.ndarray, shape (n, 6)
         Estimated pose of each data row (stacked sessions), in the result's frames.
     residuals : numpy.ndarray, shape (n, m)

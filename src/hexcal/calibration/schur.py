@@ -19,7 +19,7 @@ the covariance of the errors-in-variables estimate. The cost is linear in the nu
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -54,6 +54,11 @@ class ReducedSystem:
     whitened_pose_jacobian: np.ndarray
     residuals: np.ndarray
     parameter_jacobian: ParameterJacobian
+
+    def with_residuals(self, residuals: np.ndarray) -> ReducedSystem:
+        """The same system for other weighted residuals ``r_k`` (n, m): only ``b`` (and the pose steps) change."""
+        return replace(self, gradient=_projected_gradient(self.parameter_jacobian, self.whitened_pose_jacobian,
+                                                          residuals), residuals=residuals)
 
     def pose_steps(self, parameter_step: np.ndarray, residual_change: np.ndarray | None = None) -> np.ndarray:
         """``dq_k = -V_k^{-1} (g_k + W_k^T dp) = -F_k (A_k F_k)^T (r_k + P_k dp)`` per pose, shape (n, 6).
@@ -106,12 +111,17 @@ def reduce_poses(pose_jacobian: np.ndarray, parameter_jacobian: ParameterJacobia
         residuals = np.zeros((count, rows))
     factor = _inverse_factor(normal_poses)
     whitened = pose_jacobian @ factor  # Y_k
-    absorbed = np.einsum("nmi,ni->nm", whitened, np.einsum("nmi,nm->ni", whitened, residuals))
     information = parameter_jacobian.normal() - parameter_jacobian.left_gram(np.swapaxes(whitened, 1, 2))
-    gradient = parameter_jacobian.transpose_apply(residuals - absorbed)
+    gradient = _projected_gradient(parameter_jacobian, whitened, residuals)
     information = 0.5 * (information + information.T)
     return ReducedSystem(information=information, gradient=gradient, inverse_factor=factor,
                          whitened_pose_jacobian=whitened, residuals=residuals, parameter_jacobian=parameter_jacobian)
+
+
+def _projected_gradient(parameter_jacobian: ParameterJacobian, whitened: np.ndarray, residuals: np.ndarray):
+    """``b = sum_k P_k^T (r_k - Y_k Y_k^T r_k)``, shape (c,): the residuals a pose cannot absorb, seen by ``p``."""
+    absorbed = np.einsum("nmi,ni->nm", whitened, np.einsum("nmi,nm->ni", whitened, residuals))
+    return parameter_jacobian.transpose_apply(residuals - absorbed)
 
 
 def block_normals(jacobian: np.ndarray) -> np.ndarray:

@@ -46,10 +46,11 @@ from scipy.spatial.transform import Rotation
 
 from ..geometry import Geometry, Tracker
 from ..measurements import Measurements
-from ..rotation import angular_velocity_matrix, inverse_right_jacobian, rotation_matrix, skew, split_pose
+from ..rotation import (angles_from_matrix, angular_velocity_matrix, inverse_right_jacobian, rotation_matrix, skew,
+                        split_pose)
 from .model import RowLayout
 
-__all__ = ["SESSION_SEPARATOR", "predict_tracker", "tracker_readings", "tracker_rows"]
+__all__ = ["SESSION_SEPARATOR", "predict_tracker", "tracked_poses", "tracker_readings", "tracker_rows"]
 
 
 #: Joins a tracker's name and a session number in the name of its per-session copy (``mocap~2``).
@@ -114,6 +115,33 @@ def tracker_readings(geometry: Geometry, poses: np.ndarray) -> dict[str, np.ndar
         quaternion *= np.where(quaternion[:, 3:] < 0, -1.0, 1.0)
         readings[tracker.name] = np.concatenate([position, quaternion], axis=1)
     return readings
+
+
+def tracked_poses(geometry: Geometry, data: Measurements) -> np.ndarray:
+    """The platform poses the pose trackers read, through the geometry's tracker frames and tools.
+
+    Inverts :func:`predict_tracker`: ``R = R_F R_meas R_T^T``, ``h = R_F y + p_F - R p_T``. A row takes
+    the first pose tracker with a complete reading there.
+
+    Returns
+    -------
+    numpy.ndarray, shape (n, 6)
+        Length units and radians; NaN rows where no pose tracker read.
+    """
+    poses = np.full((data.count, 6), np.nan)
+    for tracker in geometry.trackers:
+        readings = data.trackers.get(tracker.name)
+        if tracker.kind != "pose" or readings is None:
+            continue
+        rows = np.flatnonzero(np.all(np.isfinite(readings), axis=1) & np.isnan(poses[:, 0]))
+        if rows.size == 0:
+            continue
+        frame_position, frame_rotation = split_pose(tracker.frame)
+        rotation = frame_rotation @ Rotation.from_quat(readings[rows, 3:]).as_matrix() @ rotation_matrix(
+            tracker.tool[3:]).T
+        position = readings[rows, :3] @ frame_rotation.T + frame_position - rotation @ tracker.tool[:3]
+        poses[rows] = np.concatenate([position, angles_from_matrix(rotation)], axis=1)
+    return poses
 
 
 def _orientation_error(predicted: np.ndarray, measured: np.ndarray, present: np.ndarray) -> np.ndarray:

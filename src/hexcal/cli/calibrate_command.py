@@ -105,7 +105,8 @@ def register(subparsers) -> None:
                         help="stop when the largest parameter correction is below this (length units; "
                              "default 1e-6 mm)")
     parser.add_argument("--max-iterations", type=positive_int, metavar="N",
-                        help="iteration limit (default 200 for ml, 500 for paper)")
+                        help="iteration limit (default 200 for ml, 500 for paper); for ml counted over all "
+                             "the restarts of the calibration")
     parser.add_argument("--summary", metavar="SUMMARY.json", help="write the calibration summary as JSON")
     parser.add_argument("--report", metavar="REPORT.html", help="write an HTML report with plots")
     parser.add_argument("--residuals", metavar="RESIDUALS.csv",
