@@ -317,7 +317,7 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
 
 def _fit_stages(start, data, free_indices, columns, base_weights, loss, f_scale, tolerance, max_iterations,
                 state: SolverState, lengths, session, progress, prior=None, first_stage: int = 0,
-                abandon: bool = False) -> tuple[np.ndarray, int]:
+                abandon: bool = False, accelerate: bool = True) -> tuple[np.ndarray, int]:
     """The loss stages of one fit from ``state`` (updated in place), from ``first_stage`` on.
 
     Returns the final row weights and the stage reached (its index).
@@ -328,7 +328,7 @@ def _fit_stages(start, data, free_indices, columns, base_weights, loss, f_scale,
     stages = ["huber", "cauchy"] if loss == "cauchy" else [loss]
     for stage in range(first_stage, len(stages)):
         weights = _iterate(start, data, free_indices, columns, base_weights, stages[stage], f_scale, tolerance,
-                           max_iterations, state, lengths, session, progress, prior, abandon)
+                           max_iterations, state, lengths, session, progress, prior, abandon, accelerate)
         if state.status != "converged":
             break
     return weights, stage
@@ -350,7 +350,7 @@ def resume_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sig
     weights, _ = _fit_stages(start, data, free_indices, column_map(start, free_indices),
                              np.ones((data.count, len(sigmas))) / sigmas, loss, f_scale, tolerance,
                              state.iterations + max_iterations, resumed, length_equivalents(start, free_indices, data),
-                             session, progress, prior)
+                             session, progress, prior, accelerate=False)
     if state.message and resumed.status == state.status:
         resumed.message = state.message
     return resumed, weights
@@ -500,8 +500,12 @@ def _accelerated(step, pose_steps, linear, residuals, reduced, eigen, damping, p
 
 
 def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, tolerance, max_iterations,
-             state: SolverState, lengths, session, progress, prior=None, abandon: bool = False):
+             state: SolverState, lengths, session, progress, prior=None, abandon: bool = False,
+             accelerate: bool = True):
     """Levenberg-Marquardt iterations of one loss stage; updates ``state`` in place.
+
+    ``accelerate``: steps carry their geodesic acceleration while the linearisation is poor
+    (:func:`_accelerated`); a refit from a solution (:func:`resume_ml`) goes without.
 
     With ``abandon`` (another start may follow), a linear-loss fit whose cost stagnates far above the
     noise (chi2/dof above :data:`RESTART_CHI2`, yet less than :data:`_STAGNATION_GAIN` lower over the
@@ -557,7 +561,7 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
             if predicted <= 1e-12 * cost:
                 outcome = "floor"  # nothing left to gain beyond rounding: converged where we stand
                 break
-            if not linear_regime:
+            if accelerate and not linear_regime:
                 step, pose_steps = _accelerated(step, pose_steps, linear, residuals, reduced, eigen, damping,
                                                 lambda h: probe(state, step, pose_steps, h, weights))
             parameters = state.parameters.copy()
