@@ -251,3 +251,17 @@ def test_misfit_rule(pure_noise):
     assert misfit(model, estimate(40 * replicate, 0.002), evaluation, truth, confirmed=None) is None
     implausible = misfit(model, estimate(0.005, 0.02 * truth.size), evaluation, truth, confirmed=True)
     assert implausible is not None and "above any such instrument's noise" in implausible
+
+
+def test_dominant_readings_name_a_sensor_off_by_a_constant(pure_noise):
+    """A displacement sensor read as a distance is off by its zero at every pose: it is named, with the hint."""
+    from hexcal.calibration.variance import dominant_rows
+
+    truth, draws = pure_noise
+    sensors = draws[0].sensors.copy()
+    sensors[:, 1] -= 40.0
+    data = type(draws[0])(encoders=draws[0].encoders, sensors=sensors)
+    evaluation = evaluate(truth, draws[0].true_poses, data, jacobians=False)
+    words = dominant_rows(evaluation, truth)
+    assert words.startswith("bb2 rms 40 mm (mostly a constant +40 mm: a displacement sensor given as a distance")
+    assert "constant" not in dominant_rows(evaluate(truth, draws[0].true_poses, draws[0], jacobians=False), truth)

@@ -32,6 +32,11 @@ nothing divides by zero. A group whose redundancy is below :data:`MINIMUM_REDUND
 estimated: it keeps its start value (the replicate scatter, else the 1 µm default) and the message says
 so.
 
+Methods. In the ml fit the components are those of its own errors-in-variables problem. The paper's
+method treats the encoders as exact, so its residuals cannot tell the encoders' noise from the
+sensors': its solution is judged in the errors-in-variables model (poses refined at its geometry), and
+the paper's fit is re-run with the sigmas found.
+
 Replicates (pure error)
 -----------------------
 Poses commanded twice with the same encoder readings (the paper's sequence runs twice) read the same
