@@ -31,7 +31,6 @@ import bench_real_like  # noqa: E402
 
 from hexcal.calibration import calibrate  # noqa: E402
 from hexcal.calibration.frames import align_rigid  # noqa: E402
-from hexcal.calibration.variance import reference_sigmas  # noqa: E402
 from hexcal.simulation import example_geometry, paper_sequence, perturb, simulate, with_joint_play  # noqa: E402
 
 #: The Free-Hex's payload: off the axis (platform frame, mm) with a sideways pull.
@@ -87,7 +86,6 @@ def main() -> None:
     for label, sigmas in bench_real_like.FITS.items():
         print(row(f"real-like, {label.split(', ', 1)[1]}", calibrate(start, first, free=bench_real_like.FREE,
                                                                     **sigmas), real_truth))
-    print(f"references: {reference_sigmas.__doc__.splitlines()[0]}")
 
 
 if __name__ == "__main__":
