@@ -3,8 +3,9 @@
 Run: ``python benchmarks/bench_design.py [--seeds 3]``. On the Free-Hex (strokes 0-60 mm, 1 µm noise,
 36 parameters ``base,platform``) prints, per pose count and criterion, the predicted worst joint
 position std of the design (median over seeds), the ratio to the paper's 241-pose sequence (1 mm
-steps) and the median wall time of :func:`hexcal.design.design_poses`; also with a 45 degree
-joint-angle limit.
+steps) and the median wall time of :func:`hexcal.design.design_poses`, within the default limits
+(strokes, joint angles up to the zero pose's largest + 15 degrees: 47.5 on the Free-Hex); also with
+a 40 degree limit and, for comparison only, with 89 degrees (poses a real hexapod does not reach).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ def main() -> None:
     print(f"{'poses':>5}  {'criterion':<11}  {'angle limit':<11}  {'worst joint (µm)':>16}  {'ratio':>6}  "
           f"{'seconds':>7}")
     cases = [(n, "worst-joint", None) for n in (24, 40, 60, 120)]
-    cases += [(60, "D", None), (60, "A", None), (60, "worst-joint", 45.0)]
+    cases += [(60, "D", None), (60, "A", None), (60, "worst-joint", 40.0), (60, "worst-joint", 89.0)]
     for count, criterion, limit in cases:
         worst, seconds = [], []
         for seed in seeds:
@@ -39,7 +40,7 @@ def main() -> None:
             seconds.append(time.perf_counter() - began)
             worst.append(design.analysis.worst_joint[1])
         median = statistics.median(worst)
-        print(f"{count:>5}  {criterion:<11}  {'none' if limit is None else f'{limit:g} deg':<11}  "
+        print(f"{count:>5}  {criterion:<11}  {'default' if limit is None else f'{limit:g} deg':<11}  "
               f"{median * 1000:>16.2f}  {paper / median:>6.1f}  {statistics.median(seconds):>7.2f}")
 
 

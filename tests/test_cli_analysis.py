@@ -134,7 +134,8 @@ def test_plan_paper_sequence(tmp_path, geometry_file, capsys):
 
 def test_plan_names_every_pose_outside_the_strokes(tmp_path, geometry_file, capsys):
     program = tmp_path / "program.csv"
-    code, _, err = run(capsys, "plan", geometry_file, "--poses", "paper", "--step", 4, "-o", program)
+    code, _, err = run(capsys, "plan", geometry_file, "--poses", "paper", "--step", 4, "--max-joint-angle", 89,
+                       "-o", program)
     assert code == 2 and not program.exists()
     error = err.strip().splitlines()[-1]
     assert error.startswith("hexcal: error: paper sequence: 72 of 241 poses cannot be commanded")
@@ -152,7 +153,9 @@ def test_plan_pose_file_errors_name_label_and_line(tmp_path, geometry_file, caps
     assert code == 2 and not program.exists()
     assert "1 of 2 poses cannot be commanded" in err and "pose high (line 4): limb 1 reads" in err
     code, _, err = run(capsys, "plan", geometry_file, "--poses", poses, "--max-joint-angle", 20, "-o", program)
-    assert code == 2 and "pose home (line 3): limb 1 at" in err and "deg to the base normal (limit 20)" in err
+    assert code == 2 and "pose home (line 3): limb 1 at" in err
+    assert "deg to the base normal (limit 20 deg: given)" in err
+    assert "the joint-angle limit 20 deg is below the zero pose's own largest joint angle (32.5 deg" in err
     code, _, err = run(capsys, "plan", geometry_file, "--poses", poses, "--steps", 3, "-o", program)
     assert code == 2 and "--steps applies to --poses paper only" in err
     code, _, err = run(capsys, "plan", geometry_file, "--poses", poses, "-o", poses)
@@ -194,3 +197,20 @@ def test_analyze_leaves_out_the_missing_readings_of_a_partly_measured_plan(tmp_p
     run(capsys, "analyze", geometry_file, path, "--free", "base,platform", "--json", output)
     full = json.loads(output.read_text())
     assert half["planned"] is False and half["worst_joint_std"] > 1.5 * full["worst_joint_std"]
+
+
+def test_plan_keeps_to_the_limits_design_keeps_to(tmp_path, geometry_file, capsys):
+    # a design drawn beyond the default joint-angle limit is refused by plan with its default limit
+    reaching, program = tmp_path / "reaching.csv", tmp_path / "program.csv"
+    code, out, _ = run(capsys, "design", geometry_file, "--count", 20, "--free", "base", "--seed", 3,
+                       "--candidates", 600, "--max-joint-angle", 89, "-o", reaching)
+    assert code == 0 and "limits: strokes, leg Jacobian condition <= 100, joint angles <= 89 deg: given" in out
+    code, _, err = run(capsys, "plan", geometry_file, "--poses", reaching, "-o", program)
+    assert code == 2 and not program.exists()
+    assert "(limit 47.5 deg: the zero pose's largest joint angle (32.5 deg) + 15 deg)" in err
+    code, _, _ = run(capsys, "plan", geometry_file, "--poses", reaching, "--max-joint-angle", 89, "-o", program)
+    assert code == 0
+    code, _, err = run(capsys, "design", geometry_file, "--count", 20, "--free", "base", "--max-joint-angle", 20,
+                       "-o", tmp_path / "low.csv")
+    assert code == 2 and "below the zero pose's own largest joint angle (32.5 deg" in err
+    assert "draw more" not in err and not (tmp_path / "low.csv").exists()

@@ -7,11 +7,14 @@ from hexcal.analysis import analyze
 from hexcal.calibration.model import column_map, evaluate, row_sigmas
 from hexcal.calibration.schur import reduce_poses
 from hexcal.design import (
+    JOINT_ANGLE_MARGIN,
     candidate_poses,
     check_poses,
     design_poses,
     information_factors,
     leg_condition,
+    pose_limits,
+    segment_distances,
     select_poses,
 )
 from hexcal.errors import UsageError
@@ -88,7 +91,8 @@ def test_leg_condition_is_unit_free(freehex):
 
 
 def test_candidates_are_feasible_and_reachable_from_home(freehex, pool):
-    assert len(pool) > 500
+    assert len(pool) > 250  # of 800 drawn: the others break the default joint-angle limit (47.5 degrees)
+    assert check_poses(freehex, pool, max_joint_angle=90.0).joint_angles.max() <= 47.5
     readings = encoder_readings(freehex, pool)
     assert not np.any(outside_strokes(freehex, readings))
     assert np.all(leg_condition(freehex, pool) <= 100.0)
@@ -112,7 +116,7 @@ def test_design_beats_the_paper_sequence_and_keeps_to_the_strokes(freehex, paper
     assert not np.any(outside_strokes(freehex, design.readings))
     assert np.all(check_poses(freehex, design.poses).ok)
     ratio = paper_worst / design.analysis.worst_joint[1]
-    assert ratio >= 5  # the target; measured about 90 (0.0055 mm against 0.50 mm at 1 µm)
+    assert ratio >= 5  # the target, within the default limits; measured 33 (0.015 mm against 0.50 mm)
 
 
 @pytest.mark.parametrize("criterion", ["D", "A"])
@@ -167,3 +171,75 @@ def test_designed_poses_calibrate_better_in_practice(freehex, freehex_start):
         joint_variance = np.mean(np.square(errors), axis=0).reshape(12, 3).sum(axis=1)
         worst.append(np.sqrt(joint_variance.max()))
     assert worst[0] / worst[1] >= 5  # measured 55 (0.41 mm against 0.0075 mm)
+
+
+def test_segment_distances_match_a_dense_search(rng):
+    starts_a, starts_b = rng.normal(size=(2, 40, 3))
+    ends_a, ends_b = starts_a + rng.normal(size=(40, 3)), starts_b + rng.normal(size=(40, 3))
+    ends_b[:5] = starts_b[:5] + 2.0 * (ends_a[:5] - starts_a[:5])  # parallel pairs
+    computed = segment_distances(starts_a, ends_a, starts_b, ends_b)
+    fractions = np.linspace(0.0, 1.0, 401)
+    for k in range(40):
+        on_a = starts_a[k] + fractions[:, None] * (ends_a[k] - starts_a[k])
+        on_b = starts_b[k] + fractions[:, None] * (ends_b[k] - starts_b[k])
+        searched = np.linalg.norm(on_a[:, None] - on_b[None], axis=-1).min()
+        assert computed[k] <= searched + 1e-12
+        assert computed[k] >= searched - 0.01 * (np.linalg.norm(ends_a[k] - starts_a[k])
+                                                 + np.linalg.norm(ends_b[k] - starts_b[k]))
+
+
+def test_default_joint_angle_limit_is_the_zero_pose_s_plus_the_margin(freehex):
+    # the zero pose's joint angles by hand: limb vectors against the base (and platform) Z axis
+    limbs = freehex.platform_joints - freehex.base_joints
+    home = np.degrees(np.arccos(limbs[:, 2] / np.linalg.norm(limbs, axis=1))).max()
+    limits = pose_limits(freehex)
+    assert limits.max_joint_angle == pytest.approx(home + JOINT_ANGLE_MARGIN)
+    assert limits.joint_angle_source == "zero pose" and limits.clearance is None
+    stated = freehex.replace(max_joint_angle=np.radians(40.0))
+    assert pose_limits(stated).max_joint_angle == pytest.approx(40.0)
+    assert pose_limits(stated, max_joint_angle=35.0).max_joint_angle == 35.0
+    # the paper's sequence keeps to the default (it stays within 15-39 degrees)
+    assert np.all(check_poses(freehex, paper_sequence(freehex)).ok)
+
+
+def test_design_keeps_to_the_default_joint_angle_limit(freehex):
+    design = design_poses(freehex, 20, "base", rng=3, candidates=800)
+    limit = pose_limits(freehex).max_joint_angle
+    assert check_poses(freehex, design.poses, max_joint_angle=90.0).joint_angles.max() <= limit
+    # without the limit the same draw reaches far beyond it
+    free = design_poses(freehex, 20, "base", rng=3, candidates=800, max_joint_angle=89.0)
+    assert check_poses(freehex, free.poses, max_joint_angle=90.0).joint_angles.max() > limit + 10
+
+
+def test_a_limit_below_the_zero_pose_s_own_angle_says_so(freehex):
+    with pytest.raises(UsageError, match=r"joint-angle limit 20 deg is below the zero pose's own largest joint "
+                                         r"angle \(32.5 deg, limb 3 at the base\)"):
+        design_poses(freehex, 20, "base", rng=3, candidates=300, max_joint_angle=20.0)
+    with pytest.raises(UsageError, match="geometry's max_joint_angle 25 deg is below"):
+        design_poses(freehex.replace(max_joint_angle=np.radians(25.0)), 20, "base", candidates=300)
+    with pytest.raises(UsageError, match=r"only \d+ of 300 candidate poses keep the limits .*joint angles <= 33 deg"):
+        design_poses(freehex, 200, "base", rng=3, candidates=300, max_joint_angle=33.0)
+
+
+def test_legs_keep_clear_of_each_other_where_the_geometry_states_a_diameter(freehex, rng):
+    robot = freehex.replace(leg_diameter=40.0)
+    poses = random_poses(robot.replace(strokes=None), 300, rng=rng, position_range=60.0, angle_range=0.6)
+    check = check_poses(robot, poses, max_joint_angle=89.0)
+    # the leg axes by hand, and their least distance by a dense search along both
+    rotation = rotation_matrix(poses[:, 3:])
+    tops = poses[:, None, :3] + np.einsum("nij,kj->nki", rotation, robot.platform_joints)
+    fractions = np.linspace(0.0, 1.0, 201)[:, None]
+    pairs = [(first, second) for first in range(6) for second in range(first + 1, 6)]
+    for k in [*np.flatnonzero(check.colliding.any(axis=1))[:5].tolist(), 0]:
+        for pair, (a, b) in enumerate(pairs):
+            on_a = robot.base_joints[a] + fractions * (tops[k, a] - robot.base_joints[a])
+            on_b = robot.base_joints[b] + fractions * (tops[k, b] - robot.base_joints[b])
+            searched = np.linalg.norm(on_a[:, None] - on_b[None], axis=-1).min()
+            assert check.leg_distances[k, pair] == pytest.approx(searched, abs=1.0)
+    assert 0 < np.sum(check.colliding.any(axis=1)) < len(poses)
+    assert not check_poses(robot, np.zeros((1, 6))).colliding.any()
+    messages = check.problems(robot, [str(k) for k in range(len(poses))])
+    assert any("apart (axis to axis; leg diameter 40)" in m for m in messages)
+    design = design_poses(robot, 20, "base", rng=3, candidates=800)
+    assert np.all(check_poses(robot, design.poses).ok)
+    assert "leg axes at least 40 mm apart" in design.limits.describe("mm")

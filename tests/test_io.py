@@ -50,6 +50,8 @@ def full_geometry_dict() -> dict:
          "point": [0.0, 0.1, 250.0], "sigma": 0.02},
     ]
     data["tolerance"] = {"base": 0.5, "limb1.base.z": 0.1, "tracker-frames": [2.0, 0.1], "mocap.frame.gamma": 0.05}
+    data["max_joint_angle"] = 40.0
+    data["leg_diameter"] = 25.5
     return data
 
 
@@ -66,6 +68,7 @@ def assert_same_geometry(first, second):
     assert (first.units, first.name, first.sensor_names, first.encoder_sigma) == \
         (second.units, second.name, second.sensor_names, second.encoder_sigma)
     assert first.tolerances == second.tolerances
+    assert (first.max_joint_angle, first.leg_diameter) == (second.max_joint_angle, second.leg_diameter)
     assert len(first.trackers) == len(second.trackers)
     for a, b in zip(first.trackers, second.trackers, strict=True):
         assert (a.name, a.kind, a.sigma) == (b.name, b.kind, b.sigma)
@@ -123,6 +126,11 @@ def test_angles_are_degrees_in_files_and_radians_in_memory():
     assert lt.tool.tolist() == [0.0, 0.1, 250.0]
 
 
+def test_pose_limits_are_degrees_in_files_and_radians_in_memory():
+    geometry = full_geometry()
+    assert geometry.max_joint_angle == math.radians(40.0) and geometry.leg_diameter == 25.5
+
+
 def test_point_tracker_sigma_may_be_a_list():
     data = full_geometry_dict()
     data["tracker"][1]["sigma"] = [0.5]
@@ -177,7 +185,8 @@ BAD_GEOMETRIES = [
     (_set(("units",), "cm"), "units: expected one of mm, m, um, got 'cm'"),
     (_set(("units",), 1), "key 'units': expected a string, got 1"),
     (_set(("name",), ["x"]), "key 'name': expected a string"),
-    (_set(("foo",), 1), "unknown key 'foo' (expected units, name, limb, sensor, encoder, tracker, tolerance)"),
+    (_set(("foo",), 1), "unknown key 'foo' (expected units, name, limb, sensor, encoder, tracker, tolerance, "
+                        "max_joint_angle, leg_diameter)"),
     (_set(("tolerance",), 3), "[tolerance]: expected a table, got 3"),
     (_set(("tolerance", "limb1.base.zz"), 0.1),
      "[tolerance]: unknown parameter group 'limb1.base.zz' (nor a parameter of this geometry); did you mean "
@@ -186,6 +195,9 @@ BAD_GEOMETRIES = [
     (_set(("tolerance", "base"), "0.5"), "[tolerance]: key 'base': expected a number, got '0.5'"),
     (_set(("tolerance", "tracker-frames"), 0.5),
      "tolerance.tracker-frames: the group has lengths and angles: give [length, degrees]"),
+    (_set(("max_joint_angle",), 200.0), "key 'max_joint_angle': expected degrees between 0 and 180, got 200"),
+    (_set(("max_joint_angle",), "40"), "key 'max_joint_angle': expected a number, got '40'"),
+    (_set(("leg_diameter",), -3.0), "leg_diameter: expected a positive number (length units), got -3.0"),
     (_set(("limb", 0, "offset"), True), "[[limb]] 1: key 'offset': expected a number, got true"),
     (_set(("limb", 0, "offset"), "180"), "[[limb]] 1: key 'offset': expected a number, got '180'"),
     (_set(("limb", 1, "base"), [1.0, 2.0]),

@@ -38,8 +38,9 @@ their poses found by forward kinematics along the straight line in encoder space
 pose's readings (so each is the assembly the robot reaches from home). Otherwise poses are drawn in
 :func:`hexcal.simulation.random_poses`' default box. Feasible candidates are inside the strokes, away
 from singularities (condition number of the leg Jacobian, its angular columns scaled by the robot's
-size, below a bound) and optionally inside a joint-angle limit (the angle between a limb and the base
-normal, and between the limb and the platform normal).
+size, below a bound), inside a joint-angle limit (the angle between a limb and the base normal, and
+between the limb and the platform normal) and, where the geometry states a leg diameter, with no two
+leg axes closer than it: the limits of :func:`pose_limits`, which :func:`check_poses` applies.
 """
 
 from __future__ import annotations
@@ -62,14 +63,18 @@ from .simulation import random_poses, simulate
 
 __all__ = [
     "CRITERIA",
+    "JOINT_ANGLE_MARGIN",
     "Design",
     "InformationFactors",
     "PoseCheck",
+    "PoseLimits",
     "candidate_poses",
     "check_poses",
     "design_poses",
     "information_factors",
     "leg_condition",
+    "pose_limits",
+    "segment_distances",
     "select_poses",
 ]
 
@@ -106,6 +111,159 @@ def leg_condition(geometry: Geometry, poses) -> np.ndarray:
     return condition
 
 
+#: The default joint-angle limit lies this much (degrees) above the zero pose's largest joint angle.
+JOINT_ANGLE_MARGIN = 15.0
+_LIMB_PAIRS = np.array([(a, b) for a in range(LIMBS) for b in range(a + 1, LIMBS)])
+_SIDES = ("base", "platform")
+
+
+def _leg_geometry(geometry: Geometry, poses: np.ndarray):
+    """Per pose and limb: the joint angles (n, 6, 2) in degrees and the leg axes' ends (n, 6, 3) twice."""
+    lengths, directions, _, rotation = point_distances(geometry.platform_joints, geometry.base_joints, poses,
+                                                       jacobian=True)
+    base_cosine = directions[..., 2]
+    platform_cosine = np.einsum("nka,na->nk", directions, rotation[:, :, 2])
+    angles = np.degrees(np.arccos(np.clip(np.stack([base_cosine, platform_cosine], axis=-1), -1.0, 1.0)))
+    starts = np.broadcast_to(geometry.base_joints, directions.shape)
+    return angles, starts, starts + lengths[..., None] * directions
+
+
+def segment_distances(start_a, end_a, start_b, end_b) -> np.ndarray:
+    """Least distance between the segments ``start_a``-``end_a`` and ``start_b``-``end_b``, shape (...).
+
+    Arrays of shape (..., 3), segments of nonzero length. The closest points are found on the
+    infinite lines, then clamped to the segments (Ericson, *Real-Time Collision Detection*, 5.1.9).
+
+    Examples
+    --------
+    >>> float(segment_distances(np.zeros(3), [1.0, 0, 0], [0.5, 1.0, 2.0], [0.5, -1.0, 2.0]))
+    2.0
+    """
+    start_a, end_a, start_b, end_b = (np.asarray(v, dtype=float) for v in (start_a, end_a, start_b, end_b))
+    along_a, along_b, between = end_a - start_a, end_b - start_b, start_a - start_b
+    aa, bb = np.sum(along_a**2, axis=-1), np.sum(along_b**2, axis=-1)
+    ab, a_between, b_between = (np.sum(along_a * along_b, axis=-1), np.sum(along_a * between, axis=-1),
+                                np.sum(along_b * between, axis=-1))
+    denominator = aa * bb - ab**2
+    parallel = denominator <= 1e-12 * aa * bb
+    s = np.where(parallel, 0.0, np.clip((ab * b_between - a_between * bb) / np.where(parallel, 1.0, denominator),
+                                        0.0, 1.0))
+    t = np.clip((ab * s + b_between) / bb, 0.0, 1.0)
+    s = np.clip((ab * t - a_between) / aa, 0.0, 1.0)
+    gap = start_a + along_a * s[..., None] - start_b - along_b * t[..., None]
+    return np.linalg.norm(gap, axis=-1)
+
+
+def _leg_distances(starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """Least distance between the axes of every pair of legs (:data:`_LIMB_PAIRS`), shape (n, 15)."""
+    first, second = _LIMB_PAIRS[:, 0], _LIMB_PAIRS[:, 1]
+    return segment_distances(starts[:, first], ends[:, first], starts[:, second], ends[:, second])
+
+
+@dataclass(frozen=True, eq=False)
+class PoseLimits:
+    """The limits a pose must keep to be commanded.
+
+    Attributes
+    ----------
+    max_condition : float
+        Bound on :func:`leg_condition`.
+    max_joint_angle : float
+        Largest angle (degrees) between a limb and the base or the platform normal.
+    joint_angle_source : str
+        Where that limit comes from: ``"given"``, ``"geometry"`` (its ``max_joint_angle``) or
+        ``"zero pose"`` (its largest joint angle plus :data:`JOINT_ANGLE_MARGIN`).
+    home_joint_angle : float
+        The zero pose's largest joint angle, degrees.
+    home_joint : tuple of (int, str)
+        Its limb (1-based) and side (``"base"`` or ``"platform"``).
+    clearance : numpy.ndarray, shape (15,), or None
+        Least distance allowed between the axes of each pair of legs (:data:`_LIMB_PAIRS`), length
+        units: the geometry's leg diameter, or the pair's distance at the zero pose where that is
+        smaller (legs built closer, e.g. sharing a joint). None when the geometry states no diameter.
+    leg_diameter : float or None
+    """
+
+    max_condition: float
+    max_joint_angle: float
+    joint_angle_source: str
+    home_joint_angle: float
+    home_joint: tuple[int, str]
+    clearance: np.ndarray | None
+    leg_diameter: float | None
+
+    def describe_joint_angle(self) -> str:
+        """``"47.5 deg: the zero pose's largest joint angle (32.5 deg) + 15 deg"`` and the like."""
+        where = {"given": "given",
+                 "geometry": "the geometry's max_joint_angle",
+                 "zero pose": f"the zero pose's largest joint angle ({self.home_joint_angle:.1f} deg) "
+                              f"+ {JOINT_ANGLE_MARGIN:g} deg"}[self.joint_angle_source]
+        return f"{self.max_joint_angle:.3g} deg: {where}"
+
+    def describe(self, units: str) -> str:
+        """All the limits in one line, for the command line."""
+        legs = ("no leg diameter stated, legs not checked for clearance" if self.leg_diameter is None
+                else f"leg axes at least {self.leg_diameter:g} {units} apart (the leg diameter)")
+        return (f"strokes, leg Jacobian condition <= {self.max_condition:g}, joint angles <= "
+                f"{self.describe_joint_angle()}; {legs}")
+
+    def home_conflict(self) -> str | None:
+        """Why the zero pose itself breaks the joint-angle limit (None when it keeps it)."""
+        if self.home_joint_angle <= self.max_joint_angle:
+            return None
+        limb, side = self.home_joint
+        what = {"given": "the joint-angle limit", "geometry": "the geometry's max_joint_angle",
+                "zero pose": "the joint-angle limit"}[self.joint_angle_source]
+        return (f"{what} {self.max_joint_angle:g} deg is below the zero pose's own largest joint angle "
+                f"({self.home_joint_angle:.1f} deg, limb {limb} at the {side}): the robot breaks it at "
+                f"home already; raise it (the default where the geometry states none: "
+                f"{self.home_joint_angle + JOINT_ANGLE_MARGIN:.1f} deg, the zero pose's + {JOINT_ANGLE_MARGIN:g})")
+
+
+def pose_limits(geometry: Geometry, max_condition: float = MAX_CONDITION,
+                max_joint_angle: float | None = None) -> PoseLimits:
+    """The limits of a commanded pose: given ones, else what the geometry states, else defaults.
+
+    Parameters
+    ----------
+    geometry : Geometry
+    max_condition : float
+        Bound on :func:`leg_condition`.
+    max_joint_angle : float, optional
+        Degrees. Default: the geometry's ``max_joint_angle``, else the zero pose's largest joint
+        angle plus :data:`JOINT_ANGLE_MARGIN` (a joint built for that pose moves about as far again).
+
+    Returns
+    -------
+    PoseLimits
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry
+    >>> pose_limits(example_geometry()).describe_joint_angle()
+    "47.5 deg: the zero pose's largest joint angle (32.5 deg) + 15 deg"
+    """
+    if max_joint_angle is not None and not (np.isfinite(max_joint_angle) and 0 < max_joint_angle < 180):
+        raise UsageError(f"max joint angle: expected degrees between 0 and 180, got {max_joint_angle}")
+    if not (np.isfinite(max_condition) and max_condition >= 1):
+        raise UsageError(f"max condition: expected a number >= 1, got {max_condition}")
+    angles, starts, ends = _leg_geometry(geometry, np.zeros((1, 6)))
+    limb, side = np.unravel_index(int(np.argmax(angles[0])), angles[0].shape)
+    home = float(angles[0, limb, side])
+    if max_joint_angle is not None:
+        limit, source = float(max_joint_angle), "given"
+    elif geometry.max_joint_angle is not None:
+        limit, source = float(np.degrees(geometry.max_joint_angle)), "geometry"
+    else:
+        limit, source = home + JOINT_ANGLE_MARGIN, "zero pose"
+    clearance = None
+    if geometry.leg_diameter is not None:
+        clearance = np.minimum(geometry.leg_diameter, _leg_distances(starts, ends)[0])
+    return PoseLimits(max_condition=float(max_condition), max_joint_angle=limit, joint_angle_source=source,
+                      home_joint_angle=home, home_joint=(int(limb) + 1, _SIDES[side]), clearance=clearance,
+                      leg_diameter=geometry.leg_diameter)
+
+
 @dataclass(frozen=True, eq=False)
 class PoseCheck:
     """Which poses a robot can be commanded to.
@@ -120,37 +278,45 @@ class PoseCheck:
         :func:`leg_condition`.
     joint_angles : numpy.ndarray, shape (n, 6, 2)
         Per limb, its angle to the base normal and to the platform normal, degrees.
-    max_condition : float
-    max_joint_angle : float or None
-        Degrees.
+    leg_distances : numpy.ndarray, shape (n, 15)
+        Least distance between the axes of each pair of legs (``limits.clearance`` order), length units.
+    limits : PoseLimits
     """
 
     readings: np.ndarray
     outside: np.ndarray
     condition: np.ndarray
     joint_angles: np.ndarray
-    max_condition: float
-    max_joint_angle: float | None
+    leg_distances: np.ndarray
+    limits: PoseLimits
 
     @property
     def singular(self) -> np.ndarray:
         """Poses (n,) at or near a singularity (condition above the bound)."""
-        return ~(self.condition <= self.max_condition)
+        return ~(self.condition <= self.limits.max_condition)
 
     @property
     def beyond_angle(self) -> np.ndarray:
-        """(n, 6, 2) joint angles beyond the limit (all False without a limit)."""
-        if self.max_joint_angle is None:
-            return np.zeros(self.joint_angles.shape, dtype=bool)
-        return self.joint_angles > self.max_joint_angle
+        """(n, 6, 2) joint angles beyond the limit."""
+        return self.joint_angles > self.limits.max_joint_angle
+
+    @property
+    def colliding(self) -> np.ndarray:
+        """(n, 15) pairs of legs closer than their clearance (all False without a leg diameter)."""
+        if self.limits.clearance is None:
+            return np.zeros(self.leg_distances.shape, dtype=bool)
+        # a pair built closer than the diameter may come back to its zero-pose distance (rounding)
+        return self.leg_distances < self.limits.clearance * (1 - 1e-9)
 
     @property
     def ok(self) -> np.ndarray:
         """Feasible poses (n,)."""
-        return ~(self.outside.any(axis=1) | self.singular | self.beyond_angle.any(axis=(1, 2)))
+        return ~(self.outside.any(axis=1) | self.singular | self.beyond_angle.any(axis=(1, 2))
+                 | self.colliding.any(axis=1))
 
     def problems(self, geometry: Geometry, labels) -> list[str]:
-        """One message per infeasible pose, naming the pose, the limb, the reading and the stroke."""
+        """One message per infeasible pose, naming the pose, the limb and the limit it breaks."""
+        limits = self.limits
         messages = []
         for row in np.flatnonzero(~self.ok):
             parts = [f"limb {limb + 1} reads {self.readings[row, limb]:.6g}, outside its stroke "
@@ -158,28 +324,30 @@ class PoseCheck:
                      for limb in np.flatnonzero(self.outside[row])]
             if self.singular[row]:
                 parts.append(f"near a singularity (leg Jacobian condition {self.condition[row]:.3g} > "
-                             f"{self.max_condition:g})")
+                             f"{limits.max_condition:g})")
             for limb, side in zip(*np.nonzero(self.beyond_angle[row]), strict=True):
                 parts.append(f"limb {limb + 1} at {self.joint_angles[row, limb, side]:.1f} deg to the "
-                             f"{('base', 'platform')[side]} normal (limit {self.max_joint_angle:g})")
+                             f"{_SIDES[side]} normal (limit {limits.describe_joint_angle()})")
+            for pair in np.flatnonzero(self.colliding[row]):
+                first, second = _LIMB_PAIRS[pair] + 1
+                parts.append(f"legs {first} and {second} {self.leg_distances[row, pair]:.3g} {geometry.units} "
+                             f"apart (axis to axis; leg diameter {limits.leg_diameter:g})")
             messages.append(f"pose {labels[row]}: " + ", ".join(parts))
         return messages
 
 
 def check_poses(geometry: Geometry, poses, max_condition: float = MAX_CONDITION,
                 max_joint_angle: float | None = None) -> PoseCheck:
-    """Strokes, singularities and joint angles at each pose.
+    """Strokes, singularities, joint angles and leg clearance at each pose.
 
     Parameters
     ----------
     geometry : Geometry
     poses : array_like, shape (n, 6)
         Length units and radians.
-    max_condition : float
-        Bound on :func:`leg_condition`.
-    max_joint_angle : float, optional
-        Largest angle (degrees) between a limb and the base normal (base Z) or the platform normal
-        (platform Z).
+    max_condition, max_joint_angle
+        As for :func:`pose_limits` (default joint-angle limit: the geometry's, else the zero pose's
+        largest joint angle + 15 degrees).
 
     Returns
     -------
@@ -193,20 +361,16 @@ def check_poses(geometry: Geometry, poses, max_condition: float = MAX_CONDITION,
     >>> check.ok.tolist(), check.problems(g, ["home", "up"])[0][:57]
     ([True, False], 'pose up: limb 1 reads 65.7478, outside its stroke [0, 60]')
     """
+    limits = pose_limits(geometry, max_condition, max_joint_angle)
     poses = np.atleast_2d(np.asarray(poses, dtype=float))
     readings = encoder_readings(geometry, poses)
     known = strokes_known(geometry)
     outside = np.zeros(readings.shape, dtype=bool)
     outside[:, known] = ((readings[:, known] < geometry.strokes[known, 0])
                          | (readings[:, known] > geometry.strokes[known, 1]))
-    _, directions, _, rotation = point_distances(geometry.platform_joints, geometry.base_joints, poses,
-                                                 jacobian=True)
-    base_cosine = directions[..., 2]
-    platform_cosine = np.einsum("nka,na->nk", directions, rotation[:, :, 2])
-    angles = np.degrees(np.arccos(np.clip(np.stack([base_cosine, platform_cosine], axis=-1), -1.0, 1.0)))
+    angles, starts, ends = _leg_geometry(geometry, poses)
     return PoseCheck(readings=readings, outside=outside, condition=leg_condition(geometry, poses),
-                     joint_angles=angles, max_condition=float(max_condition),
-                     max_joint_angle=None if max_joint_angle is None else float(max_joint_angle))
+                     joint_angles=angles, leg_distances=_leg_distances(starts, ends), limits=limits)
 
 
 def _poses_from_home(geometry: Geometry, readings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -422,6 +586,8 @@ class Design:
     criterion : str
     candidates : int
         Feasible candidates the poses were chosen from.
+    limits : PoseLimits
+        What the poses keep to.
     """
 
     poses: np.ndarray
@@ -429,6 +595,7 @@ class Design:
     analysis: Analysis
     criterion: str
     candidates: int
+    limits: PoseLimits
 
 
 def design_poses(geometry: Geometry, count: int, free, sigma_encoder: float | None = None,
@@ -455,7 +622,9 @@ def design_poses(geometry: Geometry, count: int, free, sigma_encoder: float | No
     candidates : int
         Candidate poses drawn.
     max_condition, max_joint_angle
-        Feasibility, as for :func:`check_poses`.
+        Feasibility, as for :func:`pose_limits` (default joint-angle limit: the geometry's, else the
+        zero pose's largest joint angle + 15 degrees; leg clearance where the geometry states a leg
+        diameter).
 
     Returns
     -------
@@ -472,7 +641,15 @@ def design_poses(geometry: Geometry, count: int, free, sigma_encoder: float | No
         raise UsageError(f"count: expected a positive integer, got {count!r}")
     if isinstance(candidates, bool) or not isinstance(candidates, int | np.integer) or candidates < count:
         raise UsageError(f"candidates: expected an integer >= count ({count}), got {candidates!r}")
+    limits = pose_limits(geometry, max_condition, max_joint_angle)
+    conflict = limits.home_conflict()
+    if conflict is not None:  # every candidate is reached from the zero pose
+        raise UsageError(conflict)
     pool = candidate_poses(geometry, int(candidates), rng, max_condition, max_joint_angle)
+    if len(pool) < count:
+        raise UsageError(f"only {len(pool)} of {candidates} candidate poses keep the limits "
+                         f"({limits.describe(geometry.units)}) for {count} poses: draw more candidates or relax "
+                         "the limits")
     information = information_factors(geometry, pool, free, sigma_encoder, sigma_sensor, fix=fix)
     chosen = pool[select_poses(information, int(count), criterion)]
     readings = encoder_readings(geometry, chosen)
@@ -480,5 +657,5 @@ def design_poses(geometry: Geometry, count: int, free, sigma_encoder: float | No
     poses = chosen[order]
     return Design(poses=poses, readings=readings[order],
                   analysis=analyze(geometry, poses, free, sigma_encoder, sigma_sensor, fix=fix),
-                  criterion=criterion, candidates=len(pool))
+                  criterion=criterion, candidates=len(pool), limits=limits)
 

@@ -171,6 +171,11 @@ class Geometry:
         ``"distance"`` (default) or ``"displacement"`` per sensor.
     sensor_zeros : numpy.ndarray, shape (n_r,)
         ``zero_j`` in length units: what a sensor reads less than the distance; 0 for distance sensors.
+    max_joint_angle : float or None
+        Largest angle (radians) the joints allow between a limb and the base normal (base Z) or the
+        platform normal (platform Z), if stated; pose design and planning keep within it.
+    leg_diameter : float or None
+        Diameter of the legs (length units), if stated: no two leg axes may pass closer.
 
     Examples
     --------
@@ -200,6 +205,8 @@ class Geometry:
     tolerances: tuple = ()
     sensor_kinds: tuple[str, ...] | None = None
     sensor_zeros: np.ndarray | None = None
+    max_joint_angle: float | None = None
+    leg_diameter: float | None = None
 
     def __post_init__(self):
         setter = object.__setattr__
@@ -255,6 +262,13 @@ class Geometry:
         except UsageError as error:
             raise GeometryError(str(error)) from None
         setter(self, "tolerances", tuple(tolerances.items()))
+        for key, upper in (("max_joint_angle", np.pi), ("leg_diameter", np.inf)):
+            value = getattr(self, key)
+            if value is not None:
+                if isinstance(value, bool) or not (np.isfinite(float(value)) and 0 < float(value) < upper):
+                    unit = "radians, below pi" if key == "max_joint_angle" else "length units"
+                    raise GeometryError(f"{key}: expected a positive number ({unit}), got {value!r}")
+                setter(self, key, float(value))
 
     def _set_sensor_kinds(self, count: int) -> None:
         kinds = ("distance",) * count if self.sensor_kinds is None else tuple(self.sensor_kinds)

@@ -9,8 +9,11 @@ Geometry files (TOML, or the same structure as JSON)
 ``[encoder]`` table (``scale``: 6 numbers, ``sigma``) and ``[[tracker]]`` tables (``name``, ``kind`` =
 ``"pose"`` | ``"point"``, ``frame``: 6 numbers, ``tool`` (pose: 6 numbers) or ``point`` (point: 3
 numbers), optional ``sigma``: ``[length, degrees]`` for a pose tracker, ``length`` or ``[length]`` for a
-point tracker). Reading is strict: an unknown or missing key, a wrong count, a non-number (TOML
-``true`` is not a number) is a :class:`~hexcal.errors.GeometryError` naming the file, table and key.
+point tracker), and the optional limits of pose design and planning: ``max_joint_angle`` (degrees:
+the largest angle the joints allow between a limb and the base or platform normal) and
+``leg_diameter`` (no two leg axes closer). Reading is strict: an unknown or missing key, a wrong
+count, a non-number (TOML ``true`` is not a number) is a :class:`~hexcal.errors.GeometryError`
+naming the file, table and key.
 
 An optional ``[tolerance]`` table gives the drawing's tolerances, per group or parameter name
 (``base = 0.5``, ``"limb1.base.z" = 0.1``; a key whose parameters are lengths and angles, such as
@@ -74,7 +77,8 @@ __all__ = [
 
 logger = logging.getLogger("hexcal")
 
-_TOP_KEYS = ("units", "name", "limb", "sensor", "encoder", "tracker", "tolerance")
+_TOP_KEYS = ("units", "name", "limb", "sensor", "encoder", "tracker", "tolerance", "max_joint_angle",
+             "leg_diameter")
 _LIMB_KEYS = ("base", "platform", "offset", "stroke")
 _SENSOR_KEYS = ("name", "platform", "base", "sigma", "kind", "zero")
 _ENCODER_KEYS = ("scale", "sigma")
@@ -355,13 +359,19 @@ def geometry_from_dict(data: dict, source: str = "") -> Geometry:
     scale, encoder_sigma = _read_encoder(data.get("encoder", {}), f"{prefix}[encoder]")
     trackers = tuple(_read_tracker(t, f"{prefix}[[tracker]] {i}", source)
                      for i, t in enumerate(_tables(data, "tracker", top), start=1))
+    max_joint_angle, leg_diameter = (_number(data, key, top) if key in data else None
+                                     for key in ("max_joint_angle", "leg_diameter"))
+    if max_joint_angle is not None and not 0 < max_joint_angle < 180:
+        raise GeometryError(f"{top}: key 'max_joint_angle': expected degrees between 0 and 180, got {max_joint_angle}")
     with _prefixed(source):
         geometry = Geometry(base_joints=base, platform_joints=platform, offsets=offsets,
                             sensor_names=sensor_names, sensor_platform_points=sensor_points,
                             sensor_base_points=target_points, encoder_scale=scale, strokes=strokes,
                             trackers=trackers, units=units, name=name, encoder_sigma=encoder_sigma,
                             sensor_sigmas=np.array(sensor_sigmas, dtype=float), sensor_kinds=sensor_kinds,
-                            sensor_zeros=np.array(sensor_zeros, dtype=float))
+                            sensor_zeros=np.array(sensor_zeros, dtype=float),
+                            max_joint_angle=None if max_joint_angle is None else math.radians(max_joint_angle),
+                            leg_diameter=leg_diameter)
     if "tolerance" not in data:
         return geometry
     return _read_tolerances(geometry, data["tolerance"], f"{prefix}[tolerance]")
@@ -442,11 +452,15 @@ def geometry_to_dict(geometry: Geometry) -> dict:
     Optional entries are written only when they carry information: ``name`` when non-empty,
     ``stroke`` when known, sensor ``sigma`` when stated, ``kind`` and ``zero`` for displacement
     sensors, ``[encoder]`` ``scale`` when not all 1 and ``sigma`` when stated, trackers and tolerances when
-    there are any.
+    there are any, ``max_joint_angle`` and ``leg_diameter`` when stated.
     """
     data: dict = {"units": geometry.units}
     if geometry.name:
         data["name"] = geometry.name
+    if geometry.max_joint_angle is not None:
+        data["max_joint_angle"] = math.degrees(geometry.max_joint_angle)
+    if geometry.leg_diameter is not None:
+        data["leg_diameter"] = geometry.leg_diameter
     data["limb"] = []
     for i in range(LIMBS):
         limb = {"base": geometry.base_joints[i].tolist(), "platform": geometry.platform_joints[i].tolist(),

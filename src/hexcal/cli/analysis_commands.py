@@ -16,7 +16,7 @@ import numpy as np
 
 from .. import io
 from ..analysis import Analysis, analyze
-from ..design import CRITERIA, MAX_CONDITION, check_poses, design_poses
+from ..design import CRITERIA, JOINT_ANGLE_MARGIN, MAX_CONDITION, check_poses, design_poses
 from ..errors import UsageError
 from ..geometry import Geometry
 from ..measurements import Measurements
@@ -70,14 +70,17 @@ def _add_feasibility_arguments(parser) -> None:
                              f"the robot's size) for a pose away from singularities (default {MAX_CONDITION:g})")
     parser.add_argument("--max-joint-angle", type=positive_float, metavar="DEG",
                         help="largest angle between a limb and the base normal or the platform normal "
-                             "(default: no limit)")
+                             "(default: the geometry's max_joint_angle, else the zero pose's largest joint "
+                             f"angle + {JOINT_ANGLE_MARGIN:g}); where the geometry states a leg_diameter, no "
+                             "two leg axes may pass closer")
 
 
 def _register_design(subparsers) -> None:
     parser = subparsers.add_parser(
         "design", help="choose the poses that make a calibration most precise",
         description="Choose COUNT poses, among random feasible candidates (encoder readings inside "
-                    "each stroke, away from singularities, optionally inside a joint-angle limit), that "
+                    "each stroke, away from singularities, inside a joint-angle limit and, where the "
+                    "geometry states a leg diameter, with the legs clear of each other), that "
                     "minimise the predicted worst joint position std of calibrating --free (or maximise "
                     "a D- or A-optimal criterion). Writes the poses to command (pose, l1..l6, empty "
                     "sensor columns to fill in, x, y, z, alpha_deg, beta_deg, gamma_deg) and prints the "
@@ -103,8 +106,9 @@ def _register_plan(subparsers) -> None:
         description="Write the encoder targets l1..l6 of every pose of the paper's sequence or of a "
                     "pose file (columns x, y, z, alpha_deg, beta_deg, gamma_deg, optional pose label; "
                     "e.g. from design), with the pose columns and empty sensor columns, after checking "
-                    "every pose against the strokes and singularities: any pose that violates them is "
-                    "named (label, limb, reading, stroke), exit 2, and nothing is written.")
+                    "every pose against the limits design keeps (strokes, singularities, joint angles, leg "
+                    "clearance): any pose that violates them is named (label, limb, what it breaks), exit "
+                    "2, and nothing is written.")
     parser.add_argument("geometry", metavar="GEOMETRY", help="geometry file (TOML or JSON) with strokes")
     parser.add_argument("--poses", required=True, metavar="paper|FILE",
                         help="paper: the paper's sequence; otherwise a pose CSV file")
@@ -207,6 +211,7 @@ def run_design(args: argparse.Namespace) -> int:
     analysis, units = design.analysis, geometry.units
     print(f"wrote {args.count} poses to {args.output} (chosen from {design.candidates} feasible candidates, "
           f"criterion {design.criterion})")
+    print(f"limits: {design.limits.describe(units)}")
     print(f"design: {analysis.verdict()}")
     paper = _paper_analysis(geometry, args)
     if isinstance(paper, str):
@@ -256,9 +261,11 @@ def run_plan(args: argparse.Namespace) -> int:
     check = check_poses(geometry, poses, args.max_condition, args.max_joint_angle)
     problems = check.problems(geometry, names)
     if problems:
+        conflict = check.limits.home_conflict()
         raise UsageError(f"{source}: {len(problems)} of {len(poses)} poses cannot be commanded, nothing "
-                         f"written: " + "; ".join(problems))
+                         f"written: " + ("" if conflict is None else f"{conflict}; ") + "; ".join(problems))
     _write_program(args.output, geometry, check.readings, poses, labels)
-    print(f"wrote {len(poses)} poses ({source}) to {args.output}: every reading inside the strokes, "
-          f"leg Jacobian condition at most {check.condition.max():.3g}")
+    print(f"wrote {len(poses)} poses ({source}) to {args.output}, within the limits: "
+          f"{check.limits.describe(geometry.units)} (largest condition {check.condition.max():.3g}, largest "
+          f"joint angle {check.joint_angles.max():.1f} deg)")
     return 0
