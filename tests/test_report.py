@@ -149,11 +149,11 @@ def test_per_session_parameters_are_shown_with_their_session(freehex):
     data, second = two_sessions(truth, rng, count=20)
     result = calibrate(truth, data, free="tracker-frames", per_session=("tracker-frames",))
     text = calibration_page(result)
-    for session, name in enumerate(("mocap.frame.x", "mocap~2.frame.x")):
+    for session, name in enumerate(("mocap.frame.x", "mocap.frame.x~2")):
         unit, start, shown, _sigma, _change = cells(text, name)
         assert unit == "mm" and float(start) == pytest.approx(truth.trackers[0].frame[0])
         assert float(shown) == pytest.approx(result.session_geometries[session].trackers[0].frame[0], abs=1e-3)
-    assert float(cells(text, "mocap~2.frame.x")[2]) == pytest.approx(second.trackers[0].frame[0], abs=1e-3)
+    assert float(cells(text, "mocap.frame.x~2")[2]) == pytest.approx(second.trackers[0].frame[0], abs=1e-3)
 
 
 def test_residuals_are_in_micrometres_in_the_table(result, text):

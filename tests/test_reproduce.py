@@ -195,6 +195,23 @@ def test_quick_run_writes_every_file_with_the_documented_keys(quick_run):
     assert header.startswith("study,index,method")
 
 
+def test_quick_run_layouts_study(quick_run):
+    """Three layouts: together the shared platform is known better than from any layout alone, and every
+    error is within a few of its predicted σ."""
+    directory, summary = quick_run
+    rows = summary["layouts_study"]
+    assert [(r["fit"], r["layout"]) for r in rows] == [("alone", 1), ("alone", 2), ("alone", 3),
+                                                      ("together", 1), ("together", 2), ("together", 3)]
+    assert all(r["converged"] for r in rows) and {r["parameters"] for r in rows} == {36, 72}
+    together = rows[3]["platform_std_mm"]
+    assert all(together <= 0.75 * r["platform_std_mm"] for r in rows[:3])
+    for row in rows:
+        assert row["platform_error_mm"] < 5 * row["platform_std_mm"]
+        assert row["feet_error_mm"] < 5 * row["feet_std_mm"]
+    assert "## Layouts" in (directory / "tables.md").read_text()
+    assert "Layouts: a reconfigurable hexapod" in (directory / "report.html").read_text()
+
+
 def test_quick_run_calibrations_from_table_2_recover_the_truth(quick_run):
     """At 1 µm noise every ml calibration ends near the truth, within a few of its own σ."""
     _, summary = quick_run

@@ -46,16 +46,17 @@ def test_per_session_frames_are_recovered(large_hexapod, rng, kind):
     assert result.converged
     assert result.rank == len(result.parameter_names)
     name = truth.trackers[0].name
-    assert f"{name}~2.frame.x" in result.parameter_names
-    assert all(not n.startswith(f"{name}~2.tool") and not n.startswith(f"{name}~2.point")
-               for n in result.parameter_names)
+    assert f"{name}.frame.x~2" in result.parameter_names
+    assert not any("~" in n for n in result.parameter_names if ".frame." not in n)  # the tool is shared
     assert_recovered(result.geometry, truth, ("offsets", "tracker-tools"))
     assert same_frame(result.geometry.trackers[0].frame, truth.trackers[0].frame)
     assert same_frame(result.session_geometries[1].trackers[0].frame, second.trackers[0].frame)
     summary = result.summary()
     frames = summary["session_frames"][name]
     assert len(frames) == 2 and np.allclose(frames[1][:3], second.trackers[0].frame[:3], atol=1e-6)
-    assert f"{name}~2.frame.gamma" in summary["std"]
+    assert f"{name}.frame.gamma~2" in summary["std"]
+    # an angle's std is given in degrees, as for the first session's
+    assert 0.2 < summary["std"][f"{name}.frame.gamma~2"] / summary["std"][f"{name}.frame.gamma"] < 5
     assert result.residuals.shape == (60, len(result.row_names))
     assert not any("~" in n for n in result.row_names)
     assert np.all(np.isfinite(result.residuals)) and np.nanmax(np.abs(result.residuals)) < 1e-6
@@ -107,10 +108,10 @@ def test_per_session_checks(large_hexapod, freehex, rng):
     data, _ = two_sessions(truth, rng, count=10)
     with pytest.raises(UsageError, match="must also be free"):
         calibrate(truth, data, free="offsets", per_session=("tracker-frames",))
-    with pytest.raises(UsageError, match="only tracker-frames"):
-        calibrate(truth, data, free="offsets,tracker-tools", per_session=("tracker-tools",))
+    with pytest.raises(UsageError, match="unknown parameter group 'feet'"):
+        calibrate(truth, data, free="offsets", per_session=("feet",))
     sensors_only = simulate(freehex, random_poses(freehex, 10, rng=rng))
-    with pytest.raises(UsageError, match="no trackers"):
+    with pytest.raises(UsageError, match="'tracker-frames' has no parameters"):
         calibrate(freehex, [sensors_only, sensors_only], free="base", per_session=("tracker-frames",))
 
 
@@ -130,7 +131,7 @@ def test_calibrate_command_per_session(large_hexapod, rng, tmp_path, capsys):
     assert np.allclose(frames[1][:3], second.trackers[0].frame[:3], atol=1e-6)
     assert same_frame(load_geometry(output).trackers[0].frame, truth.trackers[0].frame, tolerance=1e-5)
     assert main([*arguments, "--per-session", "tracker-tools"]) == 2
-    assert "only tracker-frames" in capsys.readouterr().err
+    assert "'tracker-tools' must also be free" in capsys.readouterr().err
 
 
 def test_paper_method_with_per_session_frames(large_hexapod, rng):

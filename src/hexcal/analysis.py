@@ -36,8 +36,9 @@ combinations.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -50,13 +51,14 @@ from .calibration.frames import (
     check_convention,
     free_frames,
 )
-from .calibration.model import RowLayout, column_map, evaluate, row_sigmas
+from .calibration.model import RowLayout, column_map, evaluate, row_sigmas, stack_sessions
 from .calibration.priors import prior_for
 from .calibration.result import convention_information, information_spectrum, prior_summary, std_by_name
+from .calibration.sessions import SessionGeometry, check_per_session, frames_per_session, layout_geometry, original_name
 from .calibration.uncertainty import Spectrum, describe_direction
 from .diagnostics import where
 from .errors import DataError, UsageError
-from .geometry import LENGTH_UNITS, LIMBS, Geometry, pack
+from .geometry import LENGTH_UNITS, LIMBS, SESSION_SEPARATOR, Geometry, is_angular, pack
 from .kinematics import forward_kinematics
 from .measurements import Measurements
 from .simulation import simulate
@@ -218,11 +220,12 @@ class Analysis:
             parts.append(f"worst joint {name} ±{value:.2g} {self.units} at {noise} noise")
         # compare like with like: lengths (the joints, offsets, sensor points), unless there are none
         known = {n: v for n, v in self.std_by_name().items() if v > 0}
-        lengths = {n: v for n, v in known.items() if n.rsplit(".", 1)[-1] in (*_AXES, "offset")}
+        lengths = {n: v for n, v in known.items()
+                   if n.split(SESSION_SEPARATOR)[0].rsplit(".", 1)[-1] in (*_AXES, "offset")}
         known = lengths or known
         if known:
             name = max(known, key=known.get)
-            unit = "deg" if name.rsplit(".", 1)[-1] in ("alpha", "beta", "gamma") else self.units
+            unit = "deg" if is_angular(name) else self.units
             if known[name] > _POOR_FACTOR * float(np.median(list(known.values()))):
                 parts.append(f"{name} poorly determined (±{known[name]:.2g} {unit})")
             else:
@@ -309,6 +312,8 @@ def frame_generators(geometry: Geometry) -> tuple[tuple[str, ...], np.ndarray]:
     >>> labels[5], bool(np.isclose(generators[g.layout.index("limb1.base.y"), 5], g.base_joints[0, 0]))
     ('base frame rotation about z', True)
     """
+    if isinstance(geometry, SessionGeometry):
+        return _session_frame_generators(geometry)
     reference = pack(geometry)
     triples = [k + np.arange(3) for k, name in enumerate(geometry.layout.names) if name.endswith(".alpha")]
     labels, columns = [], []
@@ -325,6 +330,28 @@ def frame_generators(geometry: Geometry) -> tuple[tuple[str, ...], np.ndarray]:
     generators = np.stack(columns, axis=1)
     generators[np.abs(generators) < 1e-9 * np.abs(generators).max()] = 0.0
     return tuple(labels), generators
+
+
+def _session_frame_generators(geometry: SessionGeometry) -> tuple[tuple[str, ...], np.ndarray]:
+    """:func:`frame_generators` of several sessions: each session's own frames, then all sessions' together.
+
+    ``"layout 2 base frame rotation about z"`` moves the second session's per-session parameters only
+    (a rigid motion the data cannot see when every free base-frame quantity is per session);
+    ``"base frame rotation about z"`` moves every session's base frame at once.
+    """
+    size = len(geometry.layout)
+    own_labels, own, together = [], [], np.zeros((size, 12))
+    per_session = np.zeros(len(geometry.one_session_layout), dtype=bool)
+    per_session[geometry.one_session_layout.indices(geometry.per_session)] = True
+    for k, part in enumerate(geometry.split()):
+        labels, generators = frame_generators(part)
+        columns = geometry.session_positions[k]
+        together[columns] = generators  # shared parameters: the same values from every session
+        mine = np.zeros((size, 12))
+        mine[columns[per_session]] = generators[per_session]
+        own_labels += [f"layout {k + 1} {label}" for label in labels]
+        own.append(mine)
+    return (*own_labels, *labels), np.concatenate([*own, together], axis=1)
 
 
 def _nearest_angles(values: np.ndarray, reference: np.ndarray, triples) -> np.ndarray:
@@ -356,15 +383,19 @@ def _label_null_space(geometry: Geometry, free_indices: np.ndarray, rank_spectru
     outside = np.setdiff1d(np.arange(len(geometry.layout)), free_indices)
     entries, accepted = [], []
     for label, generator in zip(labels, generators.T, strict=True):
-        if np.any(generator[outside] != 0) or len(accepted) == null.shape[1]:
+        if np.any(generator[outside] != 0) or len(accepted) == null.shape[1] or not np.any(generator[free_indices]):
             continue  # it moves a fixed parameter (or the null space is used up): not a null direction
         scaled = generator[free_indices] * rank_spectrum.scale
         scaled = scaled / np.linalg.norm(scaled)
         if np.linalg.norm(scaled - null @ (null.T @ scaled)) > _NULL_TOLERANCE:
             continue
+        if accepted:  # several layouts: all sessions' frames together may be the sum of each one's
+            basis, _ = np.linalg.qr(np.stack(accepted, axis=1))
+            if np.linalg.norm(scaled - basis @ (basis.T @ scaled)) <= _NULL_TOLERANCE:
+                continue
         accepted.append(scaled)
         direction = generator[free_indices] / np.linalg.norm(generator[free_indices])
-        entries.append({"label": label, "frame": label.split()[0],
+        entries.append({"label": label, "frame": label.split()[-5],
                         "parameters": describe_direction(direction, names)})
     remaining = null
     if accepted:
@@ -396,13 +427,20 @@ def joint_columns(names, groups) -> dict[str, np.ndarray]:
     array([0, 1])
     """
     names = list(names)
+    position = {n: k for k, n in enumerate(names)}
+    # a later session's copies (limb3.base.x~2) make joints of their own (limb3.base~2)
+    sessions = sorted({int(n.split(SESSION_SEPARATOR)[1]) for n in names if SESSION_SEPARATOR in n})
+    suffixes = ["", *(f"{SESSION_SEPARATOR}{k}" for k in sessions)]
     columns = {}
-    for side in ("base", "platform"):
-        if side in groups:
-            for limb in range(1, LIMBS + 1):
-                coordinates = (f"limb{limb}.{side}.{a}" for a in _AXES)
-                columns[f"limb{limb}.{side}"] = np.array([names.index(n) for n in coordinates if n in names],
-                                                         dtype=int)
+    for suffix in suffixes:
+        for side in ("base", "platform"):
+            if side in groups:
+                for limb in range(1, LIMBS + 1):
+                    coordinates = [position[n] for n in (f"limb{limb}.{side}.{a}{suffix}" for a in _AXES)
+                                   if n in position]
+                    if suffix and not coordinates:
+                        continue
+                    columns[f"limb{limb}.{side}{suffix}"] = np.array(coordinates, dtype=int)
     return columns
 
 
@@ -461,17 +499,19 @@ def _readings(geometry: Geometry, poses: np.ndarray, data: Measurements | None) 
     return data, False
 
 
-def analyze(geometry: Geometry, poses, free, sigma_encoder: float | None = None,
-            sigma_sensor: float | None = None, data: Measurements | None = None, *, fix=(),
-            prior: Mapping | None = None, frame: str = "paper",
-            frame_joints: tuple[int, int, int] = (1, 2, 3)) -> Analysis:
+def analyze(geometry: Geometry | Sequence[Geometry], poses, free, sigma_encoder: float | None = None,
+            sigma_sensor: float | None = None, data: Measurements | Sequence[Measurements] | None = None, *,
+            fix=(), prior: Mapping | None = None, frame: str = "paper",
+            frame_joints: tuple[int, int, int] = (1, 2, 3), per_session: Sequence[str] = ()) -> Analysis:
     """Identifiability and predicted uncertainty of calibrating ``free`` from readings at ``poses``.
 
     Parameters
     ----------
-    geometry : Geometry
-        The robot (its nominal or calibrated geometry): where the Jacobians are evaluated.
-    poses : array_like, shape (n, 6), or Measurements
+    geometry : Geometry or sequence of Geometry
+        The robot (its nominal or calibrated geometry): where the Jacobians are evaluated. Several
+        sessions (layouts, :mod:`hexcal.calibration.sessions`): one geometry per session, with
+        ``poses`` (and ``data``) one per session too, as :func:`hexcal.calibrate` takes them.
+    poses : array_like, shape (n, 6), or Measurements (or a sequence of them, one per session)
         The poses, length units and radians (e.g. forward kinematics of the data's encoders). A
         :class:`Measurements` (as :func:`hexcal.calibrate` takes it) stands for its readings at the
         poses forward kinematics gives from its encoders (rows where it fails are left out, with a
@@ -494,6 +534,9 @@ def analyze(geometry: Geometry, poses, free, sigma_encoder: float | None = None,
         where ``geometry`` has them).
     frame_joints : (int, int, int)
         Joints ``a, b, c`` of the paper convention.
+    per_session : sequence of str
+        With several sessions: the groups with one value per session, as for :func:`hexcal.calibrate`
+        (a later session's parameters are named ``limb1.base.x~2``).
 
     Returns
     -------
@@ -507,12 +550,68 @@ def analyze(geometry: Geometry, poses, free, sigma_encoder: float | None = None,
     >>> result.identifiable, len(result.parameters), result.count_rule["holds"]
     (36, 36, True)
     """
+    if isinstance(geometry, Geometry):
+        geometries, pose_sets, data_sets = [geometry], [poses], [data]
+    else:
+        if isinstance(geometry, str) or not isinstance(geometry, Sequence):
+            raise UsageError(f"geometry: expected a Geometry (hexcal.load_geometry), or one per session, got "
+                             f"{type(geometry).__name__}")
+        geometries = list(geometry)
+        pose_sets = [poses] if isinstance(poses, Measurements) else list(poses)
+        data_sets = [None] * len(geometries) if data is None else [data] if isinstance(data, Measurements) \
+            else list(data)
+        if not geometries or not (len(geometries) == len(pose_sets) == len(data_sets)):
+            raise UsageError(f"{len(geometries)} geometries, {len(pose_sets)} pose sets and {len(data_sets)} data "
+                             "sets: give one of each per session")
+    joints = check_convention(frame, frame_joints)
+    sessions = [_session_inputs(*inputs) for inputs in zip(geometries, pose_sets, data_sets, strict=True)]
+    geometry = geometries[0]
+    _, _, original_indices = check_free(geometry, free, fix)
+    groups = geometry.layout.complete_groups(original_indices)
+    per = check_per_session(per_session, geometry, groups)
+    per = per if len(geometries) > 1 else ()  # one session: nothing differs
+    work = layout_geometry(geometries, len(geometries), per)
+    readings, session = stack_sessions([readings for _, readings, _, _ in sessions])
+    poses = np.concatenate([session_poses for session_poses, _, _, _ in sessions])
+    free_indices = work.expanded_indices(original_indices) if isinstance(work, SessionGeometry) else original_indices
+    sigmas = row_sigmas(work, sigma_encoder, sigma_sensor)
+    evaluation = evaluate(work, poses, readings, column_map(work, free_indices), session=session)
+    weights = evaluation.valid / sigmas
+    rank_spectrum = information_spectrum(evaluation, weights)
+    base_own, platform_own = frames_per_session(geometry, groups, per)
+    fix = FrameFix(*free_frames(geometry, groups), convention=frame, joints=joints, sessions=len(geometries),
+                   base_per_session=base_own, platform_per_session=platform_own)
+    names = tuple(work.layout.names[k] for k in free_indices)
+    equations = prior_for(geometry, free_indices, prior, names=tuple(original_name(n) for n in names))
+    if equations is not None:  # a later session's copy: its original's tolerance, about its own start value
+        equations = dataclasses.replace(equations, center=pack(work)[free_indices])
+    fixed = convention_information(work, work, poses, readings, free_indices, weights, fix, session,
+                                   prior_precision=None if equations is None else equations.precision)
+    kept_names = [n for n in names if n not in fixed.held]
+    rows = RowLayout.of(work)
+    failed = [label if len(sessions) == 1 else f"{k + 1}:{label}"
+              for k, (_, _, _, labels) in enumerate(sessions) for label in labels]
+    return Analysis(
+        parameters=names, identifiable=rank_spectrum.rank,
+        unidentifiable=_label_null_space(work, free_indices, rank_spectrum),
+        undetermined=[describe_direction(d, kept_names) for d in fixed.undetermined.T],
+        singular_values=np.sqrt(np.clip(rank_spectrum.values, 0.0, None)),
+        covariance=fixed.covariance, held=fixed.held, frame=fixed.frame, poses=len(poses),
+        readings_per_pose=len(rows) - LIMBS,
+        sigmas={n: float(s) for n, s in zip(rows.names, sigmas, strict=True)}, row_kinds=rows.kinds,
+        units=work.units,
+        joints=joint_std(names, fixed.covariance, work.layout.groups_of(free_indices)),
+        planned=any(planned for _, _, planned, _ in sessions), failed_poses=tuple(failed),
+        priors=prior_summary(names, equations, fixed.covariance))
+
+
+def _session_inputs(geometry: Geometry, poses, data: Measurements | None):
+    """One session's ``(poses (n, 6), readings, planned, failed labels)`` from :func:`analyze`'s arguments."""
     if not isinstance(geometry, Geometry):
         raise UsageError(f"geometry: expected a Geometry (hexcal.load_geometry), got {type(geometry).__name__}")
     if data is not None and not isinstance(data, Measurements):
         raise UsageError(f"data: expected Measurements (hexcal.load_measurements) or None, got "
                          f"{type(data).__name__}")
-    joints = check_convention(frame, frame_joints)
     failed_labels = ()
     if isinstance(poses, Measurements):
         if data is not None:
@@ -531,28 +630,5 @@ def analyze(geometry: Geometry, poses, free, sigma_encoder: float | None = None,
                          f"{type(poses).__name__}") from error
     if poses.ndim != 2 or poses.shape[1] != 6 or not np.all(np.isfinite(poses)) or not len(poses):
         raise UsageError(f"poses: expected finite values of shape (n, 6), n >= 1, got shape {poses.shape}")
-    _, _, free_indices = check_free(geometry, free, fix)
     readings, planned = _readings(geometry, poses, data)
-    sigmas = row_sigmas(geometry, sigma_encoder, sigma_sensor)
-    evaluation = evaluate(geometry, poses, readings, column_map(geometry, free_indices))
-    weights = evaluation.valid / sigmas
-    rank_spectrum = information_spectrum(evaluation, weights)
-    frames = FrameFix(*free_frames(geometry, geometry.layout.complete_groups(free_indices)), convention=frame,
-                      joints=joints)
-    equations = prior_for(geometry, free_indices, prior)
-    fixed = convention_information(geometry, geometry, poses, readings, free_indices, weights, frames,
-                                   prior_precision=None if equations is None else equations.precision)
-    names = tuple(geometry.layout.names[k] for k in free_indices)
-    kept_names = [n for n in names if n not in fixed.held]
-    rows = RowLayout.of(geometry)
-    return Analysis(
-        parameters=names, identifiable=rank_spectrum.rank,
-        unidentifiable=_label_null_space(geometry, free_indices, rank_spectrum),
-        undetermined=[describe_direction(d, kept_names) for d in fixed.undetermined.T],
-        singular_values=np.sqrt(np.clip(rank_spectrum.values, 0.0, None)),
-        covariance=fixed.covariance, held=fixed.held, frame=fixed.frame, poses=len(poses),
-        readings_per_pose=len(rows) - LIMBS,
-        sigmas={n: float(s) for n, s in zip(rows.names, sigmas, strict=True)}, row_kinds=rows.kinds,
-        units=geometry.units,
-        joints=joint_std(names, fixed.covariance, geometry.layout.groups_of(free_indices)), planned=planned,
-        failed_poses=failed_labels, priors=prior_summary(names, equations, fixed.covariance))
+    return poses, readings, planned, failed_labels

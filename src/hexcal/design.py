@@ -70,6 +70,7 @@ __all__ = [
     "PoseLimits",
     "candidate_poses",
     "check_poses",
+    "design_for_target",
     "design_poses",
     "information_factors",
     "leg_condition",
@@ -639,6 +640,14 @@ def design_poses(geometry: Geometry, count: int, free, sigma_encoder: float | No
     """
     if isinstance(count, bool) or not isinstance(count, int | np.integer) or count < 1:
         raise UsageError(f"count: expected a positive integer, got {count!r}")
+    pool, limits = _feasible_pool(geometry, candidates, int(count), rng, max_condition, max_joint_angle)
+    information = information_factors(geometry, pool, free, sigma_encoder, sigma_sensor, fix=fix)
+    return _design(geometry, pool, select_poses(information, int(count), criterion), free, fix, sigma_encoder,
+                   sigma_sensor, criterion, limits)
+
+
+def _feasible_pool(geometry: Geometry, candidates, count: int, rng, max_condition, max_joint_angle):
+    """``(candidate poses that keep the limits, the limits)``, at least ``count`` of them."""
     if isinstance(candidates, bool) or not isinstance(candidates, int | np.integer) or candidates < count:
         raise UsageError(f"candidates: expected an integer >= count ({count}), got {candidates!r}")
     limits = pose_limits(geometry, max_condition, max_joint_angle)
@@ -650,12 +659,84 @@ def design_poses(geometry: Geometry, count: int, free, sigma_encoder: float | No
         raise UsageError(f"only {len(pool)} of {candidates} candidate poses keep the limits "
                          f"({limits.describe(geometry.units)}) for {count} poses: draw more candidates or relax "
                          "the limits")
-    information = information_factors(geometry, pool, free, sigma_encoder, sigma_sensor, fix=fix)
-    chosen = pool[select_poses(information, int(count), criterion)]
-    readings = encoder_readings(geometry, chosen)
+    return pool, limits
+
+
+def _design(geometry: Geometry, pool: np.ndarray, chosen: np.ndarray, free, fix, sigma_encoder, sigma_sensor,
+            criterion: str, limits) -> Design:
+    """The chosen candidates in travel order, with their encoder targets and analysis."""
+    readings = encoder_readings(geometry, pool[chosen])
     order = _travel_order(readings, encoder_readings(geometry, np.zeros(6)))
-    poses = chosen[order]
+    poses = pool[chosen][order]
     return Design(poses=poses, readings=readings[order],
                   analysis=analyze(geometry, poses, free, sigma_encoder, sigma_sensor, fix=fix),
                   criterion=criterion, candidates=len(pool), limits=limits)
+
+
+def _worst_joint_std(information: InformationFactors, chosen: np.ndarray) -> float:
+    """The largest free joint position std (``sqrt(trace)``) predicted for the ``chosen`` candidates."""
+    factors = information.factors[chosen].reshape(-1, information.factors.shape[2])
+    covariance = np.linalg.pinv(factors.T @ factors)
+    variances = np.clip(np.diag(covariance), 0.0, None)
+    return max(float(np.sqrt(variances[c].sum())) for c in information.joints.values() if c.size)
+
+
+def design_for_target(geometry: Geometry, target_std: float, free, sigma_encoder: float | None = None,
+                      sigma_sensor: float | None = None, rng=None, *, fix=(), candidates: int = 3000,
+                      max_condition: float = MAX_CONDITION, max_joint_angle: float | None = None) -> Design:
+    """The smallest designed set of poses whose predicted worst joint std reaches ``target_std``.
+
+    The re-calibration after a move: with the platform known (from earlier layouts), how many poses,
+    and which, to know the new feet (``free="base"``) to ``target_std``. Each count is designed as by
+    :func:`design_poses` (criterion ``"worst-joint"``); the count is doubled from the fewest poses
+    with more readings than parameters (so that the fit has residuals to check itself by) until the
+    target is reached, then bisected to the smallest that reaches it.
+
+    Parameters
+    ----------
+    target_std : float
+        Length units: the largest acceptable ``sqrt(trace)`` of a free joint's position covariance.
+    Others
+        As for :func:`design_poses`.
+
+    Returns
+    -------
+    Design
+        ``analysis.worst_joint`` is the predicted std reached.
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry
+    >>> design = design_for_target(example_geometry(), 0.05, "base", 0.001, 0.001, rng=1, candidates=300)
+    >>> bool(design.analysis.worst_joint[1] <= 0.05), len(design.poses) < 30
+    (True, True)
+    """
+    if not (np.isfinite(target_std) and target_std > 0):
+        raise UsageError(f"target std: expected a positive length, got {target_std}")
+    pool, limits = _feasible_pool(geometry, candidates, 1, rng, max_condition, max_joint_angle)
+    information = information_factors(geometry, pool, free, sigma_encoder, sigma_sensor, fix=fix)
+    if not any(c.size for c in information.joints.values()):
+        raise UsageError("a target std needs base or platform joints free")
+    rank, width = information.factors.shape[1:]
+    designs = {}
+
+    def reaches(count: int) -> bool:
+        designs[count] = select_poses(information, count, "worst-joint")
+        return _worst_joint_std(information, designs[count]) <= target_std
+
+    low = width // rank + 1  # the fewest poses with more readings than parameters: a fit that can check itself
+    high = low
+    while not reaches(high):
+        if high == len(pool):
+            best = _worst_joint_std(information, designs[high])
+            raise UsageError(f"target std {target_std:g} {geometry.units} not reached: all {len(pool)} feasible "
+                             f"candidates predict {best:.3g} {geometry.units}; draw more candidates or lower the noise")
+        low, high = high + 1, min(2 * high, len(pool))
+    while low < high:  # the smallest count that reaches it, between the last miss and the first hit
+        middle = (low + high) // 2
+        if reaches(middle):
+            high = middle
+        else:
+            low = middle + 1
+    return _design(geometry, pool, designs[high], free, fix, sigma_encoder, sigma_sensor, "worst-joint", limits)
 

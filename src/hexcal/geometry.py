@@ -42,6 +42,7 @@ __all__ = [
     "GROUPS",
     "LENGTH_UNITS",
     "SENSOR_KINDS",
+    "SESSION_SEPARATOR",
     "Geometry",
     "ParameterLayout",
     "Tracker",
@@ -64,6 +65,9 @@ GROUPS = ("base", "platform", "offsets", "scale", "sensors", "targets", "sensor-
 
 #: Kinds of ``[[sensor]]``: an absolute length, or a length less an unknown zero.
 SENSOR_KINDS = ("distance", "displacement")
+
+#: Joins a parameter's name and a session number in the name of its per-session copy (``limb1.base.x~2``).
+SESSION_SEPARATOR = "~"
 
 _AXES = ("x", "y", "z")
 _POSE_AXES = ("x", "y", "z", "alpha", "beta", "gamma")
@@ -322,6 +326,14 @@ class Geometry:
         """The names and groups of every calibratable parameter of this geometry."""
         return parameter_layout(self)
 
+    def _parameter_vector(self) -> np.ndarray:
+        """Every parameter in :attr:`layout` order (what :func:`pack` cuts from)."""
+        return _full_vector(self)
+
+    def _with_parameter_vector(self, full: np.ndarray, checked: bool) -> Geometry:
+        """A copy holding the parameters ``full`` (:attr:`layout` order; what :func:`unpack` builds)."""
+        return _from_full_vector(self, full, checked)
+
 
 @dataclass(frozen=True)
 class ParameterLayout:
@@ -441,8 +453,16 @@ class ParameterLayout:
 
 
 def is_angular(name: str) -> bool:
-    """Whether the parameter ``name`` is an angle (a tracker frame's or tool's alpha, beta, gamma)."""
-    return name.rsplit(".", 1)[-1] in _POSE_AXES[3:]
+    """Whether the parameter ``name`` is an angle (a tracker frame's or tool's alpha, beta, gamma).
+
+    A later session's copy counts as its original (:data:`SESSION_SEPARATOR`).
+
+    Examples
+    --------
+    >>> is_angular("mocap.frame.beta~2"), is_angular("limb1.base.x")
+    (True, False)
+    """
+    return name.split(SESSION_SEPARATOR)[0].rsplit(".", 1)[-1] in _POSE_AXES[3:]
 
 
 def tolerance_values(geometry: Geometry, entries: dict, what: str) -> dict[str, tuple[float, float]]:
@@ -565,7 +585,7 @@ def pack(geometry: Geometry, groups: str | Iterable[str] | None = None) -> np.nd
     >>> pack(example_geometry(), "base,offsets").shape
     (24,)
     """
-    full = _full_vector(geometry)
+    full = geometry._parameter_vector()
     if groups is None:
         return full
     return full[geometry.layout.indices(groups)]
@@ -585,12 +605,17 @@ def unpack(geometry: Geometry, values, groups: str | Iterable[str] | None = None
     >>> bool(np.all(pack(unpack(g, pack(g, "base") + 1.0, "base"), "base") == pack(g, "base") + 1.0))
     True
     """
-    full = _full_vector(geometry).copy()
+    full = geometry._parameter_vector().copy()
     index = np.arange(full.size) if groups is None else geometry.layout.indices(groups)
     values = np.asarray(values, dtype=float)
     if values.shape != index.shape:
         raise UsageError(f"parameter vector: expected {index.size} values, got shape {values.shape}")
     full[index] = values
+    return geometry._with_parameter_vector(full, checked)
+
+
+def _from_full_vector(geometry: Geometry, full: np.ndarray, checked: bool) -> Geometry:
+    """A copy of ``geometry`` with every parameter taken from ``full`` (layout order)."""
     n_r = geometry.sensor_count
     cursor = 0
 

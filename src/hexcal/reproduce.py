@@ -16,6 +16,10 @@ estimate. Three studies:
   truth.
 * **Poses vs error** (Fig. 8): random subsets of ``n`` of the 241 poses, 36 parameters; mean and
   maximum joint error against the truth.
+* **Layouts** (the reconfigurable use the paper is about, :func:`layouts_study`): the Free-Hex in
+  three layouts (Table 1, then its feet put down :data:`LAYOUT_MOVE` mm elsewhere, twice), each
+  calibrated alone (36 parameters) and all three together (the platform shared, the feet per layout:
+  72 parameters); platform and feet errors against the truth beside their predicted σ.
 
 Each calibration is one task (:func:`run_task`): a pure function of a picklable :class:`Task` whose
 randomness comes from a seed spawned from ``Settings.seed`` and the task's index, so the numbers do
@@ -43,7 +47,7 @@ from .calibration import CalibrationResult, calibrate
 from .calibration.frames import align_free_frames
 from .errors import UsageError
 from .executor import InlineExecutor, run_tasks, task_seeds
-from .geometry import Geometry, parse_groups
+from .geometry import LIMBS, Geometry, parse_groups
 from .measurements import Measurements
 from .report.html import text
 from .simulation import example_geometry, paper_sequence, perturb, simulate
@@ -57,6 +61,7 @@ __all__ = [
     "coincident_start",
     "correction_metrics",
     "joint_errors",
+    "layouts_study",
     "paper_published",
     "point_errors",
     "reproduce",
@@ -465,6 +470,7 @@ class Reproduction:
     seconds: float
     executor: str = ""
     paper: list[dict] = field(default_factory=paper_published)
+    layouts: list[dict] = field(default_factory=list)
 
     def summary(self) -> dict:
         """The ``summary.json`` object (see :func:`write_results`)."""
@@ -482,6 +488,7 @@ class Reproduction:
             "multistart_by_method": multistart,
             "poses_study": poses[first],
             "poses_study_by_method": poses,
+            "layouts_study": self.layouts,
             "seconds": self.seconds,
             "executor": self.executor,
         }
@@ -590,7 +597,7 @@ def reproduce(settings: Settings = Settings(), executor: Executor | None = None,
     """
     began = time.perf_counter()
     _check_settings(settings, len(paper_sequence(example_geometry("reference"))))
-    noise_seed, multistart_seed, poses_seed = task_seeds(settings.seed, 3)
+    noise_seed, multistart_seed, poses_seed, layouts_seed = task_seeds(settings.seed, 4)
     context = _simulated_context(settings, noise_seed)
     tables, multistart, poses = _study_tasks(settings, context, (multistart_seed, poses_seed))
     executor = executor or InlineExecutor()
@@ -603,10 +610,69 @@ def reproduce(settings: Settings = Settings(), executor: Executor | None = None,
     tolerance = _truth_tolerance(settings, calibrations)
     for record in multistart_records:
         record["at_truth"] = bool(record["max_error_mm"] <= tolerance)
+    layouts = layouts_study(settings, layouts_seed)
     return Reproduction(settings=settings, truth=context.truth, start=context.start, data=context.data,
                         calibrations=calibrations, multistart=multistart_records, poses=poses_records,
                         truth_tolerance=tolerance, seconds=time.perf_counter() - began,
-                        executor=describe or type(executor).__name__)
+                        executor=describe or type(executor).__name__, layouts=layouts)
+
+
+#: How far (mm) each foot of the Free-Hex is put down from where it was, for each new layout.
+LAYOUT_MOVE = 25.0
+#: Number of layouts of the layouts study.
+LAYOUT_COUNT = 3
+
+
+def layouts_study(settings: Settings, seed) -> list[dict]:
+    """The layouts study: three layouts of the Free-Hex, each calibrated alone and all together.
+
+    The truth of layout 1 is Table 1; layouts 2 and 3 have every foot moved :data:`LAYOUT_MOVE` mm in
+    the base plane (:func:`hexcal.simulation.move_feet`). Each layout's start is Table 2 with its feet
+    moved by the same amounts (the move is known; Table 2's error is not). Readings along the paper's
+    sequence with the settings' noise; the stated σ are the simulated ones. Free: base and platform,
+    alone (36 parameters each) and together with the base per layout (72).
+
+    Returns
+    -------
+    list of dict
+        One row per layout and fit (``"alone"``, ``"together"``): ``layout``, ``fit``, ``parameters``,
+        ``converged``, ``iterations``, ``seconds``, ``platform_error_mm`` / ``feet_error_mm`` (largest
+        joint error against the truth) and ``platform_std_mm`` / ``feet_std_mm`` (largest predicted
+        joint std, ``sqrt`` of the trace of its position covariance).
+    """
+    from .analysis import joint_std
+    from .simulation import move_feet
+
+    rng = np.random.default_rng(seed)
+    truth, table2 = example_geometry("reference"), example_geometry("start")
+    truths = [truth, *(move_feet(truth, LAYOUT_MOVE, rng) for _ in range(LAYOUT_COUNT - 1))]
+    starts = [table2.replace(base_joints=table2.base_joints + t.base_joints - truth.base_joints) for t in truths]
+    data = [simulate(t, paper_sequence(t), noise_encoder=settings.noise_encoder, noise_sensor=settings.noise_sensor,
+                     rng=rng) for t in truths]
+    options = dict(free=MULTISTART_SET, sigma_encoder=settings.noise_encoder, sigma_sensor=settings.noise_sensor,
+                   max_iterations=settings.max_iterations)
+
+    def rows(fit: str, result, layouts: list[int], geometries) -> list[dict]:
+        std = joint_std(result.parameter_names, result.covariance, MULTISTART_SET)
+        platform = max(v for k, v in std.items() if ".platform" in k)
+        common = {"fit": fit, "parameters": len(result.parameter_names), "converged": result.converged,
+                  "iterations": result.iterations, "seconds": result.seconds, "platform_std_mm": platform}
+        found = []
+        for position, (k, geometry) in enumerate(zip(layouts, geometries, strict=True)):
+            suffix = "" if position == 0 else f"~{position + 1}"
+            feet = max(v for name, v in std.items() if name.endswith(f".base{suffix}"))
+            errors = joint_errors(geometry, truths[k])  # feet, then platform joints
+            found.append({"layout": k + 1, **common, "platform_error_mm": float(errors[LIMBS:].max()),
+                          "feet_error_mm": float(errors[:LIMBS].max()), "feet_std_mm": feet})
+        return found
+
+    study = []
+    for k in range(LAYOUT_COUNT):
+        result = calibrate(starts[k], data[k], **options)
+        study += rows("alone", result, [k], [result.geometry])
+    together = calibrate(starts, data, per_session=("base",), **options)
+    study += rows("together", together, list(range(LAYOUT_COUNT)), together.session_geometries)
+    return study
 
 
 # --------------------------------------------------------------------------------------------------
@@ -622,7 +688,9 @@ LABELS = {"mean_correction_mm": "mean correction (mm)", "mean_relative_percent":
           "mean_error_mm": "mean joint error (mm)", "worst_max_error_mm": "worst subset's max (mm)",
           "solver_converged": "solver converged", "coincident_joints_converged": "coincident joints ok",
           "tolerance_mm": "tolerance (mm)", "max_iterations": "max iterations (converged)",
-          "median_seconds": "median seconds", "converged": "converged"}
+          "median_seconds": "median seconds", "converged": "converged",
+          "platform_error_mm": "platform max error (mm)", "platform_std_mm": "platform max σ (mm)",
+          "feet_error_mm": "feet max error (mm)", "feet_std_mm": "feet max σ (mm)"}
 
 
 def results_table(reproduction: Reproduction) -> list[dict]:
@@ -686,7 +754,14 @@ def markdown_report(reproduction: Reproduction) -> str:
     poses = [{**row, "method": method} for method, rows in summary["poses_study_by_method"].items() for row in rows]
     parts.append(markdown_table(poses, ("method", "poses", "subsets", "converged", "mean_error_mm", "max_error_mm",
                                         "worst_max_error_mm")))
+    if reproduction.layouts:
+        parts.append(f"\n## Layouts ({LAYOUT_COUNT} layouts, feet moved {LAYOUT_MOVE:g} mm; alone and together)\n")
+        parts.append(markdown_table(reproduction.layouts, LAYOUT_HEADERS))
     return "".join(parts)
+
+
+LAYOUT_HEADERS = ("fit", "layout", "parameters", "converged", "iterations", "platform_error_mm", "platform_std_mm",
+                  "feet_error_mm", "feet_std_mm", "seconds")
 
 
 def write_results(reproduction: Reproduction, directory) -> dict[str, Path]:

@@ -25,6 +25,7 @@ from .measurements import Measurements
 __all__ = [
     "example_geometry",
     "leg_forces",
+    "move_feet",
     "outside_strokes",
     "paper_sequence",
     "paper_sequence_readings",
@@ -407,6 +408,25 @@ def simulate(geometry: Geometry, poses, noise_encoder: float = 0.0, noise_sensor
             readings[:, 3:] = quaternion * np.where(quaternion[:, 3:] < 0, -1.0, 1.0)
         trackers[name] = readings
     return Measurements(encoders=encoders, sensors=sensors, trackers=trackers, labels=labels, true_poses=poses)
+
+
+def move_feet(geometry: Geometry, distance: float, rng=None) -> Geometry:
+    """A new layout of a reconfigurable hexapod: every base joint put down ``distance`` away.
+
+    Each foot moves by ``distance`` (length units) in a random direction of the base frame's XY
+    plane; the platform, the legs and the sensors stay.
+
+    Examples
+    --------
+    >>> g = example_geometry()
+    >>> moved = move_feet(g, 30.0, rng=1)
+    >>> np.round(np.linalg.norm(moved.base_joints - g.base_joints, axis=1), 9).tolist()
+    [30.0, 30.0, 30.0, 30.0, 30.0, 30.0]
+    """
+    distance = _positive(distance, "distance", allow_zero=True)
+    angles = _generator(rng).uniform(0.0, 2.0 * np.pi, len(geometry.base_joints))
+    shift = distance * np.stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)], axis=1)
+    return geometry.replace(base_joints=geometry.base_joints + shift)
 
 
 def perturb(geometry: Geometry, groups, magnitude: float, rng=None, angle_magnitude: float = 0.0) -> Geometry:

@@ -22,7 +22,7 @@ from threadpoolctl import ThreadpoolController
 
 from ..diagnostics import diagnose, where
 from ..errors import DataError, UsageError
-from ..geometry import GROUPS, Geometry, split_items, unpack
+from ..geometry import GROUPS, Geometry, pack, split_items, unpack
 from ..measurements import Measurements
 from .frames import FrameFix, check_convention, free_frames
 from .mirror import nearer_twin
@@ -30,7 +30,8 @@ from .ml import LOSSES, initial_poses, refine_poses, resume_ml, solve_ml
 from .model import column_map, evaluate, stack_sessions
 from .priors import prior_for
 from .result import CalibrationResult, finish
-from .sessions import check_per_session, original_name, split_tracker_frames
+from .sessions import (LIMB_GROUPS, SessionGeometry, check_per_session, check_start_count, frames_per_session,
+                       layout_geometry, merge, original_name, session_initial_poses)
 from .variance import instrument_values, misfit, noise_model, settle, stated_below_replicates
 
 __all__ = ["LOSSES", "METHODS", "CalibrationResult", "calibrate", "check_free", "initial_poses"]
@@ -83,7 +84,7 @@ def _threadpools() -> ThreadpoolController:
     return ThreadpoolController()
 
 
-def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
+def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequence[Measurements],
               free=("base", "platform"), method: str = "ml", *, fix=(),
               sigma_encoder: float | str | None = None, sigma_sensor: float | str | None = None,
               sigma_tracker: tuple[float, float] | str | None = None,
@@ -96,8 +97,11 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
 
     Parameters
     ----------
-    geometry : Geometry
-        The start estimate. Parameters outside ``free`` keep its values.
+    geometry : Geometry or sequence of Geometry
+        The start estimate. Parameters outside ``free`` keep its values. Several sessions may each
+        have their own (one per data set, e.g. each layout of a reconfigurable hexapod with its feet
+        where they were put down): the groups that are not per session take the first one's values
+        (a warning says where another disagrees).
     data : Measurements or sequence of Measurements
         One data set, or several sessions sharing the robot's geometry.
     free : str or sequence of str
@@ -136,19 +140,16 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
     progress : callable, optional
         ``progress(iteration, cost)`` after each iteration.
     per_session : sequence of str
-        Groups that get one value per session: ``("tracker-frames",)`` gives every session (data set)
-        its own tracker frames (the instrument was set up again); it must also be free. The result is
-        then a :class:`~hexcal.calibration.sessions.SessionCalibrationResult` (``geometry`` has the
-        first session's frames; ``session_geometries`` each session's; the summary's
-        ``session_frames`` lists them, their std are named ``mocap~2.frame.x`` ...). Default: all
-        sessions share one frame.
-    prior : mapping, optional
-        Tolerances from the drawing, ``{group or parameter name: tolerance}`` (length units,
-        radians; ``(length, angle)`` for a group with both), beside or over the geometry's own
-        ``tolerances`` (its file's ``[tolerance]`` table): each free parameter with one gets the
-        equation ``(p - start) / tolerance`` (:mod:`hexcal.calibration.priors`; ``ml`` only: the
-        paper method refuses ``prior`` and ignores the file's table with a warning).
-        ``result.priors`` says, per parameter, how much the prior rather than the data decided it.
+        Groups that get one value per session (data set), each also free: ``("tracker-frames",)``
+        when an instrument was set up again, ``("base",)`` (and ``"targets"``) for the layouts of a
+        reconfigurable hexapod, any group that changed. The result is then a
+        :class:`~hexcal.calibration.sessions.SessionCalibrationResult`: ``geometry`` is the first
+        session's, ``session_geometries`` every session's; a per-session parameter of a later session
+        is named with its session (``limb1.base.x~2``, ``mocap.frame.gamma~2``) in
+        ``parameter_names`` and ``std``; the summary's ``layouts`` lists each session's residuals and
+        parameters (and ``session_frames`` the tracker frames). A side (base or platform) whose free
+        quantities are all per session has one invisible frame per session, each fixed by its own
+        joints (see :mod:`~hexcal.calibration.sessions`). Default: every group shared.
 
     Returns
     -------
@@ -177,23 +178,30 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
     sessions = [data] if isinstance(data, Measurements) else list(data)
     if not sessions:
         raise DataError("no measurements given")
-    for session_data in sessions:
-        session_data.check_matches(geometry)
+    starts = [geometry] if isinstance(geometry, Geometry) else list(geometry)
+    check_start_count(starts, len(sessions))
+    geometry = starts[0]
+    session_starts = starts if len(starts) == len(sessions) else starts * len(sessions)
     items, fixed, original_indices = check_free(geometry, free, fix)
     # the frame conventions, the mirror image and the per-session copies concern whole groups
     groups = geometry.layout.complete_groups(original_indices)
+    per = check_per_session(per_session, geometry, groups)
+    per = per if len(sessions) > 1 else ()  # one session: nothing differs
+    if method == "paper" and set(per) & set(LIMB_GROUPS):
+        raise UsageError(f"per-session {', '.join(sorted(set(per) & set(LIMB_GROUPS)))}: the paper method's forward "
+                         "kinematics takes one geometry; use --method ml for several layouts")
+    work = layout_geometry(starts, len(sessions), per)
+    for session_data, session_start in zip(sessions, session_starts, strict=True):
+        session_data.check_matches(session_start)
     stacked, session = stack_sessions(sessions)
-    expanded = None
-    if check_per_session(per_session, geometry, groups) and len(sessions) > 1:
-        expanded = split_tracker_frames(geometry, stacked, session, len(sessions))
-    work, work_data = (geometry, stacked) if expanded is None else (expanded.geometry, expanded.data)
-    noise = noise_model(work, work_data, sigma_encoder, sigma_sensor, sigma_tracker)
+    several_layouts = isinstance(work, SessionGeometry)
+    noise = noise_model(work, stacked, sigma_encoder, sigma_sensor, sigma_tracker)
     sigmas = noise.sigmas
-    free_indices = original_indices if expanded is None else expanded.free_indices(original_indices)
+    free_indices = work.expanded_indices(original_indices) if several_layouts else original_indices
     equations = _prior_equations(geometry, work, free_indices, prior, method)
-    _check_counts(work_data, free_indices.size, method)
-    for session_data in sessions:
-        findings = diagnose(geometry, session_data)
+    _check_counts(stacked, free_indices.size, method)
+    for session_data, session_start in zip(sessions, session_starts, strict=True):
+        findings = diagnose(session_start, session_data)
         errors = [f.message for f in findings if f.level == "error"]
         if errors:
             raise DataError("; ".join(errors))
@@ -203,27 +211,29 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
     # BLAS gains little on them and loses badly when the cores are busy (measured 25x slower for
     # J^T J at 24,100 poses with the other core loaded), e.g. when studies run calibrations in parallel.
     with _threadpools().limit(limits=1, user_api="blas"):
-        poses, fk = initial_poses(geometry, stacked)
+        poses, fk = session_initial_poses(work, stacked, session) if several_layouts else initial_poses(work, stacked)
         if not fk.all_converged:
             failed = np.flatnonzero(~fk.converged)
             logger.warning("forward kinematics with the start geometry: %s (%s); the %s method starts them at %s",
                            fk.describe(), where(stacked, failed), method,
                            "their least-squares pose" if method == "ml" else "the nearest solved pose")
-        fix = FrameFix(*free_frames(geometry, groups), convention=frame, joints=joints)
+        base_own, platform_own = frames_per_session(geometry, groups, per)
+        fix = FrameFix(*free_frames(geometry, groups), convention=frame, joints=joints, sessions=len(sessions),
+                       base_per_session=base_own, platform_per_session=platform_own)
         columns = column_map(work, free_indices)
 
         def evaluated(parameters, fitted_poses):
-            return evaluate(unpack(work, parameters, checked=False), fitted_poses, work_data, columns, session=session)
+            return evaluate(unpack(work, parameters, checked=False), fitted_poses, stacked, columns, session=session)
 
         if method == "ml":
             budget = max_iterations or 200
-            state, weights = solve_ml(work, work_data, free_indices, sigmas, poses, loss=loss, f_scale=f_scale,
+            state, weights = solve_ml(work, stacked, free_indices, sigmas, poses, loss=loss, f_scale=f_scale,
                                       tolerance=tolerance, max_iterations=budget, session=session,
                                       start_fk=fk, progress=progress, prior=equations)
             extra = {"minimum_confirmed": state.confirmed}
 
             def refit(new_sigmas, fitted):
-                return resume_ml(work, work_data, free_indices, new_sigmas, fitted, loss=loss, f_scale=f_scale,
+                return resume_ml(work, stacked, free_indices, new_sigmas, fitted, loss=loss, f_scale=f_scale,
                                  tolerance=tolerance, max_iterations=budget, session=session, progress=progress,
                                  prior=equations)
 
@@ -233,12 +243,12 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
             from .paper import solve_paper
 
             budget = max_iterations or 500
-            state, weights, extra = solve_paper(work, work_data, free_indices, sigmas, poses, tolerance=tolerance,
+            state, weights, extra = solve_paper(work, stacked, free_indices, sigmas, poses, tolerance=tolerance,
                                                 max_iterations=budget, session=session, progress=progress)
 
             def refit(new_sigmas, fitted):
                 refitted, refitted_weights, refitted_extra = solve_paper(
-                    unpack(work, fitted.parameters), work_data, free_indices, new_sigmas, fitted.poses,
+                    unpack(work, fitted.parameters), stacked, free_indices, new_sigmas, fitted.poses,
                     tolerance=tolerance, max_iterations=budget, session=session, progress=progress)
                 refitted.iterations += fitted.iterations
                 refitted.history = fitted.history + refitted.history[1:]
@@ -249,7 +259,7 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
                 # the paper's fit leaves the encoders exact; the noise is judged in the errors-in-variables
                 # model at its geometry, every pose moved to its best for the current sigmas
                 geometry_now = unpack(work, fitted.parameters, checked=False)
-                refined = refine_poses(geometry_now, fitted.poses, work_data, fitted_weights, session=session)
+                refined = refine_poses(geometry_now, fitted.poses, stacked, fitted_weights, session=session)
                 return evaluated(fitted.parameters, refined), fitted_weights
 
         # a prior's equations do not scale with the sigmas: then a common factor moves the solution too
@@ -274,14 +284,13 @@ def calibrate(geometry: Geometry, data: Measurements | Sequence[Measurements],
         if flipped:
             extra["mirror"] = ("the solver ended at the mirror image of this geometry, which explains the "
                                "readings equally well; the image nearer the start estimate is reported")
-        result = finish(start=work, geometry=solved if expanded is None else expanded.synchronized(solved),
-                        poses=solved_poses, data=work_data, free=items, fixed=fixed, free_indices=free_indices,
-                        sigmas=sigmas, weights=weights, fix=fix, method=method, status=state.status,
-                        message=state.message, iterations=state.iterations, history=state.history,
-                        seconds=time.perf_counter() - began, session=session, extra=extra, prior=equations,
-                        analysis=state.analysis if expanded is None and not flipped and equations is None else None)
+        result = finish(start=work, geometry=solved, poses=solved_poses, data=stacked, free=items, fixed=fixed,
+                        free_indices=free_indices, sigmas=sigmas, weights=weights, fix=fix, method=method,
+                        status=state.status, message=state.message, iterations=state.iterations,
+                        history=state.history, seconds=time.perf_counter() - began, session=session, extra=extra,
+                        prior=equations, analysis=state.analysis if not flipped and equations is None else None)
     result = _note_outliers(result, loss)
-    return result if expanded is None else expanded.merge(result)
+    return merge(result, work, session, [s.source or None for s in sessions]) if several_layouts else result
 
 
 def _prior_equations(geometry: Geometry, work: Geometry, free_indices: np.ndarray, prior, method: str):
@@ -297,7 +306,9 @@ def _prior_equations(geometry: Geometry, work: Geometry, free_indices: np.ndarra
         if prior_for(geometry, free_indices, names=names) is not None:
             logger.warning("the paper method ignores the geometry's [tolerance] table (use --method ml)")
         return None
-    return prior_for(geometry, free_indices, prior, names=names)
+    equations = prior_for(geometry, free_indices, prior, names=names)
+    # a later session's copy takes its original's tolerance, about that session's own start value
+    return None if equations is None else dataclasses.replace(equations, center=pack(work)[free_indices])
 
 
 def _noise_summary(noise, settled) -> dict:

@@ -188,7 +188,8 @@ def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndar
     -------
     Geometry or None
         None when the first-order equations do not apply: no distance sensors, trackers (their
-        readings are not distances), or too few complete rows for the influence fit.
+        readings are not distances), too few complete rows for the influence fit, or several layouts
+        (:mod:`~hexcal.calibration.sessions`: the influence is one layout's, at one reference pose).
 
     Examples
     --------
@@ -203,7 +204,9 @@ def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndar
     >>> bool(rms(moved) < rms(start))
     True
     """
-    if not start.sensor_count or start.trackers:
+    from .sessions import SessionGeometry
+
+    if not start.sensor_count or start.trackers or isinstance(start, SessionGeometry):
         return None
     reference = _reference_row(data)
     if reference is None:

@@ -32,7 +32,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..errors import UsageError
-from ..geometry import Geometry, pack, parse_groups, unpack
+from ..geometry import SESSION_SEPARATOR, Geometry, pack, parse_groups, unpack
 from ..rotation import angles_from_matrix, compose_poses, invert_poses, split_pose
 
 __all__ = [
@@ -63,14 +63,24 @@ class FrameFix:
         ``"paper"`` or ``"start"``.
     joints : tuple of int
         The 1-based joints ``(a, b, c)`` of the paper convention.
+    sessions : int
+        Number of sessions (layouts) of the calibration.
+    base_per_session, platform_per_session : bool
+        Whether each session has that frame on its own (every free quantity of that side is per
+        session, :mod:`hexcal.calibration.sessions`): then each session's frame is fixed by its own
+        joints, else the first session's fix all.
     held : tuple of str
-        Parameter names held at zero by the paper convention.
+        Parameter names held at zero by the paper convention (``limb1.base.x~2`` for a later
+        session's own frame).
     """
 
     base_free: bool
     platform_free: bool
     convention: str
     joints: tuple[int, int, int]
+    sessions: int = 1
+    base_per_session: bool = False
+    platform_per_session: bool = False
 
     @property
     def held(self) -> tuple[str, ...]:
@@ -78,10 +88,14 @@ class FrameFix:
             return ()
         a, b, c = self.joints
         names = []
-        for side, free in (("base", self.base_free), ("platform", self.platform_free)):
+        for side, free, own in (("base", self.base_free, self.base_per_session),
+                                ("platform", self.platform_free, self.platform_per_session)):
             if free:
-                names += [f"limb{a}.{side}.x", f"limb{a}.{side}.y", f"limb{a}.{side}.z",
-                          f"limb{b}.{side}.y", f"limb{b}.{side}.z", f"limb{c}.{side}.z"]
+                side_names = [f"limb{a}.{side}.x", f"limb{a}.{side}.y", f"limb{a}.{side}.z",
+                              f"limb{b}.{side}.y", f"limb{b}.{side}.z", f"limb{c}.{side}.z"]
+                names += side_names
+                if own:
+                    names += [f"{n}{SESSION_SEPARATOR}{k}" for k in range(2, self.sessions + 1) for n in side_names]
         return tuple(names)
 
     def describe(self) -> str:
@@ -90,14 +104,17 @@ class FrameFix:
             return "defined by the fixed parameters (no frame convention needed)"
         a, b, c = self.joints
         parts = []
-        for side, letter, free in (("base", "F", self.base_free), ("platform", "M", self.platform_free)):
+        for side, letter, free, own in (("base", "F", self.base_free, self.base_per_session),
+                                        ("platform", "M", self.platform_free, self.platform_per_session)):
             if not free:
                 continue
+            whose = f"each layout's {side} frame" if own and self.sessions > 1 else f"{side} frame"
             if self.convention == "paper":
-                parts.append(f"{side} frame by the paper's Section 4 convention: origin at {letter}{a}, "
-                             f"X axis through {letter}{b}, {letter}{c} in the XY plane")
+                parts.append(f"{whose} by the paper's Section 4 convention: origin at {letter}{a}, "
+                             f"X axis through {letter}{b}, {letter}{c} in the XY plane"
+                             + ("" if own or self.sessions == 1 else " (of the first layout)"))
             else:
-                parts.append(f"{side} frame placed at the least-squares fit to the start estimate")
+                parts.append(f"{whose} placed at the least-squares fit to the start estimate")
         return "; ".join(parts)
 
 
@@ -274,6 +291,10 @@ def fit_conditions(geometry: Geometry, fix: FrameFix, names) -> np.ndarray:
     >>> fit_conditions(g, fix, g.layout.names).shape == (len(g.layout), 6)
     True
     """
+    from .sessions import SessionGeometry
+
+    if isinstance(geometry, SessionGeometry):
+        return _session_fit_conditions(geometry, fix, names)
     names = list(names)
     columns = []
     for side, free, points in (("base", fix.base_free, _base_points), ("platform", fix.platform_free,
@@ -289,6 +310,24 @@ def fit_conditions(geometry: Geometry, fix: FrameFix, names) -> np.ndarray:
                                          [-point[1], point[0], 0.0]])
         columns.append(block)
     return np.concatenate(columns, axis=1) if columns else np.zeros((len(names), 0))
+
+
+def _session_fit_conditions(geometry, fix: FrameFix, names) -> np.ndarray:
+    """:func:`fit_conditions` of several sessions: the first session's, then each later session's own frames.
+
+    A frame shared by the sessions is fitted by the first session's points (as one session); a frame
+    each session has on its own (``fix.base_per_session``...) by each session's own points, named
+    ``limb1.base.x~2`` for the second.
+    """
+    blocks = []
+    for k, part in enumerate(geometry.split()):
+        suffix = f"{SESSION_SEPARATOR}{k + 1}"
+        own = replace(fix, base_free=fix.base_free and (k == 0 or fix.base_per_session),
+                      platform_free=fix.platform_free and (k == 0 or fix.platform_per_session))
+        if own.base_free or own.platform_free:
+            local = names if k == 0 else [n.removesuffix(suffix) if n.endswith(suffix) else "" for n in names]
+            blocks.append(fit_conditions(part, own, local))
+    return np.concatenate(blocks, axis=1) if blocks else np.zeros((len(names), 0))
 
 
 def convention_transform(geometry: Geometry, fix: FrameFix, start: Geometry | None = None):
@@ -319,13 +358,22 @@ def convention_transform(geometry: Geometry, fix: FrameFix, start: Geometry | No
     return transforms[0], transforms[1]
 
 
-def apply_convention(geometry: Geometry, poses, fix: FrameFix, start: Geometry | None = None):
-    """``geometry`` and ``poses`` moved into the frames of the convention (unchanged if none is free)."""
-    base, platform = convention_transform(geometry, fix, start)
-    if base is not None:
-        geometry, poses = apply_base_transform(geometry, poses, base)
-    if platform is not None:
-        geometry, poses = apply_platform_transform(geometry, poses, platform)
+def apply_convention(geometry: Geometry, poses, fix: FrameFix, start: Geometry | None = None,
+                     session: np.ndarray | None = None):
+    """``geometry`` and ``poses`` moved into the frames of the convention (unchanged if none is free).
+
+    ``session``: the 0-based session of each pose, for a geometry of several sessions.
+    """
+    from .sessions import SessionGeometry, move_sessions
+
+    if isinstance(geometry, SessionGeometry):
+        geometry, poses = move_sessions(geometry, poses, fix, start, session)
+    else:
+        base, platform = convention_transform(geometry, fix, start)
+        if base is not None:
+            geometry, poses = apply_base_transform(geometry, poses, base)
+        if platform is not None:
+            geometry, poses = apply_platform_transform(geometry, poses, platform)
     if fix.held:
         # the transforms leave rounding errors (~1e-13) in the held coordinates; they are zero by definition
         values = pack(geometry)

@@ -78,9 +78,13 @@ def mirror_twin(geometry: Geometry, poses: np.ndarray, free) -> tuple[Geometry, 
 def _reflected(geometry: Geometry, free):
     """``(twin geometry, base reflection, platform reflection)`` or None; see :func:`mirror_twin`.
 
-    Each reflection is ``(matrix, shift)``: ``x -> matrix x + shift`` in its own frame.
+    Each reflection is ``(matrix, shift)``: ``x -> matrix x + shift`` in its own frame. None too for a
+    geometry of several layouts (:mod:`~hexcal.calibration.sessions`): the start tells the twins apart
+    there only layout by layout, which is not done.
     """
-    if geometry.trackers:
+    from .sessions import SessionGeometry
+
+    if geometry.trackers or isinstance(geometry, SessionGeometry):
         return None
     groups = set(parse_groups(free, allow_empty=True))
     scale = geometry.size

@@ -28,7 +28,7 @@ from functools import cached_property, lru_cache
 import numpy as np
 
 from ..errors import DataError, UsageError
-from ..geometry import LIMBS, Geometry, ParameterLayout
+from ..geometry import LIMBS, Geometry, ParameterLayout, is_angular
 from ..kinematics import point_distances
 from ..measurements import Measurements
 
@@ -148,12 +148,19 @@ class ParameterJacobian:
         Parameter column of each entry.
     shape : tuple of int
         ``(n, m, c)``: poses, rows per pose block, parameter columns.
+    groups : tuple of (numpy.ndarray, numpy.ndarray), optional
+        ``(poses, entries)`` index arrays: groups of poses (together every pose once) outside of whose
+        ``entries`` the values are zero, e.g. the sessions of several layouts, each with its own copy of
+        the per-session parameters (:mod:`hexcal.calibration.sessions`). The products are formed group
+        by group over its own entries only, so a pose costs what it costs in a single session. None:
+        one group of every pose and entry.
     """
 
     values: np.ndarray
     rows: np.ndarray
     columns: np.ndarray
     shape: tuple[int, int, int]
+    groups: tuple[tuple[np.ndarray, np.ndarray], ...] | None = None
 
     @classmethod
     def from_dense(cls, dense: np.ndarray) -> ParameterJacobian:
@@ -185,8 +192,14 @@ class ParameterJacobian:
 
     def scaled(self, weights: np.ndarray) -> ParameterJacobian:
         """Every row multiplied by its weight, ``weights`` (n, m)."""
-        return ParameterJacobian(values=self.values * weights[:, self.rows], rows=self.rows,
-                                 columns=self.columns, shape=self.shape)
+        return replace(self, values=self.values * weights[:, self.rows])
+
+    def _group_parts(self):
+        """``(poses, part)`` per pose group: the group's poses and its own entries (see ``groups``)."""
+        for poses, entries in self.groups:
+            yield poses, ParameterJacobian(values=self.values[np.ix_(poses, entries)], rows=self.rows[entries],
+                                           columns=self.columns[entries],
+                                           shape=(len(poses), self.shape[1], self.shape[2]))
 
     def apply(self, step: np.ndarray) -> np.ndarray:
         """``P_k dp`` for every pose, shape (n, m), from a parameter step (c,)."""
@@ -199,6 +212,8 @@ class ParameterJacobian:
         once would take tens of megabytes at 24,100 poses, memory the allocator maps and unmaps anew
         at every call (measured 30% slower than the blocks).
         """
+        if self.groups is not None:
+            return sum(part.left_gram(matrices[poses]) for poses, part in self._group_parts())
         count = len(matrices)
         gram = np.zeros((len(self.rows), len(self.rows)))
         for first in range(0, count, POSE_BLOCK):
@@ -214,6 +229,8 @@ class ParameterJacobian:
 
         Entries ``e`` and ``f`` meet in ``P_k^T P_k`` only when they lie in the same row.
         """
+        if self.groups is not None:
+            return sum(part.normal() for _, part in self._group_parts())
         products = self.values.T @ self.values
         products *= self.rows[:, None] == self.rows[None, :]
         return self._to_columns(products)
@@ -360,12 +377,17 @@ def evaluate(geometry: Geometry, poses: np.ndarray, data: Measurements, columns:
     jacobians : bool
         Compute the pose Jacobian (and the parameter Jacobian when ``columns`` is given).
     session : numpy.ndarray of int, shape (n,), optional
-        Session index per row (for per-session tracker frames).
+        0-based session of each row; needed when ``geometry`` is a
+        :class:`~hexcal.calibration.sessions.SessionGeometry` (each session evaluated with its own).
 
     Returns
     -------
     Evaluation
     """
+    from .sessions import SessionGeometry, evaluate_sessions
+
+    if isinstance(geometry, SessionGeometry):
+        return evaluate_sessions(geometry, poses, data, columns, jacobians, session)
     poses = np.asarray(poses, dtype=float)
     count = len(poses)
     layout = RowLayout.of(geometry)
@@ -411,7 +433,7 @@ def evaluate(geometry: Geometry, poses: np.ndarray, data: Measurements, columns:
 
         tracker_entries = []
         tracker_rows(geometry, poses, data, layout, want_parameters, jacobians, residuals, valid, pose_jacobian,
-                     tracker_entries, session)
+                     tracker_entries)
         entries.extend(_requested(*block, columns) for block in tracker_entries)
     parameters = None
     if want_parameters:
@@ -447,6 +469,6 @@ def length_equivalents(geometry: Geometry, free_indices: np.ndarray, data: Measu
     names = np.array(geometry.layout.names)[free_indices]
     factors = np.ones(len(free_indices))
     factors[groups == "scale"] = max(float(np.max(np.abs(data.encoders))), 1.0)
-    angular = np.array([n.rsplit(".", 1)[-1] in ("alpha", "beta", "gamma") for n in names], dtype=bool)
+    angular = np.array([is_angular(n) for n in names], dtype=bool)
     factors[angular] = geometry.size
     return factors

@@ -409,7 +409,7 @@ def solve_paper(start: Geometry, data: Measurements, free_indices: np.ndarray, s
     extra["fk_failures"].append(current.failures)
     if not current.solved.any():
         state.status, state.message = "fk-failed", _fk_failure_message(current, start, 1)
-        return _finish(state, current, data, sigmas, extra, start, free_indices)
+        return _finish(state, current, data, sigmas, extra, start, free_indices, session)
     state.poses = current.poses
     state.history.append(current.cost)
     while state.iterations < max_iterations:
@@ -447,12 +447,12 @@ def solve_paper(start: Geometry, data: Measurements, free_indices: np.ndarray, s
         state.message = (f"iteration limit {max_iterations} reached before convergence "
                          f"(cost {current.cost:.6g})")
     logger.debug(state.message)
-    return _finish(state, current, data, sigmas, extra, start, free_indices)
+    return _finish(state, current, data, sigmas, extra, start, free_indices, session)
 
 
-def _finish(state, current, data, sigmas, extra, start, free_indices):
+def _finish(state, current, data, sigmas, extra, start, free_indices, session):
     """The result weights (``1 / sigma`` on every existing reading) and the estimator's own std."""
-    valid = evaluate(unpack(start, state.parameters), state.poses, data, jacobians=False).valid
+    valid = evaluate(unpack(start, state.parameters), state.poses, data, jacobians=False, session=session).valid
     if current.solved.any():
         _, eigen = current.step()
         extra["paper_rank"] = eigen.rank

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..geometry import Geometry, pack
+from ..geometry import Geometry, is_angular, pack
 from ..measurements import Measurements
 from .frames import FrameFix, apply_convention, fit_conditions
 from .model import Evaluation, RowLayout, chi2_per_dof, column_map, evaluate
@@ -26,6 +26,7 @@ __all__ = [
     "convention_information",
     "finish",
     "information_spectrum",
+    "residual_statistics",
     "std_by_name",
 ]
 
@@ -165,20 +166,11 @@ class CalibrationResult:
 
     def residual_statistics(self) -> dict[str, dict[str, float]]:
         """Per equation (``l1``, ``bb1``, ...): rms and largest absolute residual, and count."""
-        stats = {}
-        for k, name in enumerate(self.row_names):
-            column = self.residuals[:, k]
-            column = column[~np.isnan(column)]
-            if column.size:
-                stats[name] = {"rms": float(np.sqrt(np.mean(column**2))),
-                               "max": float(np.max(np.abs(column))), "count": int(column.size)}
-        return stats
+        return residual_statistics(self.residuals, self.row_names, self.row_kinds)["residuals"]
 
     def summary(self) -> dict:
         """The summary JSON object (SPEC "Summary JSON", extended)."""
-        lengths = [k for k, kind in enumerate(self.row_kinds) if kind != "tracker-orientation"]
-        values = self.residuals[:, lengths]
-        values = values[~np.isnan(values)]
+        statistics = residual_statistics(self.residuals, self.row_names, self.row_kinds)
         return {
             "converged": self.converged,
             "status": self.status,
@@ -192,8 +184,8 @@ class CalibrationResult:
             "identifiable": self.rank,
             "unidentifiable": self.unidentifiable,
             "undetermined": self.undetermined,
-            "rms_residual": float(np.sqrt(np.mean(values**2))) if values.size else 0.0,
-            "max_residual": float(np.max(np.abs(values))) if values.size else 0.0,
+            "rms_residual": statistics["rms_residual"],
+            "max_residual": statistics["max_residual"],
             "seconds": self.seconds,
             "chi2_per_dof": self.chi2_per_dof,
             "frame": self.frame,
@@ -202,11 +194,31 @@ class CalibrationResult:
             "poses": len(self.poses),
             "std": self.std_by_name(),
             "outliers": self.outliers,
-            "residuals": self.residual_statistics(),
+            "residuals": statistics["residuals"],
             "cost_history": [float(c) for c in self.history],
             "sigmas": {n: float(s) for n, s in zip(self.row_names, self.sigmas, strict=True)},
             **self.extra,
         }
+
+
+def residual_statistics(residuals: np.ndarray, row_names, row_kinds) -> dict:
+    """``rms_residual``, ``max_residual`` (length rows) and per equation ``residuals`` (rms, max, count).
+
+    ``residuals`` (n, m), NaN where a reading is missing; length units (radians for orientations).
+    """
+    lengths = [k for k, kind in enumerate(row_kinds) if kind != "tracker-orientation"]
+    values = residuals[:, lengths]
+    values = values[~np.isnan(values)]
+    per_row = {}
+    for k, name in enumerate(row_names):
+        column = residuals[:, k]
+        column = column[~np.isnan(column)]
+        if column.size:
+            per_row[name] = {"rms": float(np.sqrt(np.mean(column**2))),
+                             "max": float(np.max(np.abs(column))), "count": int(column.size)}
+    return {"rms_residual": float(np.sqrt(np.mean(values**2))) if values.size else 0.0,
+            "max_residual": float(np.max(np.abs(values))) if values.size else 0.0,
+            "residuals": per_row}
 
 
 def _flag_outliers(residuals: np.ndarray, sigmas: np.ndarray, names, labels, kinds) -> list[dict]:
@@ -368,7 +380,7 @@ def convention_information(start: Geometry, geometry: Geometry, poses: np.ndarra
     names = [layout.names[k] for k in free_indices]
     fitted = fix.convention == "start" and (fix.base_free or fix.platform_free)
     try:
-        final, final_poses = apply_convention(geometry, poses, fix, start)
+        final, final_poses = apply_convention(geometry, poses, fix, start, session)
         held = fix.held
         frame = fix.describe()
     except ValueError as error:  # the convention's joints are degenerate in the result
@@ -401,6 +413,5 @@ def std_by_name(names, std: np.ndarray) -> dict[str, float]:
     """``{name: sigma}`` in file units: length units as given, angles (radians) in degrees."""
     values = {}
     for name, sigma in zip(names, std, strict=True):
-        angular = name.rsplit(".", 1)[-1] in ("alpha", "beta", "gamma")
-        values[name] = float(np.degrees(sigma) if angular else sigma)
+        values[name] = float(np.degrees(sigma) if is_angular(name) else sigma)
     return values

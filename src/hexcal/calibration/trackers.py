@@ -30,16 +30,9 @@ Let ``v = h + R u - p_F``. Then
   the other way) and ``d theta = R_T^T E_T d(tool angles)``. Positions do not move the orientation.
 
 A missing reading (NaN) gives zero rows and ``valid`` False.
-
-Per-session frames: a tracker named ``<name>~<k>`` (:data:`SESSION_SEPARATOR`) is the copy of tracker
-``<name>`` for session ``k`` (see :mod:`hexcal.calibration.sessions`): it has its own frame but uses,
-and is differentiated with respect to, the tool (or point) of ``<name>``: the instrument was set up
-again, the body on the platform did not move.
 """
 
 from __future__ import annotations
-
-from dataclasses import replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -50,11 +43,7 @@ from ..rotation import (angles_from_matrix, angular_velocity_matrix, inverse_rig
                         split_pose)
 from .model import RowLayout
 
-__all__ = ["SESSION_SEPARATOR", "predict_tracker", "tracked_poses", "tracker_readings", "tracker_rows"]
-
-
-#: Joins a tracker's name and a session number in the name of its per-session copy (``mocap~2``).
-SESSION_SEPARATOR = "~"
+__all__ = ["predict_tracker", "tracked_poses", "tracker_readings", "tracker_rows"]
 
 
 def predict_tracker(tracker: Tracker, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
@@ -155,8 +144,7 @@ def _orientation_error(predicted: np.ndarray, measured: np.ndarray, present: np.
 
 def tracker_rows(geometry: Geometry, poses: np.ndarray, data: Measurements, layout: RowLayout,
                  want_parameters: bool, jacobians: bool, residuals: np.ndarray, valid: np.ndarray,
-                 pose_jacobian: np.ndarray | None, parameter_entries: list,
-                 session: np.ndarray | None = None) -> None:
+                 pose_jacobian: np.ndarray | None, parameter_entries: list) -> None:
     """Fill the tracker rows of :func:`hexcal.calibration.model.evaluate`'s arrays, in place.
 
     Parameters
@@ -175,20 +163,13 @@ def tracker_rows(geometry: Geometry, poses: np.ndarray, data: Measurements, layo
     pose_jacobian : numpy.ndarray, shape (n, m, 6), or None
     parameter_entries : list
         Receives ``(rows (k,), full-layout indices (k,), values (n, k))`` per tracker block.
-    session : numpy.ndarray of int, shape (n,), optional
-        Not needed here: per-session tracker frames are separate trackers of an expanded geometry
-        (see :mod:`hexcal.calibration.sessions`), each with readings only in its own session's rows.
     """
     poses = np.asarray(poses, dtype=float)
     count = len(poses)
     full = geometry.layout
     rotation = rotation_matrix(poses[:, 3:])
     rates = angular_velocity_matrix(poses[:, 3:])
-    by_name = {t.name: t for t in geometry.trackers}
     for tracker in geometry.trackers:
-        owner = by_name.get(tracker.name.split(SESSION_SEPARATOR)[0], tracker)
-        if owner is not tracker:
-            tracker = replace(tracker, tool=owner.tool)
         width = 7 if tracker.kind == "pose" else 3
         measured = data.trackers.get(tracker.name, np.full((count, width), np.nan))
         present = ~np.isnan(measured).any(axis=1)
@@ -212,7 +193,7 @@ def tracker_rows(geometry: Geometry, poses: np.ndarray, data: Measurements, layo
         if not want_parameters:
             continue
         frame_start = full.index(f"{tracker.name}.frame.x")
-        tool_start = full.index(f"{owner.name}.{'tool' if tracker.kind == 'pose' else 'point'}.x")
+        tool_start = full.index(f"{tracker.name}.{'tool' if tracker.kind == 'pose' else 'point'}.x")
         for first_parameter, block in ((frame_start, frame_block), (tool_start, tool_block)):
             size = block.shape[2]
             parameter_entries.append((np.repeat(rows, size), np.tile(first_parameter + np.arange(size), len(rows)),

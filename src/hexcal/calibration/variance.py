@@ -59,7 +59,6 @@ from ..geometry import LIMBS, Geometry
 from ..measurements import Measurements
 from .model import DEFAULT_SIGMA_MM, Evaluation, RowLayout
 from .schur import reduce_poses
-from .trackers import SESSION_SEPARATOR
 from .uncertainty import covariance, spectrum
 
 __all__ = [
@@ -281,7 +280,7 @@ def noise_model(geometry: Geometry, data: Measurements, sigma_encoder=None, sigm
             add("sensor", "sensor", sensor_rows, None, "estimated")
     instruments = {}
     for tracker in geometry.trackers:
-        instrument = tracker.name.split(SESSION_SEPARATOR)[0]
+        instrument = tracker.name
         rows = [k for k, name in enumerate(layout.names) if name.split(".")[0] == tracker.name]
         instruments.setdefault(instrument, {"tracker": tracker, "position": [], "orientation": []})
         instruments[instrument]["position"] += [k for k in rows if layout.kinds[k] == "tracker-position"]

@@ -16,9 +16,9 @@ import numpy as np
 
 from .. import io
 from ..analysis import Analysis, analyze
-from ..design import CRITERIA, JOINT_ANGLE_MARGIN, MAX_CONDITION, check_poses, design_poses
+from ..design import CRITERIA, JOINT_ANGLE_MARGIN, MAX_CONDITION, check_poses, design_for_target, design_poses
 from ..errors import UsageError
-from ..geometry import Geometry
+from ..geometry import Geometry, is_angular
 from ..measurements import Measurements
 from ..simulation import paper_sequence
 from . import (
@@ -30,6 +30,7 @@ from . import (
     print_priors,
     print_table,
 )
+from .calibrate_command import add_layout_arguments, add_per_session_argument, load_layouts
 from .kinematics_commands import POSE_COLUMNS, _read_table
 
 __all__ = ["register", "run_analyze", "run_design", "run_plan"]
@@ -55,11 +56,11 @@ def _register_analyze(subparsers) -> None:
                     "n_r (n_p - 6) > 36, and the predicted standard deviation of every parameter "
                     "(the errors-in-variables Fisher information, frames fixed by the paper's "
                     "convention as in calibrate). Lengths in the geometry's units, angles in degrees.")
-    parser.add_argument("geometry", metavar="GEOMETRY", help="geometry file (TOML or JSON): nominal or calibrated")
-    parser.add_argument("data", metavar="DATA", help="measurement CSV file whose poses are analysed")
+    add_layout_arguments(parser)
     add_free_argument(parser)
     add_sigma_arguments(parser)
     add_prior_argument(parser)
+    add_per_session_argument(parser)
     parser.add_argument("--json", metavar="OUT.json", help="write the analysis as JSON")
     parser.set_defaults(handler=run_analyze)
 
@@ -87,7 +88,12 @@ def _register_design(subparsers) -> None:
                     "predicted std beside the paper's sequence on the same robot.")
     parser.add_argument("geometry", metavar="GEOMETRY", help="geometry file (TOML or JSON) with strokes")
     parser.add_argument("-o", "--output", required=True, metavar="POSES.csv", help="pose file to write")
-    parser.add_argument("--count", required=True, type=positive_int, metavar="N", help="poses to choose")
+    size = parser.add_mutually_exclusive_group(required=True)
+    size.add_argument("--count", type=positive_int, metavar="N", help="poses to choose")
+    size.add_argument("--target-std", type=positive_float, metavar="LENGTH",
+                      help="instead of --count: the fewest poses whose predicted worst joint std (sqrt of the "
+                           "trace of its position covariance, length units) is at most LENGTH, e.g. the new "
+                           "feet after a move with --free base and the platform known")
     add_free_argument(parser)
     add_sigma_arguments(parser)
     parser.add_argument("--seed", type=int, metavar="N", help="random seed for the candidates")
@@ -128,7 +134,7 @@ def _register_plan(subparsers) -> None:
 
 
 def _degrees_or_length(name: str, units: str) -> str:
-    return "deg" if name.rsplit(".", 1)[-1] in ("alpha", "beta", "gamma") else units
+    return "deg" if is_angular(name) else units
 
 
 def _print_analysis(analysis: Analysis) -> None:
@@ -164,15 +170,16 @@ def _print_analysis(analysis: Analysis) -> None:
 
 
 def run_analyze(args: argparse.Namespace) -> int:
-    """``hexcal analyze``: identifiability and predicted std at the data's poses."""
-    io.check_outputs([args.json], [args.geometry, args.data])
-    geometry = io.load_geometry(args.geometry)
-    data = io.load_measurements(args.data, geometry)
-    prior = io.tolerances_from_file(geometry, args.prior, "--prior") if args.prior else None
-    analysis = analyze(geometry, data, args.free, args.sigma_encoder, args.sigma_sensor, fix=args.fix, prior=prior)
+    """``hexcal analyze``: identifiability and predicted std at the data's poses (of every layout)."""
+    io.check_outputs([args.json], [args.geometry, *args.data])
+    starts, sessions = load_layouts(args)
+    prior = io.tolerances_from_file(starts[0], args.prior, "--prior") if args.prior else None
+    starts = starts if len(starts) == len(sessions) else starts * len(sessions)  # sessions of one geometry
+    analysis = analyze(starts, sessions, args.free, args.sigma_encoder, args.sigma_sensor, fix=args.fix, prior=prior,
+                       per_session=args.per_session)
     if analysis.planned:
-        print(f"{args.data} has no sensor reading at all (a plan, as design and plan write it): predicted as "
-              "if every sensor reading at its poses will be taken")
+        print(f"{', '.join(args.data)} has no sensor reading at all (a plan, as design and plan write it): "
+              "predicted as if every sensor reading at its poses will be taken")
     _print_analysis(analysis)
     if args.json:
         io.write_json(args.json, analysis.to_dict())
@@ -203,15 +210,25 @@ def run_design(args: argparse.Namespace) -> int:
     """``hexcal design``: the poses that minimise the predicted uncertainty."""
     io.check_outputs([args.output], [args.geometry])
     geometry = io.load_geometry(args.geometry)
-    design = design_poses(geometry, args.count, args.free, args.sigma_encoder, args.sigma_sensor,
-                          rng=args.seed, fix=args.fix, criterion=args.criterion, candidates=args.candidates,
-                          max_condition=args.max_condition, max_joint_angle=args.max_joint_angle)
-    _write_program(args.output, geometry, design.readings, design.poses,
-                   [str(k) for k in range(1, args.count + 1)])
+    options = dict(rng=args.seed, fix=args.fix, candidates=args.candidates, max_condition=args.max_condition,
+                   max_joint_angle=args.max_joint_angle)
+    if args.target_std is not None:
+        if args.criterion != "worst-joint":
+            raise UsageError("--target-std designs for the worst joint std: leave out --criterion")
+        design = design_for_target(geometry, args.target_std, args.free, args.sigma_encoder, args.sigma_sensor,
+                                   **options)
+    else:
+        design = design_poses(geometry, args.count, args.free, args.sigma_encoder, args.sigma_sensor,
+                              criterion=args.criterion, **options)
+    count = len(design.poses)
+    _write_program(args.output, geometry, design.readings, design.poses, [str(k) for k in range(1, count + 1)])
     analysis, units = design.analysis, geometry.units
-    print(f"wrote {args.count} poses to {args.output} (chosen from {design.candidates} feasible candidates, "
+    print(f"wrote {count} poses to {args.output} (chosen from {design.candidates} feasible candidates, "
           f"criterion {design.criterion})")
     print(f"limits: {design.limits.describe(units)}")
+    if args.target_std is not None:
+        print(f"the fewest designed poses that reach the target std {args.target_std:g} {units}: {count}, "
+              f"predicted worst joint std {analysis.worst_joint[1]:.3g} {units} ({analysis.worst_joint[0]})")
     print(f"design: {analysis.verdict()}")
     paper = _paper_analysis(geometry, args)
     if isinstance(paper, str):

@@ -12,6 +12,7 @@ from .. import io
 from ..calibration import LOSSES, METHODS, calibrate
 from ..calibration.frames import CONVENTIONS
 from ..errors import UsageError
+from ..geometry import is_angular
 from . import (
     add_free_argument,
     add_prior_argument,
@@ -22,7 +23,8 @@ from . import (
     print_table,
 )
 
-__all__ = ["add_tracker_sigma_argument", "noise_lines", "register", "run_calibrate", "tracker_sigma"]
+__all__ = ["add_layout_arguments", "add_per_session_argument", "add_tracker_sigma_argument", "load_layouts",
+           "noise_lines", "register", "run_calibrate", "split_layouts", "tracker_sigma"]
 
 
 def _joints(text: str) -> tuple[int, int, int]:
@@ -73,11 +75,10 @@ def register(subparsers) -> None:
                     "its values. Lengths are in the geometry's units, angles in degrees. Exit 0 when "
                     "converged, 1 when not (the summary is still written and says why; the calibrated "
                     "geometry is then written only with --write-unconverged), 2 on bad input.")
-    parser.add_argument("geometry", metavar="GEOMETRY", help="start estimate (TOML or JSON geometry file)")
-    parser.add_argument("data", metavar="DATA", nargs="+",
-                        help="measurement CSV file(s); several files are sessions sharing the geometry")
-    parser.add_argument("-o", "--output", metavar="CALIBRATED", required=True,
-                        help="calibrated geometry file to write (.toml or .json), same format as GEOMETRY")
+    add_layout_arguments(parser)
+    parser.add_argument("-o", "--output", metavar="CALIBRATED", required=True, action="append",
+                        help="calibrated geometry file to write (.toml or .json), same format as GEOMETRY; "
+                             "once per GEOMETRY file, in the same order (several layouts)")
     add_free_argument(parser)
     parser.add_argument("--method", choices=METHODS, default="ml",
                         help="ml: maximum likelihood with the poses as unknowns (default); "
@@ -85,10 +86,7 @@ def register(subparsers) -> None:
     add_sigma_arguments(parser, auto=True)
     add_tracker_sigma_argument(parser, auto=True)
     add_prior_argument(parser)
-    parser.add_argument("--per-session", metavar="GROUPS", default="",
-                        help="with several DATA files (sessions): groups that get one value per session; "
-                             "tracker-frames gives each session its own tracker frames (the instrument "
-                             "was set up again); default: all sessions share them")
+    add_per_session_argument(parser)
     parser.add_argument("--loss", choices=LOSSES, default="linear",
                         help="robust loss for the ml method (readings far off are down-weighted); the "
                              "scale is --f-scale times each reading's sigma")
@@ -117,6 +115,71 @@ def register(subparsers) -> None:
     parser.set_defaults(handler=run_calibrate)
 
 
+#: File name endings of geometry files: among the positional files, these start a new layout.
+GEOMETRY_SUFFIXES = (".toml", ".json")
+
+
+def add_layout_arguments(parser: argparse.ArgumentParser) -> None:
+    """The positional ``GEOMETRY DATA... [GEOMETRY DATA...]`` of calibrate and analyze."""
+    parser.add_argument("geometry", metavar="GEOMETRY", help="start estimate (TOML or JSON geometry file)")
+    parser.add_argument("data", metavar="DATA", nargs="+",
+                        help="measurement CSV file(s); several files are sessions sharing the geometry. "
+                             "A further geometry file (.toml, .json) starts another layout: it applies to "
+                             "the data files after it (a reconfigurable hexapod's feet put down elsewhere)")
+
+
+def add_per_session_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--per-session", metavar="GROUPS", default="",
+                        help="with several sessions (DATA files, or layouts: GEOMETRY files): groups that get "
+                             "one value per session, e.g. base (each layout's feet), tracker-frames (the "
+                             "instrument was set up again); they must be free too; default: all shared")
+
+
+def split_layouts(geometry: str, files: list[str]) -> list[tuple[str, list[str]]]:
+    """``[(geometry file, [its data files])]`` from the positional files, in order.
+
+    Examples
+    --------
+    >>> split_layouts("A.toml", ["A.csv", "A2.csv", "B.toml", "B.csv"])
+    [('A.toml', ['A.csv', 'A2.csv']), ('B.toml', ['B.csv'])]
+    """
+    layouts = [(geometry, [])]
+    for path in files:
+        if path.lower().endswith(GEOMETRY_SUFFIXES):
+            layouts.append((path, []))
+        else:
+            layouts[-1][1].append(path)
+    empty = [g for g, data in layouts if not data]
+    if empty:
+        raise UsageError(f"{empty[0]}: a geometry file with no data file after it (each layout's data files "
+                         "follow its geometry file)")
+    return layouts
+
+
+def load_layouts(args: argparse.Namespace):
+    """The start geometries and data sets of the positional files, and what to call each.
+
+    One geometry file: that start and every data file as its own session (as before). Several: one
+    start per geometry file, each with the data files after it stacked into one session (a layout).
+
+    Returns
+    -------
+    starts : list of Geometry
+    data : list of Measurements
+    """
+    from ..calibration.model import stack_sessions
+    from ..calibration.sessions import check_layouts
+
+    layouts = split_layouts(args.geometry, args.data)
+    starts = [io.load_geometry(path) for path, _ in layouts]
+    check_layouts(starts, [path for path, _ in layouts])
+    loaded = [[io.load_measurements(path, start) for path in files]
+              for start, (_, files) in zip(starts, layouts, strict=True)]
+    if len(layouts) == 1:
+        return starts, loaded[0]
+    return starts, [parts[0] if len(parts) == 1 else stack_sessions(parts)[0] for parts in loaded]
+
+
 def _progress_printer(quiet: bool):
     if quiet or not sys.stderr.isatty():
         return None
@@ -140,6 +203,9 @@ def _print_result(result, args) -> None:
     noise = noise_lines(summary, units)
     if noise:
         print("noise: " + "; ".join(noise))
+    for layout in summary.get("layouts", []):
+        print(f"session {layout['session']} ({layout['source'] or 'data'}): {layout['poses']} poses, residuals rms "
+              f"{layout['rms_residual']:.4g} {units}, max {layout['max_residual']:.4g} {units}")
     for name, frames in summary.get("session_frames", {}).items():
         for k, pose in enumerate(frames, start=1):
             print(f"{name} frame in session {k}: " + " ".join(f"{v:.6g}" for v in pose) + " (x y z, degrees)")
@@ -157,7 +223,7 @@ def _print_result(result, args) -> None:
               f"{result.outliers[0]['sensor']}: {result.outliers[0]['residual']:.4g} {units}")
     std = result.std_by_name()
     lengths = {name: value for name, value in std.items()
-               if not name.endswith(".scale") and name.rsplit(".", 1)[-1] not in ("alpha", "beta", "gamma")}
+               if not name.split("~")[0].endswith(".scale") and not is_angular(name)}
     worst = sorted(lengths.items(), key=lambda item: -item[1])[:5]
     if worst:
         print_table([[name, f"{value:.3g}"] for name, value in worst],
@@ -210,15 +276,19 @@ def _check_writable(outputs) -> None:
 
 
 def run_calibrate(args: argparse.Namespace) -> int:
-    outputs = [args.output, args.summary, args.report, args.residuals]
+    geometries = [path for path, _ in split_layouts(args.geometry, args.data)]
+    if len(args.output) != len(geometries):
+        raise UsageError(f"{len(geometries)} geometry file(s) but {len(args.output)} -o output(s): give -o once per "
+                         "geometry file, in the same order")
+    outputs = [*args.output, args.summary, args.report, args.residuals]
     io.check_outputs(outputs, [args.geometry, *args.data])
     _check_writable(outputs)
     named = [o for o in outputs if o]
     if len(set(named)) != len(named):
         raise UsageError("the output files must all be different")
-    start = io.load_geometry(args.geometry)
-    sessions = [io.load_measurements(path, start) for path in args.data]
-    prior = io.tolerances_from_file(start, args.prior, "--prior") if args.prior else None
+    starts, sessions = load_layouts(args)
+    prior = io.tolerances_from_file(starts[0], args.prior, "--prior") if args.prior else None
+    start = starts[0] if len(starts) == 1 else starts
     result = calibrate(start, sessions, free=args.free, fix=args.fix, prior=prior, method=args.method,
                        sigma_encoder=args.sigma_encoder, sigma_sensor=args.sigma_sensor,
                        sigma_tracker=args.sigma_tracker, per_session=args.per_session, loss=args.loss,
@@ -231,7 +301,12 @@ def run_calibrate(args: argparse.Namespace) -> int:
         fixed = f", fixed {','.join(result.fixed)}" if result.fixed else ""
         header = (f"Calibrated by hexcal ({result.method}, free {','.join(result.free)}{fixed}) from {args.geometry} "
                   f"and {', '.join(args.data)}; frame: {result.frame}")
-        io.save_geometry(result.geometry, args.output, header=header)
+        # one geometry per layout; the same for all when nothing is per session
+        calibrated = (getattr(result, "session_geometries", ()) if len(geometries) > 1 else ()) or \
+            [result.geometry] * len(geometries)
+        for k, (output, geometry) in enumerate(zip(args.output, calibrated, strict=True)):
+            layout = f"; layout {k + 1} of {len(geometries)} ({geometries[k]})" if len(geometries) > 1 else ""
+            io.save_geometry(geometry, output, header=header + layout)
     if args.summary:
         io.write_json(args.summary, result.summary())
     if args.residuals:
@@ -243,5 +318,5 @@ def run_calibrate(args: argparse.Namespace) -> int:
     if not args.quiet:
         _print_result(result, args)
         if not result.converged and not args.write_unconverged:
-            print(f"{args.output} not written (use --write-unconverged to write it anyway)")
+            print(f"{', '.join(args.output)} not written (use --write-unconverged to write it anyway)")
     return 0 if result.converged else 1

@@ -16,15 +16,12 @@ import numpy as np
 from .. import __version__, io
 from ..calibration import CalibrationResult
 from ..calibration.frames import align_free_frames, align_rigid
-from ..calibration.trackers import SESSION_SEPARATOR
-from ..geometry import LIMBS, Geometry, pack
+from ..geometry import LIMBS, SESSION_SEPARATOR, Geometry, is_angular, pack
 from . import plots
 from .html import Number, decimals_for, image, page, paragraph, section, table
 
 __all__ = ["calibration_figures", "calibration_header", "calibration_page", "calibration_report", "point_changes",
            "reproduction_figures", "reproduction_page", "reproduction_report", "residual_panels"]
-
-_ANGULAR = ("alpha", "beta", "gamma")
 
 #: How residuals and noise are shown: lengths in µm, tracker orientations (radians inside) in mdeg.
 _LENGTH_UNIT, _ANGLE_UNIT = "µm", "mdeg"
@@ -36,12 +33,12 @@ _ESTIMATE_KEYS = {"estimated_sigmas": "estimated σ", "estimated_sigmas_std": "�
 
 def _file_value(name: str, value: float) -> float:
     """A parameter value in file units: degrees for angles, length units otherwise."""
-    return float(np.degrees(value)) if name.rsplit(".", 1)[-1] in _ANGULAR else float(value)
+    return float(np.degrees(value)) if is_angular(name) else float(value)
 
 
 def _parameter_unit(name: str, units: str) -> str:
-    last = name.rsplit(".", 1)[-1]
-    return "deg" if last in _ANGULAR else "" if last == "scale" else units
+    last = name.split(SESSION_SEPARATOR)[0].rsplit(".", 1)[-1]
+    return "deg" if is_angular(name) else "" if last == "scale" else units
 
 
 def _fixed(value: float, decimals: int | None) -> Number:
@@ -56,39 +53,15 @@ def _fixed(value: float, decimals: int | None) -> Number:
     return Number(text[1:] if text.startswith("-") and not text.strip("-0.") else text)
 
 
-def _session_parameter(name: str) -> tuple[str, int]:
-    """``(name in the geometry's layout, 0-based session)`` of a parameter name.
-
-    A per-session parameter carries its session: ``mocap~2.frame.x`` (a tracker set up again) or
-    ``limb1.base.x~2`` (a layout).
-
-    Examples
-    --------
-    >>> _session_parameter("mocap~2.frame.x"), _session_parameter("limb1.base.x~3"), _session_parameter("lt.point.y")
-    (('mocap.frame.x', 1), ('limb1.base.x', 2), ('lt.point.y', 0))
-    """
-    stem, dot, rest = name.partition(".")
-    if SESSION_SEPARATOR in stem:
-        instrument, session = stem.split(SESSION_SEPARATOR)
-        return f"{instrument}{dot}{rest}", int(session) - 1
-    if SESSION_SEPARATOR in name:
-        parameter, session = name.rsplit(SESSION_SEPARATOR, 1)
-        return parameter, int(session) - 1
-    return name, 0
-
-
 def _parameter_rows(result: CalibrationResult) -> list[list]:
     """One row per free parameter: the calibrated value to its σ's second significant digit."""
     layout = result.start.layout
     start = pack(result.start)
-    calibrated = [pack(g) for g in getattr(result, "session_geometries", None) or (result.geometry,)]
     std = result.std_by_name()
     held = set(result.held)
     rows = []
-    for name in result.parameter_names:
-        parameter, session = _session_parameter(name)
-        k = layout.index(parameter)
-        before, after = _file_value(name, start[k]), _file_value(name, calibrated[session][k])
+    for name, after_value in zip(result.parameter_names, result.parameters, strict=True):
+        before, after = _file_value(name, start[layout.index(name)]), _file_value(name, after_value)
         decimals = None if name in held else decimals_for(std[name])
         sigma = "held by the frame" if name in held else _fixed(std[name], decimals)
         rows.append([name, _parameter_unit(name, result.geometry.units), _fixed(before, None),
@@ -317,11 +290,26 @@ def calibration_page(result: CalibrationResult, inputs: Sequence[str] = (), crea
                 paragraph(f"Still undetermined after the frame convention ({len(result.undetermined)}):"),
                 _directions(result.undetermined)),
     ]
+    if result.extra.get("layouts"):
+        sections.insert(4, _layouts_section(result.extra["layouts"], _display("sensor", result.geometry)[0]))
     if outliers:
         sections.append(section("Outliers", table(["pose", "sensor", f"residual ({_LENGTH_UNIT})", "normalized"],
                                                   outliers)))
     return page(f"hexcal calibration: {result.start.name or 'hexapod'}", sections,
                 subtitle=f"{result.method} method, free {','.join(result.free)}, {len(result.poses)} poses")
+
+
+def _layouts_section(layouts: list[dict], factor: float) -> str:
+    """Each session's (layout's) residuals (length units times ``factor``: µm); its own parameters are the
+    ``~k`` rows of the parameter table."""
+    rows = [[layout["session"], layout["source"] or "", layout["poses"],
+             Number(f"{layout['rms_residual'] * factor:.3g}"), Number(f"{layout['max_residual'] * factor:.3g}"),
+             len(layout["parameters"])] for layout in layouts]
+    return section("Layouts (sessions)",
+                   paragraph("Each session has its own values of the per-session groups (named with the session, "
+                             "limb1.base.x~2 for the second; the first keeps the plain names) and shares the rest."),
+                   table(["session", "data", "poses", f"rms residual ({_LENGTH_UNIT})",
+                          f"max residual ({_LENGTH_UNIT})", "own parameters"], rows))
 
 
 def calibration_report(result: CalibrationResult, path, inputs: Sequence[str] = ()) -> None:
@@ -483,7 +471,22 @@ def reproduction_page(reproduction, figures: dict[str, bytes]) -> str:
                       "Residual against pose, 36 parameters: the paper's sequence moves one motor at a time, so "
                       "a model error would show as a pattern repeating in each motor's sweep")),
     ]
+    if reproduction.layouts:
+        sections.append(_layouts_study_section(reproduction.layouts))
     return page("hexcal: the paper's Section 5 reproduced", sections, subtitle=setup)
+
+
+def _layouts_study_section(rows: list[dict]) -> str:
+    from ..reproduce import LABELS, LAYOUT_COUNT, LAYOUT_HEADERS, LAYOUT_MOVE
+
+    return section("Layouts: a reconfigurable hexapod",
+                   paragraph(f"The Free-Hex in {LAYOUT_COUNT} layouts (Table 1, then its feet put down "
+                             f"{LAYOUT_MOVE:g} mm elsewhere), each calibrated alone (base and platform, 36 "
+                             "parameters) and all together (the platform shared, the feet per layout). Errors "
+                             "are the largest joint distance from the truth; σ the largest predicted joint std "
+                             "(sqrt of the trace of its position covariance)."),
+                   table([LABELS.get(h, h) for h in LAYOUT_HEADERS],
+                         [[row[h] for h in LAYOUT_HEADERS] for row in rows]))
 
 
 def reproduction_report(reproduction, directory) -> dict[str, Path]:
