@@ -360,19 +360,3 @@ def test_calibrate_command_refuses_layouts_with_other_sensors(rng, tmp_path, cap
     assert len(error) == 1 and "b.toml: sensors bb1, bb2, but" in error[0] and "a.toml has bb1, bb2, bb3" in error[0]
     assert not any(o.exists() for o in outputs)
 
-
-def test_an_output_also_named_elsewhere_is_refused(rng, tmp_path, capsys):
-    """``--per-session out.json ... --json out.json`` (a slip): argparse would keep only the last value."""
-    from hexcal.cli import main
-    from hexcal.io import save_geometry, save_measurements
-
-    truth = layouts()[0]
-    geometry, data, output = tmp_path / "g.toml", tmp_path / "d.csv", tmp_path / "out.json"
-    save_geometry(truth, geometry)
-    save_measurements(simulate(truth, random_poses(truth, 20, rng=rng)), truth, data)
-    for given in (output, data):
-        arguments = ["analyze", str(geometry), str(data), "--free", str(given), "--free", "base", "--json", str(given)]
-        before = data.read_bytes()
-        assert main(arguments) == 2
-        assert "named as an output and also elsewhere" in capsys.readouterr().err
-        assert not output.exists() and data.read_bytes() == before

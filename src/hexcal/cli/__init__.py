@@ -30,7 +30,7 @@ import sys
 from collections.abc import Sequence
 
 from .. import __version__
-from ..errors import HexcalError, UsageError
+from ..errors import HexcalError
 from ..geometry import GROUPS
 
 __all__ = [
@@ -238,29 +238,6 @@ class _WarningFormatter(logging.Formatter):
         return f"hexcal: {record.levelname.lower()}: {_one_line(record.getMessage())}"
 
 
-#: The ``argparse`` destinations of the options that name a file (or directory) a command writes.
-OUTPUT_DESTS = ("output", "summary", "report", "residuals", "json")
-
-
-def _refuse_outputs_named_twice(args: argparse.Namespace, argv: list[str]) -> None:
-    """Refuse to write a path that the command line also gives elsewhere: an input, or a value mistyped.
-
-    E.g. ``--free data.csv ... --json data.csv``: argparse keeps the last ``--free`` only, so the
-    handler would never see that ``data.csv`` was also named as something else.
-    """
-    outputs = []
-    for dest in OUTPUT_DESTS:
-        values = getattr(args, dest, None)
-        outputs += [v for v in (values if isinstance(values, list) else [values]) if isinstance(v, str)]
-    for value in outputs:
-        if argv.count(value) > outputs.count(value):  # two outputs of one name: the command says so
-            if os.path.exists(value):
-                raise UsageError(f"refusing to overwrite input file {value}: it is named as an output and also "
-                                 "elsewhere on the command line")
-            raise UsageError(f"{value}: named as an output and also elsewhere on the command line; refusing to "
-                             "write it")
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one ``hexcal`` command; returns the exit status (0 ok, 1 not successful, 2 bad input)."""
     parser = build_parser()
@@ -277,7 +254,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     if package_logger.level == logging.NOTSET:
         package_logger.setLevel(logging.WARNING)
     try:
-        _refuse_outputs_named_twice(args, sys.argv[1:] if argv is None else list(argv))
         return int(args.handler(args) or 0)
     except HexcalError as error:
         print(f"hexcal: error: {_one_line(error)}", file=sys.stderr)
