@@ -148,8 +148,8 @@ class ParameterJacobian:
         Parameter column of each entry.
     shape : tuple of int
         ``(n, m, c)``: poses, rows per pose block, parameter columns.
-    groups : tuple of (numpy.ndarray, numpy.ndarray), optional
-        ``(poses, entries)`` index arrays: groups of poses (together every pose once) outside of whose
+    groups : tuple of (slice or numpy.ndarray, numpy.ndarray), optional
+        ``(poses, entries)``: groups of poses (a slice or an index array) (together every pose once) outside of whose
         ``entries`` the values are zero, e.g. the sessions of several layouts, each with its own copy of
         the per-session parameters (:mod:`hexcal.calibration.sessions`). The products are formed group
         by group over its own entries only, so a pose costs what it costs in a single session. None:
@@ -197,9 +197,9 @@ class ParameterJacobian:
     def _group_parts(self):
         """``(poses, part)`` per pose group: the group's poses and its own entries (see ``groups``)."""
         for poses, entries in self.groups:
-            yield poses, ParameterJacobian(values=self.values[np.ix_(poses, entries)], rows=self.rows[entries],
-                                           columns=self.columns[entries],
-                                           shape=(len(poses), self.shape[1], self.shape[2]))
+            values = self.values[poses][:, entries]
+            yield poses, ParameterJacobian(values=values, rows=self.rows[entries], columns=self.columns[entries],
+                                           shape=(len(values), self.shape[1], self.shape[2]))
 
     def apply(self, step: np.ndarray) -> np.ndarray:
         """``P_k dp`` for every pose, shape (n, m), from a parameter step (c,)."""

@@ -109,10 +109,19 @@ def original_name(name: str) -> str:
     return name.split(SESSION_SEPARATOR)[0]
 
 
-def session_slices(session: np.ndarray, count: int) -> list[np.ndarray]:
-    """The rows (int index arrays) of each of ``count`` sessions, from the 0-based session of each row."""
+def session_slices(session: np.ndarray, count: int) -> list[slice | np.ndarray]:
+    """The rows of each of ``count`` sessions, from the 0-based session of each row.
+
+    A slice where the session's rows are consecutive (as :func:`~hexcal.calibration.model.stack_sessions`
+    stacks them: indexing by a slice is a view, no copy), else an index array.
+    """
     session = np.asarray(session, dtype=int)
-    return [np.flatnonzero(session == k) for k in range(count)]
+    rows = []
+    for k in range(count):
+        mine = np.flatnonzero(session == k)
+        consecutive = mine.size and mine[-1] - mine[0] + 1 == mine.size
+        rows.append(slice(int(mine[0]), int(mine[-1]) + 1) if consecutive else mine)
+    return rows
 
 
 def _plain(geometry: Geometry, checked: bool, kind: type = Geometry, **more):
@@ -219,6 +228,7 @@ class SessionGeometry(Geometry):
     def session_geometry(self, session: int, checked: bool = False) -> Geometry:
         """The plain geometry of 0-based ``session`` (``checked``: validated like a new geometry)."""
         first = _plain(self, checked=checked and session == 0)
+        first.__dict__["layout"] = self.one_session_layout  # the same for every session: worked out once
         if session == 0:
             return first
         return first._with_parameter_vector(self._parameter_vector()[self.session_positions[session]], checked)
@@ -315,7 +325,8 @@ def _rows(data: Measurements, rows: np.ndarray) -> Measurements:
     part = object.__new__(Measurements)
     part.__dict__.update(data.__dict__, encoders=data.encoders[rows], sensors=data.sensors[rows],
                          trackers={k: v[rows] for k, v in data.trackers.items()},
-                         labels=tuple(data.labels[k] for k in rows), true_poses=None, lines=None)
+                         labels=data.labels[rows] if isinstance(rows, slice) else tuple(data.labels[k] for k in rows),
+                         true_poses=None, lines=None)
     return part
 
 
@@ -353,7 +364,7 @@ def evaluate_sessions(geometry: SessionGeometry, poses: np.ndarray, data: Measur
         groups = []
         for r, part, key in zip(rows, parts, keys, strict=True):
             entries = np.searchsorted(union, key)
-            values[np.ix_(r, entries)] = part.parameters.values
+            values[np.ix_(np.arange(count)[r], entries)] = part.parameters.values
             groups.append((r, entries))
         entry_rows, entry_columns = np.divmod(union, width)
         parameters = ParameterJacobian(values=values, rows=entry_rows, columns=entry_columns,
@@ -436,7 +447,7 @@ class SessionCalibrationResult(CalibrationResult):
             layouts.append({
                 "session": k + 1,
                 "source": None if sources is None else sources[k],
-                "poses": len(rows),
+                "poses": len(self.residuals[rows]),
                 **residual_statistics(self.residuals[rows], self.row_names, self.row_kinds),
                 "parameters": std_by_name(own, np.array([values[n] for n in own])),
                 "std": {n: std[n] for n in own},
