@@ -30,8 +30,17 @@ from .ml import LOSSES, initial_poses, refine_poses, resume_ml, solve_ml
 from .model import column_map, evaluate, stack_sessions
 from .priors import prior_for
 from .result import CalibrationResult, finish
-from .sessions import (LIMB_GROUPS, SessionGeometry, check_per_session, check_start_count, frames_per_session,
-                       layout_geometry, merge, original_name, session_initial_poses)
+from .sessions import (
+    LIMB_GROUPS,
+    SessionGeometry,
+    check_per_session,
+    check_start_count,
+    frames_per_session,
+    layout_geometry,
+    merge,
+    original_name,
+    session_initial_poses,
+)
 from .variance import instrument_values, misfit, noise_model, settle, stated_below_replicates
 
 __all__ = ["LOSSES", "METHODS", "CalibrationResult", "calibrate", "check_free", "initial_poses"]
