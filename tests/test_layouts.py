@@ -35,6 +35,14 @@ def starts_for(truths, rng, magnitude=2.0):
     return [perturb(table2.replace(base_joints=t.base_joints), "base", magnitude, rng=rng) for t in truths]
 
 
+def two_sensors(geometry):
+    """``geometry`` without its third ball-bar."""
+    return geometry.replace(sensor_names=geometry.sensor_names[:2],
+                            sensor_platform_points=geometry.sensor_platform_points[:2],
+                            sensor_base_points=geometry.sensor_base_points[:2], sensor_sigmas=None,
+                            sensor_kinds=None, sensor_zeros=None)
+
+
 def paper_data(truths, noise=0.0, rng=None):
     return [simulate(t, paper_sequence(t), noise_encoder=noise, noise_sensor=noise, rng=rng) for t in truths]
 
@@ -205,8 +213,7 @@ def test_bad_layouts(rng, caplog):
         calibrate(starts, data, free="platform", per_session="base")
     with pytest.raises(UsageError, match="3 start geometries for 2 data sets"):
         calibrate(list(truths), data, free="base", per_session="base")
-    fewer = starts[1].replace(sensor_names=("bb1", "bb2"), sensor_platform_points=starts[1].sensor_platform_points[:2],
-                              sensor_base_points=starts[1].sensor_base_points[:2], sensor_sigmas=None)
+    fewer = two_sensors(starts[1])
     with pytest.raises(GeometryError, match="start 2: sensors bb1, bb2, but start 1 has bb1, bb2, bb3"):
         calibrate([starts[0], fewer], data, free="base", per_session="base")
     other_platform = starts[1].replace(platform_joints=starts[1].platform_joints + 0.5)
@@ -346,8 +353,7 @@ def test_calibrate_command_refuses_layouts_with_other_sensors(rng, tmp_path, cap
     from hexcal.io import save_geometry, save_measurements
 
     first, second = layouts()[:2]
-    fewer = second.replace(sensor_names=("bb1", "bb2"), sensor_platform_points=second.sensor_platform_points[:2],
-                           sensor_base_points=second.sensor_base_points[:2], sensor_sigmas=None)
+    fewer = two_sensors(second)
     paths = []
     for name, geometry, truth in (("a", first, first), ("b", fewer, second)):
         save_geometry(geometry, tmp_path / f"{name}.toml")
