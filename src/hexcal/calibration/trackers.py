@@ -39,8 +39,14 @@ from scipy.spatial.transform import Rotation
 
 from ..geometry import Geometry, Tracker
 from ..measurements import Measurements
-from ..rotation import (angles_from_matrix, angular_velocity_matrix, inverse_right_jacobian, rotation_matrix, skew,
-                        split_pose)
+from ..rotation import (
+    angles_from_matrix,
+    angular_velocity_matrix,
+    inverse_right_jacobian,
+    rotation_matrix,
+    skew,
+    split_pose,
+)
 from .model import RowLayout
 
 __all__ = ["predict_tracker", "tracked_poses", "tracker_readings", "tracker_rows"]
