@@ -252,11 +252,12 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
     lengths = length_equivalents(start, free_indices, data)
     costs: list[float] = []  # every start's iterations in the order they ran, after the first start's cost
 
-    def fit(state: SolverState, first_stage: int, limit: int, abandon: bool = True):
+    def fit(state: SolverState, first_stage: int, limit: int, abandon: bool = True, accelerate: bool = True):
         """The loss stages from ``first_stage`` on, up to ``limit`` iterations of ``state``: (weights, stage)."""
         known = len(state.history)
         weights, stage = _fit_stages(start, data, free_indices, columns, base_weights, loss, f_scale, tolerance,
-                                     limit, state, lengths, session, progress, prior, first_stage, abandon)
+                                     limit, state, lengths, session, progress, prior, first_stage, abandon,
+                                     accelerate)
         costs.extend(state.history[known or (1 if costs else 0):])
         return weights, stage
 
@@ -268,7 +269,9 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
             break
         attempts += 1
         state = SolverState(parameters=pack(geometry), poses=poses)
-        weights, stage = fit(state, 0, max(1, int(START_SHARE * (max_iterations - spent))))
+        # a start near the solution converges as fast without the acceleration's extra evaluations
+        weights, stage = fit(state, 0, max(1, int(START_SHARE * (max_iterations - spent))),
+                             accelerate=far or attempts > 1)
         spent += state.iterations
         final = state.analysis[0] if state.analysis is not None else evaluate(
             unpack(start, state.parameters, checked=False), state.poses, data, jacobians=False, session=session)
@@ -297,7 +300,8 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
         state, weights, label, number, stage = unfinished
         logger.info("ml from %s: resumed with the %d iterations left", label, max_iterations - spent)
         before = state.iterations
-        weights, stage = fit(state, stage, before + max_iterations - spent, abandon=False)
+        weights, stage = fit(state, stage, before + max_iterations - spent, abandon=False,
+                             accelerate=far or number > 1)
         spent += state.iterations - before
         if state.history[-1] < best[0].history[-1]:
             best = (state, weights, label, number, stage)
