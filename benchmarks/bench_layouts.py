@@ -7,8 +7,8 @@ second and third (:func:`hexcal.simulation.move_feet`), the paper's 241-pose seq
 noise on encoders and ball-bars (σ stated). Starts: Table 2 with each layout's feet moved by the
 same amounts. Measured:
 
-* the wall time (median of ``--repeats``) of one layout alone and of the three together, for two free
-  sets: base,platform (36 alone; 72 together with the base per layout) and
+* the wall time (median and least of ``--repeats``, interleaved) of one layout alone and of the three
+  together, for two free sets: base,platform (36 alone; 72 together with the base per layout) and
   base,platform,sensors,targets (54 alone; 108 together with base and targets per layout), and the
   ratio together / alone (the three layouts have three times the poses);
 * the shared platform joints' predicted σ, together against alone (ratio per coordinate);
@@ -51,13 +51,16 @@ def noisy(truths, rng):
     return [simulate(t, paper_sequence(t), noise_encoder=SIGMA, noise_sensor=SIGMA, rng=rng) for t in truths]
 
 
-def timed(repeats, function):
-    times, result = [], None
+def timed_pair(repeats, first, second):
+    """Both calls ``repeats`` times, interleaved (a loaded machine slows both alike): the median and the
+    least time of each, and each's result."""
+    times, results = ([], []), [None, None]
     for _ in range(repeats):
-        began = time.perf_counter()
-        result = function()
-        times.append(time.perf_counter() - began)
-    return statistics.median(times), result
+        for k, function in enumerate((first, second)):
+            began = time.perf_counter()
+            results[k] = function()
+            times[k].append(time.perf_counter() - began)
+    return [(statistics.median(t), min(t)) for t in times], results
 
 
 def main() -> None:
@@ -70,14 +73,15 @@ def main() -> None:
     truths, starts = layouts(rng)
     data = noisy(truths, rng)
     for free, per_session in SETS:
-        alone_time, alone = timed(args.repeats, functools.partial(calibrate, starts[0], data[0], free=free, **OPTIONS))
-        together_time, together = timed(args.repeats, functools.partial(calibrate, starts, data, free=free,
-                                                                        per_session=per_session, **OPTIONS))
+        ((alone_time, alone_least), (together_time, together_least)), (alone, together) = timed_pair(
+            args.repeats, functools.partial(calibrate, starts[0], data[0], free=free, **OPTIONS),
+            functools.partial(calibrate, starts, data, free=free, per_session=per_session, **OPTIONS))
         assert alone.converged and together.converged
         print(f"{free}: alone {len(alone.parameter_names)} parameters {1000 * alone_time:.0f} ms "
               f"({alone.iterations} iterations); together ({per_session} per layout) "
               f"{len(together.parameter_names)} parameters, rank {together.rank}, {1000 * together_time:.0f} ms "
-              f"({together.iterations} iterations): ratio {together_time / alone_time:.2f}")
+              f"({together.iterations} iterations): ratio of medians {together_time / alone_time:.2f}, "
+              f"of least times {together_least / alone_least:.2f}")
         platform = [n for n in alone.parameter_names if ".platform." in n and alone.std_by_name()[n] > 0]
         ratio = np.array([together.std_by_name()[n] / alone.std_by_name()[n] for n in platform])
         print(f"  platform σ together / alone: median {np.median(ratio):.2f}, largest {ratio.max():.2f}")

@@ -348,7 +348,11 @@ def evaluate_sessions(geometry: SessionGeometry, poses: np.ndarray, data: Measur
              for k, r in enumerate(rows)]
     count, height = len(poses), parts[0].residuals.shape[1]
 
+    stacked = all(isinstance(r, slice) for r in rows)  # the sessions one after the other (stack_sessions)
+
     def joined(arrays, dtype=float):
+        if stacked:
+            return np.concatenate(arrays)
         out = np.zeros((count, *arrays[0].shape[1:]), dtype=dtype)
         for r, array in zip(rows, arrays, strict=True):
             out[r] = array
@@ -364,7 +368,7 @@ def evaluate_sessions(geometry: SessionGeometry, poses: np.ndarray, data: Measur
         groups = []
         for r, part, key in zip(rows, parts, keys, strict=True):
             entries = np.searchsorted(union, key)
-            values[np.ix_(np.arange(count)[r], entries)] = part.parameters.values
+            values[(r, entries) if isinstance(r, slice) else np.ix_(r, entries)] = part.parameters.values
             groups.append((r, entries))
         entry_rows, entry_columns = np.divmod(union, width)
         parameters = ParameterJacobian(values=values, rows=entry_rows, columns=entry_columns,
