@@ -143,6 +143,13 @@ def test_schur_reduction_matches_dense_normal_equations(large_hexapod, rng):
 
     assert relative(parameter_step, full_step[6 * count:]) < 1e-9
     assert relative(reduced.pose_steps(parameter_step), full_step[:6 * count].reshape(count, 6)) < 1e-9
+    # the same system with other residuals on the right (the geodesic acceleration's) solves as the dense one
+    other = rng.normal(size=residuals.shape) * (weights > 0)
+    swapped = reduced.with_residuals(other)
+    other_step = -np.linalg.solve(normal, dense.T @ other.ravel())
+    swapped_step = np.linalg.solve(swapped.information, -swapped.gradient)
+    assert relative(swapped_step, other_step[6 * count:]) < 1e-9
+    assert relative(swapped.pose_steps(swapped_step), other_step[:6 * count].reshape(count, 6)) < 1e-9
     # the information is the Schur complement of the pose block (the inverse of the dense
     # covariance's parameter block)
     qq, qp, pp = normal[:6 * count, :6 * count], normal[:6 * count, 6 * count:], normal[6 * count:, 6 * count:]

@@ -2,14 +2,19 @@
 
 import logging
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from hexcal import DataError, calibrate
 from hexcal.cli import main
+from hexcal.geometry import pack
 from hexcal.io import load_measurements, save_geometry, save_measurements
+from hexcal.measurements import Measurements
 from hexcal.simulation import paper_sequence, simulate
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
 def _drop(data, fraction, rng):
@@ -124,3 +129,23 @@ def test_cli_too_few_readings_exit_2(tmp_path, freehex, freehex_start, capsys):
     assert err.startswith("hexcal: error: too few readings") and err.count("\n") == 1
     assert "54 unknowns" in err
     assert not (tmp_path / "out.toml").exists() and not (tmp_path / "summary.json").exists()
+
+
+@pytest.mark.parametrize("row", [10, 120, 240])
+def test_one_blank_reading_does_not_slow_the_fit(freehex_start, row):
+    """One blank bb2 cell at the end of a motor's travel (of 723 sensor readings), Table 2 start.
+
+    It used to send the Levenberg-Marquardt path into a curved valley where it crawled: 48-64
+    iterations instead of 9 for the same fit (the geodesic acceleration follows the valley).
+    """
+    data = load_measurements(EXAMPLES / "freehex_paper.csv", freehex_start)
+    complete = calibrate(freehex_start, data, free="base,platform")
+    sensors = np.array(data.sensors)
+    sensors[row, 1] = np.nan
+    blank = calibrate(freehex_start, Measurements(encoders=data.encoders, sensors=sensors, labels=data.labels),
+                      free="base,platform")
+    assert complete.converged and blank.converged
+    assert blank.iterations <= 1.5 * complete.iterations, (blank.iterations, complete.iterations)
+    # the same fit: the one reading moves the joints by far less than their std
+    difference = pack(blank.geometry) - pack(complete.geometry)
+    assert np.all(np.abs(difference[blank.geometry.layout.indices(["base", "platform"])]) < complete.std)

@@ -476,8 +476,10 @@ def _sensor_pose_start(start: Geometry, data: Measurements, base_weights: np.nda
 #: Where along a step the residuals are probed for its geodesic acceleration (fraction of the step).
 _ACCELERATION_PROBE = 0.1
 #: Largest ratio ``2 |a| / |v|`` (scaled parameter norms) at which the acceleration ``a`` of a step ``v``
-#: is used (Transtrum & Sethna's bound).
-_ACCELERATION_RATIO = 0.75
+#: is used. Transtrum & Sethna's bound, 0.75, left out the acceleration where it was needed: one
+#: blank sensor cell among 723 (bb2 at the end of motor 6's travel) sent the Table 2 start's fit along
+#: a curved valley in 20 iterations instead of 13 at 0.75, 11 instead of 11 at 2.
+_ACCELERATION_RATIO = 2.0
 
 
 def _accelerated(step, pose_steps, linear, residuals, reduced, eigen, damping, probe):
