@@ -252,7 +252,7 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
     lengths = length_equivalents(start, free_indices, data)
     costs: list[float] = []  # every start's iterations in the order they ran, after the first start's cost
 
-    def fit(state: SolverState, first_stage: int, limit: int, abandon: bool = True, accelerate: bool = True):
+    def fit(state: SolverState, first_stage: int, limit: int, abandon: bool = True, accelerate: str = "always"):
         """The loss stages from ``first_stage`` on, up to ``limit`` iterations of ``state``: (weights, stage)."""
         known = len(state.history)
         weights, stage = _fit_stages(start, data, free_indices, columns, base_weights, loss, f_scale, tolerance,
@@ -269,9 +269,10 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
             break
         attempts += 1
         state = SolverState(parameters=pack(geometry), poses=poses)
-        # a start near the solution converges as fast without the acceleration's extra evaluations
+        # a start near the solution converges as fast without the acceleration's extra evaluations,
+        # unless its steps are mispredicted (a curved valley: one blank cell sent the Table 2 fit into one)
         weights, stage = fit(state, 0, max(1, int(START_SHARE * (max_iterations - spent))),
-                             accelerate=far or attempts > 1)
+                             accelerate="always" if far or attempts > 1 else "on-demand")
         spent += state.iterations
         final = state.analysis[0] if state.analysis is not None else evaluate(
             unpack(start, state.parameters, checked=False), state.poses, data, jacobians=False, session=session)
@@ -301,7 +302,7 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
         logger.info("ml from %s: resumed with the %d iterations left", label, max_iterations - spent)
         before = state.iterations
         weights, stage = fit(state, stage, before + max_iterations - spent, abandon=False,
-                             accelerate=far or number > 1)
+                             accelerate="always" if far or number > 1 else "on-demand")
         spent += state.iterations - before
         if state.history[-1] < best[0].history[-1]:
             best = (state, weights, label, number, stage)
@@ -321,7 +322,7 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
 
 def _fit_stages(start, data, free_indices, columns, base_weights, loss, f_scale, tolerance, max_iterations,
                 state: SolverState, lengths, session, progress, prior=None, first_stage: int = 0,
-                abandon: bool = False, accelerate: bool = True) -> tuple[np.ndarray, int]:
+                abandon: bool = False, accelerate: str = "always") -> tuple[np.ndarray, int]:
     """The loss stages of one fit from ``state`` (updated in place), from ``first_stage`` on.
 
     Returns the final row weights and the stage reached (its index).
@@ -354,7 +355,7 @@ def resume_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sig
     weights, _ = _fit_stages(start, data, free_indices, column_map(start, free_indices),
                              np.ones((data.count, len(sigmas))) / sigmas, loss, f_scale, tolerance,
                              state.iterations + max_iterations, resumed, length_equivalents(start, free_indices, data),
-                             session, progress, prior, accelerate=False)
+                             session, progress, prior, accelerate="never")
     if state.message and resumed.status == state.status:
         resumed.message = state.message
     return resumed, weights
@@ -507,11 +508,14 @@ def _accelerated(step, pose_steps, linear, residuals, reduced, eigen, damping, p
 
 def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, tolerance, max_iterations,
              state: SolverState, lengths, session, progress, prior=None, abandon: bool = False,
-             accelerate: bool = True):
+             accelerate: str = "always"):
     """Levenberg-Marquardt iterations of one loss stage; updates ``state`` in place.
 
-    ``accelerate``: steps carry their geodesic acceleration while the linearisation is poor
-    (:func:`_accelerated`); a refit from a solution (:func:`resume_ml`) goes without.
+    ``accelerate``: ``"always"``, steps carry their geodesic acceleration while the linearisation is
+    poor (:func:`_accelerated`); ``"on-demand"``, from the first step whose gain the linearisation
+    mispredicts (rejected, or gaining less than 3/4 of the prediction: a curved valley; on the
+    Free-Hex from the Table 2 start one blank sensor cell of 723 took 65 iterations without, against
+    13 for the complete data); ``"never"`` (a refit from a solution, :func:`resume_ml`).
 
     With ``abandon`` (another start may follow), a linear-loss fit whose cost stagnates far above the
     noise (chi2/dof above :data:`RESTART_CHI2`, yet less than :data:`_STAGNATION_GAIN` lower over the
@@ -548,6 +552,7 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
     damping = 1e-3
     growth = 2.0
     linear_regime = False  # the linearisation predicted the last step's gain well
+    accelerating = accelerate == "always"
     for _ in range(max_iterations - state.iterations):
         residuals, pose_jacobian, parameter_jacobian = _weighted(evaluation, weights)
         reduced = add_prior(reduce_poses(pose_jacobian, parameter_jacobian, residuals), prior,
@@ -567,7 +572,7 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
             if predicted <= 1e-12 * cost:
                 outcome = "floor"  # nothing left to gain beyond rounding: converged where we stand
                 break
-            if accelerate and not linear_regime:
+            if accelerating and not linear_regime:
                 step, pose_steps = _accelerated(step, pose_steps, linear, residuals, reduced, eigen, damping,
                                                 lambda h: probe(state, step, pose_steps, h, weights))
             parameters = state.parameters.copy()
@@ -584,6 +589,7 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
             if np.isfinite(trial[2]) and trial[2] < cost:
                 ratio = (cost - trial[2]) / predicted
                 linear_regime = ratio > 0.99
+                accelerating = accelerating or (accelerate == "on-demand" and ratio < 0.75)
                 # shrink the damping fast: the weakly determined directions have scaled eigenvalues
                 # far below 1 and only move once the damping is below them
                 if ratio > 0.25:
@@ -596,6 +602,7 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
             damping *= growth
             growth *= 2.0
             linear_regime = False
+            accelerating = accelerating or accelerate == "on-demand"
             if damping > 1e8:
                 if refined:
                     outcome = "stalled"
