@@ -144,6 +144,19 @@ def test_recovery_with_free_frames_and_mixed_kinds(large_hexapod, rng):
     assert max(validation.readings[name]["rms"] for name in truth.sensor_names) < MM
 
 
+def test_validate_registers_gauges_set_up_again(gauges):
+    """A later session whose gauges were zeroed elsewhere: --register fits the zeros, nothing else."""
+    truth, _ = gauges
+    later_truth = truth.replace(sensor_zeros=truth.sensor_zeros + np.array([0.4, -0.3, 0.2]))
+    later = simulate(later_truth, random_poses(truth, 30, rng=5))
+    plain = validate(truth, later)
+    assert plain.readings["bb1"]["rms"] > 0.1
+    registered = validate(truth, later, register=True)
+    assert max(registered.readings[name]["rms"] for name in truth.sensor_names) < MM
+    np.testing.assert_allclose(registered.geometry.sensor_zeros, later_truth.sensor_zeros, atol=MM)
+    np.testing.assert_array_equal(registered.geometry.base_joints, truth.base_joints)
+
+
 def test_analyze_and_design_know_the_zeros(gauges):
     truth, data = gauges
     analysis = analyze(truth, data.true_poses, "base,sensor-zeros", data=data)

@@ -3,9 +3,12 @@
 import numpy as np
 import pytest
 
-from hexcal.calibration.mirror import mirror_twin, nearer_twin
+from hexcal import io
+from hexcal.calibration import calibrate
+from hexcal.calibration.frames import align_rigid
+from hexcal.calibration.mirror import describe_images, mirror_twin, nearer_twin
 from hexcal.kinematics import encoder_readings, sensor_distances
-from hexcal.simulation import paper_sequence, perturb
+from hexcal.simulation import example_geometry, paper_sequence, perturb
 
 
 @pytest.fixture(scope="module")
@@ -43,3 +46,59 @@ def test_nearer_twin_returns_the_image_on_the_start_side(freehex, poses):
     np.testing.assert_allclose(chosen_poses, poses, atol=1e-9)
     _, _, flipped_again = nearer_twin(start, freehex, poses, "base,platform")
     assert not flipped_again
+
+
+def test_describe_images_tells_them_apart_by_where_the_platform_is(freehex, poses):
+    images = describe_images(freehex, poses, "base,platform")
+    # the Free-Hex's platform joints sit 184 mm over its base joints, its targets 12.7 mm under them
+    heights = np.mean(freehex.platform_joints[:, 2]) - np.mean(freehex.base_joints[:, 2])
+    assert images["platform_height"] == pytest.approx(heights + np.mean(poses[:, 2]), abs=1.0)
+    assert images["mirror_platform_height"] == pytest.approx(-images["platform_height"], rel=1e-9)
+    assert images["targets_height"] < 0 < images["mirror_targets_height"]
+    assert not images["warning"] and not images["flipped"]
+    twin, twin_poses = mirror_twin(freehex, poses, "base,platform")
+    reverse = describe_images(twin, twin_poses, "base,platform", flipped=True)
+    assert reverse["warning"] and reverse["flipped"]
+    assert "183.8 mm below the base joints' plane" in reverse["note"] and "this is the wrong image" in reverse["note"]
+    assert describe_images(freehex, poses, "platform") is None
+
+
+@pytest.fixture(scope="module")
+def mirror_side_start(freehex_start):
+    """The paper's Table 2 start reflected through the targets' plane: the platform below the base."""
+    start, _ = mirror_twin(freehex_start, np.zeros((1, 6)), "base,platform")
+    return start
+
+
+def test_a_start_on_the_mirror_side_ends_at_the_mirror_image_and_says_so(freehex, freehex_paper_data, mirror_side_start,
+                                                                         caplog):
+    result = calibrate(mirror_side_start, freehex_paper_data, free="base,platform")
+    assert result.converged
+    twin, _ = mirror_twin(freehex, freehex_paper_data.true_poses, "base,platform")
+    np.testing.assert_allclose(result.geometry.base_joints, align_rigid(twin, result.geometry, base=True,
+                                                                        platform=False).base_joints, atol=1e-6)
+    images = result.summary()["mirror"]
+    assert images["warning"] and images["platform_height"] < -150.0 < 150.0 < images["mirror_platform_height"]
+    assert "warning: mirror image" in result.message and "wrong image" in result.message
+    assert any("wrong image" in record.getMessage() for record in caplog.records)
+
+
+def test_the_command_line_and_the_report_name_the_mirror_image(tmp_path, freehex_paper_data, mirror_side_start, capsys):
+    from hexcal.cli import main
+
+    data_file, start_file = tmp_path / "data.csv", tmp_path / "mirror_start.toml"
+    io.save_measurements(freehex_paper_data, mirror_side_start, data_file)
+    io.save_geometry(mirror_side_start, start_file)
+    report = tmp_path / "report.html"
+    assert main(["calibrate", str(start_file), str(data_file), "--free", "base,platform",
+                 "-o", str(tmp_path / "c.toml"), "--report", str(report)]) == 0
+    printed = capsys.readouterr().out
+    assert "warning: mirror image" in printed and "mm below the base joints' plane" in printed
+    page = report.read_text()
+    assert "<h2>Mirror image</h2>" in page and "this is the wrong image" in page
+    # a start on the right side: one line says there is an image and where its platform would be
+    io.save_geometry(example_geometry("start"), start_file)
+    assert main(["calibrate", str(start_file), str(data_file), "--free", "base,platform",
+                 "-o", str(tmp_path / "c.toml")]) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if "mirror image" in line]
+    assert len(lines) == 1 and lines[0].startswith("mirror image:") and "mm above the base joints' plane" in lines[0]

@@ -80,10 +80,10 @@ def test_held_out_sessions_with_and_without_registration(robot):
     json.dumps(summary)
 
 
-def test_registration_needs_trackers(freehex, rng):
+def test_registration_needs_trackers_or_displacement_sensors(freehex, rng):
     data = simulate(freehex, random_poses(freehex, 10, rng=rng))
     assert validate(freehex, data).limbs == {}
-    with pytest.raises(UsageError, match="no trackers"):
+    with pytest.raises(UsageError, match="has neither"):
         validate(freehex, data, register=True)
 
 

@@ -62,6 +62,7 @@ from .geometry import LENGTH_UNITS, LIMBS, SESSION_SEPARATOR, Geometry, is_angul
 from .kinematics import forward_kinematics
 from .measurements import Measurements
 from .simulation import simulate
+from .units import check_units
 
 __all__ = ["Analysis", "analyze", "frame_generators", "has_no_readings", "joint_columns", "joint_std",
            "measured_poses"]
@@ -492,6 +493,7 @@ def _readings(geometry: Geometry, poses: np.ndarray, data: Measurements | None) 
     if data is None:
         return simulate(geometry, poses), False
     data.check_matches(geometry)
+    check_units(geometry, data)
     if data.count != len(poses):
         raise DataError(f"{data.source or 'data'}: {data.count} rows for {len(poses)} poses")
     if has_no_readings(data):
@@ -618,6 +620,7 @@ def _session_inputs(geometry: Geometry, poses, data: Measurements | None):
             raise UsageError("poses: Measurements given both as poses and as data; give them once")
         measured = poses
         measured.check_matches(geometry)
+        check_units(geometry, measured)  # before the forward kinematics that readings in other units would fail
         poses, data, failed = measured_poses(geometry, measured)
         if failed.size:
             logger.warning("forward kinematics failed for %d of %d poses, left out: %s", failed.size,

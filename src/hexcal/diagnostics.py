@@ -13,6 +13,7 @@ import numpy as np
 
 from .geometry import Geometry, degeneracy_warnings
 from .measurements import Measurements
+from .units import displacement_hints
 
 __all__ = ["Finding", "diagnose", "where"]
 
@@ -70,6 +71,7 @@ def diagnose(geometry: Geometry, data: Measurements) -> list[Finding]:
     findings += _duplicate_poses(data)
     findings += _outside_strokes(geometry, data)
     findings += _impossible_distances(geometry, data)
+    findings += [Finding("warning", f"{data.source or 'data'}: {hint}") for hint in displacement_hints(geometry, data)]
     return findings
 
 

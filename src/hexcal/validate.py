@@ -11,7 +11,8 @@ Two routes, each compared with what was measured:
 
 On a second day the instrument has usually been set up again while the robot did not change:
 ``register=True`` first fits only the tracker frames to the data (a rigid fit of the tracked points to
-their FK positions, then a maximum-likelihood fit of the frames with the poses as unknowns), nothing
+their FK positions, then a maximum-likelihood fit of the frames with the poses as unknowns), and the
+zeros of the displacement sensors (a dial gauge or LVDT set up again reads from another zero), nothing
 else.
 """
 
@@ -31,6 +32,7 @@ from .geometry import Geometry, Tracker
 from .kinematics import forward_kinematics, leg_lengths
 from .measurements import Measurements
 from .rotation import angles_from_matrix, compose_poses, invert_poses, rotation_matrix
+from .units import check_units
 
 __all__ = ["ValidationResult", "register_trackers", "tracker_platform_poses", "validate"]
 
@@ -147,15 +149,15 @@ def _initial_frame(tracker: Tracker, poses: np.ndarray, readings: np.ndarray) ->
 
 
 def register_trackers(geometry: Geometry, data: Measurements, **sigmas) -> CalibrationResult:
-    """Fit only the tracker frames of ``geometry`` to ``data`` (the instrument was set up again).
+    """Fit only the tracker frames and displacement-sensor zeros of ``geometry`` to ``data`` (set up again).
 
     A rigid fit of each tracker's readings to the points predicted at the FK poses gives the start;
-    :func:`hexcal.calibrate` with ``free="tracker-frames"`` (poses as unknowns) refines it.
+    :func:`hexcal.calibrate` with ``free="tracker-frames,sensor-zeros"`` (poses as unknowns) refines it.
 
     Parameters
     ----------
     geometry : Geometry
-        The calibrated robot; only its tracker frames change.
+        The calibrated robot; only its tracker frames and sensor zeros change.
     data : Measurements
     **sigmas
         ``sigma_encoder``, ``sigma_sensor``, ``sigma_tracker`` as for :func:`hexcal.calibrate`.
@@ -163,15 +165,17 @@ def register_trackers(geometry: Geometry, data: Measurements, **sigmas) -> Calib
     Returns
     -------
     CalibrationResult
-        ``.geometry`` has the registered frames.
+        ``.geometry`` has the registered frames and zeros.
     """
-    if not geometry.trackers:
-        raise UsageError("registration fits the tracker frames, but the geometry has no trackers")
+    free = [group for group in ("tracker-frames", "sensor-zeros") if geometry.layout.indices([group]).size]
+    if not free:
+        raise UsageError("registration fits the tracker frames and displacement-sensor zeros, but the geometry "
+                         "has neither")
     fk = forward_kinematics(geometry, data.encoders, sequence=True)
     poses = np.where(fk.converged[:, None], fk.poses, np.nan)
     trackers = tuple(dataclasses.replace(t, frame=_initial_frame(t, poses, data.trackers[t.name]))
                      if t.name in data.trackers else t for t in geometry.trackers)
-    return calibrate(geometry.replace(trackers=trackers), data, free="tracker-frames", **sigmas)
+    return calibrate(geometry.replace(trackers=trackers), data, free=free, **sigmas)
 
 
 def _reading_statistics(geometry: Geometry, poses: np.ndarray, data: Measurements, converged: np.ndarray):
@@ -225,7 +229,7 @@ def validate(geometry: Geometry, data: Measurements, register: bool = False, *,
     data : Measurements
         Held-out readings (columns matching ``geometry``).
     register : bool
-        First fit the tracker frames (only them) to ``data``, see :func:`register_trackers`.
+        First fit the tracker frames and sensor zeros (only them) to ``data``, see :func:`register_trackers`.
     sigma_encoder, sigma_sensor, sigma_tracker
         Noise for the registration fit, as for :func:`hexcal.calibrate`.
 
@@ -242,6 +246,7 @@ def validate(geometry: Geometry, data: Measurements, register: bool = False, *,
     (10, True)
     """
     data.check_matches(geometry)
+    check_units(geometry, data)
     registration = None
     start = geometry
     if register:

@@ -24,8 +24,9 @@ from ..diagnostics import diagnose, where
 from ..errors import DataError, UsageError
 from ..geometry import GROUPS, Geometry, pack, split_items, unpack
 from ..measurements import Measurements
+from ..units import check_units
 from .frames import FrameFix, check_convention, free_frames
-from .mirror import nearer_twin
+from .mirror import describe_images, nearer_twin
 from .ml import LOSSES, initial_poses, refine_poses, resume_ml, solve_ml
 from .model import column_map, evaluate, stack_sessions
 from .priors import prior_for
@@ -202,6 +203,7 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
     work = layout_geometry(starts, len(sessions), per)
     for session_data, session_start in zip(sessions, session_starts, strict=True):
         session_data.check_matches(session_start)
+        check_units(session_start, session_data)
     stacked, session = stack_sessions(sessions)
     several_layouts = isinstance(work, SessionGeometry)
     noise = noise_model(work, stacked, sigma_encoder, sigma_sensor, sigma_tracker)
@@ -290,15 +292,15 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
             if notes:
                 state.message += "; warning: " + "; ".join(notes)
         solved, solved_poses, flipped = nearer_twin(work, unpack(work, state.parameters), state.poses, groups)
-        if flipped:
-            extra["mirror"] = ("the solver ended at the mirror image of this geometry, which explains the "
-                               "readings equally well; the image nearer the start estimate is reported")
+        images = describe_images(solved, solved_poses, groups, flipped)
+        if images is not None:
+            extra["mirror"] = images
         result = finish(start=work, geometry=solved, poses=solved_poses, data=stacked, free=items, fixed=fixed,
                         free_indices=free_indices, sigmas=sigmas, weights=weights, fix=fix, method=method,
                         status=state.status, message=state.message, iterations=state.iterations,
                         history=state.history, seconds=time.perf_counter() - began, session=session, extra=extra,
                         prior=equations, analysis=state.analysis if not flipped and equations is None else None)
-    result = _note_outliers(result, loss)
+    result = _note_mirror(_note_outliers(result, loss))
     return merge(result, work, session, [s.source or None for s in sessions]) if several_layouts else result
 
 
@@ -344,6 +346,17 @@ def _noise_summary(noise, settled) -> dict:
          "replicate": degrees(g, noise.replicates.get(g.name)), "redundancy": estimate.redundancy[g.name],
          "readings": estimate.readings[g.name]} for g in noise.groups]
     return summary
+
+
+def _note_mirror(result: CalibrationResult) -> CalibrationResult:
+    """When the reported image is in doubt (the solver ended at the other, or the platform is below the base
+    in this one and above it in the other), say so in the message and the log with what tells them apart."""
+    images = result.extra.get("mirror")
+    if images is None or not (images["flipped"] or images["warning"]):
+        return result
+    logger.warning(images["note"])
+    label = "warning" if images["warning"] else "note"
+    return dataclasses.replace(result, message=f"{result.message}; {label}: {images['note']}")
 
 
 def _note_outliers(result: CalibrationResult, loss: str) -> CalibrationResult:

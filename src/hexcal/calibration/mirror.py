@@ -10,7 +10,10 @@ so with three distance sensors whose targets and points are fixed (three points 
 always when both frames are free (then the twin is the mirror image of the whole set-up).
 
 The data cannot tell the twins apart; the start estimate can. :func:`nearer_twin` keeps whichever of
-the solution and its twin lies nearer the start.
+the solution and its twin lies nearer the start. A start on the wrong side leads to the wrong twin;
+what tells them apart physically is where the platform is: :func:`describe_images` gives the height
+of the platform joints over the plane of the base joints in each (on the +z side of the base frame,
+where a platform normally is) and that of the sensor targets.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import numpy as np
 from ..geometry import Geometry, parse_groups
 from .frames import align_free_frames
 
-__all__ = ["mirror_twin", "nearer_twin"]
+__all__ = ["describe_images", "mirror_twin", "nearer_twin"]
 
 
 def _plane(points: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray] | None:
@@ -137,3 +140,75 @@ def nearer_twin(start: Geometry, geometry: Geometry, poses: np.ndarray, free):
     if reflected is None or _distance_to(reflected[0], start, free) >= _distance_to(geometry, start, free):
         return geometry, poses, False
     return reflected[0], _twin_poses(poses, *reflected[1:]), True
+
+
+def _heights(geometry: Geometry, poses: np.ndarray) -> tuple[float, float]:
+    """Mean height of the platform joints' centroid, and height of the targets' centroid, over the base plane.
+
+    The base plane is the best fit of the base joints, its normal turned to the +z side of the base
+    frame; heights are in length units, the platform's averaged over ``poses`` (n, 6).
+    """
+    from ..rotation import split_pose
+
+    centre = geometry.base_joints.mean(axis=0)
+    normal = np.linalg.svd(geometry.base_joints - centre)[2][-1]
+    normal = -normal if normal[2] < 0 else normal
+    position, rotation = split_pose(poses)
+    platform = position + rotation @ geometry.platform_joints.mean(axis=0)
+    targets = (geometry.sensor_base_points.mean(axis=0) - centre) @ normal if geometry.sensor_count else np.nan
+    return float(np.mean((platform - centre) @ normal)), float(targets)
+
+
+def describe_images(geometry: Geometry, poses: np.ndarray, free, flipped: bool = False) -> dict | None:
+    """What tells a result from its mirror twin, for the summary and the user; None when there is no twin.
+
+    Parameters
+    ----------
+    geometry : Geometry
+        The result, in the frame the solver worked in (near the start's: "up" is its +z).
+    poses : numpy.ndarray, shape (n, 6)
+    free : str or sequence of str
+    flipped : bool
+        Whether the solver had ended at the twin and the result is the image nearer the start.
+
+    Returns
+    -------
+    dict or None
+        ``platform_height`` and ``mirror_platform_height`` (the platform joints' centroid over the
+        base joints' plane at the mean pose, length units, + on the base frame's +z side),
+        ``targets_height`` and ``mirror_targets_height`` (the sensor targets' centroid likewise),
+        ``flipped``, ``note`` (one sentence saying all that) and ``warning`` (True when the result has
+        the platform below the base and its twin above: the start was probably on the wrong side).
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry, paper_sequence
+    >>> g = example_geometry()
+    >>> images = describe_images(g, paper_sequence(g), "base,platform")
+    >>> round(images["platform_height"]), round(images["mirror_platform_height"]), images["warning"]
+    (184, -184, False)
+    """
+    reflected = _reflected(geometry, free)
+    if reflected is None:
+        return None
+    twin, twin_poses = reflected[0], _twin_poses(poses, *reflected[1:])
+    platform, targets = _heights(geometry, poses)
+    mirror_platform, mirror_targets = _heights(twin, twin_poses)
+    units = geometry.units
+
+    def where(height: float) -> str:
+        return f"{abs(height):.4g} {units} {'above' if height >= 0 else 'below'}"
+
+    warning = platform < 0 < mirror_platform
+    note = (f"mirror image: the readings have a second, mirrored solution; this result has the platform "
+            f"{where(platform)} the base joints' plane at the mean pose, its mirror image {where(mirror_platform)}")
+    if geometry.sensor_count:
+        note += f" (sensor targets {where(targets)} that plane here, {where(mirror_targets)} in the image)"
+    if flipped:
+        note += "; the solver had ended at the image, the one nearer the start estimate is reported"
+    if warning:
+        note += ("; if the platform is above the base, this is the wrong image: start from a geometry with the "
+                 "platform above the base")
+    return {"flipped": flipped, "warning": warning, "platform_height": platform,
+            "mirror_platform_height": mirror_platform, "targets_height": targets,
+            "mirror_targets_height": mirror_targets, "note": note}

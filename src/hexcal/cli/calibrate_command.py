@@ -206,6 +206,9 @@ def _print_result(result, args) -> None:
     for layout in summary.get("layouts", []):
         print(f"session {layout['session']} ({layout['source'] or 'data'}): {layout['poses']} poses, residuals rms "
               f"{layout['rms_residual']:.4g} {units}, max {layout['max_residual']:.4g} {units}")
+    mirror = result.extra.get("mirror")
+    if mirror is not None and mirror["note"] not in result.message:
+        print(mirror["note"])
     for name, frames in summary.get("session_frames", {}).items():
         for k, pose in enumerate(frames, start=1):
             print(f"{name} frame in session {k}: " + " ".join(f"{v:.6g}" for v in pose) + " (x y z, degrees)")

@@ -18,6 +18,7 @@ from .. import io
 from ..errors import DataError, UsageError
 from ..kinematics import FKStatus, encoder_readings, forward_kinematics, sensor_readings
 from ..simulation import outside_strokes, paper_sequence, random_poses, simulate
+from ..units import check_encoder_units
 from . import finite_float, nonnegative_float, positive_float, positive_int
 
 logger = logging.getLogger(__name__)
@@ -159,6 +160,8 @@ def run_fk(args: argparse.Namespace) -> int:
     """``hexcal fk``: the pose for one set of encoder readings or for every row of a file."""
     table = _single_or_table(args, "fk", "l1 l2 l3 l4 l5 l6", ENCODER_COLUMNS)
     geometry = io.load_geometry(args.geometry)
+    if args.input is not None:
+        check_encoder_units(geometry, table.values, table.source)
     _warn_outside_strokes(geometry, table.values, table)
     # rows of a file are usually a motion sequence: a failed row is retried from its predecessor
     result = forward_kinematics(geometry, table.values, sequence=True)

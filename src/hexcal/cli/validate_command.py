@@ -23,8 +23,8 @@ def register(subparsers) -> None:
     parser.add_argument("geometry", metavar="CALIBRATED", help="calibrated geometry file (TOML or JSON)")
     parser.add_argument("data", metavar="DATA", help="measurement CSV file not used for the calibration")
     parser.add_argument("--register", action="store_true",
-                        help="first fit only the tracker frames to DATA (the instrument was set up again; "
-                             "the robot did not change)")
+                        help="first fit only the tracker frames and displacement-sensor zeros to DATA (the "
+                             "instruments were set up again; the robot did not change)")
     parser.add_argument("--json", metavar="OUT.json", help="write the numbers as JSON")
     add_sigma_arguments(parser)
     add_tracker_sigma_argument(parser)

@@ -292,6 +292,9 @@ def calibration_page(result: CalibrationResult, inputs: Sequence[str] = (), crea
     ]
     if result.extra.get("layouts"):
         sections.insert(4, _layouts_section(result.extra["layouts"], _display("sensor", result.geometry)[0]))
+    mirror = result.extra.get("mirror")
+    if mirror is not None:
+        sections.append(_mirror_section(mirror, units))
     if outliers:
         sections.append(section("Outliers", table(["pose", "sensor", f"residual ({_LENGTH_UNIT})", "normalized"],
                                                   outliers)))
@@ -310,6 +313,15 @@ def _layouts_section(layouts: list[dict], factor: float) -> str:
                              "limb1.base.x~2 for the second; the first keeps the plain names) and shares the rest."),
                    table(["session", "data", "poses", f"rms residual ({_LENGTH_UNIT})",
                           f"max residual ({_LENGTH_UNIT})", "own parameters"], rows))
+
+
+def _mirror_section(mirror: dict, units: str) -> str:
+    """The result and its mirror image (same readings) side by side: where the platform and the targets are."""
+    rows = [[f"platform joints over the base joints' plane, mean pose ({units})", mirror["platform_height"],
+             mirror["mirror_platform_height"]],
+            [f"sensor targets over that plane ({units})", mirror["targets_height"], mirror["mirror_targets_height"]]]
+    return section("Mirror image", paragraph(mirror["note"], "bad" if mirror["warning"] else None),
+                   table(["", "this result", "its mirror image"], rows))
 
 
 def calibration_report(result: CalibrationResult, path, inputs: Sequence[str] = ()) -> None:
