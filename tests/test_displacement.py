@@ -220,3 +220,20 @@ def test_command_line_simulate_calibrate_with_gauges(tmp_path, gauges, capsys):
     calibrated = io.load_geometry(calibrated_file)
     assert calibrated.sensor_kinds == ("displacement",) * 3
     assert np.max(np.abs(calibrated.sensor_zeros - truth.sensor_zeros)) < MM
+
+
+def test_unknown_zeros_start_where_the_readings_put_them(gauges):
+    """Zeros left at 0 (unknown): the solvers start from distance less reading at the start poses."""
+    from hexcal.calibration import _zeros_from_readings
+
+    truth, data = gauges
+    unknown = truth.replace(sensor_zeros=np.zeros(3))
+    started = _zeros_from_readings(unknown, data, data.true_poses, truth.layout.indices(["sensor-zeros"]))
+    np.testing.assert_allclose(started.sensor_zeros, truth.sensor_zeros, atol=1e-9)
+    kept = _zeros_from_readings(unknown, data, data.true_poses, truth.layout.indices(["base"]))
+    np.testing.assert_array_equal(kept.sensor_zeros, 0.0)  # not free: not moved
+    result = calibrate(gauge_start(truth, offsets=-truth.sensor_zeros), data, free="base,platform,sensor-zeros",
+                       sigma_encoder=0.001, sigma_sensor=0.001)
+    assert result.converged, result.message
+    assert result.iterations < 120  # measured 89; from the zeros left at 0: 181
+    assert np.max(np.abs(result.geometry.sensor_zeros - truth.sensor_zeros)) < MM

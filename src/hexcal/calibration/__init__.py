@@ -23,6 +23,7 @@ from threadpoolctl import ThreadpoolController
 from ..diagnostics import diagnose, where
 from ..errors import DataError, UsageError
 from ..geometry import GROUPS, Geometry, pack, split_items, unpack
+from ..kinematics import sensor_distances
 from ..measurements import Measurements
 from ..units import check_units
 from .frames import FrameFix, check_convention, free_frames
@@ -236,9 +237,11 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
         def evaluated(parameters, fitted_poses):
             return evaluate(unpack(work, parameters, checked=False), fitted_poses, stacked, columns, session=session)
 
+        # several layouts: their zeros start as given
+        solver_start = work if several_layouts else _zeros_from_readings(work, stacked, poses, free_indices)
         if method == "ml":
             budget = max_iterations or 200
-            state, weights = solve_ml(work, stacked, free_indices, sigmas, poses, loss=loss, f_scale=f_scale,
+            state, weights = solve_ml(solver_start, stacked, free_indices, sigmas, poses, loss=loss, f_scale=f_scale,
                                       tolerance=tolerance, max_iterations=budget, session=session,
                                       start_fk=fk, progress=progress, prior=equations)
             extra = {"minimum_confirmed": state.confirmed}
@@ -254,8 +257,9 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
             from .paper import solve_paper
 
             budget = max_iterations or 500
-            state, weights, extra = solve_paper(work, stacked, free_indices, sigmas, poses, tolerance=tolerance,
-                                                max_iterations=budget, session=session, progress=progress)
+            state, weights, extra = solve_paper(solver_start, stacked, free_indices, sigmas, poses,
+                                                tolerance=tolerance, max_iterations=budget, session=session,
+                                                progress=progress)
 
             def refit(new_sigmas, fitted):
                 refitted, refitted_weights, refitted_extra = solve_paper(
@@ -346,6 +350,24 @@ def _noise_summary(noise, settled) -> dict:
          "replicate": degrees(g, noise.replicates.get(g.name)), "redundancy": estimate.redundancy[g.name],
          "readings": estimate.readings[g.name]} for g in noise.groups]
     return summary
+
+
+def _zeros_from_readings(start: Geometry, data: Measurements, poses: np.ndarray, free_indices: np.ndarray) -> Geometry:
+    """``start`` with each free displacement sensor's zero where its readings put it at the start poses.
+
+    A gauge's zero is what the user does not know (0 by default, a length off): the median over the
+    poses (n, 6) of the start's distance less the reading is a start within the start geometry's error.
+    """
+    free = np.isin(start.layout.indices(["sensor-zeros"]), free_indices)
+    if not free.any():
+        return start
+    sensors = start.displacement_sensors[free]
+    with np.errstate(all="ignore"):
+        differences = sensor_distances(start, poses)[:, sensors] - data.sensors[:, sensors]
+        found = np.array([np.nanmedian(d) if np.isfinite(d).any() else np.nan for d in differences.T])
+    zeros = start.sensor_zeros.copy()
+    zeros[sensors] = np.where(np.isfinite(found), found, zeros[sensors])
+    return start.replace(sensor_zeros=zeros)
 
 
 def _note_mirror(result: CalibrationResult) -> CalibrationResult:
