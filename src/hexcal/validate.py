@@ -29,12 +29,12 @@ from .calibration.frames import rigid_fit
 from .calibration.model import RowLayout, evaluate
 from .errors import UsageError
 from .geometry import Geometry, Tracker
-from .kinematics import forward_kinematics, leg_lengths
+from .kinematics import FKResult, forward_kinematics, leg_lengths
 from .measurements import Measurements
 from .rotation import angles_from_matrix, compose_poses, invert_poses, rotation_matrix
 from .units import check_units
 
-__all__ = ["ValidationResult", "register_trackers", "tracker_platform_poses", "validate"]
+__all__ = ["ValidationResult", "prediction_errors", "register_trackers", "tracker_platform_poses", "validate"]
 
 
 def _statistics(values: np.ndarray) -> dict[str, float | int]:
@@ -178,12 +178,41 @@ def register_trackers(geometry: Geometry, data: Measurements, **sigmas) -> Calib
     return calibrate(geometry.replace(trackers=trackers), data, free=free, **sigmas)
 
 
-def _reading_statistics(geometry: Geometry, poses: np.ndarray, data: Measurements, converged: np.ndarray):
-    """Per sensor and tracker row, and per tracker, the errors of the readings predicted at ``poses``."""
+def prediction_errors(geometry: Geometry, data: Measurements, fk: FKResult | None = None,
+                      initial: np.ndarray | None = None) -> tuple[np.ndarray, tuple[str, ...]]:
+    """Every reading predicted at the pose forward kinematics gives from the encoders, minus the measured.
+
+    Parameters
+    ----------
+    geometry : Geometry
+    data : Measurements
+    fk : FKResult, optional
+        Forward kinematics of ``data``'s encoders with ``geometry``, when already computed.
+    initial : numpy.ndarray, shape (n, 6), optional
+        Start poses for the forward kinematics (default: the zero pose, then the motion sequence).
+
+    Returns
+    -------
+    errors : numpy.ndarray, shape (n, m)
+        Per row and equation (:class:`~hexcal.calibration.model.RowLayout` order), length units
+        (radians for tracker orientations); NaN where the reading is missing or FK failed (the encoder
+        rows are zero: FK fits them).
+    kinds : tuple of str
+        The kind of each equation (``"encoder"``, ``"sensor"``, ``"tracker-position"`` ...).
+    """
     layout = RowLayout.of(geometry)
-    rows = np.flatnonzero(converged)
-    evaluation = evaluate(geometry, poses[rows], data.subset(rows), jacobians=False)
-    errors = np.where(evaluation.valid, evaluation.residuals, np.nan)
+    fk = forward_kinematics(geometry, data.encoders, initial, sequence=True) if fk is None else fk
+    rows = np.flatnonzero(fk.converged)
+    errors = np.full((data.count, len(layout)), np.nan)
+    evaluation = evaluate(geometry, fk.poses[rows], data.subset(rows), jacobians=False)
+    errors[rows] = np.where(evaluation.valid, evaluation.residuals, np.nan)
+    return errors, layout.kinds
+
+
+def _reading_statistics(geometry: Geometry, data: Measurements, fk: FKResult):
+    """Per sensor and tracker row, and per tracker, the errors of the readings predicted at the FK poses."""
+    layout = RowLayout.of(geometry)
+    errors, _ = prediction_errors(geometry, data, fk)
     readings = {}
     for k, (name, kind) in enumerate(zip(layout.names, layout.kinds, strict=True)):
         if kind == "encoder":
@@ -254,7 +283,7 @@ def validate(geometry: Geometry, data: Measurements, register: bool = False, *,
                                          sigma_tracker=sigma_tracker)
         geometry = registration.geometry
     fk = forward_kinematics(geometry, data.encoders, sequence=True)
-    readings, trackers = _reading_statistics(geometry, fk.poses, data, fk.converged)
+    readings, trackers = _reading_statistics(geometry, data, fk)
     return ValidationResult(geometry=geometry, poses=np.where(fk.converged[:, None], fk.poses, np.nan),
                             fk_converged=fk.converged, readings=readings, trackers=trackers,
                             limbs=_limb_statistics(geometry, data), registration=registration, start=start,
