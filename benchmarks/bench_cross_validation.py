@@ -4,8 +4,10 @@ Run: ``python benchmarks/bench_cross_validation.py [--seeds 4] [--folds 5]``. On
 paper's Table 2 start, 5-fold cross-validation (:func:`hexcal.crossval.cross_validate`) of
 
 * **noise only**: the paper's 241 poses, 1 µm on encoders and ball-bars, 36 and 54 parameters;
-* **unmodelled errors**: the same with a lead-screw error on every encoder (5 µm, 4 mm period, its own
-  phase per limb) and a quadratic non-linearity of the ball-bars (3 µm at 10 mm from mid-range);
+* **unmodelled errors**: the same with joint play (20 µm, following the leg forces under the platform's
+  weight, :func:`hexcal.simulation.with_joint_play`), a lead-screw error on every encoder (5 µm, 4 mm
+  period, its own phase per limb) and a quadratic non-linearity of the ball-bars (3 µm at 10 mm
+  from mid-range);
 * **over-parametrised**: 49 poses (the paper's sequence with 2 steps, twice) and the 60-parameter set
   (base, platform, offsets, sensors, targets), and 25 random poses with 36 parameters;
 
@@ -24,14 +26,14 @@ import numpy as np
 from hexcal.crossval import GENERALISATION_RATIO, cross_validate
 from hexcal.kinematics import encoder_readings
 from hexcal.measurements import Measurements
-from hexcal.simulation import example_geometry, paper_sequence, random_poses, simulate
+from hexcal.simulation import example_geometry, paper_sequence, random_poses, simulate, with_joint_play
 
 SIGMAS = {"sigma_encoder": 1e-3, "sigma_sensor": 1e-3}
 
 
 def unmodelled(truth, poses, rng) -> Measurements:
     """Readings with noise and two errors the model does not have (see the module)."""
-    data = simulate(truth, poses, noise_encoder=1e-3, noise_sensor=1e-3, rng=rng)
+    data = with_joint_play(truth, simulate(truth, poses, noise_encoder=1e-3, noise_sensor=1e-3, rng=rng), 0.02)
     phase = np.random.default_rng(rng).uniform(0, 2 * np.pi, 6)
     true_encoders = encoder_readings(truth, poses)
     encoders = data.encoders + 5e-3 * np.sin(2 * np.pi * true_encoders / 4.0 + phase)
@@ -48,11 +50,17 @@ def main() -> None:
     logging.getLogger("hexcal").setLevel(logging.ERROR)
     truth, start = example_geometry("reference"), example_geometry("start")
     paper, short = paper_sequence(truth), paper_sequence(truth, steps=2)
+    def noisy(seed):
+        return simulate(truth, paper, 1e-3, 1e-3, rng=seed)
+
+    def imperfect(seed):
+        return unmodelled(truth, paper, seed)
+
     cases = [
-        ("noise only, 241 poses", "base,platform", lambda s: simulate(truth, paper, 1e-3, 1e-3, rng=s)),
-        ("noise only, 241 poses", "base,platform,sensors,targets", lambda s: simulate(truth, paper, 1e-3, 1e-3, rng=s)),
-        ("unmodelled errors, 241 poses", "base,platform", lambda s: unmodelled(truth, paper, s)),
-        ("unmodelled errors, 241 poses", "base,platform,offsets,sensors,targets", lambda s: unmodelled(truth, paper, s)),
+        ("noise only, 241 poses", "base,platform", noisy),
+        ("noise only, 241 poses", "base,platform,sensors,targets", noisy),
+        ("unmodelled errors, 241 poses", "base,platform", imperfect),
+        ("unmodelled errors, 241 poses", "base,platform,offsets,sensors,targets", imperfect),
         ("over-parametrised, 49 poses", "base,platform,offsets,sensors,targets",
          lambda s: simulate(truth, short, 1e-3, 1e-3, rng=s)),
         ("over-parametrised, 25 random poses", "base,platform",

@@ -51,7 +51,7 @@ NUMBERS = ["0", "1", "2", "3", "7", "30", "-1", "-0.5", "0.001", "1e-3", "-1e-3"
 #: Destinations of the options that name files to write.
 OUTPUT_DESTS = {"output", "summary", "report", "residuals", "json"}
 #: Destinations of the options that name files to read.
-INPUT_DESTS = {"input", "poses"}
+INPUT_DESTS = {"input", "poses", "calibration_summary"}
 #: Values that most typed options accept.
 PLAUSIBLE = ["1", "2", "3", "0.001", "0.01", "10", "30"]
 WORDS = ["base", "platform", "offsets", "sensors", "targets", "scale", "base,platform",

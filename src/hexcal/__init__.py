@@ -15,6 +15,7 @@ __version__ = "0.1.0"
 _EXPORTS = {
     "Analysis": "analysis", "analyze": "analysis",
     "CalibrationResult": "calibration", "calibrate": "calibration",
+    "CrossValidation": "crossval", "cross_validate": "crossval",
     "Design": "design", "design_poses": "design",
     "diagnose": "diagnostics",
     "DataError": "errors", "GeometryError": "errors", "HexcalError": "errors", "UsageError": "errors",

@@ -14,7 +14,7 @@ its own poses better than new ones: too many parameters for the poses, or errors
 have that the free parameters partly absorb.
 
 Folds. Poses measured more than once (the paper's sequence runs twice; replicates have the same
-encoder readings within a thousandth of the robot's size) fall in one fold together: otherwise a
+encoder readings, :func:`hexcal.calibration.variance.replicate_sets`) fall in one fold together: otherwise a
 held-out pose would have its twin among the fitted ones and the test would flatter the fit. The
 distinct poses are dealt to the folds in turn (interleaved, in the order they were first measured):
 every fold then samples the whole workspace, as a later session would, whereas contiguous blocks of
@@ -32,6 +32,7 @@ import numpy as np
 
 from .calibration import CalibrationResult, calibrate
 from .calibration.model import stack_sessions
+from .calibration.variance import replicate_sets
 from .errors import DataError, UsageError
 from .geometry import Geometry
 from .measurements import Measurements
@@ -45,16 +46,12 @@ logger = logging.getLogger("hexcal")
 #: Held-out rms over in-sample rms above which a calibration is said not to generalise (see the module).
 GENERALISATION_RATIO = 1.5
 
-#: Encoder readings (as lengths) closer than this fraction of the robot's size are one pose measured again.
-REPLICATE_TOLERANCE = 1e-3
-
-
 def distinct_poses(geometry: Geometry, data: Measurements) -> np.ndarray:
-    """The index of each row's distinct pose (rows with the same encoder readings share one), shape (n,).
+    """The index of each row's distinct pose (replicates share one), shape (n,).
 
-    Distinct poses are numbered in the order they first appear. Two rows are one pose when every limb
-    length ``scale_i * l_i`` agrees within :data:`REPLICATE_TOLERANCE` times the robot's size (on a
-    grid of that spacing).
+    Replicates are rows with the same encoder readings
+    (:func:`hexcal.calibration.variance.replicate_sets`); distinct poses are numbered in the order
+    they first appear. ``geometry`` is not used beyond checking the data against it.
 
     Examples
     --------
@@ -64,9 +61,10 @@ def distinct_poses(geometry: Geometry, data: Measurements) -> np.ndarray:
     >>> len(groups), int(groups.max()) + 1
     (49, 25)
     """
-    lengths = data.encoders * geometry.encoder_scale
-    keys = np.round(lengths / (REPLICATE_TOLERANCE * geometry.size)).astype(np.int64)
-    _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    data.check_matches(geometry)
+    sets = replicate_sets(data.encoders)
+    keys = np.where(sets >= 0, sets, sets.max(initial=-1) + 1 + np.arange(data.count))
+    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
     order = np.argsort(np.argsort(first))  # number the distinct poses by first appearance
     return order[inverse.ravel()]
 
@@ -95,16 +93,28 @@ def _rms(values: np.ndarray) -> float:
 
 
 def prediction_rms(geometry: Geometry, data: Measurements | Sequence[Measurements],
-                   session_geometries: Sequence[Geometry] = ()) -> float:
+                   session_geometries: Sequence[Geometry] = (), initial: np.ndarray | None = None) -> float:
     """rms of the sensor and tracker-position readings predicted at the FK poses minus the measured, length units.
 
     Orientation readings are left out (their unit differs); so are poses whose forward kinematics fails.
     ``session_geometries``: one geometry per data set (per-session tracker frames), else ``geometry``
-    for all. NaN when nothing could be predicted.
+    for all. ``initial`` (n, 6), all sessions' rows stacked: start poses for the forward kinematics
+    (e.g. a calibration's ``poses``). NaN when nothing could be predicted.
+
+    Examples
+    --------
+    >>> from hexcal.simulation import example_geometry, random_poses, simulate
+    >>> g = example_geometry()
+    >>> rms = prediction_rms(g, simulate(g, random_poses(g, 50, rng=1), noise_sensor=0.001, rng=1))
+    >>> bool(0.0008 < rms < 0.0012)  # the sensors' noise
+    True
     """
     sessions = [data] if isinstance(data, Measurements) else list(data)
     geometries = list(session_geometries) or [geometry] * len(sessions)
-    return _rms(np.concatenate([_length_errors(g, d) for g, d in zip(geometries, sessions, strict=True)]))
+    offsets = np.concatenate([[0], np.cumsum([d.count for d in sessions])])
+    starts = [None if initial is None else initial[offsets[k]:offsets[k + 1]] for k in range(len(sessions))]
+    return _rms(np.concatenate([_length_errors(g, d, start)
+                                for g, d, start in zip(geometries, sessions, starts, strict=True)]))
 
 
 def _pooled(rms: Sequence[float], counts: Sequence[int]) -> float:
@@ -244,6 +254,9 @@ def cross_validate(geometry: Geometry, data: Measurements | Sequence[Measurement
     >>> check.folds, check.warning is None
     (4, True)
     """
+    if not isinstance(geometry, Geometry):
+        raise UsageError("cross-validation takes one start geometry (one layout); several layouts are not "
+                         "cross-validated")
     if isinstance(folds, bool) or not isinstance(folds, int | np.integer) or folds < 2:
         raise UsageError(f"cross-validation: expected at least 2 folds, got {folds!r}")
     sessions = [data] if isinstance(data, Measurements) else list(data)

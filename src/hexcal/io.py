@@ -67,6 +67,7 @@ __all__ = [
     "geometry_to_dict",
     "load_geometry",
     "load_measurements",
+    "load_summary_rms",
     "save_geometry",
     "save_measurements",
     "tolerances_from_file",
@@ -492,6 +493,27 @@ def geometry_to_dict(geometry: Geometry) -> dict:
     if geometry.tolerances:
         data["tolerance"] = _tolerances_to_dict(geometry)
     return data
+
+
+def load_summary_rms(path, units: str) -> float:
+    """The ``prediction_rms`` of a calibration summary (``hexcal calibrate --summary``), checked.
+
+    ``units`` are the geometry's: the summary must have been written in the same ones. A missing
+    file, bad JSON, a missing or non-positive value or other units is a DataError naming the file.
+    """
+    source = str(path)
+    try:
+        summary = _parse_json(_read_text(path, DataError))
+    except ValueError as error:
+        raise DataError(f"{source}: not a JSON summary ({error})") from None
+    value = summary.get("prediction_rms") if isinstance(summary, dict) else None
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) or value <= 0:
+        raise DataError(f"{source}: key 'prediction_rms': expected a positive number (a summary written by "
+                        f"hexcal calibrate --summary), got {_show(value)}")
+    if summary.get("units") != units:
+        raise DataError(f"{source}: key 'units': the summary is in {summary.get('units')!r}, the geometry in "
+                        f"{units!r}")
+    return float(value)
 
 
 def load_geometry(path) -> Geometry:

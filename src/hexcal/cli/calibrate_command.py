@@ -11,6 +11,7 @@ import numpy as np
 from .. import io
 from ..calibration import LOSSES, METHODS, calibrate
 from ..calibration.frames import CONVENTIONS
+from ..crossval import cross_validate, prediction_rms
 from ..errors import UsageError
 from ..geometry import is_angular
 from . import (
@@ -105,6 +106,10 @@ def register(subparsers) -> None:
     parser.add_argument("--max-iterations", type=positive_int, metavar="N",
                         help="iteration limit (default 200 for ml, 500 for paper); for ml counted over all "
                              "the restarts of the calibration")
+    parser.add_argument("--cross-validate", type=_folds, metavar="K",
+                        help="also calibrate K times, each time without one K-th of the poses (replicates of a "
+                             "pose together), and predict those poses' readings: the held-out rms beside the "
+                             "in-sample one, with a warning when the calibration does not generalise")
     parser.add_argument("--summary", metavar="SUMMARY.json", help="write the calibration summary as JSON")
     parser.add_argument("--report", metavar="REPORT.html", help="write an HTML report with plots")
     parser.add_argument("--residuals", metavar="RESIDUALS.csv",
@@ -178,6 +183,56 @@ def load_layouts(args: argparse.Namespace):
     if len(layouts) == 1:
         return starts, loaded[0]
     return starts, [parts[0] if len(parts) == 1 else stack_sessions(parts)[0] for parts in loaded]
+
+
+def _folds(text: str) -> int:
+    folds = positive_int(text)
+    if folds < 2:
+        raise argparse.ArgumentTypeError(f"expected at least 2 folds, got {text!r}")
+    return folds
+
+
+def _fold_printer(quiet: bool):
+    """Progress of the cross-validation fits on the terminal (nothing when quiet or not a terminal)."""
+    if quiet or not sys.stderr.isatty():
+        return None
+
+    def show(fold: int, folds: int) -> None:
+        print(f"\rcross-validation: fold {fold} of {folds}", end="" if fold < folds else "\n", file=sys.stderr,
+              flush=True)
+
+    return show
+
+
+def _generalisation(result, sessions, start, args) -> dict:
+    """The summary's ``prediction_rms`` and, with ``--cross-validate``, its ``cross_validation``."""
+    rms = prediction_rms(result.geometry, sessions, getattr(result, "session_geometries", ()), result.poses)
+    keys = {"prediction_rms": rms}
+    if args.cross_validate:
+        check = cross_validate(start, sessions if len(sessions) > 1 else sessions[0], args.cross_validate,
+                               result=result, progress=_fold_printer(args.quiet), **_calibration_options(args))
+        keys["cross_validation"] = check.summary()
+    return keys
+
+
+def _calibration_options(args) -> dict:
+    """The :func:`hexcal.calibrate` keyword arguments the command line gives (the progress aside)."""
+    prior = args.prior_tolerances
+    return dict(free=args.free, fix=args.fix, prior=prior, method=args.method, sigma_encoder=args.sigma_encoder,
+                sigma_sensor=args.sigma_sensor, sigma_tracker=args.sigma_tracker, per_session=args.per_session,
+                loss=args.loss, f_scale=args.f_scale, frame=args.frame, frame_joints=args.frame_joints,
+                tolerance=args.tolerance, max_iterations=args.max_iterations)
+
+
+def _print_generalisation(keys: dict, units: str) -> None:
+    check = keys.get("cross_validation")
+    if check is None:
+        return
+    print(f"cross-validation ({check['folds']} folds over poses): held-out rms {check['held_out_rms']:.4g} {units}, "
+          f"in-sample {check['in_sample_rms']:.4g} {units} (ratio {check['ratio']:.3g}); fit residual rms "
+          f"{check['residual_rms']:.4g} {units}")
+    print("warning: " + check["warning"] if check["warning"] else
+          f"the calibration generalises (ratio below {check['threshold']})")
 
 
 def _progress_printer(quiet: bool):
@@ -290,16 +345,12 @@ def run_calibrate(args: argparse.Namespace) -> int:
     if len(set(named)) != len(named):
         raise UsageError("the output files must all be different")
     starts, sessions = load_layouts(args)
-    prior = io.tolerances_from_file(starts[0], args.prior, "--prior") if args.prior else None
+    args.prior_tolerances = io.tolerances_from_file(starts[0], args.prior, "--prior") if args.prior else None
     start = starts[0] if len(starts) == 1 else starts
-    result = calibrate(start, sessions, free=args.free, fix=args.fix, prior=prior, method=args.method,
-                       sigma_encoder=args.sigma_encoder, sigma_sensor=args.sigma_sensor,
-                       sigma_tracker=args.sigma_tracker, per_session=args.per_session, loss=args.loss,
-                       f_scale=args.f_scale, frame=args.frame, frame_joints=args.frame_joints,
-                       tolerance=args.tolerance, max_iterations=args.max_iterations,
-                       progress=_progress_printer(args.quiet))
+    result = calibrate(start, sessions, **_calibration_options(args), progress=_progress_printer(args.quiet))
     if _progress_printer(args.quiet):
         print(file=sys.stderr)
+    generalisation = _generalisation(result, sessions, start, args)
     if result.converged or args.write_unconverged:
         fixed = f", fixed {','.join(result.fixed)}" if result.fixed else ""
         header = (f"Calibrated by hexcal ({result.method}, free {','.join(result.free)}{fixed}) from {args.geometry} "
@@ -311,7 +362,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
             layout = f"; layout {k + 1} of {len(geometries)} ({geometries[k]})" if len(geometries) > 1 else ""
             io.save_geometry(geometry, output, header=header + layout)
     if args.summary:
-        io.write_json(args.summary, result.summary())
+        io.write_json(args.summary, {**result.summary(), **generalisation})
     if args.residuals:
         _write_residuals(args.residuals, result)
     if args.report:
@@ -320,6 +371,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
         calibration_report(result, args.report, inputs=[args.geometry, *args.data])
     if not args.quiet:
         _print_result(result, args)
+        _print_generalisation(generalisation, result.geometry.units)
         if not result.converged and not args.write_unconverged:
             print(f"{', '.join(args.output)} not written (use --write-unconverged to write it anyway)")
     return 0 if result.converged else 1

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from .. import io
+from ..crossval import GENERALISATION_RATIO, generalisation_verdict, prediction_rms
 from ..validate import ValidationResult, validate
 from . import add_sigma_arguments, print_table
 from .calibrate_command import add_tracker_sigma_argument
@@ -26,6 +27,9 @@ def register(subparsers) -> None:
                         help="first fit only the tracker frames and displacement-sensor zeros to DATA (the "
                              "instruments were set up again; the robot did not change)")
     parser.add_argument("--json", metavar="OUT.json", help="write the numbers as JSON")
+    parser.add_argument("--calibration-summary", metavar="SUMMARY.json",
+                        help="the summary hexcal calibrate wrote for CALIBRATED: compare DATA's prediction rms "
+                             "with the calibration's own and say whether the calibration generalises")
     add_sigma_arguments(parser)
     add_tracker_sigma_argument(parser)
     parser.set_defaults(handler=run_validate)
@@ -60,13 +64,33 @@ def _print(result: ValidationResult, args) -> None:
                     [f"limb lengths at {name} poses (predicted - measured)", "rms", "max", "count", "unit"])
 
 
+def _generalisation(result: ValidationResult, data, calibration_rms: float) -> dict:
+    """DATA's prediction rms against the calibration's own: ratio and verdict (the JSON's ``generalisation``)."""
+    rms = prediction_rms(result.geometry, data, initial=result.poses)
+    ratio, warning = generalisation_verdict(rms, calibration_rms, "later session's prediction")
+    return {"prediction_rms": rms, "calibration_prediction_rms": calibration_rms, "ratio": ratio,
+            "threshold": GENERALISATION_RATIO, "generalises": warning is None, "warning": warning}
+
+
 def run_validate(args: argparse.Namespace) -> int:
-    io.check_outputs([args.json], [args.geometry, args.data])
+    io.check_outputs([args.json], [args.geometry, args.data, args.calibration_summary])
     geometry = io.load_geometry(args.geometry)
     data = io.load_measurements(args.data, geometry)
+    calibration_rms = (io.load_summary_rms(args.calibration_summary, geometry.units)
+                       if args.calibration_summary else None)
     result = validate(geometry, data, register=args.register, sigma_encoder=args.sigma_encoder,
                       sigma_sensor=args.sigma_sensor, sigma_tracker=args.sigma_tracker)
+    summary = result.summary()
+    if calibration_rms is not None:
+        summary["generalisation"] = _generalisation(result, data, calibration_rms)
     if args.json:
-        io.write_json(args.json, result.summary())
+        io.write_json(args.json, summary)
     _print(result, args)
+    if calibration_rms is not None:
+        verdict = summary["generalisation"]
+        units = geometry.units
+        print(f"prediction rms {verdict['prediction_rms']:.4g} {units} against the calibration's "
+              f"{calibration_rms:.4g} {units} (ratio {verdict['ratio']:.3g})")
+        print("warning: " + verdict["warning"] if verdict["warning"] else
+              f"the calibration generalises to this session (ratio below {GENERALISATION_RATIO})")
     return 0
