@@ -62,7 +62,8 @@ def test_a_folds_held_out_rms_is_the_prediction_of_a_fit_without_it(robots, sequ
     fold = fold_of_rows(truth, sequence_data, 4)
     fit = calibrate(start, sequence_data.subset(fold != 2), free="base,platform", **SIGMAS)
     readings = validate(fit.geometry, sequence_data.subset(fold == 2)).readings
-    pooled = np.sqrt(sum(s["rms"] ** 2 * s["count"] for s in readings.values()) / sum(s["count"] for s in readings.values()))
+    counts = sum(s["count"] for s in readings.values())
+    pooled = np.sqrt(sum(s["rms"] ** 2 * s["count"] for s in readings.values()) / counts)
     assert np.isclose(check.held_out_rms[2], pooled, rtol=1e-9)
     assert check.held_out_count[2] == 3 * np.sum(fold == 2)
 
