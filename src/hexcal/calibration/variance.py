@@ -50,8 +50,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial.transform import Rotation
 
 from ..errors import UsageError
@@ -308,9 +306,12 @@ def replicate_sets(encoders: np.ndarray) -> np.ndarray:
 
     Two rows are replicates when their encoder readings fall in the same cell of a grid whose spacing
     is :data:`REPLICATE_TOLERANCE` of the largest range of one encoder over the data (the commanded
-    readings are the same; the noise is far below a step of the sequence), in either of two grids
-    shifted by half a cell: a set that a boundary of one grid cuts lies inside a cell of the other.
-    Linear in the rows (sorts), whatever the number of repetitions.
+    readings are the same; the noise is far below a step of the sequence). Each encoder's grid is
+    shifted (by one of 16 fractions of a cell) so that the fewest readings lie near a cell boundary:
+    the commanded readings of a sequence sit on multiples of its step, and a grid whose boundaries
+    fall there would split their replicates (two grids half a cell apart still split a 6-D set cut
+    by one grid in one encoder and by the other in another). Linear in the rows (sorts), whatever
+    the number of repetitions.
 
     Parameters
     ----------
@@ -331,12 +332,13 @@ def replicate_sets(encoders: np.ndarray) -> np.ndarray:
     if len(encoders) < 2 or spread == 0:
         return sets
     scaled = (encoders - encoders.min(axis=0)) / (REPLICATE_TOLERANCE * spread)
-    first = np.unique(np.floor(scaled).astype(np.int64), axis=0, return_inverse=True)[1].ravel()
-    second = np.unique(np.floor(scaled + 0.5).astype(np.int64), axis=0, return_inverse=True)[1].ravel()
-    # rows joined when they share a cell of either grid: components of the cells' bipartite graph
-    count = int(first.max()) + 1
-    graph = coo_matrix((np.ones(len(first)), (first, count + second)), shape=(count + int(second.max()) + 1,) * 2)
-    component = connected_components(graph, directed=False)[1][first]
+    shifts = np.arange(16) / 16.0
+    sample = scaled[:: max(1, len(scaled) // 4096)]  # the shift is chosen on at most ~4096 rows
+    fractions = (sample[:, :, None] + shifts) % 1.0  # (rows, 6, 16)
+    near = np.sum((fractions < 0.1) | (fractions > 0.9), axis=0)  # readings near a boundary, (6, 16)
+    cells = np.floor(scaled + shifts[np.argmin(near, axis=1)]).astype(np.int64)
+    _, component = np.unique(cells, axis=0, return_inverse=True)
+    component = component.ravel()
     repeated = np.bincount(component)[component] > 1
     _, numbers = np.unique(component[repeated], return_inverse=True)
     sets[repeated] = numbers.ravel()
