@@ -11,6 +11,7 @@ import pytest
 
 from hexcal import calibrate, io
 from hexcal.calibration import CalibrationResult
+from hexcal.cli import main
 from hexcal.kinematics import encoder_readings
 from hexcal.simulation import paper_sequence, simulate
 from test_sessions import two_sessions
@@ -77,9 +78,16 @@ def summaries(freehex, freehex_start, freehex_paper_data):
     return found
 
 
-def test_every_summary_key_is_documented(summaries):
+def test_every_summary_key_is_documented(summaries, freehex_start, freehex_paper_data, tmp_path):
     documented = table_keys(part("Summary JSON"))
-    written = set().union(*(set(summary) for summary in summaries))
+    # the command line adds its own keys
+    io.save_geometry(freehex_start, tmp_path / "start.toml")
+    io.save_measurements(freehex_paper_data, freehex_start, tmp_path / "data.csv")
+    main(["calibrate", str(tmp_path / "start.toml"), str(tmp_path / "data.csv"), "--free", "base", "--quiet",
+          "--cross-validate", "2", "-o", str(tmp_path / "out.toml"), "--summary", str(tmp_path / "summary.json")])
+    command = json.loads((tmp_path / "summary.json").read_text())
+    assert "cross_validation" in command
+    written = set(command).union(*(set(summary) for summary in summaries))
     assert {"session_frames", "paper_std", "fixed", "cost_history"} <= written  # each kind of run did run
     assert {"priors", "fixed", "mirror", "step_halvings"} <= _extra_keys()  # the source scan sees the rare ones
     missing = sorted((written | _extra_keys()) - documented)
