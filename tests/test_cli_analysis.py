@@ -134,14 +134,18 @@ def test_plan_paper_sequence(tmp_path, geometry_file, capsys):
 
 def test_plan_names_every_pose_outside_the_strokes(tmp_path, geometry_file, capsys):
     program = tmp_path / "program.csv"
-    code, _, err = run(capsys, "plan", geometry_file, "--poses", "paper", "--step", 4, "--max-joint-angle", 89,
+    code, out, err = run(capsys, "plan", geometry_file, "--poses", "paper", "--step", 4, "--max-joint-angle", 89,
                        "-o", program)
     assert code == 2 and not program.exists()
+    # one short error line: the count, the first pose's problem, the next poses by name, where the rest are
     error = err.strip().splitlines()[-1]
     assert error.startswith("hexcal: error: paper sequence: 72 of 241 poses cannot be commanded")
-    assert "pose row 9: limb 1 reads 62, outside its stroke [0, 60]" in error
-    assert "pose row 241: limb 6 reads -10" in error
-    assert error.count("outside its stroke") == 72
+    assert "pose row 9: limb 1 reads 62, outside its stroke [0, 60]; also poses row 10, row 11" in error
+    assert "and 67 more (every pose that cannot be commanded is listed on stdout" in error
+    assert len(error) < 400
+    listed = out.splitlines()
+    assert len(listed) == 72 and listed[0].startswith("pose row 9: limb 1 reads 62")
+    assert listed[-1].startswith("pose row 241: limb 6 reads -10")
 
 
 def test_plan_pose_file_errors_name_label_and_line(tmp_path, geometry_file, capsys):

@@ -2,6 +2,7 @@
 
 import csv
 import hashlib
+import re
 
 import numpy as np
 import pytest
@@ -166,3 +167,21 @@ def test_help_names_units_and_frames(capsys, command):
 def test_version(capsys):
     code, out, _ = run(capsys, "--version")
     assert code == 0 and out.startswith("hexcal ")
+
+
+def test_fk_prints_angles_within_a_half_turn(geometry_file, capsys):
+    code, out, err = run(capsys, "fk", geometry_file, 64, 84, 83, 15, 70, 196)
+    assert code == 0, err
+    angles = [float(v) for v in out.splitlines()[0].split()[3:]]
+    assert all(-180 < a <= 180 for a in angles)
+    assert max(abs(a) for a in angles) > 150
+
+
+def test_simulate_says_how_many_poses_forward_kinematics_failed_for(tmp_path, geometry_file, capsys):
+    code, _, err = run(capsys, "simulate", geometry_file, "-o", tmp_path / "d.csv", "--step", 5)
+    assert code == 2
+    match = re.search(r"forward kinematics failed for (\d+) of 241 poses \((\d+) converged, ", err)
+    assert match, err
+    assert int(match[1]) + int(match[2]) == 241 and int(match[1]) > 0
+    assert "_" not in err.split("first:")[1]
+    assert not (tmp_path / "d.csv").exists()

@@ -70,8 +70,22 @@ def test_duplicate_poses_warn_naming_them(freehex, freehex_start, labelled, capl
     with caplog.at_level(logging.WARNING, logger="hexcal"):
         result = _calibrate(freehex_start, data, free="base")
     assert result.converged
-    [message] = [m for m in _warnings(caplog) if "same encoder readings" in m]
+    [message] = [m for m in _warnings(caplog) if "every reading repeats exactly" in m]
     assert "P4" in message and "P9" in message and "P5" not in message
+    assert "a row given twice?" in message
+
+
+def test_replicated_poses_are_information_not_a_warning(freehex, freehex_start, caplog):
+    # the paper's sequence commands every pose twice: the encoders repeat, the ball-bars read anew
+    poses = paper_sequence(freehex, steps=3, repeats=2)
+    data = simulate(freehex, poses, noise_sensor=SIGMA, rng=5)
+    assert np.unique(data.encoders, axis=0).shape[0] < data.count
+    with caplog.at_level(logging.INFO, logger="hexcal"):
+        result = _calibrate(freehex_start, data, free="base")
+    assert result.converged
+    assert not [m for m in _warnings(caplog) if "repeat" in m or "same encoder" in m]
+    [info] = [r.getMessage() for r in caplog.records if r.levelno == logging.INFO and "replicates" in r.getMessage()]
+    assert "measure repeatability" in info and "2 times" in info
 
 
 def test_readings_outside_strokes_name_pose_line_and_limb(tmp_path, freehex, freehex_start, labelled, caplog):

@@ -197,3 +197,15 @@ def test_fitted_start_takes_the_candidate_that_fits_the_legs(rng):
     np.testing.assert_array_equal(fitted_start(robot, readings, near), near)
     result = forward_kinematics(robot, readings, fitted_start(robot, readings, near))
     np.testing.assert_allclose(result.poses, hanging, atol=1e-8)
+
+
+def test_fk_angles_are_wrapped_to_a_half_open_turn(freehex):
+    # from the zero start Newton turns the platform by more than half a turn about Z on the way to
+    # these (reachable, far out) lengths; the angles come back in (-180, 180] degrees, same pose
+    readings = np.array([64.0, 84.0, 83.0, 15.0, 70.0, 196.0])
+    result = forward_kinematics(freehex, readings)
+    assert result.status[0] == FKStatus.CONVERGED
+    angles = result.poses[0, 3:]
+    assert np.all((angles > -np.pi) & (angles <= np.pi))
+    assert abs(angles[2]) > np.radians(150)  # the case is the one that wrapped
+    np.testing.assert_allclose(encoder_readings(freehex, result.poses[0]), readings, atol=1e-8)

@@ -12,6 +12,7 @@ from hexcal.rotation import (
     invert_poses,
     rotation_derivatives,
     rotation_matrix,
+    wrap_angles,
 )
 
 
@@ -98,3 +99,14 @@ def test_compose_is_associative_and_maps_points(rng):
 def test_angles_near_gimbal_lock_give_the_same_matrix(angle):
     rotation = rotation_matrix([angle, 0.3, -0.2])
     np.testing.assert_allclose(rotation_matrix(angles_from_matrix(rotation)), rotation, atol=1e-8)
+
+
+def test_wrap_angles_keeps_the_rotation_and_lands_in_a_half_open_turn(rng):
+    angles = rng.uniform(-20, 20, (200, 3))
+    angles[:4] = [[np.pi, -np.pi, 3 * np.pi], [-3 * np.pi, 0, 0], [0, 0, 0], [1e-17, -1e-17, 2 * np.pi]]
+    wrapped = wrap_angles(angles)
+    assert np.all((wrapped > -np.pi) & (wrapped <= np.pi))
+    np.testing.assert_allclose(rotation_matrix(wrapped), rotation_matrix(angles), atol=1e-12)
+    np.testing.assert_allclose(wrapped[:2], [[np.pi, np.pi, np.pi], [np.pi, 0, 0]], atol=1e-12)
+    turns = (angles - wrapped) / (2 * np.pi)
+    np.testing.assert_allclose(turns, np.round(turns), atol=1e-9)

@@ -61,6 +61,7 @@ from .errors import DataError, UsageError
 from .geometry import LENGTH_UNITS, LIMBS, SESSION_SEPARATOR, Geometry, is_angular, pack
 from .kinematics import forward_kinematics
 from .measurements import Measurements
+from .rotation import wrap_angles
 from .simulation import simulate
 from .units import check_units
 
@@ -362,14 +363,11 @@ def _nearest_angles(values: np.ndarray, reference: np.ndarray, triples) -> np.nd
     each angle is defined modulo 2 pi); a re-expressed tracker frame comes back in the principal
     branch, which need not be the one the geometry uses.
     """
-    def wrapped(angles):
-        return (angles + np.pi) % (2 * np.pi) - np.pi
-
     values = values.copy()
     for index in triples:
         alpha, beta, gamma = values[index]
-        options = [wrapped(values[index] - reference[index]),
-                   wrapped(np.array([np.pi - alpha, beta + np.pi, gamma + np.pi]) - reference[index])]
+        options = [wrap_angles(values[index] - reference[index]),
+                   wrap_angles(np.array([np.pi - alpha, beta + np.pi, gamma + np.pi]) - reference[index])]
         values[index] = reference[index] + min(options, key=lambda change: float(np.abs(change).sum()))
     return values
 

@@ -1,8 +1,8 @@
 """Checks of a calibration problem before solving: what is degenerate or suspicious, and where.
 
 :func:`diagnose` never raises for a problem it finds; it returns :class:`Finding` objects, each with a
-level (``"warning"`` or ``"error"``) and a message naming the pose (label and file line) and the
-reading. :func:`hexcal.calibrate` logs the warnings and raises on the errors.
+level (``"info"``, ``"warning"`` or ``"error"``) and a message naming the pose (label and file line)
+and the reading. :func:`hexcal.calibrate` logs the information and warnings and raises on the errors.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ class Finding:
 
     Attributes
     ----------
-    level : {"warning", "error"}
+    level : {"info", "warning", "error"}
     message : str
     """
 
@@ -75,13 +75,34 @@ def diagnose(geometry: Geometry, data: Measurements) -> list[Finding]:
     return findings
 
 
+def _repeated_rows(values: np.ndarray) -> tuple[np.ndarray, int]:
+    """The first row of each group of equal rows of ``values`` (NaN equal to NaN), and the largest group."""
+    _, first, counts = np.unique(np.where(np.isnan(values), np.inf, values), axis=0, return_index=True,
+                                 return_counts=True)
+    return np.sort(first[counts > 1]), int(counts.max(initial=0))
+
+
 def _duplicate_poses(data: Measurements) -> list[Finding]:
-    _, first, counts = np.unique(data.encoders, axis=0, return_index=True, return_counts=True)
-    repeated = np.sort(first[counts > 1])
-    if repeated.size == 0:
-        return []
-    return [Finding("warning", f"{where(data, repeated)}: the same encoder readings appear "
-                               f"{int(counts.max())} times or more (repeated poses add no new geometry)")]
+    """Rows repeated in every reading (a line given twice: a warning), and replicates (information).
+
+    A replicate is a pose commanded again, as the paper's sequence does (same encoder readings): its
+    sensor readings differ by their noise, so it measures repeatability. A row whose every reading
+    is the same as another's is not a second measurement: it most likely was copied, and counts
+    twice in the fit.
+    """
+    readings = np.hstack([data.encoders, data.sensors, *data.trackers.values()])
+    copied, copies = _repeated_rows(readings)
+    replicated, replicates = _repeated_rows(data.encoders)
+    findings = []
+    if copied.size:
+        findings.append(Finding("warning", f"{where(data, copied)}: every reading repeats exactly, {copies} times "
+                                           "or more: a row given twice? (each copy counts in the fit)"))
+    replicated = np.setdiff1d(replicated, copied)
+    if replicated.size:
+        findings.append(Finding("info", f"{where(data, replicated)}: the same encoder readings appear "
+                                        f"{replicates} times or more, with other readings: replicates, which "
+                                        "measure repeatability (they add no new geometry)"))
+    return findings
 
 
 def _outside_strokes(geometry: Geometry, data: Measurements) -> list[Finding]:

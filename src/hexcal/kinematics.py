@@ -30,7 +30,7 @@ import scipy.linalg
 
 from .errors import UsageError
 from .geometry import Geometry
-from .rotation import rotation_matrix
+from .rotation import rotation_matrix, wrap_angles
 
 __all__ = [
     "FKResult",
@@ -263,7 +263,8 @@ class FKResult:
     Attributes
     ----------
     poses : numpy.ndarray, shape (n, 6)
-        Solutions (lengths in the geometry's units, angles in radians); NaN rows for singular poses.
+        Solutions (lengths in the geometry's units, angles in radians, each in (-pi, pi]); NaN rows
+        for singular poses.
     status : numpy.ndarray of FKStatus values, shape (n,)
     residuals : numpy.ndarray, shape (n,)
         Largest absolute leg-length error at the returned pose, length units.
@@ -673,4 +674,6 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
         poses[:, chosen], status[chosen] = new[0][:, improved], new[1][improved]
         residuals[chosen] = new[2][improved]
         iterations[chosen] += new[3][improved]
+    # Newton may turn the platform by whole turns on the way (far from the start, unreachable readings)
+    poses[3:] = wrap_angles(poses[3:])
     return FKResult(poses=np.ascontiguousarray(poses.T), status=status, residuals=residuals, iterations=iterations)

@@ -30,6 +30,7 @@ __all__ = [
     "rotation_matrix",
     "skew",
     "split_pose",
+    "wrap_angles",
 ]
 
 
@@ -176,6 +177,19 @@ def angles_from_matrix(rotation) -> np.ndarray:
         warnings.filterwarnings("ignore", message="Gimbal lock detected")
         zxy = Rotation.from_matrix(rotation.reshape(-1, 3, 3)).as_euler("zxy")
     return zxy[:, [1, 2, 0]].reshape((*rotation.shape[:-2], 3))
+
+
+def wrap_angles(angles) -> np.ndarray:
+    """Angles (radians, any shape) moved by whole turns into (-pi, pi]: the same rotations.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> np.degrees(wrap_angles(np.radians([930.9, -180.0, 180.0, 10.0]))).round(6)
+    array([-149.1,  180. ,  180. ,   10. ])
+    """
+    angles = np.asarray(angles, dtype=float)
+    return np.pi - np.mod(np.pi - angles, 2 * np.pi)
 
 
 def split_pose(poses) -> tuple[np.ndarray, np.ndarray]:

@@ -283,9 +283,11 @@ def paper_sequence(geometry: Geometry, step: float = 1.0, steps: int = 10, repea
     result = forward_kinematics(geometry, readings, sequence=True)
     if not result.all_converged:
         row = int(np.flatnonzero(~result.converged)[0])
-        raise UsageError(f"paper sequence: forward kinematics failed for {result.describe()} "
-                         f"(first: row {row + 1}, {FKStatus(result.status[row]).name.lower()}); "
-                         f"use a smaller step or fewer steps")
+        failed = int(np.sum(~result.converged))
+        status = FKStatus(result.status[row]).name.lower().replace("_", " ")
+        raise UsageError(f"paper sequence: forward kinematics failed for {failed} of {len(readings)} poses "
+                         f"({result.describe()}; first: row {row + 1}, {status}); "
+                         "use a smaller step or fewer steps")
     return result.poses
 
 

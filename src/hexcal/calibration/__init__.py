@@ -218,7 +218,7 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
         if errors:
             raise DataError("; ".join(errors))
         for finding in findings:
-            logger.warning(finding.message)
+            logger.log(logging.INFO if finding.level == "info" else logging.WARNING, finding.message)
     # The products here are thin (one block of 6 + n_r rows per pose, a few dozen columns): multi-threaded
     # BLAS gains little on them and loses badly when the cores are busy (measured 25x slower for
     # J^T J at 24,100 poses with the other core loaded), e.g. when studies run calibrations in parallel.

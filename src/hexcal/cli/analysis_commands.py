@@ -270,6 +270,24 @@ def _plan_poses(geometry: Geometry, args) -> tuple[np.ndarray, list[str], list[s
     return poses, labels, names, args.poses
 
 
+#: Poses named in ``plan``'s one-line error beside the first (whose problem is spelt out).
+_OTHERS_NAMED = 4
+
+
+def _summarise_problems(problems: list[str], names: list[str]) -> str:
+    """The first problem in full and the next poses by name; with more, every problem goes to stdout.
+
+    ``problems`` are the messages of the poses ``names`` (in the same order) that cannot be commanded.
+    """
+    if len(problems) == 1:
+        return problems[0]
+    print("\n".join(problems))
+    others = names[1:1 + _OTHERS_NAMED]
+    more = f" and {len(names) - 1 - len(others)} more" if len(names) > 1 + len(others) else ""
+    return (f"{problems[0]}; also pose{'s' if len(names) > 2 else ''} {', '.join(others)}{more} "
+            "(every pose that cannot be commanded is listed on stdout, one a line)")
+
+
 def run_plan(args: argparse.Namespace) -> int:
     """``hexcal plan``: the checked encoder targets of a pose sequence."""
     io.check_outputs([args.output], [args.geometry])
@@ -278,9 +296,11 @@ def run_plan(args: argparse.Namespace) -> int:
     check = check_poses(geometry, poses, args.max_condition, args.max_joint_angle)
     problems = check.problems(geometry, names)
     if problems:
+        refused = [names[row] for row in np.flatnonzero(~check.ok)]
         conflict = check.limits.home_conflict()
         raise UsageError(f"{source}: {len(problems)} of {len(poses)} poses cannot be commanded, nothing "
-                         f"written: " + ("" if conflict is None else f"{conflict}; ") + "; ".join(problems))
+                         f"written: " + ("" if conflict is None else f"{conflict}; ")
+                         + _summarise_problems(problems, refused))
     _write_program(args.output, geometry, check.readings, poses, labels)
     print(f"wrote {len(poses)} poses ({source}) to {args.output}, within the limits: "
           f"{check.limits.describe(geometry.units)} (largest condition {check.condition.max():.3g}, largest "
