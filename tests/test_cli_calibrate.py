@@ -2,6 +2,8 @@
 
 import hashlib
 import json
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -114,3 +116,17 @@ def test_start_frame_leaves_nothing_undetermined(files, tmp_path, capsys):
     report = json.loads(summary.read_text())
     assert report["undetermined"] == [] and report["held"] == [] and report["identifiable"] == 42
     assert all(value > 0 for value in report["std"].values())
+
+
+@pytest.mark.parametrize("command", [["calibrate", "{start}", "{data}", "-o", "{out}/c.toml", "--free", "base",
+                                      "--summary", "{out}/s.json", "--report", "{out}/r.html"],
+                                     ["reproduce", "-o", "{out}/study", "--quick", "--workers", "1"]])
+def test_a_missing_plot_extra_is_found_before_any_work(files, tmp_path, capsys, monkeypatch, command):
+    _, start, data = files
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # as if not installed: import raises ImportError
+    began = time.perf_counter()
+    code, out, err = run(capsys, *[part.format(start=start, data=data, out=tmp_path) for part in command])
+    assert code == 2
+    assert err.strip() == "hexcal: error: plots need matplotlib: pip install 'hexcal[plot]'"
+    assert out == "" and list(tmp_path.iterdir()) == []
+    assert time.perf_counter() - began < 5  # refused at once, not after the calibrations

@@ -22,6 +22,7 @@ from hexcal.io import (
     load_measurements,
     save_geometry,
     save_measurements,
+    staged_directory,
     write_bytes_atomic,
     write_json,
     write_text_atomic,
@@ -589,3 +590,25 @@ def test_copy_of_geometry_dict_is_not_mutated_by_reading():
     kept = copy.deepcopy(data)
     geometry_from_dict(data)
     assert data == kept
+
+
+def test_staged_directory_writes_all_files_or_none(tmp_path):
+    target = tmp_path / "new" / "study"
+    with staged_directory(target) as staging:
+        (staging / "a.txt").write_text("a")
+        (staging / "b.txt").write_text("b")
+        assert not target.exists()
+    assert sorted(p.name for p in target.iterdir()) == ["a.txt", "b.txt"]
+    assert sorted(p.name for p in (tmp_path / "new").iterdir()) == ["study"]  # the staging directory is gone
+    for failure in (ValueError("late"), KeyboardInterrupt()):
+        with pytest.raises(type(failure)), staged_directory(target) as staging:
+            (staging / "a.txt").write_text("changed")
+            (staging / "c.txt").write_text("c")
+            raise failure
+        assert sorted(p.name for p in target.iterdir()) == ["a.txt", "b.txt"]
+        assert (target / "a.txt").read_text() == "a"
+        assert sorted(p.name for p in (tmp_path / "new").iterdir()) == ["study"]
+    missing = tmp_path / "none"
+    with pytest.raises(ValueError), staged_directory(missing / "deeper" / "study"):
+        raise ValueError
+    assert not missing.exists()

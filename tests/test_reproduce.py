@@ -4,6 +4,11 @@ import json
 import logging
 import math
 import re
+import signal
+import subprocess
+import sys
+import threading
+import time
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
@@ -253,3 +258,44 @@ def test_reproduce_rejects_bad_arguments(tmp_path, capsys):
     target.write_text("")
     assert main(["reproduce", "-o", str(target), "--quick"]) == 2
     assert "not a directory" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_ctrl_c_stops_reproduce_at_once_and_writes_nothing(tmp_path, workers):
+    """SIGINT while the calibrations run: the queue is dropped, exit 130 within seconds, no output."""
+    output = tmp_path / "out"
+    command = [sys.executable, "-c", "import sys; from hexcal.cli import main; sys.exit(main(sys.argv[1:]))",
+               "reproduce", "-o", str(output), "--workers", workers]
+    process = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
+    watchdog = threading.Timer(120, process.kill)
+    watchdog.start()
+    try:
+        lines = []
+        while not any("calibrations on" in line for line in lines):
+            line = process.stderr.readline()
+            assert line, f"reproduce ended before its calibrations began: {lines}"
+            lines.append(line)
+        time.sleep(1.0)  # into the calibrations (370 of them: minutes of work)
+        interrupted = time.monotonic()
+        process.send_signal(signal.SIGINT)
+        rest = process.stderr.read()
+        status = process.wait()
+        stopped = time.monotonic() - interrupted
+    finally:
+        watchdog.cancel()
+        process.kill()
+    assert status == 130, rest
+    assert stopped < 15, stopped
+    assert rest.strip().splitlines()[-1] == "hexcal: interrupted"
+    assert "Traceback" not in rest
+    assert list(tmp_path.iterdir()) == []  # neither the directory nor a staging directory
+
+
+def test_an_unreachable_scheduler_fails_fast_and_leaves_no_folder(tmp_path, capsys):
+    pytest.importorskip("distributed")
+    output = tmp_path / "study"
+    began = time.monotonic()
+    assert main(["reproduce", "-o", str(output), "--quick", "--scheduler", "tcp://127.0.0.1:1"]) == 2
+    assert time.monotonic() - began < 20  # was 30 s of waiting
+    assert "cannot connect to the Dask scheduler at tcp://127.0.0.1:1 within 5 s" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []

@@ -10,7 +10,8 @@ executor runs the tasks or in which order they finish: :func:`run_tasks` returns
 * ``workers=1``: :class:`InlineExecutor`, every task runs in the calling process when submitted
   (no pool, easiest to debug and profile);
 * otherwise a :class:`~concurrent.futures.ProcessPoolExecutor` with ``workers`` processes (default:
-  every core this process may use);
+  every core this process may use), whose workers ignore Ctrl-C: the parent handles it, and
+  :func:`run_tasks` then cancels the queue and ends the workers at once;
 * ``scheduler="tcp://host:8786"``: a Dask distributed cluster, through ``Client(address).get_executor()``
   (the optional extra ``hexcal[dask]``), so that a sweep that outgrows one machine runs through the same
   code path.
@@ -19,13 +20,14 @@ executor runs the tasks or in which order they finish: :func:`run_tasks` returns
 from __future__ import annotations
 
 import os
-import sys
+import signal
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_EXCEPTION, Executor, Future, ProcessPoolExecutor, wait
 
 import numpy as np
 
 from .errors import UsageError
+from .progress import Progress
 
 __all__ = ["InlineExecutor", "make_executor", "run_tasks", "task_seeds"]
 
@@ -44,9 +46,33 @@ class InlineExecutor(Executor):
         future: Future = Future()
         try:
             future.set_result(fn(*args, **kwargs))
-        except BaseException as error:  # delivered by future.result(), as a pool would
+        except Exception as error:  # delivered by future.result(), as a pool would; Ctrl-C stops here
             future.set_exception(error)
         return future
+
+
+def _ignore_interrupts() -> None:
+    """Worker initializer: Ctrl-C at a terminal reaches every process; the parent alone handles it."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+class _ProcessPool(ProcessPoolExecutor):
+    """A process pool whose workers leave Ctrl-C to the parent, which can stop them at once."""
+
+    def __init__(self, max_workers: int):
+        super().__init__(max_workers=max_workers, initializer=_ignore_interrupts)
+
+    def terminate_workers(self) -> None:
+        """End the worker processes now, with the tasks they run.
+
+        The pool then finds itself broken and fails every queued task (BrokenProcessPool), closing
+        its queues; cancelling those tasks first would stop it half-way there (Python 3.11 sets the
+        error on the cancelled futures and raises), and its queue thread would then block the exit.
+        (``ProcessPoolExecutor.terminate_workers`` from Python 3.14 on; its process table before.)
+        """
+        for process in list((self._processes or {}).values()):
+            if process.is_alive():
+                process.terminate()
 
 
 class _DaskExecutor(Executor):
@@ -71,15 +97,20 @@ def available_cores() -> int:
     return os.cpu_count() or 1
 
 
+#: Seconds to wait for a Dask scheduler to answer: a reachable one answers in well under a second.
+CONNECT_TIMEOUT = 5.0
+
+
 def _dask_executor(address: str) -> Executor:
     try:
         from distributed import Client
     except ImportError:
         raise UsageError("--scheduler needs Dask distributed: pip install 'hexcal[dask]'") from None
     try:
-        client = Client(address, timeout=30)
+        client = Client(address, timeout=CONNECT_TIMEOUT)
     except (OSError, TimeoutError, ValueError) as error:
-        raise UsageError(f"cannot connect to the Dask scheduler at {address}: {error}") from None
+        raise UsageError(f"cannot connect to the Dask scheduler at {address} within {CONNECT_TIMEOUT:g} s: "
+                         f"{error}") from None
     return _DaskExecutor(client)
 
 
@@ -117,7 +148,7 @@ def make_executor(workers: int | None = None, scheduler: str | None = None) -> E
     if workers is not None and (isinstance(workers, bool) or int(workers) != workers or workers < 1):
         raise UsageError(f"workers: expected an integer >= 1, got {workers!r}")
     count = available_cores() if workers is None else int(workers)
-    return InlineExecutor() if count == 1 else ProcessPoolExecutor(max_workers=count)
+    return InlineExecutor() if count == 1 else _ProcessPool(count)
 
 
 def task_seeds(seed: int | np.random.SeedSequence, count: int) -> list[np.random.SeedSequence]:
@@ -134,15 +165,19 @@ def task_seeds(seed: int | np.random.SeedSequence, count: int) -> list[np.random
     return np.random.SeedSequence(parent.entropy, spawn_key=parent.spawn_key).spawn(count)
 
 
-def _progress_bar(total: int, description: str | None):
-    """A tqdm bar on stderr when tqdm is installed and stderr is a terminal, else None."""
-    if description is None or not sys.stderr.isatty():
-        return None
-    try:
-        from tqdm import tqdm
-    except ImportError:
-        return None
-    return tqdm(total=total, desc=description, unit="task", leave=False, file=sys.stderr)
+def _succeeded(future: Future) -> bool:
+    return future.done() and not future.cancelled() and future.exception() is None
+
+
+def _stop(executor: Executor, futures: list[Future]) -> None:
+    """Interrupted: drop every task not started and end the running ones where the executor can."""
+    terminate = getattr(executor, "terminate_workers", None)
+    if terminate is not None:
+        terminate()
+        return
+    for future in futures:
+        future.cancel()
+    executor.shutdown(wait=False, cancel_futures=True)
 
 
 def run_tasks(function: Callable, tasks: Iterable, executor: Executor, description: str | None = None) -> list:
@@ -156,13 +191,14 @@ def run_tasks(function: Callable, tasks: Iterable, executor: Executor, descripti
         Its arguments, each picklable.
     executor : concurrent.futures.Executor
     description : str, optional
-        Label of a progress bar (shown on a terminal, when tqdm is installed); None: no bar.
+        What the tasks do, for the progress (:class:`hexcal.progress.Progress`); None: no progress.
 
     Returns
     -------
     list
         ``[function(task) for task in tasks]``. The first task to fail raises its error; the tasks not
-        started yet are cancelled.
+        started yet are cancelled. On Ctrl-C (``KeyboardInterrupt``) every task not started is
+        cancelled, a local pool's workers are ended at once, and the interrupt is raised again.
 
     Examples
     --------
@@ -170,18 +206,23 @@ def run_tasks(function: Callable, tasks: Iterable, executor: Executor, descripti
     [1, 2, 3]
     """
     tasks = list(tasks)
-    bar = _progress_bar(len(tasks), description)
+    progress = Progress(description, len(tasks), "tasks") if description is not None else None
     futures: list[Future] = []
+    waited = False
     try:
         for task in tasks:
             future = executor.submit(function, task)
-            if bar is not None:  # called at once when the future is done already (InlineExecutor)
-                future.add_done_callback(lambda _: bar.update())
+            if progress is not None:  # called at once when the future is done already (InlineExecutor)
+                future.add_done_callback(lambda done: _succeeded(done) and progress.update())
             futures.append(future)
         _, pending = wait(futures, return_when=FIRST_EXCEPTION)
+        waited = True
+    except KeyboardInterrupt:
+        _stop(executor, futures)
+        raise
     finally:
-        if bar is not None:
-            bar.close()
+        if progress is not None:
+            progress.close(completed=waited and all(map(_succeeded, futures)))
     failed = [f for f in futures if f.done() and not f.cancelled() and f.exception() is not None]
     if failed:
         for future in pending:

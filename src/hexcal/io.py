@@ -49,6 +49,7 @@ import logging
 import math
 import os
 import re
+import shutil
 import tempfile
 import tomllib
 from dataclasses import dataclass
@@ -70,6 +71,7 @@ __all__ = [
     "load_summary_rms",
     "save_geometry",
     "save_measurements",
+    "staged_directory",
     "tolerances_from_file",
     "write_bytes_atomic",
     "write_json",
@@ -815,6 +817,43 @@ def write_bytes_atomic(path, data: bytes) -> None:
 def write_text_atomic(path, text: str) -> None:
     """Write ``text`` (UTF-8) to ``path`` atomically, as :func:`write_bytes_atomic`."""
     write_bytes_atomic(path, text.encode("utf-8"))
+
+
+@contextlib.contextmanager
+def staged_directory(path):
+    """Write the files of a directory all or none: into a staging directory, moved into ``path`` at the end.
+
+    The staging directory is made at once (beside ``path``, in its nearest existing parent), so an
+    unwritable place fails before any work. When the block ends normally, ``path`` is created (with
+    its parents) and every file is moved into it; on an error or an interrupt the staging directory
+    is removed with its files and ``path`` is left as it was.
+
+    Yields
+    ------
+    pathlib.Path
+        The directory to write the files into.
+
+    Raises
+    ------
+    UsageError
+        When the staging directory cannot be made.
+    """
+    target = Path(path).absolute()
+    anchor = next(folder for folder in target.parents if folder.is_dir())
+    try:
+        staging = Path(tempfile.mkdtemp(dir=anchor, prefix=f".{target.name}.", suffix=".tmp"))
+    except OSError as error:
+        raise UsageError(f"{path}: cannot write: {error.strerror or error}") from None
+    try:
+        yield staging
+        try:
+            target.mkdir(parents=True, exist_ok=True)
+            for item in sorted(staging.iterdir()):
+                os.replace(item, target / item.name)
+        except OSError as error:
+            raise UsageError(f"{path}: cannot write: {error.strerror or error}") from None
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
 
 
 def _json_ready(value):

@@ -49,6 +49,7 @@ from .errors import UsageError
 from .executor import InlineExecutor, run_tasks, task_seeds
 from .geometry import LIMBS, Geometry, parse_groups
 from .measurements import Measurements
+from .progress import stage
 from .report.html import text
 from .simulation import example_geometry, paper_sequence, perturb, simulate
 
@@ -589,7 +590,7 @@ def reproduce(settings: Settings = Settings(), executor: Executor | None = None,
     describe : str
         What the executor is, for the summary.
     progress : bool
-        Show a progress bar on a terminal (with tqdm installed).
+        Report the stages and the calibrations done (:mod:`hexcal.progress`).
 
     Returns
     -------
@@ -598,9 +599,14 @@ def reproduce(settings: Settings = Settings(), executor: Executor | None = None,
     began = time.perf_counter()
     _check_settings(settings, len(paper_sequence(example_geometry("reference"))))
     noise_seed, multistart_seed, poses_seed, layouts_seed = task_seeds(settings.seed, 4)
+    if progress:
+        stage("reproduce: simulating the Free-Hex readings")
     context = _simulated_context(settings, noise_seed)
     tables, multistart, poses = _study_tasks(settings, context, (multistart_seed, poses_seed))
     executor = executor or InlineExecutor()
+    if progress:
+        stage(f"reproduce: {len(multistart) + len(tables) + len(poses)} calibrations on "
+              f"{describe or type(executor).__name__}")
     # one batch keeps every worker busy to the end, the long multistart first; split by study afterwards
     everything = run_tasks(run_task, [(t, context) for t in multistart + tables + poses], executor,
                            "reproduce" if progress else None)
@@ -610,6 +616,8 @@ def reproduce(settings: Settings = Settings(), executor: Executor | None = None,
     tolerance = _truth_tolerance(settings, calibrations)
     for record in multistart_records:
         record["at_truth"] = bool(record["max_error_mm"] <= tolerance)
+    if progress:
+        stage("reproduce: the layouts study")
     layouts = layouts_study(settings, layouts_seed)
     return Reproduction(settings=settings, truth=context.truth, start=context.start, data=context.data,
                         calibrations=calibrations, multistart=multistart_records, poses=poses_records,

@@ -11,7 +11,8 @@ Write a module in this package with a function ``register(subparsers)`` that add
 Handlers raise :class:`hexcal.HexcalError` for bad input; :func:`main` turns it (and ``OSError`` for an
 unreadable or unwritable path) into one line ``hexcal: error: ...`` on stderr and exit status 2, and
 bad arguments into one line ``hexcal <command>: error: ...`` and exit 2. Warnings logged on the
-``hexcal`` logger print as ``hexcal: warning: ...`` on stderr.
+``hexcal`` logger print as ``hexcal: warning: ...`` on stderr, and the progress of long steps
+(:mod:`hexcal.progress`) as ``hexcal: ...`` lines unless the command has ``--quiet``.
 
 Shared helpers for command modules: the argparse types :func:`positive_float`,
 :func:`nonnegative_float`, :func:`finite_float` and :func:`positive_int`;
@@ -29,7 +30,7 @@ import re
 import sys
 from collections.abc import Sequence
 
-from .. import __version__
+from .. import __version__, progress
 from ..errors import HexcalError
 from ..geometry import GROUPS
 
@@ -238,6 +239,21 @@ class _WarningFormatter(logging.Formatter):
         return f"hexcal: {record.levelname.lower()}: {_one_line(record.getMessage())}"
 
 
+class _ProgressFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        return f"hexcal: {_one_line(record.getMessage())}"
+
+
+def _show_progress(shown: bool) -> logging.Handler:
+    """Show the progress log (:mod:`hexcal.progress`) on stderr, or keep it quiet (``--quiet``)."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_ProgressFormatter())
+    handler.setLevel(logging.INFO)
+    progress.logger.addHandler(handler)
+    progress.logger.setLevel(logging.INFO if shown else logging.WARNING)
+    return handler
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one ``hexcal`` command; returns the exit status (0 ok, 1 not successful, 2 bad input)."""
     parser = build_parser()
@@ -253,6 +269,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     package_logger.addHandler(handler)
     if package_logger.level == logging.NOTSET:
         package_logger.setLevel(logging.WARNING)
+    progress_handler = _show_progress(not getattr(args, "quiet", False))
     try:
         return int(args.handler(args) or 0)
     except HexcalError as error:
@@ -270,4 +287,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     finally:
         package_logger.removeHandler(handler)
+        progress.logger.removeHandler(progress_handler)
+        progress.logger.setLevel(logging.NOTSET)
     return 2

@@ -14,6 +14,7 @@ from ..calibration.frames import CONVENTIONS
 from ..crossval import cross_validate, prediction_rms
 from ..errors import UsageError
 from ..geometry import is_angular
+from ..report.plots import require_matplotlib
 from . import (
     add_free_argument,
     add_prior_argument,
@@ -334,6 +335,8 @@ def _check_writable(outputs) -> None:
 
 
 def run_calibrate(args: argparse.Namespace) -> int:
+    if args.report:
+        require_matplotlib()
     geometries = [path for path, _ in split_layouts(args.geometry, args.data)]
     if len(args.output) != len(geometries):
         raise UsageError(f"{len(geometries)} geometry file(s) but {len(args.output)} -o output(s): give -o once per "

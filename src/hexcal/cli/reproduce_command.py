@@ -6,8 +6,11 @@ import argparse
 import os
 from dataclasses import replace
 
+from .. import io
 from ..errors import UsageError
 from ..executor import available_cores, make_executor
+from ..progress import stage
+from ..report.plots import require_matplotlib
 from ..reproduce import QUICK, Settings, reproduce, write_results
 from . import nonnegative_float, positive_float, positive_int, print_table
 
@@ -99,18 +102,23 @@ def _print_summary(summary: dict, directory: str) -> None:
 
 def run_reproduce(args: argparse.Namespace) -> int:
     settings = _settings(args)
+    if not args.no_report:
+        require_matplotlib()
     if os.path.exists(args.output) and not os.path.isdir(args.output):
         raise UsageError(f"{args.output}: exists and is not a directory")
-    os.makedirs(args.output, exist_ok=True)
     describe = (f"Dask scheduler {args.scheduler}" if args.scheduler
                 else f"{args.workers or available_cores()} local worker process(es)")
-    with make_executor(workers=args.workers, scheduler=args.scheduler) as executor:
-        reproduction = reproduce(settings, executor, describe=describe, progress=not args.quiet)
-    write_results(reproduction, args.output)
-    if not args.no_report:
-        from ..report import reproduction_report
+    # the files go to the directory only when all are written: an interrupt or a failure leaves none
+    with io.staged_directory(args.output) as staging:
+        with make_executor(workers=args.workers, scheduler=args.scheduler) as executor:
+            reproduction = reproduce(settings, executor, describe=describe, progress=not args.quiet)
+        if not args.quiet:
+            stage(f"reproduce: writing the tables{'' if args.no_report else ', figures and report'}")
+        write_results(reproduction, staging)
+        if not args.no_report:
+            from ..report import reproduction_report
 
-        reproduction_report(reproduction, args.output)
+            reproduction_report(reproduction, staging)
     if not args.quiet:
         _print_summary(reproduction.summary(), args.output)
     return 0

@@ -21,8 +21,8 @@ from ..errors import UsageError
 from ..geometry import Geometry
 
 __all__ = ["DPI", "WIDTH", "PlanView", "ResidualPanel", "convergence_figure", "corrections_figure",
-           "geometry_3d_figure", "magnification", "plan_figure", "poses_figure", "residuals_by_pose_figure",
-           "residuals_figure"]
+           "geometry_3d_figure", "magnification", "plan_figure", "poses_figure", "require_matplotlib",
+           "residuals_by_pose_figure", "residuals_figure"]
 
 #: Resolution of every figure (pixels per inch).
 DPI = 100
@@ -37,6 +37,16 @@ _METHOD_COLOURS = {"ml": "#1864ab", "paper": "#e67700"}
 #: The largest magnified arrow of a plan view spans about this fraction of the panel.
 _ARROW_FRACTION = 0.15
 
+_NO_MATPLOTLIB = "plots need matplotlib: pip install 'hexcal[plot]'"
+
+
+def require_matplotlib() -> None:
+    """Raise UsageError (with the pip command) when matplotlib is missing: call it before any work."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise UsageError(_NO_MATPLOTLIB) from None
+
 
 def _figure(height: float, layout: str | None = "constrained"):
     """A figure :data:`WIDTH` wide; ``layout=None`` for figures that place their axes themselves."""
@@ -44,7 +54,7 @@ def _figure(height: float, layout: str | None = "constrained"):
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
     except ImportError:
-        raise UsageError("plots need matplotlib: pip install 'hexcal[plot]'") from None
+        raise UsageError(_NO_MATPLOTLIB) from None
     figure = Figure(figsize=(WIDTH, height), dpi=DPI, layout=layout)
     FigureCanvasAgg(figure)
     return figure

@@ -1,0 +1,75 @@
+"""Progress of long steps: silent when short, lines on the log when piped, a bar only on a terminal."""
+
+import logging
+import re
+
+import pytest
+
+from hexcal import progress
+from hexcal.executor import InlineExecutor, run_tasks
+from hexcal.progress import Progress
+
+
+@pytest.fixture
+def at_once(monkeypatch):
+    """Every step counts as long and every update as due for a line."""
+    monkeypatch.setattr(progress, "DELAY", 0.0)
+    monkeypatch.setattr(progress, "INTERVAL", 0.0)
+
+
+def lines(caplog):
+    return [r.getMessage() for r in caplog.records if r.name == "hexcal.progress"]
+
+
+def test_a_long_step_logs_its_count_and_a_last_line(caplog, at_once):
+    with caplog.at_level(logging.INFO, logger="hexcal.progress"), \
+            Progress("solving", 3, "poses", note=lambda: "cost 2") as step:
+        step.update()
+        step.set(3)
+    shown = lines(caplog)
+    assert len(shown) == 3
+    assert re.fullmatch(r"solving: 1 of 3 poses \(\d+\.\d s\), cost 2", shown[0])
+    assert re.fullmatch(r"solving: 3 poses in \d+\.\d s, cost 2", shown[2])
+
+
+def test_a_short_step_is_silent_and_so_is_a_library_user_who_did_not_ask(caplog, monkeypatch):
+    with caplog.at_level(logging.INFO, logger="hexcal.progress"), Progress("quick", 2, "poses") as step:
+        step.update(2)  # within DELAY
+    assert lines(caplog) == []
+    monkeypatch.setattr(progress, "DELAY", 0.0)
+    logging.getLogger("hexcal.progress").setLevel(logging.WARNING)
+    try:
+        step = Progress("unasked", 2, "poses")
+        assert step._bar is None
+        step.update(2)
+        step.close()
+    finally:
+        logging.getLogger("hexcal.progress").setLevel(logging.NOTSET)
+    assert [m for m in lines(caplog) if "unasked" in m] == []
+
+
+def test_no_bar_without_a_terminal_even_with_tqdm(caplog, at_once):
+    pytest.importorskip("tqdm")
+    with caplog.at_level(logging.INFO, logger="hexcal.progress"):
+        step = Progress("piped", 1, "rows")
+        assert step._bar is None  # pytest's stderr is not a terminal
+        step.close()
+
+
+def test_run_tasks_reports_the_tasks_done_and_not_the_ones_of_an_interrupted_run(caplog, at_once):
+    with caplog.at_level(logging.INFO, logger="hexcal.progress"):
+        assert run_tasks(abs, [-1, 2, -3], InlineExecutor(), "work") == [1, 2, 3]
+    shown = lines(caplog)
+    assert shown[:3] == [m for m in shown[:3] if re.fullmatch(r"work: \d of 3 tasks \(\d+\.\d s\)", m)]
+    assert re.fullmatch(r"work: 3 tasks in \d+\.\d s", shown[-1])
+    caplog.clear()
+
+    def interrupted(value):
+        if value == 2:
+            raise KeyboardInterrupt
+        return value
+
+    with caplog.at_level(logging.INFO, logger="hexcal.progress"), pytest.raises(KeyboardInterrupt):
+        run_tasks(interrupted, [1, 2, 3], InlineExecutor(), "work")
+    [shown] = lines(caplog)  # the task done, and no last line claiming the step ended
+    assert re.fullmatch(r"work: 1 of 3 tasks \(\d+\.\d s\)", shown)
