@@ -4,10 +4,12 @@ import hashlib
 import json
 import sys
 import time
+from datetime import UTC, datetime
 
 import numpy as np
 import pytest
 
+import hexcal
 from hexcal import io
 from hexcal.cli import main
 from hexcal.geometry import pack
@@ -130,3 +132,42 @@ def test_a_missing_plot_extra_is_found_before_any_work(files, tmp_path, capsys, 
     assert err.strip() == "hexcal: error: plots need matplotlib: pip install 'hexcal[plot]'"
     assert out == "" and list(tmp_path.iterdir()) == []
     assert time.perf_counter() - began < 5  # refused at once, not after the calibrations
+
+
+def test_the_calibrated_file_is_named_compact_and_says_how_it_was_made(files, tmp_path, capsys):
+    truth, start, data = files
+    calibrated, summary = tmp_path / "calibrated.toml", tmp_path / "summary.json"
+    before = datetime.now(UTC).replace(second=0, microsecond=0)
+    code, _, err = run(capsys, "calibrate", start, data, "-o", calibrated, "--free", "base", "--summary", summary)
+    assert code == 0, err
+    text = calibrated.read_text()
+    facts = json.loads(summary.read_text())
+    header = [line[2:] for line in text.splitlines() if line.startswith("# ")]
+    assert header[0].startswith(f"Calibrated by hexcal {hexcal.__version__} on ")
+    stamp = datetime.strptime(header[0].split(" on ")[1], "%Y-%m-%d %H:%M UTC").replace(tzinfo=UTC)
+    assert before <= stamp <= datetime.now(UTC)
+    assert header[1].startswith("method ml, free base: 18 parameters, ")
+    assert f"chi2/dof {facts['chi2_per_dof']:.4g}, rms residual {facts['rms_residual']:.4g} mm" in header[1]
+    assert header[2:4] == [f"start: {start}", f"data: {data}"]
+    geometry = io.load_geometry(calibrated)
+    assert geometry.name == f"{io.load_geometry(start).name} calibrated"
+    assert len(text.splitlines()) <= len(io.toml_text(io.geometry_to_dict(geometry)).splitlines()) + len(header)
+    assert "base = [" in text and "],\n" not in text  # vectors on one line
+    # calibrating the calibrated file again keeps one "calibrated"
+    again = tmp_path / "again.toml"
+    assert run(capsys, "calibrate", calibrated, data, "-o", again, "--free", "base")[0] == 0
+    assert io.load_geometry(again).name == geometry.name
+
+
+def test_output_suffix_and_repeated_data_files_are_refused_before_work(files, tmp_path, capsys):
+    _, start, data = files
+    code, _, err = run(capsys, "calibrate", start, data, "-o", tmp_path / "result.yaml", "--free", "base",
+                       "--summary", tmp_path / "s.json")
+    assert code == 2 and "result.yaml: a geometry file is written as TOML (.toml) or JSON (.json)" in err
+    code, _, err = run(capsys, "calibrate", start, data, data.parent / "." / data.name, "-o", tmp_path / "c.toml",
+                       "--free", "base", "--summary", tmp_path / "s.json")
+    assert code == 2 and "data files:" in err and "given twice" in err
+    assert list(tmp_path.iterdir()) == []
+    code, _, err = run(capsys, "calibrate", start, data, "-o", tmp_path / "c.json", "--free", "base")
+    assert code == 0, err
+    assert json.loads((tmp_path / "c.json").read_text())["name"].endswith(" calibrated")

@@ -6,6 +6,7 @@ import logging
 import math
 import os
 import re
+import tomllib
 from importlib import resources
 from pathlib import Path
 
@@ -15,7 +16,9 @@ import tomli_w
 
 from hexcal import DataError, GeometryError, Measurements, UsageError
 from hexcal.io import (
+    check_distinct_inputs,
     check_outputs,
+    geometry_format,
     geometry_from_dict,
     geometry_to_dict,
     load_geometry,
@@ -23,6 +26,7 @@ from hexcal.io import (
     save_geometry,
     save_measurements,
     staged_directory,
+    toml_text,
     write_bytes_atomic,
     write_json,
     write_text_atomic,
@@ -80,7 +84,7 @@ def assert_same_geometry(first, second):
 # Geometry files
 
 
-@pytest.mark.parametrize("suffix", [".toml", ".json", ".geo"])
+@pytest.mark.parametrize("suffix", [".toml", ".json", ".JSON"])
 def test_geometry_round_trip_is_exact(tmp_path, suffix):
     geometry = full_geometry()
     path = tmp_path / f"calibrated{suffix}"
@@ -104,6 +108,36 @@ def test_saved_files_have_their_format(tmp_path):
     assert json.loads((tmp_path / "g.json").read_text())["units"] == "mm"
     lines = (tmp_path / "g.toml").read_text().splitlines()
     assert lines[:2] == ["# first", "# second"]
+
+
+@pytest.mark.parametrize("name", ["result.yaml", "result.geo", "result", "result.toml.bak"])
+def test_a_geometry_file_whose_suffix_names_no_format_is_refused(tmp_path, name):
+    with pytest.raises(UsageError, match=r"written as TOML \(.toml\) or JSON \(.json\)"):
+        save_geometry(full_geometry(), tmp_path / name)
+    assert list(tmp_path.iterdir()) == []
+    assert geometry_format(tmp_path / "a.Toml") == "TOML"
+
+
+def test_toml_is_written_compactly_one_vector_a_line(tmp_path):
+    path = tmp_path / "g.toml"
+    save_geometry(full_geometry(), path)
+    text = path.read_text()
+    assert tomllib.loads(text) == full_geometry_dict()
+    assert "base = [" in text and "],\n" not in text
+    assert len(text.splitlines()) < len(tomli_w.dumps(full_geometry_dict()).splitlines()) / 2
+    # no longer than the hand-written packaged file it was read from, comments aside
+    save_geometry(reference_geometry(), path)
+    written = path.read_text().splitlines()
+    shipped = [line for line in (PACKAGED / "freehex_reference.toml").read_text().splitlines()
+               if not line.startswith("#")]
+    assert len(written) <= len(shipped)
+
+
+def test_toml_text_reads_back_nested_and_quoted_values():
+    data = {"units": "mm", "name": 'a "quoted" name \\ with \u00b5 and \x7f', "weights": [[1.0, 2.0], [3.5e-12, -0.0]],
+            "encoder": {"sigma": 1e-300, "scale": [1.0] * 6}, "odd key": True,
+            "limb": [{"base": [0.1, 0.2, 0.3], "extra": {"a": 1}}] * 2}
+    assert tomllib.loads(toml_text(data)) == data
 
 
 def test_optional_entries_are_written_only_when_present():
@@ -402,6 +436,38 @@ def test_reading_comments_whitespace_missing_cells_labels_and_degrees(tmp_path):
     assert data.true_poses[0].tolist() == [0, 0, 100, math.pi / 2, -math.pi / 4, math.pi]
 
 
+def test_na_cells_are_missing_readings(tmp_path):
+    path = tmp_path / "data.csv"
+    path.write_text(f"{HEADER}\n{ROW.replace(',10,', ',NA,')}\n{ROW.replace(',12', ',n/a')}\n"
+                    f"{ROW.replace(',11,', ',nan,')}\n")
+    data = load_measurements(path, reference_geometry())
+    assert np.array_equal(np.isnan(data.sensors), [[1, 0, 0], [0, 0, 1], [0, 1, 0]])
+    path.write_text(f"{HEADER}\n{ROW.replace(',3,', ',NA,')}\n")
+    with pytest.raises(DataError, match=r"line 2, column l3: encoder reading is missing \('NA'\)"):
+        load_measurements(path, reference_geometry())
+
+
+def test_a_column_named_in_the_wrong_case_gets_a_hint(tmp_path):
+    path = tmp_path / "data.csv"
+    path.write_text(f"{HEADER.replace('l1', 'L1').replace('bb2', 'BB2')}\n{ROW}\n")
+    with pytest.raises(DataError) as caught:
+        load_measurements(path, reference_geometry())
+    assert str(caught.value) == (f"{path}, line 1: missing column(s) l1, bb2 (encoder and sensor readings); "
+                                 "names are case-sensitive: the file has 'L1' for l1, 'BB2' for bb2")
+
+
+def test_the_same_file_twice_is_refused(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    Path("data.csv").write_text("x")
+    Path("other.csv").write_text("x")
+    os.symlink("data.csv", "link.csv")
+    check_distinct_inputs(["data.csv", "other.csv"], "data files")
+    for twice in (["data.csv", "data.csv"], ["data.csv", str(tmp_path / "data.csv")], ["other.csv", "./other.csv"],
+                  ["link.csv", "other.csv", "data.csv"]):
+        with pytest.raises(UsageError, match="data files: .* given twice"):
+            check_distinct_inputs(twice, "data files")
+
+
 def test_empty_labels_fall_back_to_the_row_number(tmp_path):
     (tmp_path / "data.csv").write_text(f"{HEADER}\n{ROW}\n{ROW.replace('p1', '')}\n")
     assert load_measurements(tmp_path / "data.csv", reference_geometry()).labels == ("p1", "2")
@@ -590,6 +656,28 @@ def test_copy_of_geometry_dict_is_not_mutated_by_reading():
     kept = copy.deepcopy(data)
     geometry_from_dict(data)
     assert data == kept
+
+
+def test_staged_directory_writes_all_files_or_none(tmp_path):
+    target = tmp_path / "new" / "study"
+    with staged_directory(target) as staging:
+        (staging / "a.txt").write_text("a")
+        (staging / "b.txt").write_text("b")
+        assert not target.exists()
+    assert sorted(p.name for p in target.iterdir()) == ["a.txt", "b.txt"]
+    assert sorted(p.name for p in (tmp_path / "new").iterdir()) == ["study"]  # the staging directory is gone
+    for failure in (ValueError("late"), KeyboardInterrupt()):
+        with pytest.raises(type(failure)), staged_directory(target) as staging:
+            (staging / "a.txt").write_text("changed")
+            (staging / "c.txt").write_text("c")
+            raise failure
+        assert sorted(p.name for p in target.iterdir()) == ["a.txt", "b.txt"]
+        assert (target / "a.txt").read_text() == "a"
+        assert sorted(p.name for p in (tmp_path / "new").iterdir()) == ["study"]
+    missing = tmp_path / "none"
+    with pytest.raises(ValueError), staged_directory(missing / "deeper" / "study"):
+        raise ValueError
+    assert not missing.exists()
 
 
 def test_staged_directory_writes_all_files_or_none(tmp_path):

@@ -29,7 +29,8 @@ A header row (the first line that is neither blank nor a ``#`` comment), then on
 geometry), optional ``pose`` (label), optional true pose ``x, y, z, alpha_deg, beta_deg, gamma_deg``
 (degrees in the file, radians in :attr:`Measurements.true_poses`), and per tracker ``name.x, name.y,
 name.z`` plus, for a pose tracker, ``name.qx, name.qy, name.qz, name.qw`` (unit quaternion, scalar last).
-An empty or ``nan`` cell is a missing reading, except for encoders, which must be present. A tracker
+An empty, ``nan`` or ``NA`` (``N/A``, any case) cell is a missing reading, except for encoders, which must
+be present. Column names are case-sensitive (a missing ``l1`` beside an ``L1`` says so). A tracker
 reading is all its cells or none. Other columns are ignored with one warning. Every problem is a
 :class:`~hexcal.errors.DataError` naming the file, the line (1-based, comments counted) and the column.
 
@@ -63,7 +64,10 @@ from .geometry import LIMBS, SENSOR_KINDS, Geometry, Tracker, is_angular
 from .measurements import Measurements
 
 __all__ = [
+    "GEOMETRY_FORMATS",
+    "check_distinct_inputs",
     "check_outputs",
+    "geometry_format",
     "geometry_from_dict",
     "geometry_to_dict",
     "load_geometry",
@@ -73,6 +77,7 @@ __all__ = [
     "save_measurements",
     "staged_directory",
     "tolerances_from_file",
+    "toml_text",
     "write_bytes_atomic",
     "write_json",
     "write_text_atomic",
@@ -542,18 +547,97 @@ def load_geometry(path) -> Geometry:
     return geometry_from_dict(data, source)
 
 
-def save_geometry(geometry: Geometry, path, header: str | None = None) -> None:
-    """Write ``geometry`` as JSON (suffix ``.json``, indent 2) or else TOML, atomically.
+#: Geometry file formats by file suffix.
+GEOMETRY_FORMATS = {".toml": "TOML", ".json": "JSON"}
 
-    ``header`` (TOML only; JSON has no comments) becomes comment lines ``# ...`` at the top. Floats
-    are written with full precision: :func:`load_geometry` gives back identical arrays.
+
+def geometry_format(path) -> str:
+    """``"TOML"`` or ``"JSON"``, the format a geometry file ``path`` is written in, from its suffix.
+
+    Raises
+    ------
+    UsageError
+        For any other suffix (``result.yaml``): the file would not be what its name says.
+
+    Examples
+    --------
+    >>> geometry_format("out/calibrated.toml"), geometry_format("CALIBRATED.JSON")
+    ('TOML', 'JSON')
+    """
+    suffix = Path(path).suffix.lower()
+    if suffix not in GEOMETRY_FORMATS:
+        named = f"suffix {suffix!r}" if suffix else "no suffix"
+        raise UsageError(f"{path}: a geometry file is written as TOML (.toml) or JSON (.json); {named} "
+                         "names neither")
+    return GEOMETRY_FORMATS[suffix]
+
+
+_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
+
+
+def _toml_inline(value) -> str:
+    """One TOML value on one line: arrays and tables inline, scalars as tomli-w writes them."""
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_inline(item) for item in value) + "]"
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{_toml_key(k)} = {_toml_inline(v)}" for k, v in value.items()) + " }"
+    return tomli_w.dumps({"v": value})[len("v = "):].rstrip("\n")
+
+
+def _toml_key(key: str) -> str:
+    return key if _BARE_KEY.fullmatch(key) else json.dumps(key)
+
+
+def _is_table_array(value) -> bool:
+    return isinstance(value, list) and bool(value) and all(isinstance(item, dict) for item in value)
+
+
+def toml_text(data: dict) -> str:
+    """``data`` (a geometry file's structure) as compact TOML: one line per key, arrays on one line.
+
+    Top-level keys first, then each table (``[encoder]``) and array of tables (``[[limb]]``), in
+    ``data``'s order; tomllib reads back ``data`` exactly (floats with ``repr`` precision).
+
+    Examples
+    --------
+    >>> print(toml_text({"units": "mm", "limb": [{"base": [1.0, -2.5, 0.0], "offset": 3.0}]}), end="")
+    units = "mm"
+    <BLANKLINE>
+    [[limb]]
+    base = [1.0, -2.5, 0.0]
+    offset = 3.0
+    """
+    def entries(table: dict) -> list[str]:
+        return [f"{_toml_key(key)} = {_toml_inline(value)}" for key, value in table.items()]
+
+    lines = entries({k: v for k, v in data.items() if not (isinstance(v, dict) or _is_table_array(v))})
+    for key, value in data.items():
+        if isinstance(value, dict):
+            lines += ["", f"[{_toml_key(key)}]", *entries(value)]
+        elif _is_table_array(value):
+            for table in value:
+                lines += ["", f"[[{_toml_key(key)}]]", *entries(table)]
+    return "\n".join(lines) + "\n"
+
+
+def save_geometry(geometry: Geometry, path, header: str | None = None) -> None:
+    """Write ``geometry`` as TOML (suffix ``.toml``) or JSON (``.json``, indent 2), atomically.
+
+    TOML is written compactly, like a hand-written file: every vector on one line. ``header`` (TOML
+    only; JSON has no comments) becomes comment lines ``# ...`` at the top. Floats are written with
+    full precision: :func:`load_geometry` gives back identical arrays.
+
+    Raises
+    ------
+    UsageError
+        For a suffix that is neither (:func:`geometry_format`), or when the file cannot be written.
     """
     data = geometry_to_dict(geometry)
-    if Path(path).suffix.lower() == ".json":
+    if geometry_format(path) == "JSON":
         text = json.dumps(data, indent=2) + "\n"
     else:
         comments = "".join(f"# {line}".rstrip() + "\n" for line in (header or "").splitlines())
-        text = comments + tomli_w.dumps(data)
+        text = comments + toml_text(data)
     write_text_atomic(path, text)
 
 
@@ -597,14 +681,21 @@ def _column_group(columns: dict[str, int], names, what: str, where: str, require
         return [columns[name] for name in names]
     if len(missing) == len(names) and not required:
         return None
-    raise DataError(f"{where}: missing column(s) {', '.join(missing)} ({what})")
+    by_case = {column.casefold(): column for column in columns}
+    hints = [f"{by_case[name.casefold()]!r} for {name}" for name in missing if name.casefold() in by_case]
+    hint = f"; names are case-sensitive: the file has {', '.join(hints)}" if hints else ""
+    raise DataError(f"{where}: missing column(s) {', '.join(missing)} ({what}){hint}")
+
+
+#: Cells that mean "no reading" besides an empty one and ``nan`` (any case), as spreadsheets and R write them.
+MISSING_CELLS = frozenset(("na", "n/a"))
 
 
 def _cell_value(cell: str, where: str, what: str, missing_ok: bool) -> float:
-    """The number in ``cell``; NaN for an empty or ``nan`` cell when ``missing_ok``; else DataError."""
+    """The number in ``cell``; NaN for an empty, ``nan`` or ``NA`` cell when ``missing_ok``; else DataError."""
     text = cell.strip()
     try:
-        value = float(text) if text else math.nan
+        value = math.nan if not text or text.lower() in MISSING_CELLS else float(text)
     except ValueError:
         raise DataError(f"{where}: {what} {text!r} is not a number") from None
     if math.isnan(value):
@@ -886,6 +977,21 @@ def _same_file(first, second) -> bool:
         return os.path.samefile(first, second)
     except OSError:  # one of them does not exist (yet)
         return os.path.realpath(first) == os.path.realpath(second)
+
+
+def check_distinct_inputs(paths, what: str) -> None:
+    """Raise UsageError when two of ``paths`` are the same file (compared as in :func:`check_outputs`).
+
+    ``what`` names them in the message (``"data files"``): the same measurements given twice would
+    count twice and shrink every standard deviation by sqrt(2).
+    """
+    paths = [path for path in paths if path is not None]
+    for k, first in enumerate(paths):
+        for second in paths[k + 1:]:
+            if _same_file(first, second):
+                same = f"{first}" if str(first) == str(second) else f"{first} and {second}"
+                raise UsageError(f"{what}: {same} given twice (the same file; each counts as a separate "
+                                 "set of readings)")
 
 
 def check_outputs(outputs, inputs) -> None:

@@ -5,10 +5,12 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from dataclasses import replace
+from datetime import UTC, datetime
 
 import numpy as np
 
-from .. import io
+from .. import __version__, io
 from ..calibration import LOSSES, METHODS, calibrate
 from ..calibration.frames import CONVENTIONS
 from ..crossval import cross_validate, prediction_rms
@@ -79,7 +81,7 @@ def register(subparsers) -> None:
                     "geometry is then written only with --write-unconverged), 2 on bad input.")
     add_layout_arguments(parser)
     parser.add_argument("-o", "--output", metavar="CALIBRATED", required=True, action="append",
-                        help="calibrated geometry file to write (.toml or .json), same format as GEOMETRY; "
+                        help="calibrated geometry file to write: TOML (.toml) or JSON (.json), by its suffix; "
                              "once per GEOMETRY file, in the same order (several layouts)")
     add_free_argument(parser)
     parser.add_argument("--method", choices=METHODS, default="ml",
@@ -334,6 +336,30 @@ def _check_writable(outputs) -> None:
             raise UsageError(f"{output}: cannot write: directory {directory} does not exist")
 
 
+def _save_calibrated(result, args, starts, geometries) -> None:
+    """The calibrated geometry of each layout, named as such, with a header saying how it was made."""
+    summary = result.summary()
+    header = [
+        f"Calibrated by hexcal {__version__} on {datetime.now(UTC):%Y-%m-%d %H:%M} UTC"
+        + ("" if result.converged else " (NOT converged)"),
+        f"method {result.method}, free {','.join(result.free)}"
+        + (f", fixed {','.join(result.fixed)}" if result.fixed else "")
+        + f": {summary['parameters']} parameters, "
+        f"{result.iterations} iterations, chi2/dof {result.chi2_per_dof:.4g}, "
+        f"rms residual {summary['rms_residual']:.4g} {result.geometry.units}",
+        f"start: {args.geometry}",
+        f"data: {', '.join(args.data)}",
+        f"frame: {result.frame}"]
+    # one geometry per layout; the same for all when nothing is per session
+    calibrated = (getattr(result, "session_geometries", ()) if len(geometries) > 1 else ()) or \
+        [result.geometry] * len(geometries)
+    for k, (output, geometry, start) in enumerate(zip(args.output, calibrated, starts, strict=True)):
+        layout = [f"layout {k + 1} of {len(geometries)}: {geometries[k]}"] if len(geometries) > 1 else []
+        start_name = start.name or os.path.basename(geometries[k])
+        name = start_name if start_name.endswith(" calibrated") else f"{start_name} calibrated"
+        io.save_geometry(replace(geometry, name=name), output, header="\n".join(header + layout))
+
+
 def run_calibrate(args: argparse.Namespace) -> int:
     if args.report:
         require_matplotlib()
@@ -343,7 +369,11 @@ def run_calibrate(args: argparse.Namespace) -> int:
                          "geometry file, in the same order")
     outputs = [*args.output, args.summary, args.report, args.residuals]
     io.check_outputs(outputs, [args.geometry, *args.data])
+    io.check_distinct_inputs([path for _, files in split_layouts(args.geometry, args.data) for path in files],
+                             "data files")
     _check_writable(outputs)
+    for output in args.output:
+        io.geometry_format(output)
     named = [o for o in outputs if o]
     if len(set(named)) != len(named):
         raise UsageError("the output files must all be different")
@@ -355,15 +385,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
         print(file=sys.stderr)
     generalisation = _generalisation(result, sessions, start, args)
     if result.converged or args.write_unconverged:
-        fixed = f", fixed {','.join(result.fixed)}" if result.fixed else ""
-        header = (f"Calibrated by hexcal ({result.method}, free {','.join(result.free)}{fixed}) from {args.geometry} "
-                  f"and {', '.join(args.data)}; frame: {result.frame}")
-        # one geometry per layout; the same for all when nothing is per session
-        calibrated = (getattr(result, "session_geometries", ()) if len(geometries) > 1 else ()) or \
-            [result.geometry] * len(geometries)
-        for k, (output, geometry) in enumerate(zip(args.output, calibrated, strict=True)):
-            layout = f"; layout {k + 1} of {len(geometries)} ({geometries[k]})" if len(geometries) > 1 else ""
-            io.save_geometry(geometry, output, header=header + layout)
+        _save_calibrated(result, args, starts, geometries)
     if args.summary:
         io.write_json(args.summary, {**result.summary(), **generalisation})
     if args.residuals:
