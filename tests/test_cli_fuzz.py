@@ -44,6 +44,8 @@ TEMPLATES = {
               "--repeats", "1"]],
     "validate": [["{root}/truth.toml", "{root}/data.csv"]],
     "reproduce": [["-o", "{root}/out/e", "--quick"]],
+    "export": [["{root}/truth.toml", "-o", "{root}/out/c.json"],
+               ["{root}/truth.toml", "--format", "linuxcnc", "-o", "{root}/out/b.csv"]],
 }
 
 NUMBERS = ["0", "1", "2", "3", "7", "30", "-1", "-0.5", "0.001", "1e-3", "-1e-3", "1e-300", "1e300",

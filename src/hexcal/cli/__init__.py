@@ -58,6 +58,7 @@ COMMAND_MODULES = [
     "hexcal.cli.analysis_commands",
     "hexcal.cli.validate_command",
     "hexcal.cli.reproduce_command",
+    "hexcal.cli.export_command",
 ]
 
 # Also a negative number in exponent notation, inf and nan: argparse's default pattern misses
