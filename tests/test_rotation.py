@@ -110,3 +110,5 @@ def test_wrap_angles_keeps_the_rotation_and_lands_in_a_half_open_turn(rng):
     np.testing.assert_allclose(wrapped[:2], [[np.pi, np.pi, np.pi], [np.pi, 0, 0]], atol=1e-12)
     turns = (angles - wrapped) / (2 * np.pi)
     np.testing.assert_allclose(turns, np.round(turns), atol=1e-9)
+    inside = np.abs(angles) < 3
+    assert np.array_equal(wrapped[inside], angles[inside])  # untouched: no rounding of poses already in range

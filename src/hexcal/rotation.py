@@ -182,6 +182,8 @@ def angles_from_matrix(rotation) -> np.ndarray:
 def wrap_angles(angles) -> np.ndarray:
     """Angles (radians, any shape) moved by whole turns into (-pi, pi]: the same rotations.
 
+    Angles already in the range are returned bit for bit (``pi - (pi - a)`` would round them).
+
     Examples
     --------
     >>> import numpy as np
@@ -189,7 +191,8 @@ def wrap_angles(angles) -> np.ndarray:
     array([-149.1,  180. ,  180. ,   10. ])
     """
     angles = np.asarray(angles, dtype=float)
-    return np.pi - np.mod(np.pi - angles, 2 * np.pi)
+    inside = (angles > -np.pi) & (angles <= np.pi)
+    return np.where(inside, angles, np.pi - np.mod(np.pi - angles, 2 * np.pi))
 
 
 def split_pose(poses) -> tuple[np.ndarray, np.ndarray]:
