@@ -170,7 +170,7 @@ def test_version(capsys):
 
 
 def test_fk_prints_angles_within_a_half_turn(geometry_file, capsys):
-    code, out, err = run(capsys, "fk", geometry_file, 64, 84, 83, 15, 70, 196)
+    code, out, err = run(capsys, "fk", geometry_file, -98, 62, 184, 166, -4, -51)
     assert code == 0, err
     angles = [float(v) for v in out.splitlines()[0].split()[3:]]
     assert all(-180 < a <= 180 for a in angles)

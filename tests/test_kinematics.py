@@ -200,9 +200,9 @@ def test_fitted_start_takes_the_candidate_that_fits_the_legs(rng):
 
 
 def test_fk_angles_are_wrapped_to_a_half_open_turn(freehex):
-    # from the zero start Newton turns the platform by more than half a turn about Z on the way to
+    # Newton turns the platform by more than two turns (beta -862.9 degrees) on the way to
     # these (reachable, far out) lengths; the angles come back in (-180, 180] degrees, same pose
-    readings = np.array([64.0, 84.0, 83.0, 15.0, 70.0, 196.0])
+    readings = np.array([-98.0, 62.0, 184.0, 166.0, -4.0, -51.0])
     result = forward_kinematics(freehex, readings)
     assert result.status[0] == FKStatus.CONVERGED
     angles = result.poses[0, 3:]
