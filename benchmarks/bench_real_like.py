@@ -37,12 +37,11 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from bench_mocap import least_squares_baseline  # noqa: E402  (the baseline is bench_mocap's)
-
-from hexcal import io  # noqa: E402
-from hexcal.calibration import calibrate  # noqa: E402
-from hexcal.geometry import LIMBS, Tracker, pack  # noqa: E402
-from hexcal.simulation import (  # noqa: E402
+from bench_mocap import least_squares_baseline
+from hexcal import io
+from hexcal.calibration import calibrate
+from hexcal.geometry import LIMBS, Tracker, pack
+from hexcal.simulation import (
     perturb,
     random_poses,
     simulate,
@@ -50,7 +49,7 @@ from hexcal.simulation import (  # noqa: E402
     with_joint_play,
     with_tracker_bias,
 )
-from hexcal.validate import validate  # noqa: E402
+from hexcal.validate import validate
 
 FREE = ("base", "platform", "offsets", "scale")
 ENCODER_SIGMA = 0.005

@@ -7,8 +7,8 @@ from scipy.spatial.transform import Rotation
 from conftest import central_differences
 from hexcal import calibrate
 from hexcal.calibration.frames import align_rigid
-from hexcal.calibration.model import RowLayout, column_map, evaluate
 from hexcal.calibration.ml import initial_poses
+from hexcal.calibration.model import RowLayout, column_map, evaluate
 from hexcal.calibration.trackers import tracked_poses, tracker_readings
 from hexcal.geometry import Tracker, pack, unpack
 from hexcal.measurements import Measurements
@@ -239,7 +239,7 @@ def test_initial_poses_start_on_the_trackers_side(rng):
                             sensor_platform_points=upright.sensor_platform_points - drop)
     robot = robot.replace(trackers=(Tracker("mocap", "pose", random_frame(rng), random_frame(rng, 100.0)),))
     poses = np.zeros((20, 6))
-    poses[:, :3] = rng.uniform(-30.0, 30.0, (20, 3)) + [0.0, 0.0, -565.0]
+    poses[:, :3] = rng.uniform(-30.0, 30.0, (20, 3)) + np.array([0.0, 0.0, -565.0])
     poses[:, 3:] = rng.uniform(-0.05, 0.05, (20, 3))
     data = simulate(robot, poses)
     started, fk = initial_poses(robot, data)

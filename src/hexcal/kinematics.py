@@ -26,7 +26,6 @@ import enum
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from .errors import UsageError
 from .geometry import Geometry
@@ -350,7 +349,8 @@ def _pose_steps(twists: np.ndarray, angles: np.ndarray) -> np.ndarray:
     ``E`` (:func:`hexcal.rotation.angular_velocity_matrix`) inverted in closed form; it is singular
     only at alpha = +-90 degrees, where the angles themselves are.
     """
-    cos_alpha, sin_alpha, cos_beta, sin_beta = np.cos(angles[0]), np.sin(angles[0]), np.cos(angles[1]), np.sin(angles[1])
+    cos_alpha, sin_alpha = np.cos(angles[0]), np.sin(angles[0])
+    cos_beta, sin_beta = np.cos(angles[1]), np.sin(angles[1])
     steps = np.empty_like(twists)
     steps[:3] = twists[:3]
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -517,7 +517,7 @@ def _solve_blocks(equations: _LegEquations, targets: np.ndarray, poses: np.ndarr
         return _solve_batch(equations, targets, poses, tolerance, max_iterations)
     blocks = [_solve_batch(equations, targets[:, first:first + FK_BLOCK], poses[:, first:first + FK_BLOCK],
                            tolerance, max_iterations) for first in range(0, poses.shape[1], FK_BLOCK)]
-    return tuple(np.concatenate(parts, axis=-1) for parts in zip(*blocks))
+    return tuple(np.concatenate(parts, axis=-1) for parts in zip(*blocks, strict=True))
 
 
 def fitted_start(geometry: Geometry, readings, candidates=None) -> np.ndarray:

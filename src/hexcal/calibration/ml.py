@@ -574,7 +574,7 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
                 break
             if accelerating and not linear_regime:
                 step, pose_steps = _accelerated(step, pose_steps, linear, residuals, reduced, eigen, damping,
-                                                lambda h: probe(state, step, pose_steps, h, weights))
+                                                lambda h, s=step, p=pose_steps, w=weights: probe(state, s, p, h, w))
             parameters = state.parameters.copy()
             parameters[free_indices] += step
             poses = state.poses + pose_steps
@@ -638,11 +638,12 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
             if progress is not None:
                 progress(state.iterations, cost)
             window = state.history[-_STAGNATION_STEPS - 1:]
-            if len(window) > _STAGNATION_STEPS and cost > abandon_above and window[0] - cost < _STAGNATION_GAIN * window[0]:
+            stagnant = len(window) > _STAGNATION_STEPS and window[0] - cost < _STAGNATION_GAIN * window[0]
+            if stagnant and cost > abandon_above:
                 state.status = "stalled"
-                state.message = (f"the cost stagnates far above the noise after {state.iterations} iterations (cost "
-                                 f"{cost:.6g}, {_STAGNATION_GAIN:.0%} lower or less over the last {_STAGNATION_STEPS}): "
-                                 "a wrong minimum, or the start too far off")
+                state.message = (f"the cost stagnates far above the noise after {state.iterations} iterations "
+                                 f"(cost {cost:.6g}, {_STAGNATION_GAIN:.0%} lower or less over the last "
+                                 f"{_STAGNATION_STEPS}): a wrong minimum, or the start too far off")
                 break
             largest_step = float(np.max(np.abs(step) * lengths, initial=0.0))
             # IRLS converges linearly: a robust stage stops once its step is a thousandth of a

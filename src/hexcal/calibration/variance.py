@@ -62,11 +62,10 @@ from .uncertainty import covariance, spectrum
 __all__ = [
     "AUTO",
     "MINIMUM_REDUNDANCY",
+    "ROUNDING_FLOOR",
     "NoiseEstimate",
     "NoiseGroup",
     "NoiseModel",
-    "ROUNDING_FLOOR",
-    "group_redundancies",
     "noise_model",
     "replicate_sets",
     "replicate_sigmas",

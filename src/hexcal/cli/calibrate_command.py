@@ -305,7 +305,8 @@ def noise_lines(summary: dict, units: str) -> list[str]:
             if group["std"] is not None:
                 text += f" (± {group['std']:.2g})"
         else:
-            text = f"{group['group']} {show(group['sigma'])} stated in the {group['source']} (data: {show(group['estimate'])})"
+            text = (f"{group['group']} {show(group['sigma'])} stated in the {group['source']} "
+                    f"(data: {show(group['estimate'])})")
         if group["replicate"] is not None:
             text += f", replicate scatter {show(group['replicate'])}"
         lines.append(text)
