@@ -5,9 +5,13 @@ import re
 
 import pytest
 
-from hexcal import progress
+import numpy as np
+
+from hexcal import io, kinematics, progress
+from hexcal.cli import main
 from hexcal.executor import InlineExecutor, run_tasks
 from hexcal.progress import Progress
+from hexcal.simulation import example_geometry
 
 
 @pytest.fixture
@@ -73,3 +77,30 @@ def test_run_tasks_reports_the_tasks_done_and_not_the_ones_of_an_interrupted_run
         run_tasks(interrupted, [1, 2, 3], InlineExecutor(), "work")
     [shown] = lines(caplog)  # the task done, and no last line claiming the step ended
     assert re.fullmatch(r"work: 1 of 3 tasks \(\d+\.\d s\)", shown)
+
+
+def test_a_piped_calibration_shows_reading_and_iterations(tmp_path, capsys, at_once):
+    truth, start, data = tmp_path / "truth.toml", tmp_path / "start.toml", tmp_path / "data.csv"
+    io.save_geometry(example_geometry("reference"), truth)
+    io.save_geometry(example_geometry("start"), start)
+    assert main(["simulate", str(truth), "-o", str(data), "--seed", "1", "--noise-sensor", "0.001"]) == 0
+    capsys.readouterr()
+    argv = ["calibrate", str(start), str(data), "--free", "base", "-o", str(tmp_path / "c.toml")]
+    assert main(argv) == 0
+    shown = capsys.readouterr().err.splitlines()
+    assert any(re.fullmatch(rf"hexcal: reading {re.escape(str(data))}: \d+ lines in \d+\.\d s", line)
+               for line in shown), shown
+    assert any(re.fullmatch(r"hexcal: calibrating: \d+ iterations \(\d+\.\d s\), cost \S+", line) for line in shown)
+    assert main([*argv, "--quiet"]) == 0
+    assert capsys.readouterr().err == ""  # --quiet: no progress either
+
+
+def test_forward_kinematics_of_many_poses_reports_each_block(caplog, at_once, monkeypatch):
+    monkeypatch.setattr(kinematics, "FK_BLOCK", 100)
+    geometry = example_geometry()
+    readings = np.tile(kinematics.encoder_readings(geometry, np.zeros(6)), (250, 1))
+    with caplog.at_level(logging.INFO, logger="hexcal.progress"):
+        assert kinematics.forward_kinematics(geometry, readings).all_converged
+    shown = [re.sub(r"\(.*", "", m).strip() for m in lines(caplog)]
+    assert shown[:3] == ["forward kinematics: 100 of 250 poses", "forward kinematics: 200 of 250 poses",
+                         "forward kinematics: 250 of 250 poses"]

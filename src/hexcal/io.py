@@ -62,6 +62,7 @@ import tomli_w
 from .errors import DataError, GeometryError, UsageError
 from .geometry import LIMBS, SENSOR_KINDS, Geometry, Tracker, is_angular
 from .measurements import Measurements
+from .progress import Progress
 
 __all__ = [
     "GEOMETRY_FORMATS",
@@ -791,14 +792,18 @@ def load_measurements(path, geometry: Geometry) -> Measurements:
         Naming the file, the line and the column at fault.
     """
     source = str(path)
-    rows = _csv_rows(_read_text(path, DataError), source)
+    text = _read_text(path, DataError)
+    rows = _csv_rows(text, source)
     header_line, header = next(rows, (0, None))
     if header is None:
         raise DataError(f"{source}: no header row (the file is empty or holds only comments)")
     layout = _csv_layout(header, header_line, source, geometry)
     names = _names(header)
     values, labels, lines = [], [], []
+    reading = Progress(f"reading {source}", text.count("\n") - header_line + 1, "lines")
     for line, cells in rows:
+        if len(lines) % 1024 == 0:
+            reading.set(line - header_line)
         if len(cells) != len(header):
             raise DataError(f"{source}, line {line}: expected {len(header)} cells (as in the header), "
                             f"got {len(cells)}")
@@ -808,6 +813,8 @@ def load_measurements(path, geometry: Geometry) -> Measurements:
         label = "" if layout.label_column is None else cells[layout.label_column].strip()
         labels.append(label or str(len(lines) + 1))
         lines.append(line)
+    reading.set(reading.total)
+    reading.close()
     if not lines:
         raise DataError(f"{source}: no data rows after the header on line {header_line}")
     values = np.array(values, dtype=float)

@@ -29,6 +29,7 @@ import numpy as np
 
 from .errors import UsageError
 from .geometry import Geometry
+from .progress import Progress
 from .rotation import rotation_matrix, wrap_angles
 
 __all__ = [
@@ -511,12 +512,18 @@ FK_BLOCK = 4096
 
 
 def _solve_blocks(equations: _LegEquations, targets: np.ndarray, poses: np.ndarray, tolerance: float,
-                  max_iterations: int):
-    """:func:`_solve_batch` over blocks of :data:`FK_BLOCK` poses, results joined."""
-    if poses.shape[1] <= FK_BLOCK:
+                  max_iterations: int, progress: Progress | None = None):
+    """:func:`_solve_batch` over blocks of :data:`FK_BLOCK` poses, results joined; ``progress`` is told
+    the poses solved after each block."""
+    count = poses.shape[1]
+    if count <= FK_BLOCK:
         return _solve_batch(equations, targets, poses, tolerance, max_iterations)
-    blocks = [_solve_batch(equations, targets[:, first:first + FK_BLOCK], poses[:, first:first + FK_BLOCK],
-                           tolerance, max_iterations) for first in range(0, poses.shape[1], FK_BLOCK)]
+    blocks = []
+    for first in range(0, count, FK_BLOCK):
+        blocks.append(_solve_batch(equations, targets[:, first:first + FK_BLOCK], poses[:, first:first + FK_BLOCK],
+                                   tolerance, max_iterations))
+        if progress is not None:
+            progress.set(min(first + FK_BLOCK, count))
     return tuple(np.concatenate(parts, axis=-1) for parts in zip(*blocks, strict=True))
 
 
@@ -645,8 +652,9 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
             start[unknown] = fitted_start(geometry, readings[unknown])
     equations = _LegEquations(geometry)
     targets = np.ascontiguousarray((geometry.offsets + geometry.encoder_scale * readings).T)
-    poses, status, residuals, iterations = _solve_blocks(equations, targets, np.ascontiguousarray(start.T),
-                                                         tolerance, max_iterations)
+    with Progress("forward kinematics", count, "poses") as progress:
+        poses, status, residuals, iterations = _solve_blocks(equations, targets, np.ascontiguousarray(start.T),
+                                                             tolerance, max_iterations, progress)
     failed = np.flatnonzero(status != FKStatus.CONVERGED)
     if fitted and failed.size:
         own = np.ascontiguousarray(fitted_start(geometry, readings[failed]).T)

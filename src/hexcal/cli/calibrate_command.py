@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from dataclasses import replace
@@ -16,6 +17,7 @@ from ..calibration.frames import CONVENTIONS
 from ..crossval import cross_validate, prediction_rms
 from ..errors import UsageError
 from ..geometry import is_angular
+from ..progress import Progress
 from ..report.plots import require_matplotlib
 from . import (
     add_free_argument,
@@ -238,12 +240,14 @@ def _print_generalisation(keys: dict, units: str) -> None:
           f"the calibration generalises (ratio below {check['threshold']})")
 
 
-def _progress_printer(quiet: bool):
-    if quiet or not sys.stderr.isatty():
-        return None
+def _iteration_progress(progress: Progress):
+    """The calibration's ``progress(iteration, cost)`` callback, shown through ``progress``."""
+    latest = {"cost": math.nan}
+    progress.note = lambda: f"cost {latest['cost']:.6g}"
 
     def show(iteration: int, cost: float) -> None:
-        print(f"\riteration {iteration:4d}  cost {cost:.6g}", end="", file=sys.stderr, flush=True)
+        latest["cost"] = cost
+        progress.set(iteration)
 
     return show
 
@@ -381,9 +385,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
     starts, sessions = load_layouts(args)
     args.prior_tolerances = io.tolerances_from_file(starts[0], args.prior, "--prior") if args.prior else None
     start = starts[0] if len(starts) == 1 else starts
-    result = calibrate(start, sessions, **_calibration_options(args), progress=_progress_printer(args.quiet))
-    if _progress_printer(args.quiet):
-        print(file=sys.stderr)
+    with Progress("calibrating", None, "iterations") as iterations:
+        result = calibrate(start, sessions, **_calibration_options(args), progress=_iteration_progress(iterations))
     generalisation = _generalisation(result, sessions, start, args)
     if result.converged or args.write_unconverged:
         _save_calibrated(result, args, starts, geometries)
