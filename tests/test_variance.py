@@ -1,6 +1,7 @@
 """Noise estimated from the data: Helmert's matrix against the dense hat matrix, recovery of known sigmas,
 replicates, noise-free data, too little redundancy, the CLI and the report."""
 
+import dataclasses
 import json
 import logging
 
@@ -265,3 +266,18 @@ def test_dominant_readings_name_a_sensor_off_by_a_constant(pure_noise):
     words = dominant_rows(evaluation, truth)
     assert words.startswith("bb2 rms 40 mm (mostly a constant +40 mm: a displacement sensor given as a distance")
     assert "constant" not in dominant_rows(evaluate(truth, draws[0].true_poses, draws[0], jacobians=False), truth)
+
+
+def test_a_ball_bar_read_without_its_zero_is_named_as_an_unmodelled_error(freehex, freehex_start):
+    """25 mm missing from one ball-bar (a displacement sensor given as a distance), 1 µm noise: the joints
+    absorb it down to a few µm, so the fit converges, but its sensor residuals are several times the scatter
+    of the repeated poses, which the message says, naming the sensors; the same data without it do not.
+    (With 5 µm encoders the joints hide it within 1.6 times the scatter: below the note's threshold.)"""
+    data = simulate(freehex, paper_sequence(freehex), noise_encoder=0.001, noise_sensor=0.001, rng=1)
+    sensors = data.sensors.copy()
+    sensors[:, 1] -= 25.0
+    shifted = calibrate(freehex_start, dataclasses.replace(data, sensors=sensors), free=FREE)
+    assert shifted.converged, shifted.message
+    assert "the sensor residuals" in shifted.message and "times the scatter of repeated poses" in shifted.message
+    assert "largest residuals: bb" in shifted.message
+    assert "scatter of repeated poses" not in calibrate(freehex_start, data, free=FREE).message

@@ -43,7 +43,7 @@ from .sessions import (
     original_name,
     session_initial_poses,
 )
-from .variance import instrument_values, misfit, noise_model, settle, stated_below_replicates
+from .variance import above_replicates, instrument_values, misfit, noise_model, settle, stated_below_replicates
 
 __all__ = ["LOSSES", "METHODS", "CalibrationResult", "calibrate", "check_free", "initial_poses"]
 
@@ -290,7 +290,8 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
             logger.warning(verdict)
             state.status, state.message = "misfit", f"{verdict} ({state.message})"
         else:
-            notes = [*settled.notes, *stated_below_replicates(noise, work.units)]
+            notes = [*settled.notes, *stated_below_replicates(noise, work.units),
+                     *above_replicates(noise, settled.estimate, final_evaluation, work)]
             for note in notes:
                 logger.warning(note)
             if notes:

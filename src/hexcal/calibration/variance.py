@@ -66,6 +66,7 @@ __all__ = [
     "NoiseEstimate",
     "NoiseGroup",
     "NoiseModel",
+    "above_replicates",
     "noise_model",
     "replicate_sets",
     "replicate_sigmas",
@@ -757,9 +758,10 @@ def misfit(model: NoiseModel, estimate: NoiseEstimate, evaluation: Evaluation, g
             f"try {advice}, and check the stated sigmas ('auto' estimates them)")
 
 
-def dominant_rows(evaluation: Evaluation, geometry: Geometry, count: int = 3) -> str:
+def dominant_rows(evaluation: Evaluation, geometry: Geometry, count: int = 3, rows=None) -> str:
     """The readings with the largest rms residual relative to the others of their kind, in words.
 
+    ``rows`` (row positions of the layout, default all) limits the choice to one group's readings.
     A sensor whose residuals are mostly one constant (a displacement sensor read as a distance, or
     the reverse: its zero is missing or extra) is said so.
     """
@@ -772,8 +774,10 @@ def dominant_rows(evaluation: Evaluation, geometry: Geometry, count: int = 3) ->
     typical = np.array([np.nanmedian(rms[kinds == kind]) for kind in kinds])
     with np.errstate(invalid="ignore", divide="ignore"):
         share = np.nan_to_num(rms / np.where(typical > 0, typical, 1.0))
+    if rows is not None:
+        share[np.setdiff1d(np.arange(share.size), rows)] = -np.inf
     words = []
-    for row in np.argsort(-share, kind="stable")[:count]:
+    for row in np.argsort(-share, kind="stable")[:min(count, share.size if rows is None else len(rows))]:
         angular = layout.kinds[row] == "tracker-orientation"
         size = f"{np.degrees(rms[row]):.3g} degrees" if angular else f"{rms[row]:.3g} {geometry.units}"
         text = f"{layout.names[row]} rms {size}"
@@ -806,6 +810,43 @@ def instrument_values(model: NoiseModel, values: dict[str, float]) -> dict:
 
 #: A stated sigma this many times below its group's replicate scatter is said to be too small.
 STATED_TOO_SMALL = 3.0
+
+
+#: An estimated sigma this many times above its group's replicate scatter is an unmodelled error (a
+#: fit with joint play of 0.1-0.3 mm on the paper sequence gives 1.03-1.29; a 25 mm zero missing
+#: from one ball-bar, absorbed by the joints, gives 6.8).
+MODEL_ERROR_RATIO = 3.0
+
+
+def above_replicates(model: NoiseModel, estimate: NoiseEstimate, evaluation: Evaluation,
+                     geometry: Geometry) -> list[str]:
+    """Notes on estimated sigmas far above the scatter of the same readings taken twice.
+
+    The fit then explains the readings worse than the instrument repeats them: something the model
+    leaves out (a sensor's kind or zero, joint play, a unit) is larger than the noise, and the
+    geometry has absorbed part of it. Not a misfit: real robots have such errors.
+
+    Parameters
+    ----------
+    model : NoiseModel
+    estimate : NoiseEstimate
+        At the final fit.
+    evaluation : Evaluation
+        At the final fit (its residuals name the readings that dominate).
+    geometry : Geometry
+        Its units and row names.
+    """
+    notes = []
+    for group in model.estimated:
+        scatter = model.replicates.get(group.name, 0.0)
+        sigma = estimate.sigmas.get(group.name, float("nan"))
+        if scatter > model.group_floor(group) and sigma > MODEL_ERROR_RATIO * scatter:
+            notes.append(f"the {group.name} residuals ({_sigma_text(sigma, group, geometry.units)}) are "
+                         f"{sigma / scatter:.3g} times the scatter of repeated poses "
+                         f"({_sigma_text(scatter, group, geometry.units)}): an unmodelled error larger than the "
+                         f"noise (sensor kinds and zeros, joint play, units); largest residuals: "
+                         f"{dominant_rows(evaluation, geometry, rows=np.unique(group.rows))}")
+    return notes
 
 
 def stated_below_replicates(model: NoiseModel, units: str = "mm") -> list[str]:
