@@ -135,7 +135,7 @@ def test_a_missing_plot_extra_is_found_before_any_work(files, tmp_path, capsys, 
 
 
 def test_the_calibrated_file_is_named_compact_and_says_how_it_was_made(files, tmp_path, capsys):
-    truth, start, data = files
+    _, start, data = files
     calibrated, summary = tmp_path / "calibrated.toml", tmp_path / "summary.json"
     before = datetime.now(UTC).replace(second=0, microsecond=0)
     code, _, err = run(capsys, "calibrate", start, data, "-o", calibrated, "--free", "base", "--summary", summary)

@@ -97,7 +97,7 @@ def test_export_command_writes_both_formats_and_refuses_unknown_ones(tmp_path, c
     io.save_geometry(calibrated, source)
     hal = tmp_path / "kinematics.hal"
     assert main(["export", str(source), "--format", "linuxcnc", "-o", str(hal)]) == 0
-    base, platform = read_genhexkins_joints(hal.read_text())
+    base, _ = read_genhexkins_joints(hal.read_text())
     assert np.array_equal(base, io.load_geometry(source).base_joints)
     assert hal.read_text().startswith("# Exported by hexcal ")
     params = tmp_path / "params.json"

@@ -464,7 +464,7 @@ def test_the_same_file_twice_is_refused(tmp_path, monkeypatch):
     check_distinct_inputs(["data.csv", "other.csv"], "data files")
     for twice in (["data.csv", "data.csv"], ["data.csv", str(tmp_path / "data.csv")], ["other.csv", "./other.csv"],
                   ["link.csv", "other.csv", "data.csv"]):
-        with pytest.raises(UsageError, match="data files: .* given twice"):
+        with pytest.raises(UsageError, match=r"data files: .* given twice"):
             check_distinct_inputs(twice, "data files")
 
 
@@ -680,23 +680,3 @@ def test_staged_directory_writes_all_files_or_none(tmp_path):
     assert not missing.exists()
 
 
-def test_staged_directory_writes_all_files_or_none(tmp_path):
-    target = tmp_path / "new" / "study"
-    with staged_directory(target) as staging:
-        (staging / "a.txt").write_text("a")
-        (staging / "b.txt").write_text("b")
-        assert not target.exists()
-    assert sorted(p.name for p in target.iterdir()) == ["a.txt", "b.txt"]
-    assert sorted(p.name for p in (tmp_path / "new").iterdir()) == ["study"]  # the staging directory is gone
-    for failure in (ValueError("late"), KeyboardInterrupt()):
-        with pytest.raises(type(failure)), staged_directory(target) as staging:
-            (staging / "a.txt").write_text("changed")
-            (staging / "c.txt").write_text("c")
-            raise failure
-        assert sorted(p.name for p in target.iterdir()) == ["a.txt", "b.txt"]
-        assert (target / "a.txt").read_text() == "a"
-        assert sorted(p.name for p in (tmp_path / "new").iterdir()) == ["study"]
-    missing = tmp_path / "none"
-    with pytest.raises(ValueError), staged_directory(missing / "deeper" / "study"):
-        raise ValueError
-    assert not missing.exists()

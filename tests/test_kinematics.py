@@ -166,7 +166,7 @@ def flat_robot(below: bool = False):
 
 def working_poses(rng, count, height):
     poses = np.zeros((count, 6))
-    poses[:, :3] = rng.uniform(-30.0, 30.0, (count, 3)) + [0.0, 0.0, height]
+    poses[:, :3] = rng.uniform(-30.0, 30.0, (count, 3)) + np.array([0.0, 0.0, height])
     poses[:, 3:] = rng.uniform(-np.radians(5.0), np.radians(5.0), (count, 3))
     return poses
 

@@ -3,9 +3,8 @@
 import logging
 import re
 
-import pytest
-
 import numpy as np
+import pytest
 
 from hexcal import io, kinematics, progress
 from hexcal.cli import main

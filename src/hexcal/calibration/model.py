@@ -31,6 +31,8 @@ from ..errors import DataError, UsageError
 from ..geometry import LIMBS, Geometry, ParameterLayout, is_angular
 from ..kinematics import point_distances
 from ..measurements import Measurements
+from .rows import RowLayout
+from .trackers import tracker_rows
 
 __all__ = ["Evaluation", "ParameterJacobian", "RowLayout", "evaluate", "row_sigmas", "stack_sessions"]
 
@@ -39,46 +41,6 @@ POSE_BLOCK = 1024
 
 #: Default reading noise in millimetres (1 µm: a double ball-bar, a good linear encoder).
 DEFAULT_SIGMA_MM = 0.001
-
-
-@dataclass(frozen=True)
-class RowLayout:
-    """Which residual row of a pose block belongs to which reading.
-
-    Attributes
-    ----------
-    names : tuple of str
-        ``l1 .. l6``, then sensor names, then tracker components (``mocap.x`` ...).
-    kinds : tuple of str
-        ``"encoder"``, ``"sensor"``, ``"tracker-position"`` or ``"tracker-orientation"`` per row.
-    """
-
-    names: tuple[str, ...]
-    kinds: tuple[str, ...]
-
-    @classmethod
-    def of(cls, geometry: Geometry) -> RowLayout:
-        names = [f"l{i}" for i in range(1, LIMBS + 1)] + list(geometry.sensor_names)
-        kinds = ["encoder"] * LIMBS + ["sensor"] * geometry.sensor_count
-        for tracker in geometry.trackers:
-            names += [f"{tracker.name}.{a}" for a in "xyz"]
-            kinds += ["tracker-position"] * 3
-            if tracker.kind == "pose":
-                names += [f"{tracker.name}.r{a}" for a in "xyz"]
-                kinds += ["tracker-orientation"] * 3
-        return cls(names=tuple(names), kinds=tuple(kinds))
-
-    def __len__(self) -> int:
-        return len(self.names)
-
-    def rows(self, kind: str) -> np.ndarray:
-        """Indices of the rows of one kind."""
-        return np.array([k for k, value in enumerate(self.kinds) if value == kind], dtype=int)
-
-    @property
-    def length_rows(self) -> np.ndarray:
-        """Rows measured in length units (everything but tracker orientations)."""
-        return np.array([k for k, value in enumerate(self.kinds) if value != "tracker-orientation"], int)
 
 
 @dataclass(frozen=True)
@@ -429,8 +391,6 @@ def evaluate(geometry: Geometry, poses: np.ndarray, data: Measurements, columns:
                                                 columns))
 
     if geometry.trackers:
-        from .trackers import tracker_rows
-
         tracker_entries = []
         tracker_rows(geometry, poses, data, layout, want_parameters, jacobians, residuals, valid, pose_jacobian,
                      tracker_entries)

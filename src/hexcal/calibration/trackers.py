@@ -47,7 +47,7 @@ from ..rotation import (
     skew,
     split_pose,
 )
-from .model import RowLayout
+from .rows import RowLayout
 
 __all__ = ["predict_tracker", "tracked_poses", "tracker_readings", "tracker_rows"]
 
