@@ -404,7 +404,10 @@ _STAGNATION_STEPS = 6
 FAR_START_FK = 0.5
 #: Above this relative mismatch of the first-order response the start is far off (see :func:`_far_start`;
 #: the values measured on the Free-Hex are in :func:`~hexcal.calibration.first_order.response_mismatch`).
-FAR_START_MISMATCH = 1.0
+#: The paper's Table 2 start gives 0.67 on its 241 poses but up to 1.11 on random subsets of 30-210 of
+#: them (1 µm noise); at 1.0, 3 of 90 such subsets went to the first-order start first and ended stalled
+#: 200-390 mm off. Starts 200 mm off whose forward kinematics solves (58 of 100) give 0.82 to 250.
+FAR_START_MISMATCH = 1.2
 #: The pulls towards the previous start of the successive first-order starts (see :func:`_starts`).
 FIRST_ORDER_PULLS = (1e-3, 1e-3, 1e-4)
 #: Relative difference of two fits' costs below which they ended in the same minimum.
