@@ -223,7 +223,7 @@ class Analysis:
         # compare like with like: lengths (the joints, offsets, sensor points), unless there are none
         known = {n: v for n, v in self.std_by_name().items() if v > 0}
         lengths = {n: v for n, v in known.items()
-                   if n.split(SESSION_SEPARATOR)[0].rsplit(".", 1)[-1] in (*_AXES, "offset")}
+                   if original_name(n).rsplit(".", 1)[-1] in (*_AXES, "offset")}
         known = lengths or known
         if known:
             name = max(known, key=known.get)

@@ -41,7 +41,7 @@ import re
 import numpy as np
 
 from .errors import GeometryError
-from .geometry import LIMBS, Geometry, pack, unpack
+from .geometry import LIMBS, Geometry, is_angular, pack, unpack
 from .kinematics import leg_lengths
 
 __all__ = ["FORMATS", "flat_parameters", "genhexkins_hal", "geometry_from_flat", "read_genhexkins_joints"]
@@ -49,7 +49,6 @@ __all__ = ["FORMATS", "flat_parameters", "genhexkins_hal", "geometry_from_flat",
 #: Export formats and their usual file suffix.
 FORMATS = {"linuxcnc": ".hal", "json": ".json"}
 
-_ANGLES = ("alpha", "beta", "gamma")
 _SETP = re.compile(r"^\s*setp\s+genhexkins\.(base|platform)\.([0-5])\.([xyz])\s+(\S+)\s*$")
 
 
@@ -135,10 +134,6 @@ def read_genhexkins_joints(text: str, source: str = "HAL file") -> tuple[np.ndar
     return joints["base"], joints["platform"]
 
 
-def _is_angle(name: str) -> bool:
-    return name.rsplit(".", 1)[-1] in _ANGLES
-
-
 def flat_parameters(geometry: Geometry) -> dict:
     """Every parameter of ``geometry`` under its name, with the units and the zero-pose limb lengths.
 
@@ -158,7 +153,7 @@ def flat_parameters(geometry: Geometry) -> dict:
     values = pack(geometry)
     flat: dict = {"units": geometry.units, "name": geometry.name, "angles": "degrees"}
     for name, value in zip(geometry.layout.names, values.tolist(), strict=True):
-        flat[name] = math.degrees(value) if _is_angle(name) else value
+        flat[name] = math.degrees(value) if is_angular(name) else value
     for limb, length in enumerate(_zero_pose_lengths(geometry).tolist(), start=1):
         flat[f"limb{limb}.length_at_zero_pose"] = length
     return flat
@@ -177,5 +172,5 @@ def geometry_from_flat(flat: dict, like: Geometry) -> Geometry:
     missing = [name for name in like.layout.names if name not in flat]
     if missing:
         raise GeometryError(f"flat parameters: {missing[0]} is missing")
-    values = [math.radians(flat[name]) if _is_angle(name) else flat[name] for name in like.layout.names]
+    values = [math.radians(flat[name]) if is_angular(name) else flat[name] for name in like.layout.names]
     return unpack(like, np.array(values, dtype=float))

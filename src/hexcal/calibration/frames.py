@@ -33,7 +33,7 @@ import numpy as np
 
 from ..errors import UsageError
 from ..geometry import SESSION_SEPARATOR, Geometry, pack, parse_groups, unpack
-from ..rotation import angles_from_matrix, compose_poses, invert_poses, split_pose
+from ..rotation import angles_from_matrix, compose_poses, invert_poses, skew, split_pose
 
 __all__ = [
     "FrameFix",
@@ -306,8 +306,7 @@ def fit_conditions(geometry: Geometry, fix: FrameFix, names) -> np.ndarray:
             rows = [names.index(f"{stem}.{axis}") for axis in "xyz"]
             block[rows, :3] = np.eye(3)
             # rotation about axis a moves the point by e_a x x: column a of the cross-product matrix -[x]_x
-            block[rows, 3:] = -np.array([[0.0, -point[2], point[1]], [point[2], 0.0, -point[0]],
-                                         [-point[1], point[0], 0.0]])
+            block[rows, 3:] = -skew(point)
         columns.append(block)
     return np.concatenate(columns, axis=1) if columns else np.zeros((len(names), 0))
 

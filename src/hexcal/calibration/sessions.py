@@ -35,14 +35,22 @@ from functools import cached_property
 import numpy as np
 
 from ..errors import GeometryError, UsageError
-from ..geometry import GROUPS, SESSION_SEPARATOR, Geometry, ParameterLayout, pack, parameter_layout, parse_groups
+from ..geometry import (
+    GROUPS,
+    SESSION_SEPARATOR,
+    Geometry,
+    ParameterLayout,
+    pack,
+    parameter_layout,
+    parse_groups,
+    split_items,
+)
 from ..kinematics import FKResult
 from ..measurements import Measurements
 from .model import Evaluation, ParameterJacobian
 from .result import CalibrationResult, residual_statistics, std_by_name
 
 __all__ = [
-    "PER_SESSION_GROUPS",
     "SessionCalibrationResult",
     "SessionGeometry",
     "check_layouts",
@@ -59,9 +67,6 @@ __all__ = [
 ]
 
 logger = logging.getLogger("hexcal")
-
-#: Parameter groups that can be given one value per session (every group).
-PER_SESSION_GROUPS = GROUPS
 
 #: Groups whose change moves the limbs: forward kinematics of a session needs that session's geometry.
 LIMB_GROUPS = ("base", "platform", "offsets", "scale")
@@ -83,7 +88,7 @@ def check_per_session(per_session, geometry: Geometry, free: tuple[str, ...]) ->
     ('base',)
     """
     if isinstance(per_session, str):
-        per_session = [g.strip() for g in per_session.split(",") if g.strip()]
+        per_session = split_items(per_session)
     if not per_session:
         return ()
     groups = parse_groups(per_session)

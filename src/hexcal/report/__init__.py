@@ -16,7 +16,8 @@ import numpy as np
 from .. import __version__, io
 from ..calibration import CalibrationResult
 from ..calibration.frames import align_free_frames, align_rigid
-from ..geometry import LIMBS, SESSION_SEPARATOR, Geometry, is_angular, pack
+from ..calibration.sessions import original_name
+from ..geometry import LIMBS, Geometry, is_angular, pack
 from . import plots
 from .html import Number, decimals_for, image, page, paragraph, section, table
 
@@ -37,7 +38,7 @@ def _file_value(name: str, value: float) -> float:
 
 
 def _parameter_unit(name: str, units: str) -> str:
-    last = name.split(SESSION_SEPARATOR)[0].rsplit(".", 1)[-1]
+    last = original_name(name).rsplit(".", 1)[-1]
     return "deg" if is_angular(name) else "" if last == "scale" else units
 
 
