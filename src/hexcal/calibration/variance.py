@@ -663,11 +663,12 @@ def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: 
             # every sigma scaled alike (to the settling tolerance): the fit's solution does not change,
             # only its weights; one common factor keeps the weights exactly those of the sigmas
             ratio = np.full_like(ratio, common)
-            sigmas = sigmas * common
-            # least squares: the weights are 1 / sigma where a reading exists, formed as the solver
-            # forms them (a rescaled copy differs in rounding, which ill-conditioned directions amplify)
-            weights = np.where(weights != 0, 1.0 / sigmas, 0.0)
-            state.analysis = None  # the solver's information was for the old weights
+            if common != 1.0:  # every sigma stated: the solver's weights and information stand as they are
+                sigmas = sigmas * common
+                # least squares: the weights are 1 / sigma where a reading exists, formed as the solver
+                # forms them (a rescaled copy differs in rounding, which ill-conditioned directions amplify)
+                weights = np.where(weights != 0, 1.0 / sigmas, 0.0)
+                state.analysis = None  # the solver's information was for the old weights
             if float(np.max(np.abs(ratio - 1.0))) > SETTLED:
                 estimate = variance_components(*assess(state, weights), model, sigmas, precision=precision)
             break
