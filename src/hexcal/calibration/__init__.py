@@ -283,7 +283,7 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
                                          precision=None if equations is None else equations.precision)
         sigmas = settled.sigmas
         extra.update(_noise_summary(noise, settled))
-        final_evaluation, _ = assess(state, weights)
+        final_evaluation = settled.evaluation if settled.evaluation is not None else assess(state, weights)[0]
         verdict = misfit(noise, settled.estimate, final_evaluation, work,
                          state.confirmed if method == "ml" else None) if state.status == "converged" else None
         if verdict is not None:

@@ -577,12 +577,16 @@ class SettledNoise:
         Re-fits with updated sigmas.
     notes : tuple of str
         Fallbacks (too little redundancy) and an iteration that did not settle, in words.
+    evaluation : Evaluation or None
+        ``assess`` at the final fit and weights, when the last round computed it (None when the weights
+        were rescaled after it).
     """
 
     sigmas: np.ndarray
     estimate: NoiseEstimate
     rounds: int
     notes: tuple[str, ...] = ()
+    evaluation: Evaluation | None = None
 
 
 def _sigma_text(value: float, group: NoiseGroup, units: str) -> str:
@@ -639,7 +643,8 @@ def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: 
     notes, kept = [], set()
     rounds = 0
     while True:
-        estimate = variance_components(*assess(state, weights), model, sigmas, precision=precision)
+        evaluation, judged = assess(state, weights)
+        estimate = variance_components(evaluation, judged, model, sigmas, precision=precision)
         updated = sigmas.copy()
         for group in model.estimated:
             freedom = estimate.redundancy[group.name]
@@ -669,8 +674,10 @@ def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: 
                 # forms them (a rescaled copy differs in rounding, which ill-conditioned directions amplify)
                 weights = np.where(weights != 0, 1.0 / sigmas, 0.0)
                 state.analysis = None  # the solver's information was for the old weights
+                evaluation = None
             if float(np.max(np.abs(ratio - 1.0))) > SETTLED:
-                estimate = variance_components(*assess(state, weights), model, sigmas, precision=precision)
+                evaluation, judged = assess(state, weights)
+                estimate = variance_components(evaluation, judged, model, sigmas, precision=precision)
             break
         if float(np.max(np.abs(ratio - 1.0))) <= SETTLED or getattr(state, "status", "converged") != "converged":
             break
@@ -684,7 +691,8 @@ def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: 
         sigmas = updated
         state, weights = refit(sigmas, state)
         rounds += 1
-    return state, weights, SettledNoise(sigmas=sigmas, estimate=estimate, rounds=rounds, notes=tuple(notes))
+    return state, weights, SettledNoise(sigmas=sigmas, estimate=estimate, rounds=rounds, notes=tuple(notes),
+                                        evaluation=evaluation)
 
 
 #: A group whose residuals are more than this many times its reference sigma (the stated one, or the
