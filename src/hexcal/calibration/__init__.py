@@ -346,7 +346,7 @@ def _noise_summary(noise, settled) -> dict:
 
     summary["noise_groups"] = [
         {"group": g.name, "unit": "degrees" if g.angular else "length", "source": g.source,
-         "sigma": degrees(g, float(np.sqrt(np.mean(settled.sigmas[g.rows] ** 2)))),
+         "sigma": degrees(g, noise.group_sigma(g, settled.sigmas)),
          "estimate": degrees(g, values[g.name]), "std": degrees(g, estimate.std[g.name]),
          "replicate": degrees(g, noise.replicates.get(g.name)), "redundancy": estimate.redundancy[g.name],
          "readings": estimate.readings[g.name]} for g in noise.groups]

@@ -41,6 +41,8 @@ POSE_BLOCK = 1024
 
 #: Default reading noise in millimetres (1 µm: a double ball-bar, a good linear encoder).
 DEFAULT_SIGMA_MM = 0.001
+#: Default orientation sigma of a tracker (radians) where nothing is stated and nothing estimated.
+DEFAULT_ORIENTATION_SIGMA = float(np.radians(0.01))
 
 
 @dataclass(frozen=True)
@@ -243,7 +245,7 @@ def row_sigmas(geometry: Geometry, sigma_encoder: float | None = None,
                                                                                               sigma_sensor)
     sigmas.append(sensors)
     for tracker in geometry.trackers:
-        position, orientation = default, np.radians(0.01)
+        position, orientation = default, DEFAULT_ORIENTATION_SIGMA
         if tracker.sigma is not None:
             position = tracker.sigma[0]
             orientation = tracker.sigma[1] if len(tracker.sigma) > 1 else orientation

@@ -55,7 +55,7 @@ from scipy.spatial.transform import Rotation
 from ..errors import UsageError
 from ..geometry import LIMBS, Geometry
 from ..measurements import Measurements
-from .model import DEFAULT_SIGMA_MM, Evaluation, RowLayout
+from .model import DEFAULT_ORIENTATION_SIGMA, DEFAULT_SIGMA_MM, Evaluation, RowLayout
 from .schur import reduce_poses
 from .uncertainty import covariance, spectrum
 
@@ -83,8 +83,6 @@ MINIMUM_REDUNDANCY = 2.0
 SETTLED = 1e-3
 #: At most this many re-fits with updated sigmas.
 MAX_ROUNDS = 20
-#: Default orientation sigma of a tracker (radians) where nothing is stated and nothing estimated.
-DEFAULT_ORIENTATION_SIGMA = float(np.radians(0.01))
 #: Rows whose encoder readings all agree to this fraction of the readings' range are replicates.
 REPLICATE_TOLERANCE = 1e-2
 
@@ -149,6 +147,10 @@ class NoiseModel:
     def group_floor(self, group: NoiseGroup) -> float:
         """The lowest sigma an estimate of ``group`` may take."""
         return ROUNDING_FLOOR if group.angular else self.floor
+
+    def group_sigma(self, group: NoiseGroup, sigmas: np.ndarray | None = None) -> float:
+        """One sigma for ``group``: the rms of its rows' ``sigmas`` (default the model's), shape (m,)."""
+        return float(np.sqrt(np.mean((self.sigmas if sigmas is None else sigmas)[group.rows] ** 2)))
 
 
 @dataclass(frozen=True)
@@ -531,7 +533,7 @@ def variance_components(evaluation: Evaluation, weights: np.ndarray, model: Nois
                                           cross_terms=any(g.estimated for g in groups))
     weighted = evaluation.residuals * weights
     squares = np.array([float(np.sum(weighted[:, g.rows] ** 2)) for g in groups])
-    current = np.array([float(np.sqrt(np.mean(sigmas[g.rows] ** 2))) for g in groups])
+    current = np.array([model.group_sigma(g, sigmas) for g in groups])
     factors = np.where(redundancies > 0, squares / np.where(redundancies > 0, redundancies, 1.0), np.nan)
     variance = np.where(redundancies > 0, 2.0 / np.where(redundancies > 0, redundancies, 1.0), np.nan)
     estimated = np.array([g.estimated and redundancies[k] >= MINIMUM_REDUNDANCY for k, g in enumerate(groups)])
@@ -713,7 +715,7 @@ def reference_sigmas(model: NoiseModel) -> dict[str, tuple[float, str]]:
     references = {}
     for group in model.groups:
         if not group.estimated:
-            references[group.name] = (float(np.sqrt(np.mean(model.sigmas[group.rows] ** 2))),
+            references[group.name] = (model.group_sigma(group),
                                       f"stated sigma ({group.source})")
         elif model.replicates.get(group.name, 0.0) > model.group_floor(group):
             references[group.name] = (model.replicates[group.name], "replicate scatter")
@@ -868,7 +870,7 @@ def stated_below_replicates(model: NoiseModel, units: str = "mm") -> list[str]:
         scatter = model.replicates.get(group.name)
         if group.estimated or scatter is None:
             continue
-        stated = float(np.sqrt(np.mean(model.sigmas[group.rows] ** 2)))
+        stated = model.group_sigma(group)
         if scatter > STATED_TOO_SMALL * stated:
             notes.append(f"the {group.name} readings repeat only to {_sigma_text(scatter, group, units)} at replicate "
                          f"poses, {scatter / stated:.3g} times the stated sigma {_sigma_text(stated, group, units)}: "
