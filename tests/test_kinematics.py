@@ -6,6 +6,7 @@ import pytest
 from conftest import central_differences
 from hexcal.kinematics import (
     FKStatus,
+    _LegEquations,
     encoder_readings,
     fitted_start,
     forward_kinematics,
@@ -209,3 +210,26 @@ def test_fk_angles_are_wrapped_to_a_half_open_turn(freehex):
     assert np.all((angles > -np.pi) & (angles <= np.pi))
     assert abs(angles[2]) > np.radians(150)  # the case is the one that wrapped
     np.testing.assert_allclose(encoder_readings(freehex, result.poses[0]), readings, atol=1e-8)
+
+
+def test_batched_newton_steps_match_lapack_where_the_shared_row_order_suits_and_where_not(freehex, rng):
+    from hexcal.kinematics import _LARGEST_MULTIPLIER, _eliminate, _newton_steps, _pivot_order
+
+    poses = random_poses(freehex, 300, rng, angle_range=np.radians(15.0))
+    equations = _LegEquations(freehex)
+    _, parts = equations.residuals(np.ascontiguousarray(poses.T), np.zeros((6, len(poses))))
+    stacked = equations.jacobian(parts)  # leg Jacobians in twist coordinates, poses last
+    residual = rng.normal(size=(6, len(poses)))
+    # systems unlike the first: their legs in another order (the shared row order then fails them)...
+    stacked[..., -20:-1] = stacked[::-1, :, -20:-1]
+    residual[:, -20:-1] = residual[::-1, -20:-1]
+    stacked[:, 0, -1] = 0.0  # ...and one exactly singular (a zero column): the pseudo-inverse step
+    with np.errstate(all="ignore"):  # the singular system divides by zero
+        _, multiplier = _eliminate(stacked[_pivot_order(stacked[..., 0])], residual.copy())
+    unsuited = multiplier[:-1] > _LARGEST_MULTIPLIER
+    assert 0 < np.count_nonzero(unsuited) < len(poses) // 2
+    steps = _newton_steps(stacked, residual)
+    blocks = np.moveaxis(stacked, -1, 0)
+    expected = -np.linalg.solve(blocks[:-1], residual[:, :-1].T[..., None])[..., 0].T
+    np.testing.assert_allclose(steps[:, :-1], expected, rtol=1e-9, atol=1e-12 * np.max(np.abs(expected)))
+    np.testing.assert_allclose(steps[:, -1], -np.linalg.pinv(blocks[-1]) @ residual[:, -1], rtol=1e-9)

@@ -325,22 +325,27 @@ class _LegEquations:
     def residuals(self, poses: np.ndarray, targets: np.ndarray):
         """Leg-length errors (6, n) at ``poses`` (6, n), and the parts :meth:`jacobian` takes."""
         count = poses.shape[1]
-        rotation = rotation_matrix(poses[3:].T).reshape(count, 9).T
-        rotated = (self.mixing @ rotation).reshape(len(self.base), 3, count)
-        vectors = rotated + poses[None, :3] - self.base
-        lengths = np.sqrt(np.sum(vectors * vectors, axis=1))
-        return lengths - targets, (rotated, vectors, lengths)
+        # contiguous (9, n): the product below then runs at full speed (a transposed view is ~5x slower)
+        rotation = np.ascontiguousarray(rotation_matrix(poses[3:].T).reshape(count, 9).T)
+        vectors = (self.mixing @ rotation).reshape(len(self.base), 3, count)
+        vectors += poses[:3]
+        vectors -= self.base
+        lengths = np.sqrt(np.einsum("lan,lan->ln", vectors, vectors))
+        return lengths - targets, (vectors, lengths, poses[:3])
 
-    @staticmethod
-    def jacobian(parts, chosen: np.ndarray | None = None) -> np.ndarray:
-        """``d length / d (h, omega)`` (6, 6, m) of the poses ``chosen`` (all when None) of :meth:`residuals`."""
-        rotated, vectors, lengths = parts if chosen is None else (part[..., chosen] for part in parts)
+    def jacobian(self, parts, chosen: np.ndarray | None = None) -> np.ndarray:
+        """``d length / d (h, omega)`` (6, 6, m) of the poses ``chosen`` (all when None) of :meth:`residuals`.
+
+        The moment ``(R m_i) x u_i`` is taken as ``(f_i - h) x u_i``: the two differ by ``v_i x u_i = 0``.
+        """
+        vectors, lengths, positions = parts if chosen is None else (part[..., chosen] for part in parts)
         jacobian = np.empty((len(lengths), 6, lengths.shape[1]))
         with np.errstate(invalid="ignore", divide="ignore"):
             units = np.divide(vectors, lengths[:, None], out=jacobian[:, :3])
-        for axis, (first, second) in enumerate(((1, 2), (2, 0), (0, 1))):  # (R m) x u
-            np.multiply(rotated[:, first], units[:, second], out=jacobian[:, 3 + axis])
-            jacobian[:, 3 + axis] -= rotated[:, second] * units[:, first]
+        arms = self.base - positions
+        for axis, (first, second) in enumerate(((1, 2), (2, 0), (0, 1))):
+            np.multiply(arms[:, first], units[:, second], out=jacobian[:, 3 + axis])
+            jacobian[:, 3 + axis] -= arms[:, second] * units[:, first]
         return jacobian
 
 
@@ -374,24 +379,82 @@ def _damped_steps(jacobian: np.ndarray, residual: np.ndarray, damping: np.ndarra
         return -np.linalg.solve(normal, gradient[..., None])[..., 0]
 
 
+def _pivot_order(matrix: np.ndarray) -> np.ndarray:
+    """The row order (6,) that Gaussian elimination with partial pivoting gives one 6 x 6 ``matrix``."""
+    work, order = matrix.copy(), np.arange(len(matrix))
+    for k in range(len(matrix)):
+        pivot = k + int(np.argmax(np.abs(work[k:, k])))
+        work[[k, pivot]], order[[k, pivot]] = work[[pivot, k]], order[[pivot, k]]
+        if work[k, k] != 0:
+            work[k + 1:] -= np.outer(work[k + 1:, k] / work[k, k], work[k])
+    return order
+
+
+def _eliminate(matrices: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``x`` with ``A x = b`` by Gaussian elimination in the given row order, poses last: A (6, 6, m), b (6, m).
+
+    Both arguments are overwritten. Each operation runs over all poses at once, which makes this
+    three times faster than a LAPACK call per 6 x 6 system; without row exchanges it is accurate only
+    where the order suits the system, which the largest multiplier tells (with row exchanges no
+    multiplier exceeds 1). Returns ``x`` (6, m) and that multiplier (m,).
+    """
+    size = len(matrices)
+    largest = np.zeros(matrices.shape[-1])
+    for k in range(size - 1):
+        for row in range(k + 1, size):
+            factor = matrices[row, k] / matrices[k, k]
+            np.maximum(largest, np.abs(factor), out=largest)
+            matrices[row, k + 1:] -= factor * matrices[k, k + 1:]
+            right[row] -= factor * right[k]
+    for k in range(size - 1, -1, -1):
+        if k < size - 1:
+            right[k] -= np.einsum("jn,jn->n", matrices[k, k + 1:], right[k + 1:])
+        right[k] /= matrices[k, k]
+    return right, largest
+
+
+#: Largest multiplier accepted in :func:`_eliminate`: it bounds the growth of rounding errors by
+#: ``(1 + 4)^5``, which leaves a Newton step accurate to ~1e-12; a system beyond it is solved by LAPACK.
+_LARGEST_MULTIPLIER = 4.0
+
+
+def _newton_steps(jacobian: np.ndarray, residual: np.ndarray) -> np.ndarray:
+    """Newton steps ``x = -S^{-1} g``, poses last: S (6, 6, m), g (6, m), result (6, m).
+
+    The poses of a batch have similar leg Jacobians, so the row order that partial pivoting picks for
+    one of them serves all: every system is eliminated in that order at once (:func:`_eliminate`), and
+    a system it does not suit (a multiplier above :data:`_LARGEST_MULTIPLIER`, or a zero pivot) is
+    solved again by LAPACK, with row exchanges. A singular S gives the pseudo-inverse step (or a
+    non-finite one).
+    """
+    finite = np.flatnonzero(np.all(np.isfinite(jacobian), axis=(0, 1)))
+    order = _pivot_order(jacobian[..., finite[0]]) if finite.size else np.arange(len(jacobian))
+    with np.errstate(all="ignore"):
+        steps, multiplier = _eliminate(jacobian[order], -residual[order])
+        doubtful = np.flatnonzero(~(multiplier <= _LARGEST_MULTIPLIER) | ~np.all(np.isfinite(steps), axis=0))
+        if doubtful.size:
+            blocks, right = np.moveaxis(jacobian[..., doubtful], -1, 0), residual[:, doubtful].T
+            try:
+                steps[:, doubtful] = -np.linalg.solve(blocks, right[..., None])[..., 0].T
+            except np.linalg.LinAlgError:  # some S exactly singular: those poses need damping
+                steps[:, doubtful] = -np.einsum("nij,nj->in", np.linalg.pinv(blocks), right)
+    return steps
+
+
 def _steps(jacobian: np.ndarray, residual: np.ndarray, damping: np.ndarray) -> np.ndarray:
     """Newton steps ``-S^{-1} g`` where undamped, damped least-squares steps elsewhere.
 
-    ``jacobian`` (6, 6, m) in twist coordinates, ``residual`` (6, m); returns (6, m). A singular S gives
-    a non-finite step.
+    ``jacobian`` (6, 6, m) in twist coordinates, ``residual`` (6, m); returns (6, m).
     """
-    blocks, right = np.moveaxis(jacobian, -1, 0), residual.T
-    steps = np.empty_like(right)
     plain = damping == 0
-    with np.errstate(all="ignore"):
-        if np.any(plain):
-            try:
-                steps[plain] = -np.linalg.solve(blocks[plain], right[plain][..., None])[..., 0]
-            except np.linalg.LinAlgError:  # some S exactly singular: those poses need damping
-                steps[plain] = -np.einsum("nij,nj->ni", np.linalg.pinv(blocks[plain]), right[plain])
-    if not np.all(plain):
-        steps[~plain] = _damped_steps(blocks[~plain], right[~plain], damping[~plain])
-    return steps.T
+    if plain.all():
+        return _newton_steps(jacobian, residual)
+    steps = np.empty_like(residual)
+    if plain.any():
+        steps[:, plain] = _newton_steps(jacobian[..., plain], residual[:, plain])
+    blocks = np.moveaxis(jacobian[..., ~plain], -1, 0)
+    steps[:, ~plain] = _damped_steps(blocks, residual[:, ~plain].T, damping[~plain]).T
+    return steps
 
 
 def _first_step(equations: _LegEquations, targets: np.ndarray, poses: np.ndarray):
@@ -413,7 +476,10 @@ def _first_step(equations: _LegEquations, targets: np.ndarray, poses: np.ndarray
         return poses, residual_at_start, np.repeat(shared[..., None], poses.shape[1], axis=2), False
     trial = poses + _pose_steps(-np.linalg.solve(shared, residual_at_start), poses[3:])
     residual, parts = equations.residuals(trial, targets)
-    better = np.sum(residual**2, axis=0) < np.sum(residual_at_start**2, axis=0)
+    # a pose the start already fits keeps the (zero) step, so that all usually share the fast path
+    better = np.sum(residual**2, axis=0) <= np.sum(residual_at_start**2, axis=0)
+    if better.all():
+        return trial, residual, equations.jacobian(parts), True
     jacobian = np.repeat(shared[..., None], poses.shape[1], axis=2)
     chosen = np.flatnonzero(better)
     poses[:, chosen], jacobian[..., chosen] = trial[:, chosen], equations.jacobian(parts, chosen)
@@ -421,13 +487,42 @@ def _first_step(equations: _LegEquations, targets: np.ndarray, poses: np.ndarray
     return poses, residual, jacobian, True
 
 
+def _singular(jacobian: np.ndarray) -> np.ndarray:
+    """Mask (m,) of the leg Jacobians (6, 6, m) that are singular (not finite, or condition above the limit)."""
+    blocks = np.moveaxis(jacobian, -1, 0)
+    finite = np.all(np.isfinite(blocks), axis=(1, 2))
+    condition = np.full(len(blocks), np.inf)
+    condition[finite] = np.linalg.cond(blocks[finite])
+    return condition > _SINGULAR_CONDITION
+
+
+class _Working:
+    """The poses :func:`_solve_batch` still iterates, poses last, with their state; shrunk as poses finish."""
+
+    def __init__(self, index, targets, poses, residual, jacobian):
+        self.index, self.targets, self.poses, self.residual, self.jacobian = index, targets, poses, residual, jacobian
+        self.cost = np.sum(residual**2, axis=0)
+        self.largest = np.max(np.abs(residual), axis=0)
+        self.window_cost = self.cost.copy()
+        self.damping = np.zeros(index.size)
+        self.accepted_steps = np.zeros(index.size, dtype=int)
+        self.creeping = np.zeros(index.size, dtype=bool)
+
+    def keep(self, kept: np.ndarray) -> None:
+        """Keep the poses ``kept`` (a mask) only."""
+        for name in ("index", "targets", "poses", "residual", "jacobian", "cost", "largest", "window_cost",
+                     "damping", "accepted_steps", "creeping"):
+            setattr(self, name, getattr(self, name)[..., kept])
+
+
 def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarray, tolerance: float,
                  max_iterations: int):
     """Damped Newton on every pose at once, poses last (targets, poses (6, n)).
 
     A pose whose residual is within ``tolerance`` takes one more (polishing) step, which brings a
-    quadratically converging Newton iteration to rounding level, and then stops. The Jacobian is
-    formed only at the accepted poses that go on.
+    quadratically converging Newton iteration to rounding level, and then stops. The poses that stop
+    leave the working arrays (:class:`_Working`), so every operation runs on the poses that go on, and
+    the Jacobian is formed only at the accepted poses that go on.
 
     Returns
     -------
@@ -436,73 +531,76 @@ def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarra
     count = poses.shape[1]
     poses, residual, jacobian, shared = _first_step(equations, targets, poses)
     largest = np.max(np.abs(residual), axis=0)
-    cost = np.sum(residual**2, axis=0)
-    damping = np.zeros(count)
     status = np.full(count, FKStatus.ITERATION_LIMIT, dtype=int)
     iterations = np.full(count, int(shared))
-    accepted_steps = np.zeros(count, dtype=int)
-    window_cost = cost.copy()
-    creeping = np.zeros(count, dtype=bool)
-    active = np.all(np.isfinite(residual), axis=0)
+    finite = np.all(np.isfinite(residual), axis=0)
+    # a pose whose residual is not finite never starts: it keeps its Jacobian for the singular test
+    stuck = np.flatnonzero(~finite)
+    stuck_jacobian = jacobian[..., stuck]
+    if finite.all():
+        work = _Working(np.arange(count), targets, poses.copy(), residual, jacobian)
+    else:
+        work = _Working(np.flatnonzero(finite), targets[:, finite], poses[:, finite], residual[:, finite],
+                        jacobian[..., finite])
     for _ in range(max_iterations - int(shared)):
-        index = np.flatnonzero(active)
-        if index.size == 0:
+        if work.index.size == 0:
             break
-        everything = index.size == count
-
-        def take(array, index=index, everything=everything):
-            return array if everything else array[..., index]
-
-        iterations[index] += 1
-        current, start = take(residual), take(poses)
-        within = largest[index] <= tolerance
-        twists = _steps(take(jacobian), current, damping[index])
+        iterations[work.index] += 1
+        within = work.largest <= tolerance
+        twists = _steps(work.jacobian, work.residual, work.damping)
         # a singular S gives no Newton step: the pose stays, which counts as a failed step (damped next)
-        trial = start + _pose_steps(np.where(np.isfinite(twists), twists, 0.0), start[3:])
-        trial_residual, trial_parts = equations.residuals(trial, take(targets))
+        trial = work.poses + _pose_steps(np.where(np.isfinite(twists), twists, 0.0), work.poses[3:])
+        trial_residual, trial_parts = equations.residuals(trial, work.targets)
         trial_cost = np.sum(trial_residual**2, axis=0)
-        better = np.isfinite(trial_cost) & (trial_cost < cost[index])
+        better = np.isfinite(trial_cost) & (trial_cost < work.cost)
         # a step that gains nothing measurable means the least-squares pose has been reached
-        stationary = better & ~within & (cost[index] - trial_cost <= 1e-15 * cost[index])
-        accepted = index[better]
-        if everything and better.all():
-            poses, residual = trial, trial_residual
+        stationary = better & ~within & (work.cost - trial_cost <= 1e-15 * work.cost)
+        if better.all():
+            work.poses, work.residual, work.cost = trial, trial_residual, trial_cost
+            work.largest = np.max(np.abs(trial_residual), axis=0)
+            work.damping /= 10.0
         else:
-            poses[:, accepted] = trial[:, better]
-            residual[:, accepted] = trial_residual[:, better]
-        going_on = better & ~within
-        if everything and going_on.all():
+            np.copyto(work.poses, trial, where=better)
+            np.copyto(work.residual, trial_residual, where=better)
+            np.copyto(work.cost, trial_cost, where=better)
+            np.copyto(work.largest, np.max(np.abs(trial_residual), axis=0), where=better)
+            work.damping = np.where(better, work.damping / 10.0, np.maximum(work.damping * 10.0, 1e-6))
+        work.damping[work.damping < 1e-9] = 0.0
+        work.accepted_steps += better
+        checked = better & (work.accepted_steps % _STALL_STEPS == 0)
+        work.creeping |= checked & (work.cost > (1.0 - _STALL_GAIN) * work.window_cost) & (work.largest > tolerance)
+        np.copyto(work.window_cost, work.cost, where=checked)
+        limited = ~within & (work.damping >= _MAX_DAMPING)
+        leaving = within | stationary | limited
+        # the Jacobian at the accepted poses that go on, and at the unsolved that stop (for the singular
+        # test); formed for all at once when most need it (a rejected step keeps the Jacobian it had)
+        formed = better & (~leaving | ~within)
+        if 2 * np.count_nonzero(formed) > formed.size:
             jacobian = equations.jacobian(trial_parts)
-        elif going_on.any():
-            jacobian[..., index[going_on]] = equations.jacobian(trial_parts, np.flatnonzero(going_on))
-        largest[accepted] = np.max(np.abs(trial_residual[:, better]), axis=0)
-        cost[accepted] = trial_cost[better]
-        damping[accepted] /= 10.0
-        damping[accepted[damping[accepted] < 1e-9]] = 0.0
-        rejected = index[~better]
-        damping[rejected] = np.maximum(damping[rejected] * 10.0, 1e-6)
-        accepted_steps[accepted] += 1
-        checked = accepted[accepted_steps[accepted] % _STALL_STEPS == 0]
-        crawling = checked[(cost[checked] > (1.0 - _STALL_GAIN) * window_cost[checked])
-                           & (largest[checked] > tolerance)]
-        window_cost[checked] = cost[checked]
-        creeping[crawling] = True
-        status[index[within]] = FKStatus.CONVERGED
-        status[index[stationary]] = FKStatus.UNREACHABLE
-        status[index[~within & (damping[index] >= _MAX_DAMPING)]] = FKStatus.UNREACHABLE
-        active[index[status[index] != FKStatus.ITERATION_LIMIT]] = False
-    # a pose whose last allowed step brought it within the tolerance has converged too
-    status[(status == FKStatus.ITERATION_LIMIT) & (largest <= tolerance)] = FKStatus.CONVERGED
-    # a creeping pose goes on towards its least-squares pose while iterations are left; it is unreachable
-    status[(status == FKStatus.ITERATION_LIMIT) & creeping] = FKStatus.UNREACHABLE
-    unsolved = np.flatnonzero(status != FKStatus.CONVERGED)
-    blocks = np.moveaxis(jacobian[..., unsolved], -1, 0)
-    finite = np.all(np.isfinite(blocks), axis=(1, 2))
-    condition = np.full(unsolved.size, np.inf)
-    condition[finite] = np.linalg.cond(blocks[finite])
-    singular = unsolved[condition > _SINGULAR_CONDITION]
-    status[singular] = FKStatus.SINGULAR
-    poses[:, singular] = np.nan
+            if not better.all():
+                np.copyto(jacobian, work.jacobian, where=~better)
+            work.jacobian = jacobian
+        elif formed.any():
+            work.jacobian[..., formed] = equations.jacobian(trial_parts, np.flatnonzero(formed))
+        if leaving.any():
+            gone = work.index[leaving]
+            poses[:, gone], largest[gone] = work.poses[:, leaving], work.largest[leaving]
+            status[gone] = np.where(within[leaving], FKStatus.CONVERGED, FKStatus.UNREACHABLE)
+            unsolved = leaving & ~within
+            if unsolved.any():
+                singular = work.index[unsolved][_singular(work.jacobian[..., unsolved])]
+                status[singular], poses[:, singular] = FKStatus.SINGULAR, np.nan
+            work.keep(~leaving)
+    left = work.index
+    poses[:, left], largest[left] = work.poses, work.largest
+    # a pose whose last allowed step brought it within the tolerance has converged too; a creeping pose
+    # goes on towards its least-squares pose while iterations are left: it is unreachable
+    status[left] = np.where(work.largest <= tolerance, FKStatus.CONVERGED,
+                            np.where(work.creeping, FKStatus.UNREACHABLE, FKStatus.ITERATION_LIMIT))
+    unsolved = status[left] != FKStatus.CONVERGED
+    singular = np.concatenate([left[unsolved][_singular(work.jacobian[..., unsolved])],
+                               stuck[_singular(stuck_jacobian)]])
+    status[singular], poses[:, singular] = FKStatus.SINGULAR, np.nan
     return poses, status, largest, iterations
 
 
