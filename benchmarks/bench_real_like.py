@@ -32,6 +32,7 @@ import dataclasses
 import logging
 import statistics
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +42,7 @@ from bench_mocap import least_squares_baseline
 from hexcal import io
 from hexcal.calibration import calibrate
 from hexcal.geometry import LIMBS, Tracker, pack
+from hexcal.rotation import rotation_matrix
 from hexcal.simulation import (
     perturb,
     random_poses,
@@ -52,69 +54,121 @@ from hexcal.simulation import (
 from hexcal.validate import validate
 
 FREE = ("base", "platform", "offsets", "scale")
-ENCODER_SIGMA = 0.005
-TRACKER_SIGMA = (0.05, float(np.radians(0.02)))
-PLAY = 0.15                      # mm
-BIAS = 0.12                      # mm
-BIAS_ANGLE = float(np.radians(0.01))
-WAVELENGTH = 400.0               # mm
-SECOND_FRAME = np.array([40.0, -25.0, 20.0, 0.05, -0.03, 0.3])
 
 
-def robot(rng) -> object:
-    """The true robot: encoders in revolutions, a motion-capture tracker, nothing stated about noise."""
+@dataclass(frozen=True)
+class Rig:
+    """One simulated robot with its instruments' noise and its unmodelled errors."""
+
+    name: str
+    encoder_sigma: float                   # length units
+    tracker_sigma: tuple[float, float]     # length units, radians
+    play: float                            # joint play, length units
+    load: dict                             # centre (platform frame) and force direction of the payload
+    bias: float                            # tracker bias amplitude, length units
+    bias_angle: float                      # radians
+    wavelength: float                      # of the tracker bias, length units
+    second_frame: np.ndarray               # the tracker set up again for session 2
+    poses: tuple[int, int]                 # poses in sessions 1 and 2
+    start_error: tuple[float, float]       # the start: joints and offsets moved by up to, scales by up to
+
+
+REAL_LIKE = Rig("real-like", encoder_sigma=0.005, tracker_sigma=(0.05, float(np.radians(0.02))), play=0.15,
+                load={"centre": (120.0, -60.0, 900.0), "force": (0.4, 0.2, -1.0)},  # off the axis, a sideways pull
+                bias=0.12, bias_angle=float(np.radians(0.01)), wavelength=400.0,
+                second_frame=np.array([40.0, -25.0, 20.0, 0.05, -0.03, 0.3]), poses=(108, 60),
+                start_error=(5.0, 0.3))
+SECOND_RIG = Rig("second rig", encoder_sigma=0.005, tracker_sigma=(0.02, float(np.radians(0.002))), play=0.3,
+                 load={"centre": (-60.0, 90.0, 150.0), "force": (-0.3, 0.5, -1.0)},
+                 bias=0.06, bias_angle=float(np.radians(0.004)), wavelength=250.0,
+                 second_frame=np.array([-180.0, 110.0, 1340.0, 2.9, 0.1, 1.0]), poses=(80, 50),
+                 start_error=(3.0, 0.002))
+#: The second rig works this far above its base (mm); its zero pose lies in the base plane.
+WORKING_HEIGHT = 565.0
+RIGS = {"real-like": REAL_LIKE, "second": SECOND_RIG}
+
+
+def robot(rng, rig: Rig = REAL_LIKE) -> object:
+    """The true robot of ``rig``, nothing stated about noise.
+
+    real-like: a 1 m-class hexapod, encoders in motor revolutions (about 70 mm each), motion capture
+    whose frame defines the base frame. second: a 400/250 mm hexapod working 565 mm up (its zero pose
+    in the base plane), encoders in mm (scales within 0.2 % of 1), a 6-D laser tracker on a tool 60 mm
+    above the platform.
+    """
+    if rig is SECOND_RIG:
+        upright = symmetric_hexapod(400.0, 250.0, WORKING_HEIGHT, sensors=1, stroke=200.0, rng=11)
+        # the platform frame in the plane of the platform joints, 1 mm above the base joints' on average
+        # (the side forward kinematics takes its height-fit start on)
+        rise = float(np.mean(upright.platform_joints[:, 2] - upright.base_joints[:, 2]))
+        drop = np.array([0.0, 0.0, rise - 1.0])
+        tracker = Tracker("mocap", "pose", [0.0, 0.0, 60.0, 0.0, 0.0, 0.0], [-30.0, 20.0, 1400.0, 3.1, 0.02, 0.4])
+        return upright.without_sensors(platform_joints=upright.platform_joints - drop,
+                                       encoder_scale=1.0 + rng.uniform(-2e-3, 2e-3, LIMBS), trackers=(tracker,),
+                                       name="second rig (simulated): zero pose in the base plane, laser tracker")
     geometry = symmetric_hexapod(600.0, 350.0, 800.0, sensors=1, stroke=300.0, rng=7)
     scale = 70.0 + rng.uniform(-1.5, 1.5, LIMBS)
     mocap = Tracker("mocap", "pose", np.zeros(6), [5.0, -12.0, 820.0, 0.02, -0.01, 0.5])
-    return geometry.replace(sensor_names=(), sensor_platform_points=np.zeros((0, 3)),
-                            sensor_base_points=np.zeros((0, 3)), sensor_sigmas=None, encoder_scale=scale,
-                            strokes=geometry.strokes / scale[:, None], trackers=(mocap,),
-                            name="real-like hexapod (simulated): encoders in revolutions, motion capture")
+    return geometry.without_sensors(encoder_scale=scale, strokes=geometry.strokes / scale[:, None],
+                                    trackers=(mocap,),
+                                    name="real-like hexapod (simulated): encoders in revolutions, motion capture")
 
 
-LOAD = {"centre": (120.0, -60.0, 900.0), "force": (0.4, 0.2, -1.0)}  # off the axis, and a sideways pull
-
-
-def session(truth, poses, rng, frame=None):
+def session(truth, poses, rng, frame=None, rig: Rig = REAL_LIKE):
     """Readings with white noise, joint play and a smooth tracker bias (the tracker at ``frame``)."""
     tracker = truth.trackers[0] if frame is None else dataclasses.replace(truth.trackers[0], frame=frame)
     robot_now = truth.replace(trackers=(tracker,))
-    data = simulate(robot_now, poses, noise_encoder=ENCODER_SIGMA, noise_tracker=TRACKER_SIGMA, rng=rng)
-    data = with_joint_play(truth, data, PLAY, **LOAD)
-    return with_tracker_bias(data, "mocap", BIAS, WAVELENGTH, BIAS_ANGLE)
+    data = simulate(robot_now, poses, noise_encoder=rig.encoder_sigma, noise_tracker=rig.tracker_sigma, rng=rng)
+    data = with_joint_play(truth, data, rig.play, **rig.load)
+    return with_tracker_bias(data, "mocap", rig.bias, rig.wavelength, rig.bias_angle)
 
 
-def case(seed: int):
+def case(seed: int, rig: Rig = REAL_LIKE):
     """The truth, the start estimate and the two sessions of one seed."""
     rng = np.random.default_rng(seed)
-    truth = robot(rng)
-    first = session(truth, poses(truth, 108, rng), rng)
-    second = session(truth, poses(truth, 60, rng), rng, frame=SECOND_FRAME)
-    start = perturb(perturb(truth, FREE[:3], 5.0, rng=rng), "scale", 0.3, rng=rng)
+    truth = robot(rng, rig)
+    first = session(truth, poses(truth, rig.poses[0], rng, rig), rng, rig=rig)
+    second = session(truth, poses(truth, rig.poses[1], rng, rig), rng, frame=rig.second_frame, rig=rig)
+    start = perturb(perturb(truth, FREE[:3], rig.start_error[0], rng=rng), "scale", rig.start_error[1], rng=rng)
     return truth, start, first, second
 
 
-def poses(geometry, count, rng):
-    return random_poses(geometry, count, rng=rng, position_range=60.0, angle_range=np.radians(8))
+def poses(geometry, count, rng, rig: Rig = REAL_LIKE):
+    """Random poses: real-like +-60 mm and +-8 degrees; second rig +-40 mm and +-10 degrees at its working height."""
+    if rig is not SECOND_RIG:
+        return random_poses(geometry, count, rng=rng, position_range=60.0, angle_range=np.radians(8))
+    # drawn for the robot with its platform frame at the working height (strokes checked there), then
+    # moved to the frame in the platform joints' plane: h = h_up + R (0, 0, height)
+    lift = np.array([0.0, 0.0, WORKING_HEIGHT])
+    upright = geometry.replace(platform_joints=geometry.platform_joints + lift)
+    drawn = random_poses(upright, count, rng=rng, position_range=40.0, angle_range=np.radians(10))
+    drawn[:, :3] += rotation_matrix(drawn[:, 3:]) @ lift
+    return drawn
 
 
-FITS = {
-    "hexcal, nothing stated": {},
-    "hexcal, true noise stated": {"sigma_encoder": ENCODER_SIGMA, "sigma_tracker": TRACKER_SIGMA},
-    "hexcal, old 1 µm default": {"sigma_encoder": 0.001, "sigma_tracker": (0.001, float(np.radians(0.01)))},
-}
+def fits(rig: Rig) -> dict:
+    """The sigmas of each hexcal fit compared."""
+    return {
+        "hexcal, nothing stated": {},
+        "hexcal, true noise stated": {"sigma_encoder": rig.encoder_sigma, "sigma_tracker": rig.tracker_sigma},
+        "hexcal, old 1 µm default": {"sigma_encoder": 0.001, "sigma_tracker": (0.001, float(np.radians(0.01)))},
+    }
 
 
-def one_seed(seed: int) -> dict:
-    truth, start, first, second = case(seed)
+FITS = fits(REAL_LIKE)
+PLAIN = "plain least squares (limbs at tracker poses)"
+
+
+def one_seed(seed: int, rig: Rig = REAL_LIKE) -> dict:
+    truth, start, first, second = case(seed, rig)
     geometries = {}
-    for label, sigmas in FITS.items():
+    for label, sigmas in fits(rig).items():
         result = calibrate(start, first, free=FREE, **sigmas)
         geometries[label] = result.geometry
         if label == "hexcal, nothing stated":
             estimated = result.summary()["estimated_sigmas"]
             status = result.status
-    geometries["plain least squares (limbs at tracker poses)"] = least_squares_baseline(start, first)
+    geometries[PLAIN] = least_squares_baseline(start, first)
     row = {"seed": seed, "status": status, "estimated": estimated}
     for label, geometry in geometries.items():
         row[label] = validate(geometry, second, register=True).limbs["mocap"]["all"]["rms"]
@@ -136,23 +190,30 @@ def write_example(directory: Path) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, default=4)
+    parser.add_argument("--seeds", type=int, default=8)
+    parser.add_argument("--rig", choices=[*RIGS, "both"], default="both")
     parser.add_argument("--write", type=Path, metavar="DIR", help="write seed 0's files there and stop")
     args = parser.parse_args()
     logging.getLogger("hexcal").setLevel(logging.ERROR)
     if args.write:
         write_example(args.write)
         return
-    rows = [one_seed(seed) for seed in range(args.seeds)]
-    labels = [*FITS, "plain least squares (limbs at tracker poses)"]
-    for row in rows:
-        print(f"seed {row['seed']}: {row['status']}, estimated {row['estimated']}; later-session limb rms (mm): "
-              + ", ".join(f"{label} {row[label]:.4f}" for label in labels) + f", truth {row['truth']:.4f}")
-    print("\nmedian over seeds | later-session limb rms (mm) | worst joint error (mm)")
-    for label in labels:
-        print(f"{label} | {statistics.median(r[label] for r in rows):.4f} | "
-              f"{statistics.median(r[label + ' joint'] for r in rows):.3f}")
-    print(f"the truth | {statistics.median(r['truth'] for r in rows):.4f} | 0")
+    for name in RIGS if args.rig == "both" else [args.rig]:
+        rig = RIGS[name]
+        rows = [one_seed(seed, rig) for seed in range(args.seeds)]
+        labels = [*fits(rig), PLAIN]
+        print(f"\n{rig.name}:")
+        for row in rows:
+            print(f"seed {row['seed']}: {row['status']}, estimated {row['estimated']}; later-session limb rms: "
+                  + ", ".join(f"{label} {row[label]:.4f}" for label in labels) + f", truth {row['truth']:.4f}")
+        print(f"\n{rig.name}, median over {len(rows)} seeds | later-session limb rms (mm) | ratio to plain least "
+              "squares | worst joint error (mm)")
+        for label in labels:
+            print(f"{label} | {statistics.median(r[label] for r in rows):.4f} | "
+                  f"{statistics.median(r[label] / r[PLAIN] for r in rows):.4f} | "
+                  f"{statistics.median(r[label + ' joint'] for r in rows):.3f}")
+        print(f"the truth | {statistics.median(r['truth'] for r in rows):.4f} | "
+              f"{statistics.median(r['truth'] / r[PLAIN] for r in rows):.4f} | 0")
 
 
 if __name__ == "__main__":

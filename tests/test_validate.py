@@ -9,9 +9,11 @@ import pytest
 from hexcal import calibrate
 from hexcal.cli import main
 from hexcal.errors import UsageError
+from hexcal.geometry import Tracker
 from hexcal.io import save_geometry, save_measurements
+from hexcal.kinematics import forward_kinematics
 from hexcal.rotation import rotation_matrix
-from hexcal.simulation import random_poses, simulate
+from hexcal.simulation import random_poses, simulate, symmetric_hexapod
 from hexcal.validate import tracker_platform_poses, validate
 from test_trackers import with_trackers
 
@@ -99,3 +101,45 @@ def test_command(robot, tmp_path, capsys):
     assert main(["validate", str(geometry), str(data), "--json", str(data)]) == 2
     assert "refusing to overwrite" in capsys.readouterr().err
     assert main(["validate", str(geometry), str(data), "--sigma-tracker", "0.1,-1"]) == 2
+
+
+def test_command_registers_with_estimated_sigmas_as_the_library_does(robot, tmp_path):
+    """``--sigma-... auto`` on the command line: the registration estimates the noise (as ``"auto"`` in Python)."""
+    # the file states sigmas 20 times too small for the trackers: stated and estimated registrations differ
+    small = {"pose": (0.0025, np.radians(1e-3)), "point": (0.0025,)}
+    stated = robot.replace(encoder_sigma=0.005, trackers=tuple(dataclasses.replace(t, sigma=small[t.kind])
+                                                               for t in robot.trackers))
+    geometry, data_file, out = tmp_path / "calibrated.toml", tmp_path / "later.csv", tmp_path / "validation.json"
+    save_geometry(stated, geometry)
+    later = session(moved(robot), 30, 6, **NOISE)
+    save_measurements(later, robot, data_file)
+    auto = ["--sigma-encoder", "auto", "--sigma-sensor", "auto", "--sigma-tracker", "auto"]
+    assert main(["validate", str(geometry), str(data_file), "--register", *auto, "--json", str(out)]) == 0
+    frames = json.loads(out.read_text())["registration"]["frames"]
+    library = validate(stated, later, register=True, sigma_encoder="auto", sigma_sensor="auto",
+                       sigma_tracker="auto").summary()["registration"]["frames"]
+    as_stated = validate(stated, later, register=True).summary()["registration"]["frames"]
+    for name in frames:
+        np.testing.assert_allclose(frames[name], library[name], atol=1e-9)
+    assert max(np.abs(np.subtract(frames[name], as_stated[name])).max() for name in frames) > 1e-6
+
+
+def test_forward_kinematics_takes_the_assembly_mode_the_tracker_sees(rng):
+    """A robot whose platform joints lie just below the base plane at the zero pose, working 565 mm up.
+
+    Its legs alone put the platform below the base (the mirror image, which has the same leg lengths);
+    the tracker, set up again far from where the geometry says, tells the two apart.
+    """
+    upright = symmetric_hexapod(400.0, 250.0, 565.0, sensors=1)
+    tracker = Tracker("mocap", "pose", [-30.0, 20.0, 1400.0, 3.1, 0.02, 0.4], [0.0, 0.0, 60.0, 0.0, 0.0, 0.0])
+    robot = upright.without_sensors(platform_joints=upright.platform_joints - [0.0, 0.0, 566.0], trackers=(tracker,))
+    poses = np.zeros((20, 6))
+    poses[:, :3] = rng.uniform(-30.0, 30.0, (20, 3)) + np.array([0.0, 0.0, 566.0])
+    poses[:, 3:] = rng.uniform(-0.1, 0.1, (20, 3))
+    later = simulate(robot.replace(trackers=(dataclasses.replace(tracker, frame=[-180.0, 110.0, 1340.0, 2.9, 0.1,
+                                                                                   1.0]),)), poses)
+    from_legs = forward_kinematics(robot, later.encoders, sequence=True)
+    assert np.all(from_legs.poses[:, 2] < 0)  # what the legs alone give
+    result = validate(robot, later, register=True)
+    np.testing.assert_allclose(result.poses, poses, atol=1e-6)
+    assert result.limbs["mocap"]["all"]["max"] < 1e-6

@@ -34,7 +34,8 @@ from .measurements import Measurements
 from .rotation import angles_from_matrix, compose_poses, invert_poses, rotation_matrix
 from .units import check_units
 
-__all__ = ["ValidationResult", "prediction_errors", "register_trackers", "tracker_platform_poses", "validate"]
+__all__ = ["ValidationResult", "encoder_poses", "prediction_errors", "register_trackers", "tracker_platform_poses",
+           "validate"]
 
 
 def _statistics(values: np.ndarray) -> dict[str, float | int]:
@@ -136,6 +137,71 @@ def tracker_platform_poses(tracker: Tracker, readings: np.ndarray) -> np.ndarray
     return poses
 
 
+def encoder_poses(geometry: Geometry, data: Measurements, initial: np.ndarray | None = None) -> FKResult:
+    """Forward kinematics of the encoder readings, in the assembly mode the trackers see.
+
+    Without ``initial``, FK starts from a pose that fits the legs (along the data's sequence). The legs
+    alone cannot tell the platform from its mirror image through the base joints' plane (exactly so
+    when the base joints and the platform joints each lie in a plane); the trackers can, even set up
+    elsewhere: FK is also started from the mirror image of every solution, and of the two sets of
+    poses the one whose tracked points a rigid motion maps best onto the points the poses predict is
+    kept (a reflection is no rigid motion). Without trackers, or with ``initial``, FK runs once.
+
+    Parameters
+    ----------
+    geometry : Geometry
+    data : Measurements
+    initial : numpy.ndarray, shape (n, 6), optional
+        Start poses.
+
+    Returns
+    -------
+    FKResult
+    """
+    fk = forward_kinematics(geometry, data.encoders, initial, sequence=True)
+    tracked = [t for t in geometry.trackers if t.name in data.trackers]
+    if initial is not None or not tracked:
+        return fk
+    mirrored = forward_kinematics(geometry, data.encoders, _mirror_images(geometry, fk.poses))
+
+    def misfit(result: FKResult) -> float:
+        poses = np.where(result.converged[:, None], result.poses, np.nan)
+        return sum(_rigid_misfit(t, poses, data.trackers[t.name]) for t in tracked)
+
+    first, second = (fk, mirrored) if misfit(fk) <= misfit(mirrored) else (mirrored, fk)
+    other = ~first.converged & second.converged  # a pose only the other start solved
+    return FKResult(**{name: np.where(other if name != "poses" else other[:, None], getattr(second, name),
+                                      getattr(first, name)) for name in ("poses", "status", "residuals", "iterations")})
+
+
+def _mirror_images(geometry: Geometry, poses: np.ndarray) -> np.ndarray:
+    """The poses reflected through the base joints' plane, the platform through its joints' plane, (n, 6).
+
+    ``R' = M R N``, ``h' = M h + M R d + c`` (:mod:`hexcal.calibration.mirror`) for the best-fit planes:
+    every joint keeps its place, so every leg its length when the joints lie in the planes.
+    """
+    reflections = []
+    for joints in (geometry.base_joints, geometry.platform_joints):
+        centre = joints.mean(axis=0)
+        normal = np.linalg.svd(joints - centre)[2][-1]
+        reflections.append((np.eye(3) - 2.0 * np.outer(normal, normal), 2.0 * normal * (normal @ centre)))
+    (base, base_shift), (platform, platform_shift) = reflections
+    rotation = rotation_matrix(poses[:, 3:])
+    position = poses[:, :3] @ base.T + (rotation @ platform_shift) @ base.T + base_shift
+    return np.concatenate([position, angles_from_matrix(base @ rotation @ platform)], axis=1)
+
+
+def _rigid_misfit(tracker: Tracker, poses: np.ndarray, readings: np.ndarray) -> float:
+    """Mean squared distance left after the rigid fit of the tracked points onto those ``poses`` predict."""
+    present = ~np.isnan(readings[:, :3]).any(axis=1) & ~np.isnan(poses).any(axis=1)
+    if present.sum() < 3:
+        return 0.0
+    points = readings[present, :3]
+    predicted = poses[present, :3] + rotation_matrix(poses[present, 3:]) @ tracker.tool[:3]
+    rotation, position = rigid_fit(points, predicted)
+    return float(np.mean(np.sum((points @ rotation.T + position - predicted) ** 2, axis=1)))
+
+
 def _initial_frame(tracker: Tracker, poses: np.ndarray, readings: np.ndarray) -> np.ndarray:
     """The frame that best maps the tracked points onto their FK positions (Kabsch), or the old one."""
     present = ~np.isnan(readings).any(axis=1) & ~np.isnan(poses).any(axis=1)
@@ -171,7 +237,7 @@ def register_trackers(geometry: Geometry, data: Measurements, **sigmas) -> Calib
     if not free:
         raise UsageError("registration fits the tracker frames and displacement-sensor zeros, but the geometry "
                          "has neither")
-    fk = forward_kinematics(geometry, data.encoders, sequence=True)
+    fk = encoder_poses(geometry, data)
     poses = np.where(fk.converged[:, None], fk.poses, np.nan)
     trackers = tuple(dataclasses.replace(t, frame=_initial_frame(t, poses, data.trackers[t.name]))
                      if t.name in data.trackers else t for t in geometry.trackers)
@@ -189,7 +255,7 @@ def prediction_errors(geometry: Geometry, data: Measurements, fk: FKResult | Non
     fk : FKResult, optional
         Forward kinematics of ``data``'s encoders with ``geometry``, when already computed.
     initial : numpy.ndarray, shape (n, 6), optional
-        Start poses for the forward kinematics (default: the zero pose, then the motion sequence).
+        Start poses for the forward kinematics (default: :func:`encoder_poses`' starts).
 
     Returns
     -------
@@ -201,7 +267,7 @@ def prediction_errors(geometry: Geometry, data: Measurements, fk: FKResult | Non
         The kind of each equation (``"encoder"``, ``"sensor"``, ``"tracker-position"`` ...).
     """
     layout = RowLayout.of(geometry)
-    fk = forward_kinematics(geometry, data.encoders, initial, sequence=True) if fk is None else fk
+    fk = encoder_poses(geometry, data, initial) if fk is None else fk
     rows = np.flatnonzero(fk.converged)
     errors = np.full((data.count, len(layout)), np.nan)
     evaluation = evaluate(geometry, fk.poses[rows], data.subset(rows), jacobians=False)
@@ -247,8 +313,8 @@ def _limb_statistics(geometry: Geometry, data: Measurements) -> dict:
 
 
 def validate(geometry: Geometry, data: Measurements, register: bool = False, *,
-             sigma_encoder: float | None = None, sigma_sensor: float | None = None,
-             sigma_tracker: tuple[float, float] | None = None) -> ValidationResult:
+             sigma_encoder: float | str | None = None, sigma_sensor: float | str | None = None,
+             sigma_tracker: tuple[float, float] | str | None = None) -> ValidationResult:
     """Check a calibrated geometry on data it was not fitted to.
 
     Parameters
@@ -260,7 +326,9 @@ def validate(geometry: Geometry, data: Measurements, register: bool = False, *,
     register : bool
         First fit the tracker frames and sensor zeros (only them) to ``data``, see :func:`register_trackers`.
     sigma_encoder, sigma_sensor, sigma_tracker
-        Noise for the registration fit, as for :func:`hexcal.calibrate`.
+        Noise for the registration fit, as for :func:`hexcal.calibrate`: a number (a tracker's
+        ``(position, orientation)``), ``"auto"`` (estimated from ``data``) or None (the geometry's
+        stated sigma, else estimated).
 
     Returns
     -------
@@ -282,7 +350,7 @@ def validate(geometry: Geometry, data: Measurements, register: bool = False, *,
         registration = register_trackers(geometry, data, sigma_encoder=sigma_encoder, sigma_sensor=sigma_sensor,
                                          sigma_tracker=sigma_tracker)
         geometry = registration.geometry
-    fk = forward_kinematics(geometry, data.encoders, sequence=True)
+    fk = encoder_poses(geometry, data)
     readings, trackers = _reading_statistics(geometry, data, fk)
     return ValidationResult(geometry=geometry, poses=np.where(fk.converged[:, None], fk.poses, np.nan),
                             fk_converged=fk.converged, readings=readings, trackers=trackers,

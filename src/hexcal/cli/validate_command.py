@@ -25,13 +25,14 @@ def register(subparsers) -> None:
     parser.add_argument("data", metavar="DATA", help="measurement CSV file not used for the calibration")
     parser.add_argument("--register", action="store_true",
                         help="first fit only the tracker frames and displacement-sensor zeros to DATA (the "
-                             "instruments were set up again; the robot did not change)")
+                             "instruments were set up again; the robot did not change); the --sigma options "
+                             "are the noise of that fit")
     parser.add_argument("--json", metavar="OUT.json", help="write the numbers as JSON")
     parser.add_argument("--calibration-summary", metavar="SUMMARY.json",
                         help="the summary hexcal calibrate wrote for CALIBRATED: compare DATA's prediction rms "
                              "with the calibration's own and say whether the calibration generalises")
-    add_sigma_arguments(parser)
-    add_tracker_sigma_argument(parser)
+    add_sigma_arguments(parser, auto=True)
+    add_tracker_sigma_argument(parser, auto=True)
     parser.set_defaults(handler=run_validate)
 
 
