@@ -7,12 +7,14 @@ comparison is per parameter in units of the reference's standard deviation.
 """
 
 import logging
+import warnings
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from hexcal import calibrate
+from hexcal.calibration.ml import loss_weights
 from hexcal.cli import main
 from hexcal.io import load_measurements, save_geometry, save_measurements
 from hexcal.simulation import paper_sequence, simulate
@@ -181,3 +183,26 @@ def test_outlier_label_is_the_row_without_a_pose_column(tmp_path, freehex, freeh
     loaded = load_measurements(tmp_path / "without.csv", freehex)
     result = calibrate(freehex_start, loaded, free="base", sigma_encoder=SIGMA, sigma_sensor=SIGMA, loss="huber")
     assert [(o["pose"], o["sensor"]) for o in result.outliers] == [("21", freehex.sensor_names[2])]
+
+
+@pytest.mark.parametrize("loss", ["huber", "soft_l1", "cauchy"])
+def test_loss_weights_are_scipys_losses_and_stay_finite_at_any_scale(loss):
+    """Against the textbook formulas in z = (r / f)^2 where those are safe; no overflow at 1e-300 or 1e300."""
+    textbook = {"huber": (lambda z: np.where(z <= 1, z, 2 * np.sqrt(z) - 1),
+                          lambda z: np.where(z <= 1, 1.0, 1 / np.sqrt(np.maximum(z, 1)))),
+                "soft_l1": (lambda z: 2 * (np.sqrt(1 + z) - 1), lambda z: 1 / np.sqrt(1 + z)),
+                "cauchy": (lambda z: np.log1p(z), lambda z: 1 / (1 + z))}
+    residuals = np.array([0.0, 0.3, -1.0, 1.999, 2.0, 2.5, -7.0, 1e3, 1e8])
+    rho, derivative = textbook[loss]
+    for scale in (0.5, 2.0, 10.0):
+        weights, cost = loss_weights(residuals, loss, scale)
+        z = (residuals / scale) ** 2
+        np.testing.assert_allclose(cost, scale**2 * rho(z), rtol=1e-12)
+        np.testing.assert_allclose(weights, np.sqrt(derivative(z)), rtol=1e-12)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        weights, cost = loss_weights(residuals, loss, 1e300)  # a scale far above every residual: linear
+        np.testing.assert_allclose(cost, residuals**2, rtol=1e-12)
+        assert np.all(weights == 1.0)
+        weights, cost = loss_weights(residuals, loss, 1e-300)  # every residual an outlier
+        assert np.all(np.isfinite(cost)) and np.all(weights[1:] < 1e-140)

@@ -61,6 +61,11 @@ LOSSES = ("linear", "huber", "soft_l1", "cauchy")
 def loss_weights(normalized: np.ndarray, loss: str, f_scale: float) -> tuple[np.ndarray, np.ndarray]:
     """IRLS row weights ``sqrt(rho'(z))`` and the loss value per residual, scipy's conventions.
 
+    With ``z = (r / f_scale)^2``. Formed from ``|r|`` and ``t = |r| / f_scale`` in ways that neither
+    overflow nor cancel for any positive ``f_scale`` (``f_scale^2`` and ``z`` overflow beyond 1e154;
+    a scale of 1e300 sigmas is then the linear loss, as it should be, and a scale of 1e-300 gives
+    finite costs).
+
     Parameters
     ----------
     normalized : numpy.ndarray
@@ -74,23 +79,30 @@ def loss_weights(normalized: np.ndarray, loss: str, f_scale: float) -> tuple[np.
     weights : numpy.ndarray
         Same shape as ``normalized``.
     cost : numpy.ndarray
-        ``f_scale^2 rho((r / f_scale)^2)``, which equals ``r^2`` for small ``r``.
+        ``f_scale^2 rho(z)``, which equals ``r^2`` for small ``r``.
     """
-    z = (normalized / f_scale) ** 2
-    if loss == "linear":
-        rho, derivative = z, np.ones_like(z)
-    elif loss == "huber":
-        root = np.sqrt(z)
-        inside = z <= 1
-        rho = np.where(inside, z, 2 * root - 1)
-        derivative = np.where(inside, 1.0, 1.0 / np.where(inside, 1.0, root))
-    elif loss == "soft_l1":
-        rho, derivative = 2 * (np.sqrt(1 + z) - 1), 1 / np.sqrt(1 + z)
-    elif loss == "cauchy":
-        rho, derivative = np.log1p(z), 1 / (1 + z)
-    else:
+    if loss not in LOSSES:
         raise UsageError(f"loss: expected one of {', '.join(LOSSES)}, got {loss!r}")
-    return np.sqrt(derivative), f_scale**2 * rho
+    size = np.abs(normalized)
+    if loss == "linear":
+        return np.ones_like(size), size**2
+    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+        t = size / f_scale  # inf: a residual beyond the float range in scales, weight 0
+        if loss == "huber":  # rho = z inside, 2 sqrt(z) - 1 outside
+            clipped = np.minimum(size, f_scale)
+            return 1.0 / np.sqrt(np.maximum(t, 1.0)), clipped * (2.0 * size - clipped)
+        root = np.hypot(1.0, t)  # sqrt(1 + z)
+        if loss == "soft_l1":  # rho = 2 (sqrt(1 + z) - 1) = 2 z / (sqrt(1 + z) + 1)
+            inverse = 1.0 / np.maximum(t, 1.0)
+            cost = np.where(t <= 1.0, 2.0 * size**2 / (root + 1.0),
+                            2.0 * f_scale * size / (np.hypot(1.0, inverse) + inverse))
+            return 1.0 / np.sqrt(root), cost
+        # cauchy: rho = log(1 + z); beyond the scale f^2 (2 log t + log(1 + 1 / z)), f below |r|
+        z = np.minimum(t, 1.0) ** 2
+        inside = size**2 * np.where(z > 0, np.log1p(z) / np.where(z > 0, z, 1.0), 1.0)  # log(1 + z) / z -> 1
+        outside = np.float64(f_scale) ** 2 * (2.0 * (np.log(size) - np.log(f_scale))
+                                              + np.log1p(1.0 / np.maximum(t, 1.0) ** 2))
+        return 1.0 / root, np.where(t <= 1.0, inside, outside)
 
 
 @dataclass
