@@ -30,9 +30,9 @@ import numpy as np
 
 from hexcal.analysis import analyze
 from hexcal.calibration import calibrate
-from hexcal.calibration.sessions import SessionGeometry
 from hexcal.design import design_for_target
 from hexcal.geometry import pack
+from hexcal.model.sessions import SessionGeometry
 from hexcal.simulation import example_geometry, move_feet, paper_sequence, simulate
 
 SIGMA = 0.001  # mm

@@ -29,7 +29,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 import bench_real_like
 from hexcal.calibration import calibrate
-from hexcal.calibration.frames import align_rigid
+from hexcal.model.frames import align_rigid
 from hexcal.simulation import example_geometry, paper_sequence, perturb, simulate, with_joint_play
 
 #: The Free-Hex's payload: off the axis (platform frame, mm) with a sideways pull.

@@ -34,9 +34,9 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from hexcal.calibration import calibrate
-from hexcal.calibration.model import column_map, evaluate
 from hexcal.geometry import Tracker, pack, unpack
 from hexcal.measurements import Measurements
+from hexcal.model.evaluation import column_map, evaluate
 from hexcal.simulation import perturb, random_poses, simulate, symmetric_hexapod
 from hexcal.validate import tracker_platform_poses, validate
 

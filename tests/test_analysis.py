@@ -8,13 +8,13 @@ import pytest
 from conftest import central_differences
 from hexcal.analysis import analyze, frame_generators
 from hexcal.calibration import calibrate
-from hexcal.calibration.frames import FrameFix, apply_convention, free_frames
-from hexcal.calibration.model import column_map, evaluate, row_sigmas
-from hexcal.calibration.schur import reduce_poses
 from hexcal.design import information_factors
 from hexcal.errors import UsageError
 from hexcal.geometry import Tracker, pack, unpack
 from hexcal.measurements import Measurements
+from hexcal.model.evaluation import column_map, evaluate, row_sigmas
+from hexcal.model.frames import FrameFix, apply_convention, free_frames
+from hexcal.model.schur import reduce_poses
 from hexcal.simulation import paper_sequence, random_poses, simulate
 
 FULL = "base,platform,offsets,sensors,targets"

@@ -11,15 +11,15 @@ import numpy as np
 import pytest
 
 from hexcal.calibration import calibrate
-from hexcal.calibration.frames import align_rigid, free_frames, rigid_fit
 from hexcal.calibration.ml import loss_weights
-from hexcal.calibration.model import column_map, evaluate
 from hexcal.calibration.result import information_spectrum
-from hexcal.calibration.uncertainty import covariance
 from hexcal.errors import DataError
 from hexcal.geometry import pack
 from hexcal.kinematics import encoder_readings, sensor_distances
 from hexcal.measurements import Measurements
+from hexcal.model.evaluation import column_map, evaluate
+from hexcal.model.frames import align_rigid, free_frames, rigid_fit
+from hexcal.model.uncertainty import covariance
 from hexcal.rotation import angles_from_matrix, split_pose
 from hexcal.simulation import example_geometry, paper_sequence, perturb, random_poses, simulate, symmetric_hexapod
 

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from conftest import central_differences
-from hexcal.calibration import model
-from hexcal.calibration.model import ParameterJacobian, RowLayout, column_map, evaluate
-from hexcal.calibration.schur import _inverse_factor, reduce_poses
-from hexcal.calibration.uncertainty import covariance, spectrum
 from hexcal.geometry import GROUPS, Tracker, pack, unpack
 from hexcal.measurements import Measurements
+from hexcal.model import evaluation
+from hexcal.model.evaluation import ParameterJacobian, RowLayout, column_map, evaluate
+from hexcal.model.schur import _inverse_factor, reduce_poses
+from hexcal.model.uncertainty import covariance, spectrum
 from hexcal.simulation import perturb, random_poses, simulate
 
 GEOMETRY_GROUPS = [g for g in GROUPS if not g.startswith("tracker")]  # base ... targets, incl. offsets, scale
@@ -209,7 +209,7 @@ def test_left_gram_sums_its_pose_blocks(case, rng, monkeypatch):
     entries = evaluate(geometry, poses, data, columns).parameters
     matrices = rng.normal(size=(len(poses), 6, entries.shape[1]))
     whole = entries.left_gram(matrices)
-    monkeypatch.setattr(model, "POSE_BLOCK", 5)
+    monkeypatch.setattr(evaluation, "POSE_BLOCK", 5)
     np.testing.assert_allclose(entries.left_gram(matrices), whole, rtol=1e-12, atol=1e-12 * np.abs(whole).max())
 
 

@@ -4,8 +4,6 @@ import numpy as np
 import pytest
 
 from hexcal.analysis import analyze
-from hexcal.calibration.model import column_map, evaluate, row_sigmas
-from hexcal.calibration.schur import reduce_poses
 from hexcal.design import (
     JOINT_ANGLE_MARGIN,
     candidate_poses,
@@ -19,6 +17,8 @@ from hexcal.design import (
 )
 from hexcal.errors import UsageError
 from hexcal.kinematics import encoder_readings, leg_jacobian
+from hexcal.model.evaluation import column_map, evaluate, row_sigmas
+from hexcal.model.schur import reduce_poses
 from hexcal.rotation import rotation_matrix
 from hexcal.simulation import outside_strokes, paper_sequence, random_poses, simulate
 

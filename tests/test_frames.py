@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 
-from hexcal.calibration.frames import (
+from hexcal.geometry import pack, unpack
+from hexcal.kinematics import leg_lengths, sensor_distances
+from hexcal.model.frames import (
     FrameFix,
     align_rigid,
     apply_base_transform,
@@ -13,8 +15,6 @@ from hexcal.calibration.frames import (
     fit_conditions,
     rigid_fit,
 )
-from hexcal.geometry import pack, unpack
-from hexcal.kinematics import leg_lengths, sensor_distances
 from hexcal.rotation import rotation_matrix
 from hexcal.simulation import random_poses
 

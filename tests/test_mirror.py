@@ -5,9 +5,9 @@ import pytest
 
 from hexcal import io
 from hexcal.calibration import calibrate
-from hexcal.calibration.frames import align_rigid
 from hexcal.calibration.mirror import describe_images, mirror_twin, nearer_twin
 from hexcal.kinematics import encoder_readings, sensor_distances
+from hexcal.model.frames import align_rigid
 from hexcal.simulation import example_geometry, paper_sequence, perturb
 
 

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from hexcal.calibration import calibrate
-from hexcal.calibration.frames import align_rigid
-from hexcal.calibration.model import evaluate, row_sigmas
 from hexcal.calibration.paper import calibration_matrix, published_calibration_matrix, solve_paper
 from hexcal.errors import UsageError
 from hexcal.geometry import LIMBS, pack, unpack
 from hexcal.kinematics import forward_kinematics
+from hexcal.model.evaluation import evaluate, row_sigmas
+from hexcal.model.frames import align_rigid
 from hexcal.simulation import paper_sequence, perturb, random_poses, simulate
 
 SETS = {

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from hexcal import calibrate
-from hexcal.calibration.frames import rigid_fit
 from hexcal.cli import main
 from hexcal.errors import UsageError
 from hexcal.geometry import pack
 from hexcal.io import load_geometry, save_geometry, save_measurements
+from hexcal.model.frames import rigid_fit
 from hexcal.rotation import rotation_matrix
 from hexcal.simulation import perturb, random_poses, simulate
 from test_trackers import assert_recovered, random_frame, with_trackers

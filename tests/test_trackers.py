@@ -6,12 +6,12 @@ from scipy.spatial.transform import Rotation
 
 from conftest import central_differences
 from hexcal import calibrate
-from hexcal.calibration.frames import align_rigid
 from hexcal.calibration.ml import initial_poses
-from hexcal.calibration.model import RowLayout, column_map, evaluate
-from hexcal.calibration.trackers import tracked_poses, tracker_readings
 from hexcal.geometry import Tracker, pack, unpack
 from hexcal.measurements import Measurements
+from hexcal.model.evaluation import RowLayout, column_map, evaluate
+from hexcal.model.frames import align_rigid
+from hexcal.model.trackers import tracked_poses, tracker_readings
 from hexcal.rotation import inverse_right_jacobian, rotation_matrix
 from hexcal.simulation import perturb, random_poses, simulate, symmetric_hexapod
 

@@ -10,7 +10,6 @@ import pytest
 
 from hexcal import io
 from hexcal.calibration import calibrate
-from hexcal.calibration.model import column_map, evaluate
 from hexcal.calibration.variance import (
     helmert_matrix,
     misfit,
@@ -21,6 +20,7 @@ from hexcal.calibration.variance import (
 )
 from hexcal.cli import main
 from hexcal.geometry import pack
+from hexcal.model.evaluation import column_map, evaluate
 from hexcal.simulation import example_geometry, paper_sequence, random_poses, simulate, with_joint_play
 
 FREE = "base,platform"

@@ -2,7 +2,7 @@
 
 At a geometry and a set of poses, the calibration's errors-in-variables Fisher information is that
 of the maximum-likelihood method: every limb and sensor equation weighted by its sigma, the poses
-eliminated as nuisance parameters (:mod:`hexcal.calibration.schur`),
+eliminated as nuisance parameters (:mod:`hexcal.model.schur`),
 
     H = sum_k  P_k^T P_k - P_k^T A_k (A_k^T A_k)^{-1} A_k^T P_k,
 
@@ -11,7 +11,7 @@ with ``A_k`` the weighted pose Jacobian and ``P_k`` the weighted parameter Jacob
 directions projected out). Everything here derives from ``H``:
 
 * the numerical rank (``identifiable``) and the unidentifiable directions, decided on ``H`` scaled to
-  unit diagonal (:mod:`hexcal.calibration.uncertainty`);
+  unit diagonal (:mod:`hexcal.model.uncertainty`);
 * singular values and the observability indices of the *weighted, column-scaled* reduced Jacobian
   ``J_s = J_r D^{-1/2}``, ``D = diag(H)``: each column has unit norm, so the indices do not depend
   on the units of the parameters nor on the noise level. Over the ``L = rank`` nonzero singular
@@ -23,7 +23,7 @@ directions projected out). Everything here derives from ``H``:
   - O4 (noise amplification index, Nahvi and Hollerbach): ``s_L^2 / s_1``;
 
 * the predicted standard deviations (``std``) and correlations: the inverse of ``H`` once the frame
-  convention (:mod:`hexcal.calibration.frames`) holds six coordinates per free frame, exactly as
+  convention (:mod:`hexcal.model.frames`) holds six coordinates per free frame, exactly as
   :func:`hexcal.calibrate` reports them.
 
 The directions the data cannot see are, for a free base frame (base joints and targets free), the six
@@ -44,23 +44,24 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .calibration import check_free
-from .calibration.frames import (
-    FrameFix,
-    apply_base_transform,
-    apply_platform_transform,
-    check_convention,
-    free_frames,
-)
-from .calibration.model import RowLayout, column_map, evaluate, row_sigmas, stack_sessions
-from .calibration.priors import prior_for
 from .calibration.result import convention_information, information_spectrum, prior_summary, std_by_name
-from .calibration.sessions import SessionGeometry, check_per_session, frames_per_session, layout_geometry, original_name
-from .calibration.uncertainty import Spectrum, describe_direction
 from .diagnostics import where
 from .errors import DataError, UsageError
 from .geometry import LENGTH_UNITS, LIMBS, SESSION_SEPARATOR, Geometry, is_angular, pack
 from .kinematics import forward_kinematics
 from .measurements import Measurements
+from .model.evaluation import RowLayout, column_map, evaluate, row_sigmas, stack_sessions
+from .model.frames import (
+    FrameFix,
+    apply_base_transform,
+    apply_platform_transform,
+    check_convention,
+    frames_per_session,
+    free_frames,
+)
+from .model.priors import prior_for
+from .model.sessions import SessionGeometry, check_per_session, layout_geometry, original_name
+from .model.uncertainty import Spectrum, describe_direction
 from .rotation import wrap_angles
 from .simulation import simulate
 from .units import check_units
@@ -295,8 +296,8 @@ def frame_generators(geometry: Geometry) -> tuple[tuple[str, ...], np.ndarray]:
     Generator ``k`` is the derivative of the packed parameter vector when the frame moves by an
     infinitesimal translation along, or rotation about, a frame axis (every base-frame point ``x``
     moves by ``e`` or by ``e x x``; tracker frames and tools with it). Computed by central
-    differences of :func:`~hexcal.calibration.frames.apply_base_transform` and
-    :func:`~hexcal.calibration.frames.apply_platform_transform`, exact for points (a rigid motion is
+    differences of :func:`~hexcal.model.frames.apply_base_transform` and
+    :func:`~hexcal.model.frames.apply_platform_transform`, exact for points (a rigid motion is
     affine in its parameters) and to ``O(1e-12)`` for tracker angles.
 
     Returns
@@ -509,7 +510,7 @@ def analyze(geometry: Geometry | Sequence[Geometry], poses, free, sigma_encoder:
     ----------
     geometry : Geometry or sequence of Geometry
         The robot (its nominal or calibrated geometry): where the Jacobians are evaluated. Several
-        sessions (layouts, :mod:`hexcal.calibration.sessions`): one geometry per session, with
+        sessions (layouts, :mod:`hexcal.model.sessions`): one geometry per session, with
         ``poses`` (and ``data``) one per session too, as :func:`hexcal.calibrate` takes them.
     poses : array_like, shape (n, 6), or Measurements (or a sequence of them, one per session)
         The poses, length units and radians (e.g. forward kinematics of the data's encoders). A

@@ -31,11 +31,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from .calibration import CalibrationResult, calibrate
-from .calibration.model import stack_sessions
 from .calibration.variance import replicate_sets
 from .errors import DataError, UsageError
 from .geometry import Geometry
 from .measurements import Measurements
+from .model.evaluation import stack_sessions
 from .validate import prediction_errors
 
 __all__ = ["GENERALISATION_RATIO", "CrossValidation", "cross_validate", "distinct_poses", "fold_of_rows",

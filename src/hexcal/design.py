@@ -7,7 +7,7 @@ parameter Jacobian ``P_k``, m x c) contributes
 
     H_k = P_k^T P_k - P_k^T A_k (A_k^T A_k)^{-1} A_k^T P_k = P_k^T Q_k Q_k^T P_k = G_k^T G_k
 
-to the reduced information ``H = sum_k H_k`` (:mod:`hexcal.calibration.schur`), where the columns of
+to the reduced information ``H = sum_k H_k`` (:mod:`hexcal.model.schur`), where the columns of
 ``Q_k`` (m x (m - 6)) are an orthonormal basis of the complement of the range of ``A_k``: what the
 readings say beyond locating the platform. So each pose adds a rank ``m - 6 = n_r`` term with the
 factor ``G_k = Q_k^T P_k``, and the information of any set of poses is a sum: the factors of all
@@ -53,12 +53,12 @@ from threadpoolctl import threadpool_limits
 
 from .analysis import Analysis, analyze, joint_columns
 from .calibration import check_free
-from .calibration.frames import FrameFix, free_frames
-from .calibration.model import row_sigmas
 from .calibration.result import convention_information
 from .errors import UsageError
 from .geometry import LIMBS, Geometry, strokes_known
 from .kinematics import encoder_readings, forward_kinematics, point_distances
+from .model.evaluation import row_sigmas
+from .model.frames import FrameFix, free_frames
 from .simulation import random_poses, simulate
 
 __all__ = [

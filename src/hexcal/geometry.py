@@ -170,7 +170,7 @@ class Geometry:
         The drawing's tolerances (the geometry file's ``[tolerance]`` table): per group or parameter
         name, ``(length, angle)``: the tolerance of its lengths (length units; encoder scales
         unitless) and of its angles (radians). Given as a mapping ``{key: number or (length,
-        angle)}``; empty when the file has none. See :mod:`hexcal.calibration.priors`.
+        angle)}``; empty when the file has none. See :mod:`hexcal.model.priors`.
     sensor_kinds : tuple of str, length n_r
         ``"distance"`` (default) or ``"displacement"`` per sensor.
     sensor_zeros : numpy.ndarray, shape (n_r,)

@@ -17,7 +17,7 @@ naming the file, table and key.
 
 An optional ``[tolerance]`` table gives the drawing's tolerances, per group or parameter name
 (``base = 0.5``, ``"limb1.base.z" = 0.1``; a key whose parameters are lengths and angles, such as
-``tracker-frames``, takes ``[length, degrees]``); see :mod:`hexcal.calibration.priors`.
+``tracker-frames``, takes ``[length, degrees]``); see :mod:`hexcal.model.priors`.
 
 Lengths are in ``units`` everywhere. Angles (tracker ``frame`` and ``tool`` orientations, the pose
 tracker's orientation sigma, angle tolerances) are degrees in files and radians in memory.

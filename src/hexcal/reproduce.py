@@ -44,11 +44,11 @@ import numpy as np
 
 from . import io
 from .calibration import CalibrationResult, calibrate
-from .calibration.frames import align_free_frames
 from .errors import UsageError
 from .executor import InlineExecutor, run_tasks, task_seeds
 from .geometry import LIMBS, Geometry, parse_groups
 from .measurements import Measurements
+from .model.frames import align_free_frames
 from .progress import stage
 from .report.html import text
 from .simulation import example_geometry, paper_sequence, perturb, simulate
@@ -164,7 +164,7 @@ def point_errors(geometry: Geometry, reference: Geometry, groups) -> tuple[np.nd
     Parameters
     ----------
     geometry, reference : Geometry
-        In the same frames (align free frames first, :func:`hexcal.calibration.frames.align_rigid`).
+        In the same frames (align free frames first, :func:`hexcal.model.frames.align_rigid`).
     groups : str or sequence of str
 
     Returns

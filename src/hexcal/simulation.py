@@ -16,11 +16,11 @@ from importlib import resources
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .calibration.trackers import tracker_readings
 from .errors import UsageError
 from .geometry import LENGTH_UNITS, LIMBS, Geometry, pack, parse_groups, strokes_known, unpack
 from .kinematics import FKStatus, encoder_readings, forward_kinematics, leg_lengths, point_distances, sensor_readings
 from .measurements import Measurements
+from .model.trackers import tracker_readings
 
 __all__ = [
     "example_geometry",

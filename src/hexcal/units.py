@@ -146,7 +146,7 @@ def _sensor_ratios(geometry: Geometry, data: Measurements) -> tuple[np.ndarray, 
 
 def _tracker_ratio(geometry: Geometry, data: Measurements) -> tuple[float, float]:
     """Median tracker position norm, and it over its predicted size (NaN without tracker readings)."""
-    from .calibration.trackers import tracker_readings  # the calibration package imports this module
+    from .model.trackers import tracker_readings  # the calibration package imports this module
 
     predicted = tracker_readings(geometry, np.zeros((1, 6)))
     measured, expected = [], []

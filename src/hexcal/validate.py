@@ -25,12 +25,12 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .calibration import CalibrationResult, calibrate
-from .calibration.frames import rigid_fit
-from .calibration.model import RowLayout, evaluate
 from .errors import UsageError
 from .geometry import Geometry, Tracker
 from .kinematics import FKResult, forward_kinematics, leg_lengths
 from .measurements import Measurements
+from .model.evaluation import RowLayout, evaluate
+from .model.frames import rigid_fit
 from .rotation import angles_from_matrix, compose_poses, invert_poses, rotation_matrix
 from .units import check_units
 
@@ -260,7 +260,7 @@ def prediction_errors(geometry: Geometry, data: Measurements, fk: FKResult | Non
     Returns
     -------
     errors : numpy.ndarray, shape (n, m)
-        Per row and equation (:class:`~hexcal.calibration.model.RowLayout` order), length units
+        Per row and equation (:class:`~hexcal.model.evaluation.RowLayout` order), length units
         (radians for tracker orientations); NaN where the reading is missing or FK failed (the encoder
         rows are zero: FK fits them).
     kinds : tuple of str

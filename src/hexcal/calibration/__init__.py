@@ -1,7 +1,7 @@
 """Calibration: identify a hexapod's geometry from encoder, sensor and tracker readings.
 
 :func:`calibrate` is the entry point. Two methods share the measurement model
-(:mod:`~hexcal.calibration.model`), the frame conventions (:mod:`~hexcal.calibration.frames`) and the
+(:mod:`~hexcal.model.evaluation`), the frame conventions (:mod:`~hexcal.model.frames`) and the
 result (:mod:`~hexcal.calibration.result`):
 
 * ``"ml"`` (default): maximum likelihood with the poses as unknowns (:mod:`~hexcal.calibration.ml`);
@@ -25,24 +25,22 @@ from ..errors import DataError, UsageError
 from ..geometry import GROUPS, Geometry, pack, split_items, unpack
 from ..kinematics import sensor_distances
 from ..measurements import Measurements
-from ..units import check_units
-from .frames import FrameFix, check_convention, free_frames
-from .mirror import describe_images, nearer_twin
-from .ml import LOSSES, initial_poses, refine_poses, resume_ml, solve_ml
-from .model import column_map, evaluate, stack_sessions
-from .priors import prior_for
-from .result import CalibrationResult, finish
-from .sessions import (
+from ..model.evaluation import column_map, evaluate, stack_sessions
+from ..model.frames import FrameFix, check_convention, frames_per_session, free_frames
+from ..model.priors import prior_for
+from ..model.sessions import (
     LIMB_GROUPS,
     SessionGeometry,
     check_per_session,
     check_start_count,
-    frames_per_session,
     layout_geometry,
-    merge,
     original_name,
-    session_initial_poses,
 )
+from ..units import check_units
+from .mirror import describe_images, nearer_twin
+from .ml import LOSSES, initial_poses, refine_poses, resume_ml, solve_ml
+from .result import CalibrationResult, finish
+from .sessions import merge, session_initial_poses
 from .variance import above_replicates, instrument_values, misfit, noise_model, settle, stated_below_replicates
 
 __all__ = ["LOSSES", "METHODS", "CalibrationResult", "calibrate", "check_free", "initial_poses"]
@@ -140,7 +138,7 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
     f_scale : float
         Robust loss scale in sigma units.
     frame : {"paper", "start"}
-        How to fix frames the data cannot see (see :mod:`hexcal.calibration.frames`).
+        How to fix frames the data cannot see (see :mod:`hexcal.model.frames`).
     frame_joints : (int, int, int)
         The joints ``a, b, c`` (1-based) of the paper convention.
     tolerance : float, optional
@@ -160,7 +158,7 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
         ``parameter_names`` and ``std``; the summary's ``layouts`` lists each session's residuals and
         parameters (and ``session_frames`` the tracker frames). A side (base or platform) whose free
         quantities are all per session has one invisible frame per session, each fixed by its own
-        joints (see :mod:`~hexcal.calibration.sessions`). Default: every group shared.
+        joints (see :mod:`~hexcal.model.sessions`). Default: every group shared.
 
     Returns
     -------
@@ -310,7 +308,7 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
 
 
 def _prior_equations(geometry: Geometry, work: Geometry, free_indices: np.ndarray, prior, method: str):
-    """The :class:`~hexcal.calibration.priors.Prior` of the free parameters (None without tolerances).
+    """The :class:`~hexcal.model.priors.Prior` of the free parameters (None without tolerances).
 
     ``work`` is the working geometry (per-session copies), ``free_indices`` in its layout; the
     copies take their original's tolerance.

@@ -30,7 +30,8 @@ from scipy.optimize import least_squares
 from ..geometry import Geometry, pack, unpack
 from ..kinematics import point_distances
 from ..measurements import Measurements
-from .model import length_equivalents
+from ..model.evaluation import length_equivalents
+from ..model.sessions import SessionGeometry
 
 __all__ = ["PULL", "first_order_start", "measured_influence", "response_mismatch"]
 
@@ -189,7 +190,7 @@ def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndar
     Geometry or None
         None when the first-order equations do not apply: no distance sensors, trackers (their
         readings are not distances), too few complete rows for the influence fit, or several layouts
-        (:mod:`~hexcal.calibration.sessions`: the influence is one layout's, at one reference pose).
+        (:mod:`~hexcal.model.sessions`: the influence is one layout's, at one reference pose).
 
     Examples
     --------
@@ -204,8 +205,6 @@ def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndar
     >>> bool(rms(moved) < rms(start))
     True
     """
-    from .sessions import SessionGeometry
-
     if not start.sensor_count or start.trackers or isinstance(start, SessionGeometry):
         return None
     reference = _reference_row(data)

@@ -21,7 +21,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..geometry import Geometry, parse_groups
-from .frames import align_free_frames
+from ..model.frames import align_free_frames
+from ..model.sessions import SessionGeometry
 
 __all__ = ["describe_images", "mirror_twin", "nearer_twin"]
 
@@ -82,11 +83,9 @@ def _reflected(geometry: Geometry, free):
     """``(twin geometry, base reflection, platform reflection)`` or None; see :func:`mirror_twin`.
 
     Each reflection is ``(matrix, shift)``: ``x -> matrix x + shift`` in its own frame. None too for a
-    geometry of several layouts (:mod:`~hexcal.calibration.sessions`): the start tells the twins apart
+    geometry of several layouts (:mod:`~hexcal.model.sessions`): the start tells the twins apart
     there only layout by layout, which is not done.
     """
-    from .sessions import SessionGeometry
-
     if geometry.trackers or isinstance(geometry, SessionGeometry):
         return None
     groups = set(parse_groups(free, allow_empty=True))

@@ -2,7 +2,7 @@
 
 Unknowns: the free geometry parameters ``p`` and one pose ``q_k`` per data row. Residuals: every
 limb equation weighted by the encoder sigma and every sensor or tracker equation weighted by its
-sigma (:mod:`hexcal.calibration.model`). With Gaussian noise on encoders and sensors, minimising the
+sigma (:mod:`hexcal.model.evaluation`). With Gaussian noise on encoders and sensors, minimising the
 sum of squares is maximum likelihood: the estimate is efficient, unlike fitting the sensors alone at
 poses computed by forward kinematics (the paper's method), which treats the encoders as exact.
 
@@ -11,7 +11,7 @@ poor start estimate (joints hundreds of millimetres off, two joints at one point
 pose "unsolvable"; its residuals are merely large.
 
 Each iteration is a Levenberg-Marquardt step on ``p`` with the poses eliminated exactly
-(:mod:`hexcal.calibration.schur`): ``(H + lambda D) dp = -b`` solved in the eigenbasis of the scaled
+(:mod:`hexcal.model.schur`): ``(H + lambda D) dp = -b`` solved in the eigenbasis of the scaled
 ``H`` (so a rejected step is retried at a new ``lambda`` without rebuilding anything), then
 ``dq_k = -V_k^{-1}(g_k + W_k^T dp)``. Steps are minimum-norm: directions of ``p`` that the data
 cannot see (eigenvalue below the rank tolerance, e.g. the base frame when base joints and targets are
@@ -44,12 +44,12 @@ from ..errors import UsageError
 from ..geometry import Geometry, pack, unpack
 from ..kinematics import FKResult, fitted_start, forward_kinematics
 from ..measurements import Measurements
+from ..model.evaluation import Evaluation, chi2_per_dof, column_map, evaluate, length_equivalents
+from ..model.priors import Prior, add_prior
+from ..model.schur import block_normals, reduce_poses
+from ..model.trackers import tracked_poses
+from ..model.uncertainty import Spectrum, spectrum
 from .first_order import first_order_start, response_mismatch
-from .model import Evaluation, chi2_per_dof, column_map, evaluate, length_equivalents
-from .priors import Prior, add_prior
-from .schur import block_normals, reduce_poses
-from .trackers import tracked_poses
-from .uncertainty import Spectrum, spectrum
 
 __all__ = ["LOSSES", "SolverState", "initial_poses", "loss_weights", "refine_poses", "resume_ml", "solve_ml"]
 
@@ -132,7 +132,7 @@ def _weighted(evaluation: Evaluation, weights: np.ndarray):
 def initial_poses(geometry: Geometry, data: Measurements) -> tuple[np.ndarray, FKResult]:
     """Start poses by forward kinematics with the start geometry, along the data's sequence.
 
-    FK starts where a pose tracker read the platform (:func:`~hexcal.calibration.trackers.tracked_poses`),
+    FK starts where a pose tracker read the platform (:func:`~hexcal.model.trackers.tracked_poses`),
     unless another start fits the leg lengths better (:func:`~hexcal.kinematics.fitted_start`: the
     tracker frames of a start geometry may be rough), and otherwise from a start that fits the legs.
     Poses that FK cannot solve (singular start geometry) start at the zero pose; unreachable ones at
@@ -245,7 +245,7 @@ def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigm
     progress : callable, optional
         Called as ``progress(iteration, cost)`` after each iteration.
     prior : Prior, optional
-        Prior equations of the free parameters (:mod:`hexcal.calibration.priors`), centred on the
+        Prior equations of the free parameters (:mod:`hexcal.model.priors`), centred on the
         user's start whichever start the fit runs from; their cost is part of ``history``.
 
     Returns

@@ -20,7 +20,7 @@ gives ``dq/dp = -S^{-1} dg/dp`` with ``S = dg/dq`` the leg Jacobian (Eq. 2.4), h
     C_k = dh/dp = dh/dp|_q - B_k S_k^{-1} dg/dp|_q                      (true Eqs. 3.11, 3.15)
 
 with ``B_k = dh/dq`` the sensor Jacobian (Eq. 3.4). Every term is a row block of
-:func:`hexcal.calibration.model.evaluate` (limb rows 0..5, then sensor and tracker rows), so C is
+:func:`hexcal.model.evaluation.evaluate` (limb rows 0..5, then sensor and tracker rows), so C is
 exact for every parameter group (offsets, encoder scales, trackers too) and batched over poses.
 
 The paper's printed C (:func:`published_calibration_matrix`) has the same structure,
@@ -58,10 +58,10 @@ from ..errors import UsageError
 from ..geometry import LIMBS, Geometry, degeneracy_warnings, pack, unpack
 from ..kinematics import FKResult, forward_kinematics, point_distances
 from ..measurements import Measurements
+from ..model.evaluation import Evaluation, column_map, evaluate, length_equivalents
+from ..model.uncertainty import Spectrum, covariance, spectrum
 from ..rotation import rotation_derivatives
 from .ml import SolverState
-from .model import Evaluation, column_map, evaluate, length_equivalents
-from .uncertainty import Spectrum, covariance, spectrum
 
 __all__ = ["JACOBIANS", "calibration_matrix", "published_calibration_matrix", "solve_paper"]
 
@@ -382,7 +382,7 @@ def solve_paper(start: Geometry, data: Measurements, free_indices: np.ndarray, s
     Examples
     --------
     >>> from hexcal.simulation import example_geometry, paper_sequence, simulate
-    >>> from hexcal.calibration.model import row_sigmas
+    >>> from hexcal.model.evaluation import row_sigmas
     >>> truth, start = example_geometry("reference"), example_geometry("start")
     >>> data = simulate(truth, paper_sequence(truth))
     >>> free = start.layout.indices(["base"])

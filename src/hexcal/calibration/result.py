@@ -14,11 +14,11 @@ import numpy as np
 
 from ..geometry import Geometry, is_angular, pack
 from ..measurements import Measurements
-from .frames import FrameFix, apply_convention, fit_conditions
-from .model import Evaluation, RowLayout, chi2_per_dof, column_map, evaluate
-from .priors import Prior
-from .schur import reduce_poses
-from .uncertainty import Spectrum, covariance, describe_direction, spectrum
+from ..model.evaluation import Evaluation, RowLayout, chi2_per_dof, column_map, evaluate
+from ..model.frames import FrameFix, apply_convention, fit_conditions
+from ..model.priors import Prior
+from ..model.schur import reduce_poses
+from ..model.uncertainty import Spectrum, covariance, describe_direction, spectrum
 
 __all__ = [
     "CalibrationResult",
@@ -300,7 +300,7 @@ def prior_summary(names, prior: Prior | None, posterior: np.ndarray) -> dict[str
     """Per free parameter with a prior: ``{"tolerance", "std", "share"}`` (file units; degrees for angles).
 
     ``share`` is the prior's share of the parameter's posterior information (see
-    :mod:`hexcal.calibration.priors`): near 1 when the drawing, not the data, decided it.
+    :mod:`hexcal.model.priors`): near 1 when the drawing, not the data, decided it.
     """
     if prior is None:
         return {}
@@ -369,7 +369,7 @@ def convention_information(start: Geometry, geometry: Geometry, poses: np.ndarra
     :func:`information_spectrum`. ``unmoved``: the evaluation (all free columns) and spectrum at
     ``geometry`` and ``poses``, reused when no frame is free (nothing moves, nothing is held).
     ``prior_precision`` (c,): ``1 / tolerance²`` of each free parameter's prior (0 without), added to
-    the information (:mod:`hexcal.calibration.priors`): the covariance is then the posterior one.
+    the information (:mod:`hexcal.model.priors`): the covariance is then the posterior one.
     """
     if unmoved is not None and not (fix.base_free or fix.platform_free) and prior_precision is None:
         evaluation, unmoved_spectrum = unmoved
@@ -394,7 +394,7 @@ def convention_information(start: Geometry, geometry: Geometry, poses: np.ndarra
     basis = None
     if fitted:
         # the "start" convention holds nothing: the parameters change only as its rigid fit allows
-        # (orthonormal basis of the changes that meet its conditions, see hexcal.calibration.frames)
+        # (orthonormal basis of the changes that meet its conditions, see hexcal.model.frames)
         conditions = fit_conditions(final, fix, [layout.names[k] for k in kept])
         basis = np.linalg.svd(conditions, full_matrices=True)[0][:, conditions.shape[1]:]
         information = basis.T @ information @ basis

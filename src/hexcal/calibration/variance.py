@@ -14,7 +14,7 @@ matrix ``J (J^T J)^+ J^T`` (``J`` the weighted Jacobian of all unknowns, poses a
     sigma_g^2  <-  sigma_g^2 * (sum_{i in g} e_i^2) / r_g
 
 and the fit is repeated with the new weights until the sigmas settle. With the poses eliminated
-(:mod:`hexcal.calibration.schur`) the hat matrix splits into orthogonal parts: the pose part
+(:mod:`hexcal.model.schur`) the hat matrix splits into orthogonal parts: the pose part
 ``Y_k Y_k^T`` (``Y_k`` the whitened pose Jacobian of pose ``k``, orthonormal columns) and the
 parameter part ``P~ H^+ P~^T`` with ``P~_k = (I - Y_k Y_k^T) P_k``, whose ``P~^T P~`` is the reduced
 information ``H``. A group's share of the leverage is therefore
@@ -55,9 +55,9 @@ from scipy.spatial.transform import Rotation
 from ..errors import UsageError
 from ..geometry import LIMBS, Geometry
 from ..measurements import Measurements
-from .model import DEFAULT_ORIENTATION_SIGMA, DEFAULT_SIGMA_MM, Evaluation, RowLayout
-from .schur import reduce_poses
-from .uncertainty import covariance, spectrum
+from ..model.evaluation import DEFAULT_ORIENTATION_SIGMA, DEFAULT_SIGMA_MM, Evaluation, RowLayout
+from ..model.schur import reduce_poses
+from ..model.uncertainty import covariance, spectrum
 
 __all__ = [
     "AUTO",
@@ -98,7 +98,7 @@ class NoiseGroup:
     instrument : str
         ``"encoder"``, ``"sensor"`` or the tracker's name (per-session copies share their instrument).
     rows : numpy.ndarray of int
-        Rows of the pose block (:class:`~hexcal.calibration.model.RowLayout`) in the group.
+        Rows of the pose block (:class:`~hexcal.model.evaluation.RowLayout`) in the group.
     estimated : bool
         The sigma is estimated from the data (nothing stated, or ``auto``).
     source : str
@@ -416,7 +416,7 @@ def _projectors(evaluation: Evaluation, weights: np.ndarray, precision: np.ndarr
     Returns ``(present, residual_projector, parameters, inverse)``: which readings exist (n, m); per pose
     ``D_k (I - Y_k Y_k^T)`` (n, m, m), the part of the residual space a pose cannot absorb (rows of
     missing readings zero); the weighted parameter Jacobian; and ``(H + diag(precision))^+`` (c, c), the
-    prior equations' information (:mod:`hexcal.calibration.priors`) taking their share of the unknowns.
+    prior equations' information (:mod:`hexcal.model.priors`) taking their share of the unknowns.
     """
     pose_jacobian = evaluation.pose_jacobian * weights[..., None]
     parameters = evaluation.parameters.scaled(weights)

@@ -13,10 +13,10 @@ import numpy as np
 
 from .. import __version__, io
 from ..calibration import LOSSES, METHODS, calibrate
-from ..calibration.frames import CONVENTIONS
 from ..crossval import cross_validate, prediction_rms
 from ..errors import UsageError
 from ..geometry import is_angular
+from ..model.frames import CONVENTIONS
 from ..progress import Progress
 from ..report.plots import require_matplotlib
 from . import (
@@ -177,8 +177,8 @@ def load_layouts(args: argparse.Namespace):
     starts : list of Geometry
     data : list of Measurements
     """
-    from ..calibration.model import stack_sessions
-    from ..calibration.sessions import check_layouts
+    from ..model.evaluation import stack_sessions
+    from ..model.sessions import check_layouts
 
     layouts = split_layouts(args.geometry, args.data)
     starts = [io.load_geometry(path) for path, _ in layouts]

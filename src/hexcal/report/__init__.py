@@ -15,9 +15,9 @@ import numpy as np
 
 from .. import __version__, io
 from ..calibration import CalibrationResult
-from ..calibration.frames import align_free_frames, align_rigid
-from ..calibration.sessions import original_name
 from ..geometry import LIMBS, Geometry, is_angular, pack
+from ..model.frames import align_free_frames, align_rigid
+from ..model.sessions import original_name
 from . import plots
 from .html import Number, decimals_for, image, page, paragraph, section, table
 

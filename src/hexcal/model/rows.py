@@ -1,7 +1,7 @@
 """The rows of a pose block: which residual row belongs to which reading.
 
-Its own module so that the measurement model (:mod:`~hexcal.calibration.model`) and the tracker rows
-(:mod:`~hexcal.calibration.trackers`) both use it without importing each other in a circle.
+Its own module so that the measurement model (:mod:`~hexcal.model.evaluation`) and the tracker rows
+(:mod:`~hexcal.model.trackers`) both use it without importing each other in a circle.
 """
 
 from __future__ import annotations

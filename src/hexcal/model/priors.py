@@ -5,7 +5,7 @@ A tolerance ``t_i`` on a free parameter ``p_i`` adds one weighted equation to th
     (p_i - p0_i) / t_i = 0 ± 1,
 
 where ``p0_i`` is the start estimate's value (the design value). In the errors-in-variables normal
-equations with the poses eliminated (:mod:`hexcal.calibration.schur`) that adds ``Λ = diag(1 / t²)`` to
+equations with the poses eliminated (:mod:`hexcal.model.schur`) that adds ``Λ = diag(1 / t²)`` to
 the information ``H`` and ``Λ (p - p0)`` to the gradient ``b``; the cost gains half the sum of the
 squared equations. The estimate is then the maximum a posteriori one with Gaussian priors, and the
 covariance ``C = (H + Λ)^{-1}`` the posterior one.

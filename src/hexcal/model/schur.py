@@ -23,7 +23,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .model import ParameterJacobian
+from .evaluation import ParameterJacobian
 
 __all__ = ["ReducedSystem", "block_normals", "reduce_poses"]
 

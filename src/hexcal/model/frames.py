@@ -32,8 +32,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..errors import UsageError
-from ..geometry import SESSION_SEPARATOR, Geometry, pack, parse_groups, unpack
+from ..geometry import GROUPS, SESSION_SEPARATOR, Geometry, pack, parse_groups, unpack
 from ..rotation import angles_from_matrix, compose_poses, invert_poses, skew, split_pose
+from .sessions import SessionGeometry, session_slices
 
 __all__ = [
     "FrameFix",
@@ -44,11 +45,16 @@ __all__ = [
     "check_convention",
     "convention_transform",
     "fit_conditions",
+    "frames_per_session",
     "free_frames",
     "rigid_fit",
 ]
 
 CONVENTIONS = ("paper", "start")
+
+#: The base-frame and platform-frame groups (see :func:`free_frames`).
+BASE_SIDE = ("base", "targets", "tracker-frames")
+PLATFORM_SIDE = ("platform", "sensors", "tracker-tools")
 
 
 @dataclass(frozen=True)
@@ -67,7 +73,7 @@ class FrameFix:
         Number of sessions (layouts) of the calibration.
     base_per_session, platform_per_session : bool
         Whether each session has that frame on its own (every free quantity of that side is per
-        session, :mod:`hexcal.calibration.sessions`): then each session's frame is fixed by its own
+        session, :mod:`hexcal.model.sessions`): then each session's frame is fixed by its own
         joints, else the first session's fix all.
     held : tuple of str
         Parameter names held at zero by the paper convention (``limb1.base.x~2`` for a later
@@ -154,6 +160,21 @@ def free_frames(geometry: Geometry, free) -> tuple[bool, bool]:
     platform = ("platform" in groups and (not sensors or "sensors" in groups)
                 and (not trackers or "tracker-tools" in groups))
     return base, platform
+
+
+def frames_per_session(geometry: Geometry, free: tuple[str, ...], per_session: tuple[str, ...]) -> tuple[bool, bool]:
+    """Whether each session's base frame and platform frame are invisible on their own.
+
+    True for a side when the free set leaves that side's frame undetermined and every free group of
+    that side is per session (then nothing ties one session's frame to another's).
+    """
+    base_free, platform_free = free_frames(geometry, free)
+    present = [g for g in GROUPS if geometry.layout.indices([g]).size]
+
+    def own(side, side_free):
+        return side_free and all(g in per_session for g in side if g in present and g in free)
+
+    return own(BASE_SIDE, base_free), own(PLATFORM_SIDE, platform_free)
 
 
 def _frame_from_points(origin, on_x, in_xy, what: str) -> np.ndarray:
@@ -291,8 +312,6 @@ def fit_conditions(geometry: Geometry, fix: FrameFix, names) -> np.ndarray:
     >>> fit_conditions(g, fix, g.layout.names).shape == (len(g.layout), 6)
     True
     """
-    from .sessions import SessionGeometry
-
     if isinstance(geometry, SessionGeometry):
         return _session_fit_conditions(geometry, fix, names)
     names = list(names)
@@ -357,14 +376,40 @@ def convention_transform(geometry: Geometry, fix: FrameFix, start: Geometry | No
     return transforms[0], transforms[1]
 
 
+def move_sessions(geometry: SessionGeometry, poses: np.ndarray | None, fix, start: Geometry | None,
+                  session: np.ndarray | None) -> tuple[SessionGeometry, np.ndarray | None]:
+    """:func:`apply_convention`'s frame changes for several sessions.
+
+    A side whose frame each session has on its own (``fix.base_per_session``...) is moved session by
+    session by that session's convention; a shared side by the first session's, the same for all.
+    """
+    geometries = list(geometry.split())
+    starts = list(start.split()) if isinstance(start, SessionGeometry) else [start] * geometry.count
+    rows = session_slices(session, geometry.count) if poses is not None else [None] * geometry.count
+    moved_poses = None if poses is None else np.array(poses, dtype=float)
+    first = convention_transform(geometries[0], fix, starts[0])
+    for k, (part, reference, r) in enumerate(zip(geometries, starts, rows, strict=True)):
+        own = convention_transform(part, fix, reference) if k and (fix.base_per_session or
+                                                                    fix.platform_per_session) else first
+        base = own[0] if fix.base_per_session else first[0]
+        platform = own[1] if fix.platform_per_session else first[1]
+        part_poses = None if poses is None else moved_poses[r]
+        if base is not None:
+            part, part_poses = apply_base_transform(part, part_poses, base)
+        if platform is not None:
+            part, part_poses = apply_platform_transform(part, part_poses, platform)
+        geometries[k] = part
+        if poses is not None:
+            moved_poses[r] = part_poses
+    return SessionGeometry.from_sessions(geometries, geometry.per_session), moved_poses
+
+
 def apply_convention(geometry: Geometry, poses, fix: FrameFix, start: Geometry | None = None,
                      session: np.ndarray | None = None):
     """``geometry`` and ``poses`` moved into the frames of the convention (unchanged if none is free).
 
     ``session``: the 0-based session of each pose, for a geometry of several sessions.
     """
-    from .sessions import SessionGeometry, move_sessions
-
     if isinstance(geometry, SessionGeometry):
         geometry, poses = move_sessions(geometry, poses, fix, start, session)
     else:

@@ -151,7 +151,7 @@ def _orientation_error(predicted: np.ndarray, measured: np.ndarray, present: np.
 def tracker_rows(geometry: Geometry, poses: np.ndarray, data: Measurements, layout: RowLayout,
                  want_parameters: bool, jacobians: bool, residuals: np.ndarray, valid: np.ndarray,
                  pose_jacobian: np.ndarray | None, parameter_entries: list) -> None:
-    """Fill the tracker rows of :func:`hexcal.calibration.model.evaluate`'s arrays, in place.
+    """Fill the tracker rows of :func:`hexcal.model.evaluation.evaluate`'s arrays, in place.
 
     Parameters
     ----------

@@ -5,7 +5,7 @@ At pose ``k`` the readings give one residual row per equation, in length units:
 * limb ``i`` (rows ``l1 .. l6``):  ``|h + R m_i - f_i| - o_i - scale_i l_i``         (Eq. 2.2)
 * sensor ``j``:                   ``|h + R s_j - t_j| - zero_j - r_j``               (Eq. 3.1, 3.2)
   (``zero_j`` is 0 for a distance sensor, a parameter for a displacement sensor)
-* trackers: see :mod:`hexcal.calibration.trackers`.
+* trackers: see :mod:`hexcal.model.trackers`.
 
 A reading that is missing (NaN) gives a row of zeros and is masked out. Each row depends on the pose
 (6 columns, the "pose Jacobian") and on a few geometry parameters (the "parameter Jacobian"):
@@ -32,6 +32,7 @@ from ..geometry import LIMBS, Geometry, ParameterLayout, is_angular
 from ..kinematics import point_distances
 from ..measurements import Measurements
 from .rows import RowLayout
+from .sessions import SessionGeometry, session_rows, session_slices
 from .trackers import tracker_rows
 
 __all__ = ["Evaluation", "ParameterJacobian", "RowLayout", "evaluate", "row_sigmas", "stack_sessions"]
@@ -115,7 +116,7 @@ class ParameterJacobian:
     groups : tuple of (slice or numpy.ndarray, numpy.ndarray), optional
         ``(poses, entries)``: groups of poses (a slice or an index array) (together every pose once) outside of whose
         ``entries`` the values are zero, e.g. the sessions of several layouts, each with its own copy of
-        the per-session parameters (:mod:`hexcal.calibration.sessions`). The products are formed group
+        the per-session parameters (:mod:`hexcal.model.sessions`). The products are formed group
         by group over its own entries only, so a pose costs what it costs in a single session. None:
         one group of every pose and entry.
     """
@@ -342,14 +343,12 @@ def evaluate(geometry: Geometry, poses: np.ndarray, data: Measurements, columns:
         Compute the pose Jacobian (and the parameter Jacobian when ``columns`` is given).
     session : numpy.ndarray of int, shape (n,), optional
         0-based session of each row; needed when ``geometry`` is a
-        :class:`~hexcal.calibration.sessions.SessionGeometry` (each session evaluated with its own).
+        :class:`~hexcal.model.sessions.SessionGeometry` (each session evaluated with its own).
 
     Returns
     -------
     Evaluation
     """
-    from .sessions import SessionGeometry, evaluate_sessions
-
     if isinstance(geometry, SessionGeometry):
         return evaluate_sessions(geometry, poses, data, columns, jacobians, session)
     poses = np.asarray(poses, dtype=float)
@@ -434,3 +433,49 @@ def length_equivalents(geometry: Geometry, free_indices: np.ndarray, data: Measu
     angular = np.array([is_angular(n) for n in names], dtype=bool)
     factors[angular] = geometry.size
     return factors
+
+
+def evaluate_sessions(geometry: SessionGeometry, poses: np.ndarray, data: Measurements,
+                      columns: np.ndarray | None, jacobians: bool, session: np.ndarray | None) -> Evaluation:
+    """:func:`evaluate` of a :class:`SessionGeometry`: each session with its own.
+
+    The parameter Jacobian has the union of the sessions' entries, each session's poses nonzero only
+    in its own (``ParameterJacobian.groups``).
+    """
+    if session is None:
+        raise UsageError("a geometry of several sessions needs the session of every row")
+    poses = np.asarray(poses, dtype=float)
+    rows = session_slices(session, geometry.count)
+    parts = [evaluate(geometry.session_geometry(k), poses[r], session_rows(data, r),
+                      None if columns is None else geometry.session_columns(columns, k), jacobians)
+             for k, r in enumerate(rows)]
+    count, height = len(poses), parts[0].residuals.shape[1]
+
+    stacked = all(isinstance(r, slice) for r in rows)  # the sessions one after the other (stack_sessions)
+
+    def joined(arrays, dtype=float):
+        if stacked:
+            return np.concatenate(arrays)
+        out = np.zeros((count, *arrays[0].shape[1:]), dtype=dtype)
+        for r, array in zip(rows, arrays, strict=True):
+            out[r] = array
+        return out
+
+    pose_jacobian = joined([p.pose_jacobian for p in parts]) if jacobians else None
+    parameters = None
+    if parts[0].parameters is not None:
+        width = int(np.max(columns, initial=-1)) + 1  # each session's own evaluation stops at its last column
+        keys = [p.parameters.rows * width + p.parameters.columns for p in parts]
+        union = np.unique(np.concatenate(keys))
+        values = np.zeros((count, len(union)))
+        groups = []
+        for r, part, key in zip(rows, parts, keys, strict=True):
+            entries = np.searchsorted(union, key)
+            values[(r, entries) if isinstance(r, slice) else np.ix_(r, entries)] = part.parameters.values
+            groups.append((r, entries))
+        entry_rows, entry_columns = np.divmod(union, width)
+        parameters = ParameterJacobian(values=values, rows=entry_rows, columns=entry_columns,
+                                       shape=(count, height, width), groups=tuple(groups))
+    return Evaluation(residuals=joined([p.residuals for p in parts]),
+                      valid=joined([p.valid for p in parts], dtype=bool), pose_jacobian=pose_jacobian,
+                      parameters=parameters)
