@@ -24,6 +24,7 @@ import numpy as np
 from .errors import DataError
 from .geometry import LENGTH_UNITS, Geometry
 from .measurements import Measurements
+from .model.trackers import tracker_readings
 
 __all__ = ["check_encoder_units", "check_units", "displacement_hints"]
 
@@ -146,8 +147,6 @@ def _sensor_ratios(geometry: Geometry, data: Measurements) -> tuple[np.ndarray, 
 
 def _tracker_ratio(geometry: Geometry, data: Measurements) -> tuple[float, float]:
     """Median tracker position norm, and it over its predicted size (NaN without tracker readings)."""
-    from .model.trackers import tracker_readings  # the calibration package imports this module
-
     predicted = tracker_readings(geometry, np.zeros((1, 6)))
     measured, expected = [], []
     for tracker in geometry.trackers:
