@@ -281,3 +281,15 @@ def test_a_ball_bar_read_without_its_zero_is_named_as_an_unmodelled_error(freehe
     assert "the sensor residuals" in shifted.message and "times the scatter of repeated poses" in shifted.message
     assert "largest residuals: bb" in shifted.message
     assert "scatter of repeated poses" not in calibrate(freehex_start, data, free=FREE).message
+
+
+@pytest.mark.parametrize("method", ["ml", "paper"])
+def test_the_message_counts_the_refits_iterations_as_the_result_does(method, pure_noise, freehex_start):
+    """The message's "converged in N iterations" is the first fit's; the re-fits with estimated sigmas are
+    said too, with the total that the summary and the calibrated file's header give."""
+    _, draws = pure_noise
+    result = calibrate(freehex_start, draws[0], free=FREE, method=method)
+    assert result.summary()["noise_rounds"] > 0
+    assert f"with the estimated sigmas: {result.iterations} iterations in all)" in result.message
+    stated = calibrate(freehex_start, draws[0], free=FREE, method=method, sigma_encoder=0.005, sigma_sensor=0.002)
+    assert "iterations in all" not in stated.message and f"in {stated.iterations} iterations" in stated.message

@@ -643,7 +643,7 @@ def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: 
     max_rounds = MAX_ROUNDS if max_rounds is None else max_rounds
     sigmas = model.sigmas.copy()
     notes, kept = [], set()
-    rounds = 0
+    rounds, first_iterations = 0, state.iterations
     while True:
         evaluation, judged = assess(state, weights)
         estimate = variance_components(evaluation, judged, model, sigmas, precision=precision)
@@ -693,6 +693,10 @@ def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: 
         sigmas = updated
         state, weights = refit(sigmas, state)
         rounds += 1
+    if state.iterations != first_iterations and state.message:
+        # the message counts the first fit's iterations; the result's count (summary, file header) all
+        state.message += (f" (then {rounds} re-fit{'s' if rounds > 1 else ''} with the estimated sigmas: "
+                          f"{state.iterations} iterations in all)")
     return state, weights, SettledNoise(sigmas=sigmas, estimate=estimate, rounds=rounds, notes=tuple(notes),
                                         evaluation=evaluation)
 
