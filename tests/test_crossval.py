@@ -110,3 +110,44 @@ def test_cli_cross_validation_and_the_later_session_verdict(tmp_path, robots, se
     assert not json.loads((tmp_path / "w.json").read_text())["generalisation"]["generalises"]
     assert main(["calibrate", "start.toml", "data.csv", "-o", "x.toml", "--cross-validate", "1", *common]) == 2
     assert main(["validate", "cal.toml", "later.csv", "--calibration-summary", "later.csv"]) == 2
+
+
+def test_validate_predicts_with_one_forward_kinematics_as_prediction_rms_does(robots, sequence_data, tmp_path,
+                                                                               monkeypatch):
+    """``validate --calibration-summary``: the later session's prediction rms pooled from the validation's own
+    readings (forward kinematics once), equal to :func:`prediction_rms`'s own FK route."""
+    import hexcal.validate as validation
+    from hexcal.crossval import prediction_rms
+
+    truth, _ = robots
+    later = simulate(truth, paper_sequence(truth, steps=3, repeats=1), noise_encoder=1e-3, noise_sensor=1e-3, rng=9)
+    assert validate(truth, later).prediction_rms == pytest.approx(prediction_rms(truth, later), rel=1e-12)
+    save_geometry(truth, tmp_path / "cal.toml")
+    save_measurements(later, truth, tmp_path / "later.csv")
+    (tmp_path / "s.json").write_text(json.dumps({"units": "mm", "prediction_rms": 1e-3}))
+    calls = []
+    solve = validation.forward_kinematics
+    monkeypatch.setattr(validation, "forward_kinematics", lambda *a, **k: calls.append(1) or solve(*a, **k))
+    monkeypatch.chdir(tmp_path)
+    assert main(["validate", "cal.toml", "later.csv", "--calibration-summary", "s.json", "--json", "v.json"]) == 0
+    assert len(calls) == 1
+    verdict = json.loads((tmp_path / "v.json").read_text())["generalisation"]
+    assert verdict["prediction_rms"] == pytest.approx(prediction_rms(truth, later), rel=1e-12)
+
+
+def test_fold_fits_warn_once_and_show_progress(robots, sequence_data, caplog, monkeypatch):
+    """A warning every fold fit gives (here a stated encoder sigma far below the replicate scatter) is said
+    once, with the number of folds; the folds' progress goes through :class:`hexcal.progress.Progress`."""
+    from hexcal import progress
+
+    _, start = robots
+    monkeypatch.setattr(progress, "DELAY", 0.0)
+    monkeypatch.setattr(progress, "INTERVAL", 0.0)
+    caplog.set_level(logging.WARNING, logger="hexcal")
+    caplog.set_level(logging.INFO, logger="hexcal.progress")
+    cross_validate(start, sequence_data, 4, free="base,platform", sigma_encoder=1e-4, sigma_sensor=1e-3)
+    repeated = [r.getMessage() for r in caplog.records if "repeat only to" in r.getMessage()]
+    assert len(repeated) == 1 and repeated[0].startswith("cross-validation, 4 of 4 fold fits: the encoder readings")
+    lines = [r.getMessage() for r in caplog.records if r.name == "hexcal.progress"]
+    assert lines[0].startswith("cross-validation: 1 of 4 folds")
+    assert lines[-1].startswith("cross-validation: 4 folds in")

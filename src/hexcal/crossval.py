@@ -25,6 +25,7 @@ the other folds cannot identify at all. The assignment is deterministic.
 from __future__ import annotations
 
 import logging
+import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -36,10 +37,11 @@ from .errors import DataError, UsageError
 from .geometry import Geometry
 from .measurements import Measurements
 from .model.evaluation import stack_sessions
+from .progress import Progress
 from .validate import prediction_errors
 
 __all__ = ["GENERALISATION_RATIO", "CrossValidation", "cross_validate", "distinct_poses", "fold_of_rows",
-           "generalisation_verdict", "prediction_rms"]
+           "generalisation_verdict", "prediction_rms", "verdict_lines"]
 
 logger = logging.getLogger("hexcal")
 
@@ -126,14 +128,34 @@ def _pooled(rms: Sequence[float], counts: Sequence[int]) -> float:
     return float(np.sqrt(np.sum(counts[kept] * rms[kept] ** 2) / np.sum(counts[kept])))
 
 
-def generalisation_verdict(held_out: float, in_sample: float, what: str = "held-out") -> tuple[float, str | None]:
-    """``(ratio, warning or None)``: the ratio of a held-out rms to the in-sample one and what it says."""
+def generalisation_verdict(held_out: float, in_sample: float, what: str = "held-out") -> dict:
+    """What the ratio of a held-out rms to the in-sample one says, as the summaries give it.
+
+    Returns
+    -------
+    dict
+        ``ratio``, ``threshold`` (:data:`GENERALISATION_RATIO`), ``generalises`` (bool) and ``warning``
+        (why not, naming ``what`` was held out; None when it generalises).
+
+    Examples
+    --------
+    >>> generalisation_verdict(1.1, 1.0)["generalises"], generalisation_verdict(2.0, 1.0)["ratio"]
+    (True, 2.0)
+    """
     ratio = held_out / in_sample if in_sample > 0 else float("inf") if held_out > 0 else float("nan")
-    if not ratio > GENERALISATION_RATIO:
-        return ratio, None
-    return ratio, (f"the {what} rms is {ratio:.3g} times the calibration's own (above {GENERALISATION_RATIO}): "
+    warning = None
+    if ratio > GENERALISATION_RATIO:
+        warning = (f"the {what} rms is {ratio:.3g} times the calibration's own (above {GENERALISATION_RATIO}): "
                    "the calibration does not generalise; too many free parameters for these poses, or "
                    "errors the model does not have (joint play, a tracker bias that varies over the workspace)")
+    return {"ratio": ratio, "threshold": GENERALISATION_RATIO, "generalises": warning is None, "warning": warning}
+
+
+def verdict_lines(comparison: str, verdict: dict, scope: str = "") -> list[str]:
+    """The verdict in words: ``comparison`` with the ratio, then the warning or that it generalises (to ``scope``)."""
+    return [f"{comparison} (ratio {verdict['ratio']:.3g})",
+            "warning: " + verdict["warning"] if verdict["warning"] else
+            f"the calibration generalises{scope} (ratio below {verdict['threshold']})"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -178,13 +200,18 @@ class CrossValidation:
         return _pooled(self.in_sample_rms, self.in_sample_count)
 
     @property
+    def verdict(self) -> dict:
+        """:func:`generalisation_verdict` of the overall held-out and in-sample rms."""
+        return generalisation_verdict(self.overall_held_out_rms, self.overall_in_sample_rms)
+
+    @property
     def ratio(self) -> float:
-        return generalisation_verdict(self.overall_held_out_rms, self.overall_in_sample_rms)[0]
+        return self.verdict["ratio"]
 
     @property
     def warning(self) -> str | None:
         """Why the calibration does not generalise, or None."""
-        return generalisation_verdict(self.overall_held_out_rms, self.overall_in_sample_rms)[1]
+        return self.verdict["warning"]
 
     def summary(self) -> dict:
         """The summary's ``cross_validation`` object."""
@@ -192,8 +219,7 @@ class CrossValidation:
             "folds": self.folds, "units": self.units,
             "assignment": "distinct poses dealt to the folds in turn; replicates of a pose in one fold",
             "held_out_rms": self.overall_held_out_rms, "in_sample_rms": self.overall_in_sample_rms,
-            "residual_rms": self.residual_rms, "ratio": self.ratio, "threshold": GENERALISATION_RATIO,
-            "generalises": self.warning is None, "warning": self.warning,
+            "residual_rms": self.residual_rms, **self.verdict,
             "per_fold": [{"fold": k + 1, "poses": int(np.sum(self.fold == k)),
                           "held_out_rms": float(self.held_out_rms[k]), "in_sample_rms": float(self.in_sample_rms[k]),
                           "converged": bool(self.converged[k])} for k in range(self.folds)],
@@ -264,32 +290,77 @@ def cross_validate(geometry: Geometry, data: Measurements | Sequence[Measurement
         raise DataError("no measurements given")
     stacked, session = stack_sessions(sessions)
     fold = fold_of_rows(geometry, stacked, int(folds))
-    held, fitted, held_count, fitted_count, converged = [], [], [], [], []
-    for k in range(int(folds)):
-        if progress is not None:
-            progress(k + 1, int(folds))
-        logger.info("cross-validation: fold %d of %d (%d poses held out)", k + 1, folds, int(np.sum(fold == k)))
-        training, testing = np.flatnonzero(fold != k), np.flatnonzero(fold == k)
-        parts = _session_subsets(sessions, session, training)
-        fit = calibrate(geometry, parts if len(parts) > 1 else parts[0], **options)
-        converged.append(fit.converged)
-        # the fit's sessions are those with training rows, in order; each keeps its own tracker frames
-        fitted_sessions = np.unique(session[training])
-        by_session = dict(zip(fitted_sessions.tolist(), getattr(fit, "session_geometries", ()), strict=False))
-        # forward kinematics starts from the fit's pose of the nearest fitted pose (the result's frames
-        # may put the zero pose far from the workspace)
-        starts = np.empty((stacked.count, 6))
-        starts[training] = fit.poses
-        starts[testing] = fit.poses[_nearest(stacked.encoders[testing], stacked.encoders[training])]
-        for rows, rms, counts in ((testing, held, held_count), (training, fitted, fitted_count)):
-            parts = _session_subsets(sessions, session, rows)
-            values = np.concatenate([
-                _length_errors(by_session.get(int(index), fit.geometry), part, starts[rows[session[rows] == index]])
-                for index, part in zip(np.unique(session[rows]), parts, strict=True)])
-            rms.append(_rms(values))
-            counts.append(int(values.size))
-    return CrossValidation(folds=int(folds), units=geometry.units, fold=fold, held_out_rms=np.array(held),
-                           in_sample_rms=np.array(fitted), held_out_count=np.array(held_count),
-                           in_sample_count=np.array(fitted_count), converged=np.array(converged),
+    outcomes = []
+    held_back = _HeldBackWarnings()
+    logger.addFilter(held_back)
+    try:
+        with Progress("cross-validation", int(folds), "folds") as shown:
+            for k in range(int(folds)):
+                if progress is not None:
+                    progress(k + 1, int(folds))
+                held_back.fold = k
+                logger.info("cross-validation: fold %d of %d (%d poses held out)", k + 1, folds,
+                            int(np.sum(fold == k)))
+                outcomes.append(_fold(geometry, sessions, stacked, session, fold == k, options))
+                shown.update()
+    finally:
+        logger.removeFilter(held_back)
+    for message, in_folds in held_back.kinds.values():
+        logger.warning("cross-validation, %d of %d fold fits: %s", len(in_folds), folds, message)
+    held, held_count, fitted, fitted_count, converged = (np.array(column) for column in zip(*outcomes, strict=True))
+    return CrossValidation(folds=int(folds), units=geometry.units, fold=fold, held_out_rms=held,
+                           in_sample_rms=fitted, held_out_count=held_count,
+                           in_sample_count=fitted_count, converged=converged,
                            residual_rms=float(result.summary()["rms_residual"]) if result is not None
                            else float("nan"))
+
+
+def _fold(geometry: Geometry, sessions: list[Measurements], stacked: Measurements, session: np.ndarray,
+          testing_mask: np.ndarray, options: dict) -> tuple[float, int, float, int, bool]:
+    """One fold: calibrated without the rows of ``testing_mask`` (n,), its predictions of them and of its own.
+
+    Returns ``(held-out rms, readings, in-sample rms, readings, converged)``.
+    """
+    training, testing = np.flatnonzero(~testing_mask), np.flatnonzero(testing_mask)
+    parts = _session_subsets(sessions, session, training)
+    fit = calibrate(geometry, parts if len(parts) > 1 else parts[0], **options)
+    # the fit's sessions are those with training rows, in order; each keeps its own tracker frames
+    fitted_sessions = np.unique(session[training])
+    by_session = dict(zip(fitted_sessions.tolist(), getattr(fit, "session_geometries", ()), strict=False))
+    # forward kinematics starts from the fit's pose of the nearest fitted pose (the result's frames
+    # may put the zero pose far from the workspace)
+    starts = np.empty((stacked.count, 6))
+    starts[training] = fit.poses
+    starts[testing] = fit.poses[_nearest(stacked.encoders[testing], stacked.encoders[training])]
+    outcome = []
+    for rows in (testing, training):
+        parts = _session_subsets(sessions, session, rows)
+        values = np.concatenate([
+            _length_errors(by_session.get(int(index), fit.geometry), part, starts[rows[session[rows] == index]])
+            for index, part in zip(np.unique(session[rows]), parts, strict=True)])
+        outcome += [_rms(values), int(values.size)]
+    return (*outcome, fit.converged)
+
+
+#: A number in a message (left out when telling the kinds of warnings apart).
+_NUMBER = re.compile(r"\d+(\.\d*)?(e[-+]?\d+)?")
+
+
+class _HeldBackWarnings(logging.Filter):
+    """Holds back the fold fits' warnings, to be said once each after the folds.
+
+    Warnings of one kind (the same text but for its numbers) count once per fold; ``kinds`` maps the
+    kind to its first text and the folds that gave it.
+    """
+
+    def __init__(self):
+        super().__init__()
+        self.fold = 0
+        self.kinds: dict[str, tuple[str, set[int]]] = {}
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno < logging.WARNING:
+            return True
+        text = record.getMessage()
+        self.kinds.setdefault(_NUMBER.sub("#", text), (text, set()))[1].add(self.fold)
+        return False

@@ -84,6 +84,21 @@ class ValidationResult:
     start: Geometry | None = None
     labels: tuple[str, ...] = field(default_factory=tuple)
 
+    @property
+    def prediction_rms(self) -> float:
+        """rms of every distance-sensor and tracker-position reading predicted at the FK poses, length units.
+
+        What :func:`hexcal.crossval.prediction_rms` gives for the data (orientations left out), pooled
+        from :attr:`readings`; NaN when nothing was predicted.
+        """
+        layout = RowLayout.of(self.geometry)
+        kinds = dict(zip(layout.names, layout.kinds, strict=True))
+        parts = [entry for name, entry in self.readings.items()
+                 if kinds[name] in ("sensor", "tracker-position") and entry["count"]]
+        count = sum(entry["count"] for entry in parts)
+        return float(np.sqrt(sum(entry["count"] * entry["rms"] ** 2 for entry in parts) / count)) if count else \
+            float("nan")
+
     def summary(self) -> dict:
         """The ``--json`` object: every statistic above, plus the registration's frames."""
         registration = None
@@ -143,9 +158,10 @@ def encoder_poses(geometry: Geometry, data: Measurements, initial: np.ndarray | 
     Without ``initial``, FK starts from a pose that fits the legs (along the data's sequence). The legs
     alone cannot tell the platform from its mirror image through the base joints' plane (exactly so
     when the base joints and the platform joints each lie in a plane); the trackers can, even set up
-    elsewhere: FK is also started from the mirror image of every solution, and of the two sets of
-    poses the one whose tracked points a rigid motion maps best onto the points the poses predict is
-    kept (a reflection is no rigid motion). Without trackers, or with ``initial``, FK runs once.
+    elsewhere, for a reflection is no rigid motion: when a rigid motion maps the tracked points better
+    onto the points that the mirror images of the solutions predict than onto those the solutions
+    predict, FK is run again from the mirror images. Otherwise, and without trackers or with
+    ``initial``, FK runs once.
 
     Parameters
     ----------
@@ -162,16 +178,19 @@ def encoder_poses(geometry: Geometry, data: Measurements, initial: np.ndarray | 
     tracked = [t for t in geometry.trackers if t.name in data.trackers]
     if initial is not None or not tracked:
         return fk
-    mirrored = forward_kinematics(geometry, data.encoders, _mirror_images(geometry, fk.poses))
+    solved = fk.converged[:, None]
+    images = _mirror_images(geometry, np.where(solved, fk.poses, 0.0))
 
-    def misfit(result: FKResult) -> float:
-        poses = np.where(result.converged[:, None], result.poses, np.nan)
-        return sum(_rigid_misfit(t, poses, data.trackers[t.name]) for t in tracked)
+    def misfit(poses: np.ndarray) -> float:
+        return sum(_rigid_misfit(t, np.where(solved, poses, np.nan), data.trackers[t.name]) for t in tracked)
 
-    first, second = (fk, mirrored) if misfit(fk) <= misfit(mirrored) else (mirrored, fk)
-    other = ~first.converged & second.converged  # a pose only the other start solved
-    return FKResult(**{name: np.where(other if name != "poses" else other[:, None], getattr(second, name),
-                                      getattr(first, name)) for name in ("poses", "status", "residuals", "iterations")})
+    if not misfit(images) < misfit(fk.poses):
+        return fk  # the trackers see the solutions, not their mirror images
+    mirrored = forward_kinematics(geometry, data.encoders, np.where(solved, images, fk.poses))
+    kept = ~mirrored.converged & fk.converged  # a pose only the first start solved
+    return FKResult(**{name: np.where(kept[:, None] if name == "poses" else kept, getattr(fk, name),
+                                      getattr(mirrored, name))
+                       for name in ("poses", "status", "residuals", "iterations")})
 
 
 def _mirror_images(geometry: Geometry, poses: np.ndarray) -> np.ndarray:

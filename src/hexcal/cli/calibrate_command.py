@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import sys
 from dataclasses import replace
 from datetime import UTC, datetime
 
@@ -13,7 +12,7 @@ import numpy as np
 
 from .. import __version__, io
 from ..calibration import LOSSES, METHODS, calibrate
-from ..crossval import cross_validate, prediction_rms
+from ..crossval import cross_validate, prediction_rms, verdict_lines
 from ..errors import UsageError
 from ..geometry import is_angular
 from ..model.frames import CONVENTIONS
@@ -197,25 +196,13 @@ def _folds(text: str) -> int:
     return folds
 
 
-def _fold_printer(quiet: bool):
-    """Progress of the cross-validation fits on the terminal (nothing when quiet or not a terminal)."""
-    if quiet or not sys.stderr.isatty():
-        return None
-
-    def show(fold: int, folds: int) -> None:
-        print(f"\rcross-validation: fold {fold} of {folds}", end="" if fold < folds else "\n", file=sys.stderr,
-              flush=True)
-
-    return show
-
-
 def _generalisation(result, sessions, start, args) -> dict:
     """The summary's ``prediction_rms`` and, with ``--cross-validate``, its ``cross_validation``."""
     rms = prediction_rms(result.geometry, sessions, getattr(result, "session_geometries", ()), result.poses)
     keys = {"prediction_rms": rms}
     if args.cross_validate:
         check = cross_validate(start, sessions if len(sessions) > 1 else sessions[0], args.cross_validate,
-                               result=result, progress=_fold_printer(args.quiet), **_calibration_options(args))
+                               result=result, **_calibration_options(args))
         keys["cross_validation"] = check.summary()
     return keys
 
@@ -233,11 +220,10 @@ def _print_generalisation(keys: dict, units: str) -> None:
     check = keys.get("cross_validation")
     if check is None:
         return
-    print(f"cross-validation ({check['folds']} folds over poses): held-out rms {check['held_out_rms']:.4g} {units}, "
-          f"in-sample {check['in_sample_rms']:.4g} {units} (ratio {check['ratio']:.3g}); fit residual rms "
-          f"{check['residual_rms']:.4g} {units}")
-    print("warning: " + check["warning"] if check["warning"] else
-          f"the calibration generalises (ratio below {check['threshold']})")
+    print("\n".join(verdict_lines(
+        f"cross-validation ({check['folds']} folds over poses): held-out rms {check['held_out_rms']:.4g} {units}, "
+        f"in-sample {check['in_sample_rms']:.4g} {units}, fit residual rms {check['residual_rms']:.4g} {units}",
+        check)))
 
 
 def _iteration_progress(progress: Progress):

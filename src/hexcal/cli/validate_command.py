@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from .. import io
-from ..crossval import GENERALISATION_RATIO, generalisation_verdict, prediction_rms
+from ..crossval import generalisation_verdict, verdict_lines
 from ..validate import ValidationResult, validate
 from . import add_sigma_arguments, print_table
 from .calibrate_command import add_tracker_sigma_argument
@@ -65,12 +65,10 @@ def _print(result: ValidationResult, args) -> None:
                     [f"limb lengths at {name} poses (predicted - measured)", "rms", "max", "count", "unit"])
 
 
-def _generalisation(result: ValidationResult, data, calibration_rms: float) -> dict:
+def _generalisation(result: ValidationResult, calibration_rms: float) -> dict:
     """DATA's prediction rms against the calibration's own: ratio and verdict (the JSON's ``generalisation``)."""
-    rms = prediction_rms(result.geometry, data, initial=result.poses)
-    ratio, warning = generalisation_verdict(rms, calibration_rms, "later session's prediction")
-    return {"prediction_rms": rms, "calibration_prediction_rms": calibration_rms, "ratio": ratio,
-            "threshold": GENERALISATION_RATIO, "generalises": warning is None, "warning": warning}
+    return {"prediction_rms": result.prediction_rms, "calibration_prediction_rms": calibration_rms,
+            **generalisation_verdict(result.prediction_rms, calibration_rms, "later session's prediction")}
 
 
 def run_validate(args: argparse.Namespace) -> int:
@@ -83,15 +81,13 @@ def run_validate(args: argparse.Namespace) -> int:
                       sigma_sensor=args.sigma_sensor, sigma_tracker=args.sigma_tracker)
     summary = result.summary()
     if calibration_rms is not None:
-        summary["generalisation"] = _generalisation(result, data, calibration_rms)
+        summary["generalisation"] = _generalisation(result, calibration_rms)
     if args.json:
         io.write_json(args.json, summary)
     _print(result, args)
     if calibration_rms is not None:
         verdict = summary["generalisation"]
         units = geometry.units
-        print(f"prediction rms {verdict['prediction_rms']:.4g} {units} against the calibration's "
-              f"{calibration_rms:.4g} {units} (ratio {verdict['ratio']:.3g})")
-        print("warning: " + verdict["warning"] if verdict["warning"] else
-              f"the calibration generalises to this session (ratio below {GENERALISATION_RATIO})")
+        print("\n".join(verdict_lines(f"prediction rms {verdict['prediction_rms']:.4g} {units} against the "
+                                      f"calibration's {calibration_rms:.4g} {units}", verdict, " to this session")))
     return 0
