@@ -9,6 +9,7 @@ import pytest
 
 from hexcal.calibration import calibrate
 from hexcal.calibration.paper import calibration_matrix, published_calibration_matrix, solve_paper
+from hexcal.calibration.problem import CalibrationProblem
 from hexcal.errors import UsageError
 from hexcal.geometry import LIMBS, pack, unpack
 from hexcal.kinematics import forward_kinematics
@@ -201,14 +202,14 @@ def test_published_jacobian_stalls_even_next_to_the_truth(freehex, freehex_paper
     start = perturb(freehex, free, 0.01, rng=1)
     indices = start.layout.indices(free.split(","))
     poses = forward_kinematics(start, freehex_paper_data.encoders, sequence=True).poses
-    sigmas = row_sigmas(start)
-    published, _, extra = solve_paper(start, freehex_paper_data, indices, sigmas, poses, max_iterations=50,
-                                      jacobian="published")
-    assert extra["jacobian"].startswith("published")
+    problem = CalibrationProblem(start, freehex_paper_data, indices, row_sigmas(start), method="paper",
+                                 max_iterations=50)
+    published = solve_paper(problem, start, poses, jacobian="published")
+    assert published.extra["jacobian"].startswith("published")
     assert published.status == "stalled"
     assert "published calibration matrix is not the derivative" in published.message
     assert np.abs(published.parameters[indices] - pack(freehex)[indices]).max() > 1e-3
-    implicit, _, _ = solve_paper(start, freehex_paper_data, indices, sigmas, poses, max_iterations=50)
+    implicit = solve_paper(problem, start, poses)
     assert implicit.status == "converged" and implicit.iterations <= 5
     assert np.abs(implicit.parameters[indices] - pack(freehex)[indices]).max() < 1e-6
 
@@ -216,8 +217,8 @@ def test_published_jacobian_stalls_even_next_to_the_truth(freehex, freehex_paper
 def test_unknown_jacobian_is_refused(freehex, freehex_paper_data):
     indices = freehex.layout.indices(["base"])
     with pytest.raises(UsageError, match="jacobian"):
-        solve_paper(freehex, freehex_paper_data, indices, row_sigmas(freehex), freehex_paper_data.true_poses,
-                    jacobian="exact")
+        solve_paper(CalibrationProblem(freehex, freehex_paper_data, indices, row_sigmas(freehex)), freehex,
+                    freehex_paper_data.true_poses, jacobian="exact")
 
 
 def test_paper_std_is_reported_when_identifiable_and_not_below_the_ml_bound(freehex, freehex_paper_data):

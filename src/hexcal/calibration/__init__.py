@@ -1,8 +1,10 @@
 """Calibration: identify a hexapod's geometry from encoder, sensor and tracker readings.
 
-:func:`calibrate` is the entry point. Two methods share the measurement model
-(:mod:`~hexcal.model.evaluation`), the frame conventions (:mod:`~hexcal.model.frames`) and the
-result (:mod:`~hexcal.calibration.result`):
+:func:`calibrate` is the entry point: it checks its arguments and builds one frozen
+:class:`~hexcal.calibration.problem.CalibrationProblem` (start, readings, free set, sigmas, frame fix,
+prior, loss, budget), which both methods solve, each returning a :class:`~hexcal.calibration.problem.Fit`.
+They share the measurement model (:mod:`~hexcal.model.evaluation`), the frame conventions
+(:mod:`~hexcal.model.frames`) and the result (:mod:`~hexcal.calibration.result`):
 
 * ``"ml"`` (default): maximum likelihood with the poses as unknowns (:mod:`~hexcal.calibration.ml`);
 * ``"paper"``: the paper's algorithm, forward kinematics then a least-squares correction of the
@@ -25,7 +27,7 @@ from ..errors import DataError, UsageError
 from ..geometry import GROUPS, Geometry, pack, split_items, unpack
 from ..kinematics import sensor_distances
 from ..measurements import Measurements
-from ..model.evaluation import column_map, evaluate, stack_sessions
+from ..model.evaluation import stack_sessions
 from ..model.frames import FrameFix, check_convention, frames_per_session, free_frames
 from ..model.priors import prior_for
 from ..model.sessions import (
@@ -39,11 +41,13 @@ from ..model.sessions import (
 from ..units import check_units
 from .mirror import describe_images, nearer_twin
 from .ml import LOSSES, initial_poses, refine_poses, resume_ml, solve_ml
+from .problem import CalibrationProblem, Status
 from .result import CalibrationResult, finish
 from .sessions import merge, session_initial_poses
 from .variance import above_replicates, instrument_values, misfit, noise_model, settle, stated_below_replicates
 
-__all__ = ["LOSSES", "METHODS", "CalibrationResult", "calibrate", "check_free", "initial_poses"]
+__all__ = ["LOSSES", "METHODS", "CalibrationProblem", "CalibrationResult", "Status", "calibrate", "check_free",
+           "initial_poses"]
 
 logger = logging.getLogger("hexcal")
 
@@ -206,7 +210,6 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
     stacked, session = stack_sessions(sessions)
     several_layouts = isinstance(work, SessionGeometry)
     noise = noise_model(work, stacked, sigma_encoder, sigma_sensor, sigma_tracker)
-    sigmas = noise.sigmas
     free_indices = work.expanded_indices(original_indices) if several_layouts else original_indices
     equations = _prior_equations(geometry, work, free_indices, prior, method)
     _check_counts(stacked, free_indices.size, method)
@@ -230,79 +233,67 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
         base_own, platform_own = frames_per_session(geometry, groups, per)
         fix = FrameFix(*free_frames(geometry, groups), convention=frame, joints=joints, sessions=len(sessions),
                        base_per_session=base_own, platform_per_session=platform_own)
-        columns = column_map(work, free_indices)
-
-        def evaluated(parameters, fitted_poses):
-            return evaluate(unpack(work, parameters, checked=False), fitted_poses, stacked, columns, session=session)
-
+        problem = CalibrationProblem(
+            start=work, data=stacked, free_indices=free_indices, sigmas=noise.sigmas, session=session, method=method,
+            free=items, fixed=fixed, fix=fix, prior=equations, loss=loss, f_scale=f_scale, tolerance=tolerance,
+            max_iterations=max_iterations or (200 if method == "ml" else 500), progress=progress)
         # several layouts: their zeros start as given
-        solver_start = work if several_layouts else _zeros_from_readings(work, stacked, poses, free_indices)
+        initial = work if several_layouts else _zeros_from_readings(work, stacked, poses, free_indices)
         if method == "ml":
-            budget = max_iterations or 200
-            state, weights = solve_ml(solver_start, stacked, free_indices, sigmas, poses, loss=loss, f_scale=f_scale,
-                                      tolerance=tolerance, max_iterations=budget, session=session,
-                                      start_fk=fk, progress=progress, prior=equations)
-            extra = {"minimum_confirmed": state.confirmed}
+            fit = solve_ml(problem, initial, poses, start_fk=fk)
 
-            def refit(new_sigmas, fitted):
-                return resume_ml(work, stacked, free_indices, new_sigmas, fitted, loss=loss, f_scale=f_scale,
-                                 tolerance=tolerance, max_iterations=budget, session=session, progress=progress,
-                                 prior=equations)
+            def refit(sigmas, fitted):
+                refitted = resume_ml(problem.with_sigmas(sigmas), fitted)
+                return refitted, refitted.weights
 
-            def assess(fitted, fitted_weights):
-                return evaluated(fitted.parameters, fitted.poses), fitted_weights
+            def assess(fitted, weights):
+                return problem.evaluate(fitted.parameters, fitted.poses), weights
         else:
             from .paper import solve_paper
 
-            budget = max_iterations or 500
-            state, weights, extra = solve_paper(solver_start, stacked, free_indices, sigmas, poses,
-                                                tolerance=tolerance, max_iterations=budget, session=session,
-                                                progress=progress)
+            fit = solve_paper(problem, initial, poses)
 
-            def refit(new_sigmas, fitted):
-                refitted, refitted_weights, refitted_extra = solve_paper(
-                    unpack(work, fitted.parameters), stacked, free_indices, new_sigmas, fitted.poses,
-                    tolerance=tolerance, max_iterations=budget, session=session, progress=progress)
+            def refit(sigmas, fitted):
+                refitted = solve_paper(problem.with_sigmas(sigmas), unpack(work, fitted.parameters), fitted.poses)
                 refitted.iterations += fitted.iterations
                 refitted.history = fitted.history + refitted.history[1:]
-                extra.update(refitted_extra)
-                return refitted, refitted_weights
+                refitted.extra = {**fitted.extra, **refitted.extra}
+                return refitted, refitted.weights
 
-            def assess(fitted, fitted_weights):
+            def assess(fitted, weights):
                 # the paper's fit leaves the encoders exact; the noise is judged in the errors-in-variables
                 # model at its geometry, every pose moved to its best for the current sigmas
-                geometry_now = unpack(work, fitted.parameters, checked=False)
-                refined = refine_poses(geometry_now, fitted.poses, stacked, fitted_weights, session=session)
-                return evaluated(fitted.parameters, refined), fitted_weights
+                refined = refine_poses(problem.geometry(fitted.parameters), fitted.poses, stacked, weights,
+                                       session=session)
+                return problem.evaluate(fitted.parameters, refined), weights
 
         # a prior's equations do not scale with the sigmas: then a common factor moves the solution too
-        state, weights, settled = settle(noise, state, weights, refit, assess, work.units,
-                                         scale_invariant=loss == "linear" and equations is None,
-                                         precision=None if equations is None else equations.precision)
-        sigmas = settled.sigmas
-        extra.update(_noise_summary(noise, settled))
-        final_evaluation = settled.evaluation if settled.evaluation is not None else assess(state, weights)[0]
+        fit, weights, settled = settle(noise, fit, fit.weights, refit, assess, work.units,
+                                       scale_invariant=loss == "linear" and equations is None,
+                                       precision=None if equations is None else equations.precision)
+        fit.weights = weights  # rescaled when every sigma moved by one common factor
+        problem = problem.with_sigmas(settled.sigmas)
+        fit.extra.update(_noise_summary(noise, settled))
+        final_evaluation = settled.evaluation if settled.evaluation is not None else assess(fit, fit.weights)[0]
         verdict = misfit(noise, settled.estimate, final_evaluation, work,
-                         state.confirmed if method == "ml" else None) if state.status == "converged" else None
+                         fit.confirmed if method == "ml" else None) if fit.converged else None
         if verdict is not None:
             logger.warning(verdict)
-            state.status, state.message = "misfit", f"{verdict} ({state.message})"
+            fit.status, fit.message = Status.MISFIT, f"{verdict} ({fit.message})"
         else:
             notes = [*settled.notes, *stated_below_replicates(noise, work.units),
                      *above_replicates(noise, settled.estimate, final_evaluation, work)]
             for note in notes:
                 logger.warning(note)
             if notes:
-                state.message += "; warning: " + "; ".join(notes)
-        solved, solved_poses, flipped = nearer_twin(work, unpack(work, state.parameters), state.poses, groups)
+                fit.message += "; warning: " + "; ".join(notes)
+        solved, solved_poses, flipped = nearer_twin(work, unpack(work, fit.parameters), fit.poses, groups)
         images = describe_images(solved, solved_poses, groups, flipped)
         if images is not None:
-            extra["mirror"] = images
-        result = finish(start=work, geometry=solved, poses=solved_poses, data=stacked, free=items, fixed=fixed,
-                        free_indices=free_indices, sigmas=sigmas, weights=weights, fix=fix, method=method,
-                        status=state.status, message=state.message, iterations=state.iterations,
-                        history=state.history, seconds=time.perf_counter() - began, session=session, extra=extra,
-                        prior=equations, analysis=state.analysis if not flipped and equations is None else None)
+            fit.extra["mirror"] = images
+        if flipped:  # the solver's evaluation and information are those of the other image
+            fit.analysis = None
+        result = finish(problem, fit, solved, solved_poses, seconds=time.perf_counter() - began)
     result = _note_mirror(_note_outliers(result, loss))
     return merge(result, work, session, [s.source or None for s in sessions]) if several_layouts else result
 

@@ -33,25 +33,27 @@ step is below a thousandth of a standard deviation.
 
 from __future__ import annotations
 
+import enum
 import logging
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..errors import UsageError
-from ..geometry import Geometry, pack, unpack
+from ..geometry import Geometry, pack
 from ..kinematics import FKResult, fitted_start, forward_kinematics
 from ..measurements import Measurements
-from ..model.evaluation import Evaluation, chi2_per_dof, column_map, evaluate, length_equivalents
-from ..model.priors import Prior, add_prior
+from ..model.evaluation import Evaluation, chi2_per_dof, evaluate
+from ..model.priors import add_prior
 from ..model.schur import block_normals, reduce_poses
 from ..model.trackers import tracked_poses
-from ..model.uncertainty import Spectrum, spectrum
+from ..model.uncertainty import spectrum
 from .first_order import first_order_start, response_mismatch
+from .problem import CalibrationProblem, Fit, Status
 
-__all__ = ["LOSSES", "SolverState", "initial_poses", "loss_weights", "refine_poses", "resume_ml", "solve_ml"]
+__all__ = ["LOSSES", "Termination", "check_termination", "initial_poses", "loss_weights", "refine_poses", "resume_ml",
+           "solve_ml"]
 
 logger = logging.getLogger("hexcal")
 
@@ -103,23 +105,6 @@ def loss_weights(normalized: np.ndarray, loss: str, f_scale: float) -> tuple[np.
         outside = np.float64(f_scale) ** 2 * (2.0 * (np.log(size) - np.log(f_scale))
                                               + np.log1p(1.0 / np.maximum(t, 1.0) ** 2))
         return 1.0 / root, np.where(t <= 1.0, inside, outside)
-
-
-@dataclass
-class SolverState:
-    """Where an iterative calibration stands: parameters, poses and the record so far."""
-
-    parameters: np.ndarray          # full layout vector
-    poses: np.ndarray               # (n, 6)
-    history: list[float] = field(default_factory=list)
-    iterations: int = 0
-    status: str = "iteration-limit"
-    message: str = ""
-    #: ``(evaluation, spectrum)`` at the final parameters and poses when the solver stopped where it
-    #: stood (the result reuses them instead of evaluating and reducing again); None otherwise.
-    analysis: tuple[Evaluation, Spectrum] | None = None
-    #: Another start converged to the same minimum (the misfit, if any, is not the start's).
-    confirmed: bool = False
 
 
 def _weighted(evaluation: Evaluation, weights: np.ndarray):
@@ -212,165 +197,136 @@ def _refined_poses(geometry: Geometry, poses: np.ndarray, data: Measurements, we
     return poses, evaluation
 
 
-def solve_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigmas: np.ndarray,
-             initial_poses: np.ndarray, *, loss: str = "linear", f_scale: float = 2.0,
-             tolerance: float | None = None, max_iterations: int = 200,
-             session: np.ndarray | None = None, start_fk: FKResult | None = None,
-             progress: Callable[[int, float], None] | None = None,
-             prior: Prior | None = None) -> tuple[SolverState, np.ndarray]:
-    """Run the maximum-likelihood calibration from ``start``.
+def solve_ml(problem: CalibrationProblem, initial: Geometry, initial_poses: np.ndarray,
+             start_fk: FKResult | None = None) -> Fit:
+    """Run the maximum-likelihood calibration of ``problem`` from ``initial``.
 
     Parameters
     ----------
-    start : Geometry
-        Start estimate (its fixed parameters stay as they are).
-    data : Measurements
-        All rows (sessions stacked).
-    free_indices : numpy.ndarray of int
-        Full-layout indices of the free parameters.
-    sigmas : numpy.ndarray, shape (m,)
-        Standard deviation of each residual row.
+    problem : CalibrationProblem
+        Its ``max_iterations`` is the budget of the whole calibration, shared by all its starts: each
+        start may take :data:`START_SHARE` of what the starts before it left, and the best fit that
+        ran out of its share resumes with the rest once the first-order starts are spent. Its prior
+        stays centred on ``problem.start`` whichever start the fit runs from; the prior's cost is
+        part of ``history``.
+    initial : Geometry
+        Start estimate (the user's, or with the sensor zeros moved to the readings); its fixed
+        parameters are ``problem.start``'s.
     initial_poses : numpy.ndarray, shape (n, 6)
-    loss, f_scale : see :func:`loss_weights`.
-    tolerance : float, optional
-        Convergence when the largest parameter step is below this (length units; angles count as
-        arc length at the robot's size). Default 1e-6 mm, as in the paper.
-    max_iterations : int
-        The iteration budget of the whole calibration, shared by all its starts: each start may take
-        :data:`START_SHARE` of what the starts before it left, and the best fit that ran out of its
-        share resumes with the rest once the first-order starts are spent.
     start_fk : FKResult, optional
         The forward kinematics behind ``initial_poses``. When it failed on most poses, the start is
         far off: the first-order starts are tried before it (see :func:`_starts`).
-    progress : callable, optional
-        Called as ``progress(iteration, cost)`` after each iteration.
-    prior : Prior, optional
-        Prior equations of the free parameters (:mod:`hexcal.model.priors`), centred on the
-        user's start whichever start the fit runs from; their cost is part of ``history``.
 
     Returns
     -------
-    state : SolverState
-    weights : numpy.ndarray, shape (n, m)
-        The final row weights (1 / sigma times the robust-loss weight, 0 for missing readings).
+    Fit
+        Its ``weights`` are the final row weights (1 / sigma times the robust-loss weight, 0 for
+        missing readings); ``iterations`` and ``history`` cover every start in the order they ran.
     """
-    if loss not in LOSSES:
-        raise UsageError(f"loss: expected one of {', '.join(LOSSES)}, got {loss!r}")
-    if not (np.isfinite(f_scale) and f_scale > 0):
-        raise UsageError(f"f_scale: expected a positive number, got {f_scale}")
-    tolerance = 1e-6 / start.millimetres_per_unit if tolerance is None else tolerance
-    columns = column_map(start, free_indices)
-    base_weights = np.ones((data.count, len(sigmas))) / sigmas
-    lengths = length_equivalents(start, free_indices, data)
+    if problem.loss not in LOSSES:
+        raise UsageError(f"loss: expected one of {', '.join(LOSSES)}, got {problem.loss!r}")
+    if not (np.isfinite(problem.f_scale) and problem.f_scale > 0):
+        raise UsageError(f"f_scale: expected a positive number, got {problem.f_scale}")
+    budget = problem.max_iterations
     costs: list[float] = []  # every start's iterations in the order they ran, after the first start's cost
 
-    def fit(state: SolverState, first_stage: int, limit: int, abandon: bool = True, accelerate: str = "always"):
-        """The loss stages from ``first_stage`` on, up to ``limit`` iterations of ``state``: (weights, stage)."""
-        known = len(state.history)
-        weights, stage = _fit_stages(start, data, free_indices, columns, base_weights, loss, f_scale, tolerance,
-                                     limit, state, lengths, session, progress, prior, first_stage, abandon,
-                                     accelerate)
-        costs.extend(state.history[known or (1 if costs else 0):])
-        return weights, stage
+    def run(fit: Fit, first_stage: int, limit: int, abandon: bool = True, accelerate: str = "always") -> int:
+        """The loss stages from ``first_stage`` on, up to ``limit`` iterations of ``fit``: the stage reached."""
+        known = len(fit.history)
+        stage = _fit_stages(problem, fit, limit, first_stage, abandon, accelerate)
+        costs.extend(fit.history[known or (1 if costs else 0):])
+        return stage
 
     best, unfinished, attempts, first, spent = None, None, 0, None, 0
-    far = _far_start(start, data, initial_poses, start_fk)
-    for label, geometry, poses in _starts(start, data, free_indices, base_weights, initial_poses, session, far):
+    far = _far_start(initial, problem.data, initial_poses, start_fk)
+    for label, geometry, poses in _starts(problem, initial, initial_poses, far):
         if unfinished is not None and not label.startswith(_MATCHED_START):
             # the first-order starts are spent: the best fit that ran out of its share goes on first
             break
         attempts += 1
-        state = SolverState(parameters=pack(geometry), poses=poses)
+        fit = Fit(parameters=pack(geometry), poses=poses)
         # a start near the solution converges as fast without the acceleration's extra evaluations,
         # unless its steps are mispredicted (a curved valley: one blank cell sent the Table 2 fit into one)
-        weights, stage = fit(state, 0, max(1, int(START_SHARE * (max_iterations - spent))),
-                             accelerate="always" if far or attempts > 1 else "on-demand")
-        spent += state.iterations
-        final = state.analysis[0] if state.analysis is not None else evaluate(
-            unpack(start, state.parameters, checked=False), state.poses, data, jacobians=False, session=session)
-        chi2 = chi2_per_dof(final, sigmas, free_indices.size)
-        if best is None or state.history[-1] < best[0].history[-1]:
-            best = (state, weights, label, attempts, stage)
-        if state.status == "iteration-limit" and (unfinished is None or state.history[-1] < unfinished[0].history[-1]):
-            unfinished = (state, weights, label, attempts, stage)
-        if state.status == "converged" and not chi2 > RESTART_CHI2:
+        stage = run(fit, 0, max(1, int(START_SHARE * (budget - spent))),
+                    accelerate="always" if far or attempts > 1 else "on-demand")
+        spent += fit.iterations
+        final = fit.analysis[0] if fit.analysis is not None else problem.evaluate(fit.parameters, fit.poses,
+                                                                                  jacobians=False)
+        chi2 = chi2_per_dof(final, problem.sigmas, problem.free_indices.size)
+        if best is None or fit.history[-1] < best[0].history[-1]:
+            best = (fit, label, attempts, stage)
+        if fit.status == Status.ITERATION_LIMIT and (unfinished is None
+                                                     or fit.history[-1] < unfinished[0].history[-1]):
+            unfinished = (fit, label, attempts, stage)
+        if fit.converged and not chi2 > RESTART_CHI2:
             unfinished = None
             break
-        if spent >= max_iterations:
+        if spent >= budget:
             break
         if first is None:
-            first = state
-        elif _same_minimum(first, state):
+            first = fit
+        elif _same_minimum(first, fit):
             # a far-moved start converging where the first did says the misfit is in the data or the
             # stated sigmas, not in the start: more starts would only find it again
             logger.info("ml from %s: the minimum of the first start again (chi2/dof %.3g); no more starts",
                         label, chi2)
-            first.confirmed = state.confirmed = True
+            first.confirmed = fit.confirmed = True
             break
-        logger.info("ml from %s: %s, chi2/dof %.3g; trying another start", label, state.status, chi2)
-    if unfinished is not None and spent < max_iterations:
+        logger.info("ml from %s: %s, chi2/dof %.3g; trying another start", label, fit.status, chi2)
+    if unfinished is not None and spent < budget:
         # the best fit that ran out of its share goes on with what the other starts left
-        state, weights, label, number, stage = unfinished
-        logger.info("ml from %s: resumed with the %d iterations left", label, max_iterations - spent)
-        before = state.iterations
-        weights, stage = fit(state, stage, before + max_iterations - spent, abandon=False,
-                             accelerate="always" if far or number > 1 else "on-demand")
-        spent += state.iterations - before
-        if state.history[-1] < best[0].history[-1]:
-            best = (state, weights, label, number, stage)
-    state, weights, label, number, stage = best
-    if state.status == "iteration-limit":
-        state.message = (f"iteration limit {max_iterations} reached before convergence, counted over all starts "
-                         f"(cost {state.history[-1]:.6g})")
-    state.iterations, state.history = spent, costs
-    if state.status != "converged":
-        state.message += f" (best of {attempts} starts: {label})"
+        fit, label, number, stage = unfinished
+        logger.info("ml from %s: resumed with the %d iterations left", label, budget - spent)
+        before = fit.iterations
+        stage = run(fit, stage, before + budget - spent, abandon=False,
+                    accelerate="always" if far or number > 1 else "on-demand")
+        spent += fit.iterations - before
+        if fit.history[-1] < best[0].history[-1]:
+            best = (fit, label, number, stage)
+    fit, label, number, stage = best
+    if fit.status == Status.ITERATION_LIMIT:
+        fit.message = (f"iteration limit {budget} reached before convergence, counted over all starts "
+                       f"(cost {fit.history[-1]:.6g})")
+    fit.iterations, fit.history = spent, costs
+    if not fit.converged:
+        fit.message += f" (best of {attempts} starts: {label})"
     elif label != _FIRST_START:
         why = "the first start ended in a worse fit" if number > 1 else "the start estimate is far off"
-        state.message += (f" (started from {label}, start {number} of {attempts} tried: {why}; {spent} iterations "
-                          "over all starts)")
-    return state, weights
+        fit.message += (f" (started from {label}, start {number} of {attempts} tried: {why}; {spent} iterations "
+                        "over all starts)")
+    fit.extra["minimum_confirmed"] = fit.confirmed
+    return fit
 
 
-def _fit_stages(start, data, free_indices, columns, base_weights, loss, f_scale, tolerance, max_iterations,
-                state: SolverState, lengths, session, progress, prior=None, first_stage: int = 0,
-                abandon: bool = False, accelerate: str = "always") -> tuple[np.ndarray, int]:
-    """The loss stages of one fit from ``state`` (updated in place), from ``first_stage`` on.
+def _fit_stages(problem: CalibrationProblem, fit: Fit, limit: int, first_stage: int = 0, abandon: bool = False,
+                accelerate: str = "always") -> int:
+    """The loss stages of one fit (updated in place) from ``first_stage`` on, up to ``limit`` iterations.
 
-    Returns the final row weights and the stage reached (its index).
+    Returns the stage reached (its index).
     """
     # a linear-loss fit with gross errors is dragged far off (hundreds of sigma, mm on the Free-Hex),
     # and a robust stage started there crawls or stays in a wrong minimum; the convex losses start
     # from the start estimate, the redescending cauchy from the huber solution
-    stages = ["huber", "cauchy"] if loss == "cauchy" else [loss]
+    stages = ["huber", "cauchy"] if problem.loss == "cauchy" else [problem.loss]
     for stage in range(first_stage, len(stages)):
-        weights = _iterate(start, data, free_indices, columns, base_weights, stages[stage], f_scale, tolerance,
-                           max_iterations, state, lengths, session, progress, prior, abandon, accelerate)
-        if state.status != "converged":
+        _iterate(problem, fit, stages[stage], limit, abandon, accelerate)
+        if not fit.converged:
             break
-    return weights, stage
+    return stage
 
 
-def resume_ml(start: Geometry, data: Measurements, free_indices: np.ndarray, sigmas: np.ndarray,
-              state: SolverState, *, loss: str = "linear", f_scale: float = 2.0, tolerance: float | None = None,
-              max_iterations: int = 200, session: np.ndarray | None = None,
-              progress: Callable[[int, float], None] | None = None,
-              prior: Prior | None = None) -> tuple[SolverState, np.ndarray]:
-    """The fit continued from a solution ``state`` with other ``sigmas`` (no restarts), as :func:`solve_ml`.
+def resume_ml(problem: CalibrationProblem, fit: Fit) -> Fit:
+    """The fit continued from a solution ``fit`` for ``problem`` (other sigmas), without restarts.
 
-    ``max_iterations`` more iterations are allowed; the returned state continues ``state``'s count and
-    cost history (the cost jumps where the weights change).
+    ``problem.max_iterations`` more iterations are allowed; the returned fit continues ``fit``'s count
+    and cost history (the cost jumps where the weights change).
     """
-    tolerance = 1e-6 / start.millimetres_per_unit if tolerance is None else tolerance
-    resumed = SolverState(parameters=state.parameters.copy(), poses=state.poses.copy(), history=list(state.history),
-                          iterations=state.iterations, confirmed=state.confirmed)
-    weights, _ = _fit_stages(start, data, free_indices, column_map(start, free_indices),
-                             np.ones((data.count, len(sigmas))) / sigmas, loss, f_scale, tolerance,
-                             state.iterations + max_iterations, resumed, length_equivalents(start, free_indices, data),
-                             session, progress, prior, accelerate="never")
-    if state.message and resumed.status == state.status:
-        resumed.message = state.message
-    return resumed, weights
+    resumed = Fit(parameters=fit.parameters.copy(), poses=fit.poses.copy(), history=list(fit.history),
+                  iterations=fit.iterations, confirmed=fit.confirmed, extra=dict(fit.extra))
+    _fit_stages(problem, resumed, fit.iterations + problem.max_iterations, accelerate="never")
+    if fit.message and resumed.status == fit.status:
+        resumed.message = fit.message
+    return resumed
 
 
 def _far_start(start: Geometry, data: Measurements, poses: np.ndarray, start_fk: FKResult | None) -> bool:
@@ -392,9 +348,9 @@ def _far_start(start: Geometry, data: Measurements, poses: np.ndarray, start_fk:
     return False
 
 
-def _same_minimum(first: SolverState, other: SolverState) -> bool:
+def _same_minimum(first: Fit, other: Fit) -> bool:
     """Both fits converged, to costs equal to a millionth (a different minimum differs far more)."""
-    return (first.status == other.status == "converged"
+    return (first.converged and other.converged
             and abs(first.history[-1] - other.history[-1]) <= _SAME_COST * first.history[-1])
 
 
@@ -433,8 +389,7 @@ _FIRST_START = "forward kinematics of the start geometry"
 _MATCHED_START = "the start geometry matched to the readings to first order"
 
 
-def _starts(start: Geometry, data: Measurements, free_indices: np.ndarray, base_weights: np.ndarray,
-            given_poses: np.ndarray, session, far: bool = False):
+def _starts(problem: CalibrationProblem, start: Geometry, given_poses: np.ndarray, far: bool = False):
     """Start estimates and poses to try, in order, each as ``(label, geometry, poses (n, 6))``.
 
     First the given ones: the start geometry, with its forward kinematics. When the start geometry
@@ -466,26 +421,27 @@ def _starts(start: Geometry, data: Measurements, free_indices: np.ndarray, base_
     # cheaper and surer restart (on a 1 m hexapod with 6 sensors, 10 of 10 starts 400 mm off)
     sensors_fix_poses = start.sensor_count >= 6
     if sensors_fix_poses:
-        yield _sensor_pose_start(start, data, base_weights, session)
+        yield _sensor_pose_start(problem, start)
     matched = start
     for number, pull in enumerate(FIRST_ORDER_PULLS, start=1):
-        matched = first_order_start(matched, data, free_indices, pull)
+        matched = first_order_start(matched, problem.data, problem.free_indices, pull)
         if matched is None:
             break
         yield (f"{_MATCHED_START} (pass {number}), with its forward kinematics"), matched, \
-            initial_poses(matched, data)[0]
+            initial_poses(matched, problem.data)[0]
     if far:
         yield given
     if not sensors_fix_poses:
-        yield _sensor_pose_start(start, data, base_weights, session)
+        yield _sensor_pose_start(problem, start)
     yield "the zero pose", start, np.zeros_like(given_poses, dtype=float)
 
 
-def _sensor_pose_start(start: Geometry, data: Measurements, base_weights: np.ndarray, session):
+def _sensor_pose_start(problem: CalibrationProblem, start: Geometry):
     """``(label, start, poses)``: the poses nearest the zero pose that fit the sensor readings."""
-    weights = base_weights.copy()
+    weights = problem.base_weights.copy()
     weights[:, :6] *= 1e-2
-    poses = refine_poses(start, np.zeros((data.count, 6)), data, weights, iterations=30, session=session)
+    poses = refine_poses(start, np.zeros((problem.data.count, 6)), problem.data, weights, iterations=30,
+                         session=problem.session)
     return "the poses nearest the zero pose that fit the sensor readings", start, poses
 
 
@@ -521,16 +477,122 @@ def _accelerated(step, pose_steps, linear, residuals, reduced, eigen, damping, p
     return step + 0.5 * acceleration, pose_steps + 0.5 * bent.pose_steps(acceleration)
 
 
-def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, tolerance, max_iterations,
-             state: SolverState, lengths, session, progress, prior=None, abandon: bool = False,
-             accelerate: str = "always"):
-    """Levenberg-Marquardt iterations of one loss stage; updates ``state`` in place.
+class _Step(enum.Enum):
+    """What the attempts at one Levenberg-Marquardt step came to."""
+
+    ACCEPTED = enum.auto()
+    """A trial lowered the cost."""
+    FLOOR = enum.auto()
+    """Nothing is left to gain beyond rounding: converged where the fit stands."""
+    STALLED = enum.auto()
+    """No trial lowers the cost, even with the poses re-estimated."""
+
+
+class Termination(enum.Enum):
+    """Why a loss stage converged (:func:`check_termination`)."""
+
+    FLOOR = "no step can lower the cost beyond rounding"
+    STEP = "the largest parameter step is below the tolerance"
+    COST = "the cost no longer falls (by 1e-14 of itself or less)"
+    ROBUST = "the robust stage's step is below a thousandth of a standard deviation"
+
+
+#: A step whose cost fall is at most this share of the cost has converged (the rounding of the cost).
+_COST_FALL = 1e-14
+#: A robust stage has converged when its step's squared Mahalanobis length ``dp^T H dp`` is below this.
+_ROBUST_STEP = 1e-6
+
+
+def check_termination(cost: float, previous_cost: float, largest_step: float, tolerance: float,
+                      information_step: float | None = None) -> Termination | None:
+    """Whether an accepted step ends its loss stage, and why; None to go on.
+
+    Parameters
+    ----------
+    cost, previous_cost : float
+        The cost after and before the step.
+    largest_step : float
+        The step's largest parameter change as a length (length units; angles as arc length at the
+        robot's size, scales times the largest encoder reading).
+    tolerance : float
+        Step tolerance, the same units.
+    information_step : float, optional
+        ``dp^T H dp`` of the step (the squared step in standard deviations), for a robust stage:
+        IRLS converges linearly, so it stops once the step is a thousandth of a standard deviation
+        (the length tolerance could take hundreds of iterations). None for a least-squares stage.
+
+    Returns
+    -------
+    Termination or None
+
+    Examples
+    --------
+    >>> check_termination(10.0, 12.0, 5e-7, 1e-6)
+    <Termination.STEP: 'the largest parameter step is below the tolerance'>
+    >>> check_termination(10.0, 12.0, 5e-3, 1e-6) is None
+    True
+    """
+    if information_step is not None and information_step < _ROBUST_STEP:
+        return Termination.ROBUST
+    if largest_step < tolerance:
+        return Termination.STEP
+    if previous_cost - cost <= _COST_FALL * previous_cost:
+        return Termination.COST
+    return None
+
+
+@dataclass
+class _Damping:
+    """The Levenberg-Marquardt state of one loss stage besides the fit: damping and acceleration switches.
 
     ``accelerate``: ``"always"``, steps carry their geodesic acceleration while the linearisation is
     poor (:func:`_accelerated`); ``"on-demand"``, from the first step whose gain the linearisation
-    mispredicts (rejected, or gaining less than 3/4 of the prediction: a curved valley; on the
+    mispredicts; ``"never"``.
+    """
+
+    accelerate: str
+    value: float = 1e-3
+    growth: float = 2.0
+    linear_regime: bool = False  # the linearisation predicted the last step's gain well
+    accelerating: bool = False
+
+    def __post_init__(self):
+        self.accelerating = self.accelerate == "always"
+
+    def accepted(self, ratio: float) -> None:
+        """After a step that gained ``ratio`` times the predicted decrease."""
+        self.linear_regime = ratio > 0.99
+        self.accelerating = self.accelerating or (self.accelerate == "on-demand" and ratio < 0.75)
+        # shrink the damping fast: the weakly determined directions have scaled eigenvalues
+        # far below 1 and only move once the damping is below them
+        if ratio > 0.25:
+            self.value /= _SHRINK_GOOD if ratio > 0.75 else 10.0
+        elif ratio < 0.1:
+            self.value *= 2.0
+        self.growth = 2.0
+
+    def rejected(self) -> None:
+        """After a trial that did not lower the cost."""
+        self.value *= self.growth
+        self.growth *= 2.0
+        self.linear_regime = False
+        self.accelerating = self.accelerating or self.accelerate == "on-demand"
+
+    def restart(self) -> None:
+        """After the poses were re-estimated."""
+        self.value, self.growth = 1e-3, 2.0
+
+
+def _iterate(problem: CalibrationProblem, fit: Fit, loss: str, limit: int, abandon: bool = False,
+             accelerate: str = "always") -> None:
+    """Levenberg-Marquardt iterations of one loss stage (``loss``) up to ``limit`` iterations of ``fit``.
+
+    ``fit`` is updated in place (its ``weights`` are the stage's final row weights).
+
+    ``accelerate`` (see :class:`_Damping`): ``"on-demand"`` switches the geodesic acceleration on at the
+    first rejected step or one gaining less than 3/4 of the prediction (a curved valley; on the
     Free-Hex from the Table 2 start one blank sensor cell of 723 took 65 iterations without, against
-    13 for the complete data); ``"never"`` (a refit from a solution, :func:`resume_ml`).
+    13 for the complete data); ``"never"`` for a refit from a solution (:func:`resume_ml`).
 
     With ``abandon`` (another start may follow), a linear-loss fit whose cost stagnates far above the
     noise (chi2/dof above :data:`RESTART_CHI2`, yet less than :data:`_STAGNATION_GAIN` lower over the
@@ -538,144 +600,133 @@ def _iterate(start, data, free_indices, columns, base_weights, loss, f_scale, to
     minimum (on the Free-Hex from some first-order starts 200 mm off: 40 steps and more at one cost).
     """
     began = time.perf_counter()
-    state.analysis = None
+    fit.analysis = None
+    data, free_indices, prior = problem.data, problem.free_indices, problem.prior
 
     def score(evaluation, parameters):
         """The evaluation, its row weights (robust loss included) and its cost (priors included)."""
-        normalized = evaluation.residuals * base_weights * evaluation.valid
-        robust, costs = loss_weights(normalized, loss, f_scale)
-        weights = base_weights * evaluation.valid * robust
+        normalized = evaluation.residuals * problem.base_weights * evaluation.valid
+        robust, costs = loss_weights(normalized, loss, problem.f_scale)
+        weights = problem.base_weights * evaluation.valid * robust
         prior_cost = 0.0 if prior is None else prior.cost(parameters[free_indices])
         return evaluation, weights, 0.5 * float(np.sum(costs)) + prior_cost
 
     def assess(parameters, poses):
-        return score(evaluate(unpack(start, parameters, checked=False), poses, data, columns, session=session),
-                     parameters)
+        return score(problem.evaluate(parameters, poses), parameters)
 
-    def probe(state, step, pose_steps, fraction, weights):
-        """Weighted residuals (n, m) a ``fraction`` of the way along the step."""
-        parameters = state.parameters.copy()
-        parameters[free_indices] += fraction * step
-        return evaluate(unpack(start, parameters, checked=False), state.poses + fraction * pose_steps, data,
-                        jacobians=False, session=session).residuals * weights
-
-    evaluation, weights, cost = assess(state.parameters, state.poses)
-    if not state.history:
-        state.history.append(cost)
-    freedom = int(np.sum(evaluation.valid)) - 6 * data.count - free_indices.size
-    abandon_above = 0.5 * RESTART_CHI2 * freedom if abandon and loss == "linear" and freedom > 0 else np.inf
-    damping = 1e-3
-    growth = 2.0
-    linear_regime = False  # the linearisation predicted the last step's gain well
-    accelerating = accelerate == "always"
-    for _ in range(max_iterations - state.iterations):
+    def reduce(evaluation, weights):
+        """Weighted residuals and Jacobians, the reduced system and its spectrum at the fit's parameters."""
         residuals, pose_jacobian, parameter_jacobian = _weighted(evaluation, weights)
         reduced = add_prior(reduce_poses(pose_jacobian, parameter_jacobian, residuals), prior,
-                            state.parameters[free_indices])
-        eigen = spectrum(reduced.information)
+                            fit.parameters[free_indices])
+        return residuals, pose_jacobian, parameter_jacobian, reduced, spectrum(reduced.information)
+
+    def probe(step, pose_steps, fraction, weights):
+        """Weighted residuals (n, m) a ``fraction`` of the way along the step."""
+        parameters = fit.parameters.copy()
+        parameters[free_indices] += fraction * step
+        return problem.evaluate(parameters, fit.poses + fraction * pose_steps, jacobians=False).residuals * weights
+
+    evaluation, weights, cost = assess(fit.parameters, fit.poses)
+    if not fit.history:
+        fit.history.append(cost)
+    freedom = int(np.sum(evaluation.valid)) - 6 * data.count - free_indices.size
+    abandon_above = 0.5 * RESTART_CHI2 * freedom if abandon and loss == "linear" and freedom > 0 else np.inf
+    damping = _Damping(accelerate)
+    for _ in range(limit - fit.iterations):
+        residuals, pose_jacobian, parameter_jacobian, reduced, eigen = reduce(evaluation, weights)
         outcome, refined, first_predicted = None, False, None
         while outcome is None:
-            step = eigen.solve(reduced.gradient, damping)
+            step = eigen.solve(reduced.gradient, damping.value)
             parameter_change = parameter_jacobian.apply(step)
             pose_steps = reduced.pose_steps(step, parameter_change)
             # predicted decrease of the linearised model: -(g.d) - |J d|^2 / 2
             linear = np.einsum("nmi,ni->nm", pose_jacobian, pose_steps) + parameter_change
             predicted = -(float(residuals.ravel() @ linear.ravel()) + 0.5 * float(np.sum(linear**2)))
             if prior is not None:
-                predicted += prior.predicted_decrease(state.parameters[free_indices], step)
+                predicted += prior.predicted_decrease(fit.parameters[free_indices], step)
             first_predicted = predicted if first_predicted is None else first_predicted
             if predicted <= 1e-12 * cost:
-                outcome = "floor"  # nothing left to gain beyond rounding: converged where we stand
+                outcome = _Step.FLOOR  # nothing left to gain beyond rounding: converged where we stand
                 break
-            if accelerating and not linear_regime:
-                step, pose_steps = _accelerated(step, pose_steps, linear, residuals, reduced, eigen, damping,
-                                                lambda h, s=step, p=pose_steps, w=weights: probe(state, s, p, h, w))
-            parameters = state.parameters.copy()
+            if damping.accelerating and not damping.linear_regime:
+                step, pose_steps = _accelerated(step, pose_steps, linear, residuals, reduced, eigen, damping.value,
+                                                lambda h, s=step, p=pose_steps, w=weights: probe(s, p, h, w))
+            parameters = fit.parameters.copy()
             parameters[free_indices] += step
-            poses = state.poses + pose_steps
-            if linear_regime:
+            poses = fit.poses + pose_steps
+            if damping.linear_regime:
                 trial = assess(parameters, poses)
             else:
                 # one damped Gauss-Newton pass on the poses alone at the new parameters: the
                 # linearised pose steps are poor while the start is far off (two evaluations)
-                poses, refined_evaluation = _refined_poses(unpack(start, parameters, checked=False), poses, data,
-                                                           weights, 1, session, columns)
+                poses, refined_evaluation = _refined_poses(problem.geometry(parameters), poses, data, weights, 1,
+                                                           problem.session, problem.columns)
                 trial = score(refined_evaluation, parameters)
             if np.isfinite(trial[2]) and trial[2] < cost:
-                ratio = (cost - trial[2]) / predicted
-                linear_regime = ratio > 0.99
-                accelerating = accelerating or (accelerate == "on-demand" and ratio < 0.75)
-                # shrink the damping fast: the weakly determined directions have scaled eigenvalues
-                # far below 1 and only move once the damping is below them
-                if ratio > 0.25:
-                    damping /= _SHRINK_GOOD if ratio > 0.75 else 10.0
-                elif ratio < 0.1:
-                    damping *= 2.0
-                growth = 2.0
-                outcome = "accepted"
+                damping.accepted((cost - trial[2]) / predicted)
+                outcome = _Step.ACCEPTED
                 break
-            damping *= growth
-            growth *= 2.0
-            linear_regime = False
-            accelerating = accelerating or accelerate == "on-demand"
-            if damping > 1e8:
+            damping.rejected()
+            if damping.value > 1e8:
                 if refined:
-                    outcome = "stalled"
+                    outcome = _Step.STALLED
                     break
                 # even a tiny parameter step fails: the poses are far from their best; re-estimate them
-                state.poses = refine_poses(unpack(start, state.parameters, checked=False), state.poses, data,
-                                           weights, session=session)
-                evaluation, weights, cost = assess(state.parameters, state.poses)
-                residuals, pose_jacobian, parameter_jacobian = _weighted(evaluation, weights)
-                reduced = add_prior(reduce_poses(pose_jacobian, parameter_jacobian, residuals), prior,
-                                    state.parameters[free_indices])
-                eigen = spectrum(reduced.information)
-                damping, growth, refined = 1e-3, 2.0, True
-        if outcome == "stalled" and first_predicted <= _STATISTICAL_FLOOR:
+                fit.poses = refine_poses(problem.geometry(fit.parameters), fit.poses, data, weights,
+                                         session=problem.session)
+                evaluation, weights, cost = assess(fit.parameters, fit.poses)
+                residuals, pose_jacobian, parameter_jacobian, reduced, eigen = reduce(evaluation, weights)
+                damping.restart()
+                refined = True
+        if outcome is _Step.STALLED and first_predicted <= _STATISTICAL_FLOOR:
             # no step lowers the cost, and the best one would have moved the parameters by less than
             # 1e-3 of their standard deviation: the rounding of the cost is in the way, not a wrong start
-            outcome = "floor"
-        if outcome == "stalled":
-            state.iterations += 1
-            state.history.append(cost)
-            state.status = "stalled"
-            state.message = (f"no step reduces the cost any more after {state.iterations} iterations "
-                             f"(cost {cost:.6g}); the start may be too far off or the data inconsistent")
+            outcome = _Step.FLOOR
+        if outcome is _Step.STALLED:
+            fit.iterations += 1
+            fit.history.append(cost)
+            fit.status = Status.STALLED
+            fit.message = (f"no step reduces the cost any more after {fit.iterations} iterations "
+                           f"(cost {cost:.6g}); the start may be too far off or the data inconsistent")
             break
-        largest_step = 0.0
-        moved = outcome == "accepted"
-        if moved:
-            state.iterations += 1
+        termination = Termination.FLOOR
+        if outcome is _Step.ACCEPTED:
+            fit.iterations += 1
             previous_cost = cost
-            state.parameters, state.poses = parameters, poses
+            fit.parameters, fit.poses = parameters, poses
             evaluation, weights, cost = trial
-            state.history.append(cost)
-            if progress is not None:
-                progress(state.iterations, cost)
-            window = state.history[-_STAGNATION_STEPS - 1:]
-            stagnant = len(window) > _STAGNATION_STEPS and window[0] - cost < _STAGNATION_GAIN * window[0]
-            if stagnant and cost > abandon_above:
-                state.status = "stalled"
-                state.message = (f"the cost stagnates far above the noise after {state.iterations} iterations "
-                                 f"(cost {cost:.6g}, {_STAGNATION_GAIN:.0%} lower or less over the last "
-                                 f"{_STAGNATION_STEPS}): a wrong minimum, or the start too far off")
+            fit.history.append(cost)
+            if problem.progress is not None:
+                problem.progress(fit.iterations, cost)
+            if cost > abandon_above and _stagnant(fit.history):
+                fit.status = Status.STALLED
+                fit.message = (f"the cost stagnates far above the noise after {fit.iterations} iterations "
+                               f"(cost {cost:.6g}, {_STAGNATION_GAIN:.0%} lower or less over the last "
+                               f"{_STAGNATION_STEPS}): a wrong minimum, or the start too far off")
                 break
-            largest_step = float(np.max(np.abs(step) * lengths, initial=0.0))
-            # IRLS converges linearly: a robust stage stops once its step is a thousandth of a
-            # standard deviation (the length tolerance could take hundreds of iterations)
-            if loss != "linear" and float(step @ reduced.information @ step) < 1e-6:
-                outcome = "floor"
-        if outcome == "floor" or largest_step < tolerance or previous_cost - cost <= 1e-14 * previous_cost:
-            state.status = "converged"
-            why = ("no step can lower the cost beyond rounding" if outcome == "floor"
-                   else f"largest parameter step {largest_step:.3g} {start.units}")
-            state.message = (f"converged in {state.iterations} iterations ({loss} loss): {why}, cost {cost:.6g}, "
-                             f"{time.perf_counter() - began:.3g} s")
-            if not moved:  # the evaluation and its reduction are those of the final state
-                state.analysis = (evaluation, eigen)
-            return weights
+            largest_step = float(np.max(np.abs(step) * problem.lengths, initial=0.0))
+            termination = check_termination(
+                cost, previous_cost, largest_step, problem.tolerance,
+                None if loss == "linear" else float(step @ reduced.information @ step))
+        if termination is not None:
+            fit.status = Status.CONVERGED
+            why = (f"largest parameter step {largest_step:.3g} {problem.start.units}"
+                   if termination is Termination.STEP else termination.value)
+            fit.message = (f"converged in {fit.iterations} iterations ({loss} loss): {why}, cost {cost:.6g}, "
+                           f"{time.perf_counter() - began:.3g} s")
+            if outcome is _Step.FLOOR:  # the evaluation and its reduction are those of the final state
+                fit.analysis = (evaluation, eigen)
+            fit.weights = weights
+            return
     else:
-        state.status = "iteration-limit"
-        state.message = f"iteration limit {max_iterations} reached before convergence (cost {cost:.6g})"
-    logger.debug(state.message)
-    return weights
+        fit.status = Status.ITERATION_LIMIT
+        fit.message = f"iteration limit {limit} reached before convergence (cost {cost:.6g})"
+    logger.debug(fit.message)
+    fit.weights = weights
+
+
+def _stagnant(history: list[float]) -> bool:
+    """Whether the cost fell by less than :data:`_STAGNATION_GAIN` of itself over the last :data:`_STAGNATION_STEPS`."""
+    window = history[-_STAGNATION_STEPS - 1:]
+    return len(window) > _STAGNATION_STEPS and window[0] - window[-1] < _STAGNATION_GAIN * window[0]

@@ -49,7 +49,6 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,10 +57,10 @@ from ..errors import UsageError
 from ..geometry import LIMBS, Geometry, degeneracy_warnings, pack, unpack
 from ..kinematics import FKResult, forward_kinematics, point_distances
 from ..measurements import Measurements
-from ..model.evaluation import Evaluation, column_map, evaluate, length_equivalents
+from ..model.evaluation import Evaluation, column_map, evaluate
 from ..model.uncertainty import Spectrum, covariance, spectrum
 from ..rotation import rotation_derivatives
-from .ml import SolverState
+from .problem import CalibrationProblem, Fit, Status
 
 __all__ = ["JACOBIANS", "calibration_matrix", "published_calibration_matrix", "solve_paper"]
 
@@ -247,22 +246,20 @@ class _Linearization:
         return eigen.solve(flat.T @ self.residuals.ravel()), eigen
 
 
-def _linearize(start: Geometry, parameters: np.ndarray, warm: np.ndarray, data: Measurements,
-               free_indices: np.ndarray, sigmas: np.ndarray, session: np.ndarray,
-               jacobian: str) -> _Linearization:
+def _linearize(problem: CalibrationProblem, parameters: np.ndarray, warm: np.ndarray, jacobian: str) -> _Linearization:
     """FK at ``parameters`` from ``warm`` poses, then errors and C on the poses that FK solved."""
-    geometry = unpack(start, parameters, checked=False)
+    geometry = problem.geometry(parameters)
+    data, sigmas = problem.data, problem.sigmas
     fk = forward_kinematics(geometry, data.encoders, warm, sequence=True)
     solved = fk.converged
     poses = np.where(solved[:, None], fk.poses, warm)
     rows = np.flatnonzero(solved)
     subset = data.subset(rows)
-    evaluation = evaluate(geometry, poses[rows], subset, column_map(geometry, free_indices),
-                          session=session[rows])
+    evaluation = evaluate(geometry, poses[rows], subset, problem.columns, session=problem.session[rows])
     if jacobian == "implicit":
         matrix = _implicit_matrix(evaluation)
     else:
-        matrix = published_calibration_matrix(geometry, poses[rows], subset, free_indices)
+        matrix = published_calibration_matrix(geometry, poses[rows], subset, problem.free_indices)
     row_weights = evaluation.valid[:, LIMBS:] / sigmas[LIMBS:]
     residuals = evaluation.residuals[:, LIMBS:] * row_weights
     with np.errstate(over="ignore", invalid="ignore"):
@@ -330,36 +327,24 @@ def _paper_std(point: _Linearization, sigmas: np.ndarray, names) -> dict[str, fl
             for name, s in zip(names, std, strict=True)}
 
 
-def solve_paper(start: Geometry, data: Measurements, free_indices: np.ndarray, sigmas: np.ndarray,
-                initial_poses: np.ndarray, *, tolerance: float | None = None, max_iterations: int = 500,
-                session: np.ndarray | None = None, progress: Callable[[int, float], None] | None = None,
-                jacobian: str = "implicit") -> tuple[SolverState, np.ndarray, dict]:
-    """Run the paper's calibration (Fig. 3) from ``start``.
+def solve_paper(problem: CalibrationProblem, initial: Geometry, initial_poses: np.ndarray,
+                jacobian: str = "implicit") -> Fit:
+    """Run the paper's calibration (Fig. 3) of ``problem`` from ``initial``.
 
     Plain Gauss-Newton on the sensor (and tracker) errors at FK poses, with the one deviation from
     the paper that the step length is controlled: capped, then halved while the cost grows or FK
-    breaks (see the module notes).
+    breaks (see the module notes). The sensor rows are weighted by ``1 / sigma`` (one sigma for all
+    sensors, as in the paper, is its unweighted least squares); ``problem.max_iterations`` bounds the
+    iterations, ``problem.tolerance`` the largest correction ``|dp|`` (length units; angles as arc
+    length at the robot's size, scales times the largest encoder reading).
 
     Parameters
     ----------
-    start : Geometry
-        Start estimate (its fixed parameters stay as they are).
-    data : Measurements
-        All rows (sessions stacked).
-    free_indices : numpy.ndarray of int, shape (c,)
-        Full-layout indices of the free parameters.
-    sigmas : numpy.ndarray, shape (m,)
-        Standard deviation of each residual row; the sensor rows are weighted by ``1 / sigma`` (one
-        sigma for all sensors, as in the paper, is its unweighted least squares).
+    problem : CalibrationProblem
+    initial : Geometry
+        Start estimate (its fixed parameters are ``problem.start``'s).
     initial_poses : numpy.ndarray, shape (n, 6)
         Warm start of the first forward kinematics.
-    tolerance : float, optional
-        Stop when the largest correction ``|dp|`` is below this (length units; angles as arc length
-        at the robot's size, scales times the largest encoder reading). Default 1e-6 mm.
-    max_iterations : int
-    session : numpy.ndarray of int, shape (n,), optional
-    progress : callable, optional
-        ``progress(iteration, cost)`` after each iteration.
     jacobian : {"implicit", "published"}
         The calibration matrix: the true derivative through FK, or the paper's printed one
         (:func:`published_calibration_matrix`, groups base/platform/sensors/targets only), to study how
@@ -367,55 +352,52 @@ def solve_paper(start: Geometry, data: Measurements, free_indices: np.ndarray, s
 
     Returns
     -------
-    state : SolverState
+    Fit
         Status ``"converged"``, ``"iteration-limit"``, ``"fk-failed"`` (FK fails for every pose, or
         for many more with every fraction of the correction), ``"diverged"`` (the cost becomes
-        non-finite) or ``"stalled"`` (no fraction of the correction reduces the cost).
-    weights : numpy.ndarray, shape (n, m)
-        ``1 / sigma`` where a reading exists, 0 otherwise (for the result's covariance and rank).
-    extra : dict
-        For the summary: ``jacobian``, ``fk_failures`` (per accepted iterate, the start first),
-        ``step_halvings`` (total), ``paper_rank`` (rank of ``C``) and, when ``C`` has full rank,
-        ``paper_std``: the std of this estimator per parameter with the encoder noise propagated
+        non-finite) or ``"stalled"`` (no fraction of the correction reduces the cost). Its ``weights``
+        are ``1 / sigma`` where a reading exists, 0 otherwise (for the result's covariance and rank);
+        its ``extra``, for the summary: ``jacobian``, ``fk_failures`` (per accepted iterate, the start
+        first), ``step_halvings`` (total), ``paper_rank`` (rank of ``C``) and, when ``C`` has full
+        rank, ``paper_std``: the std of this estimator per parameter with the encoder noise propagated
         (it is larger than the maximum-likelihood ``std``, which the result reports).
 
     Examples
     --------
     >>> from hexcal.simulation import example_geometry, paper_sequence, simulate
     >>> from hexcal.model.evaluation import row_sigmas
+    >>> from hexcal.calibration.problem import CalibrationProblem
     >>> truth, start = example_geometry("reference"), example_geometry("start")
     >>> data = simulate(truth, paper_sequence(truth))
-    >>> free = start.layout.indices(["base"])
-    >>> state, _, _ = solve_paper(start, data, free, row_sigmas(start), np.zeros((data.count, 6)))
-    >>> state.status, bool(np.abs(unpack(start, state.parameters).base_joints - truth.base_joints).max() < 1e-6)
+    >>> problem = CalibrationProblem(start, data, start.layout.indices(["base"]), row_sigmas(start), method="paper")
+    >>> fit = solve_paper(problem, start, np.zeros((data.count, 6)))
+    >>> str(fit.status), bool(np.abs(unpack(start, fit.parameters).base_joints - truth.base_joints).max() < 1e-6)
     ('converged', True)
     """
     if jacobian not in JACOBIANS:
         raise UsageError(f"jacobian: expected one of {', '.join(JACOBIANS)}, got {jacobian!r}")
-    if max_iterations < 1:
-        raise UsageError(f"max_iterations: expected >= 1, got {max_iterations}")
+    if problem.max_iterations < 1:
+        raise UsageError(f"max_iterations: expected >= 1, got {problem.max_iterations}")
     began = time.perf_counter()
-    tolerance = 1e-6 / start.millimetres_per_unit if tolerance is None else tolerance
-    session = np.zeros(data.count, dtype=int) if session is None else session
-    lengths = length_equivalents(start, free_indices, data)
-    state = SolverState(parameters=pack(start), poses=np.array(initial_poses, dtype=float))
-    extra = {"jacobian": "implicit (true derivative through FK)" if jacobian == "implicit"
-             else "published (Eqs. 3.4-3.11 as printed)", "fk_failures": [], "step_halvings": 0}
+    start, free_indices = problem.start, problem.free_indices
+    fit = Fit(parameters=pack(initial), poses=np.array(initial_poses, dtype=float))
+    fit.extra = {"jacobian": "implicit (true derivative through FK)" if jacobian == "implicit"
+                 else "published (Eqs. 3.4-3.11 as printed)", "fk_failures": [], "step_halvings": 0}
 
     def linearize(parameters, warm):
-        return _linearize(start, parameters, warm, data, free_indices, sigmas, session, jacobian)
+        return _linearize(problem, parameters, warm, jacobian)
 
-    current = linearize(state.parameters, state.poses)
-    extra["fk_failures"].append(current.failures)
+    current = linearize(fit.parameters, fit.poses)
+    fit.extra["fk_failures"].append(current.failures)
     if not current.solved.any():
-        state.status, state.message = "fk-failed", _fk_failure_message(current, start, 1)
-        return _finish(state, current, data, sigmas, extra, start, free_indices, session)
-    state.poses = current.poses
-    state.history.append(current.cost)
-    while state.iterations < max_iterations:
+        fit.status, fit.message = Status.FK_FAILED, _fk_failure_message(current, start, 1)
+        return _finish(problem, fit, current)
+    fit.poses = current.poses
+    fit.history.append(current.cost)
+    while fit.iterations < problem.max_iterations:
         step, eigen = current.step()
-        extra["paper_rank"] = eigen.rank
-        largest = float(np.max(np.abs(step) * lengths, initial=0.0))
+        fit.extra["paper_rank"] = eigen.rank
+        largest = float(np.max(np.abs(step) * problem.lengths, initial=0.0))
         factor = min(1.0, _LONGEST_STEP * start.size / largest) if largest > 0 else 1.0
         for _ in range(_HALVINGS + 1):
             parameters = current.parameters.copy()
@@ -424,39 +406,40 @@ def solve_paper(start: Geometry, data: Measurements, free_indices: np.ndarray, s
             if _acceptable(trial, current):
                 break
             factor *= 0.5
-            extra["step_halvings"] += 1
+            fit.extra["step_halvings"] += 1
         else:
-            state.status, state.message = _failed_step(trial, current, start, state.iterations + 1, jacobian)
+            fit.status, fit.message = _failed_step(trial, current, start, fit.iterations + 1, jacobian)
             break
-        state.iterations += 1
+        fit.iterations += 1
         current = trial
-        state.parameters, state.poses = current.parameters, current.poses
-        state.history.append(current.cost)
-        extra["fk_failures"].append(current.failures)
-        if progress is not None:
-            progress(state.iterations, current.cost)
-        if largest < tolerance:
-            state.status = "converged"
+        fit.parameters, fit.poses = current.parameters, current.poses
+        fit.history.append(current.cost)
+        fit.extra["fk_failures"].append(current.failures)
+        if problem.progress is not None:
+            problem.progress(fit.iterations, current.cost)
+        if largest < problem.tolerance:
+            fit.status = Status.CONVERGED
             left_out = f", FK failed for {current.failures} poses" if current.failures else ""
-            state.message = (f"converged in {state.iterations} iterations: largest correction {largest:.3g} "
-                             f"{start.units}, cost {current.cost:.6g}{left_out}, "
-                             f"{time.perf_counter() - began:.3g} s")
+            fit.message = (f"converged in {fit.iterations} iterations: largest correction {largest:.3g} "
+                           f"{start.units}, cost {current.cost:.6g}{left_out}, "
+                           f"{time.perf_counter() - began:.3g} s")
             break
     else:
-        state.status = "iteration-limit"
-        state.message = (f"iteration limit {max_iterations} reached before convergence "
-                         f"(cost {current.cost:.6g})")
-    logger.debug(state.message)
-    return _finish(state, current, data, sigmas, extra, start, free_indices, session)
+        fit.status = Status.ITERATION_LIMIT
+        fit.message = (f"iteration limit {problem.max_iterations} reached before convergence "
+                       f"(cost {current.cost:.6g})")
+    logger.debug(fit.message)
+    return _finish(problem, fit, current)
 
 
-def _finish(state, current, data, sigmas, extra, start, free_indices, session):
-    """The result weights (``1 / sigma`` on every existing reading) and the estimator's own std."""
-    valid = evaluate(unpack(start, state.parameters), state.poses, data, jacobians=False, session=session).valid
+def _finish(problem: CalibrationProblem, fit: Fit, current: _Linearization) -> Fit:
+    """The fit with the result weights (``1 / sigma`` on every existing reading) and the estimator's own std."""
+    valid = evaluate(unpack(problem.start, fit.parameters), fit.poses, problem.data, jacobians=False,
+                     session=problem.session).valid
     if current.solved.any():
         _, eigen = current.step()
-        extra["paper_rank"] = eigen.rank
-        if eigen.rank == len(free_indices):
-            names = [start.layout.names[k] for k in free_indices]
-            extra["paper_std"] = _paper_std(current, sigmas, names)
-    return state, valid / sigmas, extra
+        fit.extra["paper_rank"] = eigen.rank
+        if eigen.rank == len(problem.free_indices):
+            fit.extra["paper_std"] = _paper_std(current, problem.sigmas, problem.names)
+    fit.weights = valid / problem.sigmas
+    return fit

@@ -19,6 +19,7 @@ from ..model.frames import FrameFix, apply_convention, fit_conditions
 from ..model.priors import Prior
 from ..model.schur import reduce_poses
 from ..model.uncertainty import Spectrum, covariance, describe_direction, spectrum
+from .problem import CalibrationProblem, Fit, Status
 
 __all__ = [
     "CalibrationResult",
@@ -50,8 +51,9 @@ class CalibrationResult:
     start : Geometry
         The start estimate.
     converged : bool
-    status : str
-        ``"converged"``, ``"iteration-limit"``, ``"stalled"``, ``"fk-failed"`` ...
+    status : Status
+        ``"converged"``, ``"iteration-limit"``, ``"stalled"``, ``"fk-failed"``, ``"diverged"``,
+        ``"misfit"`` (a string enum: compares equal to these strings).
     message : str
         Why it stopped, in words.
     method : str
@@ -107,7 +109,7 @@ class CalibrationResult:
     geometry: Geometry
     start: Geometry
     converged: bool
-    status: str
+    status: Status
     message: str
     method: str
     free: tuple[str, ...]
@@ -173,7 +175,7 @@ class CalibrationResult:
         statistics = residual_statistics(self.residuals, self.row_names, self.row_kinds)
         return {
             "converged": self.converged,
-            "status": self.status,
+            "status": str(self.status),
             "message": self.message,
             "method": self.method,
             "free": list(self.free),
@@ -246,30 +248,37 @@ def _flag_outliers(residuals: np.ndarray, sigmas: np.ndarray, names, labels, kin
     return flagged
 
 
-def finish(*, start: Geometry, geometry: Geometry, poses: np.ndarray, data: Measurements,
-           free: tuple[str, ...], free_indices: np.ndarray, sigmas: np.ndarray, weights: np.ndarray | None,
-           fix: FrameFix, method: str, status: str, message: str, iterations: int, history,
-           seconds: float, session: np.ndarray | None = None, extra: dict | None = None,
-           analysis: tuple[Evaluation, Spectrum] | None = None, fixed: tuple[str, ...] = (),
-           prior: Prior | None = None) -> CalibrationResult:
+def finish(problem: CalibrationProblem, fit: Fit, geometry: Geometry, poses: np.ndarray, seconds: float,
+           extra: dict | None = None) -> CalibrationResult:
     """Apply the frame convention and compute everything a result reports.
 
-    ``weights`` are the final row weights (None: ``1 / sigmas`` where a reading exists).
-    ``analysis``: the evaluation (all free columns) and information spectrum at ``geometry`` and
-    ``poses`` with these ``weights``, when the solver has them, data only (None: computed here).
-    ``prior``: the prior equations of the free parameters: the covariance is then the posterior one,
-    while the rank and the unidentifiable directions are the data's.
+    Parameters
+    ----------
+    problem : CalibrationProblem
+        Its ``fix`` gives the frame convention; with a ``prior`` the covariance is the posterior one,
+        while the rank and the unidentifiable directions are the data's.
+    fit : Fit
+        The solver's: status, message, iterations, history and row weights (None: ``1 / sigmas``
+        where a reading exists); its ``analysis`` (evaluation with all free columns and information
+        spectrum at ``geometry`` and ``poses``, data only) is reused when there is no prior.
+    geometry : Geometry
+        The solution (the fit's parameters, or their mirror image).
+    poses : numpy.ndarray, shape (n, 6)
+        Its poses.
+    seconds : float
+    extra : dict, optional
+        More summary keys (default: the fit's).
     """
-    layout = start.layout
-    names = tuple(layout.names[k] for k in free_indices)
-    evaluation = (evaluate(geometry, poses, data, column_map(geometry, free_indices), session=session)
+    start, data, free_indices, sigmas = problem.start, problem.data, problem.free_indices, problem.sigmas
+    names = problem.names
+    analysis = fit.analysis if problem.prior is None else None
+    evaluation = (evaluate(geometry, poses, data, column_map(geometry, free_indices), session=problem.session)
                   if analysis is None else analysis[0])
-    if weights is None:
-        weights = evaluation.valid / sigmas
+    weights = evaluation.valid / sigmas if fit.weights is None else fit.weights
     rank_spectrum = information_spectrum(evaluation, weights) if analysis is None else analysis[1]
-    convention = convention_information(start, geometry, poses, data, free_indices, weights, fix, session,
-                                        unmoved=(evaluation, rank_spectrum),
-                                        prior_precision=None if prior is None else prior.precision)
+    convention = convention_information(start, geometry, poses, data, free_indices, weights, problem.fix,
+                                        problem.session, unmoved=(evaluation, rank_spectrum),
+                                        prior_precision=None if problem.prior is None else problem.prior.precision)
     final, final_poses, held, frame = convention.geometry, convention.poses, convention.held, convention.frame
     full_covariance = convention.covariance
     unidentifiable = [describe_direction(d, names) for d in rank_spectrum.null_directions.T]
@@ -280,20 +289,21 @@ def finish(*, start: Geometry, geometry: Geometry, poses: np.ndarray, data: Meas
     row_layout = RowLayout.of(start)
     outliers = _flag_outliers(residuals, sigmas, row_layout.names, data.labels, row_layout.kinds)
     chi2 = chi2_per_dof(evaluation, sigmas, rank_spectrum.rank)
-    if chi2 > INCONSISTENT_CHI2 and status == "converged":
+    message = fit.message
+    if chi2 > INCONSISTENT_CHI2 and fit.converged:
         warning = (f"the residuals are {np.sqrt(chi2):.3g} times the stated noise (chi2/dof {chi2:.3g}): "
                    "a wrong local minimum (start too far off?) or sigmas too small")
         logger.warning("calibration converged, but %s", warning)
         message += "; warning: " + warning
     return CalibrationResult(
-        geometry=final, start=start, converged=status == "converged", status=status, message=message,
-        method=method, free=free, fixed=fixed, parameter_names=names, iterations=iterations,
-        history=np.asarray(history, dtype=float), poses=final_poses, residuals=residuals,
-        row_names=row_layout.names, row_kinds=row_layout.kinds, sigmas=sigmas, rank=rank_spectrum.rank,
-        singular_values=np.sqrt(np.clip(rank_spectrum.values, 0.0, None)),
+        geometry=final, start=start, converged=fit.converged, status=fit.status, message=message,
+        method=problem.method, free=problem.free, fixed=problem.fixed, parameter_names=names,
+        iterations=fit.iterations, history=np.asarray(fit.history, dtype=float), poses=final_poses,
+        residuals=residuals, row_names=row_layout.names, row_kinds=row_layout.kinds, sigmas=sigmas,
+        rank=rank_spectrum.rank, singular_values=np.sqrt(np.clip(rank_spectrum.values, 0.0, None)),
         unidentifiable=unidentifiable, undetermined=undetermined, covariance=full_covariance, frame=frame, held=held,
-        seconds=seconds, labels=data.labels, outliers=outliers, extra=extra or {}, chi2_per_dof=chi2,
-        priors=prior_summary(names, prior, full_covariance))
+        seconds=seconds, labels=data.labels, outliers=outliers, extra=fit.extra if extra is None else extra,
+        chi2_per_dof=chi2, priors=prior_summary(names, problem.prior, full_covariance))
 
 
 def prior_summary(names, prior: Prior | None, posterior: np.ndarray) -> dict[str, dict[str, float]]:

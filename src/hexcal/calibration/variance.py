@@ -617,7 +617,7 @@ def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: 
     model : NoiseModel
         The start sigmas (those of the fit ``state``) and the groups.
     state
-        The fit with ``model.sigmas`` (a :class:`~hexcal.calibration.ml.SolverState`).
+        The fit with ``model.sigmas`` (a :class:`~hexcal.calibration.problem.Fit`).
     weights : numpy.ndarray, shape (n, m)
         Its row weights.
     refit : callable

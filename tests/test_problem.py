@@ -1,0 +1,84 @@
+"""The calibration problem, the fit both solvers return, the status enum and the ml termination test."""
+
+import dataclasses
+import json
+import re
+
+import numpy as np
+import pytest
+
+from hexcal.calibration import calibrate
+from hexcal.calibration.ml import Termination, check_termination, initial_poses, solve_ml
+from hexcal.calibration.paper import solve_paper
+from hexcal.calibration.problem import CalibrationProblem, Fit, Status
+from hexcal.model.evaluation import row_sigmas
+from hexcal.simulation import paper_sequence, simulate
+
+
+@pytest.mark.parametrize(("arguments", "expected"), [
+    ((10.0, 12.0, 5e-7, 1e-6), Termination.STEP),
+    ((10.0, 12.0, 1e-6, 1e-6), None),                       # the tolerance itself is not below it
+    ((10.0, 12.0, 5e-3, 1e-6), None),
+    ((10.0, 10.0 + 1e-14, 5e-3, 1e-6), Termination.COST),    # a fall of 1e-15 of the cost: rounding
+    ((10.0, 10.0 + 1e-12, 5e-3, 1e-6), None),
+    ((10.0, 12.0, 5e-3, 1e-6, 1e-7), Termination.ROBUST),    # a robust step of 3e-4 standard deviations
+    ((10.0, 12.0, 5e-7, 1e-6, 1e-7), Termination.ROBUST),    # the robust test comes first
+    ((10.0, 12.0, 5e-7, 1e-6, 1.0), Termination.STEP),       # a robust step of 1 std still meets the tolerance
+    ((10.0, 12.0, 5e-3, 1e-6, 1.0), None),
+])
+def test_check_termination(arguments, expected):
+    assert check_termination(*arguments) is expected
+
+
+def test_a_loose_tolerance_stops_at_the_first_step_below_it(freehex, freehex_start, rng):
+    """The step tolerance ends the fit as soon as a step's largest change is below it, not later."""
+    data = simulate(freehex, paper_sequence(freehex), noise_encoder=1e-3, noise_sensor=1e-3, rng=rng)
+    tight = calibrate(freehex_start, data, free="base", sigma_encoder=1e-3, sigma_sensor=1e-3)
+    loose = calibrate(freehex_start, data, free="base", sigma_encoder=1e-3, sigma_sensor=1e-3, tolerance=0.05)
+    step = float(re.search(r"largest parameter step (\S+) mm", loose.message).group(1))
+    assert step < 0.05
+    assert loose.iterations < tight.iterations
+
+
+def test_a_robust_fit_ends_by_the_robust_test(freehex, freehex_start, rng):
+    data = simulate(freehex, paper_sequence(freehex), noise_encoder=1e-3, noise_sensor=1e-3, rng=rng)
+    result = calibrate(freehex_start, data, free="base", loss="huber", sigma_encoder=1e-3, sigma_sensor=1e-3)
+    assert result.converged and Termination.ROBUST.value in result.message
+
+
+def test_status_values_are_the_summary_strings(freehex, freehex_start, freehex_paper_data):
+    assert {s.value for s in Status} == {"converged", "iteration-limit", "stalled", "fk-failed", "diverged",
+                                         "misfit"}
+    result = calibrate(freehex_start, freehex_paper_data, free="base", max_iterations=2)
+    assert result.status == Status.ITERATION_LIMIT == "iteration-limit"
+    summary = json.loads(json.dumps(result.summary()))
+    assert summary["status"] == "iteration-limit" and type(result.summary()["status"]) is str
+
+
+def test_the_problem_is_frozen_and_other_sigmas_make_a_new_one(freehex, freehex_paper_data):
+    sigmas = row_sigmas(freehex)
+    problem = CalibrationProblem(freehex, freehex_paper_data, freehex.layout.indices(["base"]), sigmas)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        problem.sigmas = 2 * sigmas
+    other = problem.with_sigmas(2 * sigmas)
+    assert problem.sigmas is sigmas and np.all(other.sigmas == 2 * sigmas)
+    assert np.allclose(other.base_weights, 0.5 * problem.base_weights)
+    assert problem.tolerance == 1e-6 and np.array_equal(problem.session, np.zeros(freehex_paper_data.count))
+
+
+@pytest.mark.parametrize("method", ["ml", "paper"])
+def test_both_solvers_return_one_shape(freehex, freehex_start, rng, method):
+    data = simulate(freehex, paper_sequence(freehex), noise_encoder=1e-3, noise_sensor=1e-3, rng=rng)
+    sensors = data.sensors.copy()
+    sensors[3, 1] = np.nan
+    data = dataclasses.replace(data, sensors=sensors)
+    problem = CalibrationProblem(freehex_start, data, freehex_start.layout.indices(["base"]),
+                                 row_sigmas(freehex_start, 1e-3, 1e-3), method=method)
+    poses, fk = initial_poses(freehex_start, data)
+    fit = solve_ml(problem, freehex_start, poses, start_fk=fk) if method == "ml" else solve_paper(
+        problem, freehex_start, poses)
+    assert isinstance(fit, Fit) and fit.status is Status.CONVERGED and fit.converged
+    assert len(fit.history) == fit.iterations + 1 and fit.poses.shape == (data.count, 6)
+    assert fit.weights.shape == (data.count, 9)
+    assert fit.weights[3, 7] == 0 and np.all(fit.weights[np.arange(data.count) != 3, 7] == 1e3)
+    assert np.abs(fit.parameters[problem.free_indices] - freehex.base_joints.ravel()).max() < 0.05
