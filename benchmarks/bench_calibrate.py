@@ -10,6 +10,8 @@ encoder and sensor reading; start: the paper's Table 2 estimate. Measured, each 
   :mod:`hexcal.calibration.paper` cannot be imported);
 * the naive baseline, 36 parameters: ``scipy.optimize.least_squares`` with a ``'2-point'`` Jacobian over
   the FK residuals (parameters -> batched forward kinematics of every pose -> sensor residuals);
+* from a start 1 mm off the truth (every free joint moved by up to 1 mm): ``ml`` and the naive baseline
+  on 18 and 36 parameters, the same data, the baseline in the same run (the ratio of issue 13);
 * ``ml`` with 36 parameters on 241, 2,410 and 24,100 poses (the sequence repeated, fresh noise).
 
 ``--profile`` adds the ``cProfile`` top entries (CPU time) of one ``ml`` run at 241 and at 24,100 poses.
@@ -32,13 +34,15 @@ from threadpoolctl import threadpool_limits
 from hexcal.calibration import calibrate
 from hexcal.geometry import pack, unpack
 from hexcal.kinematics import forward_kinematics, sensor_distances
-from hexcal.simulation import example_geometry, paper_sequence, simulate
+from hexcal.simulation import example_geometry, paper_sequence, perturb, simulate
 
 SIGMA = 0.001  # mm
 PARAMETER_SETS = {18: "base", 36: "base,platform", 54: "base,platform,sensors,targets",
                   60: "base,platform,offsets,sensors,targets"}
-TARGET_241 = 0.020  # s, ml, 36 parameters
-TARGET_24100 = 2.0  # s
+TARGET_241 = 0.008  # s, ml, 36 parameters, Table 2 start
+TARGET_RATIO = 100.0  # ml from 1 mm off against the naive baseline, 18 and 36 parameters
+TARGET_24100 = 1.3  # s
+NEAR_GROUPS = {18: "base", 36: "base,platform"}
 
 
 def median_seconds(function, repeats: int) -> tuple[float, float, object]:
@@ -127,6 +131,16 @@ def main() -> None:
                 continue
             rows.append((f"{method}{'' if result.converged else ' (NOT converged)'}", count, data.count,
                          seconds, cpu, result.iterations))
+    near_ratios = {}
+    for count, groups in NEAR_GROUPS.items():
+        near = perturb(truth, groups, 1.0, rng=np.random.default_rng(count))
+        peer_seconds, peer_cpu, peer = median_seconds(lambda g=groups, s=near: naive_baseline(s, data, g),
+                                                      max(1, args.repeats // 2))
+        seconds, cpu, result = median_seconds(lambda g=groups, s=near: calibrate(s, data, free=g), args.repeats)
+        near_ratios[count] = peer_seconds / seconds
+        rows.append(("naive, 1 mm off", count, data.count, peer_seconds, peer_cpu, peer.nfev + peer.njev * count))
+        rows.append((f"ml, 1 mm off{'' if result.converged else ' (NOT converged)'}", count, data.count, seconds,
+                     cpu, result.iterations))
     for repeats in (10, 100):
         many = readings(truth, repeats, rng)
         seconds, cpu, result = median_seconds(lambda d=many: calibrate(start, d, free="base,platform"),
@@ -137,10 +151,12 @@ def main() -> None:
     print(f"calibration, Free-Hex, paper sequence, start = paper Table 2, noise {SIGMA * 1000:g} um; "
           f"median of {args.repeats} runs ({max(1, args.repeats // 2)} for the baseline and 24,100 poses)")
     print(f"{'method':30s} {'params':>6s} {'poses':>6s} {'wall s':>9s} {'cpu s':>9s} {'iter':>6s} "
-          f"{'x faster':>9s}")
+          f"{'x faster':>9s}  (than the Table 2 baseline; 1 mm off: than its own)")
+    peers = {count: seconds for name, count, _, seconds, _, _ in rows if name == "naive, 1 mm off"}
     for name, count, poses, seconds, cpu, iterations in rows:
+        reference = peers[count] if "1 mm off" in name else baseline_seconds
         print(f"{name:30s} {count:6d} {poses:6d} {seconds:9.4f} {cpu:9.4f} {iterations:6d} "
-              f"{baseline_seconds / seconds:9.1f}")
+              f"{reference / seconds:9.1f}")
     error = float(np.max(np.abs(baseline.x - pack(truth, "base,platform"))))
     print(f"baseline: {baseline.nfev} evaluations + {baseline.njev} finite-difference Jacobians "
           f"(iter column: FK passes), {baseline.message.lower()} largest parameter error vs truth {error:.3g} mm")
@@ -149,8 +165,9 @@ def main() -> None:
     ml_241 = next(s for n, c, p, s, _, _ in rows if n.startswith("ml") and c == 36 and p == data.count)
     ml_24100 = next(s for n, c, p, s, _, _ in rows if n.startswith("ml") and p == 100 * data.count)
     print(f"targets: ml 36 parameters 241 poses {ml_241 * 1000:.1f} ms (target <= {TARGET_241 * 1000:.0f} ms, "
-          f"{baseline_seconds / ml_241:.0f}x the baseline, target >= 100x); "
-          f"24,100 poses {ml_24100:.2f} s (target <= {TARGET_24100:.0f} s)")
+          f"{baseline_seconds / ml_241:.0f}x the baseline); from 1 mm off "
+          + ", ".join(f"{near_ratios[c]:.0f}x the baseline for {c}" for c in NEAR_GROUPS)
+          + f" (target >= {TARGET_RATIO:.0f}x); 24,100 poses {ml_24100:.2f} s (target <= {TARGET_24100:g} s)")
     if args.profile:
         for repeats in (1, 100):
             profiled = readings(truth, repeats, rng)

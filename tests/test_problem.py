@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from hexcal.calibration import calibrate
-from hexcal.calibration.ml import Termination, check_termination, initial_poses, solve_ml
+from hexcal.calibration.ml import Termination, check_termination, initial_poses, resume_ml, solve_ml
 from hexcal.calibration.paper import solve_paper
 from hexcal.calibration.problem import CalibrationProblem, Fit, Status
 from hexcal.model.evaluation import row_sigmas
@@ -82,3 +82,21 @@ def test_both_solvers_return_one_shape(freehex, freehex_start, rng, method):
     assert fit.weights.shape == (data.count, 9)
     assert fit.weights[3, 7] == 0 and np.all(fit.weights[np.arange(data.count) != 3, 7] == 1e3)
     assert np.abs(fit.parameters[problem.free_indices] - freehex.base_joints.ravel()).max() < 0.05
+
+
+def test_a_refit_from_a_solution_takes_gauss_newton_steps_to_the_fresh_fit(freehex, freehex_start):
+    """Other sigmas move the minimum a little: the refit from the old one reaches the new one in two steps
+    (five with the damping of a fresh start, 1e-3, and its pose refinement passes)."""
+    data = simulate(freehex, paper_sequence(freehex), noise_encoder=1e-3, noise_sensor=1.2e-3,
+                    rng=np.random.default_rng(0))
+    problem = CalibrationProblem(freehex_start, data, freehex_start.layout.indices(["base", "platform"]),
+                                 row_sigmas(freehex_start, 1e-3, 1e-3))
+    poses, fk = initial_poses(freehex_start, data)
+    fit = solve_ml(problem, freehex_start, poses, start_fk=fk)
+    other = problem.with_sigmas(row_sigmas(freehex_start, 1e-3, 1.2e-3))
+    refit = resume_ml(other, fit)
+    fresh = solve_ml(other, freehex_start, poses, start_fk=fk)
+    assert refit.converged and refit.iterations - fit.iterations <= 2
+    assert refit.history[-1] == pytest.approx(fresh.history[-1], rel=1e-9)
+    assert np.abs(refit.parameters - fresh.parameters).max() < 1e-5
+    assert np.abs(refit.parameters - fit.parameters).max() > 1e-3  # the minimum did move

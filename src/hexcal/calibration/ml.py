@@ -323,7 +323,7 @@ def resume_ml(problem: CalibrationProblem, fit: Fit) -> Fit:
     """
     resumed = Fit(parameters=fit.parameters.copy(), poses=fit.poses.copy(), history=list(fit.history),
                   iterations=fit.iterations, confirmed=fit.confirmed, extra=dict(fit.extra))
-    _fit_stages(problem, resumed, fit.iterations + problem.max_iterations, accelerate="never")
+    _fit_stages(problem, resumed, fit.iterations + problem.max_iterations, accelerate="refit")
     if fit.message and resumed.status == fit.status:
         resumed.message = fit.message
     return resumed
@@ -499,6 +499,8 @@ class Termination(enum.Enum):
 
 #: A step whose cost fall is at most this share of the cost has converged (the rounding of the cost).
 _COST_FALL = 1e-14
+#: The damping a refit from a solution starts with (relative to the scaled information's unit diagonal).
+_REFIT_DAMPING = 1e-9
 #: A robust stage has converged when its step's squared Mahalanobis length ``dp^T H dp`` is below this.
 _ROBUST_STEP = 1e-6
 
@@ -547,7 +549,10 @@ class _Damping:
 
     ``accelerate``: ``"always"``, steps carry their geodesic acceleration while the linearisation is
     poor (:func:`_accelerated`); ``"on-demand"``, from the first step whose gain the linearisation
-    mispredicts; ``"never"``.
+    mispredicts; ``"refit"``, never: a refit from a solution with other weights (:func:`resume_ml`)
+    starts as Gauss-Newton, damping :data:`_REFIT_DAMPING` and the linearised pose steps, since the
+    linearisation at a solution is good (the noise refit of the Table 2 case: 2 iterations instead of
+    4, which the damping 1e-3 of a fresh start took to shrink below the weak directions' eigenvalues).
     """
 
     accelerate: str
@@ -558,6 +563,8 @@ class _Damping:
 
     def __post_init__(self):
         self.accelerating = self.accelerate == "always"
+        if self.accelerate == "refit":
+            self.value, self.linear_regime = _REFIT_DAMPING, True
 
     def accepted(self, ratio: float) -> None:
         """After a step that gained ``ratio`` times the predicted decrease."""
@@ -592,7 +599,7 @@ def _iterate(problem: CalibrationProblem, fit: Fit, loss: str, limit: int, aband
     ``accelerate`` (see :class:`_Damping`): ``"on-demand"`` switches the geodesic acceleration on at the
     first rejected step or one gaining less than 3/4 of the prediction (a curved valley; on the
     Free-Hex from the Table 2 start one blank sensor cell of 723 took 65 iterations without, against
-    13 for the complete data); ``"never"`` for a refit from a solution (:func:`resume_ml`).
+    13 for the complete data); ``"refit"`` for a refit from a solution (:func:`resume_ml`).
 
     With ``abandon`` (another start may follow), a linear-loss fit whose cost stagnates far above the
     noise (chi2/dof above :data:`RESTART_CHI2`, yet less than :data:`_STAGNATION_GAIN` lower over the
