@@ -144,3 +144,65 @@ def test_geometry_needs_no_strokes():
                  sensor_names=("s",), sensor_platform_points=[[0, 0, 150]], sensor_base_points=[[0, 0, 0]])
     assert np.all(np.isnan(g.strokes))
     np.testing.assert_array_equal(g.encoder_scale, np.ones(6))
+
+
+def _in_metres(geometry):
+    """The same robot in metres, every length field divided by 1000 (angles and encoder scales kept)."""
+    def moved(pose):
+        return np.concatenate([np.asarray(pose[:3]) / 1000.0, pose[3:]])
+
+    trackers = tuple(Tracker(t.name, t.kind, moved(t.frame), moved(t.tool) if t.kind == "pose" else t.tool / 1000.0)
+                     for t in geometry.trackers)
+    return geometry.replace(units="m", base_joints=geometry.base_joints / 1000.0,
+                            platform_joints=geometry.platform_joints / 1000.0, offsets=geometry.offsets / 1000.0,
+                            sensor_platform_points=geometry.sensor_platform_points / 1000.0,
+                            sensor_base_points=geometry.sensor_base_points / 1000.0,
+                            sensor_zeros=geometry.sensor_zeros / 1000.0, trackers=trackers)
+
+
+@pytest.fixture(scope="module")
+def every_kind(with_trackers):
+    """Trackers of both kinds, encoder scales and one displacement sensor: every group present, no zero value."""
+    geometry = with_trackers.replace(sensor_kinds=("distance", "displacement", "distance"),
+                                     sensor_zeros=[0.0, 40.0, 0.0])
+    values = pack(geometry)
+    return unpack(geometry, np.where(values == 0.0, 0.05, values))
+
+
+def test_layout_kinds_follow_the_units(every_kind):
+    """A length parameter scales with the length unit; an angle or an encoder scale does not."""
+    layout = every_kind.layout
+    assert set(layout.groups) == set(GROUPS)
+    assert np.all(pack(every_kind) != 0.0)
+    ratio = pack(_in_metres(every_kind)) / pack(every_kind)
+    measured = np.isclose(ratio, 1e-3, rtol=1e-12)
+    assert np.array_equal(measured, np.array(layout.kinds) == "length")
+    np.testing.assert_allclose(ratio[~measured], 1.0, rtol=1e-12)
+    assert {layout.kind(n) for n in layout.names if not measured[layout.index(n)]} == {"angle", "scale"}
+    assert np.array_equal(layout.angular, [layout.kind(n) == "angle" for n in layout.names])
+    assert np.array_equal(layout.angular[layout.indices(["scale"])], np.zeros(6, dtype=bool))
+
+
+def test_layout_units_and_file_values(every_kind):
+    layout = _in_metres(every_kind).layout
+    assert layout.length_unit == "m"
+    assert [layout.unit(n) for n in ("limb2.offset", "mocap.tool.beta", "limb2.scale", "bb2.zero")] == \
+        ["m", "rad", "", "m"]
+    assert layout.unit("mocap.frame.alpha", angles="deg") == "deg"
+    assert layout.file_value("mocap.frame.alpha", np.pi / 6) == pytest.approx(30.0)
+    assert layout.file_value("limb1.base.x", 0.25) == 0.25
+    for name in layout.names:
+        assert layout.from_file_value(name, layout.file_value(name, 0.3)) == pytest.approx(0.3, rel=1e-15)
+    with pytest.raises(UsageError, match=r"unknown parameter 'limb7\.offset'"):
+        layout.kind("limb7.offset")
+
+
+def test_session_copies_keep_their_kind(every_kind):
+    from hexcal.model.sessions import SessionGeometry
+
+    both = SessionGeometry.from_sessions([every_kind, every_kind], ("scale", "tracker-frames"))
+    layout = both.layout
+    assert layout.kind("mocap.frame.gamma~2") == "angle" and layout.kind("mocap.frame.x~2") == "length"
+    assert layout.kind("limb4.scale~2") == "scale" and layout.length_unit == every_kind.units
+    original = every_kind.layout
+    assert all(layout.kind(n) == original.kind(n.split("~")[0]) for n in layout.names)

@@ -47,7 +47,7 @@ from .calibration import check_free
 from .calibration.result import convention_information, information_spectrum, prior_summary, std_by_name
 from .diagnostics import where
 from .errors import DataError, UsageError
-from .geometry import LENGTH_UNITS, LIMBS, SESSION_SEPARATOR, Geometry, is_angular, pack
+from .geometry import LENGTH_UNITS, LIMBS, SESSION_SEPARATOR, Geometry, ParameterLayout, pack
 from .kinematics import forward_kinematics
 from .measurements import Measurements
 from .model.evaluation import RowLayout, column_map, evaluate, row_sigmas, stack_sessions
@@ -115,6 +115,9 @@ class Analysis:
     row_kinds : tuple of str
         ``"encoder"``, ``"sensor"``, ``"tracker-position"``, ``"tracker-orientation"`` per equation.
     units : str
+    layout : ParameterLayout
+        The layout that names ``parameters`` (with every later session's copies for several sessions):
+        each one's kind and unit.
     joints : dict of str to float
         Per free joint (``limb3.base``, ``limb3.platform``): ``sqrt(trace)`` of its 3 x 3 position
         covariance, length units.
@@ -143,6 +146,7 @@ class Analysis:
     sigmas: dict
     row_kinds: tuple[str, ...]
     units: str
+    layout: ParameterLayout
     joints: dict
     planned: bool = False
     failed_poses: tuple[str, ...] = ()
@@ -155,7 +159,7 @@ class Analysis:
 
     def std_by_name(self) -> dict[str, float]:
         """``{name: sigma}`` in file units (length units; degrees for angles)."""
-        return std_by_name(self.parameters, self.std)
+        return std_by_name(self.layout, self.parameters, self.std)
 
     @property
     def condition_number(self) -> float:
@@ -221,14 +225,16 @@ class Analysis:
         if self.worst_joint is not None:
             name, value = self.worst_joint
             parts.append(f"worst joint {name} ±{value:.2g} {self.units} at {noise} noise")
-        # compare like with like: lengths (the joints, offsets, sensor points), unless there are none
+        # compare like with like: lengths (the joints, offsets, sensor and tracker points; not a displacement
+        # sensor's zero), unless there are none
+        layout = self.layout
         known = {n: v for n, v in self.std_by_name().items() if v > 0}
         lengths = {n: v for n, v in known.items()
-                   if original_name(n).rsplit(".", 1)[-1] in (*_AXES, "offset")}
+                   if layout.kind(n) == "length" and layout.groups[layout.index(n)] != "sensor-zeros"}
         known = lengths or known
         if known:
             name = max(known, key=known.get)
-            unit = "deg" if is_angular(name) else self.units
+            unit = "deg" if layout.kind(name) == "angle" else self.units
             if known[name] > _POOR_FACTOR * float(np.median(list(known.values()))):
                 parts.append(f"{name} poorly determined (±{known[name]:.2g} {unit})")
             else:
@@ -318,7 +324,7 @@ def frame_generators(geometry: Geometry) -> tuple[tuple[str, ...], np.ndarray]:
     if isinstance(geometry, SessionGeometry):
         return _session_frame_generators(geometry)
     reference = pack(geometry)
-    triples = [k + np.arange(3) for k, name in enumerate(geometry.layout.names) if name.endswith(".alpha")]
+    triples = np.flatnonzero(geometry.layout.angular).reshape(-1, 3)  # alpha, beta, gamma of each frame and tool
     labels, columns = [], []
     for side, move in (("base", apply_base_transform), ("platform", apply_platform_transform)):
         for axis in range(6):
@@ -600,10 +606,10 @@ def analyze(geometry: Geometry | Sequence[Geometry], poses, free, sigma_encoder:
         covariance=fixed.covariance, held=fixed.held, frame=fixed.frame, poses=len(poses),
         readings_per_pose=len(rows) - LIMBS,
         sigmas={n: float(s) for n, s in zip(rows.names, sigmas, strict=True)}, row_kinds=rows.kinds,
-        units=work.units,
+        units=work.units, layout=work.layout,
         joints=joint_std(names, fixed.covariance, work.layout.groups_of(free_indices)),
         planned=any(planned for _, _, planned, _ in sessions), failed_poses=tuple(failed),
-        priors=prior_summary(names, equations, fixed.covariance))
+        priors=prior_summary(work.layout, names, equations, fixed.covariance))
 
 
 def _session_inputs(geometry: Geometry, poses, data: Measurements | None):

@@ -35,13 +35,12 @@ Flat parameters
 
 from __future__ import annotations
 
-import math
 import re
 
 import numpy as np
 
 from .errors import GeometryError
-from .geometry import LIMBS, Geometry, is_angular, pack, unpack
+from .geometry import LIMBS, Geometry, pack, unpack
 from .kinematics import leg_lengths
 
 __all__ = ["FORMATS", "flat_parameters", "genhexkins_hal", "geometry_from_flat", "read_genhexkins_joints"]
@@ -153,7 +152,7 @@ def flat_parameters(geometry: Geometry) -> dict:
     values = pack(geometry)
     flat: dict = {"units": geometry.units, "name": geometry.name, "angles": "degrees"}
     for name, value in zip(geometry.layout.names, values.tolist(), strict=True):
-        flat[name] = math.degrees(value) if is_angular(name) else value
+        flat[name] = geometry.layout.file_value(name, value)
     for limb, length in enumerate(_zero_pose_lengths(geometry).tolist(), start=1):
         flat[f"limb{limb}.length_at_zero_pose"] = length
     return flat
@@ -172,5 +171,5 @@ def geometry_from_flat(flat: dict, like: Geometry) -> Geometry:
     missing = [name for name in like.layout.names if name not in flat]
     if missing:
         raise GeometryError(f"flat parameters: {missing[0]} is missing")
-    values = [math.radians(flat[name]) if is_angular(name) else flat[name] for name in like.layout.names]
+    values = [like.layout.from_file_value(name, flat[name]) for name in like.layout.names]
     return unpack(like, np.array(values, dtype=float))

@@ -40,6 +40,7 @@ from .errors import GeometryError, UsageError
 
 __all__ = [
     "GROUPS",
+    "KINDS",
     "LENGTH_UNITS",
     "SENSOR_KINDS",
     "SESSION_SEPARATOR",
@@ -47,7 +48,6 @@ __all__ = [
     "ParameterLayout",
     "Tracker",
     "degeneracy_warnings",
-    "is_angular",
     "pack",
     "parameter_layout",
     "parse_groups",
@@ -65,6 +65,10 @@ GROUPS = ("base", "platform", "offsets", "scale", "sensors", "targets", "sensor-
 
 #: Kinds of ``[[sensor]]``: an absolute length, or a length less an unknown zero.
 SENSOR_KINDS = ("distance", "displacement")
+
+#: What a parameter is: a length (length units), an angle (radians; degrees in files) or an encoder
+#: scale (dimensionless).
+KINDS = ("length", "angle", "scale")
 
 #: Joins a parameter's name and a session number in the name of its per-session copy (``limb1.base.x~2``).
 SESSION_SEPARATOR = "~"
@@ -337,17 +341,55 @@ class Geometry:
 
 @dataclass(frozen=True)
 class ParameterLayout:
-    """Names and groups of the parameters of one geometry, in vector order.
+    """Names, groups and kinds of the parameters of one geometry, in vector order.
 
     Attributes
     ----------
     names : tuple of str
     groups : tuple of str
         The group of each parameter.
+    kinds : tuple of str
+        The kind of each parameter (:data:`KINDS`): ``"length"`` (in ``length_unit``), ``"angle"``
+        (radians; degrees in files and summaries) or ``"scale"`` (dimensionless).
+    length_unit : str
+        The geometry's length unit (:data:`LENGTH_UNITS`).
+
+    Examples
+    --------
+    >>> from hexcal.geometry import Tracker
+    >>> from hexcal.simulation import example_geometry
+    >>> layout = example_geometry().replace(trackers=(Tracker("mocap", "pose", [0.0] * 6, [0.0] * 6),)).layout
+    >>> [layout.kind(n) for n in ("limb1.base.x", "limb1.scale", "mocap.frame.gamma")]
+    ['length', 'scale', 'angle']
+    >>> layout.unit("limb1.base.x"), layout.unit("mocap.frame.gamma", angles="deg"), layout.unit("limb1.scale")
+    ('mm', 'deg', '')
     """
 
     names: tuple[str, ...]
     groups: tuple[str, ...]
+    kinds: tuple[str, ...]
+    length_unit: str
+
+    def kind(self, name: str) -> str:
+        """The kind of parameter ``name`` (:data:`KINDS`)."""
+        return self.kinds[self.index(name)]
+
+    @cached_property
+    def angular(self) -> np.ndarray:
+        """Whether each parameter is an angle, shape (len(self),) of bool."""
+        return np.array(self.kinds) == "angle"
+
+    def unit(self, name: str, angles: str = "rad") -> str:
+        """The unit of parameter ``name``: the length unit, ``angles`` for an angle, ``""`` for a scale."""
+        return {"length": self.length_unit, "angle": angles, "scale": ""}[self.kind(name)]
+
+    def file_value(self, name: str, value: float) -> float:
+        """A value of parameter ``name`` in file units: degrees for an angle (given in radians), else as is."""
+        return float(np.degrees(value)) if self.kind(name) == "angle" else float(value)
+
+    def from_file_value(self, name: str, value: float) -> float:
+        """The inverse of :meth:`file_value`: radians for an angle given in degrees, else as is."""
+        return float(np.radians(value)) if self.kind(name) == "angle" else float(value)
 
     def indices(self, groups: str | Iterable[str]) -> np.ndarray:
         """Positions (in the full vector) of the parameters of ``groups``, in vector order.
@@ -452,19 +494,6 @@ class ParameterLayout:
         return len(self.names)
 
 
-def is_angular(name: str) -> bool:
-    """Whether the parameter ``name`` is an angle (a tracker frame's or tool's alpha, beta, gamma).
-
-    A later session's copy counts as its original (:data:`SESSION_SEPARATOR`).
-
-    Examples
-    --------
-    >>> is_angular("mocap.frame.beta~2"), is_angular("limb1.base.x")
-    (True, False)
-    """
-    return name.split(SESSION_SEPARATOR)[0].rsplit(".", 1)[-1] in _POSE_AXES[3:]
-
-
 def tolerance_values(geometry: Geometry, entries: dict, what: str) -> dict[str, tuple[float, float]]:
     """Validated tolerances ``{group or parameter name: (length, angle)}`` of ``geometry``'s parameters.
 
@@ -484,7 +513,7 @@ def tolerance_values(geometry: Geometry, entries: dict, what: str) -> dict[str, 
         if not isinstance(key, str):
             raise UsageError(f"{what}: keys are groups or parameter names, got {key!r}")
         layout.parse([key], what)
-        kinds = {is_angular(layout.names[k]) for k in layout.indices([key])}
+        kinds = {layout.kinds[k] for k in layout.indices([key])}
         numbers = value if isinstance(value, tuple | list | np.ndarray) else (value,)
         try:
             numbers = tuple(float(v) for v in numbers)
@@ -492,7 +521,7 @@ def tolerance_values(geometry: Geometry, entries: dict, what: str) -> dict[str, 
             raise UsageError(f"{what}.{key}: expected a positive number, got {value!r}") from None
         if len(numbers) not in (1, 2) or not all(np.isfinite(v) and v > 0 for v in numbers):
             raise UsageError(f"{what}.{key}: expected a positive number or [length, angle], got {value!r}")
-        if len(numbers) == 1 and len(kinds) == 2:
+        if len(numbers) == 1 and "angle" in kinds and len(kinds) > 1:
             raise UsageError(f"{what}.{key}: the group has lengths and angles: give [length, degrees]")
         values[key] = numbers * 2 if len(numbers) == 1 else numbers
     return values
@@ -533,7 +562,7 @@ def parse_groups(groups: str | Iterable[str], allow_empty: bool = False) -> tupl
 
 
 def parameter_layout(geometry: Geometry) -> ParameterLayout:
-    """Every parameter of ``geometry`` in vector order, with its group.
+    """Every parameter of ``geometry`` in vector order, with its group and kind.
 
     Examples
     --------
@@ -542,23 +571,26 @@ def parameter_layout(geometry: Geometry) -> ParameterLayout:
     >>> layout.names[:4]
     ('limb1.base.x', 'limb1.base.y', 'limb1.base.z', 'limb2.base.x')
     """
-    entries: list[tuple[str, str]] = []
+    entries: list[tuple[str, str, str]] = []
     limbs = range(1, LIMBS + 1)
-    entries += [(f"limb{i}.base.{a}", "base") for i in limbs for a in _AXES]
-    entries += [(f"limb{i}.platform.{a}", "platform") for i in limbs for a in _AXES]
-    entries += [(f"limb{i}.offset", "offsets") for i in limbs]
-    entries += [(f"limb{i}.scale", "scale") for i in limbs]
-    entries += [(f"{n}.platform.{a}", "sensors") for n in geometry.sensor_names for a in _AXES]
-    entries += [(f"{n}.base.{a}", "targets") for n in geometry.sensor_names for a in _AXES]
-    entries += [(f"{geometry.sensor_names[j]}.zero", "sensor-zeros") for j in geometry.displacement_sensors]
-    entries += [(f"{t.name}.frame.{a}", "tracker-frames") for t in geometry.trackers for a in _POSE_AXES]
+    entries += [(f"limb{i}.base.{a}", "base", "length") for i in limbs for a in _AXES]
+    entries += [(f"limb{i}.platform.{a}", "platform", "length") for i in limbs for a in _AXES]
+    entries += [(f"limb{i}.offset", "offsets", "length") for i in limbs]
+    entries += [(f"limb{i}.scale", "scale", "scale") for i in limbs]
+    entries += [(f"{n}.platform.{a}", "sensors", "length") for n in geometry.sensor_names for a in _AXES]
+    entries += [(f"{n}.base.{a}", "targets", "length") for n in geometry.sensor_names for a in _AXES]
+    entries += [(f"{geometry.sensor_names[j]}.zero", "sensor-zeros", "length") for j in geometry.displacement_sensors]
+    pose_kinds = ("length",) * 3 + ("angle",) * 3  # x, y, z, alpha, beta, gamma
+    entries += [(f"{t.name}.frame.{a}", "tracker-frames", k) for t in geometry.trackers
+                for a, k in zip(_POSE_AXES, pose_kinds, strict=True)]
     for tracker in geometry.trackers:
         if tracker.kind == "pose":
-            entries += [(f"{tracker.name}.tool.{a}", "tracker-tools") for a in _POSE_AXES]
+            entries += [(f"{tracker.name}.tool.{a}", "tracker-tools", k)
+                        for a, k in zip(_POSE_AXES, pose_kinds, strict=True)]
         else:
-            entries += [(f"{tracker.name}.point.{a}", "tracker-tools") for a in _AXES]
-    names, groups = zip(*entries, strict=True)
-    return ParameterLayout(names=names, groups=groups)
+            entries += [(f"{tracker.name}.point.{a}", "tracker-tools", "length") for a in _AXES]
+    names, groups, kinds = zip(*entries, strict=True)
+    return ParameterLayout(names=names, groups=groups, kinds=kinds, length_unit=geometry.units)
 
 
 def _full_vector(geometry: Geometry) -> np.ndarray:

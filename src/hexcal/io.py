@@ -60,7 +60,7 @@ import numpy as np
 import tomli_w
 
 from .errors import DataError, GeometryError, UsageError
-from .geometry import LIMBS, SENSOR_KINDS, Geometry, Tracker, is_angular
+from .geometry import LIMBS, SENSOR_KINDS, Geometry, Tracker
 from .measurements import Measurements
 from .progress import Progress
 
@@ -427,7 +427,7 @@ def _angular_kinds(geometry: Geometry, key: str, where: str) -> set[bool]:
         indices = geometry.layout.indices([key])
     except UsageError as error:
         raise GeometryError(f"{where}: {error}") from None
-    return {is_angular(geometry.layout.names[k]) for k in indices}
+    return {bool(angular) for angular in geometry.layout.angular[indices]}
 
 
 def _tolerances_to_dict(geometry: Geometry) -> dict:

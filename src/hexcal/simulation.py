@@ -473,7 +473,7 @@ def perturb(geometry: Geometry, groups, magnitude: float, rng=None, angle_magnit
     starts = np.array([k for k in index if axes[k] == "x"], dtype=int)
     points = starts[:, None] + np.arange(3)
     values[points] += _jitter(generator, points.shape, magnitude)
-    angles = np.array([k for k in index if axes[k] in ("alpha", "beta", "gamma")], dtype=int)
+    angles = index[layout.angular[index]]
     values[angles] += generator.uniform(-angle_magnitude, angle_magnitude, angles.size)
     scalars = np.setdiff1d(index, np.concatenate([points.ravel(), angles]))
     values[scalars] += generator.uniform(-magnitude, magnitude, scalars.size)

@@ -54,13 +54,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import UsageError
-from ..geometry import LIMBS, Geometry, degeneracy_warnings, pack, unpack
+from ..geometry import LIMBS, Geometry, ParameterLayout, degeneracy_warnings, pack, unpack
 from ..kinematics import FKResult, forward_kinematics, point_distances
 from ..measurements import Measurements
 from ..model.evaluation import Evaluation, column_map, evaluate
 from ..model.uncertainty import Spectrum, covariance, spectrum
 from ..rotation import rotation_derivatives
 from .problem import CalibrationProblem, Fit, Status
+from .result import std_by_name
 
 __all__ = ["JACOBIANS", "calibration_matrix", "published_calibration_matrix", "solve_paper"]
 
@@ -307,7 +308,7 @@ def _fk_failure_message(point: _Linearization, start: Geometry, iteration: int) 
             f"{iteration} ({point.fk.describe()}){why}")
 
 
-def _paper_std(point: _Linearization, sigmas: np.ndarray, names) -> dict[str, float]:
+def _paper_std(point: _Linearization, sigmas: np.ndarray, layout: ParameterLayout, names) -> dict[str, float]:
     """Sandwich std of the paper's estimator with the encoder noise propagated through FK.
 
     The errors of pose k are ``e_k = eps_s - B S^{-1} eps_g`` (``eps_g``: limb-length noise from the
@@ -323,8 +324,7 @@ def _paper_std(point: _Linearization, sigmas: np.ndarray, names) -> dict[str, fl
     coupling = np.swapaxes(point.matrix, 1, 2) @ gain                   # K_k, (n, c, 6)
     propagated = np.einsum("nci,ndi->cd", coupling, coupling)
     std = np.sqrt(np.clip(np.diag(inverse + inverse @ propagated @ inverse), 0.0, None))
-    return {name: float(np.degrees(s) if name.rsplit(".", 1)[-1] in ("alpha", "beta", "gamma") else s)
-            for name, s in zip(names, std, strict=True)}
+    return std_by_name(layout, names, std)
 
 
 def solve_paper(problem: CalibrationProblem, initial: Geometry, initial_poses: np.ndarray,
@@ -440,6 +440,6 @@ def _finish(problem: CalibrationProblem, fit: Fit, current: _Linearization) -> F
         _, eigen = current.step()
         fit.extra["paper_rank"] = eigen.rank
         if eigen.rank == len(problem.free_indices):
-            fit.extra["paper_std"] = _paper_std(current, problem.sigmas, problem.names)
+            fit.extra["paper_std"] = _paper_std(current, problem.sigmas, problem.start.layout, problem.names)
     fit.weights = valid / problem.sigmas
     return fit

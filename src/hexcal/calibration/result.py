@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..geometry import Geometry, is_angular, pack
+from ..geometry import Geometry, ParameterLayout, pack
 from ..measurements import Measurements
 from ..model.evaluation import Evaluation, RowLayout, chi2_per_dof, column_map, evaluate
 from ..model.frames import FrameFix, apply_convention, fit_conditions
@@ -164,7 +164,7 @@ class CalibrationResult:
 
     def std_by_name(self) -> dict[str, float]:
         """``{name: sigma}`` in file units (length units; degrees for angles)."""
-        return std_by_name(self.parameter_names, self.std)
+        return std_by_name(self.start.layout, self.parameter_names, self.std)
 
     def residual_statistics(self) -> dict[str, dict[str, float]]:
         """Per equation (``l1``, ``bb1``, ...): rms and largest absolute residual, and count."""
@@ -303,10 +303,11 @@ def finish(problem: CalibrationProblem, fit: Fit, geometry: Geometry, poses: np.
         rank=rank_spectrum.rank, singular_values=np.sqrt(np.clip(rank_spectrum.values, 0.0, None)),
         unidentifiable=unidentifiable, undetermined=undetermined, covariance=full_covariance, frame=frame, held=held,
         seconds=seconds, labels=data.labels, outliers=outliers, extra=fit.extra if extra is None else extra,
-        chi2_per_dof=chi2, priors=prior_summary(names, problem.prior, full_covariance))
+        chi2_per_dof=chi2, priors=prior_summary(start.layout, names, problem.prior, full_covariance))
 
 
-def prior_summary(names, prior: Prior | None, posterior: np.ndarray) -> dict[str, dict[str, float]]:
+def prior_summary(layout: ParameterLayout, names, prior: Prior | None,
+                  posterior: np.ndarray) -> dict[str, dict[str, float]]:
     """Per free parameter with a prior: ``{"tolerance", "std", "share"}`` (file units; degrees for angles).
 
     ``share`` is the prior's share of the parameter's posterior information (see
@@ -314,8 +315,8 @@ def prior_summary(names, prior: Prior | None, posterior: np.ndarray) -> dict[str
     """
     if prior is None:
         return {}
-    std = std_by_name(names, np.sqrt(np.clip(np.diag(posterior), 0.0, None)))
-    tolerance = std_by_name(names, np.nan_to_num(prior.tolerance))
+    std = std_by_name(layout, names, np.sqrt(np.clip(np.diag(posterior), 0.0, None)))
+    tolerance = std_by_name(layout, names, np.nan_to_num(prior.tolerance))
     shares = prior.shares(posterior)
     return {name: {"tolerance": tolerance[name], "std": std[name], "share": float(share)}
             for name, share, t in zip(names, shares, prior.tolerance, strict=True) if not np.isnan(t)}
@@ -419,9 +420,9 @@ def convention_information(start: Geometry, geometry: Geometry, poses: np.ndarra
                                  evaluation=evaluation, undetermined=undetermined, covariance=full_covariance)
 
 
-def std_by_name(names, std: np.ndarray) -> dict[str, float]:
-    """``{name: sigma}`` in file units: length units as given, angles (radians) in degrees."""
-    values = {}
-    for name, sigma in zip(names, std, strict=True):
-        values[name] = float(np.degrees(sigma) if is_angular(name) else sigma)
-    return values
+def std_by_name(layout: ParameterLayout, names, std: np.ndarray) -> dict[str, float]:
+    """``{name: sigma}`` in file units: length units as given, angles (radians) in degrees.
+
+    ``names`` are parameters of ``layout``, which knows each one's kind.
+    """
+    return {name: layout.file_value(name, sigma) for name, sigma in zip(names, std, strict=True)}

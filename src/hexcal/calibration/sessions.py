@@ -81,7 +81,7 @@ class SessionCalibrationResult(CalibrationResult):
                 "source": None if sources is None else sources[k],
                 "poses": len(self.residuals[rows]),
                 **residual_statistics(self.residuals[rows], self.row_names, self.row_kinds),
-                "parameters": std_by_name(own, np.array([values[n] for n in own])),
+                "parameters": std_by_name(self.expanded.layout, own, np.array([values[n] for n in own])),
                 "std": {n: std[n] for n in own},
             })
         return layouts

@@ -18,7 +18,7 @@ from .. import io
 from ..analysis import Analysis, analyze
 from ..design import CRITERIA, JOINT_ANGLE_MARGIN, MAX_CONDITION, check_poses, design_for_target, design_poses
 from ..errors import UsageError
-from ..geometry import Geometry, is_angular
+from ..geometry import Geometry
 from ..measurements import Measurements
 from ..simulation import paper_sequence
 from . import (
@@ -133,10 +133,6 @@ def _register_plan(subparsers) -> None:
 # analyze
 
 
-def _degrees_or_length(name: str, units: str) -> str:
-    return "deg" if is_angular(name) else units
-
-
 def _print_analysis(analysis: Analysis) -> None:
     units = analysis.units
     print(analysis.verdict())
@@ -151,7 +147,7 @@ def _print_analysis(analysis: Analysis) -> None:
     std = analysis.std_by_name()
     held = set(analysis.held)
     print_table([[name, "held by the frame convention" if name in held else f"{value:.3g}",
-                  _degrees_or_length(name, units)] for name, value in std.items()],
+                  "deg" if analysis.layout.kind(name) == "angle" else units] for name, value in std.items()],
                 ["parameter", "predicted std", "unit"])
     if analysis.joints:
         worst = analysis.worst_joint

@@ -14,7 +14,6 @@ from .. import __version__, io
 from ..calibration import LOSSES, METHODS, calibrate
 from ..crossval import cross_validate, prediction_rms, verdict_lines
 from ..errors import UsageError
-from ..geometry import is_angular
 from ..model.frames import CONVENTIONS
 from ..progress import Progress
 from ..report.plots import require_matplotlib
@@ -273,8 +272,7 @@ def _print_result(result, args) -> None:
         print(f"{len(result.outliers)} reading(s) flagged as outliers, e.g. pose {result.outliers[0]['pose']} "
               f"{result.outliers[0]['sensor']}: {result.outliers[0]['residual']:.4g} {units}")
     std = result.std_by_name()
-    lengths = {name: value for name, value in std.items()
-               if not name.split("~")[0].endswith(".scale") and not is_angular(name)}
+    lengths = {name: value for name, value in std.items() if result.start.layout.kind(name) == "length"}
     worst = sorted(lengths.items(), key=lambda item: -item[1])[:5]
     if worst:
         print_table([[name, f"{value:.3g}"] for name, value in worst],

@@ -28,7 +28,7 @@ from functools import cached_property, lru_cache
 import numpy as np
 
 from ..errors import DataError, UsageError
-from ..geometry import LIMBS, Geometry, ParameterLayout, is_angular
+from ..geometry import LIMBS, Geometry, ParameterLayout
 from ..kinematics import point_distances
 from ..measurements import Measurements
 from .rows import RowLayout
@@ -426,12 +426,10 @@ def length_equivalents(geometry: Geometry, free_indices: np.ndarray, data: Measu
     1 for lengths; the largest encoder reading for an encoder scale; the robot's size for an angle
     (arc length). Shape (len(free_indices),).
     """
-    groups = np.array(geometry.layout.groups)[free_indices]
-    names = np.array(geometry.layout.names)[free_indices]
+    kinds = np.array(geometry.layout.kinds)[free_indices]
     factors = np.ones(len(free_indices))
-    factors[groups == "scale"] = max(float(np.max(np.abs(data.encoders))), 1.0)
-    angular = np.array([is_angular(n) for n in names], dtype=bool)
-    factors[angular] = geometry.size
+    factors[kinds == "scale"] = max(float(np.max(np.abs(data.encoders))), 1.0)
+    factors[kinds == "angle"] = geometry.size
     return factors
 
 

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import Geometry, is_angular, tolerance_values
+from ..geometry import Geometry, pack, tolerance_values
 from .schur import ReducedSystem
 
 __all__ = ["Prior", "add_prior", "parameter_tolerances", "prior_for"]
@@ -68,7 +68,7 @@ def parameter_tolerances(geometry: Geometry, prior: Mapping | None = None) -> np
     entries.update(tolerance_values(geometry, dict(prior or {}), "prior"))
     layout = geometry.layout
     tolerances = np.full(len(layout), np.nan)
-    angular = np.array([is_angular(n) for n in layout.names], dtype=bool)
+    angular = layout.angular
     # groups first, then single names: a parameter's own entry wins over its group's
     for key in sorted(entries, key=lambda k: k in layout.names):
         values = entries[key]
@@ -140,8 +140,6 @@ def prior_for(start: Geometry, free_indices: np.ndarray, prior: Mapping | None =
         The free parameters' names in ``start``'s layout, when ``free_indices`` index another
         (expanded) layout whose names map onto them.
     """
-    from ..geometry import pack
-
     tolerances = parameter_tolerances(start, prior)
     layout = start.layout
     if names is None:

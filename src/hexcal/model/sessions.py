@@ -182,11 +182,13 @@ class SessionGeometry(Geometry):
         """The first session's layout, then each later session's copies (``name~k``)."""
         first = self.one_session_layout
         indices = self.per_session_indices
-        names, groups = list(first.names), list(first.groups)
+        names, groups, kinds = list(first.names), list(first.groups), list(first.kinds)
         for k in range(2, self.count + 1):
             names += [f"{first.names[i]}{SESSION_SEPARATOR}{k}" for i in indices]
             groups += [first.groups[i] for i in indices]
-        return ParameterLayout(names=tuple(names), groups=tuple(groups))
+            kinds += [first.kinds[i] for i in indices]
+        return ParameterLayout(names=tuple(names), groups=tuple(groups), kinds=tuple(kinds),
+                               length_unit=first.length_unit)
 
     @cached_property
     def session_positions(self) -> tuple[np.ndarray, ...]:

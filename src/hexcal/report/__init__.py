@@ -15,9 +15,8 @@ import numpy as np
 
 from .. import __version__, io
 from ..calibration import CalibrationResult
-from ..geometry import LIMBS, Geometry, is_angular, pack
+from ..geometry import LIMBS, Geometry, pack
 from ..model.frames import align_free_frames, align_rigid
-from ..model.sessions import original_name
 from . import plots
 from .html import Number, decimals_for, image, page, paragraph, section, table
 
@@ -30,16 +29,6 @@ _LENGTH_UNIT, _ANGLE_UNIT = "µm", "mdeg"
 #: Summary keys of estimated noise, rendered beside the σ used when a summary has them.
 _ESTIMATE_KEYS = {"estimated_sigmas": "estimated σ", "estimated_sigmas_std": "± (std of the estimate)",
                   "replicate_sigmas": "from repeated poses"}
-
-
-def _file_value(name: str, value: float) -> float:
-    """A parameter value in file units: degrees for angles, length units otherwise."""
-    return float(np.degrees(value)) if is_angular(name) else float(value)
-
-
-def _parameter_unit(name: str, units: str) -> str:
-    last = original_name(name).rsplit(".", 1)[-1]
-    return "deg" if is_angular(name) else "" if last == "scale" else units
 
 
 def _fixed(value: float, decimals: int | None) -> Number:
@@ -62,10 +51,10 @@ def _parameter_rows(result: CalibrationResult) -> list[list]:
     held = set(result.held)
     rows = []
     for name, after_value in zip(result.parameter_names, result.parameters, strict=True):
-        before, after = _file_value(name, start[layout.index(name)]), _file_value(name, after_value)
+        before, after = layout.file_value(name, start[layout.index(name)]), layout.file_value(name, after_value)
         decimals = None if name in held else decimals_for(std[name])
         sigma = "held by the frame" if name in held else _fixed(std[name], decimals)
-        rows.append([name, _parameter_unit(name, result.geometry.units), _fixed(before, None),
+        rows.append([name, layout.unit(name, angles="deg"), _fixed(before, None),
                      _fixed(after, decimals), sigma, _fixed(after - before, decimals)])
     return rows
 
