@@ -247,7 +247,8 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
                 return refitted, refitted.weights
 
             def assess(fitted, weights):
-                return problem.evaluate(fitted.parameters, fitted.poses), weights
+                # the solver's evaluation at its fit is unweighted: it stands for any sigmas
+                return fitted.evaluation, weights
         else:
             from .paper import solve_paper
 
@@ -292,7 +293,7 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
         if images is not None:
             fit.extra["mirror"] = images
         if flipped:  # the solver's evaluation and information are those of the other image
-            fit.analysis = None
+            fit.analysis = fit.evaluation = None
         result = finish(problem, fit, solved, solved_poses, seconds=time.perf_counter() - began)
     result = _note_mirror(_note_outliers(result, loss))
     return merge(result, work, session, [s.source or None for s in sessions]) if several_layouts else result

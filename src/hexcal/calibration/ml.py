@@ -250,9 +250,7 @@ def solve_ml(problem: CalibrationProblem, initial: Geometry, initial_poses: np.n
         stage = run(fit, 0, max(1, int(START_SHARE * (budget - spent))),
                     accelerate="always" if far or attempts > 1 else "on-demand")
         spent += fit.iterations
-        final = fit.analysis[0] if fit.analysis is not None else problem.evaluate(fit.parameters, fit.poses,
-                                                                                  jacobians=False)
-        chi2 = chi2_per_dof(final, problem.sigmas, problem.free_indices.size)
+        chi2 = chi2_per_dof(fit.evaluation, problem.sigmas, problem.free_indices.size)
         if best is None or fit.history[-1] < best[0].history[-1]:
             best = (fit, label, attempts, stage)
         if fit.status == Status.ITERATION_LIMIT and (unfinished is None
@@ -322,7 +320,8 @@ def resume_ml(problem: CalibrationProblem, fit: Fit) -> Fit:
     and cost history (the cost jumps where the weights change).
     """
     resumed = Fit(parameters=fit.parameters.copy(), poses=fit.poses.copy(), history=list(fit.history),
-                  iterations=fit.iterations, confirmed=fit.confirmed, extra=dict(fit.extra))
+                  iterations=fit.iterations, evaluation=fit.evaluation, confirmed=fit.confirmed,
+                  extra=dict(fit.extra))
     _fit_stages(problem, resumed, fit.iterations + problem.max_iterations, accelerate="refit")
     if fit.message and resumed.status == fit.status:
         resumed.message = fit.message
@@ -634,7 +633,9 @@ def _iterate(problem: CalibrationProblem, fit: Fit, loss: str, limit: int, aband
         parameters[free_indices] += fraction * step
         return problem.evaluate(parameters, fit.poses + fraction * pose_steps, jacobians=False).residuals * weights
 
-    evaluation, weights, cost = assess(fit.parameters, fit.poses)
+    evaluation, weights, cost = (assess(fit.parameters, fit.poses) if fit.evaluation is None
+                                 else score(fit.evaluation, fit.parameters))
+    fit.evaluation = None  # set again where the stage stops
     if not fit.history:
         fit.history.append(cost)
     freedom = int(np.sum(evaluation.valid)) - 6 * data.count - free_indices.size
@@ -724,13 +725,13 @@ def _iterate(problem: CalibrationProblem, fit: Fit, loss: str, limit: int, aband
                            f"{time.perf_counter() - began:.3g} s")
             if outcome is _Step.FLOOR:  # the evaluation and its reduction are those of the final state
                 fit.analysis = (evaluation, eigen)
-            fit.weights = weights
+            fit.weights, fit.evaluation = weights, evaluation
             return
     else:
         fit.status = Status.ITERATION_LIMIT
         fit.message = f"iteration limit {limit} reached before convergence (cost {cost:.6g})"
     logger.debug(fit.message)
-    fit.weights = weights
+    fit.weights, fit.evaluation = weights, evaluation
 
 
 def _stagnant(history: list[float]) -> bool:

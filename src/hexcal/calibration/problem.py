@@ -162,6 +162,9 @@ class Fit:
     iterations : int
     status : Status
     message : str
+    evaluation : Evaluation, optional
+        At ``parameters`` and ``poses``, every free column: unweighted, so it stands whatever the
+        sigmas (reused by a refit, the noise estimate and the result); None when not at hand.
     analysis : (Evaluation, Spectrum), optional
         The evaluation and information spectrum at the final parameters and poses, when the solver
         stopped where it stood (the result reuses them); None otherwise.
@@ -178,6 +181,7 @@ class Fit:
     iterations: int = 0
     status: Status = Status.ITERATION_LIMIT
     message: str = ""
+    evaluation: Evaluation | None = None
     analysis: tuple[Evaluation, Spectrum] | None = None
     confirmed: bool = False
     extra: dict = field(default_factory=dict)

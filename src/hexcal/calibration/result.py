@@ -259,8 +259,9 @@ def finish(problem: CalibrationProblem, fit: Fit, geometry: Geometry, poses: np.
         while the rank and the unidentifiable directions are the data's.
     fit : Fit
         The solver's: status, message, iterations, history and row weights (None: ``1 / sigmas``
-        where a reading exists); its ``analysis`` (evaluation with all free columns and information
-        spectrum at ``geometry`` and ``poses``, data only) is reused when there is no prior.
+        where a reading exists); its ``evaluation`` and ``analysis`` (evaluation with all free columns
+        and information spectrum, data only) are taken to be at ``geometry`` and ``poses``, and reused
+        (the analysis only when there is no prior).
     geometry : Geometry
         The solution (the fit's parameters, or their mirror image).
     poses : numpy.ndarray, shape (n, 6)
@@ -272,8 +273,9 @@ def finish(problem: CalibrationProblem, fit: Fit, geometry: Geometry, poses: np.
     start, data, free_indices, sigmas = problem.start, problem.data, problem.free_indices, problem.sigmas
     names = problem.names
     analysis = fit.analysis if problem.prior is None else None
-    evaluation = (evaluate(geometry, poses, data, column_map(geometry, free_indices), session=problem.session)
-                  if analysis is None else analysis[0])
+    evaluation = analysis[0] if analysis is not None else fit.evaluation
+    if evaluation is None:
+        evaluation = evaluate(geometry, poses, data, column_map(geometry, free_indices), session=problem.session)
     weights = evaluation.valid / sigmas if fit.weights is None else fit.weights
     rank_spectrum = information_spectrum(evaluation, weights) if analysis is None else analysis[1]
     convention = convention_information(start, geometry, poses, data, free_indices, weights, problem.fix,
