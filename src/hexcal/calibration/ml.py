@@ -611,10 +611,13 @@ def _iterate(problem: CalibrationProblem, fit: Fit, loss: str, limit: int, aband
 
     def score(evaluation, parameters):
         """The evaluation, its row weights (robust loss included) and its cost (priors included)."""
+        prior_cost = 0.0 if prior is None else prior.cost(parameters[free_indices])
+        if loss == "linear":  # no reweighting: the same numbers in fewer passes over the rows
+            weights = problem.base_weights * evaluation.valid
+            return evaluation, weights, 0.5 * float(np.sum((evaluation.residuals * weights) ** 2)) + prior_cost
         normalized = evaluation.residuals * problem.base_weights * evaluation.valid
         robust, costs = loss_weights(normalized, loss, problem.f_scale)
         weights = problem.base_weights * evaluation.valid * robust
-        prior_cost = 0.0 if prior is None else prior.cost(parameters[free_indices])
         return evaluation, weights, 0.5 * float(np.sum(costs)) + prior_cost
 
     def assess(parameters, poses):
