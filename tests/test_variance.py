@@ -252,6 +252,8 @@ def test_misfit_rule(pure_noise):
     assert misfit(model, estimate(40 * replicate, 0.002), evaluation, truth, confirmed=None) is None
     implausible = misfit(model, estimate(0.005, 0.02 * truth.size), evaluation, truth, confirmed=True)
     assert implausible is not None and "above any such instrument's noise" in implausible
+    hinted = misfit(model, estimate(40 * replicate, 0.002), evaluation, truth, confirmed=False, hints=["look at bb2"])
+    assert "; look at bb2; try " in hinted  # the sensors to look at (zero_notes), before the advice
 
 
 def test_dominant_readings_name_a_sensor_off_by_a_constant(pure_noise):
@@ -293,3 +295,72 @@ def test_the_message_counts_the_refits_iterations_as_the_result_does(method, pur
     assert f"with the estimated sigmas: {result.iterations} iterations in all)" in result.message
     stated = calibrate(freehex_start, draws[0], free=FREE, method=method, sigma_encoder=0.005, sigma_sensor=0.002)
     assert "iterations in all" not in stated.message and f"in {stated.iterations} iterations" in stated.message
+
+
+def _without_zero(data, sensor=1, zero=25.0):
+    """The readings of a displacement sensor whose zero the geometry leaves out: ``zero`` short at every pose."""
+    sensors = data.sensors.copy()
+    sensors[:, sensor] -= zero
+    return dataclasses.replace(data, sensors=sensors)
+
+
+@pytest.mark.parametrize("method", ["ml", "paper"])
+def test_a_missing_zero_hidden_by_5_um_encoders_names_its_sensor(method, pure_noise, freehex_start):
+    """5 µm encoders: the joints absorb a 25 mm zero missing from bb2 to 1.6 times the replicate scatter, but a
+    zero of its own fits bb2 18-19 standard deviations better (correct data: at most 2, joint play of 0.3 mm: at
+    most 6.6, over six draws); the message names bb2 and what to check."""
+    _, draws = pure_noise
+    result = calibrate(freehex_start, _without_zero(draws[0]), free=FREE, method=method)
+    assert result.converged, result.message
+    note = result.message.split("a zero of its own would fit this sensor far better than the noise allows")[1]
+    zero = float(note.split("): bb2 ")[1].split(" mm")[0])
+    assert 20.0 < zero < 26.0  # 25 mm, to first order from the absorbed fit
+    assert "check the kind and zero of bb2 first: a displacement sensor given as a distance?" in note
+
+
+def test_no_missing_zero_is_seen_in_correct_data_nor_in_joint_play(pure_noise, freehex_start):
+    from hexcal.calibration.variance import ZERO_SIGNIFICANCE, missing_zeros
+
+    truth, draws = pure_noise
+    played = with_joint_play(truth, draws[0], 0.3, centre=(40.0, -20.0, 260.0), force=(0.4, 0.2, -1.0))
+    for data in [*draws, played]:
+        result = calibrate(freehex_start, data, free=FREE)
+        assert "zero of its own" not in result.message
+        # the statistic itself, at the final fit: its largest value well below the threshold on correct data
+        indices = result.geometry.layout.indices(["base", "platform"])
+        evaluation = evaluate(result.geometry, result.poses, data, column_map(result.geometry, indices))
+        weights = np.where(evaluation.valid, 1.0 / result.sigmas, 0.0)
+        assert missing_zeros(evaluation, weights, result.geometry, indices) == []
+        if data is not played:
+            import hexcal.calibration.variance as variance
+
+            with pytest.MonkeyPatch.context() as patch:
+                patch.setattr(variance, "ZERO_SIGNIFICANCE", 0.0)
+                largest = max(abs(z) / std for _, z, std in missing_zeros(evaluation, weights, result.geometry,
+                                                                          indices))
+            assert largest < ZERO_SIGNIFICANCE / 3
+
+
+def test_a_displacement_sensor_with_a_wrong_fixed_zero_is_named_and_a_free_zero_is_not_tested(pure_noise,
+                                                                                              freehex_start):
+    from hexcal.calibration.variance import missing_zeros
+
+    _, draws = pure_noise
+    kinds = ("distance", "displacement", "distance")
+    # bb2 declared a displacement sensor with zero 25 mm, but it reads the whole length (a ball-bar)
+    declared = freehex_start.replace(sensor_kinds=kinds, sensor_zeros=[0.0, 25.0, 0.0])
+    result = calibrate(declared, draws[1], free=FREE)
+    assert "check the kind and zero of bb2 first: a wrong fixed zero" in result.message
+    # with its zero free the fit takes the constant: nothing to test
+    free = calibrate(declared, draws[1], free=FREE + ",sensor-zeros")
+    assert free.converged and "zero of its own" not in free.message
+    assert abs(free.geometry.sensor_zeros[1]) < 4 * free.std_by_name()["bb2.zero"]  # a ball-bar: no zero
+    indices = free.geometry.layout.indices(["base", "platform", "sensor-zeros"])
+    evaluation = evaluate(free.geometry, free.poses, draws[1], column_map(free.geometry, indices))
+    import hexcal.calibration.variance as variance
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(variance, "ZERO_SIGNIFICANCE", 0.0)
+        tested = [name for name, _, _ in missing_zeros(evaluation, np.where(evaluation.valid, 1.0 / free.sigmas, 0.0),
+                                                       free.geometry, indices)]
+    assert "bb2" not in tested and {"bb1", "bb3"} <= set(tested)

@@ -44,7 +44,16 @@ from .ml import LOSSES, initial_poses, refine_poses, resume_ml, solve_ml
 from .problem import CalibrationProblem, Status
 from .result import CalibrationResult, finish
 from .sessions import merge, session_initial_poses
-from .variance import above_replicates, instrument_values, misfit, noise_model, settle, stated_below_replicates
+from .variance import (
+    above_replicates,
+    instrument_values,
+    misfit,
+    missing_zeros,
+    noise_model,
+    settle,
+    stated_below_replicates,
+    zero_notes,
+)
 
 __all__ = ["LOSSES", "METHODS", "CalibrationProblem", "CalibrationResult", "Status", "calibrate", "check_free",
            "initial_poses"]
@@ -276,14 +285,17 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
         problem = problem.with_sigmas(settled.sigmas)
         fit.extra.update(_noise_summary(noise, settled))
         final_evaluation = settled.evaluation if settled.evaluation is not None else assess(fit, fit.weights)[0]
+        zeros = zero_notes(missing_zeros(final_evaluation, fit.weights, work, free_indices,
+                                         None if equations is None else equations.precision,
+                                         None if fit.analysis is None else fit.analysis[1]), work)
         verdict = misfit(noise, settled.estimate, final_evaluation, work,
-                         fit.confirmed if method == "ml" else None) if fit.converged else None
+                         fit.confirmed if method == "ml" else None, hints=zeros) if fit.converged else None
         if verdict is not None:
             logger.warning(verdict)
             fit.status, fit.message = Status.MISFIT, f"{verdict} ({fit.message})"
         else:
             notes = [*settled.notes, *stated_below_replicates(noise, work.units),
-                     *above_replicates(noise, settled.estimate, final_evaluation, work)]
+                     *above_replicates(noise, settled.estimate, final_evaluation, work), *zeros]
             for note in notes:
                 logger.warning(note)
             if notes:

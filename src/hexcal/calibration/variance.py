@@ -47,6 +47,7 @@ sigma, the reference against which a misfit is judged (:func:`misfit`).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -57,7 +58,7 @@ from ..geometry import LIMBS, Geometry
 from ..measurements import Measurements
 from ..model.evaluation import DEFAULT_ORIENTATION_SIGMA, DEFAULT_SIGMA_MM, Evaluation, RowLayout
 from ..model.schur import reduce_poses
-from ..model.uncertainty import covariance, spectrum
+from ..model.uncertainty import Spectrum, covariance, spectrum
 
 __all__ = [
     "AUTO",
@@ -67,10 +68,12 @@ __all__ = [
     "NoiseGroup",
     "NoiseModel",
     "above_replicates",
+    "missing_zeros",
     "noise_model",
     "replicate_sets",
     "replicate_sigmas",
     "variance_components",
+    "zero_notes",
 ]
 
 #: The value that asks for a sigma estimated from the data.
@@ -410,19 +413,24 @@ def _tracker_block(data: Measurements, group: NoiseGroup, sets: np.ndarray) -> n
     return vectors
 
 
-def _projectors(evaluation: Evaluation, weights: np.ndarray, precision: np.ndarray | None = None):
+def _projectors(evaluation: Evaluation, weights: np.ndarray, precision: np.ndarray | None = None,
+                information: Spectrum | None = None):
     """The weighted, pose-reduced pieces of the hat matrix at a solution.
 
     Returns ``(present, residual_projector, parameters, inverse)``: which readings exist (n, m); per pose
     ``D_k (I - Y_k Y_k^T)`` (n, m, m), the part of the residual space a pose cannot absorb (rows of
     missing readings zero); the weighted parameter Jacobian; and ``(H + diag(precision))^+`` (c, c), the
-    prior equations' information (:mod:`hexcal.model.priors`) taking their share of the unknowns.
+    prior equations' information (:mod:`hexcal.calibration.priors`) taking their share of the unknowns.
+    ``information``: the spectrum of ``H`` at these weights when the caller has it (the solver's), not
+    formed again.
     """
     pose_jacobian = evaluation.pose_jacobian * weights[..., None]
     parameters = evaluation.parameters.scaled(weights)
-    reduced = reduce_poses(pose_jacobian, parameters)
-    information = reduced.information if precision is None else reduced.information + np.diag(precision)
-    inverse = covariance(spectrum(information))
+    reduced = reduce_poses(pose_jacobian, parameters, information=information is None)
+    if information is None:
+        information = spectrum(reduced.information if precision is None else
+                               reduced.information + np.diag(precision))
+    inverse = covariance(information)
     whitened = reduced.whitened_pose_jacobian  # (n, m, 6)
     present = (weights != 0) & evaluation.valid
     projector = np.eye(whitened.shape[1]) - whitened @ np.swapaxes(whitened, 1, 2)
@@ -727,7 +735,7 @@ def reference_sigmas(model: NoiseModel) -> dict[str, tuple[float, str]]:
 
 
 def misfit(model: NoiseModel, estimate: NoiseEstimate, evaluation: Evaluation, geometry: Geometry,
-           confirmed: bool | None) -> str | None:
+           confirmed: bool | None, hints: Sequence[str] = ()) -> str | None:
     """Why the final fit explains the readings far worse than the noise allows, or None.
 
     A misfit: a group's residual sigma (from :func:`variance_components`) more than
@@ -750,6 +758,8 @@ def misfit(model: NoiseModel, estimate: NoiseEstimate, evaluation: Evaluation, g
     confirmed : bool or None
         Another start converged to the same minimum; None for a method without restarts (the paper's),
         which is then judged by plausibility alone.
+    hints : sequence of str
+        What else points at a cause (:func:`zero_notes`), added to the message.
     """
     units = geometry.units
     problems = []
@@ -770,7 +780,8 @@ def misfit(model: NoiseModel, estimate: NoiseEstimate, evaluation: Evaluation, g
     advice = ("a start estimate nearer the robot, or more iterations (--max-iterations)" if confirmed is False
               else "the model and the data (units, sensor kinds and zeros, which file holds which session)")
     return (f"misfit: {'; '.join(problems)}; largest residuals: {dominant_rows(evaluation, geometry)}; "
-            f"try {advice}, and check the stated sigmas ('auto' estimates them)")
+            + "".join(f"{hint}; " for hint in hints)
+            + f"try {advice}, and check the stated sigmas ('auto' estimates them)")
 
 
 def dominant_rows(evaluation: Evaluation, geometry: Geometry, count: int = 3, rows=None) -> str:
@@ -821,6 +832,90 @@ def instrument_values(model: NoiseModel, values: dict[str, float]) -> dict:
             g.angular and g.instrument == group.instrument for g in model.groups) else 1))
         parts[1 if group.angular else 0] = float(np.degrees(value)) if group.angular else value
     return table
+
+
+#: A sensor whose zero of its own lies this many standard deviations from none is named (the paper
+#: sequence, 5 µm encoders, 2 µm ball-bars, six draws, ml and paper methods, largest per fit: 1.0-2.0 on
+#: correct data, 4.1-6.6 with joint play of 0.3 mm, 18.1-19.5 for a 25 mm zero missing from one ball-bar).
+ZERO_SIGNIFICANCE = 10.0
+def missing_zeros(evaluation: Evaluation, weights: np.ndarray, geometry: Geometry, free_indices: np.ndarray,
+                  precision: np.ndarray | None = None,
+                  information: Spectrum | None = None) -> list[tuple[str, float, float]]:
+    """Sensors whose readings fit far better with a zero of their own: a score test per sensor.
+
+    A distance sensor reads ``|h + R s - t|``; a displacement sensor the same minus its zero. Given the
+    wrong kind (or a wrong fixed zero), a sensor's readings are off by one constant, which the joints
+    partly absorb. The test adds that constant, ``z_j``, as one more unknown at the solution: its column
+    ``c`` (``-1 / sigma`` on the sensor's rows) taken off what the poses and parameters can absorb,
+    ``R c`` (:func:`helmert_matrix`'s residual projector), gives the Gauss-Newton estimate
+    ``z_j = -c^T R e / c^T R c`` (``e`` the weighted residuals; ``R e = e`` at the ml solution, not at
+    the paper method's, whose geometry is not the errors-in-variables optimum) with std
+    ``(c^T R c)^{-1/2}``; with the sigmas right, ``(z_j / std)^2`` is chi-square with one degree of
+    freedom. A sensor more than :data:`ZERO_SIGNIFICANCE` std from zero is returned.
+
+    Parameters
+    ----------
+    evaluation : Evaluation
+        At the final fit, with the free-parameter Jacobian.
+    weights : numpy.ndarray, shape (n, m)
+        The fit's row weights (``1 / sigma``; 0 where missing).
+    geometry : Geometry
+        For the sensors' row names.
+    free_indices : numpy.ndarray of int
+        The fit's free parameters (``geometry.layout`` positions): a sensor whose zero is one is not tested.
+    precision : numpy.ndarray, shape (c,), optional
+        Prior equations' weights (see :func:`helmert_matrix`).
+    information : Spectrum, optional
+        Of the reduced information at ``weights``, when the solver has it (then not formed again).
+
+    Returns
+    -------
+    list of (str, float, float)
+        ``(sensor, zero, std)``, length units, most significant first.
+    """
+    layout = RowLayout.of(geometry)
+    fitted = {geometry.layout.names[k].split("~")[0] for k in free_indices}  # per-session copies too
+    rows = np.array([k for k, kind in enumerate(layout.kinds)
+                     if kind == "sensor" and f"{layout.names[k]}.zero" not in fitted], dtype=int)
+    if not rows.size or evaluation.pose_jacobian is None:
+        return []
+    present, projector, parameters, inverse = _projectors(evaluation, weights, precision, information)
+    residuals = np.einsum("nij,nj->ni", projector, np.where(present, evaluation.residuals * weights, 0.0))
+    gradient = parameters.transpose_apply(residuals)  # P^T M e: 0 at the ml solution, not at the paper's
+    columns = -np.where(present[:, rows], weights[:, rows], 0.0)  # c_j on sensor j's rows, (n, S)
+    left = projector[:, :, rows] * columns[:, None, :]  # M_k c_j, (n, m, S)
+    through = np.stack([parameters.transpose_apply(left[:, :, j]) for j in range(rows.size)], axis=1)  # (c, S)
+    # one sensor at a time (the zeros of all sensors together are nearly what the joints can absorb)
+    information = np.einsum("nij,nij->j", left, left) - np.einsum("cj,cd,dj->j", through, inverse, through)
+    score = np.einsum("nij,ni->j", left, residuals) - through.T @ inverse @ gradient  # c_j^T R e
+    tested = information > 0
+    zeros = -score[tested] / information[tested]
+    std = 1.0 / np.sqrt(information[tested])
+    names = [layout.names[row] for row in rows[tested]]
+    found = [(name, float(zero), float(sd)) for name, zero, sd in zip(names, zeros, std, strict=True)
+             if abs(zero) > ZERO_SIGNIFICANCE * sd]
+    return sorted(found, key=lambda item: -abs(item[1]) / item[2])
+
+
+def zero_notes(found: list[tuple[str, float, float]], geometry: Geometry) -> list[str]:
+    """:func:`missing_zeros` in words (one note, or none): which sensors to look at, the likeliest first.
+
+    A zero missing from one sensor distorts the fit, so others may want a zero too; the one that wants
+    it most (most standard deviations) is named first.
+    """
+    if not found:
+        return []
+    kinds = dict(zip(geometry.sensor_names, geometry.sensor_kinds, strict=True))
+    first = found[0][0]
+    cause = ("a displacement sensor given as a distance? (kind = \"displacement\" with sensor-zeros free fits its "
+             "zero)" if kinds.get(first.split("~")[0], "distance") == "distance" else
+             "a wrong fixed zero, or a distance sensor given as a displacement? (free sensor-zeros, or kind = "
+             "\"distance\")")
+    readings = ", ".join(f"{name} {zero:+.4g} {geometry.units} ({abs(zero) / std:.3g} std)"
+                         for name, zero, std in found)
+    return [f"a zero of its own would fit {'these sensors' if len(found) > 1 else 'this sensor'} far better than "
+            f"the noise allows (what each reads off its modelled length at every pose, in standard deviations "
+            f"from none): {readings}; check the kind and zero of {first} first: {cause}"]
 
 
 #: A stated sigma this many times below its group's replicate scatter is said to be too small.

@@ -73,7 +73,8 @@ class ReducedSystem:
 
 
 def reduce_poses(pose_jacobian: np.ndarray, parameter_jacobian: ParameterJacobian | np.ndarray,
-                 residuals: np.ndarray | None = None, regularization: float = 1e-14) -> ReducedSystem:
+                 residuals: np.ndarray | None = None, regularization: float = 1e-14,
+                 information: bool = True) -> ReducedSystem:
     """Eliminate the poses from weighted Gauss-Newton normal equations.
 
     Parameters
@@ -88,6 +89,9 @@ def reduce_poses(pose_jacobian: np.ndarray, parameter_jacobian: ParameterJacobia
         Each ``V_k``'s diagonal is multiplied by ``1 + regularization``, so that a pose at a
         singularity (or a degenerate start) still gives a finite step; small enough not to blur
         the exact null directions of the frames.
+    information : bool
+        False: the pose factors alone, ``H`` left None (for a caller that has it already; ``H`` is
+        most of the cost).
 
     Returns
     -------
@@ -111,10 +115,12 @@ def reduce_poses(pose_jacobian: np.ndarray, parameter_jacobian: ParameterJacobia
         residuals = np.zeros((count, rows))
     factor = _inverse_factor(normal_poses)
     whitened = pose_jacobian @ factor  # Y_k
-    information = parameter_jacobian.normal() - parameter_jacobian.left_gram(np.swapaxes(whitened, 1, 2))
+    schur = None
+    if information:
+        schur = parameter_jacobian.normal() - parameter_jacobian.left_gram(np.swapaxes(whitened, 1, 2))
+        schur = 0.5 * (schur + schur.T)
     gradient = _projected_gradient(parameter_jacobian, whitened, residuals)
-    information = 0.5 * (information + information.T)
-    return ReducedSystem(information=information, gradient=gradient, inverse_factor=factor,
+    return ReducedSystem(information=schur, gradient=gradient, inverse_factor=factor,
                          whitened_pose_jacobian=whitened, residuals=residuals, parameter_jacobian=parameter_jacobian)
 
 
