@@ -11,8 +11,9 @@ from hexcal.calibration import calibrate
 from hexcal.calibration.ml import Termination, check_termination, initial_poses, resume_ml, solve_ml
 from hexcal.calibration.paper import solve_paper
 from hexcal.calibration.problem import CalibrationProblem, Fit, Status
+from hexcal.kinematics import forward_kinematics
 from hexcal.model.evaluation import row_sigmas
-from hexcal.simulation import paper_sequence, simulate
+from hexcal.simulation import paper_sequence, perturb, simulate
 
 
 @pytest.mark.parametrize(("arguments", "expected"), [
@@ -100,3 +101,13 @@ def test_a_refit_from_a_solution_takes_gauss_newton_steps_to_the_fresh_fit(freeh
     assert refit.history[-1] == pytest.approx(fresh.history[-1], rel=1e-9)
     assert np.abs(refit.parameters - fresh.parameters).max() < 1e-5
     assert np.abs(refit.parameters - fit.parameters).max() > 1e-3  # the minimum did move
+
+
+def test_a_failed_paper_step_reports_a_status_member(freehex, freehex_paper_data):
+    """The published C stalls next to the truth: the status is the enum's, not a bare string."""
+    start = perturb(freehex, "base", 0.01, rng=1)
+    problem = CalibrationProblem(start, freehex_paper_data, start.layout.indices(["base"]), row_sigmas(start),
+                                 method="paper", max_iterations=50)
+    poses = forward_kinematics(start, freehex_paper_data.encoders, sequence=True).poses
+    fit = solve_paper(problem, start, poses, jacobian="published")
+    assert fit.status is Status.STALLED and not fit.converged

@@ -285,18 +285,18 @@ def _acceptable(trial: _Linearization, current: _Linearization) -> bool:
 
 
 def _failed_step(trial: _Linearization, current: _Linearization, start: Geometry, iteration: int,
-                 jacobian: str) -> tuple[str, str]:
+                 jacobian: str) -> tuple[Status, str]:
     """Status and message when no fraction of the correction is acceptable."""
     halved = f", even with the correction halved {_HALVINGS} times"
     if not trial.solved.any():
-        return "fk-failed", _fk_failure_message(trial, start, iteration) + halved
+        return Status.FK_FAILED, _fk_failure_message(trial, start, iteration) + halved
     if not np.isfinite(trial.cost):
-        return "diverged", f"the cost becomes non-finite at iteration {iteration}{halved}"
+        return Status.DIVERGED, f"the cost becomes non-finite at iteration {iteration}{halved}"
     if _breaks_fk(trial, current):
-        return "fk-failed", _fk_failure_message(trial, start, iteration) + halved
+        return Status.FK_FAILED, _fk_failure_message(trial, start, iteration) + halved
     why = ("the start may be too far off" if jacobian == "implicit"
            else "the published calibration matrix is not the derivative of the readings")
-    return "stalled", (f"no fraction of the correction down to 1/{2**_HALVINGS} reduces the cost at "
+    return Status.STALLED, (f"no fraction of the correction down to 1/{2**_HALVINGS} reduces the cost at "
                        f"iteration {iteration} (cost {current.cost:.6g}); {why}")
 
 
