@@ -427,8 +427,9 @@ def _newton_steps(jacobian: np.ndarray, residual: np.ndarray) -> np.ndarray:
     solved again by LAPACK, with row exchanges. A singular S gives the pseudo-inverse step (or a
     non-finite one).
     """
-    finite = np.flatnonzero(np.all(np.isfinite(jacobian), axis=(0, 1)))
-    order = _pivot_order(jacobian[..., finite[0]]) if finite.size else np.arange(len(jacobian))
+    finite = [0] if np.all(np.isfinite(jacobian[..., 0])) else np.flatnonzero(np.all(np.isfinite(jacobian),
+                                                                                     axis=(0, 1)))
+    order = _pivot_order(jacobian[..., finite[0]]) if len(finite) else np.arange(len(jacobian))
     with np.errstate(all="ignore"):
         steps, multiplier = _eliminate(jacobian[order], -residual[order])
         doubtful = np.flatnonzero(~(multiplier <= _LARGEST_MULTIPLIER) | ~np.all(np.isfinite(steps), axis=0))
