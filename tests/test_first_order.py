@@ -78,3 +78,20 @@ def test_no_first_order_start_with_trackers_or_without_distance_sensors(freehex_
     tracker_only = tracked.without_sensors()
     assert first_order_start(tracker_only, Measurements(encoders=data.encoders, sensors=np.zeros((data.count, 0))),
                              free) is None
+
+
+@pytest.mark.parametrize("jitter", [0.0, 1e-12, -1e-12])
+def test_coincident_limbs_are_moved_apart_whatever_the_last_digits(freehex_data, freehex_start, jitter):
+    # limbs 1 and 2 on one line: the first-order equations are symmetric in them; whether the fit
+    # separated them was left to rounding (the data's last digits)
+    truth, data = freehex_data
+    base, platform = freehex_start.base_joints.copy(), freehex_start.platform_joints.copy()
+    base[1], platform[1] = base[0], platform[0]
+    start = freehex_start.replace(base_joints=base, platform_joints=platform)
+    shaken = Measurements(encoders=data.encoders + jitter, sensors=data.sensors)
+    moved = first_order_start(start, shaken, truth.layout.indices(FREE.split(",")))
+    for points, true_points in ((moved.base_joints, truth.base_joints),
+                                (moved.platform_joints, truth.platform_joints)):
+        separation = np.linalg.norm(points[1] - points[0])
+        assert separation > 0.1 * np.linalg.norm(true_points[1] - true_points[0])
+    assert forward_kinematics(moved, shaken.encoders).all_converged

@@ -38,6 +38,11 @@ __all__ = ["PULL", "first_order_start", "measured_influence", "response_mismatch
 #: Default weight of the pull towards the start estimate (per unit of length moved), relative to the
 #: first-order equations (length units): it only picks one solution among the many that meet them.
 PULL = 1e-3
+#: Joints of the start that coincide (the paper's failure case) are first moved apart by this share of
+#: the robot's size, towards the centroid of their set: at coincident joints the first-order equations
+#: are symmetric in the two limbs, and whether the fit separates them was left to rounding (on the
+#: Free-Hex with limbs 1 and 2 on one line it did or not as the data's last digits went).
+SEPARATION = 1e-2
 #: Function evaluations of the least-squares fit (each Jacobian is one more, batched, evaluation).
 _EVALUATIONS = 300
 
@@ -170,6 +175,22 @@ def response_mismatch(start: Geometry, data: Measurements, poses: np.ndarray) ->
     return mismatch if np.isfinite(mismatch) else None
 
 
+def _separated(start: Geometry, free_indices: np.ndarray) -> Geometry:
+    """``start`` with each free joint that coincides with an earlier one moved by :data:`SEPARATION`."""
+    free = set(free_indices.tolist())
+    positions = _packed_positions(start)
+    changes = {}
+    for name in ("base_joints", "platform_joints"):
+        points = getattr(start, name).copy()
+        for later in range(1, len(points)):
+            coincident = np.linalg.norm(points[:later] - points[later], axis=1) <= 1e-9 * start.size
+            if coincident.any() and set(positions[name][later].tolist()) <= free:
+                towards = points.mean(axis=0) - points[later]
+                points[later] += SEPARATION * start.size * towards / max(np.linalg.norm(towards), 1e-300)
+        changes[name] = points
+    return start.replace(**changes)
+
+
 def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndarray,
                       pull: float = PULL) -> Geometry | None:
     """The start estimate moved the least so that it explains the readings to first order.
@@ -210,6 +231,7 @@ def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndar
     reference = _reference_row(data)
     if reference is None:
         return None
+    start = _separated(start, free_indices)
     measured = measured_influence(start, data, reference)
     if measured is None:
         return None
