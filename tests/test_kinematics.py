@@ -5,8 +5,14 @@ import pytest
 
 from conftest import central_differences
 from hexcal.kinematics import (
+    _LARGEST_MULTIPLIER,
+    BATCHED_SOLVE,
     FKStatus,
+    _damped_steps,
+    _eliminate,
     _LegEquations,
+    _newton_steps,
+    _pivot_order,
     encoder_readings,
     fitted_start,
     forward_kinematics,
@@ -213,23 +219,35 @@ def test_fk_angles_are_wrapped_to_a_half_open_turn(freehex):
 
 
 def test_batched_newton_steps_match_lapack_where_the_shared_row_order_suits_and_where_not(freehex, rng):
-    from hexcal.kinematics import _LARGEST_MULTIPLIER, _eliminate, _newton_steps, _pivot_order
-
-    poses = random_poses(freehex, 300, rng, angle_range=np.radians(15.0))
+    count = BATCHED_SOLVE + 60
+    poses = random_poses(freehex, count, rng, angle_range=np.radians(15.0))
     equations = _LegEquations(freehex)
-    _, parts = equations.residuals(np.ascontiguousarray(poses.T), np.zeros((6, len(poses))))
+    _, parts = equations.residuals(np.ascontiguousarray(poses.T), np.zeros((6, count)))
     stacked = equations.jacobian(parts)  # leg Jacobians in twist coordinates, poses last
-    residual = rng.normal(size=(6, len(poses)))
-    # systems unlike the first: their legs in another order (the shared row order then fails them)...
-    stacked[..., -20:-1] = stacked[::-1, :, -20:-1]
-    residual[:, -20:-1] = residual[::-1, -20:-1]
+    residual = rng.normal(size=(6, count))
+    order = _pivot_order(stacked[..., 0])
+    # systems unlike the first: a near-zero first pivot in its row order (which then fails them)...
+    stacked[order[0], 0, -20:-1] = 1e-9
     stacked[:, 0, -1] = 0.0  # ...and one exactly singular (a zero column): the pseudo-inverse step
     with np.errstate(all="ignore"):  # the singular system divides by zero
-        _, multiplier = _eliminate(stacked[_pivot_order(stacked[..., 0])], residual.copy())
+        _, multiplier = _eliminate(stacked[order], residual.copy())
     unsuited = multiplier[:-1] > _LARGEST_MULTIPLIER
-    assert 0 < np.count_nonzero(unsuited) < len(poses) // 2
+    assert 0 < np.count_nonzero(unsuited) < count // 2
     steps = _newton_steps(stacked, residual)
     blocks = np.moveaxis(stacked, -1, 0)
     expected = -np.linalg.solve(blocks[:-1], residual[:, :-1].T[..., None])[..., 0].T
     np.testing.assert_allclose(steps[:, :-1], expected, rtol=1e-9, atol=1e-12 * np.max(np.abs(expected)))
     np.testing.assert_allclose(steps[:, -1], -np.linalg.pinv(blocks[-1]) @ residual[:, -1], rtol=1e-9)
+
+
+@pytest.mark.parametrize("count", [50, 700])
+def test_damped_steps_solve_the_damped_normal_equations(freehex, rng, count):
+    poses = random_poses(freehex, count, rng, angle_range=np.radians(15.0))
+    stacked = np.ascontiguousarray(np.moveaxis(leg_jacobian(freehex, poses), 0, -1))
+    residual, damping = rng.normal(size=(6, count)), 10.0 ** rng.uniform(-6, 3, count)
+    steps = _damped_steps(stacked, residual, damping)
+    for k in range(0, count, 7):
+        jacobian = stacked[..., k]
+        normal = jacobian.T @ jacobian
+        normal += damping[k] * np.diag(np.diag(normal))
+        np.testing.assert_allclose(steps[:, k], -np.linalg.solve(normal, jacobian.T @ residual[:, k]), rtol=1e-8)

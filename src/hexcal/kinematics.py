@@ -367,11 +367,34 @@ def _pose_steps(twists: np.ndarray, angles: np.ndarray) -> np.ndarray:
     return steps
 
 
+#: From this many poses on, the 6 x 6 systems of a Newton step are solved by batched elimination
+#: (:func:`_eliminate`); below it by one LAPACK call per system, which costs less than the ~80 array
+#: operations of the elimination there (measured: equal at ~600 poses, elimination 1.4x faster at 1024).
+BATCHED_SOLVE = 640
+
+
 def _damped_steps(jacobian: np.ndarray, residual: np.ndarray, damping: np.ndarray) -> np.ndarray:
-    """Steps ``-(S^T S + damping diag(S^T S))^{-1} S^T g``, poses first: S (m, 6, 6), g and result (m, 6)."""
+    """Steps ``-(S^T S + damping diag(S^T S))^{-1} S^T g``, poses last: S (6, 6, m), g and result (6, m).
+
+    The damped normal matrix is symmetric positive definite, which Gaussian elimination solves stably
+    without row exchanges: from :data:`BATCHED_SOLVE` poses on, all at once (:func:`_eliminate`).
+    """
+    if len(damping) < BATCHED_SOLVE:
+        return _pivoted_damped_steps(np.moveaxis(jacobian, -1, 0), residual.T, damping).T
+    normal = np.einsum("lin,ljn->ijn", jacobian, jacobian)
+    diagonal = np.einsum("iin->in", normal)  # a view: the damping is added in place
+    # a floor on the diagonal keeps the system solvable when a column of S vanishes
+    floor = 1e-12 * np.max(diagonal, axis=0)
+    diagonal += damping * np.maximum(diagonal, floor)
+    gradient = np.einsum("lin,ln->in", jacobian, residual)
+    with np.errstate(all="ignore"):
+        return -_eliminate(normal, gradient)[0]
+
+
+def _pivoted_damped_steps(jacobian: np.ndarray, residual: np.ndarray, damping: np.ndarray) -> np.ndarray:
+    """:func:`_damped_steps` by LAPACK, poses first: S (m, 6, 6), g and result (m, 6)."""
     normal = np.matmul(np.swapaxes(jacobian, 1, 2), jacobian)
     diagonal = np.diagonal(normal, axis1=1, axis2=2)
-    # a floor on the diagonal keeps the system solvable when a column of S vanishes
     floor = 1e-12 * np.max(diagonal, axis=1, keepdims=True)
     normal[:, np.arange(6), np.arange(6)] += damping[:, None] * np.maximum(diagonal, floor)
     gradient = np.einsum("nki,nk->ni", jacobian, residual)
@@ -421,25 +444,33 @@ _LARGEST_MULTIPLIER = 4.0
 def _newton_steps(jacobian: np.ndarray, residual: np.ndarray) -> np.ndarray:
     """Newton steps ``x = -S^{-1} g``, poses last: S (6, 6, m), g (6, m), result (6, m).
 
-    The poses of a batch have similar leg Jacobians, so the row order that partial pivoting picks for
-    one of them serves all: every system is eliminated in that order at once (:func:`_eliminate`), and
-    a system it does not suit (a multiplier above :data:`_LARGEST_MULTIPLIER`, or a zero pivot) is
-    solved again by LAPACK, with row exchanges. A singular S gives the pseudo-inverse step (or a
-    non-finite one).
+    From :data:`BATCHED_SOLVE` poses on: the poses of a batch have similar leg Jacobians, so the row
+    order that partial pivoting picks for one of them serves all, and every system is eliminated in
+    that order at once (:func:`_eliminate`); a system it does not suit (a multiplier above
+    :data:`_LARGEST_MULTIPLIER`, or a zero pivot) is solved again by LAPACK, with row exchanges, as all
+    are below that count. A singular S gives the pseudo-inverse step (or a non-finite one).
     """
+    if residual.shape[1] < BATCHED_SOLVE:
+        return _pivoted_steps(jacobian, residual)
     finite = [0] if np.all(np.isfinite(jacobian[..., 0])) else np.flatnonzero(np.all(np.isfinite(jacobian),
                                                                                      axis=(0, 1)))
     order = _pivot_order(jacobian[..., finite[0]]) if len(finite) else np.arange(len(jacobian))
     with np.errstate(all="ignore"):
         steps, multiplier = _eliminate(jacobian[order], -residual[order])
-        doubtful = np.flatnonzero(~(multiplier <= _LARGEST_MULTIPLIER) | ~np.all(np.isfinite(steps), axis=0))
-        if doubtful.size:
-            blocks, right = np.moveaxis(jacobian[..., doubtful], -1, 0), residual[:, doubtful].T
-            try:
-                steps[:, doubtful] = -np.linalg.solve(blocks, right[..., None])[..., 0].T
-            except np.linalg.LinAlgError:  # some S exactly singular: those poses need damping
-                steps[:, doubtful] = -np.einsum("nij,nj->in", np.linalg.pinv(blocks), right)
+    doubtful = np.flatnonzero(~(multiplier <= _LARGEST_MULTIPLIER) | ~np.all(np.isfinite(steps), axis=0))
+    if doubtful.size:
+        steps[:, doubtful] = _pivoted_steps(jacobian[..., doubtful], residual[:, doubtful])
     return steps
+
+
+def _pivoted_steps(jacobian: np.ndarray, residual: np.ndarray) -> np.ndarray:
+    """:func:`_newton_steps` by LAPACK (row exchanges), the pseudo-inverse when some S is exactly singular."""
+    blocks, right = np.moveaxis(jacobian, -1, 0), residual.T
+    with np.errstate(all="ignore"):
+        try:
+            return -np.linalg.solve(blocks, right[..., None])[..., 0].T
+        except np.linalg.LinAlgError:  # some S exactly singular: those poses need damping
+            return -np.einsum("nij,nj->in", np.linalg.pinv(blocks), right)
 
 
 def _steps(jacobian: np.ndarray, residual: np.ndarray, damping: np.ndarray) -> np.ndarray:
@@ -453,8 +484,7 @@ def _steps(jacobian: np.ndarray, residual: np.ndarray, damping: np.ndarray) -> n
     steps = np.empty_like(residual)
     if plain.any():
         steps[:, plain] = _newton_steps(jacobian[..., plain], residual[:, plain])
-    blocks = np.moveaxis(jacobian[..., ~plain], -1, 0)
-    steps[:, ~plain] = _damped_steps(blocks, residual[:, ~plain].T, damping[~plain]).T
+    steps[:, ~plain] = _damped_steps(jacobian[..., ~plain], residual[:, ~plain], damping[~plain])
     return steps
 
 
@@ -517,13 +547,15 @@ class _Working:
 
 
 def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarray, tolerance: float,
-                 max_iterations: int):
+                 max_iterations: int, least_squares: bool = True):
     """Damped Newton on every pose at once, poses last (targets, poses (6, n)).
 
     A pose whose residual is within ``tolerance`` takes one more (polishing) step, which brings a
     quadratically converging Newton iteration to rounding level, and then stops. The poses that stop
     leave the working arrays (:class:`_Working`), so every operation runs on the poses that go on, and
-    the Jacobian is formed only at the accepted poses that go on.
+    the Jacobian is formed only at the accepted poses that go on. A pose found creeping (unreachable)
+    goes on towards its least-squares pose while iterations are left, or, without ``least_squares``,
+    stops there.
 
     Returns
     -------
@@ -571,7 +603,7 @@ def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarra
         checked = better & (work.accepted_steps % _STALL_STEPS == 0)
         work.creeping |= checked & (work.cost > (1.0 - _STALL_GAIN) * work.window_cost) & (work.largest > tolerance)
         np.copyto(work.window_cost, work.cost, where=checked)
-        limited = ~within & (work.damping >= _MAX_DAMPING)
+        limited = ~within & ((work.damping >= _MAX_DAMPING) | (work.creeping & (not least_squares)))
         leaving = within | stationary | limited
         # the Jacobian at the accepted poses that go on, and at the unsolved that stop (for the singular
         # test); formed for all at once when most need it (a rejected step keeps the Jacobian it had)
@@ -611,16 +643,16 @@ FK_BLOCK = 4096
 
 
 def _solve_blocks(equations: _LegEquations, targets: np.ndarray, poses: np.ndarray, tolerance: float,
-                  max_iterations: int, progress: Progress | None = None):
+                  max_iterations: int, least_squares: bool, progress: Progress | None = None):
     """:func:`_solve_batch` over blocks of :data:`FK_BLOCK` poses, results joined; ``progress`` is told
     the poses solved after each block."""
     count = poses.shape[1]
     if count <= FK_BLOCK:
-        return _solve_batch(equations, targets, poses, tolerance, max_iterations)
+        return _solve_batch(equations, targets, poses, tolerance, max_iterations, least_squares)
     blocks = []
     for first in range(0, count, FK_BLOCK):
         blocks.append(_solve_batch(equations, targets[:, first:first + FK_BLOCK], poses[:, first:first + FK_BLOCK],
-                                   tolerance, max_iterations))
+                                   tolerance, max_iterations, least_squares))
         if progress is not None:
             progress.set(min(first + FK_BLOCK, count))
     return tuple(np.concatenate(parts, axis=-1) for parts in zip(*blocks, strict=True))
@@ -687,7 +719,8 @@ def fitted_start(geometry: Geometry, readings, candidates=None) -> np.ndarray:
 
 
 def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: bool = False,
-                       tolerance: float | None = None, max_iterations: int = 50) -> FKResult:
+                       tolerance: float | None = None, max_iterations: int = 50,
+                       least_squares: bool = True) -> FKResult:
     """Forward kinematics (Fig. 2): platform poses from encoder readings, all poses at once.
 
     Parameters
@@ -709,6 +742,10 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
         level.
     max_iterations : int
         Newton iterations per attempt.
+    least_squares : bool
+        Take a pose found unreachable (its cost creeping down, see :data:`_STALL_STEPS`) on towards its
+        least-squares pose while iterations are left (default), or stop it where it was found so: far
+        cheaper when the geometry is far off, for a caller that uses the converged poses only.
 
     Returns
     -------
@@ -753,11 +790,11 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
     targets = np.ascontiguousarray((geometry.offsets + geometry.encoder_scale * readings).T)
     with Progress("forward kinematics", count, "poses") as progress:
         poses, status, residuals, iterations = _solve_blocks(equations, targets, np.ascontiguousarray(start.T),
-                                                             tolerance, max_iterations, progress)
+                                                             tolerance, max_iterations, least_squares, progress)
     failed = np.flatnonzero(status != FKStatus.CONVERGED)
     if fitted and failed.size:
         own = np.ascontiguousarray(fitted_start(geometry, readings[failed]).T)
-        new = _solve_blocks(equations, targets[:, failed], own, tolerance, max_iterations)
+        new = _solve_blocks(equations, targets[:, failed], own, tolerance, max_iterations, least_squares)
         improved = (new[1] == FKStatus.CONVERGED) | (new[2] < residuals[failed])
         chosen = failed[improved]
         poses[:, chosen], status[chosen] = new[0][:, improved], new[1][improved]
@@ -773,7 +810,7 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
         if retry.size == 0:
             break
         new = _solve_blocks(equations, targets[:, retry], poses[:, good[earlier[earlier >= 0]]], tolerance,
-                            max_iterations)
+                            max_iterations, least_squares)
         improved = new[1] == FKStatus.CONVERGED
         if not np.any(improved):
             break

@@ -251,7 +251,8 @@ def _linearize(problem: CalibrationProblem, parameters: np.ndarray, warm: np.nda
     """FK at ``parameters`` from ``warm`` poses, then errors and C on the poses that FK solved."""
     geometry = problem.geometry(parameters)
     data, sigmas = problem.data, problem.sigmas
-    fk = forward_kinematics(geometry, data.encoders, warm, sequence=True)
+    # only the converged poses count: an unreachable one stops where it is found so (not at its least-squares pose)
+    fk = forward_kinematics(geometry, data.encoders, warm, sequence=True, least_squares=False)
     solved = fk.converged
     poses = np.where(solved[:, None], fk.poses, warm)
     rows = np.flatnonzero(solved)
