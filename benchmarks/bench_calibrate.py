@@ -32,9 +32,10 @@ from scipy.optimize import least_squares
 from threadpoolctl import threadpool_limits
 
 from hexcal.calibration import calibrate
+from hexcal.examples import example_geometry
 from hexcal.geometry import pack, unpack
 from hexcal.kinematics import forward_kinematics, sensor_distances
-from hexcal.simulation import example_geometry, paper_sequence, perturb, simulate
+from hexcal.simulation import paper_sequence, perturb, simulate
 
 SIGMA = 0.001  # mm
 PARAMETER_SETS = {18: "base", 36: "base,platform", 54: "base,platform,sensors,targets",

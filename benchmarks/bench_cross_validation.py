@@ -24,9 +24,10 @@ import statistics
 import numpy as np
 
 from hexcal.crossval import GENERALISATION_RATIO, cross_validate
+from hexcal.examples import example_geometry
 from hexcal.kinematics import encoder_readings
 from hexcal.measurements import Measurements
-from hexcal.simulation import example_geometry, paper_sequence, random_poses, simulate, with_joint_play
+from hexcal.simulation import paper_sequence, random_poses, simulate, with_joint_play
 
 SIGMAS = {"sigma_encoder": 1e-3, "sigma_sensor": 1e-3}
 

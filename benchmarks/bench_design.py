@@ -16,7 +16,8 @@ import time
 
 from hexcal.analysis import analyze
 from hexcal.design import design_poses
-from hexcal.simulation import example_geometry, paper_sequence
+from hexcal.examples import example_geometry
+from hexcal.simulation import paper_sequence
 
 FREE = "base,platform"
 

@@ -15,8 +15,9 @@ import time
 import numpy as np
 from scipy.optimize import least_squares
 
+from hexcal.examples import example_geometry
 from hexcal.kinematics import forward_kinematics, leg_lengths
-from hexcal.simulation import example_geometry, paper_sequence, paper_sequence_readings
+from hexcal.simulation import paper_sequence, paper_sequence_readings
 
 
 def median_seconds(function, repeats: int) -> float:

@@ -31,9 +31,10 @@ import numpy as np
 from hexcal.analysis import analyze
 from hexcal.calibration import calibrate
 from hexcal.design import design_for_target
+from hexcal.examples import example_geometry
 from hexcal.geometry import pack
 from hexcal.model.sessions import SessionGeometry
-from hexcal.simulation import example_geometry, move_feet, paper_sequence, simulate
+from hexcal.simulation import move_feet, paper_sequence, simulate
 
 SIGMA = 0.001  # mm
 OPTIONS = {"sigma_encoder": SIGMA, "sigma_sensor": SIGMA}

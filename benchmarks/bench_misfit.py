@@ -29,8 +29,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 import bench_real_like
 from hexcal.calibration import calibrate
+from hexcal.examples import example_geometry
 from hexcal.model.frames import align_rigid
-from hexcal.simulation import example_geometry, paper_sequence, perturb, simulate, with_joint_play
+from hexcal.simulation import paper_sequence, perturb, simulate, with_joint_play
 
 #: The Free-Hex's payload: off the axis (platform frame, mm) with a sideways pull.
 FREEHEX_LOAD = {"centre": (40.0, -20.0, 260.0), "force": (0.4, 0.2, -1.0)}

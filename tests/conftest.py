@@ -8,7 +8,8 @@ the independent route every analytic Jacobian is checked against.
 import numpy as np
 import pytest
 
-from hexcal.simulation import example_geometry, paper_sequence, simulate, symmetric_hexapod
+from hexcal.examples import example_geometry
+from hexcal.simulation import paper_sequence, simulate, symmetric_hexapod
 
 
 def central_differences(function, point, steps, indices=None) -> np.ndarray:

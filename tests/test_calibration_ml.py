@@ -14,6 +14,7 @@ from hexcal.calibration import calibrate
 from hexcal.calibration.ml import loss_weights
 from hexcal.calibration.result import information_spectrum
 from hexcal.errors import DataError
+from hexcal.examples import example_geometry
 from hexcal.geometry import pack
 from hexcal.kinematics import encoder_readings, sensor_distances
 from hexcal.measurements import Measurements
@@ -21,7 +22,7 @@ from hexcal.model.evaluation import column_map, evaluate
 from hexcal.model.frames import align_rigid, free_frames, rigid_fit
 from hexcal.model.uncertainty import covariance
 from hexcal.rotation import angles_from_matrix, split_pose
-from hexcal.simulation import example_geometry, paper_sequence, perturb, random_poses, simulate, symmetric_hexapod
+from hexcal.simulation import paper_sequence, perturb, random_poses, simulate, symmetric_hexapod
 
 # free set -> (number of parameters, rank) as functions of the number of sensors n_r
 PARAMETER_SETS = {

@@ -19,8 +19,9 @@ import numpy as np
 import pytest
 
 from hexcal.calibration import calibrate
+from hexcal.examples import example_geometry
 from hexcal.geometry import pack
-from hexcal.simulation import example_geometry, paper_sequence, simulate
+from hexcal.simulation import paper_sequence, simulate
 
 RUNS = 60
 SIGMA = 0.001  # mm

@@ -9,9 +9,10 @@ import pytest
 from hexcal import io
 from hexcal.cli import main
 from hexcal.design import design_poses
+from hexcal.examples import example_geometry
 from hexcal.kinematics import encoder_readings
 from hexcal.measurements import Measurements
-from hexcal.simulation import example_geometry, outside_strokes, paper_sequence, paper_sequence_readings, simulate
+from hexcal.simulation import outside_strokes, paper_sequence, paper_sequence_readings, simulate
 
 POSE_COLUMNS = ["x", "y", "z", "alpha_deg", "beta_deg", "gamma_deg"]
 ENCODERS = [f"l{i}" for i in range(1, 7)]

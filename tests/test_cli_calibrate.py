@@ -12,8 +12,8 @@ import pytest
 import hexcal
 from hexcal import io
 from hexcal.cli import main
+from hexcal.examples import example_geometry
 from hexcal.geometry import pack
-from hexcal.simulation import example_geometry
 
 
 def run(capsys, *argv):

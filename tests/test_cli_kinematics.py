@@ -9,8 +9,8 @@ import pytest
 
 from hexcal import io
 from hexcal.cli import main
+from hexcal.examples import example_geometry
 from hexcal.kinematics import encoder_readings, sensor_distances
-from hexcal.simulation import example_geometry
 
 POSE_COLUMNS = ["x", "y", "z", "alpha_deg", "beta_deg", "gamma_deg"]
 

@@ -15,8 +15,9 @@ from hexcal.calibration import calibrate
 from hexcal.cli import main
 from hexcal.crossval import GENERALISATION_RATIO, cross_validate, distinct_poses, fold_of_rows
 from hexcal.errors import DataError, UsageError
+from hexcal.examples import example_geometry
 from hexcal.io import save_geometry, save_measurements
-from hexcal.simulation import example_geometry, paper_sequence, random_poses, simulate
+from hexcal.simulation import paper_sequence, random_poses, simulate
 from hexcal.validate import validate
 
 SIGMAS = {"sigma_encoder": 1e-3, "sigma_sensor": 1e-3}

@@ -18,9 +18,10 @@ from hexcal.calibration import calibrate
 from hexcal.calibration.mirror import mirror_twin
 from hexcal.design import design_poses
 from hexcal.errors import GeometryError
+from hexcal.examples import example_geometry
 from hexcal.geometry import pack, unpack
 from hexcal.kinematics import encoder_readings, sensor_distances, sensor_readings
-from hexcal.simulation import example_geometry, paper_sequence, perturb, random_poses, simulate
+from hexcal.simulation import paper_sequence, perturb, random_poses, simulate
 from hexcal.validate import validate
 
 MM = 1e-6  # the recovery tolerance, mm

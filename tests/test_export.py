@@ -8,11 +8,12 @@ import pytest
 from hexcal import io
 from hexcal.cli import main
 from hexcal.errors import GeometryError
+from hexcal.examples import example_geometry
 from hexcal.export import flat_parameters, genhexkins_hal, geometry_from_flat, read_genhexkins_joints
 from hexcal.geometry import Tracker, pack
 from hexcal.kinematics import encoder_readings, leg_lengths
 from hexcal.rotation import rotation_matrix
-from hexcal.simulation import example_geometry, perturb, random_poses
+from hexcal.simulation import perturb, random_poses
 
 
 @pytest.fixture(scope="module")

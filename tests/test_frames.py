@@ -136,7 +136,8 @@ def test_start_frame_covariance_matches_the_spread_of_the_estimates():
     """
     from hexcal.analysis import analyze
     from hexcal.calibration import calibrate
-    from hexcal.simulation import example_geometry, paper_sequence, simulate
+    from hexcal.examples import example_geometry
+    from hexcal.simulation import paper_sequence, simulate
 
     truth = example_geometry("reference")
     poses = paper_sequence(truth, steps=5, repeats=1)

@@ -12,11 +12,12 @@ import pytest
 
 from hexcal import calibrate
 from hexcal.errors import GeometryError, UsageError
+from hexcal.examples import example_geometry
 from hexcal.geometry import pack, unpack
 from hexcal.model.evaluation import column_map, evaluate, stack_sessions
 from hexcal.model.frames import rigid_fit
 from hexcal.model.sessions import SessionGeometry
-from hexcal.simulation import example_geometry, move_feet, paper_sequence, perturb, random_poses, simulate
+from hexcal.simulation import move_feet, paper_sequence, perturb, random_poses, simulate
 
 SIGMA = 0.001  # mm
 

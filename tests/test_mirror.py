@@ -6,9 +6,10 @@ import pytest
 from hexcal import io
 from hexcal.calibration import calibrate
 from hexcal.calibration.mirror import describe_images, mirror_twin, nearer_twin
+from hexcal.examples import example_geometry
 from hexcal.kinematics import encoder_readings, sensor_distances
 from hexcal.model.frames import align_rigid
-from hexcal.simulation import example_geometry, paper_sequence, perturb
+from hexcal.simulation import paper_sequence, perturb
 
 
 @pytest.fixture(scope="module")

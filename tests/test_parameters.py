@@ -14,9 +14,10 @@ from hexcal import UsageError
 from hexcal.analysis import analyze
 from hexcal.calibration import calibrate
 from hexcal.cli import main
+from hexcal.examples import example_geometry
 from hexcal.geometry import pack, unpack
 from hexcal.io import save_geometry, save_measurements
-from hexcal.simulation import example_geometry, paper_sequence, simulate
+from hexcal.simulation import paper_sequence, simulate
 
 
 @pytest.fixture(autouse=True)

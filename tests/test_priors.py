@@ -16,9 +16,10 @@ from hexcal.analysis import analyze
 from hexcal.calibration import calibrate
 from hexcal.cli import main
 from hexcal.errors import UsageError
+from hexcal.examples import example_geometry
 from hexcal.geometry import pack, unpack
 from hexcal.io import load_geometry, save_geometry, save_measurements
-from hexcal.simulation import example_geometry, paper_sequence, simulate
+from hexcal.simulation import paper_sequence, simulate
 
 SIGMAS = {"sigma_encoder": 1e-3, "sigma_sensor": 1e-3}
 

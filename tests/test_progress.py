@@ -8,9 +8,9 @@ import pytest
 
 from hexcal import io, kinematics, progress
 from hexcal.cli import main
+from hexcal.examples import example_geometry
 from hexcal.executor import InlineExecutor, run_tasks
 from hexcal.progress import Progress
-from hexcal.simulation import example_geometry
 
 
 @pytest.fixture

@@ -12,9 +12,10 @@ import pytest
 from hexcal import __version__, io
 from hexcal.calibration import calibrate
 from hexcal.cli import main
+from hexcal.examples import example_geometry
 from hexcal.report import calibration_header, calibration_page, calibration_report, plots, point_changes
 from hexcal.report.html import page, table
-from hexcal.simulation import example_geometry, paper_sequence, simulate
+from hexcal.simulation import paper_sequence, simulate
 from test_sessions import two_sessions
 from test_trackers import with_trackers
 

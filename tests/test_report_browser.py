@@ -15,10 +15,11 @@ from dataclasses import dataclass, replace
 import pytest
 
 from hexcal.calibration import calibrate
+from hexcal.examples import example_geometry
 from hexcal.executor import InlineExecutor
 from hexcal.report import calibration_page, reproduction_figures, reproduction_page
 from hexcal.reproduce import QUICK, reproduce
-from hexcal.simulation import example_geometry, paper_sequence, simulate
+from hexcal.simulation import paper_sequence, simulate
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from hexcal.errors import UsageError
+from hexcal.examples import example_geometry
 from hexcal.kinematics import encoder_readings, forward_kinematics, leg_lengths, sensor_distances
 from hexcal.simulation import (
-    example_geometry,
     outside_strokes,
     paper_sequence,
     paper_sequence_readings,

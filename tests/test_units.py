@@ -17,9 +17,10 @@ from hexcal.calibration import calibrate
 from hexcal.cli import main
 from hexcal.diagnostics import diagnose
 from hexcal.errors import DataError
+from hexcal.examples import example_geometry
 from hexcal.geometry import Tracker
 from hexcal.measurements import Measurements
-from hexcal.simulation import example_geometry, paper_sequence, random_poses, simulate, symmetric_hexapod
+from hexcal.simulation import paper_sequence, random_poses, simulate, symmetric_hexapod
 from hexcal.units import check_encoder_units, check_units
 from hexcal.validate import validate
 

@@ -19,9 +19,10 @@ from hexcal.calibration.variance import (
     variance_components,
 )
 from hexcal.cli import main
+from hexcal.examples import example_geometry
 from hexcal.geometry import pack
 from hexcal.model.evaluation import column_map, evaluate
-from hexcal.simulation import example_geometry, paper_sequence, random_poses, simulate, with_joint_play
+from hexcal.simulation import paper_sequence, random_poses, simulate, with_joint_play
 
 FREE = "base,platform"
 

@@ -315,7 +315,7 @@ def frame_generators(geometry: Geometry) -> tuple[tuple[str, ...], np.ndarray]:
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> g = example_geometry()
     >>> labels, generators = frame_generators(g)
     >>> labels[5], bool(np.isclose(generators[g.layout.index("limb1.base.y"), 5], g.base_joints[0, 0]))
@@ -551,7 +551,8 @@ def analyze(geometry: Geometry | Sequence[Geometry], poses, free, sigma_encoder:
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry, paper_sequence
+    >>> from hexcal.examples import example_geometry
+    >>> from hexcal.simulation import paper_sequence
     >>> g = example_geometry()
     >>> result = analyze(g, paper_sequence(g, steps=5, repeats=1), "base,platform")
     >>> result.identifiable, len(result.parameters), result.count_rule["holds"]

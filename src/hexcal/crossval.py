@@ -57,7 +57,8 @@ def distinct_poses(geometry: Geometry, data: Measurements) -> np.ndarray:
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry, paper_sequence, simulate
+    >>> from hexcal.examples import example_geometry
+    >>> from hexcal.simulation import paper_sequence, simulate
     >>> g = example_geometry()
     >>> groups = distinct_poses(g, simulate(g, paper_sequence(g, steps=2), noise_encoder=1e-3, rng=1))
     >>> len(groups), int(groups.max()) + 1
@@ -105,7 +106,8 @@ def prediction_rms(geometry: Geometry, data: Measurements | Sequence[Measurement
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry, random_poses, simulate
+    >>> from hexcal.examples import example_geometry
+    >>> from hexcal.simulation import random_poses, simulate
     >>> g = example_geometry()
     >>> rms = prediction_rms(g, simulate(g, random_poses(g, 50, rng=1), noise_sensor=0.001, rng=1))
     >>> bool(0.0008 < rms < 0.0012)  # the sensors' noise
@@ -273,7 +275,8 @@ def cross_validate(geometry: Geometry, data: Measurements | Sequence[Measurement
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry, paper_sequence, simulate
+    >>> from hexcal.examples import example_geometry
+    >>> from hexcal.simulation import paper_sequence, simulate
     >>> truth = example_geometry()
     >>> data = simulate(truth, paper_sequence(truth, steps=4), noise_encoder=1e-3, noise_sensor=1e-3, rng=1)
     >>> check = cross_validate(truth, data, 4, free="base")

@@ -97,7 +97,7 @@ def leg_condition(geometry: Geometry, poses) -> np.ndarray:
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> bool(leg_condition(example_geometry(), np.zeros((1, 6)))[0] < 20)
     True
     """
@@ -240,7 +240,7 @@ def pose_limits(geometry: Geometry, max_condition: float = MAX_CONDITION,
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> pose_limits(example_geometry()).describe_joint_angle()
     "47.5 deg: the zero pose's largest joint angle (32.5 deg) + 15 deg"
     """
@@ -356,7 +356,7 @@ def check_poses(geometry: Geometry, poses, max_condition: float = MAX_CONDITION,
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> g = example_geometry()
     >>> check = check_poses(g, [[0, 0, 0, 0, 0, 0], [0, 0, 40.0, 0, 0, 0]])
     >>> check.ok.tolist(), check.problems(g, ["home", "up"])[0][:57]
@@ -633,7 +633,7 @@ def design_poses(geometry: Geometry, count: int, free, sigma_encoder: float | No
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> design = design_poses(example_geometry(), 20, "base", rng=1, candidates=300)
     >>> design.poses.shape, design.analysis.identifiable
     ((20, 6), 18)
@@ -706,7 +706,7 @@ def design_for_target(geometry: Geometry, target_std: float, free, sigma_encoder
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> design = design_for_target(example_geometry(), 0.05, "base", 0.001, 0.001, rng=1, candidates=300)
     >>> bool(design.analysis.worst_joint[1] <= 0.05), len(design.poses) < 30
     (True, True)

@@ -62,7 +62,8 @@ def diagnose(geometry: Geometry, data: Measurements) -> list[Finding]:
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry, random_poses, simulate
+    >>> from hexcal.examples import example_geometry
+    >>> from hexcal.simulation import random_poses, simulate
     >>> g = example_geometry()
     >>> [f.message for f in diagnose(g, simulate(g, random_poses(g, 30, rng=1)))]
     []

@@ -75,7 +75,7 @@ def genhexkins_hal(geometry: Geometry, header: str = "") -> str:
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> text = genhexkins_hal(example_geometry())
     >>> [line for line in text.splitlines() if line.startswith("setp")][0]
     'setp genhexkins.base.0.x -120.47'
@@ -145,7 +145,7 @@ def flat_parameters(geometry: Geometry) -> dict:
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> flat_parameters(example_geometry())["limb1.base.x"]
     -120.47
     """

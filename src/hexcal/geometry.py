@@ -357,7 +357,7 @@ class ParameterLayout:
     Examples
     --------
     >>> from hexcal.geometry import Tracker
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> layout = example_geometry().replace(trackers=(Tracker("mocap", "pose", [0.0] * 6, [0.0] * 6),)).layout
     >>> [layout.kind(n) for n in ("limb1.base.x", "limb1.scale", "mocap.frame.gamma")]
     ['length', 'scale', 'angle']
@@ -413,7 +413,7 @@ class ParameterLayout:
 
         Examples
         --------
-        >>> from hexcal.simulation import example_geometry
+        >>> from hexcal.examples import example_geometry
         >>> example_geometry().layout.parse("limb3.platform.z, base, limb1.base.x")
         ('base', 'limb3.platform.z')
         """
@@ -440,7 +440,7 @@ class ParameterLayout:
 
         Examples
         --------
-        >>> from hexcal.simulation import example_geometry
+        >>> from hexcal.examples import example_geometry
         >>> layout = example_geometry().layout
         >>> layout.select("base,limb3.platform.z", fix="limb1.base.z").size
         18
@@ -463,7 +463,7 @@ class ParameterLayout:
 
         Examples
         --------
-        >>> from hexcal.simulation import example_geometry
+        >>> from hexcal.examples import example_geometry
         >>> layout = example_geometry().layout
         >>> layout.complete_groups(layout.select("base,platform", fix="limb1.platform.x"))
         ('base',)
@@ -503,7 +503,7 @@ def tolerance_values(geometry: Geometry, entries: dict, what: str) -> dict[str, 
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> tolerance_values(example_geometry(), {"base": 0.5, "limb1.base.z": 0.1}, "prior")
     {'base': (0.5, 0.5), 'limb1.base.z': (0.1, 0.1)}
     """
@@ -566,7 +566,7 @@ def parameter_layout(geometry: Geometry) -> ParameterLayout:
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> layout = parameter_layout(example_geometry())
     >>> layout.names[:4]
     ('limb1.base.x', 'limb1.base.y', 'limb1.base.z', 'limb2.base.x')
@@ -613,7 +613,7 @@ def pack(geometry: Geometry, groups: str | Iterable[str] | None = None) -> np.nd
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> pack(example_geometry(), "base,offsets").shape
     (24,)
     """
@@ -632,7 +632,7 @@ def unpack(geometry: Geometry, values, groups: str | Iterable[str] | None = None
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> g = example_geometry()
     >>> bool(np.all(pack(unpack(g, pack(g, "base") + 1.0, "base"), "base") == pack(g, "base") + 1.0))
     True
@@ -723,7 +723,7 @@ def degeneracy_warnings(geometry: Geometry, relative_tolerance: float = 1e-6) ->
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> g = example_geometry()
     >>> degeneracy_warnings(g)
     []

@@ -402,7 +402,7 @@ def tolerances_from_file(geometry: Geometry, table, where: str) -> dict[str, tup
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> tolerances_from_file(example_geometry(), {"base": 0.5}, "--prior")
     {'base': (0.5,)}
     """

@@ -137,7 +137,7 @@ def leg_lengths(geometry: Geometry, poses) -> np.ndarray:
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> g = example_geometry()
     >>> bool(np.allclose(leg_lengths(g, np.zeros(6)), g.offsets + 30.0))
     True
@@ -162,7 +162,7 @@ def encoder_readings(geometry: Geometry, poses) -> np.ndarray:
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> np.round(encoder_readings(example_geometry(), np.zeros(6)), 6)
     array([30., 30., 30., 30., 30., 30.])
     """
@@ -202,7 +202,7 @@ def sensor_readings(geometry: Geometry, poses) -> np.ndarray:
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> g = example_geometry()
     >>> dial = g.replace(sensor_kinds=("displacement", "distance", "distance"), sensor_zeros=[120.0, 0, 0])
     >>> bool(np.isclose(sensor_distances(g, np.zeros(6))[0] - sensor_readings(dial, np.zeros(6))[0], 120.0))
@@ -685,7 +685,7 @@ def fitted_start(geometry: Geometry, readings, candidates=None) -> np.ndarray:
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> g = example_geometry()
     >>> np.round(fitted_start(g, encoder_readings(g, [0.0, 0.0, 12.0, 0.0, 0.0, 0.0])), 6)
     array([[ 0.,  0., 12.,  0.,  0.,  0.]])
@@ -754,7 +754,7 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> from hexcal.kinematics import encoder_readings
     >>> g = example_geometry()
     >>> pose = np.array([1.0, -2.0, 3.0, 0.01, 0.02, -0.03])

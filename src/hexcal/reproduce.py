@@ -45,13 +45,14 @@ import numpy as np
 from . import io
 from .calibration import CalibrationResult, calibrate
 from .errors import UsageError
+from .examples import example_geometry
 from .executor import InlineExecutor, run_tasks, task_seeds
 from .geometry import LIMBS, Geometry, parse_groups
 from .measurements import Measurements
 from .model.frames import align_free_frames
 from .progress import stage
 from .report.html import text
-from .simulation import example_geometry, paper_sequence, perturb, simulate
+from .simulation import paper_sequence, perturb, simulate
 
 __all__ = [
     "PAPER_SETS",

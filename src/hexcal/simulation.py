@@ -1,4 +1,6 @@
-"""Simulated robots and readings: example geometries, pose sequences, noise, perturbed estimates.
+"""Simulated robots and readings: generic hexapods, pose sequences, noise, perturbed estimates.
+
+The packaged example robot (the paper's Free-Hex) is :func:`hexcal.examples.example_geometry`.
 
 Everything random takes an ``rng`` argument: a seed (int), a :class:`numpy.random.Generator`, or
 None for fresh entropy. The same seed always gives the same poses, noise and perturbations.
@@ -11,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from importlib import resources
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -23,7 +24,6 @@ from .measurements import Measurements
 from .model.trackers import tracker_readings
 
 __all__ = [
-    "example_geometry",
     "leg_forces",
     "move_feet",
     "outside_strokes",
@@ -40,7 +40,6 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 _DEFAULT_ANGLE_RANGE = float(np.radians(5.0))
-_EXAMPLES = {"reference": "freehex_reference.toml", "start": "freehex_start.toml"}
 
 
 def _generator(rng) -> np.random.Generator:
@@ -66,36 +65,6 @@ def _count(value, what: str, minimum: int = 1) -> int:
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
         raise UsageError(f"{what}: expected an integer >= {minimum}, got {value!r}")
     return int(value)
-
-
-def example_geometry(which: str = "reference") -> Geometry:
-    """The Free-Hex hexapod of the paper, as packaged with hexcal.
-
-    Parameters
-    ----------
-    which : {"reference", "start"}
-        ``"reference"``: the paper's Table 1 (the robot as built); ``"start"``: its Table 2 (the
-        rough initial estimate that calibration starts from). Lengths in mm.
-
-    Returns
-    -------
-    Geometry
-
-    Examples
-    --------
-    >>> example_geometry().sensor_names
-    ('bb1', 'bb2', 'bb3')
-    >>> example_geometry("start").units
-    'mm'
-    """
-    from . import io  # io sits above simulation in the import order; only this loader needs it
-
-    try:
-        filename = _EXAMPLES[which]
-    except KeyError:
-        raise UsageError(f"example geometry: expected one of {', '.join(_EXAMPLES)}, got {which!r}") from None
-    with resources.as_file(resources.files("hexcal") / "data" / filename) as path:
-        return io.load_geometry(path)
 
 
 def _ring(radius: float, angles: np.ndarray, z: float) -> np.ndarray:
@@ -196,6 +165,7 @@ def outside_strokes(geometry: Geometry, readings) -> np.ndarray:
 
     Examples
     --------
+    >>> from hexcal.examples import example_geometry
     >>> outside_strokes(example_geometry(), [[30.0] * 6, [61.0] + [30.0] * 5])
     array([False,  True])
     """
@@ -231,6 +201,7 @@ def paper_sequence_readings(geometry: Geometry, step: float = 1.0, steps: int = 
 
     Examples
     --------
+    >>> from hexcal.examples import example_geometry
     >>> readings = paper_sequence_readings(example_geometry())
     >>> readings.shape
     (241, 6)
@@ -274,6 +245,7 @@ def paper_sequence(geometry: Geometry, step: float = 1.0, steps: int = 10, repea
 
     Examples
     --------
+    >>> from hexcal.examples import example_geometry
     >>> g = example_geometry()
     >>> poses = paper_sequence(g, steps=2, repeats=1)
     >>> poses.shape, bool(np.allclose(encoder_readings(g, poses), paper_sequence_readings(g, 1.0, 2, 1)))
@@ -321,6 +293,7 @@ def random_poses(geometry: Geometry, count: int, rng=None, position_range=None,
 
     Examples
     --------
+    >>> from hexcal.examples import example_geometry
     >>> poses = random_poses(example_geometry(), 5, rng=1)
     >>> poses.shape
     (5, 6)
@@ -381,6 +354,7 @@ def simulate(geometry: Geometry, poses, noise_encoder: float = 0.0, noise_sensor
 
     Examples
     --------
+    >>> from hexcal.examples import example_geometry
     >>> g = example_geometry()
     >>> data = simulate(g, np.zeros((2, 6)), noise_sensor=0.001, rng=1)
     >>> data.count, data.sensors.shape
@@ -420,6 +394,7 @@ def move_feet(geometry: Geometry, distance: float, rng=None) -> Geometry:
 
     Examples
     --------
+    >>> from hexcal.examples import example_geometry
     >>> g = example_geometry()
     >>> moved = move_feet(g, 30.0, rng=1)
     >>> np.round(np.linalg.norm(moved.base_joints - g.base_joints, axis=1), 9).tolist()
@@ -456,6 +431,7 @@ def perturb(geometry: Geometry, groups, magnitude: float, rng=None, angle_magnit
 
     Examples
     --------
+    >>> from hexcal.examples import example_geometry
     >>> g = example_geometry()
     >>> moved = perturb(g, "base", 200.0, rng=1)
     >>> distances = np.linalg.norm(moved.base_joints - g.base_joints, axis=1)

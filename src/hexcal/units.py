@@ -179,7 +179,8 @@ def check_units(geometry: Geometry, data: Measurements) -> None:
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry, paper_sequence, simulate
+    >>> from hexcal.examples import example_geometry
+    >>> from hexcal.simulation import paper_sequence, simulate
     >>> g = example_geometry()
     >>> data = simulate(g, paper_sequence(g))
     >>> check_units(g, data)
@@ -215,7 +216,8 @@ def displacement_hints(geometry: Geometry, data: Measurements) -> list[str]:
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry, paper_sequence, simulate
+    >>> from hexcal.examples import example_geometry
+    >>> from hexcal.simulation import paper_sequence, simulate
     >>> g = example_geometry()
     >>> data = simulate(g, paper_sequence(g))
     >>> displacement_hints(g, data)

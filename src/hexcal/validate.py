@@ -355,7 +355,8 @@ def validate(geometry: Geometry, data: Measurements, register: bool = False, *,
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry, random_poses, simulate
+    >>> from hexcal.examples import example_geometry
+    >>> from hexcal.simulation import random_poses, simulate
     >>> g = example_geometry()
     >>> result = validate(g, simulate(g, random_poses(g, 10, rng=1), noise_sensor=0.001, rng=1))
     >>> result.readings["bb1"]["count"], result.readings["bb1"]["rms"] < 0.01

@@ -180,7 +180,8 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry, paper_sequence, simulate
+    >>> from hexcal.examples import example_geometry
+    >>> from hexcal.simulation import paper_sequence, simulate
     >>> truth, start = example_geometry("reference"), example_geometry("start")
     >>> data = simulate(truth, paper_sequence(truth))
     >>> result = calibrate(start, data, free="base")

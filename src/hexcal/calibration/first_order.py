@@ -78,7 +78,8 @@ def measured_influence(geometry: Geometry, data: Measurements, reference: int) -
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry, paper_sequence, simulate
+    >>> from hexcal.examples import example_geometry
+    >>> from hexcal.simulation import paper_sequence, simulate
     >>> truth = example_geometry("reference")
     >>> influence, amplitude = measured_influence(truth, simulate(truth, paper_sequence(truth)), reference=0)
     >>> influence.shape, round(amplitude, 1)
@@ -215,7 +216,8 @@ def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndar
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry, paper_sequence, perturb, simulate
+    >>> from hexcal.examples import example_geometry
+    >>> from hexcal.simulation import paper_sequence, perturb, simulate
     >>> truth = example_geometry("reference")
     >>> data = simulate(truth, paper_sequence(truth))
     >>> free = truth.layout.indices(["base", "platform"])

@@ -181,7 +181,8 @@ def describe_images(geometry: Geometry, poses: np.ndarray, free, flipped: bool =
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry, paper_sequence
+    >>> from hexcal.examples import example_geometry
+    >>> from hexcal.simulation import paper_sequence
     >>> g = example_geometry()
     >>> images = describe_images(g, paper_sequence(g), "base,platform")
     >>> round(images["platform_height"]), round(images["mirror_platform_height"]), images["warning"]

@@ -123,7 +123,8 @@ def calibration_matrix(geometry: Geometry, poses: np.ndarray, data: Measurements
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry, paper_sequence, simulate
+    >>> from hexcal.examples import example_geometry
+    >>> from hexcal.simulation import paper_sequence, simulate
     >>> g = example_geometry()
     >>> data = simulate(g, paper_sequence(g)[:5])
     >>> residuals, matrix = calibration_matrix(g, data.true_poses, data, g.layout.indices(["base"]))
@@ -171,7 +172,8 @@ def published_calibration_matrix(geometry: Geometry, poses: np.ndarray, data: Me
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry, paper_sequence, simulate
+    >>> from hexcal.examples import example_geometry
+    >>> from hexcal.simulation import paper_sequence, simulate
     >>> g = example_geometry()
     >>> data = simulate(g, paper_sequence(g)[:5])
     >>> published_calibration_matrix(g, data.true_poses, data, g.layout.indices(["base"])).shape
@@ -365,7 +367,8 @@ def solve_paper(problem: CalibrationProblem, initial: Geometry, initial_poses: n
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry, paper_sequence, simulate
+    >>> from hexcal.examples import example_geometry
+    >>> from hexcal.simulation import paper_sequence, simulate
     >>> from hexcal.model.evaluation import row_sigmas
     >>> from hexcal.calibration.problem import CalibrationProblem
     >>> truth, start = example_geometry("reference"), example_geometry("start")

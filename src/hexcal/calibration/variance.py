@@ -242,7 +242,8 @@ def noise_model(geometry: Geometry, data: Measurements, sigma_encoder=None, sigm
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry, paper_sequence, simulate
+    >>> from hexcal.examples import example_geometry
+    >>> from hexcal.simulation import paper_sequence, simulate
     >>> g = example_geometry()
     >>> model = noise_model(g, simulate(g, paper_sequence(g)), sigma_sensor=0.002)
     >>> [(group.name, group.source) for group in model.groups]

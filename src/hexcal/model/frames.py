@@ -146,7 +146,7 @@ def free_frames(geometry: Geometry, free) -> tuple[bool, bool]:
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> free_frames(example_geometry(), "base,platform,sensors,targets")
     (True, True)
     >>> free_frames(example_geometry(), "base,platform")
@@ -306,7 +306,7 @@ def fit_conditions(geometry: Geometry, fix: FrameFix, names) -> np.ndarray:
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> g = example_geometry()
     >>> fix = FrameFix(base_free=True, platform_free=False, convention="start", joints=(1, 2, 3))
     >>> fit_conditions(g, fix, g.layout.names).shape == (len(g.layout), 6)

@@ -58,7 +58,7 @@ def parameter_tolerances(geometry: Geometry, prior: Mapping | None = None) -> np
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> g = example_geometry()
     >>> t = parameter_tolerances(g, {"base": 0.5, "limb1.base.z": 0.1})
     >>> t[:4].tolist(), int(np.isnan(t).sum()) == len(t) - 18

@@ -62,7 +62,7 @@ def check_per_session(per_session, geometry: Geometry, free: tuple[str, ...]) ->
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> check_per_session("base", example_geometry(), ("base", "platform"))
     ('base',)
     """
@@ -136,7 +136,7 @@ class SessionGeometry(Geometry):
 
     Examples
     --------
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> g = example_geometry()
     >>> moved = g.replace(base_joints=g.base_joints + 5.0)
     >>> both = SessionGeometry.from_sessions([g, moved], ("base",))

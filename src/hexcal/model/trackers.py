@@ -95,7 +95,7 @@ def tracker_readings(geometry: Geometry, poses: np.ndarray) -> dict[str, np.ndar
     Examples
     --------
     >>> from hexcal.geometry import Tracker
-    >>> from hexcal.simulation import example_geometry
+    >>> from hexcal.examples import example_geometry
     >>> g = example_geometry().replace(trackers=(Tracker("lt", "point", np.zeros(6), [0, 0, 10.0]),))
     >>> tracker_readings(g, np.array([[1.0, 2.0, 3.0, 0, 0, 0]]))["lt"]
     array([[ 1.,  2., 13.]])

@@ -334,7 +334,8 @@ def calibration_report(result: CalibrationResult, path, inputs: Sequence[str] = 
     --------
     >>> import tempfile, pathlib
     >>> from hexcal.calibration import calibrate
-    >>> from hexcal.simulation import example_geometry, paper_sequence, simulate
+    >>> from hexcal.examples import example_geometry
+    >>> from hexcal.simulation import paper_sequence, simulate
     >>> truth = example_geometry()
     >>> result = calibrate(example_geometry("start"), simulate(truth, paper_sequence(truth)), free="base")
     >>> target = pathlib.Path(tempfile.mkdtemp()) / "report.html"
