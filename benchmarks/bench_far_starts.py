@@ -24,9 +24,10 @@ import time
 import numpy as np
 
 from hexcal.calibration import calibrate
+from hexcal.examples import example_geometry
 from hexcal.geometry import pack
 from hexcal.model.frames import align_rigid
-from hexcal.simulation import example_geometry, paper_sequence, perturb, simulate
+from hexcal.simulation import paper_sequence, perturb, simulate
 
 #: How far each joint coordinate is moved at most (mm), issue 13's far start.
 FAR_MM = 200.0
