@@ -14,12 +14,18 @@ and the worst joint error against the truth.
   longer than its encoder says by ``play tanh(f / f_0)``, ``f`` its force under an off-axis payload:
   the same at both runs of a pose, so the replicates do not see it), from the paper's Table 2 start,
   nothing stated and 1 µm stated; and ``bench_real_like``'s robot (motion capture, encoders in
-  revolutions, joint play and a tracker bias), nothing stated, true noise stated, 1 µm stated.
+  revolutions, joint play and a tracker bias), nothing stated, true noise stated, 1 µm stated;
+* a sensor of the wrong kind: 5 µm encoders and 2 µm ball-bars (the issue's noise), 25 mm missing
+  from ball-bar 2 (a displacement sensor given as a distance) against the same data without it and
+  with joint play of 0.3 mm, nothing stated, six draws: the largest zero statistic
+  (:func:`hexcal.calibration.variance.missing_zeros`, standard deviations from no zero; the threshold
+  is ``ZERO_SIGNIFICANCE``) and the sensor it names first.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 from pathlib import Path
@@ -28,8 +34,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
 import bench_real_like
-from hexcal.calibration import calibrate
+from hexcal.calibration import calibrate, variance
+from hexcal.calibration.variance import ZERO_SIGNIFICANCE
 from hexcal.examples import example_geometry
+from hexcal.model.evaluation import column_map, evaluate
 from hexcal.model.frames import align_rigid
 from hexcal.simulation import paper_sequence, perturb, simulate, with_joint_play
 
@@ -61,6 +69,35 @@ def row(label, result, truth) -> str:
             f"{result.seconds:.2f}")
 
 
+def largest_zero(result, data) -> tuple[float, str]:
+    """The largest zero statistic at the final fit (every sensor, no threshold) and its sensor."""
+    indices = result.geometry.layout.indices(list(result.free))
+    evaluation = evaluate(result.geometry, result.poses, data, column_map(result.geometry, indices))
+    threshold, variance.ZERO_SIGNIFICANCE = variance.ZERO_SIGNIFICANCE, 0.0
+    try:
+        found = variance.missing_zeros(evaluation, np.where(evaluation.valid, 1.0 / result.sigmas, 0.0),
+                                       result.geometry, indices)
+    finally:
+        variance.ZERO_SIGNIFICANCE = threshold
+    return (abs(found[0][1]) / found[0][2], found[0][0]) if found else (0.0, "")
+
+
+def zero_statistics(truth, start, draws: int = 6) -> None:
+    print(f"\nsensor kinds (zero statistic threshold {ZERO_SIGNIFICANCE:g} std) | method | largest | sensor | named")
+    for method in ("ml", "paper"):
+        for seed in range(draws):
+            data = simulate(truth, paper_sequence(truth), noise_encoder=0.005, noise_sensor=0.002, rng=seed)
+            sensors = data.sensors.copy()
+            sensors[:, 1] -= 25.0
+            cases = {"correct": data, "joint play 0.3 mm": with_joint_play(truth, data, 0.3, **FREEHEX_LOAD),
+                     "bb2 missing 25 mm": dataclasses.replace(data, sensors=sensors)}
+            for label, readings in cases.items():
+                result = calibrate(start, readings, free="base,platform", method=method)
+                statistic, sensor = largest_zero(result, readings)
+                print(f"seed {seed}, {label} | {method} | {statistic:.3g} | {sensor} | "
+                      f"{'zero of its own' in result.message}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--starts", type=int, default=20)
@@ -82,6 +119,7 @@ def main() -> None:
                   truth))
         print(row(f"Free-Hex, play {play} mm, 1 µm stated",
                   calibrate(table2, played, free="base,platform", sigma_encoder=0.001, sigma_sensor=0.001), truth))
+    zero_statistics(truth, table2)
     real_truth, start, first, _ = bench_real_like.case(0)
     for label, sigmas in bench_real_like.FITS.items():
         print(row(f"real-like, {label.split(', ', 1)[1]}", calibrate(start, first, free=bench_real_like.FREE,

@@ -1,12 +1,14 @@
-"""A simulated analogue of issue 11's real case: what nothing stated gives, against a careful fit.
+"""Simulated analogues of issue 11's real case: what nothing stated gives, against a careful fit.
 
-Run: ``python benchmarks/bench_real_like.py [--seeds 4]``; ``--write DIR`` writes seed 0's files
-(the shipped ``examples/reallike_*``: start geometry, calibration session, later session).
+Run: ``python benchmarks/bench_real_like.py [--seeds 8] [--rig real-like|second|both]``; ``--write DIR``
+writes the real-like rig's seed 0 (the shipped ``examples/reallike_*``: start geometry, calibration
+session, later session).
 
-The robot: a 1 m-class hexapod (base radius 600 mm, platform 350 mm, height 800 mm), encoders read in
-motor revolutions (about 70 mm per revolution, one scale per limb), its pose measured by motion capture
-(a pose tracker whose frame defines the base frame). Noise: encoders 5 µm, tracker 0.05 mm and 0.02
-degree per axis. On top, errors that are not white noise, a few tenths of a millimetre:
+The real-like rig (:data:`REAL_LIKE`): a 1 m-class hexapod (base radius 600 mm, platform 350 mm,
+height 800 mm), encoders read in motor revolutions (about 70 mm per revolution, one scale per limb),
+its pose measured by motion capture (a pose tracker whose frame defines the base frame). Noise:
+encoders 5 µm, tracker 0.05 mm and 0.02 degree per axis. On top, errors that are not white noise, a
+few tenths of a millimetre:
 
 * joint play (:func:`hexcal.simulation.with_joint_play`): each leg is longer than its encoder says by
   ``0.15 mm tanh(f_i / f_0)``, ``f_i`` the leg's force under a payload (its centre of mass off the
@@ -18,6 +20,13 @@ degree per axis. On top, errors that are not white noise, a few tenths of a mill
 Session 1: 108 random poses (+-60 mm, +-8 degrees). Session 2: 60 other poses, the tracker set up again
 50 mm and 17 degrees elsewhere. Free: base, platform, offsets, scale (48 parameters); the start: every
 joint moved by up to 5 mm, offsets by 5 mm, scales by 0.3 mm/rev (a drawing and a datasheet).
+
+The second rig (:data:`SECOND_RIG`), other unmodelled errors: a 400/250 mm hexapod working 565 mm up
+(its zero pose in the base plane), encoders in mm (scales within 0.2 % of 1), a 6-D laser tracker on a
+tool 60 mm above the platform (20 µm, 0.002 degree), joint play of 0.3 mm under another load, a tracker
+bias of 0.06 mm over a 250 mm wavelength (0.004 degree), 80 poses (+-40 mm, +-10 degrees), a second
+session of 50 poses with the tracker set up again 150 mm and 35 degrees elsewhere; the start: joints
+and offsets moved by up to 3 mm, scales by 0.2 %.
 
 Compared on session 2 (``hexcal validate --register``: the tracker frame fitted to session 2, then
 the rms of the limb lengths at the measured poses): hexcal with nothing stated (the default: sigmas

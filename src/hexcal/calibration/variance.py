@@ -837,7 +837,8 @@ def instrument_values(model: NoiseModel, values: dict[str, float]) -> dict:
 
 #: A sensor whose zero of its own lies this many standard deviations from none is named (the paper
 #: sequence, 5 µm encoders, 2 µm ball-bars, six draws, ml and paper methods, largest per fit: 1.0-2.0 on
-#: correct data, 4.1-6.6 with joint play of 0.3 mm, 18.1-19.5 for a 25 mm zero missing from one ball-bar).
+#: correct data, 4.1-6.6 with joint play of 0.3 mm, 17.9-19.4 for a 25 mm zero missing from one ball-bar;
+#: ``benchmarks/bench_misfit.py``).
 ZERO_SIGNIFICANCE = 10.0
 def missing_zeros(evaluation: Evaluation, weights: np.ndarray, geometry: Geometry, free_indices: np.ndarray,
                   precision: np.ndarray | None = None,
