@@ -29,7 +29,8 @@ session of 50 poses with the tracker set up again 150 mm and 35 degrees elsewher
 and offsets moved by up to 3 mm, scales by 0.2 %.
 
 Compared on session 2 (``hexcal validate --register``: the tracker frame fitted to session 2, then
-the rms of the limb lengths at the measured poses): hexcal with nothing stated (the default: sigmas
+the rms of the limb lengths at the measured poses, and the rms of the tracker positions predicted at
+the poses forward kinematics gives from the encoders): hexcal with nothing stated (the default: sigmas
 estimated), hexcal given the true white-noise sigmas, hexcal with the old 1 µm default, and plain least
 squares on the limb residuals at the tracker-measured poses (what users of such robots run).
 """
@@ -179,10 +180,11 @@ def one_seed(seed: int, rig: Rig = REAL_LIKE) -> dict:
             status = result.status
     geometries[PLAIN] = least_squares_baseline(start, first)
     row = {"seed": seed, "status": status, "estimated": estimated}
-    for label, geometry in geometries.items():
-        row[label] = validate(geometry, second, register=True).limbs["mocap"]["all"]["rms"]
+    for label, geometry in [*geometries.items(), ("truth", truth)]:
+        checked = validate(geometry, second, register=True)
+        row[label] = checked.limbs["mocap"]["all"]["rms"]
+        row[label + " tracker"] = checked.prediction_rms
         row[label + " joint"] = float(np.max(np.abs(pack(geometry, FREE[:2]) - pack(truth, FREE[:2]))))
-    row["truth"] = validate(truth, second, register=True).limbs["mocap"]["all"]["rms"]
     return row
 
 
@@ -215,14 +217,15 @@ def main() -> None:
         for row in rows:
             print(f"seed {row['seed']}: {row['status']}, estimated {row['estimated']}; later-session limb rms: "
                   + ", ".join(f"{label} {row[label]:.4f}" for label in labels) + f", truth {row['truth']:.4f}")
-        print(f"\n{rig.name}, median over {len(rows)} seeds | later-session limb rms (mm) | ratio to plain least "
-              "squares | worst joint error (mm)")
-        for label in labels:
+        print(f"\n{rig.name}, median over {len(rows)} seeds | later-session limb rms at the tracker poses (mm) | "
+              "ratio to plain least squares | tracker-position rms at the FK poses (mm) | ratio | "
+              "worst joint error (mm)")
+        for label in [*labels, "truth"]:
             print(f"{label} | {statistics.median(r[label] for r in rows):.4f} | "
                   f"{statistics.median(r[label] / r[PLAIN] for r in rows):.4f} | "
+                  f"{statistics.median(r[label + ' tracker'] for r in rows):.4f} | "
+                  f"{statistics.median(r[label + ' tracker'] / r[PLAIN + ' tracker'] for r in rows):.4f} | "
                   f"{statistics.median(r[label + ' joint'] for r in rows):.3f}")
-        print(f"the truth | {statistics.median(r['truth'] for r in rows):.4f} | "
-              f"{statistics.median(r['truth'] / r[PLAIN] for r in rows):.4f} | 0")
 
 
 if __name__ == "__main__":
