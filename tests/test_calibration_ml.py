@@ -12,7 +12,6 @@ import pytest
 
 from hexcal.calibration import calibrate
 from hexcal.calibration.ml import loss_weights
-from hexcal.calibration.result import information_spectrum
 from hexcal.errors import DataError
 from hexcal.examples import example_geometry
 from hexcal.geometry import pack
@@ -20,6 +19,7 @@ from hexcal.kinematics import encoder_readings, sensor_distances
 from hexcal.measurements import Measurements
 from hexcal.model.evaluation import column_map, evaluate
 from hexcal.model.frames import align_rigid, free_frames, rigid_fit
+from hexcal.model.information import information_spectrum
 from hexcal.model.uncertainty import covariance
 from hexcal.rotation import angles_from_matrix, split_pose
 from hexcal.simulation import paper_sequence, perturb, random_poses, simulate, symmetric_hexapod

@@ -52,3 +52,11 @@ def test_importing_the_model_loads_no_user():
     loaded = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout.split()
     assert "hexcal.model.evaluation" in loaded
     assert _users(loaded) == set()
+
+
+def test_analysis_design_and_simulation_load_no_solver():
+    """They use the model, not the calibration package."""
+    code = "import sys, hexcal.analysis, hexcal.design, hexcal.simulation; print(' '.join(sys.modules))"
+    loaded = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout.split()
+    assert "hexcal.model.information" in loaded
+    assert not [m for m in loaded if m.startswith("hexcal.calibration")]

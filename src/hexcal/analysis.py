@@ -43,11 +43,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .calibration import check_free
-from .calibration.result import convention_information, information_spectrum, prior_summary, std_by_name
 from .diagnostics import where
 from .errors import DataError, UsageError
-from .geometry import LENGTH_UNITS, LIMBS, SESSION_SEPARATOR, Geometry, ParameterLayout, pack
+from .geometry import LENGTH_UNITS, LIMBS, SESSION_SEPARATOR, Geometry, ParameterLayout, check_free, pack
 from .kinematics import forward_kinematics
 from .measurements import Measurements
 from .model.evaluation import RowLayout, column_map, evaluate, row_sigmas, stack_sessions
@@ -59,7 +57,8 @@ from .model.frames import (
     frames_per_session,
     free_frames,
 )
-from .model.priors import prior_for
+from .model.information import convention_information, information_spectrum
+from .model.priors import prior_for, prior_summary
 from .model.sessions import SessionGeometry, check_per_session, layout_geometry, original_name
 from .model.uncertainty import Spectrum, describe_direction
 from .rotation import wrap_angles
@@ -129,7 +128,7 @@ class Analysis:
         from a Measurements).
     priors : dict
         Per free parameter with a prior: ``{"tolerance", "std", "share"}``, as in a calibration's
-        summary (:func:`hexcal.calibration.result.prior_summary`); ``covariance`` is then the
+        summary (:func:`hexcal.model.priors.prior_summary`); ``covariance`` is then the
         posterior one, ``identifiable`` and ``unidentifiable`` still the data's alone.
     """
 
@@ -159,7 +158,7 @@ class Analysis:
 
     def std_by_name(self) -> dict[str, float]:
         """``{name: sigma}`` in file units (length units; degrees for angles)."""
-        return std_by_name(self.layout, self.parameters, self.std)
+        return self.layout.file_values(self.parameters, self.std)
 
     @property
     def condition_number(self) -> float:

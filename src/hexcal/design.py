@@ -52,13 +52,12 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from .analysis import Analysis, analyze, joint_columns
-from .calibration import check_free
-from .calibration.result import convention_information
 from .errors import UsageError
-from .geometry import LIMBS, Geometry, strokes_known
+from .geometry import LIMBS, Geometry, check_free, strokes_known
 from .kinematics import encoder_readings, forward_kinematics, point_distances
 from .model.evaluation import row_sigmas
 from .model.frames import FrameFix, free_frames
+from .model.information import convention_information
 from .simulation import random_poses, simulate
 
 __all__ = [

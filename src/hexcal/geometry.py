@@ -47,6 +47,7 @@ __all__ = [
     "Geometry",
     "ParameterLayout",
     "Tracker",
+    "check_free",
     "degeneracy_warnings",
     "pack",
     "parameter_layout",
@@ -387,6 +388,10 @@ class ParameterLayout:
         """A value of parameter ``name`` in file units: degrees for an angle (given in radians), else as is."""
         return float(np.degrees(value)) if self.kind(name) == "angle" else float(value)
 
+    def file_values(self, names, values) -> dict[str, float]:
+        """``{name: value}`` in file units (:meth:`file_value`) of the parameters ``names``, e.g. their std."""
+        return {name: self.file_value(name, value) for name, value in zip(names, values, strict=True)}
+
     def from_file_value(self, name: str, value: float) -> float:
         """The inverse of :meth:`file_value`: radians for an angle given in degrees, else as is."""
         return float(np.radians(value)) if self.kind(name) == "angle" else float(value)
@@ -559,6 +564,30 @@ def parse_groups(groups: str | Iterable[str], allow_empty: bool = False) -> tupl
     if not groups and not allow_empty:
         raise UsageError(f"no parameter group given; expected some of {', '.join(GROUPS)}")
     return tuple(g for g in GROUPS if g in groups)
+
+
+def check_free(geometry: Geometry, free, fix=()) -> tuple[tuple[str, ...], tuple[str, ...], np.ndarray]:
+    """Validate what to calibrate: ``(free items, fixed items, full-layout indices of the free parameters)``.
+
+    ``free`` and ``fix`` hold groups and single parameter names (see :meth:`ParameterLayout.select`);
+    the items come back in canonical order. A free group without parameters in ``geometry`` is a
+    UsageError.
+
+    Examples
+    --------
+    >>> from hexcal.examples import example_geometry
+    >>> items, fixed, indices = check_free(example_geometry(), "platform,base", fix="limb1.base.z")
+    >>> items, fixed, indices.size
+    (('base', 'platform'), ('limb1.base.z',), 35)
+    """
+    layout = geometry.layout
+    items = layout.parse(free)
+    empty = [g for g in items if g in GROUPS and layout.indices([g]).size == 0]
+    if empty:
+        raise UsageError(f"free group {empty[0]!r} has no parameters in this geometry "
+                         f"({geometry.sensor_count} sensors, {len(geometry.trackers)} trackers)")
+    fixed = layout.parse(fix, "fix") if split_items(fix) else ()
+    return items, fixed, layout.select(items, fixed)
 
 
 def parameter_layout(geometry: Geometry) -> ParameterLayout:

@@ -24,7 +24,7 @@ from threadpoolctl import ThreadpoolController
 
 from ..diagnostics import diagnose, where
 from ..errors import DataError, UsageError
-from ..geometry import GROUPS, Geometry, pack, split_items, unpack
+from ..geometry import Geometry, check_free, pack, unpack
 from ..kinematics import sensor_distances
 from ..measurements import Measurements
 from ..model.evaluation import stack_sessions
@@ -55,28 +55,11 @@ from .variance import (
     zero_notes,
 )
 
-__all__ = ["LOSSES", "METHODS", "CalibrationProblem", "CalibrationResult", "Status", "calibrate", "check_free",
-           "initial_poses"]
+__all__ = ["LOSSES", "METHODS", "CalibrationProblem", "CalibrationResult", "Status", "calibrate", "initial_poses"]
 
 logger = logging.getLogger("hexcal")
 
 METHODS = ("ml", "paper")
-
-
-def check_free(geometry: Geometry, free, fix=()) -> tuple[tuple[str, ...], tuple[str, ...], np.ndarray]:
-    """Validate what to calibrate: ``(free items, fixed items, full-layout indices of the free parameters)``.
-
-    ``free`` and ``fix`` hold groups and single parameter names (see
-    :meth:`hexcal.geometry.ParameterLayout.select`); the items come back in canonical order.
-    """
-    layout = geometry.layout
-    items = layout.parse(free)
-    empty = [g for g in items if g in GROUPS and layout.indices([g]).size == 0]
-    if empty:
-        raise UsageError(f"free group {empty[0]!r} has no parameters in this geometry "
-                         f"({geometry.sensor_count} sensors, {len(geometry.trackers)} trackers)")
-    fixed = layout.parse(fix, "fix") if split_items(fix) else ()
-    return items, fixed, layout.select(items, fixed)
 
 
 def _check_counts(data: Measurements, free_count: int, method: str) -> None:

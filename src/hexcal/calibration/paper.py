@@ -61,7 +61,6 @@ from ..model.evaluation import Evaluation, column_map, evaluate
 from ..model.uncertainty import Spectrum, covariance, spectrum
 from ..rotation import rotation_derivatives
 from .problem import CalibrationProblem, Fit, Status
-from .result import std_by_name
 
 __all__ = ["JACOBIANS", "calibration_matrix", "published_calibration_matrix", "solve_paper"]
 
@@ -336,7 +335,7 @@ def _paper_std(point: _Linearization, sigmas: np.ndarray, layout: ParameterLayou
     coupling = np.swapaxes(point.matrix, 1, 2) @ gain                   # K_k, (n, c, 6)
     propagated = np.einsum("nci,ndi->cd", coupling, coupling)
     std = np.sqrt(np.clip(np.diag(inverse + inverse @ propagated @ inverse), 0.0, None))
-    return std_by_name(layout, names, std)
+    return layout.file_values(names, std)
 
 
 def solve_paper(problem: CalibrationProblem, initial: Geometry, initial_poses: np.ndarray,

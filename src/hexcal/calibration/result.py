@@ -12,23 +12,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..geometry import Geometry, ParameterLayout, pack
-from ..measurements import Measurements
-from ..model.evaluation import Evaluation, RowLayout, chi2_per_dof, column_map, evaluate
-from ..model.frames import FrameFix, apply_convention, fit_conditions
-from ..model.priors import Prior
-from ..model.schur import reduce_poses
-from ..model.uncertainty import Spectrum, covariance, describe_direction, spectrum
+from ..geometry import Geometry, pack
+from ..model.evaluation import RowLayout, chi2_per_dof, column_map, evaluate
+from ..model.information import convention_information, information_spectrum
+from ..model.priors import prior_summary
+from ..model.uncertainty import describe_direction
 from .problem import CalibrationProblem, Fit, Status
 
 __all__ = [
     "CalibrationResult",
-    "ConventionInformation",
-    "convention_information",
     "finish",
-    "information_spectrum",
     "residual_statistics",
-    "std_by_name",
 ]
 
 logger = logging.getLogger("hexcal")
@@ -164,7 +158,7 @@ class CalibrationResult:
 
     def std_by_name(self) -> dict[str, float]:
         """``{name: sigma}`` in file units (length units; degrees for angles)."""
-        return std_by_name(self.start.layout, self.parameter_names, self.std)
+        return self.start.layout.file_values(self.parameter_names, self.std)
 
     def residual_statistics(self) -> dict[str, dict[str, float]]:
         """Per equation (``l1``, ``bb1``, ...): rms and largest absolute residual, and count."""
@@ -306,125 +300,3 @@ def finish(problem: CalibrationProblem, fit: Fit, geometry: Geometry, poses: np.
         unidentifiable=unidentifiable, undetermined=undetermined, covariance=full_covariance, frame=frame, held=held,
         seconds=seconds, labels=data.labels, outliers=outliers, extra=fit.extra if extra is None else extra,
         chi2_per_dof=chi2, priors=prior_summary(start.layout, names, problem.prior, full_covariance))
-
-
-def prior_summary(layout: ParameterLayout, names, prior: Prior | None,
-                  posterior: np.ndarray) -> dict[str, dict[str, float]]:
-    """Per free parameter with a prior: ``{"tolerance", "std", "share"}`` (file units; degrees for angles).
-
-    ``share`` is the prior's share of the parameter's posterior information (see
-    :mod:`hexcal.model.priors`): near 1 when the drawing, not the data, decided it.
-    """
-    if prior is None:
-        return {}
-    std = std_by_name(layout, names, np.sqrt(np.clip(np.diag(posterior), 0.0, None)))
-    tolerance = std_by_name(layout, names, np.nan_to_num(prior.tolerance))
-    shares = prior.shares(posterior)
-    return {name: {"tolerance": tolerance[name], "std": std[name], "share": float(share)}
-            for name, share, t in zip(names, shares, prior.tolerance, strict=True) if not np.isnan(t)}
-
-
-
-def reduced_information(evaluation: Evaluation, weights: np.ndarray) -> np.ndarray:
-    """The errors-in-variables information (poses eliminated) of an evaluation, (c, c).
-
-    ``weights`` (n, m) multiply the rows (``1 / sigma`` where a reading exists, 0 where missing).
-    """
-    pose_jacobian = evaluation.pose_jacobian * weights[..., None]
-    return reduce_poses(pose_jacobian, evaluation.parameters.scaled(weights)).information
-
-
-def information_spectrum(evaluation: Evaluation, weights: np.ndarray) -> Spectrum:
-    """Spectrum of :func:`reduced_information`."""
-    return spectrum(reduced_information(evaluation, weights))
-
-
-@dataclass(frozen=True, eq=False)
-class ConventionInformation:
-    """The free parameters' information once the frame convention is applied.
-
-    Attributes
-    ----------
-    geometry : Geometry
-        Moved into the convention's frames (unchanged when no frame is free).
-    poses : numpy.ndarray, shape (n, 6)
-        The poses in those frames.
-    held : tuple of str
-        Parameters held at zero by the convention (left out of the information).
-    frame : str
-        How the frames were fixed.
-    evaluation : Evaluation
-        At ``geometry`` and ``poses``, Jacobian columns of the kept (not held) free parameters.
-    undetermined : numpy.ndarray, shape (c_kept, k)
-        Directions of the kept parameters that neither the data nor the convention determine
-        (normally none: ``k = 0``), unit columns, parameter units.
-    covariance : numpy.ndarray, shape (c, c)
-        Of all free parameters, parameter units; zero rows and columns for the held ones.
-    """
-
-    geometry: Geometry
-    poses: np.ndarray
-    held: tuple[str, ...]
-    frame: str
-    evaluation: Evaluation
-    undetermined: np.ndarray
-    covariance: np.ndarray
-
-
-def convention_information(start: Geometry, geometry: Geometry, poses: np.ndarray, data: Measurements,
-                           free_indices: np.ndarray, weights: np.ndarray, fix: FrameFix,
-                           session: np.ndarray | None = None,
-                           unmoved: tuple[Evaluation, Spectrum] | None = None,
-                           prior_precision: np.ndarray | None = None) -> ConventionInformation:
-    """Move ``geometry`` and ``poses`` into the convention of ``fix``; the covariance there.
-
-    ``start`` is the reference of the ``"start"`` convention; ``weights`` as for
-    :func:`information_spectrum`. ``unmoved``: the evaluation (all free columns) and spectrum at
-    ``geometry`` and ``poses``, reused when no frame is free (nothing moves, nothing is held).
-    ``prior_precision`` (c,): ``1 / tolerance²`` of each free parameter's prior (0 without), added to
-    the information (:mod:`hexcal.model.priors`): the covariance is then the posterior one.
-    """
-    if unmoved is not None and not (fix.base_free or fix.platform_free) and prior_precision is None:
-        evaluation, unmoved_spectrum = unmoved
-        return ConventionInformation(geometry=geometry, poses=poses, held=(), frame=fix.describe(),
-                                     evaluation=evaluation, undetermined=unmoved_spectrum.null_directions,
-                                     covariance=covariance(unmoved_spectrum))
-    layout = start.layout
-    names = [layout.names[k] for k in free_indices]
-    fitted = fix.convention == "start" and (fix.base_free or fix.platform_free)
-    try:
-        final, final_poses = apply_convention(geometry, poses, fix, start, session)
-        held = fix.held
-        frame = fix.describe()
-    except ValueError as error:  # the convention's joints are degenerate in the result
-        final, final_poses, held, fitted = geometry, poses, (), False
-        frame = f"not fixed: {error}"
-    kept = np.array([k for k, n in zip(free_indices, names, strict=True) if n not in held], dtype=int)
-    evaluation = evaluate(final, final_poses, data, column_map(final, kept), session=session)
-    information = reduced_information(evaluation, weights)
-    if prior_precision is not None:
-        information = information + np.diag([prior_precision[names.index(layout.names[k])] for k in kept])
-    basis = None
-    if fitted:
-        # the "start" convention holds nothing: the parameters change only as its rigid fit allows
-        # (orthonormal basis of the changes that meet its conditions, see hexcal.model.frames)
-        conditions = fit_conditions(final, fix, [layout.names[k] for k in kept])
-        basis = np.linalg.svd(conditions, full_matrices=True)[0][:, conditions.shape[1]:]
-        information = basis.T @ information @ basis
-    kept_spectrum = spectrum(information)
-    undetermined, kept_covariance = kept_spectrum.null_directions, covariance(kept_spectrum)
-    if basis is not None:
-        undetermined, kept_covariance = basis @ undetermined, basis @ kept_covariance @ basis.T
-    full_covariance = np.zeros((len(names), len(names)))
-    position = [names.index(layout.names[k]) for k in kept]
-    full_covariance[np.ix_(position, position)] = kept_covariance
-    return ConventionInformation(geometry=final, poses=final_poses, held=held, frame=frame,
-                                 evaluation=evaluation, undetermined=undetermined, covariance=full_covariance)
-
-
-def std_by_name(layout: ParameterLayout, names, std: np.ndarray) -> dict[str, float]:
-    """``{name: sigma}`` in file units: length units as given, angles (radians) in degrees.
-
-    ``names`` are parameters of ``layout``, which knows each one's kind.
-    """
-    return {name: layout.file_value(name, sigma) for name, sigma in zip(names, std, strict=True)}

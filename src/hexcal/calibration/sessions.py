@@ -20,7 +20,7 @@ from ..kinematics import FKResult
 from ..measurements import Measurements
 from ..model.sessions import SessionGeometry, session_rows, session_slices
 from .ml import initial_poses
-from .result import CalibrationResult, residual_statistics, std_by_name
+from .result import CalibrationResult, residual_statistics
 
 __all__ = ["SessionCalibrationResult", "merge", "session_initial_poses"]
 
@@ -81,7 +81,7 @@ class SessionCalibrationResult(CalibrationResult):
                 "source": None if sources is None else sources[k],
                 "poses": len(self.residuals[rows]),
                 **residual_statistics(self.residuals[rows], self.row_names, self.row_kinds),
-                "parameters": std_by_name(self.expanded.layout, own, np.array([values[n] for n in own])),
+                "parameters": self.expanded.layout.file_values(own, [values[n] for n in own]),
                 "std": {n: std[n] for n in own},
             })
         return layouts

@@ -35,10 +35,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import Geometry, pack, tolerance_values
+from ..geometry import Geometry, ParameterLayout, pack, tolerance_values
 from .schur import ReducedSystem
 
-__all__ = ["Prior", "add_prior", "parameter_tolerances", "prior_for"]
+__all__ = ["Prior", "add_prior", "parameter_tolerances", "prior_for", "prior_summary"]
 
 
 def parameter_tolerances(geometry: Geometry, prior: Mapping | None = None) -> np.ndarray:
@@ -163,3 +163,18 @@ def add_prior(reduced: ReducedSystem, prior: Prior | None, values: np.ndarray) -
     return dataclasses.replace(reduced, information=reduced.information + np.diag(precision),
                                gradient=reduced.gradient + precision * (np.asarray(values) - prior.center))
 
+
+def prior_summary(layout: ParameterLayout, names, prior: Prior | None,
+                  posterior: np.ndarray) -> dict[str, dict[str, float]]:
+    """Per free parameter with a prior: ``{"tolerance", "std", "share"}`` (file units; degrees for angles).
+
+    ``share`` is the prior's share of the parameter's posterior information (see
+    :meth:`Prior.shares`): near 1 when the drawing, not the data, decided it.
+    """
+    if prior is None:
+        return {}
+    std = layout.file_values(names, np.sqrt(np.clip(np.diag(posterior), 0.0, None)))
+    tolerance = layout.file_values(names, np.nan_to_num(prior.tolerance))
+    shares = prior.shares(posterior)
+    return {name: {"tolerance": tolerance[name], "std": std[name], "share": float(share)}
+            for name, share, t in zip(names, shares, prior.tolerance, strict=True) if not np.isnan(t)}
