@@ -23,6 +23,7 @@ import numpy as np
 from ..geometry import Geometry, parse_groups
 from ..model.frames import align_free_frames
 from ..model.sessions import SessionGeometry
+from ..rotation import angles_from_matrix, split_pose
 
 __all__ = ["describe_images", "mirror_twin", "nearer_twin"]
 
@@ -111,8 +112,6 @@ def _reflected(geometry: Geometry, free):
 
 def _twin_poses(poses: np.ndarray, base_reflection, platform_reflection) -> np.ndarray:
     """The poses of the mirror twin, (n, 6): the platform frame reflected, seen from the reflected base."""
-    from ..rotation import angles_from_matrix, split_pose
-
     (base_matrix, base_shift), (platform_matrix, platform_shift) = base_reflection, platform_reflection
     position, rotation = split_pose(poses)
     twin_rotation = base_matrix @ rotation @ platform_matrix
@@ -147,8 +146,6 @@ def _heights(geometry: Geometry, poses: np.ndarray) -> tuple[float, float]:
     The base plane is the best fit of the base joints, its normal turned to the +z side of the base
     frame; heights are in length units, the platform's averaged over ``poses`` (n, 6).
     """
-    from ..rotation import split_pose
-
     centre = geometry.base_joints.mean(axis=0)
     normal = np.linalg.svd(geometry.base_joints - centre)[2][-1]
     normal = -normal if normal[2] < 0 else normal

@@ -421,7 +421,7 @@ def _projectors(evaluation: Evaluation, weights: np.ndarray, precision: np.ndarr
     Returns ``(present, residual_projector, parameters, inverse)``: which readings exist (n, m); per pose
     ``D_k (I - Y_k Y_k^T)`` (n, m, m), the part of the residual space a pose cannot absorb (rows of
     missing readings zero); the weighted parameter Jacobian; and ``(H + diag(precision))^+`` (c, c), the
-    prior equations' information (:mod:`hexcal.calibration.priors`) taking their share of the unknowns.
+    prior equations' information (:mod:`hexcal.model.priors`) taking their share of the unknowns.
     ``information``: the spectrum of ``H`` at these weights when the caller has it (the solver's), not
     formed again.
     """
