@@ -8,6 +8,7 @@ pose design (:mod:`hexcal.design`) and the simulation build on these modules; th
 * :mod:`~hexcal.model.trackers`: pose- and point-tracker rows and their Jacobians;
 * :mod:`~hexcal.model.schur`: the 6x6 pose blocks eliminated (the reduced normal equations);
 * :mod:`~hexcal.model.uncertainty`: spectra and covariances of the reduced information;
+* :mod:`~hexcal.model.information`: the reduced information of a fit, and its covariance in the frame convention;
 * :mod:`~hexcal.model.priors`: tolerances from the drawing as weighted equations;
 * :mod:`~hexcal.model.frames`: the frames the readings cannot see, and their conventions;
 * :mod:`~hexcal.model.sessions`: the geometry of several sessions (per-session parameter groups).
