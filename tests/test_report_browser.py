@@ -17,7 +17,8 @@ import pytest
 from hexcal.calibration import calibrate
 from hexcal.examples import example_geometry
 from hexcal.executor import InlineExecutor
-from hexcal.report import calibration_page, reproduction_figures, reproduction_page
+from hexcal.report import calibration_page
+from hexcal.report.reproduction import reproduction_figures, reproduction_page
 from hexcal.reproduce import QUICK, reproduce
 from hexcal.simulation import paper_sequence, simulate
 

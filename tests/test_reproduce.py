@@ -299,3 +299,10 @@ def test_an_unreachable_scheduler_fails_fast_and_leaves_no_folder(tmp_path, caps
     assert time.monotonic() - began < 20  # was 30 s of waiting
     assert "cannot connect to the Dask scheduler at tcp://127.0.0.1:1 within 5 s" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_experiment_imports_nothing_of_its_rendering():
+    # one direction: hexcal.report.reproduction renders a Reproduction; hexcal.reproduce never imports the report
+    code = "import sys, hexcal.reproduce; print(' '.join(m for m in sys.modules if m.startswith('hexcal.report')))"
+    loaded = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout.split()
+    assert loaded == []

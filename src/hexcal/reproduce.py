@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import io as _io
 import logging
 import math
 import threading
@@ -42,7 +41,6 @@ from pathlib import Path
 
 import numpy as np
 
-from . import io
 from .calibration import CalibrationResult, calibrate
 from .errors import UsageError
 from .examples import example_geometry
@@ -51,7 +49,6 @@ from .geometry import LIMBS, Geometry, parse_groups
 from .measurements import Measurements
 from .model.frames import align_free_frames
 from .progress import stage
-from .report.html import text
 from .simulation import paper_sequence, perturb, simulate
 
 __all__ = [
@@ -68,7 +65,6 @@ __all__ = [
     "point_errors",
     "reproduce",
     "run_task",
-    "write_results",
 ]
 
 logger = logging.getLogger("hexcal")
@@ -475,7 +471,7 @@ class Reproduction:
     layouts: list[dict] = field(default_factory=list)
 
     def summary(self) -> dict:
-        """The ``summary.json`` object (see :func:`write_results`)."""
+        """The ``summary.json`` object (:func:`hexcal.report.reproduction.write_results` writes it)."""
         settings = asdict(self.settings)
         multistart = {method: _multistart_summary(self.multistart, method, self.truth_tolerance, self.settings)
                       for method in self.settings.methods}
@@ -682,109 +678,3 @@ def layouts_study(settings: Settings, seed) -> list[dict]:
     together = calibrate(starts, data, per_session=("base",), **options)
     study += rows("together", together, list(range(LAYOUT_COUNT)), together.session_geometries)
     return study
-
-
-# --------------------------------------------------------------------------------------------------
-# Tables and files
-
-
-TABLE_HEADERS = ("table", "parameters", "source", "method", "compared", "converged", "iterations", "seconds",
-                 "mean_correction_mm", "mean_relative_percent", "max_relative_percent", "max_error_mm")
-
-#: Readable column titles for the Markdown and HTML tables.
-LABELS = {"mean_correction_mm": "mean correction (mm)", "mean_relative_percent": "mean relative (%)",
-          "max_relative_percent": "max relative (%)", "max_error_mm": "max joint error (mm)",
-          "mean_error_mm": "mean joint error (mm)", "worst_max_error_mm": "worst subset's max (mm)",
-          "solver_converged": "solver converged", "coincident_joints_converged": "coincident joints ok",
-          "tolerance_mm": "tolerance (mm)", "max_iterations": "max iterations (converged)",
-          "median_seconds": "median seconds", "converged": "converged",
-          "platform_error_mm": "platform max error (mm)", "platform_std_mm": "platform max σ (mm)",
-          "feet_error_mm": "feet max error (mm)", "feet_std_mm": "feet max σ (mm)"}
-
-
-def results_table(reproduction: Reproduction) -> list[dict]:
-    """Rows of Tables 3-5: the paper's reported values, the same recomputed from its tables, and hexcal's."""
-    rows = []
-    for published in reproduction.paper:
-        parameters = published["parameters"]
-        base = {"table": published["table"], "parameters": parameters}
-        rows.append({**base, "source": "paper, real Free-Hex", "method": "paper", "compared": "as reported",
-                     "converged": True, "iterations": published["iterations"], "seconds": published["seconds"],
-                     **{k: published[k] for k in TABLE_HEADERS[8:11]}, "max_error_mm": math.nan})
-        rows.append({**base, "source": "paper's table, recomputed", "method": "paper",
-                     "compared": "directly", "converged": "", "iterations": math.nan, "seconds": math.nan,
-                     **published["recomputed"], "max_error_mm": math.nan})
-        for record in reproduction.calibrations:
-            if record["parameters"] == parameters:
-                rows.append({**base, "source": "hexcal, simulated", "method": record["method"],
-                             "compared": "after align_rigid" if record["aligned"] else "directly",
-                             **{k: record[k] for k in TABLE_HEADERS[5:]}})
-    return rows
-
-
-def csv_text(rows: list[dict], headers) -> str:
-    """``rows`` as CSV text with the given columns (numbers in full precision, NaN empty)."""
-    buffer = _io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(headers)
-    for row in rows:
-        writer.writerow(["" if isinstance(row[h], float) and math.isnan(row[h]) else row[h] for h in headers])
-    return buffer.getvalue()
-
-
-def markdown_table(rows: list[dict], headers) -> str:
-    """``rows`` as a Markdown table (4 significant digits), columns titled by :data:`LABELS`."""
-    lines = ["| " + " | ".join(LABELS.get(h, h) for h in headers) + " |", "|" + "---|" * len(headers)]
-    lines += ["| " + " | ".join(text(row[h]) for h in headers) + " |" for row in rows]
-    return "\n".join(lines) + "\n"
-
-
-STUDY_HEADERS = ("study", "index", "method", "parameters", "poses", "status", "converged", "at_truth",
-                 "iterations", "seconds", "mean_error_mm", "max_error_mm", "start_error_mm", "mean_correction_mm",
-                 "mean_relative_percent", "max_relative_percent", "max_std_mm", "aligned", "warnings")
-
-
-def study_rows(reproduction: Reproduction) -> list[dict]:
-    """Every calibration of every study, one row each (columns :data:`STUDY_HEADERS`)."""
-    records = reproduction.calibrations + reproduction.multistart + reproduction.poses
-    return [{h: record.get(h, "") for h in STUDY_HEADERS} for record in records]
-
-
-def markdown_report(reproduction: Reproduction) -> str:
-    """The results as Markdown: Tables 3-5 beside the paper, the multistart counts, the poses study."""
-    summary = reproduction.summary()
-    headers = ("table", "parameters", "source", "method", "compared", "iterations", "seconds", "mean_correction_mm",
-               "mean_relative_percent", "max_relative_percent")
-    parts = ["## Tables 3-5\n", markdown_table(results_table(reproduction), headers), "\n## Multistart\n"]
-    multistart = list(summary["multistart_by_method"].values())
-    parts.append(markdown_table(multistart, ("method", "starts", "converged", "solver_converged",
-                                             "coincident_joints_converged", "tolerance_mm", "max_iterations")))
-    parts.append("\n## Poses vs error (36 parameters)\n")
-    poses = [{**row, "method": method} for method, rows in summary["poses_study_by_method"].items() for row in rows]
-    parts.append(markdown_table(poses, ("method", "poses", "subsets", "converged", "mean_error_mm", "max_error_mm",
-                                        "worst_max_error_mm")))
-    if reproduction.layouts:
-        parts.append(f"\n## Layouts ({LAYOUT_COUNT} layouts, feet moved {LAYOUT_MOVE:g} mm; alone and together)\n")
-        parts.append(markdown_table(reproduction.layouts, LAYOUT_HEADERS))
-    return "".join(parts)
-
-
-LAYOUT_HEADERS = ("fit", "layout", "parameters", "converged", "iterations", "platform_error_mm", "platform_std_mm",
-                  "feet_error_mm", "feet_std_mm", "seconds")
-
-
-def write_results(reproduction: Reproduction, directory) -> dict[str, Path]:
-    """Write ``summary.json``, ``tables.csv``, ``tables.md`` (all results as Markdown) and ``studies.csv``.
-
-    Returns
-    -------
-    dict of str to pathlib.Path
-        The files written, by name.
-    """
-    directory = Path(directory)
-    paths = {name: directory / name for name in ("summary.json", "tables.csv", "tables.md", "studies.csv")}
-    io.write_json(paths["summary.json"], reproduction.summary())
-    io.write_text_atomic(paths["tables.csv"], csv_text(results_table(reproduction), TABLE_HEADERS))
-    io.write_text_atomic(paths["tables.md"], markdown_report(reproduction))
-    io.write_text_atomic(paths["studies.csv"], csv_text(study_rows(reproduction), STUDY_HEADERS))
-    return paths

@@ -11,7 +11,8 @@ from ..errors import UsageError
 from ..executor import available_cores, make_executor
 from ..progress import stage
 from ..report.plots import require_matplotlib
-from ..reproduce import QUICK, Settings, reproduce, write_results
+from ..report.reproduction import reproduction_report, write_results
+from ..reproduce import QUICK, Settings, reproduce
 from . import nonnegative_float, positive_float, positive_int, print_table
 
 __all__ = ["register", "run_reproduce"]
@@ -116,8 +117,6 @@ def run_reproduce(args: argparse.Namespace) -> int:
             stage(f"reproduce: writing the tables{'' if args.no_report else ', figures and report'}")
         write_results(reproduction, staging)
         if not args.no_report:
-            from ..report import reproduction_report
-
             reproduction_report(reproduction, staging)
     if not args.quiet:
         _print_summary(reproduction.summary(), args.output)

@@ -1,5 +1,5 @@
-"""HTML reports with figures: one calibration (:func:`calibration_report`) or the paper's Section 5
-reproduced (:func:`reproduction_report`).
+"""HTML reports with figures: one calibration (:func:`calibration_report`) or, in
+:mod:`hexcal.report.reproduction`, the paper's Section 5 reproduced (its tables, Markdown and page).
 
 Each report is one self-contained page (images embedded, no external resource), written atomically.
 The figures need matplotlib (the ``plot`` extra), imported only when a report is made.
@@ -9,19 +9,18 @@ from __future__ import annotations
 
 import datetime
 from collections.abc import Sequence
-from pathlib import Path
 
 import numpy as np
 
 from .. import __version__, io
 from ..calibration import CalibrationResult
 from ..geometry import LIMBS, Geometry, pack
-from ..model.frames import align_free_frames, align_rigid
+from ..model.frames import align_free_frames
 from . import plots
 from .html import Number, decimals_for, image, page, paragraph, section, table
 
 __all__ = ["calibration_figures", "calibration_header", "calibration_page", "calibration_report", "point_changes",
-           "reproduction_figures", "reproduction_page", "reproduction_report", "residual_panels"]
+           "residual_panels"]
 
 #: How residuals and noise are shown: lengths in µm, tracker orientations (radians inside) in mdeg.
 _LENGTH_UNIT, _ANGLE_UNIT = "µm", "mdeg"
@@ -348,164 +347,3 @@ def calibration_report(result: CalibrationResult, path, inputs: Sequence[str] = 
 
 # --------------------------------------------------------------------------------------------------
 # The reproduction of the paper's Section 5
-
-
-def _by_set(reproduction) -> dict[int, dict[str, dict]]:
-    """``{parameters: {method: record}}`` of Tables 3-5."""
-    sets: dict[int, dict[str, dict]] = {}
-    for record in reproduction.calibrations:
-        sets.setdefault(record["parameters"], {})[record["method"]] = record
-    return sets
-
-
-def reproduction_figures(reproduction) -> dict[str, bytes]:
-    """The PNG figures of a reproduction, by file name.
-
-    ``fig7_convergence.png`` (cost per iteration of each calibration, both methods), ``fig8_poses.png``
-    (joint error against the number of poses), ``geometry_plan.png`` (truth, start and calibrated, a
-    row per calibration of the first method, the errors as magnified arrows), ``joint_errors.png``
-    (each calibrated point's error beside its σ), ``geometry_3d.png`` (the 36-parameter calibration),
-    ``residuals.png`` (per encoder and sensor, 36 parameters, each method) and
-    ``residuals_by_pose.png`` (36 parameters, the first method).
-    """
-    sets = _by_set(reproduction)
-    first = reproduction.settings.methods[0]
-    truth = reproduction.truth
-
-    def calibrated(record):
-        geometry = record["result"].geometry
-        return align_rigid(geometry, truth) if record["aligned"] else geometry
-
-    convergence = [(f"{n} parameters", {m: r["result"].history for m, r in records.items()})
-                   for n, records in sets.items()]
-    plan = [plots.PlanView(f"{n} parameters ({first})", ("truth", truth), ("calibrated", calibrated(records[first])),
-                           arrows="error", context={"start (Table 2)": reproduction.start})
-            for n, records in sets.items()]
-    errors = [(f"{n} parameters ({first}): error of each calibrated point",
-               *point_changes(truth, calibrated(records[first]), records[first]["result"].std_by_name()),
-               f"|calibrated − truth| ({truth.units})") for n, records in sets.items()]
-    middle = sets[36] if 36 in sets else next(iter(sets.values()))
-    residuals = [panel for m, r in middle.items() for panel in residual_panels(f"{m}, 36 parameters", r["result"])]
-    poses = reproduction.summary()["poses_study_by_method"]
-    return {
-        "fig7_convergence.png": plots.convergence_figure(convergence),
-        "fig8_poses.png": plots.poses_figure(poses),
-        "geometry_plan.png": plots.plan_figure(plan),
-        "joint_errors.png": plots.corrections_figure(errors, bars="error"),
-        "geometry_3d.png": plots.geometry_3d_figure({"truth": truth, "start": reproduction.start,
-                                                     "calibrated": calibrated(middle[first])}),
-        "residuals.png": plots.residuals_figure(residuals),
-        "residuals_by_pose.png": plots.residuals_by_pose_figure(
-            residual_panels(f"{first}, 36 parameters", middle[first]["result"])[0]),
-    }
-
-
-def _multistart_rows(reproduction) -> list[list]:
-    """Per method: how many starts reached the truth, how many the solver called converged, and both."""
-    rows = []
-    for method, summary in reproduction.summary()["multistart_by_method"].items():
-        records = [r for r in reproduction.multistart if r["method"] == method]
-        budget = sum(r["at_truth"] and not r["converged"] for r in records)
-        elsewhere = sum(r["converged"] and not r["at_truth"] for r in records)
-        rows.append([method, summary["starts"], summary["converged"], summary["solver_converged"], budget, elsewhere,
-                     summary["coincident_joints_converged"], summary["max_iterations"],
-                     Number(f"{summary['median_seconds']:.3g}")])
-    return rows
-
-
-def reproduction_page(reproduction, figures: dict[str, bytes]) -> str:
-    """The HTML page of a reproduction (see :func:`reproduction_report`)."""
-    from ..reproduce import LABELS, TABLE_HEADERS, TRUTH_SIGMAS, results_table
-
-    summary = reproduction.summary()
-    settings = summary["settings"]
-    count = len(reproduction.calibrations) + len(reproduction.multistart) + len(reproduction.poses)
-    rows = [[row[h] for h in TABLE_HEADERS] for row in results_table(reproduction)]
-    poses = [[m, r["poses"], r["subsets"], r["converged"], r["mean_error_mm"], r["max_error_mm"],
-              r["worst_max_error_mm"]] for m, rows_ in summary["poses_study_by_method"].items() for r in rows_]
-    setup = (f"Truth: the paper's Table 1 (Free-Hex); start: its Table 2; {settings['sequence_poses']} poses of "
-             f"the paper's sequence; simulated noise σ {1000 * settings['noise_sensor']:g} µm on the ball-bars and "
-             f"{1000 * settings['noise_encoder']:g} µm on the encoders; seed {settings['seed']}"
-             f"{' (quick run)' if settings['quick'] else ''}. {count} calibrations in {summary['seconds']:.1f} s "
-             f"on {summary['executor']}; hexcal {__version__}, {_now()}.")
-    tolerance = f"{reproduction.truth_tolerance:.3g} mm"
-    if settings["truth_tolerance"] is None:
-        tolerance += f" ({TRUTH_SIGMAS:g} times the largest σ of the Table-2 calibration)"
-    sections = [
-        section("Tables 3-5",
-                paragraph("Corrections are |calibrated − reference| per calibrated point (mean, in mm) and the "
-                          "same relative to the reference point's norm (mean and max, in %), as in the paper. "
-                          "The paper's reference is its best measurement of the real robot; here it is the "
-                          "simulated truth, so hexcal's 'correction' is its error. The 54-parameter set leaves "
-                          "both frames free: it is compared after a rigid alignment to the truth (align_rigid)."),
-                table([LABELS.get(h, h) for h in TABLE_HEADERS], rows)),
-        section("Fig. 7: convergence", image(figures["fig7_convergence.png"],
-                                             "Cost against iteration (log scale) for each calibration, both methods")),
-        section("Multistart",
-                paragraph(f"{settings['starts']} starts with base and platform joints displaced up to "
-                          f"{settings['displacement']:g} mm from the truth, plus one start with two base joints at "
-                          f"one point, each run for at most {settings['multistart_iterations']} iterations."),
-                paragraph(f"Reached the truth: every joint ends within {tolerance} of the truth. Solver "
-                          "converged: the solver stopped on its own convergence test "
-                          "(its step fell below the tolerance), not on the iteration budget or a failure. The two "
-                          "differ: a start can reach the truth while still taking small steps when the budget "
-                          "ends (counted in 'truth, stopped by the budget'), and a solver can converge in a wrong "
-                          "minimum ('converged elsewhere'). Max iterations: the most any start that reached the "
-                          "truth took.", "note"),
-                table(["method", "starts", "reached the truth", "solver converged", "truth, stopped by the budget",
-                       "converged elsewhere", "coincident joints reached the truth", "max iterations",
-                       "median seconds"], _multistart_rows(reproduction))),
-        section("Fig. 8: number of poses",
-                image(figures["fig8_poses.png"], "Mean and maximum joint error against the number of poses"),
-                table(["method", "poses", "subsets", "converged", "mean error (mm)", "max error (mm)",
-                       "worst subset's max (mm)"], poses)),
-        section("Geometry before and after",
-                image(figures["geometry_plan.png"],
-                      "Plan view at the zero pose: truth, start (Table 2, faint) and calibrated; each point's "
-                      "in-plane error (calibrated − truth) is an arrow from the truth, magnified by the factor in "
-                      "the panel's title"),
-                image(figures["joint_errors.png"], "Error of each calibrated point (3D length, log scale) beside its "
-                                                   "σ: errors of about σ are what the noise allows"),
-                image(figures["geometry_3d.png"], "3D view at the zero pose, 36 parameters")),
-        section("Residuals",
-                paragraph(f"Predicted minus measured readings, in {_LENGTH_UNIT}.", "note"),
-                image(figures["residuals.png"], "Residuals per encoder and ball-bar, 36 parameters"),
-                image(figures["residuals_by_pose.png"],
-                      "Residual against pose, 36 parameters: the paper's sequence moves one motor at a time, so "
-                      "a model error would show as a pattern repeating in each motor's sweep")),
-    ]
-    if reproduction.layouts:
-        sections.append(_layouts_study_section(reproduction.layouts))
-    return page("hexcal: the paper's Section 5 reproduced", sections, subtitle=setup)
-
-
-def _layouts_study_section(rows: list[dict]) -> str:
-    from ..reproduce import LABELS, LAYOUT_COUNT, LAYOUT_HEADERS, LAYOUT_MOVE
-
-    return section("Layouts: a reconfigurable hexapod",
-                   paragraph(f"The Free-Hex in {LAYOUT_COUNT} layouts (Table 1, then its feet put down "
-                             f"{LAYOUT_MOVE:g} mm elsewhere), each calibrated alone (base and platform, 36 "
-                             "parameters) and all together (the platform shared, the feet per layout). Errors "
-                             "are the largest joint distance from the truth; σ the largest predicted joint std "
-                             "(sqrt of the trace of its position covariance)."),
-                   table([LABELS.get(h, h) for h in LAYOUT_HEADERS],
-                         [[row[h] for h in LAYOUT_HEADERS] for row in rows]))
-
-
-def reproduction_report(reproduction, directory) -> dict[str, Path]:
-    """Write ``report.html`` and its figures as PNG files into ``directory``.
-
-    Returns
-    -------
-    dict of str to pathlib.Path
-        The files written, by name.
-    """
-    directory = Path(directory)
-    figures = reproduction_figures(reproduction)
-    paths = {}
-    for name, png in figures.items():
-        paths[name] = directory / name
-        io.write_bytes_atomic(paths[name], png)
-    paths["report.html"] = directory / "report.html"
-    io.write_text_atomic(paths["report.html"], reproduction_page(reproduction, figures))
-    return paths
