@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -34,3 +35,15 @@ def test_every_public_name_resolves_to_its_definition(name):
 def test_an_unknown_name_is_an_attribute_error():
     with pytest.raises(AttributeError, match="no attribute 'calibrat'"):
         hexcal.calibrat  # noqa: B018
+
+
+def test_a_command_line_calibration_without_trackers_never_imports_scipy(tmp_path):
+    """scipy takes half a second to import, ten times the calibration itself: ``hexcal calibrate`` of the
+    paper's example (no trackers, a near start) must not pay for it."""
+    examples = Path(__file__).parent.parent / "examples"
+    arguments = ["calibrate", str(examples / "freehex_start.toml"), str(examples / "freehex_paper.csv"),
+                 "--free", "base,platform", "-o", str(tmp_path / "out.toml"), "--quiet"]
+    code = (f"import sys; from hexcal.cli import main; code = main({arguments!r}); "
+            "print(code, any(m == 'scipy' or m.startswith('scipy.') for m in sys.modules))")
+    printed = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout.split()
+    assert printed == ["0", "False"] and (tmp_path / "out.toml").exists()

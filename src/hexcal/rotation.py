@@ -18,7 +18,6 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 __all__ = [
     "angles_from_matrix",
@@ -170,6 +169,8 @@ def angles_from_matrix(rotation) -> np.ndarray:
     >>> np.round(angles_from_matrix(rotation_matrix([0.1, -0.2, 0.3])), 12)
     array([ 0.1, -0.2,  0.3])
     """
+    from scipy.spatial.transform import Rotation  # here: scipy takes half a second to import
+
     rotation = np.asarray(rotation, dtype=float)
     with warnings.catch_warnings():
         # at beta = +-90 degrees alpha and gamma share one axis; scipy then picks gamma = 0, which is

@@ -15,7 +15,6 @@ import dataclasses
 import logging
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from .errors import UsageError
 from .geometry import LENGTH_UNITS, LIMBS, Geometry, pack, parse_groups, strokes_known, unpack
@@ -360,6 +359,8 @@ def simulate(geometry: Geometry, poses, noise_encoder: float = 0.0, noise_sensor
     >>> data.count, data.sensors.shape
     (2, (2, 3))
     """
+    from scipy.spatial.transform import Rotation  # here: scipy takes half a second to import
+
     noise_encoder = _positive(noise_encoder, "noise_encoder", allow_zero=True)
     noise_sensor = _positive(noise_sensor, "noise_sensor", allow_zero=True)
     noise_position, noise_orientation = (_positive(value, f"noise_tracker[{k}]", allow_zero=True)
@@ -548,6 +549,8 @@ def with_tracker_bias(data: Measurements, name: str, amplitude: float, wavelengt
     -------
     Measurements
     """
+    from scipy.spatial.transform import Rotation  # here: scipy takes half a second to import
+
     if name not in data.trackers:
         raise UsageError(f"tracker bias: no tracker {name!r} in the readings")
     readings = data.trackers[name].copy()

@@ -22,7 +22,6 @@ import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from .calibration import CalibrationResult, calibrate
 from .errors import UsageError
@@ -101,6 +100,8 @@ class ValidationResult:
 
     def summary(self) -> dict:
         """The ``--json`` object: every statistic above, plus the registration's frames."""
+        from scipy.spatial.transform import Rotation  # here: scipy takes half a second to import
+
         registration = None
         if self.registration is not None:
             registration = {"converged": self.registration.converged, "message": self.registration.message,
@@ -142,6 +143,8 @@ def tracker_platform_poses(tracker: Tracker, readings: np.ndarray) -> np.ndarray
     >>> tracker_platform_poses(t, np.array([[1.0, 2.0, 13.0, 0, 0, 0, 1.0]]))
     array([[1., 2., 3., 0., 0., 0.]])
     """
+    from scipy.spatial.transform import Rotation  # here: scipy takes half a second to import
+
     readings = np.array(readings, dtype=float)
     poses = np.full((len(readings), 6), np.nan)
     present = ~np.isnan(readings).any(axis=1)

@@ -25,7 +25,6 @@ truth 78 times in 80.
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from ..geometry import Geometry, pack, unpack
 from ..kinematics import point_distances
@@ -266,6 +265,8 @@ def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndar
         steps = np.sqrt(np.finfo(float).eps) * np.maximum(1.0, np.abs(unknowns))
         shifted = equations(unknowns + np.diag(steps))
         return ((shifted - equations(unknowns[None])) / steps[:, None]).T
+
+    from scipy.optimize import least_squares  # here, not at the top: importing scipy takes half a second
 
     with np.errstate(all="ignore"):
         if not np.all(np.isfinite(equations(initial[None]))):

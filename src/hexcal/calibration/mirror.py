@@ -110,12 +110,19 @@ def _reflected(geometry: Geometry, free):
     return twin, (base_matrix, base_shift), (platform_matrix, platform_shift)
 
 
-def _twin_poses(poses: np.ndarray, base_reflection, platform_reflection) -> np.ndarray:
-    """The poses of the mirror twin, (n, 6): the platform frame reflected, seen from the reflected base."""
+def _twin_frames(poses: np.ndarray, base_reflection, platform_reflection) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (n, 3) and rotations (n, 3, 3) of the mirror twin's poses: the platform frame reflected, seen
+    from the reflected base."""
     (base_matrix, base_shift), (platform_matrix, platform_shift) = base_reflection, platform_reflection
     position, rotation = split_pose(poses)
     twin_rotation = base_matrix @ rotation @ platform_matrix
     twin_position = (position @ base_matrix.T + (rotation @ platform_shift) @ base_matrix.T + base_shift)
+    return twin_position, twin_rotation
+
+
+def _twin_poses(poses: np.ndarray, base_reflection, platform_reflection) -> np.ndarray:
+    """The poses of the mirror twin, (n, 6) (see :func:`_twin_frames`)."""
+    twin_position, twin_rotation = _twin_frames(poses, base_reflection, platform_reflection)
     return np.concatenate([twin_position, angles_from_matrix(twin_rotation)], axis=1)
 
 
@@ -140,16 +147,16 @@ def nearer_twin(start: Geometry, geometry: Geometry, poses: np.ndarray, free):
     return reflected[0], _twin_poses(poses, *reflected[1:]), True
 
 
-def _heights(geometry: Geometry, poses: np.ndarray) -> tuple[float, float]:
+def _heights(geometry: Geometry, position: np.ndarray, rotation: np.ndarray) -> tuple[float, float]:
     """Mean height of the platform joints' centroid, and height of the targets' centroid, over the base plane.
 
     The base plane is the best fit of the base joints, its normal turned to the +z side of the base
-    frame; heights are in length units, the platform's averaged over ``poses`` (n, 6).
+    frame; heights are in length units, the platform's averaged over the poses given by their
+    positions (n, 3) and rotations (n, 3, 3).
     """
     centre = geometry.base_joints.mean(axis=0)
     normal = np.linalg.svd(geometry.base_joints - centre)[2][-1]
     normal = -normal if normal[2] < 0 else normal
-    position, rotation = split_pose(poses)
     platform = position + rotation @ geometry.platform_joints.mean(axis=0)
     targets = (geometry.sensor_base_points.mean(axis=0) - centre) @ normal if geometry.sensor_count else np.nan
     return float(np.mean((platform - centre) @ normal)), float(targets)
@@ -188,9 +195,10 @@ def describe_images(geometry: Geometry, poses: np.ndarray, free, flipped: bool =
     reflected = _reflected(geometry, free)
     if reflected is None:
         return None
-    twin, twin_poses = reflected[0], _twin_poses(poses, *reflected[1:])
-    platform, targets = _heights(geometry, poses)
-    mirror_platform, mirror_targets = _heights(twin, twin_poses)
+    # the twin's heights from its rotation matrices: no Euler angles (nor scipy, which a calibration
+    # needs nowhere else) to go through
+    platform, targets = _heights(geometry, *split_pose(poses))
+    mirror_platform, mirror_targets = _heights(reflected[0], *_twin_frames(poses, *reflected[1:]))
     units = geometry.units
 
     def where(height: float) -> str:

@@ -51,7 +51,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ..errors import UsageError
 from ..geometry import LIMBS, Geometry
@@ -402,6 +401,8 @@ def replicate_sigmas(geometry: Geometry, data: Measurements, model: NoiseModel) 
 
 def _tracker_block(data: Measurements, group: NoiseGroup, sets: np.ndarray) -> np.ndarray:
     """A tracker's position readings, or its orientations as rotation vectors from each set's first."""
+    from scipy.spatial.transform import Rotation  # here: scipy takes half a second to import
+
     readings = data.trackers[group.instrument]
     if not group.angular:
         return readings[:, :3]

@@ -35,7 +35,6 @@ A missing reading (NaN) gives zero rows and ``valid`` False.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ..geometry import Geometry, Tracker
 from ..measurements import Measurements
@@ -106,6 +105,8 @@ def tracker_readings(geometry: Geometry, poses: np.ndarray) -> dict[str, np.ndar
         if rotation is None:
             readings[tracker.name] = position
             continue
+        from scipy.spatial.transform import Rotation  # here: scipy takes half a second to import
+
         quaternion = Rotation.from_matrix(rotation).as_quat()
         quaternion *= np.where(quaternion[:, 3:] < 0, -1.0, 1.0)
         readings[tracker.name] = np.concatenate([position, quaternion], axis=1)
@@ -131,6 +132,8 @@ def tracked_poses(geometry: Geometry, data: Measurements) -> np.ndarray:
         rows = np.flatnonzero(np.all(np.isfinite(readings), axis=1) & np.isnan(poses[:, 0]))
         if rows.size == 0:
             continue
+        from scipy.spatial.transform import Rotation  # here: scipy takes half a second to import
+
         frame_position, frame_rotation = split_pose(tracker.frame)
         rotation = frame_rotation @ Rotation.from_quat(readings[rows, 3:]).as_matrix() @ rotation_matrix(
             tracker.tool[3:]).T
@@ -141,6 +144,8 @@ def tracked_poses(geometry: Geometry, data: Measurements) -> np.ndarray:
 
 def _orientation_error(predicted: np.ndarray, measured: np.ndarray, present: np.ndarray) -> np.ndarray:
     """``log(R_meas^T R_pred)`` per row (n, 3), zero where the reading is missing."""
+    from scipy.spatial.transform import Rotation  # here: scipy takes half a second to import
+
     error = np.zeros((len(predicted), 3))
     if np.any(present):
         measured_rotation = Rotation.from_quat(measured[present])
