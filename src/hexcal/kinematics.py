@@ -327,25 +327,21 @@ class _LegEquations:
         count = poses.shape[1]
         # contiguous (9, n): the product below then runs at full speed (a transposed view is ~5x slower)
         rotation = np.ascontiguousarray(rotation_matrix(poses[3:].T).reshape(count, 9).T)
-        vectors = (self.mixing @ rotation).reshape(len(self.base), 3, count)
-        vectors += poses[:3]
-        vectors -= self.base
-        lengths = np.sqrt(np.einsum("lan,lan->ln", vectors, vectors))
-        return lengths - targets, (vectors, lengths, poses[:3])
+        rotated = (self.mixing @ rotation).reshape(len(self.base), 3, count)
+        vectors = rotated + poses[None, :3] - self.base
+        lengths = np.sqrt(np.sum(vectors * vectors, axis=1))
+        return lengths - targets, (rotated, vectors, lengths)
 
-    def jacobian(self, parts, chosen: np.ndarray | None = None) -> np.ndarray:
-        """``d length / d (h, omega)`` (6, 6, m) of the poses ``chosen`` (all when None) of :meth:`residuals`.
-
-        The moment ``(R m_i) x u_i`` is taken as ``(f_i - h) x u_i``: the two differ by ``v_i x u_i = 0``.
-        """
-        vectors, lengths, positions = parts if chosen is None else (part[..., chosen] for part in parts)
+    @staticmethod
+    def jacobian(parts, chosen: np.ndarray | None = None) -> np.ndarray:
+        """``d length / d (h, omega)`` (6, 6, m) of the poses ``chosen`` (all when None) of :meth:`residuals`."""
+        rotated, vectors, lengths = parts if chosen is None else (part[..., chosen] for part in parts)
         jacobian = np.empty((len(lengths), 6, lengths.shape[1]))
         with np.errstate(invalid="ignore", divide="ignore"):
             units = np.divide(vectors, lengths[:, None], out=jacobian[:, :3])
-        arms = self.base - positions
-        for axis, (first, second) in enumerate(((1, 2), (2, 0), (0, 1))):
-            np.multiply(arms[:, first], units[:, second], out=jacobian[:, 3 + axis])
-            jacobian[:, 3 + axis] -= arms[:, second] * units[:, first]
+        for axis, (first, second) in enumerate(((1, 2), (2, 0), (0, 1))):  # (R m) x u
+            np.multiply(rotated[:, first], units[:, second], out=jacobian[:, 3 + axis])
+            jacobian[:, 3 + axis] -= rotated[:, second] * units[:, first]
         return jacobian
 
 
