@@ -14,6 +14,9 @@ encoder and sensor reading; start: the paper's Table 2 estimate. Measured, each 
   on 18 and 36 parameters, the same data, the baseline in the same run (the ratio of issue 13);
 * ``ml`` with 36 parameters on 241, 2,410 and 24,100 poses (the sequence repeated, fresh noise).
 
+* ``hexcal calibrate`` of the shipped example (``examples/freehex_start.toml``, ``freehex_paper.csv``, 36
+  parameters) in a fresh interpreter, as a user runs it: imports, reading, calibration and writing.
+
 ``--profile`` adds the ``cProfile`` top entries (CPU time) of one ``ml`` run at 241 and at 24,100 poses.
 """
 
@@ -25,7 +28,11 @@ import io as text_io
 import logging
 import pstats
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -83,6 +90,21 @@ def naive_baseline(start, data, groups):
 
     with threadpool_limits(limits=1, user_api="blas"):
         return least_squares(residuals, initial, jac="2-point", method="trf", xtol=1e-12, ftol=1e-12, gtol=1e-12)
+
+
+def command_seconds(repeats: int) -> float:
+    """Median wall time of ``hexcal calibrate`` on the shipped example, each run in a fresh interpreter."""
+    examples = Path(__file__).resolve().parent.parent / "examples"
+    with tempfile.TemporaryDirectory() as folder:
+        arguments = ["calibrate", str(examples / "freehex_start.toml"), str(examples / "freehex_paper.csv"),
+                     "--free", "base,platform", "-o", str(Path(folder) / "out.toml"), "--quiet"]
+        code = f"from hexcal.cli import main; raise SystemExit(main({arguments!r}))"
+        walls = []
+        for _ in range(repeats):
+            began = time.perf_counter()
+            subprocess.run([sys.executable, "-c", code], check=True)
+            walls.append(time.perf_counter() - began)
+    return statistics.median(walls)
 
 
 def paper_available() -> str | None:
@@ -149,6 +171,7 @@ def main() -> None:
         rows.append((f"ml{'' if result.converged else ' (NOT converged)'}", 36, many.count, seconds, cpu,
                      result.iterations))
 
+    command = command_seconds(max(3, args.repeats))
     print(f"calibration, Free-Hex, paper sequence, start = paper Table 2, noise {SIGMA * 1000:g} um; "
           f"median of {args.repeats} runs ({max(1, args.repeats // 2)} for the baseline and 24,100 poses)")
     print(f"{'method':30s} {'params':>6s} {'poses':>6s} {'wall s':>9s} {'cpu s':>9s} {'iter':>6s} "
@@ -161,6 +184,7 @@ def main() -> None:
     error = float(np.max(np.abs(baseline.x - pack(truth, "base,platform"))))
     print(f"baseline: {baseline.nfev} evaluations + {baseline.njev} finite-difference Jacobians "
           f"(iter column: FK passes), {baseline.message.lower()} largest parameter error vs truth {error:.3g} mm")
+    print(f"hexcal calibrate of the shipped example (fresh interpreter, 36 parameters): {command:.2f} s wall, median")
     if note:
         print(note)
     ml_241 = next(s for n, c, p, s, _, _ in rows if n.startswith("ml") and c == 36 and p == data.count)
