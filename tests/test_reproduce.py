@@ -306,3 +306,20 @@ def test_the_experiment_imports_nothing_of_its_rendering():
     code = "import sys, hexcal.reproduce; print(' '.join(m for m in sys.modules if m.startswith('hexcal.report')))"
     loaded = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout.split()
     assert loaded == []
+
+
+def test_the_poses_studys_whole_sequence_is_table_4s_calibration_not_run_again(monkeypatch):
+    import hexcal.reproduce as reproduce_module
+
+    ran = []
+    monkeypatch.setattr(reproduce_module, "run_task", lambda item: ran.append(item[0]) or run_task(item))
+    settings = Settings(methods=("ml",), starts=1, pose_counts=(45, 241), subsets=1)
+    reproduction = reproduce(settings, progress=False)
+    assert sorted((t.study, t.poses) for t in ran if t.study == "poses") == [("poses", 45)]
+    assert len(ran) == 2 + 3 + 1  # multistart (one start and the coincident one), Tables 3-5, one subset
+    whole = next(r for r in reproduction.poses if r["poses"] == 241)
+    table_4 = next(r for r in reproduction.calibrations if r["parameters"] == 36)
+    assert whole["max_error_mm"] == table_4["max_error_mm"] and whole["iterations"] == table_4["iterations"]
+    assert whole["study"] == "poses" and "result" not in whole
+    # the longest first: the far starts before Table 2's calibrations, the subset last
+    assert [t.study for t in ran] == ["multistart", "multistart", "tables", "tables", "tables", "poses"]

@@ -566,6 +566,22 @@ def _study_tasks(settings: Settings, context: Context, seeds) -> tuple[list[Task
     return tables, multistart, poses
 
 
+#: Rough CPU seconds of one calibration by study and method (Free-Hex, 241 poses), for the order in which
+#: :func:`reproduce` hands them out: a far start by the paper's method takes ~1 s (up to ~15 s), by ml
+#: ~0.5 s; a Table 2 start ~0.2 s, less on fewer poses.
+_COSTS = {("multistart", "paper"): 1.0, ("multistart", "ml"): 0.5, ("tables", "paper"): 0.4,
+          ("tables", "ml"): 0.2, ("poses", "paper"): 0.4, ("poses", "ml"): 0.2}
+
+
+def _expected_cost(task: Task) -> float:
+    """What :data:`_COSTS` expects ``task`` to take, scaled by its share of the paper's 241 poses."""
+    return _COSTS.get((task.study, task.method), 1.0) * (1.0 if task.poses is None else task.poses / 241)
+
+
+def _without_result(record: dict) -> dict:
+    return {key: value for key, value in record.items() if key != "result"}
+
+
 def _truth_tolerance(settings: Settings, calibrations: list[dict]) -> float:
     if settings.truth_tolerance is not None:
         return float(settings.truth_tolerance)
@@ -604,12 +620,21 @@ def reproduce(settings: Settings = Settings(), executor: Executor | None = None,
     if progress:
         stage(f"reproduce: {len(multistart) + len(tables) + len(poses)} calibrations on "
               f"{describe or type(executor).__name__}")
-    # one batch keeps every worker busy to the end, the long multistart first; split by study afterwards
-    everything = run_tasks(run_task, [(t, context) for t in multistart + tables + poses], executor,
-                           "reproduce" if progress else None)
+    # the poses study's whole sequence is Table 4's calibration (same start, data, free set and limit)
+    table_4 = {t.method: k for k, t in enumerate(tables) if t.free == MULTISTART_SET}
+    repeated = [t.poses == context.data.count and t.method in table_4 for t in poses]
+    tasks = multistart + tables + [t for t, again in zip(poses, repeated, strict=True) if not again]
+    # one batch keeps every worker busy to the end, the longest tasks first; split by study afterwards
+    order = sorted(range(len(tasks)), key=lambda k: _expected_cost(tasks[k]), reverse=True)
+    done = run_tasks(run_task, [(tasks[k], context) for k in order], executor, "reproduce" if progress else None)
+    everything = [None] * len(tasks)
+    for k, record in zip(order, done, strict=True):
+        everything[k] = record
     multistart_records = everything[:len(multistart)]
     calibrations = everything[len(multistart):len(multistart) + len(tables)]
-    poses_records = everything[len(multistart) + len(tables):]
+    ran = iter(everything[len(multistart) + len(tables):])
+    poses_records = [{**_without_result(calibrations[table_4[t.method]]), "study": "poses", "index": t.index}
+                     if again else next(ran) for t, again in zip(poses, repeated, strict=True)]
     tolerance = _truth_tolerance(settings, calibrations)
     for record in multistart_records:
         record["at_truth"] = bool(record["max_error_mm"] <= tolerance)
