@@ -328,7 +328,8 @@ class _LegEquations:
         # contiguous (9, n): the product below then runs at full speed (a transposed view is ~5x slower)
         rotation = np.ascontiguousarray(rotation_matrix(poses[3:].T).reshape(count, 9).T)
         rotated = (self.mixing @ rotation).reshape(len(self.base), 3, count)
-        vectors = rotated + poses[None, :3] - self.base
+        vectors = rotated + poses[None, :3]
+        vectors -= self.base
         lengths = np.sqrt(np.sum(vectors * vectors, axis=1))
         return lengths - targets, (rotated, vectors, lengths)
 
