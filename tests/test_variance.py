@@ -12,6 +12,7 @@ from hexcal import io
 from hexcal.calibration import calibrate
 from hexcal.calibration.variance import (
     helmert_matrix,
+    instrument_values,
     misfit,
     noise_model,
     replicate_sets,
@@ -129,6 +130,17 @@ def test_stated_sigmas_are_kept_and_checked(pure_noise, freehex_start):
     # the encoders' own estimate is reported beside the stated value
     assert summary["estimated_sigmas"]["encoder"] == pytest.approx(0.005, rel=0.2)
     assert json.dumps(summary)  # no NaN or numpy type in the summary
+
+
+def test_partly_stated_sensors_report_the_estimated_part_as_the_sensors_value():
+    geometry = dataclasses.replace(example_geometry(), sensor_sigmas=np.array([0.002, np.nan, np.nan]))
+    data = simulate(geometry, paper_sequence(geometry, steps=2, repeats=1))
+    model = noise_model(geometry, data)
+    assert [(g.name, g.rows.tolist(), g.stated_part) for g in model.groups if g.instrument == "sensor"] == [
+        ("sensor", [7, 8], False), ("sensor (stated)", [6], True)]
+    # the stated part's value (a factor over its stated sigma) does not stand for the sensors
+    values = instrument_values(model, {"encoder": 0.005, "sensor": 0.003, "sensor (stated)": 1.4})
+    assert values == {"encoder": 0.005, "sensor": 0.003}
 
 
 def test_noise_free_data_estimate_at_the_rounding_floor(freehex, freehex_start):

@@ -107,6 +107,9 @@ class NoiseGroup:
         Where the sigma comes from: ``"estimated"``, ``"command line"``, ``"geometry file"``.
     angular : bool
         Orientation rows (radians).
+    stated_part : bool
+        The stated rows of an instrument whose other rows are estimated (some sensors state a sigma,
+        the others none): the instrument's per-instrument value is its estimated group's.
     """
 
     name: str
@@ -115,6 +118,7 @@ class NoiseGroup:
     estimated: bool
     source: str
     angular: bool = False
+    stated_part: bool = False
 
 
 @dataclass(frozen=True)
@@ -256,13 +260,13 @@ def noise_model(geometry: Geometry, data: Measurements, sigma_encoder=None, sigm
     sigmas = np.full(len(layout), default)
     groups = []
 
-    def add(name, instrument, rows, value, source, angular=False):
+    def add(name, instrument, rows, value, source, angular=False, stated_part=False):
         rows = np.asarray(rows, dtype=int)
         if value is not None:
             sigmas[rows] = value
         elif angular:
             sigmas[rows] = DEFAULT_ORIENTATION_SIGMA
-        groups.append(NoiseGroup(name, instrument, rows, value is None, source, angular))
+        groups.append(NoiseGroup(name, instrument, rows, value is None, source, angular, stated_part))
 
     add("encoder", "encoder", np.arange(LIMBS), *_choose(encoder_argument, geometry.encoder_sigma, geometry_source))
     if geometry.sensor_count:
@@ -277,7 +281,7 @@ def noise_model(geometry: Geometry, data: Measurements, sigma_encoder=None, sigm
             # some sensors stated, the others estimated: two groups of one instrument kind
             known = ~np.isnan(stated)
             add("sensor", "sensor", sensor_rows[~known], None, "estimated")
-            add("sensor (stated)", "sensor", sensor_rows[known], 1.0, geometry_source)
+            add("sensor (stated)", "sensor", sensor_rows[known], 1.0, geometry_source, stated_part=True)
             sigmas[sensor_rows[known]] = stated[known]
         else:
             add("sensor", "sensor", sensor_rows, None, "estimated")
@@ -824,7 +828,7 @@ def instrument_values(model: NoiseModel, values: dict[str, float]) -> dict:
     """
     table = {}
     for group in model.groups:
-        if group.name not in values or group.name == "sensor (stated)":
+        if group.name not in values or group.stated_part:
             continue
         value = float(values[group.name])
         if group.instrument in ("encoder", "sensor"):
