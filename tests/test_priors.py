@@ -130,3 +130,23 @@ def test_the_geometry_files_table_applies_and_the_command_line_overrides_it(tmp_
     assert main(["analyze", "start.toml", "data.csv", "--free", "base,platform", "--prior", "limb1.platfrom.z=1"]) == 2
     # a geometry file without the table stays valid, and the calibrated file keeps the table
     assert load_geometry("a.toml").tolerances == load_geometry("start.toml").tolerances
+
+
+def test_a_later_sessions_copy_takes_its_originals_tolerance_about_its_own_start():
+    from hexcal.model.priors import prior_for
+    from hexcal.model.sessions import SessionGeometry
+
+    first = example_geometry()
+    moved = first.replace(base_joints=first.base_joints + 5.0)
+    work = SessionGeometry.from_sessions([first, moved], ("base",))
+    free = np.array([work.layout.index("limb2.base.x"), work.layout.index("limb2.base.x~2"),
+                     work.layout.index("limb1.platform.y")])
+    prior = prior_for(first, free, {"base": 0.5, "limb1.platform.y": 0.2}, work=work)
+    np.testing.assert_allclose(prior.tolerance, [0.5, 0.5, 0.2])
+    np.testing.assert_allclose(prior.center, [first.base_joints[1, 0], moved.base_joints[1, 0],
+                                              first.platform_joints[0, 1]])
+    # one session: the start's own values and tolerances, the same with or without ``work``
+    alone = prior_for(first, free[[0, 2]], {"base": 0.5, "limb1.platform.y": 0.2})
+    same = prior_for(first, free[[0, 2]], {"base": 0.5, "limb1.platform.y": 0.2}, work=first)
+    np.testing.assert_array_equal(alone.center, same.center)
+    np.testing.assert_array_equal(alone.tolerance, same.tolerance)

@@ -36,7 +36,6 @@ combinations.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -59,7 +58,7 @@ from .model.frames import (
 )
 from .model.information import convention_information, information_spectrum
 from .model.priors import prior_for, prior_summary
-from .model.sessions import SessionGeometry, check_per_session, layout_geometry, original_name
+from .model.sessions import SessionGeometry, check_per_session, layout_geometry
 from .model.uncertainty import Spectrum, describe_direction
 from .rotation import wrap_angles
 from .simulation import simulate
@@ -589,9 +588,7 @@ def analyze(geometry: Geometry | Sequence[Geometry], poses, free, sigma_encoder:
     fix = FrameFix(*free_frames(geometry, groups), convention=frame, joints=joints, sessions=len(geometries),
                    base_per_session=base_own, platform_per_session=platform_own)
     names = tuple(work.layout.names[k] for k in free_indices)
-    equations = prior_for(geometry, free_indices, prior, names=tuple(original_name(n) for n in names))
-    if equations is not None:  # a later session's copy: its original's tolerance, about its own start value
-        equations = dataclasses.replace(equations, center=pack(work)[free_indices])
+    equations = prior_for(geometry, free_indices, prior, work=work)
     fixed = convention_information(work, work, poses, readings, free_indices, weights, fix, session,
                                    prior_precision=None if equations is None else equations.precision)
     kept_names = [n for n in names if n not in fixed.held]

@@ -24,7 +24,7 @@ from threadpoolctl import ThreadpoolController
 
 from ..diagnostics import diagnose, where
 from ..errors import DataError, UsageError
-from ..geometry import Geometry, check_free, pack, unpack
+from ..geometry import Geometry, check_free, unpack
 from ..kinematics import sensor_distances
 from ..measurements import Measurements
 from ..model.evaluation import stack_sessions
@@ -36,7 +36,6 @@ from ..model.sessions import (
     check_per_session,
     check_start_count,
     layout_geometry,
-    original_name,
 )
 from ..units import check_units
 from .mirror import describe_images, nearer_twin
@@ -301,16 +300,13 @@ def _prior_equations(geometry: Geometry, work: Geometry, free_indices: np.ndarra
     ``work`` is the working geometry (per-session copies), ``free_indices`` in its layout; the
     copies take their original's tolerance.
     """
-    names = tuple(original_name(work.layout.names[k]) for k in free_indices)
     if method == "paper":
         if prior:
             raise UsageError("the paper method has no prior equations; use --method ml with --prior")
-        if prior_for(geometry, free_indices, names=names) is not None:
+        if prior_for(geometry, free_indices, work=work) is not None:
             logger.warning("the paper method ignores the geometry's [tolerance] table (use --method ml)")
         return None
-    equations = prior_for(geometry, free_indices, prior, names=names)
-    # a later session's copy takes its original's tolerance, about that session's own start value
-    return None if equations is None else dataclasses.replace(equations, center=pack(work)[free_indices])
+    return prior_for(geometry, free_indices, prior, work=work)
 
 
 def _noise_summary(noise, settled) -> dict:

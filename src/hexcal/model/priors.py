@@ -37,6 +37,7 @@ import numpy as np
 
 from ..geometry import Geometry, ParameterLayout, pack, tolerance_values
 from .schur import ReducedSystem
+from .sessions import original_name
 
 __all__ = ["Prior", "add_prior", "parameter_tolerances", "prior_for", "prior_summary"]
 
@@ -125,31 +126,33 @@ class Prior:
 
 
 def prior_for(start: Geometry, free_indices: np.ndarray, prior: Mapping | None = None,
-              names: tuple[str, ...] | None = None) -> Prior | None:
+              work: Geometry | None = None) -> Prior | None:
     """The :class:`Prior` of the free parameters, or None when none of them has a tolerance.
 
     Parameters
     ----------
     start : Geometry
-        The start estimate: its values are the centres; its tolerances apply.
+        The start estimate: its tolerances apply; its values are the centres (without ``work``).
     free_indices : numpy.ndarray of int
-        Full-layout positions of the free parameters (in ``start``'s layout unless ``names``).
+        Full-layout positions of the free parameters, in ``work``'s layout (else ``start``'s).
     prior : mapping, optional
         As for :func:`parameter_tolerances`.
-    names : tuple of str, optional
-        The free parameters' names in ``start``'s layout, when ``free_indices`` index another
-        (expanded) layout whose names map onto them.
+    work : Geometry, optional
+        The working geometry of several sessions (:mod:`hexcal.model.sessions`): a later session's
+        copy of a parameter takes its original's tolerance, about that session's own start value.
     """
     tolerances = parameter_tolerances(start, prior)
-    layout = start.layout
-    if names is None:
+    if work is None:
         positions = np.asarray(free_indices, dtype=int)
+        center = pack(start)[positions]
     else:
-        positions = np.array([layout.index(n) for n in names], dtype=int)
+        positions = np.array([start.layout.index(original_name(work.layout.names[k])) for k in free_indices],
+                             dtype=int)
+        center = pack(work)[free_indices]
     selected = tolerances[positions]
     if np.all(np.isnan(selected)):
         return None
-    return Prior(center=pack(start)[positions], tolerance=selected)
+    return Prior(center=center, tolerance=selected)
 
 
 def add_prior(reduced: ReducedSystem, prior: Prior | None, values: np.ndarray) -> ReducedSystem:
