@@ -10,7 +10,7 @@ from hexcal import calibrate
 from hexcal.cli import main
 from hexcal.errors import UsageError
 from hexcal.geometry import Tracker
-from hexcal.io import save_geometry, save_measurements
+from hexcal.io import load_geometry, save_geometry, save_measurements
 from hexcal.kinematics import forward_kinematics
 from hexcal.rotation import rotation_matrix
 from hexcal.simulation import random_poses, simulate, symmetric_hexapod
@@ -125,21 +125,70 @@ def test_command_registers_with_estimated_sigmas_as_the_library_does(robot, tmp_
 
 
 def test_forward_kinematics_takes_the_assembly_mode_the_tracker_sees(rng):
-    """A robot whose platform joints lie just below the base plane at the zero pose, working 565 mm up.
+    """A hanging robot whose platform joints lie just below the base plane at the zero pose, working 565 mm down.
 
-    Its legs alone put the platform below the base (the mirror image, which has the same leg lengths);
-    the tracker, set up again far from where the geometry says, tells the two apart.
+    Its legs alone put the platform above the base, where a platform normally is (the mirror image,
+    which has the same leg lengths); the tracker, set up again far from where the geometry says, tells
+    the two apart.
     """
     upright = symmetric_hexapod(400.0, 250.0, 565.0, sensors=1)
     tracker = Tracker("mocap", "pose", [-30.0, 20.0, 1400.0, 3.1, 0.02, 0.4], [0.0, 0.0, 60.0, 0.0, 0.0, 0.0])
     robot = upright.without_sensors(platform_joints=upright.platform_joints - [0.0, 0.0, 566.0], trackers=(tracker,))
     poses = np.zeros((20, 6))
-    poses[:, :3] = rng.uniform(-30.0, 30.0, (20, 3)) + np.array([0.0, 0.0, 566.0])
+    poses[:, :3] = rng.uniform(-30.0, 30.0, (20, 3)) + np.array([0.0, 0.0, -564.0])
     poses[:, 3:] = rng.uniform(-0.1, 0.1, (20, 3))
     later = simulate(robot.replace(trackers=(dataclasses.replace(tracker, frame=[-180.0, 110.0, 1340.0, 2.9, 0.1,
                                                                                    1.0]),)), poses)
     from_legs = forward_kinematics(robot, later.encoders, sequence=True)
-    assert np.all(from_legs.poses[:, 2] < 0)  # what the legs alone give
+    assert np.all(from_legs.poses[:, 2] > 0)  # what the legs alone give
     result = validate(robot, later, register=True)
     np.testing.assert_allclose(result.poses, poses, atol=1e-6)
     assert result.limbs["mocap"]["all"]["max"] < 1e-6
+
+
+def test_a_robot_whose_platform_joints_sit_below_the_base_plane_at_the_zero_pose(tmp_path, capsys):
+    """Platform joints 5 mm under the base plane at the zero pose, working 565 mm up, ball-bars only.
+
+    Nothing but the leg lengths places the platform: simulate, calibrate, validate and fk all find it
+    above the base, where it is, not at its mirror image below (same leg lengths).
+    """
+    rng = np.random.default_rng(11)
+    upright = symmetric_hexapod(400.0, 250.0, 565.0, sensors=3, rng=rng)
+    drop = np.array([0.0, 0.0, 570.0])
+    truth = upright.replace(platform_joints=upright.platform_joints - drop,
+                            sensor_platform_points=upright.sensor_platform_points - drop)
+    assert np.all(truth.platform_joints[:, 2] - truth.base_joints[:, 2] < -1.0)
+    start = truth.replace(base_joints=truth.base_joints + rng.uniform(-0.5, 0.5, (6, 3)),
+                          platform_joints=truth.platform_joints + rng.uniform(-0.5, 0.5, (6, 3)))
+
+    def working(count):
+        poses = np.zeros((count, 6))
+        poses[:, :3] = rng.uniform(-40.0, 40.0, (count, 3)) + drop
+        poses[:, 3:] = rng.uniform(-0.08, 0.08, (count, 3))
+        return poses
+
+    files = {name: tmp_path / f"{name}.csv" for name in ("first", "second")}
+    sessions = {name: working(count) for name, count in (("first", 80), ("second", 30))}
+    for name, poses in sessions.items():
+        save_measurements(simulate(truth, poses), truth, files[name])
+    save_geometry(start, tmp_path / "start.toml")
+    calibrated, summary = tmp_path / "calibrated.toml", tmp_path / "summary.json"
+    assert main(["calibrate", str(tmp_path / "start.toml"), str(files["first"]), "--free", "base,platform",
+                 "--sigma-encoder", "0.001", "--sigma-sensor", "0.001", "-o", str(calibrated),
+                 "--summary", str(summary)]) == 0
+    capsys.readouterr()
+    fitted = load_geometry(calibrated)
+    np.testing.assert_allclose(fitted.platform_joints, truth.platform_joints, atol=1e-5)
+    np.testing.assert_allclose(fitted.base_joints, truth.base_joints, atol=1e-5)
+    images = json.loads(summary.read_text()).get("mirror")
+    assert images is None or (images["platform_height"] > 0 and not images["warning"])
+    out = tmp_path / "validation.json"
+    assert main(["validate", str(calibrated), str(files["second"]), "--json", str(out)]) == 0
+    capsys.readouterr()
+    validation = json.loads(out.read_text())
+    assert validation["fk_failed"] == 0 and validation["readings"]["s1"]["max"] < 1e-5
+    solved = tmp_path / "solved.csv"
+    assert main(["fk", str(calibrated), "--input", str(files["second"]), "-o", str(solved)]) == 0
+    capsys.readouterr()
+    fk = np.loadtxt(solved, delimiter=",", skiprows=1, usecols=range(1, 7), ndmin=2)
+    np.testing.assert_allclose(fk[:, :3], sessions["second"][:, :3], atol=1e-5)

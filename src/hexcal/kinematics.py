@@ -302,6 +302,11 @@ _STALL_STEPS = 5
 _STALL_GAIN = 0.01
 #: Gauss-Newton passes of the height fit in :func:`fitted_start`.
 _HEIGHT_PASSES = 3
+#: :func:`fitted_start` puts the platform below the base only when the zero pose has it there clearly:
+#: its joints' mean height under the base joints' more than this fraction of the legs' mean length at
+#: the zero pose (the legs sloping down by ~15 degrees or more: a hanging robot whose zero pose is one it
+#: works at). A zero pose in or near the base plane is a convention of the frames, not a working pose.
+_HANGING_SLOPE = 0.25
 
 
 class _LegEquations:
@@ -663,9 +668,12 @@ def fitted_start(geometry: Geometry, readings, candidates=None) -> np.ndarray:
     * the zero pose;
     * the platform moved straight along z, unrotated, to the height that best fits the lengths: the
       mean of the heights at which each leg alone fits (``|m_i - f_i + z e_z| = L_i``), refined by a
-      few Gauss-Newton passes on z. The height is taken on the side of the base the platform's joints
-      are on at the zero pose (above it when they lie in the base plane, e.g. a robot whose zero pose
-      is singular and which works hundreds of millimetres up);
+      few Gauss-Newton passes on z. The legs alone cannot tell this height from its mirror image
+      through the base plane, so the side is chosen physically: the side of the base where a pose's
+      candidate (a tracker's reading) has the platform joints, where there is one; otherwise above the
+      base (+z, where a platform normally is), unless the zero pose clearly hangs the platform below
+      (:data:`_HANGING_SLOPE`). A zero pose in or a few mm either side of the base plane (singular,
+      on a robot that works hundreds of millimetres up) therefore starts above;
     * ``candidates``, e.g. the poses a pose tracker read, where given.
 
     Parameters
@@ -689,11 +697,22 @@ def fitted_start(geometry: Geometry, readings, candidates=None) -> np.ndarray:
     """
     readings = np.atleast_2d(np.asarray(readings, dtype=float))
     targets = geometry.offsets + geometry.encoder_scale * readings  # (n, 6)
+    count = len(targets)
     legs = geometry.platform_joints - geometry.base_joints
     radial, rise = np.sum(legs[:, :2] ** 2, axis=1), legs[:, 2]
-    side = 1.0 if np.sum(rise) >= 0 else -1.0
+    hanging = np.mean(rise) < -_HANGING_SLOPE * np.mean(np.linalg.norm(legs, axis=1))
+    side = np.full(count, -1.0 if hanging else 1.0)
+    options = [np.zeros((count, 6)), np.zeros((count, 6))]
+    if candidates is not None:
+        given = np.broadcast_to(np.asarray(candidates, dtype=float), (count, 6))
+        known = np.all(np.isfinite(given), axis=1)
+        options.append(np.where(known[:, None], given, 0.0))
+        # the height of the platform joints' centroid over the base joints' at each candidate
+        above = (given[known, :3] + rotation_matrix(given[known, 3:]) @ geometry.platform_joints.mean(axis=0)
+                 - geometry.base_joints.mean(axis=0))[:, 2]
+        side[known] = np.where(above >= 0, 1.0, -1.0)
     with np.errstate(invalid="ignore", divide="ignore"):
-        heights = np.mean(side * np.sqrt(np.maximum(targets**2 - radial, 0.0)) - rise, axis=1)
+        heights = np.mean(side[:, None] * np.sqrt(np.maximum(targets**2 - radial, 0.0)) - rise, axis=1)
 
         def height_errors(height):
             lengths = np.sqrt(radial + (rise + height[:, None]) ** 2)
@@ -702,12 +721,7 @@ def fitted_start(geometry: Geometry, readings, candidates=None) -> np.ndarray:
         for _ in range(_HEIGHT_PASSES):
             errors, slopes = height_errors(heights)
             heights = heights - np.sum(errors * slopes, axis=1) / np.maximum(np.sum(slopes**2, axis=1), 1e-12)
-    count = len(targets)
-    options = [np.zeros((count, 6)), np.zeros((count, 6))]
     options[1][:, 2] = np.where(np.isfinite(heights), heights, 0.0)
-    if candidates is not None:
-        given = np.broadcast_to(np.asarray(candidates, dtype=float), (count, 6))
-        options.append(np.where(np.all(np.isfinite(given), axis=1, keepdims=True), given, 0.0))
     equations = _LegEquations(geometry)
     costs = [np.sum(equations.residuals(np.ascontiguousarray(option.T), targets.T)[0] ** 2, axis=0)
              for option in options]
