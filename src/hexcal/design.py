@@ -51,7 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from .analysis import Analysis, analyze, joint_columns
+from .analysis import Analysis, analyze, joint_columns, joint_std
 from .errors import UsageError
 from .geometry import LIMBS, Geometry, check_free, strokes_known
 from .kinematics import encoder_readings, forward_kinematics, point_distances
@@ -361,7 +361,11 @@ def check_poses(geometry: Geometry, poses, max_condition: float = MAX_CONDITION,
     >>> check.ok.tolist(), check.problems(g, ["home", "up"])[0][:57]
     ([True, False], 'pose up: limb 1 reads 65.7478, outside its stroke [0, 60]')
     """
-    limits = pose_limits(geometry, max_condition, max_joint_angle)
+    return _check_poses(geometry, poses, pose_limits(geometry, max_condition, max_joint_angle))
+
+
+def _check_poses(geometry: Geometry, poses, limits: PoseLimits) -> PoseCheck:
+    """:func:`check_poses` against ``limits`` already found."""
     poses = np.atleast_2d(np.asarray(poses, dtype=float))
     readings = encoder_readings(geometry, poses)
     known = strokes_known(geometry)
@@ -403,6 +407,11 @@ def candidate_poses(geometry: Geometry, count: int, rng=None, max_condition: flo
     numpy.ndarray, shape (k, 6), k <= count
         Length units and radians; the zero pose first.
     """
+    return _candidate_poses(geometry, count, rng, pose_limits(geometry, max_condition, max_joint_angle))
+
+
+def _candidate_poses(geometry: Geometry, count: int, rng, limits: PoseLimits) -> np.ndarray:
+    """:func:`candidate_poses` within ``limits`` already found."""
     generator = np.random.default_rng(rng)
     if np.all(strokes_known(geometry)):
         readings = generator.uniform(geometry.strokes[:, 0], geometry.strokes[:, 1], size=(count, LIMBS))
@@ -414,7 +423,7 @@ def candidate_poses(geometry: Geometry, count: int, rng=None, max_condition: flo
                        "(5%% of the limb length, 5 degrees)", unknown)
         poses = random_poses(geometry, count, generator)
     poses = np.vstack([np.zeros(6), poses])
-    return poses[check_poses(geometry, poses, max_condition, max_joint_angle).ok]
+    return poses[_check_poses(geometry, poses, limits).ok]
 
 
 @dataclass(frozen=True, eq=False)
@@ -427,13 +436,18 @@ class InformationFactors:
         ``G_k`` (unit-free: rows weighted by 1 / sigma), columns ``parameters``.
     parameters : tuple of str
         The free parameters less those the frame convention holds.
-    joints : dict of str to numpy.ndarray
-        Per free joint (``limb3.base``), its columns among ``parameters``.
+    groups : tuple of str
+        The free groups.
     """
 
     factors: np.ndarray
     parameters: tuple[str, ...]
-    joints: dict
+    groups: tuple[str, ...]
+
+    @property
+    def joints(self) -> dict[str, np.ndarray]:
+        """Per free joint (``limb3.base``), its columns among ``parameters``."""
+        return joint_columns(self.parameters, self.groups)
 
     @property
     def information(self) -> np.ndarray:
@@ -470,8 +484,7 @@ def information_factors(geometry: Geometry, poses, free, sigma_encoder: float | 
     complement = left[:, :, 6:]  # Q_k: orthogonal to the pose directions
     factors = np.swapaxes(complement, 1, 2) @ parameter_jacobian
     names = tuple(name for name in (geometry.layout.names[k] for k in free_indices) if name not in fixed.held)
-    return InformationFactors(factors=factors, parameters=names,
-                              joints=joint_columns(names, geometry.layout.groups_of(free_indices)))
+    return InformationFactors(factors=factors, parameters=names, groups=geometry.layout.groups_of(free_indices))
 
 
 def _with_each(covariance: np.ndarray, factors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -653,7 +666,7 @@ def _feasible_pool(geometry: Geometry, candidates, count: int, rng, max_conditio
     conflict = limits.home_conflict()
     if conflict is not None:  # every candidate is reached from the zero pose
         raise UsageError(conflict)
-    pool = candidate_poses(geometry, int(candidates), rng, max_condition, max_joint_angle)
+    pool = _candidate_poses(geometry, int(candidates), rng, limits)
     if len(pool) < count:
         raise UsageError(f"only {len(pool)} of {candidates} candidate poses keep the limits "
                          f"({limits.describe(geometry.units)}) for {count} poses: draw more candidates or relax "
@@ -675,9 +688,7 @@ def _design(geometry: Geometry, pool: np.ndarray, chosen: np.ndarray, free, fix,
 def _worst_joint_std(information: InformationFactors, chosen: np.ndarray) -> float:
     """The largest free joint position std (``sqrt(trace)``) predicted for the ``chosen`` candidates."""
     factors = information.factors[chosen].reshape(-1, information.factors.shape[2])
-    covariance = np.linalg.pinv(factors.T @ factors)
-    variances = np.clip(np.diag(covariance), 0.0, None)
-    return max(float(np.sqrt(variances[c].sum())) for c in information.joints.values() if c.size)
+    return max(joint_std(information.parameters, np.linalg.pinv(factors.T @ factors), information.groups).values())
 
 
 def design_for_target(geometry: Geometry, target_std: float, free, sigma_encoder: float | None = None,
