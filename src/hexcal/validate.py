@@ -30,7 +30,8 @@ from .kinematics import FKResult, forward_kinematics, leg_lengths
 from .measurements import Measurements
 from .model.evaluation import RowLayout, evaluate
 from .model.frames import rigid_fit
-from .rotation import angles_from_matrix, compose_poses, invert_poses, rotation_matrix
+from .model.trackers import tracker_platform_poses
+from .rotation import angles_from_matrix, rotation_matrix
 from .units import check_units
 
 __all__ = ["ValidationResult", "encoder_poses", "prediction_errors", "register_trackers", "tracker_platform_poses",
@@ -120,39 +121,6 @@ class ValidationResult:
 
 def _file_pose(pose: np.ndarray) -> list[float]:
     return [*map(float, pose[:3]), *map(float, np.degrees(pose[3:]))]
-
-
-def tracker_platform_poses(tracker: Tracker, readings: np.ndarray) -> np.ndarray:
-    """The platform poses a pose tracker measured: ``F * M * T^{-1}``.
-
-    Parameters
-    ----------
-    tracker : Tracker
-        A pose tracker.
-    readings : numpy.ndarray, shape (n, 7)
-        ``x, y, z, qx, qy, qz, qw`` in the tracker's frame; NaN rows are missing.
-
-    Returns
-    -------
-    numpy.ndarray, shape (n, 6)
-        Platform poses in the base frame (length units, radians); NaN where the reading is missing.
-
-    Examples
-    --------
-    >>> t = Tracker("mocap", "pose", np.zeros(6), [0, 0, 10.0, 0, 0, 0])
-    >>> tracker_platform_poses(t, np.array([[1.0, 2.0, 13.0, 0, 0, 0, 1.0]]))
-    array([[1., 2., 3., 0., 0., 0.]])
-    """
-    from scipy.spatial.transform import Rotation  # here: scipy takes half a second to import
-
-    readings = np.array(readings, dtype=float)
-    poses = np.full((len(readings), 6), np.nan)
-    present = ~np.isnan(readings).any(axis=1)
-    if np.any(present):
-        angles = angles_from_matrix(Rotation.from_quat(readings[present, 3:]).as_matrix())
-        measured = np.concatenate([readings[present, :3], angles], axis=1)
-        poses[present] = compose_poses(compose_poses(tracker.frame, measured), invert_poses(tracker.tool))
-    return poses
 
 
 def encoder_poses(geometry: Geometry, data: Measurements, initial: np.ndarray | None = None) -> FKResult:

@@ -48,7 +48,7 @@ from ..rotation import (
 )
 from .rows import RowLayout
 
-__all__ = ["predict_tracker", "tracked_poses", "tracker_readings", "tracker_rows"]
+__all__ = ["predict_tracker", "tracked_poses", "tracker_platform_poses", "tracker_readings", "tracker_rows"]
 
 
 def predict_tracker(tracker: Tracker, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
@@ -113,11 +113,48 @@ def tracker_readings(geometry: Geometry, poses: np.ndarray) -> dict[str, np.ndar
     return readings
 
 
-def tracked_poses(geometry: Geometry, data: Measurements) -> np.ndarray:
-    """The platform poses the pose trackers read, through the geometry's tracker frames and tools.
+def tracker_platform_poses(tracker: Tracker, readings) -> np.ndarray:
+    """The platform poses one pose tracker read, through its frame and tool.
 
-    Inverts :func:`predict_tracker`: ``R = R_F R_meas R_T^T``, ``h = R_F y + p_F - R p_T``. A row takes
-    the first pose tracker with a complete reading there.
+    Inverts :func:`predict_tracker`: ``R = R_F R_meas R_T^T``, ``h = R_F y + p_F - R p_T``.
+
+    Parameters
+    ----------
+    tracker : Tracker
+        A pose tracker.
+    readings : array_like, shape (n, 7)
+        ``x, y, z, qx, qy, qz, qw`` in the tracker's frame (length units, unit quaternion scalar last);
+        a row with a NaN is missing.
+
+    Returns
+    -------
+    numpy.ndarray, shape (n, 6)
+        Platform poses in the base frame (length units, radians); NaN rows where the reading is missing.
+
+    Examples
+    --------
+    >>> t = Tracker("mocap", "pose", np.zeros(6), [0, 0, 10.0, 0, 0, 0])
+    >>> tracker_platform_poses(t, np.array([[1.0, 2.0, 13.0, 0, 0, 0, 1.0]]))
+    array([[1., 2., 3., 0., 0., 0.]])
+    """
+    readings = np.asarray(readings, dtype=float)
+    poses = np.full((len(readings), 6), np.nan)
+    rows = np.flatnonzero(np.all(np.isfinite(readings), axis=1))
+    if rows.size:
+        from scipy.spatial.transform import Rotation  # here: scipy takes half a second to import
+
+        frame_position, frame_rotation = split_pose(tracker.frame)
+        rotation = frame_rotation @ Rotation.from_quat(readings[rows, 3:]).as_matrix() @ rotation_matrix(
+            tracker.tool[3:]).T
+        position = readings[rows, :3] @ frame_rotation.T + frame_position - rotation @ tracker.tool[:3]
+        poses[rows] = np.concatenate([position, angles_from_matrix(rotation)], axis=1)
+    return poses
+
+
+def tracked_poses(geometry: Geometry, data: Measurements) -> np.ndarray:
+    """The platform poses the pose trackers read (:func:`tracker_platform_poses`), one per row.
+
+    A row takes the first pose tracker with a complete reading there.
 
     Returns
     -------
@@ -129,16 +166,10 @@ def tracked_poses(geometry: Geometry, data: Measurements) -> np.ndarray:
         readings = data.trackers.get(tracker.name)
         if tracker.kind != "pose" or readings is None:
             continue
-        rows = np.flatnonzero(np.all(np.isfinite(readings), axis=1) & np.isnan(poses[:, 0]))
+        rows = np.flatnonzero(np.isnan(poses[:, 0]))
         if rows.size == 0:
-            continue
-        from scipy.spatial.transform import Rotation  # here: scipy takes half a second to import
-
-        frame_position, frame_rotation = split_pose(tracker.frame)
-        rotation = frame_rotation @ Rotation.from_quat(readings[rows, 3:]).as_matrix() @ rotation_matrix(
-            tracker.tool[3:]).T
-        position = readings[rows, :3] @ frame_rotation.T + frame_position - rotation @ tracker.tool[:3]
-        poses[rows] = np.concatenate([position, angles_from_matrix(rotation)], axis=1)
+            break
+        poses[rows] = tracker_platform_poses(tracker, readings[rows])
     return poses
 
 
