@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from hexcal import io
-from hexcal.calibration import calibrate
+from hexcal.calibration import calibrate, variance
 from hexcal.calibration.variance import (
     helmert_matrix,
     instrument_values,
@@ -45,7 +45,10 @@ def dense_residual_projector(evaluation, weights):
     return np.eye(count * rows) - jacobian @ np.linalg.pinv(jacobian)
 
 
-def test_helmert_matrix_and_redundancies_equal_those_of_the_dense_hat_matrix(freehex):
+@pytest.mark.parametrize("block", [None, 7])
+def test_helmert_matrix_and_redundancies_equal_those_of_the_dense_hat_matrix(freehex, block, monkeypatch):
+    if block is not None:  # the sums over blocks of poses: 7 + 7 + 7 + 7 + 2
+        monkeypatch.setattr(variance, "POSE_BLOCK", block)
     poses = random_poses(freehex, 30, rng=3)
     data = simulate(freehex, poses, noise_encoder=0.001, noise_sensor=0.001, rng=1)
     free = freehex.layout.indices(["base", "platform"])

@@ -55,9 +55,9 @@ import numpy as np
 from ..errors import UsageError
 from ..geometry import LIMBS, Geometry
 from ..measurements import Measurements
-from ..model.evaluation import DEFAULT_ORIENTATION_SIGMA, DEFAULT_SIGMA_MM, Evaluation, RowLayout
+from ..model.evaluation import DEFAULT_ORIENTATION_SIGMA, DEFAULT_SIGMA_MM, POSE_BLOCK, Evaluation, RowLayout
 from ..model.schur import reduce_poses
-from ..model.uncertainty import Spectrum, covariance, spectrum
+from ..model.uncertainty import Spectrum, covariance, covariance_factor, spectrum
 
 __all__ = [
     "AUTO",
@@ -423,10 +423,11 @@ def _projectors(evaluation: Evaluation, weights: np.ndarray, precision: np.ndarr
                 information: Spectrum | None = None):
     """The weighted, pose-reduced pieces of the hat matrix at a solution.
 
-    Returns ``(present, residual_projector, parameters, inverse)``: which readings exist (n, m); per pose
-    ``D_k (I - Y_k Y_k^T)`` (n, m, m), the part of the residual space a pose cannot absorb (rows of
-    missing readings zero); the weighted parameter Jacobian; and ``(H + diag(precision))^+`` (c, c), the
-    prior equations' information (:mod:`hexcal.model.priors`) taking their share of the unknowns.
+    Returns ``(present, residual_projector, parameters, information)``: which readings exist (n, m); per
+    pose ``D_k (I - Y_k Y_k^T)`` (n, m, m), the part of the residual space a pose cannot absorb (rows of
+    missing readings zero); the weighted parameter Jacobian; and the :class:`Spectrum` of
+    ``H + diag(precision)``, whose pseudo-inverse (:func:`covariance`) is the parameters' share, the prior
+    equations' information (:mod:`hexcal.model.priors`) taking their share of the unknowns.
     ``information``: the spectrum of ``H`` at these weights when the caller has it (the solver's), not
     formed again.
     """
@@ -436,12 +437,11 @@ def _projectors(evaluation: Evaluation, weights: np.ndarray, precision: np.ndarr
     if information is None:
         information = spectrum(reduced.information if precision is None else
                                reduced.information + np.diag(precision))
-    inverse = covariance(information)
     whitened = reduced.whitened_pose_jacobian  # (n, m, 6)
     present = (weights != 0) & evaluation.valid
     projector = np.eye(whitened.shape[1]) - whitened @ np.swapaxes(whitened, 1, 2)
     projector *= present[:, :, None]
-    return present, projector, parameters, inverse
+    return present, projector, parameters, information
 
 
 def helmert_matrix(evaluation: Evaluation, weights: np.ndarray, groups, precision: np.ndarray | None = None,
@@ -452,9 +452,15 @@ def helmert_matrix(evaluation: Evaluation, weights: np.ndarray, groups, precisio
     parameters); ``S_g`` selects group ``g``'s readings. With the weighted residuals ``e``,
     ``E[e^T S_g e] = sum_j T_gj f_j`` where ``f_j`` is the ratio of group ``j``'s true variance to the
     one behind ``weights``; the rows of ``T`` add up to ``r``. With ``R = M - P~ H^+ P~^T`` (``M`` the
-    per-pose projectors ``I - Y_k Y_k^T``, ``P~ = M P``):
-    ``T_gj = |S_g M S_j|^2 - 2 trace(H^+ P^T M S_g M S_j M P) + trace(H^+ G_g H^+ G_j)`` with
-    ``G_g = P~^T S_g P~``, each formed per pose (:meth:`ParameterJacobian.left_gram`).
+    per-pose projectors ``I - Y_k Y_k^T``, ``P~ = M P``) and ``H^+ = L L^T`` (:func:`covariance_factor`,
+    ``L`` of shape (c, rank)), per pose ``Z_k = P~_k L`` (m, rank) and ``Q_k = Z_k Z_k^T``:
+
+    ``T_gj = |S_g M S_j|^2 - 2 sum_k <S_g Q_k S_j, S_g M_k S_j> + <L^T G_g L, L^T G_j L>``,
+    ``G_g = P~^T S_g P~`` (so ``L^T G_g L = sum_k Z_k^T S_g Z_k``), and ``r_g = trace(S_g M) - |S_g Z|^2``.
+
+    ``Z`` is one product of the stacked dense ``P_k`` with ``L`` and a batched one with ``M_k``; each
+    group's ``L^T G_g L`` one product of ``Z``'s rows: ``n m c rank + n m rank^2`` work in large BLAS
+    calls, where the sums over parameter-Jacobian entries of every group pair took ``4 n m E^2``.
 
     Parameters
     ----------
@@ -474,25 +480,36 @@ def helmert_matrix(evaluation: Evaluation, weights: np.ndarray, groups, precisio
     redundancies : numpy.ndarray, shape (G,)
         ``n_g`` less the group's share of the hat matrix's trace (computed apart from ``matrix``).
     """
-    _, projector, parameters, inverse = _projectors(evaluation, weights, precision)
-    blocks = [projector[:, group.rows, :] for group in groups]  # rows of M S_g, (n, |g|, m)
-    grams = [parameters.left_gram(block) for block in blocks]
+    _, projector, parameters, information = _projectors(evaluation, weights, precision)
+    factor = covariance_factor(information)  # L, (c, rank)
+    count = len(projector)
     # a reading's share of the pose part of the hat matrix is 1 - M_ii (0 for a missing one)
     diagonal = np.diagonal(projector, axis1=1, axis2=2)
-    redundancies = np.array([float(np.sum(diagonal[:, g.rows])) - float(np.sum(inverse * gram))
-                             for g, gram in zip(groups, grams, strict=True)])
+    redundancies = np.array([float(np.sum(diagonal[:, g.rows])) for g in groups])
+    reduced_grams = np.zeros((len(groups), factor.shape[1], factor.shape[1]))  # L^T G_g L
     matrix = np.zeros((len(groups), len(groups)))
-    if not cross_terms:
-        return matrix, redundancies
-    for a, (block, gram) in enumerate(zip(blocks, grams, strict=True)):
-        for b in range(a, len(groups)):  # T is symmetric
-            other = groups[b]
-            corner = block[:, :, other.rows]                       # S_g M S_j
-            through = corner @ projector[:, other.rows, :]          # S_g M S_j M
-            # trace(H^+ K) of K = sum (X P)^T (Z P) needs only K's symmetric part: a difference of grams
-            cross = (parameters.left_gram(block + through) - parameters.left_gram(block - through)) / 4.0
-            matrix[a, b] = matrix[b, a] = (float(np.sum(corner**2)) - 2.0 * float(np.sum(inverse * cross))
-                                           + float(np.sum((inverse @ gram) * (inverse @ grams[b]).T)))
+    for first in range(0, count, POSE_BLOCK):  # the (b, m, c) dense blocks stay small
+        block = slice(first, first + POSE_BLOCK)
+        dense = parameters.dense(block)  # P_k, (b, m, c)
+        height, width = dense.shape[1:]
+        through = (dense.reshape(-1, width) @ factor).reshape(-1, height, factor.shape[1])  # P_k L
+        through = projector[block] @ through  # Z_k, (b, m, rank)
+        for a, group in enumerate(groups):
+            rows = through[:, group.rows].reshape(-1, factor.shape[1])
+            redundancies[a] -= float(np.sum(rows**2))
+            reduced_grams[a] += rows.T @ rows
+        if not cross_terms:
+            continue
+        shares = through @ np.swapaxes(through, 1, 2)  # Q_k, (b, m, m)
+        for a, group in enumerate(groups):
+            for b in range(a, len(groups)):  # T is symmetric
+                corner = projector[block][:, group.rows][:, :, groups[b].rows]  # S_g M S_j
+                cross = shares[:, group.rows][:, :, groups[b].rows]
+                matrix[a, b] += float(np.sum(corner**2)) - 2.0 * float(np.sum(cross * corner))
+    if cross_terms:
+        flat = reduced_grams.reshape(len(groups), -1)
+        matrix += flat @ flat.T
+        matrix = np.triu(matrix) + np.triu(matrix, 1).T
     return matrix, redundancies
 
 
@@ -886,7 +903,8 @@ def missing_zeros(evaluation: Evaluation, weights: np.ndarray, geometry: Geometr
                      if kind == "sensor" and f"{layout.names[k]}.zero" not in fitted], dtype=int)
     if not rows.size or evaluation.pose_jacobian is None:
         return []
-    present, projector, parameters, inverse = _projectors(evaluation, weights, precision, information)
+    present, projector, parameters, information = _projectors(evaluation, weights, precision, information)
+    inverse = covariance(information)
     residuals = np.einsum("nij,nj->ni", projector, np.where(present, evaluation.residuals * weights, 0.0))
     gradient = parameters.transpose_apply(residuals)  # P^T M e: 0 at the ml solution, not at the paper's
     columns = -np.where(present[:, rows], weights[:, rows], 0.0)  # c_j on sensor j's rows, (n, S)

@@ -134,10 +134,11 @@ class ParameterJacobian:
         rows, columns = np.divmod(np.arange(height * width), width)
         return cls(values=dense.reshape(count, height * width), rows=rows, columns=columns, shape=dense.shape)
 
-    def dense(self) -> np.ndarray:
-        """The dense array, shape (n, m, c)."""
-        array = np.zeros(self.shape)
-        array[:, self.rows, self.columns] = self.values
+    def dense(self, poses: slice = slice(None)) -> np.ndarray:
+        """The dense array of the ``poses`` (all by default), shape (n, m, c)."""
+        values = self.values[poses]
+        array = np.zeros((len(values), *self.shape[1:]))
+        array[:, self.rows, self.columns] = values
         return array
 
     @cached_property

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Spectrum", "covariance", "spectrum"]
+__all__ = ["Spectrum", "covariance", "covariance_factor", "spectrum"]
 
 RANK_TOLERANCE = 1e-12
 
@@ -84,6 +84,17 @@ def covariance(information_spectrum: Spectrum) -> np.ndarray:
     kept = information_spectrum.vectors[:, :information_spectrum.rank]
     scaled = kept @ (kept.T / information_spectrum.values[:information_spectrum.rank, None])
     return scaled / information_spectrum.scale[:, None] / information_spectrum.scale[None, :]
+
+
+def covariance_factor(information_spectrum: Spectrum) -> np.ndarray:
+    """``L`` with ``L L^T`` the :func:`covariance`, parameter units, shape (c, rank).
+
+    For products with the covariance over many poses: ``P_k L`` per pose, then sums of squares, in
+    place of ``P_k H^+ P_k^T``.
+    """
+    rank = information_spectrum.rank
+    kept = information_spectrum.vectors[:, :rank] / np.sqrt(information_spectrum.values[:rank])
+    return kept / information_spectrum.scale[:, None]
 
 
 def describe_direction(direction: np.ndarray, names, count: int = 6, threshold: float = 0.1) -> list[dict]:
