@@ -391,17 +391,25 @@ def move_sessions(geometry: SessionGeometry, poses: np.ndarray | None, fix, star
     for k, (part, reference, r) in enumerate(zip(geometries, starts, rows, strict=True)):
         own = convention_transform(part, fix, reference) if k and (fix.base_per_session or
                                                                     fix.platform_per_session) else first
-        base = own[0] if fix.base_per_session else first[0]
-        platform = own[1] if fix.platform_per_session else first[1]
-        part_poses = None if poses is None else moved_poses[r]
-        if base is not None:
-            part, part_poses = apply_base_transform(part, part_poses, base)
-        if platform is not None:
-            part, part_poses = apply_platform_transform(part, part_poses, platform)
-        geometries[k] = part
+        transforms = (own[0] if fix.base_per_session else first[0], own[1] if fix.platform_per_session else first[1])
+        geometries[k], part_poses = _transformed(part, None if poses is None else moved_poses[r], transforms)
         if poses is not None:
             moved_poses[r] = part_poses
     return SessionGeometry.from_sessions(geometries, geometry.per_session), moved_poses
+
+
+def _transformed(geometry: Geometry, poses, transforms):
+    """``geometry`` and ``poses`` (or None) in new frames.
+
+    ``transforms``: the base's and the platform's, as :func:`convention_transform` gives them (None
+    keeps that frame).
+    """
+    base, platform = transforms
+    if base is not None:
+        geometry, poses = apply_base_transform(geometry, poses, base)
+    if platform is not None:
+        geometry, poses = apply_platform_transform(geometry, poses, platform)
+    return geometry, poses
 
 
 def apply_convention(geometry: Geometry, poses, fix: FrameFix, start: Geometry | None = None,
@@ -413,11 +421,7 @@ def apply_convention(geometry: Geometry, poses, fix: FrameFix, start: Geometry |
     if isinstance(geometry, SessionGeometry):
         geometry, poses = move_sessions(geometry, poses, fix, start, session)
     else:
-        base, platform = convention_transform(geometry, fix, start)
-        if base is not None:
-            geometry, poses = apply_base_transform(geometry, poses, base)
-        if platform is not None:
-            geometry, poses = apply_platform_transform(geometry, poses, platform)
+        geometry, poses = _transformed(geometry, poses, convention_transform(geometry, fix, start))
     if fix.held:
         # the transforms leave rounding errors (~1e-13) in the held coordinates; they are zero by definition
         values = pack(geometry)
