@@ -2,6 +2,7 @@
 
 import csv
 import json
+import re
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ from hexcal import io
 from hexcal.cli import main
 from hexcal.design import design_poses
 from hexcal.examples import example_geometry
+from hexcal.geometry import Tracker
 from hexcal.kinematics import encoder_readings
 from hexcal.measurements import Measurements
 from hexcal.simulation import outside_strokes, paper_sequence, paper_sequence_readings, simulate
@@ -63,6 +65,23 @@ def test_analyze_full_set_json(tmp_path, geometry_file, data_file, capsys):
     assert summary["std"]["limb1.base.x"] == 0.0  # held by the paper convention
     assert summary["count_rule"]["holds"] and summary["failed_poses"] == []
     assert set(summary["observability"]) == {"O1", "O2", "O3", "O4"}
+
+
+def test_analyze_shows_each_parameter_in_its_unit(tmp_path, data_file, capsys):
+    # an encoder scale is dimensionless, a joint a length, a tracker frame's angle in degrees
+    geometry = example_geometry().replace(trackers=(Tracker("mocap", "pose", [0.0] * 6, [0.0, 0.0, 50.0, 0, 0, 0]),))
+    path = tmp_path / "tracked.toml"
+    io.save_geometry(geometry, path)
+    data = tmp_path / "tracked.csv"
+    io.save_measurements(simulate(geometry, paper_sequence(geometry)), geometry, data)
+    code, out, err = run(capsys, "analyze", path, data, "--free", "base,scale,tracker-frames")
+    assert (code, err) == (0, "")
+    units = {line.split()[0]: line.split()[-1] for line in out.splitlines()
+             if line.split() and line.split()[0] in geometry.layout.names}
+    assert (units["limb1.base.x"], units["limb1.scale"], units["mocap.frame.gamma"]) == ("mm", "dimensionless", "deg")
+    assert [units[f"limb{i}.scale"] for i in range(1, 7)] == ["dimensionless"] * 6
+    code, out, _ = run(capsys, "analyze", path, data, "--free", "scale")
+    assert code == 0 and re.search(r"least certain limb\d\.scale \(±[0-9.]+e-0\d\)$", out.splitlines()[0])
 
 
 def test_analyze_leaves_out_poses_that_fk_cannot_solve(tmp_path, geometry_file, capsys):

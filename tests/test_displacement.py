@@ -167,6 +167,18 @@ def test_analyze_and_design_know_the_zeros(gauges):
     assert designed.poses.shape == (30, 6)
 
 
+def test_the_analysis_verdict_compares_the_zeros_with_the_other_lengths(gauges):
+    # one gauge a thousand times noisier than the others: its zero is the least certain length, far above
+    # the offsets (the verdict compares like with like, the zeros being lengths)
+    truth, data = gauges
+    noisy = truth.replace(sensor_sigmas=np.array([1.0, 0.001, 0.001]), encoder_sigma=0.001)
+    analysis = analyze(noisy, data.true_poses, "offsets,sensor-zeros", data=data)
+    std = analysis.std_by_name()
+    assert max(std, key=std.get) == "bb1.zero"
+    assert std["bb1.zero"] > 3.0 * np.median(list(std.values()))
+    assert f"bb1.zero poorly determined (±{std['bb1.zero']:.2g} mm)" in analysis.verdict()
+
+
 def test_mirror_twin_explains_displacement_readings(gauges):
     truth, data = gauges
     twin, twin_poses = mirror_twin(truth, data.true_poses, "base,platform,sensor-zeros")

@@ -44,7 +44,7 @@ import numpy as np
 
 from .diagnostics import where
 from .errors import DataError, UsageError
-from .geometry import LENGTH_UNITS, LIMBS, SESSION_SEPARATOR, Geometry, ParameterLayout, check_free, pack
+from .geometry import KINDS, LENGTH_UNITS, LIMBS, SESSION_SEPARATOR, Geometry, ParameterLayout, check_free, pack
 from .kinematics import forward_kinematics
 from .measurements import Measurements
 from .model.evaluation import RowLayout, column_map, evaluate, row_sigmas, stack_sessions
@@ -223,20 +223,23 @@ class Analysis:
         if self.worst_joint is not None:
             name, value = self.worst_joint
             parts.append(f"worst joint {name} ±{value:.2g} {self.units} at {noise} noise")
-        # compare like with like: lengths (the joints, offsets, sensor and tracker points; not a displacement
-        # sensor's zero), unless there are none
+        # compare like with like: the parameters of one kind, the lengths (joints, offsets, sensor and
+        # tracker points, displacement-sensor zeros) unless there are none, then the angles, then the scales
         layout = self.layout
-        known = {n: v for n, v in self.std_by_name().items() if v > 0}
-        lengths = {n: v for n, v in known.items()
-                   if layout.kind(n) == "length" and layout.groups[layout.index(n)] != "sensor-zeros"}
-        known = lengths or known
-        if known:
+        by_kind: dict[str, dict[str, float]] = {}
+        for name, value in self.std_by_name().items():
+            if value > 0:
+                by_kind.setdefault(layout.kind(name), {})[name] = value
+        kind = next((k for k in KINDS if k in by_kind), None)
+        if kind is not None:
+            known = by_kind[kind]
             name = max(known, key=known.get)
-            unit = "deg" if layout.kind(name) == "angle" else self.units
+            unit = layout.unit(name, angles="deg")
+            value = f"±{known[name]:.2g}{' ' + unit if unit else ''}"
             if known[name] > _POOR_FACTOR * float(np.median(list(known.values()))):
-                parts.append(f"{name} poorly determined (±{known[name]:.2g} {unit})")
+                parts.append(f"{name} poorly determined ({value})")
             else:
-                parts.append(f"least certain {name} (±{known[name]:.2g} {unit})")
+                parts.append(f"least certain {name} ({value})")
         if not self.count_rule["holds"]:
             parts.append(f"the paper's count rule {self.count_rule['rule']} fails "
                          f"({self.count_rule['value']})")

@@ -147,7 +147,7 @@ def _print_analysis(analysis: Analysis) -> None:
     std = analysis.std_by_name()
     held = set(analysis.held)
     print_table([[name, "held by the frame convention" if name in held else f"{value:.3g}",
-                  "deg" if analysis.layout.kind(name) == "angle" else units] for name, value in std.items()],
+                  analysis.layout.unit(name, angles="deg") or "dimensionless"] for name, value in std.items()],
                 ["parameter", "predicted std", "unit"])
     if analysis.joints:
         worst = analysis.worst_joint
