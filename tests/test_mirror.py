@@ -41,12 +41,18 @@ def test_no_twin_when_fixed_points_span_space(freehex, poses):
 def test_nearer_twin_returns_the_image_on_the_start_side(freehex, poses):
     twin, twin_poses = mirror_twin(freehex, poses, "base,platform")
     start = perturb(freehex, "base,platform", 5.0, rng=3)
-    chosen, chosen_poses, flipped = nearer_twin(start, twin, twin_poses, "base,platform")
-    assert flipped
+    chosen, chosen_poses, images = nearer_twin(start, twin, twin_poses, "base,platform")
+    assert images["flipped"]
     np.testing.assert_allclose(chosen.base_joints, freehex.base_joints, atol=1e-9)
     np.testing.assert_allclose(chosen_poses, poses, atol=1e-9)
-    _, _, flipped_again = nearer_twin(start, freehex, poses, "base,platform")
-    assert not flipped_again
+    # its account of the two images is describe_images' of the one it returns
+    described = describe_images(chosen, chosen_poses, "base,platform", flipped=True)
+    assert images["note"] == described["note"]
+    for key in ("platform_height", "mirror_platform_height", "targets_height", "mirror_targets_height"):
+        assert images[key] == pytest.approx(described[key], abs=1e-9)
+    _, _, again = nearer_twin(start, freehex, poses, "base,platform")
+    assert not again["flipped"] and again == describe_images(freehex, poses, "base,platform")
+    assert nearer_twin(start, freehex, poses, "platform")[2] is None
 
 
 def test_describe_images_tells_them_apart_by_where_the_platform_is(freehex, poses):

@@ -38,7 +38,7 @@ from ..model.sessions import (
     layout_geometry,
 )
 from ..units import check_units
-from .mirror import describe_images, nearer_twin
+from .mirror import nearer_twin
 from .ml import LOSSES, initial_poses, refine_poses, resume_ml, solve_ml
 from .problem import CalibrationProblem, Status
 from .result import CalibrationResult, finish
@@ -283,12 +283,11 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
                 logger.warning(note)
             if notes:
                 fit.message += "; warning: " + "; ".join(notes)
-        solved, solved_poses, flipped = nearer_twin(work, unpack(work, fit.parameters), fit.poses, groups)
-        images = describe_images(solved, solved_poses, groups, flipped)
+        solved, solved_poses, images = nearer_twin(work, unpack(work, fit.parameters), fit.poses, groups)
         if images is not None:
             fit.extra["mirror"] = images
-        if flipped:  # the solver's evaluation and information are those of the other image
-            fit.analysis = fit.evaluation = None
+            if images["flipped"]:  # the solver's evaluation and information are those of the other image
+                fit.analysis = fit.evaluation = None
         result = finish(problem, fit, solved, solved_poses, seconds=time.perf_counter() - began)
     result = _note_mirror(_note_outliers(result, loss))
     return merge(result, work, session, [s.source or None for s in sessions]) if several_layouts else result

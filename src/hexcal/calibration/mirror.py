@@ -28,13 +28,22 @@ from ..rotation import angles_from_matrix, split_pose
 __all__ = ["describe_images", "mirror_twin", "nearer_twin"]
 
 
-def _plane(points: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray] | None:
-    """Unit normal and a point of the plane through ``points`` (best fit), or None if they span 3-D."""
+def _best_fit_plane(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Unit normal and centroid of the least-squares plane of ``points`` (k, 3), and how far they leave it.
+
+    The last is the smallest singular value of the centred points (0 for fewer than three points).
+    """
     centre = points.mean(axis=0)
     _, singular, vectors = np.linalg.svd(points - centre)
-    if len(points) >= 3 and singular.size == 3 and singular[2] > 1e-9 * scale * np.sqrt(len(points)):
+    return vectors[-1], centre, float(singular[2]) if singular.size == 3 else 0.0
+
+
+def _plane(points: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """Unit normal and a point of the plane through ``points`` (best fit), or None if they span 3-D."""
+    normal, centre, spread = _best_fit_plane(points)
+    if len(points) >= 3 and spread > 1e-9 * scale * np.sqrt(len(points)):
         return None
-    return vectors[-1], centre
+    return normal, centre
 
 
 def _reflection(normal: np.ndarray, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -77,7 +86,7 @@ def mirror_twin(geometry: Geometry, poses: np.ndarray, free) -> tuple[Geometry, 
     if reflected is None:
         return None
     twin, base_reflection, platform_reflection = reflected
-    return twin, _twin_poses(poses, base_reflection, platform_reflection)
+    return twin, _pose_vectors(*_twin_frames(poses, base_reflection, platform_reflection))
 
 
 def _reflected(geometry: Geometry, free):
@@ -120,10 +129,9 @@ def _twin_frames(poses: np.ndarray, base_reflection, platform_reflection) -> tup
     return twin_position, twin_rotation
 
 
-def _twin_poses(poses: np.ndarray, base_reflection, platform_reflection) -> np.ndarray:
-    """The poses of the mirror twin, (n, 6) (see :func:`_twin_frames`)."""
-    twin_position, twin_rotation = _twin_frames(poses, base_reflection, platform_reflection)
-    return np.concatenate([twin_position, angles_from_matrix(twin_rotation)], axis=1)
+def _pose_vectors(position: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """Poses (n, 6) from positions (n, 3) and rotation matrices (n, 3, 3)."""
+    return np.concatenate([position, angles_from_matrix(rotation)], axis=1)
 
 
 def _distance_to(geometry: Geometry, start: Geometry, free) -> float:
@@ -140,11 +148,18 @@ def _distance_to(geometry: Geometry, start: Geometry, free) -> float:
 
 
 def nearer_twin(start: Geometry, geometry: Geometry, poses: np.ndarray, free):
-    """``(geometry, poses, flipped)``: the solution or its mirror twin, whichever is nearer the start."""
+    """``(geometry, poses, images)``: the solution or its mirror twin, whichever is nearer the start.
+
+    ``images`` is :func:`describe_images`' account of the one returned and the other (its
+    ``flipped``: the twin is returned), or None when there is no twin.
+    """
     reflected = _reflected(geometry, free)
-    if reflected is None or _distance_to(reflected[0], start, free) >= _distance_to(geometry, start, free):
-        return geometry, poses, False
-    return reflected[0], _twin_poses(poses, *reflected[1:]), True
+    if reflected is None:
+        return geometry, poses, None
+    twin, frames, twin_frames = reflected[0], split_pose(poses), _twin_frames(poses, *reflected[1:])
+    if _distance_to(twin, start, free) >= _distance_to(geometry, start, free):
+        return geometry, poses, _images(geometry, frames, twin, twin_frames, flipped=False)
+    return twin, _pose_vectors(*twin_frames), _images(twin, twin_frames, geometry, frames, flipped=True)
 
 
 def _heights(geometry: Geometry, position: np.ndarray, rotation: np.ndarray) -> tuple[float, float]:
@@ -154,8 +169,7 @@ def _heights(geometry: Geometry, position: np.ndarray, rotation: np.ndarray) -> 
     frame; heights are in length units, the platform's averaged over the poses given by their
     positions (n, 3) and rotations (n, 3, 3).
     """
-    centre = geometry.base_joints.mean(axis=0)
-    normal = np.linalg.svd(geometry.base_joints - centre)[2][-1]
+    normal, centre, _ = _best_fit_plane(geometry.base_joints)
     normal = -normal if normal[2] < 0 else normal
     platform = position + rotation @ geometry.platform_joints.mean(axis=0)
     targets = (geometry.sensor_base_points.mean(axis=0) - centre) @ normal if geometry.sensor_count else np.nan
@@ -195,10 +209,17 @@ def describe_images(geometry: Geometry, poses: np.ndarray, free, flipped: bool =
     reflected = _reflected(geometry, free)
     if reflected is None:
         return None
-    # the twin's heights from its rotation matrices: no Euler angles (nor scipy, which a calibration
-    # needs nowhere else) to go through
-    platform, targets = _heights(geometry, *split_pose(poses))
-    mirror_platform, mirror_targets = _heights(reflected[0], *_twin_frames(poses, *reflected[1:]))
+    return _images(geometry, split_pose(poses), reflected[0], _twin_frames(poses, *reflected[1:]), flipped)
+
+
+def _images(geometry: Geometry, frames, twin: Geometry, twin_frames, flipped: bool) -> dict:
+    """:func:`describe_images` of ``geometry`` and its ``twin`` at their poses' ``(positions, rotations)``.
+
+    The twin's heights come from its rotation matrices: no Euler angles (nor scipy, which a
+    calibration needs nowhere else) to go through.
+    """
+    platform, targets = _heights(geometry, *frames)
+    mirror_platform, mirror_targets = _heights(twin, *twin_frames)
     units = geometry.units
 
     def where(height: float) -> str:
