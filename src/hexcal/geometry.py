@@ -49,6 +49,8 @@ __all__ = [
     "Tracker",
     "check_free",
     "degeneracy_warnings",
+    "file_degrees",
+    "file_pose",
     "pack",
     "parameter_layout",
     "parse_groups",
@@ -77,6 +79,46 @@ SESSION_SEPARATOR = "~"
 _AXES = ("x", "y", "z")
 _POSE_AXES = ("x", "y", "z", "alpha", "beta", "gamma")
 LIMBS = 6
+
+
+def file_degrees(radians) -> np.ndarray:
+    """Degrees, as written in files, that ``np.radians`` maps back to exactly ``radians`` where such a float exists.
+
+    ``np.degrees`` then ``np.radians`` can be an ulp off: of the naive value and its two nearest
+    neighbours on each side, the exact one with the shortest decimal form is taken (so an angle read
+    as ``12.345`` is written back as ``12.345``). Where none is exact, the naive value is kept.
+
+    Parameters
+    ----------
+    radians : array_like
+        Angles, radians.
+
+    Returns
+    -------
+    numpy.ndarray
+        The same shape, degrees.
+    """
+    radians = np.asarray(radians, dtype=float)
+    naive = np.degrees(radians)
+    up, down = np.nextafter(naive, np.inf), np.nextafter(naive, -np.inf)
+    candidates = np.stack([naive, up, down, np.nextafter(up, np.inf), np.nextafter(down, -np.inf)])
+    lengths = np.vectorize(lambda value: len(repr(float(value))), otypes=[int])(candidates)
+    cost = np.where(np.radians(candidates) == radians, lengths, np.iinfo(int).max)
+    return np.take_along_axis(candidates, np.argmin(cost, axis=0)[None], axis=0)[0]
+
+
+def file_pose(pose) -> list[float]:
+    """A pose (6,) as written in files and summaries: ``x, y, z`` (length units), then the angles in degrees.
+
+    The angles by :func:`file_degrees`, so that reading the file back gives ``pose`` exactly.
+
+    Examples
+    --------
+    >>> file_pose([1.0, 2.0, 3.0, np.radians(12.345), 0.0, np.pi])
+    [1.0, 2.0, 3.0, 12.345, 0.0, 180.0]
+    """
+    pose = np.asarray(pose, dtype=float)
+    return [*pose[:3].tolist(), *file_degrees(pose[3:]).tolist()]
 
 
 def _array(value, shape: tuple[int, ...], what: str) -> np.ndarray:

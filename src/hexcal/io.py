@@ -60,7 +60,7 @@ import numpy as np
 import tomli_w
 
 from .errors import DataError, GeometryError, UsageError
-from .geometry import LIMBS, SENSOR_KINDS, Geometry, Tracker
+from .geometry import LIMBS, SENSOR_KINDS, Geometry, Tracker, file_degrees, file_pose
 from .measurements import Measurements
 from .progress import Progress
 
@@ -251,28 +251,6 @@ def _pose_from_file(values) -> np.ndarray:
     return pose
 
 
-def _degrees(radians) -> np.ndarray:
-    """Degrees that ``np.radians`` maps back to exactly ``radians`` wherever such a float exists.
-
-    ``np.degrees`` then ``np.radians`` can be an ulp off: of the naive value and its two nearest
-    neighbours on each side, the exact one with the shortest decimal form is taken (so an angle read
-    as ``12.345`` is written back as ``12.345``). Where none is exact, the naive value is kept.
-    """
-    radians = np.asarray(radians, dtype=float)
-    naive = np.degrees(radians)
-    up, down = np.nextafter(naive, np.inf), np.nextafter(naive, -np.inf)
-    candidates = np.stack([naive, up, down, np.nextafter(up, np.inf), np.nextafter(down, -np.inf)])
-    lengths = np.vectorize(lambda value: len(repr(float(value))), otypes=[int])(candidates)
-    cost = np.where(np.radians(candidates) == radians, lengths, np.iinfo(int).max)
-    return np.take_along_axis(candidates, np.argmin(cost, axis=0)[None], axis=0)[0]
-
-
-def _pose_to_file(pose) -> list[float]:
-    """Inverse of :func:`_pose_from_file` for one pose, as a list of floats."""
-    pose = np.asarray(pose, dtype=float)
-    return [*pose[:3].tolist(), *_degrees(pose[3:]).tolist()]
-
-
 def _read_limb(table: dict, where: str) -> tuple[list[float], list[float], float, list[float]]:
     _check_table(table, where, _LIMB_KEYS, ("base", "platform", "offset"))
     stroke = _numbers(table, "stroke", 2, where) if "stroke" in table else [math.nan, math.nan]
@@ -436,18 +414,18 @@ def _tolerances_to_dict(geometry: Geometry) -> dict:
     for key, (length, angle) in geometry.tolerances:
         kinds = _angular_kinds(geometry, key, "tolerance")
         if kinds == {False, True}:
-            table[key] = [length, float(_degrees(angle))]
+            table[key] = [length, float(file_degrees(angle))]
         else:
-            table[key] = float(_degrees(angle)) if kinds == {True} else length
+            table[key] = float(file_degrees(angle)) if kinds == {True} else length
     return table
 
 
 def _tracker_to_dict(tracker: Tracker) -> dict:
-    entry = {"name": tracker.name, "kind": tracker.kind, "frame": _pose_to_file(tracker.frame)}
+    entry = {"name": tracker.name, "kind": tracker.kind, "frame": file_pose(tracker.frame)}
     if tracker.kind == "pose":
-        entry["tool"] = _pose_to_file(tracker.tool)
+        entry["tool"] = file_pose(tracker.tool)
         if tracker.sigma is not None:
-            entry["sigma"] = [tracker.sigma[0], float(_degrees(tracker.sigma[1]))]
+            entry["sigma"] = [tracker.sigma[0], float(file_degrees(tracker.sigma[1]))]
     else:
         entry["point"] = tracker.tool.tolist()
         if tracker.sigma is not None:
@@ -859,7 +837,7 @@ def save_measurements(measurements: Measurements, geometry: Geometry, path) -> N
     if measurements.true_poses is not None:
         header += _TRUE_POSE_COLUMNS
         poses = np.array(measurements.true_poses)
-        poses[:, 3:] = _degrees(poses[:, 3:])
+        poses[:, 3:] = file_degrees(poses[:, 3:])
         blocks.append(poses)
     table = np.concatenate(blocks, axis=1)
     lines = [",".join(header)]

@@ -25,7 +25,7 @@ import numpy as np
 
 from .calibration import CalibrationResult, calibrate
 from .errors import UsageError
-from .geometry import Geometry, Tracker
+from .geometry import Geometry, Tracker, file_pose
 from .kinematics import FKResult, forward_kinematics, leg_lengths
 from .measurements import Measurements
 from .model.evaluation import RowLayout, evaluate
@@ -108,7 +108,7 @@ class ValidationResult:
             registration = {"converged": self.registration.converged, "message": self.registration.message,
                             "iterations": self.registration.iterations, "frames": {}, "moved": {}}
             for before, after in zip(self.start.trackers, self.geometry.trackers, strict=True):
-                registration["frames"][after.name] = _file_pose(after.frame)
+                registration["frames"][after.name] = file_pose(after.frame)
                 turn = rotation_matrix(before.frame[3:]).T @ rotation_matrix(after.frame[3:])
                 registration["moved"][after.name] = {
                     "position": float(np.linalg.norm(after.frame[:3] - before.frame[:3])),
@@ -117,10 +117,6 @@ class ValidationResult:
                 "fk_failed": int(np.sum(~self.fk_converged)), "registered": self.registration is not None,
                 "registration": registration, "readings": self.readings, "trackers": self.trackers,
                 "limbs": self.limbs}
-
-
-def _file_pose(pose: np.ndarray) -> list[float]:
-    return [*map(float, pose[:3]), *map(float, np.degrees(pose[3:]))]
 
 
 def encoder_poses(geometry: Geometry, data: Measurements, initial: np.ndarray | None = None) -> FKResult:

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import SESSION_SEPARATOR, Geometry, pack
+from ..geometry import SESSION_SEPARATOR, Geometry, file_pose, pack
 from ..kinematics import FKResult
 from ..measurements import Measurements
 from ..model.sessions import SessionGeometry, session_rows, session_slices
@@ -102,11 +102,6 @@ def merge(result: CalibrationResult, expanded_start: SessionGeometry, session: n
     extra = dict(result.extra, per_session=list(expanded_start.per_session), sessions=len(geometries),
                  layouts=merged.layout_summaries(sources))
     if expanded_start.trackers:
-        extra["session_frames"] = {t.name: [_file_pose(g.trackers[i].frame) for g in geometries]
+        extra["session_frames"] = {t.name: [file_pose(g.trackers[i].frame) for g in geometries]
                                    for i, t in enumerate(expanded_start.trackers)}
     return dataclasses.replace(merged, extra=extra)
-
-
-def _file_pose(pose: np.ndarray) -> list[float]:
-    """A pose as written in files: lengths, then angles in degrees."""
-    return [*map(float, pose[:3]), *map(float, np.degrees(pose[3:]))]
