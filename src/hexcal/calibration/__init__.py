@@ -34,8 +34,8 @@ from ..model.sessions import (
     LIMB_GROUPS,
     SessionGeometry,
     check_per_session,
-    check_start_count,
     layout_geometry,
+    session_starts,
 )
 from ..units import check_units
 from .mirror import nearer_twin
@@ -184,9 +184,8 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
     if not sessions:
         raise DataError("no measurements given")
     starts = [geometry] if isinstance(geometry, Geometry) else list(geometry)
-    check_start_count(starts, len(sessions))
+    starts_by_session = session_starts(starts, len(sessions))
     geometry = starts[0]
-    session_starts = starts if len(starts) == len(sessions) else starts * len(sessions)
     items, fixed, original_indices = check_free(geometry, free, fix)
     # the frame conventions, the mirror image and the per-session copies concern whole groups
     groups = geometry.layout.complete_groups(original_indices)
@@ -196,7 +195,7 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
         raise UsageError(f"per-session {', '.join(sorted(set(per) & set(LIMB_GROUPS)))}: the paper method's forward "
                          "kinematics takes one geometry; use --method ml for several layouts")
     work = layout_geometry(starts, len(sessions), per)
-    for session_data, session_start in zip(sessions, session_starts, strict=True):
+    for session_data, session_start in zip(sessions, starts_by_session, strict=True):
         session_data.check_matches(session_start)
         check_units(session_start, session_data)
     stacked, session = stack_sessions(sessions)
@@ -205,7 +204,7 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
     free_indices = work.expanded_indices(original_indices) if several_layouts else original_indices
     equations = _prior_equations(geometry, work, free_indices, prior, method)
     _check_counts(stacked, free_indices.size, method)
-    for session_data, session_start in zip(sessions, session_starts, strict=True):
+    for session_data, session_start in zip(sessions, starts_by_session, strict=True):
         findings = diagnose(session_start, session_data)
         errors = [f.message for f in findings if f.level == "error"]
         if errors:

@@ -20,6 +20,7 @@ from ..design import CRITERIA, JOINT_ANGLE_MARGIN, MAX_CONDITION, check_poses, d
 from ..errors import UsageError
 from ..geometry import Geometry
 from ..measurements import Measurements
+from ..model.sessions import session_starts
 from ..simulation import paper_sequence
 from . import (
     add_free_argument,
@@ -30,7 +31,7 @@ from . import (
     print_priors,
     print_table,
 )
-from .calibrate_command import add_layout_arguments, add_per_session_argument, load_layouts
+from .calibrate_command import add_layout_arguments, add_per_session_argument, load_layouts, split_layouts
 from .kinematics_commands import POSE_COLUMNS, _read_table
 
 __all__ = ["register", "run_analyze", "run_design", "run_plan"]
@@ -168,11 +169,9 @@ def _print_analysis(analysis: Analysis) -> None:
 def run_analyze(args: argparse.Namespace) -> int:
     """``hexcal analyze``: identifiability and predicted std at the data's poses (of every layout)."""
     io.check_outputs([args.json], [args.geometry, *args.data])
-    starts, sessions = load_layouts(args)
-    prior = io.tolerances_from_file(starts[0], args.prior, "--prior") if args.prior else None
-    starts = starts if len(starts) == len(sessions) else starts * len(sessions)  # sessions of one geometry
-    analysis = analyze(starts, sessions, args.free, args.sigma_encoder, args.sigma_sensor, fix=args.fix, prior=prior,
-                       per_session=args.per_session)
+    starts, sessions, prior = load_layouts(split_layouts(args.geometry, args.data), args.prior)
+    analysis = analyze(session_starts(starts, len(sessions)), sessions, args.free, args.sigma_encoder,
+                       args.sigma_sensor, fix=args.fix, prior=prior, per_session=args.per_session)
     if analysis.planned:
         print(f"{', '.join(args.data)} has no sensor reading at all (a plan, as design and plan write it): "
               "predicted as if every sensor reading at its poses will be taken")

@@ -164,28 +164,39 @@ def split_layouts(geometry: str, files: list[str]) -> list[tuple[str, list[str]]
     return layouts
 
 
-def load_layouts(args: argparse.Namespace):
-    """The start geometries and data sets of the positional files, and what to call each.
+def load_layouts(layouts: list[tuple[str, list[str]]], prior: dict):
+    """The start geometries and data sets of the positional files, and the ``--prior`` tolerances.
 
     One geometry file: that start and every data file as its own session (as before). Several: one
     start per geometry file, each with the data files after it stacked into one session (a layout).
 
+    Parameters
+    ----------
+    layouts : list of (str, list of str)
+        :func:`split_layouts` of the positional files.
+    prior : dict
+        ``--prior`` as given (:func:`~hexcal.cli.prior_entries`; empty: none).
+
     Returns
     -------
     starts : list of Geometry
+        One per layout.
     data : list of Measurements
+        One per session.
+    prior : dict or None
+        The tolerances of ``prior`` (:func:`hexcal.io.tolerances_from_file` against the first start).
     """
     from ..model.evaluation import stack_sessions
     from ..model.sessions import check_layouts
 
-    layouts = split_layouts(args.geometry, args.data)
     starts = [io.load_geometry(path) for path, _ in layouts]
     check_layouts(starts, [path for path, _ in layouts])
     loaded = [[io.load_measurements(path, start) for path in files]
               for start, (_, files) in zip(starts, layouts, strict=True)]
+    tolerances = io.tolerances_from_file(starts[0], prior, "--prior") if prior else None
     if len(layouts) == 1:
-        return starts, loaded[0]
-    return starts, [parts[0] if len(parts) == 1 else stack_sessions(parts)[0] for parts in loaded]
+        return starts, loaded[0], tolerances
+    return starts, [parts[0] if len(parts) == 1 else stack_sessions(parts)[0] for parts in loaded], tolerances
 
 
 def _folds(text: str) -> int:
@@ -195,20 +206,19 @@ def _folds(text: str) -> int:
     return folds
 
 
-def _generalisation(result, sessions, start, args) -> dict:
+def _generalisation(result, sessions, start, options: dict, args) -> dict:
     """The summary's ``prediction_rms`` and, with ``--cross-validate``, its ``cross_validation``."""
     rms = prediction_rms(result.geometry, sessions, getattr(result, "session_geometries", ()), result.poses)
     keys = {"prediction_rms": rms}
     if args.cross_validate:
         check = cross_validate(start, sessions if len(sessions) > 1 else sessions[0], args.cross_validate,
-                               result=result, **_calibration_options(args))
+                               result=result, **options)
         keys["cross_validation"] = check.summary()
     return keys
 
 
-def _calibration_options(args) -> dict:
+def _calibration_options(args, prior: dict | None) -> dict:
     """The :func:`hexcal.calibrate` keyword arguments the command line gives (the progress aside)."""
-    prior = args.prior_tolerances
     return dict(free=args.free, fix=args.fix, prior=prior, method=args.method, sigma_encoder=args.sigma_encoder,
                 sigma_sensor=args.sigma_sensor, sigma_tracker=args.sigma_tracker, per_session=args.per_session,
                 loss=args.loss, f_scale=args.f_scale, frame=args.frame, frame_joints=args.frame_joints,
@@ -352,26 +362,26 @@ def _save_calibrated(result, args, starts, geometries) -> None:
 def run_calibrate(args: argparse.Namespace) -> int:
     if args.report:
         require_matplotlib()
-    geometries = [path for path, _ in split_layouts(args.geometry, args.data)]
+    layouts = split_layouts(args.geometry, args.data)
+    geometries = [path for path, _ in layouts]
     if len(args.output) != len(geometries):
         raise UsageError(f"{len(geometries)} geometry file(s) but {len(args.output)} -o output(s): give -o once per "
                          "geometry file, in the same order")
     outputs = [*args.output, args.summary, args.report, args.residuals]
     io.check_outputs(outputs, [args.geometry, *args.data])
-    io.check_distinct_inputs([path for _, files in split_layouts(args.geometry, args.data) for path in files],
-                             "data files")
+    io.check_distinct_inputs([path for _, files in layouts for path in files], "data files")
     _check_writable(outputs)
     for output in args.output:
         io.geometry_format(output)
     named = [o for o in outputs if o]
     if len(set(named)) != len(named):
         raise UsageError("the output files must all be different")
-    starts, sessions = load_layouts(args)
-    args.prior_tolerances = io.tolerances_from_file(starts[0], args.prior, "--prior") if args.prior else None
+    starts, sessions, prior = load_layouts(layouts, args.prior)
     start = starts[0] if len(starts) == 1 else starts
+    options = _calibration_options(args, prior)
     with Progress("calibrating", None, "iterations") as iterations:
-        result = calibrate(start, sessions, **_calibration_options(args), progress=_iteration_progress(iterations))
-    generalisation = _generalisation(result, sessions, start, args)
+        result = calibrate(start, sessions, **options, progress=_iteration_progress(iterations))
+    generalisation = _generalisation(result, sessions, start, options, args)
     if result.converged or args.write_unconverged:
         _save_calibrated(result, args, starts, geometries)
     if args.summary:

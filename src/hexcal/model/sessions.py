@@ -43,11 +43,11 @@ __all__ = [
     "SessionGeometry",
     "check_layouts",
     "check_per_session",
-    "check_start_count",
     "layout_geometry",
     "original_name",
     "session_rows",
     "session_slices",
+    "session_starts",
 ]
 
 logger = logging.getLogger("hexcal")
@@ -259,7 +259,7 @@ def layout_geometry(starts, count: int, per_session: tuple[str, ...], *, names=N
     """
     starts = list(starts)
     names = list(names) if names is not None else [f"start {k + 1}" for k in range(len(starts))]
-    check_start_count(starts, count)
+    geometries = session_starts(starts, count)
     first = starts[0]
     check_layouts(starts, names)
     shared = np.setdiff1d(np.arange(len(first.layout)), first.layout.indices(per_session) if per_session else [])
@@ -272,14 +272,15 @@ def layout_geometry(starts, count: int, per_session: tuple[str, ...], *, names=N
                            float(difference.max()), first.units, names[0])
     if not per_session or count == 1:
         return first
-    geometries = starts if len(starts) == count else starts * count
     return SessionGeometry.from_sessions(geometries, per_session)
 
 
-def check_start_count(starts, count: int) -> None:
-    """One start for every session, or one per session."""
+def session_starts(starts, count: int) -> list:
+    """The start of each of ``count`` sessions from one start for every session, or one per session."""
+    starts = list(starts)
     if len(starts) not in (1, count):
         raise UsageError(f"{len(starts)} start geometries for {count} data sets: give one, or one per data set")
+    return starts if len(starts) == count else starts * count
 
 
 def check_layouts(starts, names) -> None:
