@@ -361,7 +361,10 @@ INITIAL_POSE_TOLERANCE = 1e-4
 RESTART_CHI2 = 100.0
 #: The share of the iterations left that one start may take: a fit that crawls (a start in another
 #: basin) leaves the rest to the next starts; the best unfinished fit resumes with what they leave.
-START_SHARE = 0.5
+#: At 0.5 the first first-order start of a far start could crawl through 50 of the paper's 100 iterations
+#: and the one that converges (in 34) ran out: the reproduction's multistart 97 of 101 at 0.5, 98 at
+#: 0.35 (start 51; CPU 49 -> 45 s); 162 other far starts (bench_far_starts, 8 seeds, 1 um) 161 either way.
+START_SHARE = 0.35
 #: A fit far above the noise whose cost fell by less than this share over the last :data:`_STAGNATION_STEPS`
 #: steps is in a wrong minimum (see :func:`_iterate`).
 _STAGNATION_GAIN = 0.01
