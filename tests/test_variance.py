@@ -11,6 +11,7 @@ import pytest
 from hexcal import io
 from hexcal.calibration import calibrate, variance
 from hexcal.calibration.variance import (
+    hat_pieces,
     helmert_matrix,
     instrument_values,
     misfit,
@@ -380,3 +381,12 @@ def test_a_displacement_sensor_with_a_wrong_fixed_zero_is_named_and_a_free_zero_
         tested = [name for name, _, _ in missing_zeros(evaluation, np.where(evaluation.valid, 1.0 / free.sigmas, 0.0),
                                                        free.geometry, indices)]
     assert "bb2" not in tested and {"bb1", "bb3"} <= set(tested)
+    # the declared fit's test with the hat-matrix pieces Helmert's matrix was formed from: the same sensors
+    indices = result.geometry.layout.indices(["base", "platform"])
+    evaluation = evaluate(result.geometry, result.poses, draws[1], column_map(result.geometry, indices))
+    weights = np.where(evaluation.valid, 1.0 / result.sigmas, 0.0)
+    found = missing_zeros(evaluation, weights, result.geometry, indices)
+    assert found[0][0] == "bb2"
+    shared = missing_zeros(evaluation, weights, result.geometry, indices, pieces=hat_pieces(evaluation, weights))
+    assert [name for name, _, _ in shared] == [name for name, _, _ in found]
+    np.testing.assert_allclose([item[1:] for item in shared], [item[1:] for item in found], rtol=1e-12)

@@ -269,7 +269,7 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
         final_evaluation = settled.evaluation if settled.evaluation is not None else assess(fit, fit.weights)[0]
         zeros = zero_notes(missing_zeros(final_evaluation, fit.weights, work, free_indices,
                                          None if equations is None else equations.precision,
-                                         None if fit.analysis is None else fit.analysis[1]), work)
+                                         None if fit.analysis is None else fit.analysis[1], settled.pieces), work)
         verdict = misfit(noise, settled.estimate, final_evaluation, work,
                          fit.confirmed if method == "ml" else None, hints=zeros) if fit.converged else None
         if verdict is not None:

@@ -55,7 +55,14 @@ import numpy as np
 from ..errors import UsageError
 from ..geometry import LIMBS, Geometry
 from ..measurements import Measurements
-from ..model.evaluation import DEFAULT_ORIENTATION_SIGMA, DEFAULT_SIGMA_MM, POSE_BLOCK, Evaluation, RowLayout
+from ..model.evaluation import (
+    DEFAULT_ORIENTATION_SIGMA,
+    DEFAULT_SIGMA_MM,
+    POSE_BLOCK,
+    Evaluation,
+    ParameterJacobian,
+    RowLayout,
+)
 from ..model.schur import reduce_poses
 from ..model.uncertainty import Spectrum, covariance, covariance_factor, spectrum
 
@@ -63,10 +70,12 @@ __all__ = [
     "AUTO",
     "MINIMUM_REDUNDANCY",
     "ROUNDING_FLOOR",
+    "HatPieces",
     "NoiseEstimate",
     "NoiseGroup",
     "NoiseModel",
     "above_replicates",
+    "hat_pieces",
     "missing_zeros",
     "noise_model",
     "replicate_sets",
@@ -419,17 +428,38 @@ def _tracker_block(data: Measurements, group: NoiseGroup, sets: np.ndarray) -> n
     return vectors
 
 
-def _projectors(evaluation: Evaluation, weights: np.ndarray, precision: np.ndarray | None = None,
-                information: Spectrum | None = None):
-    """The weighted, pose-reduced pieces of the hat matrix at a solution.
+@dataclass(frozen=True, eq=False)
+class HatPieces:
+    """The weighted, pose-reduced pieces of the hat matrix at a fit (:func:`hat_pieces`).
 
-    Returns ``(present, residual_projector, parameters, information)``: which readings exist (n, m); per
-    pose ``D_k (I - Y_k Y_k^T)`` (n, m, m), the part of the residual space a pose cannot absorb (rows of
-    missing readings zero); the weighted parameter Jacobian; and the :class:`Spectrum` of
-    ``H + diag(precision)``, whose pseudo-inverse (:func:`covariance`) is the parameters' share, the prior
-    equations' information (:mod:`hexcal.model.priors`) taking their share of the unknowns.
-    ``information``: the spectrum of ``H`` at these weights when the caller has it (the solver's), not
-    formed again.
+    Helmert's matrix and the sensor-zero test of one fit and weights share them.
+
+    Attributes
+    ----------
+    present : numpy.ndarray of bool, shape (n, m)
+        Which readings exist and carry weight.
+    projector : numpy.ndarray, shape (n, m, m)
+        Per pose ``D_k (I - Y_k Y_k^T)``, the part of the residual space a pose cannot absorb (rows and
+        columns of missing readings zero).
+    parameters : ParameterJacobian
+        The weighted parameter Jacobian.
+    information : Spectrum
+        Of ``H + diag(precision)``; its pseudo-inverse (:func:`covariance`) is the parameters' share, the
+        prior equations' information (:mod:`hexcal.model.priors`) taking their share of the unknowns.
+    """
+
+    present: np.ndarray
+    projector: np.ndarray
+    parameters: ParameterJacobian
+    information: Spectrum
+
+
+def hat_pieces(evaluation: Evaluation, weights: np.ndarray, precision: np.ndarray | None = None,
+               information: Spectrum | None = None) -> HatPieces:
+    """The :class:`HatPieces` of ``evaluation`` at row ``weights`` (n, m).
+
+    ``precision`` (c,): the prior equations' weights (see :func:`helmert_matrix`). ``information``: the
+    spectrum of ``H`` at these weights when the caller has it (the solver's), not formed again.
     """
     pose_jacobian = evaluation.pose_jacobian * weights[..., None]
     parameters = evaluation.parameters.scaled(weights)
@@ -441,11 +471,11 @@ def _projectors(evaluation: Evaluation, weights: np.ndarray, precision: np.ndarr
     present = (weights != 0) & evaluation.valid
     projector = np.eye(whitened.shape[1]) - whitened @ np.swapaxes(whitened, 1, 2)
     projector *= present[:, :, None]
-    return present, projector, parameters, information
+    return HatPieces(present=present, projector=projector, parameters=parameters, information=information)
 
 
 def helmert_matrix(evaluation: Evaluation, weights: np.ndarray, groups, precision: np.ndarray | None = None,
-                   cross_terms: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                   cross_terms: bool = True, pieces: HatPieces | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Helmert's matrix ``T_gj = trace(S_g R S_j R)`` and the redundancies ``r_g = trace(S_g R)``.
 
     ``R = I - J (J^T J)^+ J^T`` is the residual projector of the weighted problem (poses and free
@@ -473,6 +503,8 @@ def helmert_matrix(evaluation: Evaluation, weights: np.ndarray, groups, precisio
         Prior equations' weights ``1 / tolerance^2`` of the free parameters (0: none).
     cross_terms : bool
         Form ``T``; False: only the redundancies (``T`` returned as zeros).
+    pieces : HatPieces, optional
+        :func:`hat_pieces` of ``evaluation``, ``weights`` and ``precision`` when the caller has them.
 
     Returns
     -------
@@ -480,8 +512,9 @@ def helmert_matrix(evaluation: Evaluation, weights: np.ndarray, groups, precisio
     redundancies : numpy.ndarray, shape (G,)
         ``n_g`` less the group's share of the hat matrix's trace (computed apart from ``matrix``).
     """
-    _, projector, parameters, information = _projectors(evaluation, weights, precision)
-    factor = covariance_factor(information)  # L, (c, rank)
+    pieces = pieces or hat_pieces(evaluation, weights, precision)
+    projector, parameters = pieces.projector, pieces.parameters
+    factor = covariance_factor(pieces.information)  # L, (c, rank)
     count = len(projector)
     # a reading's share of the pose part of the hat matrix is 1 - M_ii (0 for a missing one)
     diagonal = np.diagonal(projector, axis1=1, axis2=2)
@@ -528,7 +561,7 @@ def _helmert_solve(system: np.ndarray, right: np.ndarray, fallback: np.ndarray) 
 
 def variance_components(evaluation: Evaluation, weights: np.ndarray, model: NoiseModel,
                         sigmas: np.ndarray | None = None, use_replicates: bool = True,
-                        precision: np.ndarray | None = None) -> NoiseEstimate:
+                        precision: np.ndarray | None = None, pieces: HatPieces | None = None) -> NoiseEstimate:
     """The sigma of every group at a solution: one Fisher-scoring (Helmert) step of REML.
 
     The estimated groups' variance factors ``f`` solve ``(T_EE + D) f = q_E - T_ES 1 + D f_0``
@@ -552,6 +585,8 @@ def variance_components(evaluation: Evaluation, weights: np.ndarray, model: Nois
         Take the replicate scatter into the estimate.
     precision : numpy.ndarray, shape (c,), optional
         Prior equations' weights (see :func:`helmert_matrix`).
+    pieces : HatPieces, optional
+        :func:`hat_pieces` of ``evaluation``, ``weights`` and ``precision`` when the caller has them.
 
     Returns
     -------
@@ -561,7 +596,7 @@ def variance_components(evaluation: Evaluation, weights: np.ndarray, model: Nois
     sigmas = model.sigmas if sigmas is None else sigmas
     groups = model.groups
     matrix, redundancies = helmert_matrix(evaluation, weights, groups, precision,
-                                          cross_terms=any(g.estimated for g in groups))
+                                          cross_terms=any(g.estimated for g in groups), pieces=pieces)
     weighted = evaluation.residuals * weights
     squares = np.array([float(np.sum(weighted[:, g.rows] ** 2)) for g in groups])
     current = np.array([model.group_sigma(g, sigmas) for g in groups])
@@ -613,6 +648,9 @@ class SettledNoise:
     evaluation : Evaluation or None
         ``assess`` at the final fit and weights, when the last round computed it (None when the weights
         were rescaled after it).
+    pieces : HatPieces or None
+        :func:`hat_pieces` at ``evaluation`` and the final weights (for :func:`missing_zeros`), None
+        with ``evaluation`` or when ``assess`` judged the fit with other weights.
     """
 
     sigmas: np.ndarray
@@ -620,6 +658,7 @@ class SettledNoise:
     rounds: int
     notes: tuple[str, ...] = ()
     evaluation: Evaluation | None = None
+    pieces: HatPieces | None = None
 
 
 def _sigma_text(value: float, group: NoiseGroup, units: str) -> str:
@@ -677,7 +716,8 @@ def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: 
     rounds, first_iterations = 0, state.iterations
     while True:
         evaluation, judged = assess(state, weights)
-        estimate = variance_components(evaluation, judged, model, sigmas, precision=precision)
+        pieces = hat_pieces(evaluation, judged, precision)
+        estimate = variance_components(evaluation, judged, model, sigmas, precision=precision, pieces=pieces)
         updated = sigmas.copy()
         for group in model.estimated:
             freedom = estimate.redundancy[group.name]
@@ -710,7 +750,9 @@ def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: 
                 evaluation = None
             if float(np.max(np.abs(ratio - 1.0))) > SETTLED:
                 evaluation, judged = assess(state, weights)
-                estimate = variance_components(evaluation, judged, model, sigmas, precision=precision)
+                pieces = hat_pieces(evaluation, judged, precision)
+                estimate = variance_components(evaluation, judged, model, sigmas, precision=precision,
+                                               pieces=pieces)
             break
         if float(np.max(np.abs(ratio - 1.0))) <= SETTLED or getattr(state, "status", "converged") != "converged":
             break
@@ -728,8 +770,10 @@ def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: 
         # the message counts the first fit's iterations; the result's count (summary, file header) all
         state.message += (f" (then {rounds} re-fit{'s' if rounds > 1 else ''} with the estimated sigmas: "
                           f"{state.iterations} iterations in all)")
+    # the hat-matrix pieces stand for the final fit only where they were formed at its evaluation and weights
+    final = evaluation is not None and judged is weights
     return state, weights, SettledNoise(sigmas=sigmas, estimate=estimate, rounds=rounds, notes=tuple(notes),
-                                        evaluation=evaluation)
+                                        evaluation=evaluation, pieces=pieces if final else None)
 
 
 #: A group whose residuals are more than this many times its reference sigma (the stated one, or the
@@ -863,8 +907,8 @@ def instrument_values(model: NoiseModel, values: dict[str, float]) -> dict:
 #: ``benchmarks/bench_misfit.py``).
 ZERO_SIGNIFICANCE = 10.0
 def missing_zeros(evaluation: Evaluation, weights: np.ndarray, geometry: Geometry, free_indices: np.ndarray,
-                  precision: np.ndarray | None = None,
-                  information: Spectrum | None = None) -> list[tuple[str, float, float]]:
+                  precision: np.ndarray | None = None, information: Spectrum | None = None,
+                  pieces: HatPieces | None = None) -> list[tuple[str, float, float]]:
     """Sensors whose readings fit far better with a zero of their own: a score test per sensor.
 
     A distance sensor reads ``|h + R s - t|``; a displacement sensor the same minus its zero. Given the
@@ -891,6 +935,9 @@ def missing_zeros(evaluation: Evaluation, weights: np.ndarray, geometry: Geometr
         Prior equations' weights (see :func:`helmert_matrix`).
     information : Spectrum, optional
         Of the reduced information at ``weights``, when the solver has it (then not formed again).
+    pieces : HatPieces, optional
+        :func:`hat_pieces` of ``evaluation``, ``weights`` and ``precision`` when the caller has them
+        (:attr:`SettledNoise.pieces`; then ``information`` is not used).
 
     Returns
     -------
@@ -903,8 +950,9 @@ def missing_zeros(evaluation: Evaluation, weights: np.ndarray, geometry: Geometr
                      if kind == "sensor" and f"{layout.names[k]}.zero" not in fitted], dtype=int)
     if not rows.size or evaluation.pose_jacobian is None:
         return []
-    present, projector, parameters, information = _projectors(evaluation, weights, precision, information)
-    inverse = covariance(information)
+    pieces = pieces or hat_pieces(evaluation, weights, precision, information)
+    present, projector, parameters = pieces.present, pieces.projector, pieces.parameters
+    inverse = covariance(pieces.information)
     residuals = np.einsum("nij,nj->ni", projector, np.where(present, evaluation.residuals * weights, 0.0))
     gradient = parameters.transpose_apply(residuals)  # P^T M e: 0 at the ml solution, not at the paper's
     columns = -np.where(present[:, rows], weights[:, rows], 0.0)  # c_j on sensor j's rows, (n, S)
