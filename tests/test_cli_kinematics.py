@@ -63,6 +63,8 @@ def test_simulate_options(tmp_path, geometry_file, capsys):
     assert code == 0 and len(read_columns(first, ["l1"])) == 25
     code, _, err = run(capsys, "simulate", geometry_file, "-o", first, "--count", 5)
     assert code == 2 and err == "hexcal: error: simulate: --count applies to --poses random only\n"
+    code, _, err = run(capsys, "simulate", geometry_file, "-o", first, "--poses", "random", "--repeats", 3)
+    assert code == 2 and err == "hexcal: error: simulate: --repeats applies to --poses paper only\n"
 
 
 def test_ik_single_pose_with_negative_numbers(geometry_file, capsys):

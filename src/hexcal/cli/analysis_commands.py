@@ -32,7 +32,14 @@ from . import (
     print_table,
 )
 from .calibrate_command import add_layout_arguments, add_per_session_argument, load_layouts, split_layouts
-from .kinematics_commands import POSE_COLUMNS, _read_table
+from .kinematics_commands import (
+    POSE_COLUMNS,
+    _read_table,
+    add_paper_sequence_arguments,
+    paper_sequence_poses,
+    pose_radians,
+    refuse_paper_sequence_arguments,
+)
 
 __all__ = ["register", "run_analyze", "run_design", "run_plan"]
 
@@ -120,12 +127,7 @@ def _register_plan(subparsers) -> None:
     parser.add_argument("--poses", required=True, metavar="paper|FILE",
                         help="paper: the paper's sequence; otherwise a pose CSV file")
     parser.add_argument("-o", "--output", required=True, metavar="PROGRAM.csv", help="program file to write")
-    parser.add_argument("--step", type=positive_float, metavar="MM",
-                        help="paper sequence: motor increment in the geometry's length units (default 1.0)")
-    parser.add_argument("--steps", type=positive_int, metavar="N",
-                        help="paper sequence: increments each way per motor (default 10)")
-    parser.add_argument("--repeats", type=positive_int, metavar="N",
-                        help="paper sequence: times the 12 * STEPS motor moves are repeated (default 2)")
+    add_paper_sequence_arguments(parser)
     _add_feasibility_arguments(parser)
     parser.set_defaults(handler=run_plan)
 
@@ -246,20 +248,14 @@ def run_design(args: argparse.Namespace) -> int:
 
 def _plan_poses(geometry: Geometry, args) -> tuple[np.ndarray, list[str], list[str], str]:
     """The poses to plan, their labels, their names in messages, and where they came from."""
-    paper_only = {"--step": args.step, "--steps": args.steps, "--repeats": args.repeats}
     if args.poses == "paper":
-        poses = paper_sequence(geometry, step=1.0 if args.step is None else args.step,
-                               steps=10 if args.steps is None else args.steps,
-                               repeats=2 if args.repeats is None else args.repeats)
+        poses = paper_sequence_poses(geometry, args)
         labels = [str(k) for k in range(1, len(poses) + 1)]
         return poses, labels, [f"row {label}" for label in labels], "paper sequence"
-    given = [name for name, value in paper_only.items() if value is not None]
-    if given:
-        raise UsageError(f"plan: {given[0]} applies to --poses paper only")
+    refuse_paper_sequence_arguments(args, "plan")
     io.check_outputs([args.output], [args.poses])
     table = _read_table(args.poses, POSE_COLUMNS)
-    poses = table.values.copy()
-    poses[:, 3:] = np.radians(poses[:, 3:])
+    poses = pose_radians(table.values)
     labels = list(table.labels) if table.labels is not None else [str(k) for k in range(1, len(poses) + 1)]
     names = [f"{label} (line {line})" for label, line in zip(labels, table.lines, strict=True)]
     return poses, labels, names, args.poses

@@ -54,12 +54,7 @@ def _register_simulate(subparsers) -> None:
                              "REPEATS times); random: COUNT poses uniform in a box around the zero pose "
                              "(+-5%% of the mean limb length, +-5 degrees), inside the strokes "
                              "(default: paper)")
-    parser.add_argument("--step", type=positive_float, metavar="MM",
-                        help="paper sequence: motor increment in the geometry's length units (default 1.0)")
-    parser.add_argument("--steps", type=positive_int, metavar="N",
-                        help="paper sequence: increments each way per motor (default 10)")
-    parser.add_argument("--repeats", type=positive_int, metavar="N",
-                        help="paper sequence: times the 12 * STEPS motor moves are repeated (default 2)")
+    add_paper_sequence_arguments(parser)
     parser.add_argument("--count", type=positive_int, metavar="N",
                         help="random poses: how many (default 241)")
     parser.add_argument("--noise-encoder", type=nonnegative_float, default=0.0, metavar="SIGMA",
@@ -79,11 +74,10 @@ def _register_ik(subparsers) -> None:
                     "distance-sensor readings (length units), at one pose; or, with --input, write "
                     "them for every row of a CSV file with columns x, y, z, alpha_deg, beta_deg, "
                     "gamma_deg (and optionally pose, a label that is copied). " + _POSE_CONVENTION)
-    parser.add_argument("geometry", metavar="GEOMETRY", help="geometry file (TOML or JSON)")
-    parser.add_argument("values", nargs="*", type=finite_float, metavar="x y z alpha beta gamma",
-                        help="the pose: lengths in the geometry's units, angles in degrees")
-    _add_table_arguments(parser, "POSES.csv", "pose columns x, y, z, alpha_deg, beta_deg, gamma_deg",
-                         "columns l1..l6 and one per sensor")
+    _add_single_or_table_arguments(parser, "x y z alpha beta gamma",
+                                   "the pose: lengths in the geometry's units, angles in degrees", "POSES.csv",
+                                   "pose columns x, y, z, alpha_deg, beta_deg, gamma_deg",
+                                   "columns l1..l6 and one per sensor")
     parser.set_defaults(handler=run_ik)
 
 
@@ -97,37 +91,65 @@ def _register_fk(subparsers) -> None:
                     "CSV file with columns l1..l6 (a measurement file will do; a pose column is "
                     "copied). Exit status 1 when some pose did not converge (the least-squares pose "
                     "is given for unreachable readings, nan for singular ones). " + _POSE_CONVENTION)
-    parser.add_argument("geometry", metavar="GEOMETRY", help="geometry file (TOML or JSON)")
-    parser.add_argument("values", nargs="*", type=finite_float, metavar="l1 l2 l3 l4 l5 l6",
-                        help="encoder readings, encoder units")
-    _add_table_arguments(parser, "READINGS.csv", "columns l1..l6",
-                         "pose columns, status and residual")
+    _add_single_or_table_arguments(parser, "l1 l2 l3 l4 l5 l6", "encoder readings, encoder units", "READINGS.csv",
+                                   "columns l1..l6", "pose columns, status and residual")
     parser.set_defaults(handler=run_fk)
 
 
-def _add_table_arguments(parser, metavar: str, columns: str, written: str) -> None:
+def _add_single_or_table_arguments(parser, values: str, meaning: str, metavar: str, columns: str,
+                                   written: str) -> None:
+    """``GEOMETRY``, six ``values`` and ``--input``/``-o``: the arguments :func:`_single_or_table` reads."""
+    parser.add_argument("geometry", metavar="GEOMETRY", help="geometry file (TOML or JSON)")
+    parser.add_argument("values", nargs="*", type=finite_float, metavar=values, help=meaning)
     parser.add_argument("--input", metavar=metavar,
                         help=f"CSV file with {columns} (lines starting # are comments)")
     parser.add_argument("-o", "--output", metavar="OUT.csv",
                         help=f"CSV file to write ({written}); needs --input")
 
 
+def add_paper_sequence_arguments(parser) -> None:
+    """Add ``--step``, ``--steps`` and ``--repeats`` (None when not given) for :func:`paper_sequence_poses`."""
+    parser.add_argument("--step", type=positive_float, metavar="MM",
+                        help="paper sequence: motor increment in the geometry's length units (default 1.0)")
+    parser.add_argument("--steps", type=positive_int, metavar="N",
+                        help="paper sequence: increments each way per motor (default 10)")
+    parser.add_argument("--repeats", type=positive_int, metavar="N",
+                        help="paper sequence: times the 12 * STEPS motor moves are repeated (default 2)")
+
+
+def paper_sequence_poses(geometry, args) -> np.ndarray:
+    """The paper's sequence (length units, radians) with the ``--step``, ``--steps`` and ``--repeats`` given."""
+    return paper_sequence(geometry, step=1.0 if args.step is None else args.step,
+                          steps=10 if args.steps is None else args.steps,
+                          repeats=2 if args.repeats is None else args.repeats)
+
+
+def refuse_paper_sequence_arguments(args, command: str) -> None:
+    """``--step``, ``--steps`` or ``--repeats`` given to ``command`` for poses that are not the paper's: an error."""
+    given = [name for name, value in (("--step", args.step), ("--steps", args.steps), ("--repeats", args.repeats))
+             if value is not None]
+    if given:
+        raise UsageError(f"{command}: {given[0]} applies to --poses paper only")
+
+
+def pose_radians(values) -> np.ndarray:
+    """Poses (n, 6), length units and radians, from rows of x, y, z and three angles in degrees."""
+    poses = np.array(values, dtype=float)
+    poses[:, 3:] = np.radians(poses[:, 3:])
+    return poses
+
+
 def run_simulate(args: argparse.Namespace) -> int:
     """``hexcal simulate``: readings along the paper's sequence or at random poses."""
-    paper_only = {"--step": args.step, "--steps": args.steps, "--repeats": args.repeats}
     if args.poses == "random":
-        given = [name for name, value in paper_only.items() if value is not None]
-        if given:
-            raise UsageError(f"simulate: {given[0]} applies to --poses paper only")
+        refuse_paper_sequence_arguments(args, "simulate")
     elif args.count is not None:
         raise UsageError("simulate: --count applies to --poses random only")
     io.check_outputs([args.output], [args.geometry])
     geometry = io.load_geometry(args.geometry)
     rng = np.random.default_rng(args.seed)
     if args.poses == "paper":
-        poses = paper_sequence(geometry, step=1.0 if args.step is None else args.step,
-                               steps=10 if args.steps is None else args.steps,
-                               repeats=2 if args.repeats is None else args.repeats)
+        poses = paper_sequence_poses(geometry, args)
     else:
         poses = random_poses(geometry, 241 if args.count is None else args.count, rng)
     data = simulate(geometry, poses, noise_encoder=args.noise_encoder, noise_sensor=args.noise_sensor,
@@ -141,8 +163,7 @@ def run_ik(args: argparse.Namespace) -> int:
     """``hexcal ik``: encoder and sensor readings at one pose or at every pose of a file."""
     table = _single_or_table(args, "ik", "x y z alpha beta gamma", POSE_COLUMNS)
     geometry = io.load_geometry(args.geometry)
-    poses = table.values.copy()
-    poses[:, 3:] = np.radians(poses[:, 3:])
+    poses = pose_radians(table.values)
     readings = encoder_readings(geometry, poses)
     sensors = sensor_readings(geometry, poses)
     _warn_outside_strokes(geometry, readings, table)
