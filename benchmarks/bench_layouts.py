@@ -2,10 +2,10 @@
 
 Run: ``python benchmarks/bench_layouts.py [--repeats 5] [--runs 30]``.
 
-The robot: the Free-Hex (paper Table 1) in three layouts, its feet put down 25 mm elsewhere for the
-second and third (:func:`hexcal.simulation.move_feet`), the paper's 241-pose sequence in each, 1 µm
-noise on encoders and ball-bars (σ stated). Starts: Table 2 with each layout's feet moved by the
-same amounts. Measured:
+The robots of the reproduction's layouts study (:func:`hexcal.reproduce.layout_robots`): the Free-Hex
+(paper Table 1) in three layouts, its feet put down 25 mm elsewhere for the second and third, the
+paper's 241-pose sequence in each, 1 µm noise on encoders and ball-bars (σ stated). Starts: Table 2
+with each layout's feet moved by the same amounts. Measured:
 
 * the wall time (median and least of ``--repeats``, interleaved) of one layout alone and of the three
   together, for two free sets: base,platform (36 alone; 72 together with the base per layout) and
@@ -31,21 +31,14 @@ import numpy as np
 from hexcal.analysis import analyze
 from hexcal.calibration import calibrate
 from hexcal.design import design_for_target
-from hexcal.examples import example_geometry
 from hexcal.geometry import pack
 from hexcal.model.sessions import SessionGeometry
-from hexcal.simulation import move_feet, paper_sequence, simulate
+from hexcal.reproduce import layout_robots
+from hexcal.simulation import paper_sequence, simulate
 
 SIGMA = 0.001  # mm
 OPTIONS = {"sigma_encoder": SIGMA, "sigma_sensor": SIGMA}
 SETS = (("base,platform", "base"), ("base,platform,sensors,targets", "base,targets"))
-
-
-def layouts(rng):
-    truth, table2 = example_geometry("reference"), example_geometry("start")
-    truths = [truth, move_feet(truth, 25.0, rng), move_feet(truth, 25.0, rng)]
-    starts = [table2.replace(base_joints=table2.base_joints + t.base_joints - truth.base_joints) for t in truths]
-    return truths, starts
 
 
 def noisy(truths, rng):
@@ -71,7 +64,7 @@ def main() -> None:
     args = parser.parse_args()
     logging.getLogger("hexcal").setLevel(logging.ERROR)
     rng = np.random.default_rng(2026)
-    truths, starts = layouts(rng)
+    truths, starts = layout_robots(rng)
     data = noisy(truths, rng)
     for free, per_session in SETS:
         ((alone_time, alone_least), (together_time, together_least)), (alone, together) = timed_pair(

@@ -60,6 +60,7 @@ __all__ = [
     "coincident_start",
     "correction_metrics",
     "joint_errors",
+    "layout_robots",
     "layouts_study",
     "paper_published",
     "point_errors",
@@ -653,6 +654,22 @@ LAYOUT_MOVE = 25.0
 LAYOUT_COUNT = 3
 
 
+def layout_robots(rng: np.random.Generator) -> tuple[list[Geometry], list[Geometry]]:
+    """The layouts study's robots: the truth and the start of each layout (see :func:`layouts_study`).
+
+    Returns
+    -------
+    truths, starts : list of Geometry
+        :data:`LAYOUT_COUNT` of each: Table 1, then its feet moved by ``rng``; Table 2 with the same moves.
+    """
+    from .simulation import move_feet
+
+    truth, table2 = example_geometry("reference"), example_geometry("start")
+    truths = [truth, *(move_feet(truth, LAYOUT_MOVE, rng) for _ in range(LAYOUT_COUNT - 1))]
+    starts = [table2.replace(base_joints=table2.base_joints + t.base_joints - truth.base_joints) for t in truths]
+    return truths, starts
+
+
 def layouts_study(settings: Settings, seed) -> list[dict]:
     """The layouts study: three layouts of the Free-Hex, each calibrated alone and all together.
 
@@ -671,12 +688,9 @@ def layouts_study(settings: Settings, seed) -> list[dict]:
         joint std, ``sqrt`` of the trace of its position covariance).
     """
     from .analysis import joint_std
-    from .simulation import move_feet
 
     rng = np.random.default_rng(seed)
-    truth, table2 = example_geometry("reference"), example_geometry("start")
-    truths = [truth, *(move_feet(truth, LAYOUT_MOVE, rng) for _ in range(LAYOUT_COUNT - 1))]
-    starts = [table2.replace(base_joints=table2.base_joints + t.base_joints - truth.base_joints) for t in truths]
+    truths, starts = layout_robots(rng)
     data = [simulate(t, paper_sequence(t), noise_encoder=settings.noise_encoder, noise_sensor=settings.noise_sensor,
                      rng=rng) for t in truths]
     options = dict(free=MULTISTART_SET, sigma_encoder=settings.noise_encoder, sigma_sensor=settings.noise_sensor,
