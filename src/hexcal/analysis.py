@@ -53,8 +53,6 @@ from .model.frames import (
     apply_base_transform,
     apply_platform_transform,
     check_convention,
-    frames_per_session,
-    free_frames,
 )
 from .model.information import convention_information, information_spectrum
 from .model.priors import prior_for, prior_summary
@@ -587,9 +585,7 @@ def analyze(geometry: Geometry | Sequence[Geometry], poses, free, sigma_encoder:
     evaluation = evaluate(work, poses, readings, column_map(work, free_indices), session=session)
     weights = evaluation.valid / sigmas
     rank_spectrum = information_spectrum(evaluation, weights)
-    base_own, platform_own = frames_per_session(geometry, groups, per)
-    fix = FrameFix(*free_frames(geometry, groups), convention=frame, joints=joints, sessions=len(geometries),
-                   base_per_session=base_own, platform_per_session=platform_own)
+    fix = FrameFix.of(geometry, groups, frame, joints, len(geometries), per)
     names = tuple(work.layout.names[k] for k in free_indices)
     equations = prior_for(geometry, free_indices, prior, work=work)
     fixed = convention_information(work, work, poses, readings, free_indices, weights, fix, session,

@@ -56,7 +56,7 @@ from .errors import UsageError
 from .geometry import LIMBS, Geometry, check_free, strokes_known
 from .kinematics import encoder_readings, forward_kinematics, point_distances
 from .model.evaluation import row_sigmas
-from .model.frames import FrameFix, free_frames
+from .model.frames import FrameFix
 from .model.information import convention_information
 from .simulation import random_poses, simulate
 
@@ -472,8 +472,7 @@ def information_factors(geometry: Geometry, poses, free, sigma_encoder: float | 
     _, _, free_indices = check_free(geometry, free, fix)
     poses = np.atleast_2d(np.asarray(poses, dtype=float))
     data = simulate(geometry, poses)
-    frames = FrameFix(*free_frames(geometry, geometry.layout.complete_groups(free_indices)), convention=frame,
-                      joints=tuple(frame_joints))
+    frames = FrameFix.of(geometry, geometry.layout.complete_groups(free_indices), frame, frame_joints)
     row_weights = 1.0 / row_sigmas(geometry, sigma_encoder, sigma_sensor)
     weights = np.broadcast_to(row_weights, (len(poses), len(row_weights)))
     # the same convention, held parameters and frames as the covariance analyze reports

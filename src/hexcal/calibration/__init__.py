@@ -28,7 +28,7 @@ from ..geometry import Geometry, check_free, unpack
 from ..kinematics import sensor_distances
 from ..measurements import Measurements
 from ..model.evaluation import stack_sessions
-from ..model.frames import FrameFix, check_convention, frames_per_session, free_frames
+from ..model.frames import FrameFix, check_convention
 from ..model.priors import prior_for
 from ..model.sessions import (
     LIMB_GROUPS,
@@ -221,9 +221,7 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
             logger.warning("forward kinematics with the start geometry: %s (%s); the %s method starts them at %s",
                            fk.describe(), where(stacked, failed), method,
                            "their least-squares pose" if method == "ml" else "the nearest solved pose")
-        base_own, platform_own = frames_per_session(geometry, groups, per)
-        fix = FrameFix(*free_frames(geometry, groups), convention=frame, joints=joints, sessions=len(sessions),
-                       base_per_session=base_own, platform_per_session=platform_own)
+        fix = FrameFix.of(geometry, groups, frame, joints, len(sessions), per)
         problem = CalibrationProblem(
             start=work, data=stacked, free_indices=free_indices, sigmas=noise.sigmas, session=session, method=method,
             free=items, fixed=fixed, fix=fix, prior=equations, loss=loss, f_scale=f_scale, tolerance=tolerance,

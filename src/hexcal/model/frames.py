@@ -88,6 +88,23 @@ class FrameFix:
     base_per_session: bool = False
     platform_per_session: bool = False
 
+    @classmethod
+    def of(cls, geometry: Geometry, free, convention: str, joints, sessions: int = 1,
+           per_session: tuple[str, ...] = ()) -> FrameFix:
+        """The fix of the frames that the ``free`` groups leave undetermined (:func:`free_frames`).
+
+        ``sessions`` sessions with ``per_session`` groups of their own: see :func:`frames_per_session`.
+
+        Examples
+        --------
+        >>> from hexcal.examples import example_geometry
+        >>> FrameFix.of(example_geometry(), ("base", "targets"), "paper", (1, 2, 3)).held[:3]
+        ('limb1.base.x', 'limb1.base.y', 'limb1.base.z')
+        """
+        base_own, platform_own = frames_per_session(geometry, free, per_session)
+        return cls(*free_frames(geometry, free), convention=convention, joints=tuple(joints), sessions=sessions,
+                   base_per_session=base_own, platform_per_session=platform_own)
+
     @property
     def held(self) -> tuple[str, ...]:
         if self.convention != "paper":
