@@ -142,36 +142,47 @@ def block_normals(jacobian: np.ndarray) -> np.ndarray:
 def _inverse_factor(normal_poses: np.ndarray) -> np.ndarray:
     """``F_k`` with ``F_k F_k^T = V_k^{-1}`` for every block, shape (n, 6, 6).
 
-    ``F_k = L_k^{-T}`` from the Cholesky factor ``V_k = L_k L_k^T``. A block so near singular that
-    rounding makes it indefinite takes ``U_k diag(lambda^-1/2)`` from its eigen-decomposition instead,
-    the directions of non-positive eigenvalues left out (a pseudo-inverse: the pose is not moved
-    along a direction the readings cannot see).
+    ``F_k = L_k^{-T}`` from the Cholesky factor ``V_k = L_k L_k^T`` (:func:`_cholesky_inverses`). When a
+    block is so near singular that rounding makes it indefinite, every block takes ``U_k diag(lambda^-1/2)``
+    from its eigen-decomposition instead, the directions of non-positive eigenvalues left out (a
+    pseudo-inverse: the pose is not moved along a direction the readings cannot see).
     """
-    try:
+    inverses = _cholesky_inverses(normal_poses)
+    if inverses is not None:
         # contiguous: the batched products with F that follow are several times slower on a strided view
-        return np.ascontiguousarray(np.swapaxes(_lower_triangular_inverse(np.linalg.cholesky(normal_poses)), 1, 2))
-    except np.linalg.LinAlgError:
-        values, vectors = np.linalg.eigh(normal_poses)
-        with np.errstate(divide="ignore"):
-            scales = np.where(values > 0, 1.0 / np.sqrt(np.where(values > 0, values, 1.0)), 0.0)
-        return vectors * scales[:, None, :]
+        return np.ascontiguousarray(np.moveaxis(np.swapaxes(inverses, 0, 1), -1, 0))
+    values, vectors = np.linalg.eigh(normal_poses)
+    with np.errstate(divide="ignore"):
+        scales = np.where(values > 0, 1.0 / np.sqrt(np.where(values > 0, values, 1.0)), 0.0)
+    return vectors * scales[:, None, :]
 
 
-def _lower_triangular_inverse(lower: np.ndarray) -> np.ndarray:
-    """Inverses of lower-triangular matrices (n, s, s) by forward substitution, vectorised over n.
+def _cholesky_inverses(matrices: np.ndarray) -> np.ndarray | None:
+    """``L_k^{-1}`` of the Cholesky factors ``L_k L_k^T = V_k`` of symmetric blocks (n, s, s), as (s, s, n).
 
-    For thousands of 6 x 6 blocks one loop over the 15 sub-diagonal entries, each an operation on
-    n numbers, is three times faster than ``numpy.linalg.inv`` (which pivots and solves per block).
+    Vectorised over the blocks: each factor and inverse entry is one operation on ``n`` numbers, in a
+    layout where each entry is contiguous over the blocks. For thousands of 6 x 6 blocks this is three
+    times faster than ``numpy.linalg.cholesky`` (one LAPACK call per block) followed by the inversion.
+    None when a pivot is not positive (a block indefinite, or NaN), as where ``numpy.linalg.cholesky``
+    raises.
     """
-    size = lower.shape[-1]
-    matrix = np.ascontiguousarray(np.moveaxis(lower, 0, -1))  # (s, s, n): each entry contiguous over n
-    inverse = np.zeros_like(matrix)
-    reciprocal = 1.0 / np.diagonal(matrix).T  # (s, n)
+    size = matrices.shape[-1]
+    lower = np.ascontiguousarray(np.moveaxis(matrices, 0, -1))  # (s, s, n), V's lower triangle overwritten by L
+    reciprocal = np.empty((size, lower.shape[-1]))  # 1 / L_jj
+    for j in range(size):  # column j of L: (V_ij - sum_k<j L_ik L_jk) / L_jj, i >= j, one operation per k
+        column = lower[j:, j]
+        for k in range(j):
+            column -= lower[j:, k] * lower[j, k]
+        if not np.all(column[0] > 0):
+            return None
+        np.sqrt(column[0], out=column[0])
+        np.divide(1.0, column[0], out=reciprocal[j])
+        column[1:] *= reciprocal[j]
+    inverse = np.zeros_like(lower)  # row i of L^-1: -(sum_k<i L_ik (L^-1)_k,:i) / L_ii, one operation per k
     for i in range(size):
+        row = inverse[i, :i]
+        for k in range(i):
+            row -= lower[i, k] * inverse[k, :i]
+        row *= reciprocal[i]
         inverse[i, i] = reciprocal[i]
-        for j in range(i):
-            total = matrix[i, j] * inverse[j, j]
-            for k in range(j + 1, i):
-                total += matrix[i, k] * inverse[k, j]
-            inverse[i, j] = -reciprocal[i] * total
-    return np.moveaxis(inverse, -1, 0)
+    return inverse
