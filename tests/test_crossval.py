@@ -152,3 +152,11 @@ def test_fold_fits_warn_once_and_show_progress(robots, sequence_data, caplog, mo
     lines = [r.getMessage() for r in caplog.records if r.name == "hexcal.progress"]
     assert lines[0].startswith("cross-validation: 1 of 4 folds")
     assert lines[-1].startswith("cross-validation: 4 folds in")
+
+
+def test_no_data_set_at_all_is_one_data_error_for_calibrate_and_cross_validate():
+    start = example_geometry("start")
+    with pytest.raises(DataError, match=r"^no measurements given$"):
+        calibrate(start, [], free="base")
+    with pytest.raises(DataError, match=r"^no measurements given$"):
+        cross_validate(start, [], 3, free="base")

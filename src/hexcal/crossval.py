@@ -35,7 +35,7 @@ from .calibration import CalibrationResult, calibrate
 from .calibration.variance import replicate_sets
 from .errors import DataError, UsageError
 from .geometry import Geometry
-from .measurements import Measurements
+from .measurements import Measurements, as_sessions
 from .model.evaluation import stack_sessions
 from .progress import Progress
 from .validate import prediction_errors
@@ -288,9 +288,7 @@ def cross_validate(geometry: Geometry, data: Measurements | Sequence[Measurement
                          "cross-validated")
     if isinstance(folds, bool) or not isinstance(folds, int | np.integer) or folds < 2:
         raise UsageError(f"cross-validation: expected at least 2 folds, got {folds!r}")
-    sessions = [data] if isinstance(data, Measurements) else list(data)
-    if not sessions:
-        raise DataError("no measurements given")
+    sessions = as_sessions(data)
     stacked, session = stack_sessions(sessions)
     fold = fold_of_rows(geometry, stacked, int(folds))
     outcomes = []

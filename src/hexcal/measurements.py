@@ -6,6 +6,7 @@ NaN (that equation is left out of a calibration); encoder readings are always pr
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -13,7 +14,7 @@ import numpy as np
 from .errors import DataError
 from .geometry import Geometry
 
-__all__ = ["Measurements"]
+__all__ = ["Measurements", "as_sessions"]
 
 
 def _readonly(array: np.ndarray) -> np.ndarray:
@@ -129,3 +130,22 @@ class Measurements:
         unknown = sorted(set(self.trackers) - {t.name for t in geometry.trackers})
         if unknown:
             raise DataError(f"{where}readings for unknown tracker(s): {', '.join(unknown)}")
+
+
+def as_sessions(data: Measurements | Sequence[Measurements]) -> list[Measurements]:
+    """One data set or several sessions, as a list of sessions (a DataError when there is none).
+
+    Examples
+    --------
+    >>> data = Measurements(encoders=np.zeros((2, 6)), sensors=np.zeros((2, 0)))
+    >>> len(as_sessions(data)), len(as_sessions([data, data]))
+    (1, 2)
+    >>> as_sessions([])
+    Traceback (most recent call last):
+    ...
+    hexcal.errors.DataError: no measurements given
+    """
+    sessions = [data] if isinstance(data, Measurements) else list(data)
+    if not sessions:
+        raise DataError("no measurements given")
+    return sessions

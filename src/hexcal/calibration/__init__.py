@@ -26,7 +26,7 @@ from ..diagnostics import diagnose, where
 from ..errors import DataError, UsageError
 from ..geometry import Geometry, check_free, unpack
 from ..kinematics import sensor_distances
-from ..measurements import Measurements
+from ..measurements import Measurements, as_sessions
 from ..model.evaluation import stack_sessions
 from ..model.frames import FrameFix, check_convention
 from ..model.priors import prior_for
@@ -180,9 +180,7 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
         raise UsageError(f"max_iterations: expected >= 1, got {max_iterations}")
     if tolerance is not None and not (np.isfinite(tolerance) and tolerance > 0):
         raise UsageError(f"tolerance: expected a positive length, got {tolerance}")
-    sessions = [data] if isinstance(data, Measurements) else list(data)
-    if not sessions:
-        raise DataError("no measurements given")
+    sessions = as_sessions(data)
     starts = [geometry] if isinstance(geometry, Geometry) else list(geometry)
     starts_by_session = session_starts(starts, len(sessions))
     geometry = starts[0]
