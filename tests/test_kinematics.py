@@ -251,3 +251,22 @@ def test_damped_steps_solve_the_damped_normal_equations(freehex, rng, count):
         normal = jacobian.T @ jacobian
         normal += damping[k] * np.diag(np.diag(normal))
         np.testing.assert_allclose(steps[:, k], -np.linalg.solve(normal, jacobian.T @ residual[:, k]), rtol=1e-8)
+
+
+def test_without_least_squares_an_unreachable_pose_stops_where_it_is_found_so(freehex, rng):
+    poses = random_poses(freehex, 30, rng, angle_range=np.radians(10.0))
+    readings = encoder_readings(freehex, poses)
+    readings[::3, 0] += 60.0  # every third pose: limb 1 60 mm longer than the others allow
+    full = forward_kinematics(freehex, readings, max_iterations=200)
+    cheap = forward_kinematics(freehex, readings, max_iterations=200, least_squares=False)
+    unreachable = full.status == FKStatus.UNREACHABLE
+    np.testing.assert_array_equal(unreachable, np.arange(30) % 3 == 0)
+    np.testing.assert_array_equal(cheap.status, full.status)
+    np.testing.assert_array_equal(cheap.poses[~unreachable], full.poses[~unreachable])
+    assert np.all(cheap.iterations[unreachable] < full.iterations[unreachable])
+    # the least-squares pose fits the lengths at least as well (sum of squares) as where the cheap run stopped
+    def squares(result):
+        errors = leg_lengths(freehex, result.poses[unreachable]) - (freehex.offsets + readings[unreachable])
+        return np.sum(errors**2, axis=1)
+
+    assert np.all(squares(full) <= squares(cheap) * (1 + 1e-12))
