@@ -206,3 +206,32 @@ def test_session_copies_keep_their_kind(every_kind):
     assert layout.kind("limb4.scale~2") == "scale" and layout.length_unit == every_kind.units
     original = every_kind.layout
     assert all(layout.kind(n) == original.kind(n.split("~")[0]) for n in layout.names)
+
+
+def _value_named(geometry, name):
+    """The number parameter ``name`` stands for, read from the geometry's attributes by the name alone."""
+    owner, *rest = name.split(".")
+    axis = ("x", "y", "z", "alpha", "beta", "gamma").index(rest[-1]) if rest[-1] not in ("offset", "scale",
+                                                                                         "zero") else None
+    if owner.startswith("limb"):
+        limb = int(owner[4:]) - 1
+        if rest[0] in ("offset", "scale"):
+            return (geometry.offsets if rest[0] == "offset" else geometry.encoder_scale)[limb]
+        return (geometry.base_joints if rest[0] == "base" else geometry.platform_joints)[limb, axis]
+    if owner in geometry.sensor_names:
+        sensor = geometry.sensor_names.index(owner)
+        if rest[0] == "zero":
+            return geometry.sensor_zeros[sensor]
+        return (geometry.sensor_base_points if rest[0] == "base" else geometry.sensor_platform_points)[sensor, axis]
+    tracker = next(t for t in geometry.trackers if t.name == owner)
+    return (tracker.frame if rest[0] == "frame" else tracker.tool)[axis]
+
+
+def test_pack_layout_and_unpack_agree_on_every_parameter(every_kind):
+    names = every_kind.layout.names
+    values = pack(every_kind)
+    assert [_value_named(every_kind, name) for name in names] == values.tolist()
+    for k, name in enumerate(names):
+        moved = values.copy()
+        moved[k] += 0.125
+        assert [_value_named(unpack(every_kind, moved), other) for other in names] == moved.tolist(), name

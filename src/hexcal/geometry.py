@@ -632,6 +632,49 @@ def check_free(geometry: Geometry, free, fix=()) -> tuple[tuple[str, ...], tuple
     return items, fixed, layout.select(items, fixed)
 
 
+#: The kinds of a pose's six components: x, y, z, alpha, beta, gamma.
+_POSE_KINDS = ("length",) * 3 + ("angle",) * 3
+
+
+def _parameter_blocks(geometry: Geometry) -> list[tuple]:
+    """The blocks of the parameter vector, in order: the one place that order is written.
+
+    Each block is ``(group, field, values, names, kinds, where)``: the parameters of ``group`` held by
+    the geometry's attribute ``field`` (``("frame", k)`` / ``("tool", k)``: tracker ``k``'s), whose
+    current ``values`` (any shape) are flattened into the vector; ``names()`` gives their names;
+    ``kinds`` is one kind for every value or one per value; ``where`` (or None) the positions in
+    ``field`` that the values fill (the displacement sensors' zeros among all the sensors' zeros).
+    :func:`parameter_layout` takes the names and kinds, :func:`_full_vector` the values and
+    :func:`_from_full_vector` puts a vector back, so the three agree by construction.
+    """
+    limbs = range(1, LIMBS + 1)
+    sensors, zeros = geometry.sensor_names, geometry.displacement_sensors
+    blocks = [
+        ("base", "base_joints", geometry.base_joints,
+         lambda: [f"limb{i}.base.{a}" for i in limbs for a in _AXES], "length", None),
+        ("platform", "platform_joints", geometry.platform_joints,
+         lambda: [f"limb{i}.platform.{a}" for i in limbs for a in _AXES], "length", None),
+        ("offsets", "offsets", geometry.offsets, lambda: [f"limb{i}.offset" for i in limbs], "length", None),
+        ("scale", "encoder_scale", geometry.encoder_scale, lambda: [f"limb{i}.scale" for i in limbs], "scale", None),
+        ("sensors", "sensor_platform_points", geometry.sensor_platform_points,
+         lambda: [f"{n}.platform.{a}" for n in sensors for a in _AXES], "length", None),
+        ("targets", "sensor_base_points", geometry.sensor_base_points,
+         lambda: [f"{n}.base.{a}" for n in sensors for a in _AXES], "length", None),
+        ("sensor-zeros", "sensor_zeros", geometry.sensor_zeros[zeros],
+         lambda: [f"{sensors[j]}.zero" for j in zeros], "length", zeros),
+    ]
+    for k, tracker in enumerate(geometry.trackers):
+        blocks.append(("tracker-frames", ("frame", k), tracker.frame,
+                       lambda name=tracker.name: [f"{name}.frame.{a}" for a in _POSE_AXES], _POSE_KINDS, None))
+    for k, tracker in enumerate(geometry.trackers):
+        pose = tracker.kind == "pose"
+        blocks.append(("tracker-tools", ("tool", k), tracker.tool,
+                       lambda name=tracker.name, pose=pose: [f"{name}.{'tool' if pose else 'point'}.{a}"
+                                                             for a in (_POSE_AXES if pose else _AXES)],
+                       _POSE_KINDS if pose else "length", None))
+    return blocks
+
+
 def parameter_layout(geometry: Geometry) -> ParameterLayout:
     """Every parameter of ``geometry`` in vector order, with its group and kind.
 
@@ -642,41 +685,19 @@ def parameter_layout(geometry: Geometry) -> ParameterLayout:
     >>> layout.names[:4]
     ('limb1.base.x', 'limb1.base.y', 'limb1.base.z', 'limb2.base.x')
     """
-    entries: list[tuple[str, str, str]] = []
-    limbs = range(1, LIMBS + 1)
-    entries += [(f"limb{i}.base.{a}", "base", "length") for i in limbs for a in _AXES]
-    entries += [(f"limb{i}.platform.{a}", "platform", "length") for i in limbs for a in _AXES]
-    entries += [(f"limb{i}.offset", "offsets", "length") for i in limbs]
-    entries += [(f"limb{i}.scale", "scale", "scale") for i in limbs]
-    entries += [(f"{n}.platform.{a}", "sensors", "length") for n in geometry.sensor_names for a in _AXES]
-    entries += [(f"{n}.base.{a}", "targets", "length") for n in geometry.sensor_names for a in _AXES]
-    entries += [(f"{geometry.sensor_names[j]}.zero", "sensor-zeros", "length") for j in geometry.displacement_sensors]
-    pose_kinds = ("length",) * 3 + ("angle",) * 3  # x, y, z, alpha, beta, gamma
-    entries += [(f"{t.name}.frame.{a}", "tracker-frames", k) for t in geometry.trackers
-                for a, k in zip(_POSE_AXES, pose_kinds, strict=True)]
-    for tracker in geometry.trackers:
-        if tracker.kind == "pose":
-            entries += [(f"{tracker.name}.tool.{a}", "tracker-tools", k)
-                        for a, k in zip(_POSE_AXES, pose_kinds, strict=True)]
-        else:
-            entries += [(f"{tracker.name}.point.{a}", "tracker-tools", "length") for a in _AXES]
-    names, groups, kinds = zip(*entries, strict=True)
-    return ParameterLayout(names=names, groups=groups, kinds=kinds, length_unit=geometry.units)
+    names: list[str] = []
+    groups: list[str] = []
+    kinds: list[str] = []
+    for group, _, values, block_names, block_kinds, _ in _parameter_blocks(geometry):
+        names += block_names()
+        groups += [group] * values.size
+        kinds += [block_kinds] * values.size if isinstance(block_kinds, str) else list(block_kinds)
+    return ParameterLayout(names=tuple(names), groups=tuple(groups), kinds=tuple(kinds),
+                           length_unit=geometry.units)
 
 
 def _full_vector(geometry: Geometry) -> np.ndarray:
-    parts = [
-        geometry.base_joints.ravel(),
-        geometry.platform_joints.ravel(),
-        geometry.offsets,
-        geometry.encoder_scale,
-        geometry.sensor_platform_points.ravel(),
-        geometry.sensor_base_points.ravel(),
-        geometry.sensor_zeros[geometry.displacement_sensors],
-        *[t.frame for t in geometry.trackers],
-        *[t.tool for t in geometry.trackers],
-    ]
-    return np.concatenate(parts)
+    return np.concatenate([values.ravel() for _, _, values, *_ in _parameter_blocks(geometry)])
 
 
 def pack(geometry: Geometry, groups: str | Iterable[str] | None = None) -> np.ndarray:
@@ -719,27 +740,20 @@ def unpack(geometry: Geometry, values, groups: str | Iterable[str] | None = None
 
 def _from_full_vector(geometry: Geometry, full: np.ndarray, checked: bool) -> Geometry:
     """A copy of ``geometry`` with every parameter taken from ``full`` (layout order)."""
-    n_r = geometry.sensor_count
+    changes: dict = {}
+    poses = {"frame": [t.frame for t in geometry.trackers], "tool": [t.tool for t in geometry.trackers]}
     cursor = 0
-
-    def take(count: int) -> np.ndarray:
-        nonlocal cursor
-        part = full[cursor:cursor + count]
-        cursor += count
-        return part
-
-    base = take(18).reshape(LIMBS, 3)
-    platform = take(18).reshape(LIMBS, 3)
-    offsets = take(LIMBS)
-    scale = take(LIMBS)
-    sensor_points = take(3 * n_r).reshape(n_r, 3)
-    target_points = take(3 * n_r).reshape(n_r, 3)
-    zeros = np.zeros(n_r)
-    zeros[geometry.displacement_sensors] = take(len(geometry.displacement_sensors))
-    frames = [take(6) for _ in geometry.trackers]
-    tools = [take(t.tool.size) for t in geometry.trackers]
-    changes = dict(base_joints=base, platform_joints=platform, offsets=offsets, encoder_scale=scale,
-                   sensor_platform_points=sensor_points, sensor_base_points=target_points, sensor_zeros=zeros)
+    for _, attribute, values, _, _, where in _parameter_blocks(geometry):
+        part = full[cursor:cursor + values.size].reshape(values.shape)
+        cursor += values.size
+        if isinstance(attribute, tuple):
+            poses[attribute[0]][attribute[1]] = part
+        elif where is not None:
+            changes[attribute] = getattr(geometry, attribute).copy()
+            changes[attribute][where] = part
+        else:
+            changes[attribute] = part
+    frames, tools = poses["frame"], poses["tool"]
     if not checked:
         trackers = tuple(_unchecked(t, frame=f, tool=u)
                          for t, f, u in zip(geometry.trackers, frames, tools, strict=True))
