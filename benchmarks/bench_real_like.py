@@ -32,7 +32,9 @@ Compared on session 2 (``hexcal validate --register``: the tracker frame fitted 
 the rms of the limb lengths at the measured poses, and the rms of the tracker positions predicted at
 the poses forward kinematics gives from the encoders): hexcal with nothing stated (the default: sigmas
 estimated), hexcal given the true white-noise sigmas, hexcal with the old 1 µm default, and plain least
-squares on the limb residuals at the tracker-measured poses (what users of such robots run).
+squares on the limb residuals at the tracker-measured poses (what users of such robots run). The
+default against plain least squares is also stated paired, seed by seed (the same data for both):
+each seed's ratio, their median with a bootstrap 95 % interval, and on how many seeds the default wins.
 """
 
 from __future__ import annotations
@@ -188,6 +190,39 @@ def one_seed(seed: int, rig: Rig = REAL_LIKE) -> dict:
     return row
 
 
+#: Bootstrap resamples of the seeds for the interval of the median ratio.
+BOOTSTRAP = 10_000
+
+
+def paired(ratios, rng) -> dict:
+    """The paired comparison over seeds of one fit against plain least squares: ``ratios`` (fit / plain).
+
+    Returns the median ratio, its percentile-bootstrap 95 % interval (the seeds resampled with
+    replacement :data:`BOOTSTRAP` times), how many seeds the fit wins (ratio below 1) and the two-sided
+    sign test's p-value of that count (no difference: each seed a fair coin).
+    """
+    from scipy.stats import binomtest
+
+    ratios = np.asarray(ratios, dtype=float)
+    medians = np.median(ratios[rng.integers(0, len(ratios), (BOOTSTRAP, len(ratios)))], axis=1)
+    low, high = np.percentile(medians, [2.5, 97.5])
+    wins = int(np.sum(ratios < 1.0))
+    return {"median": float(np.median(ratios)), "low": float(low), "high": float(high), "wins": wins,
+            "seeds": len(ratios), "sign_p": float(binomtest(wins, len(ratios)).pvalue)}
+
+
+def print_paired(rows, label: str) -> None:
+    """Per seed, the ratio of ``label``'s later-session rms to plain least squares', and :func:`paired`."""
+    rng = np.random.default_rng(0)
+    for metric, suffix in (("limb rms at the tracker poses", ""), ("tracker-position rms at the FK poses", " tracker")):
+        ratios = [r[label + suffix] / r[PLAIN + suffix] for r in rows]
+        stats = paired(ratios, rng)
+        print(f"{label} / plain least squares, later-session {metric}, per seed: "
+              + " ".join(f"{ratio:.4f}" for ratio in ratios))
+        print(f"  median {stats['median']:.4f}, bootstrap 95% interval [{stats['low']:.4f}, {stats['high']:.4f}]; "
+              f"{label} better on {stats['wins']} of {stats['seeds']} seeds (sign test p = {stats['sign_p']:.2g})")
+
+
 def write_example(directory: Path) -> None:
     truth, start, first, second = case(0)
     directory.mkdir(parents=True, exist_ok=True)
@@ -226,6 +261,8 @@ def main() -> None:
                   f"{statistics.median(r[label + ' tracker'] for r in rows):.4f} | "
                   f"{statistics.median(r[label + ' tracker'] / r[PLAIN + ' tracker'] for r in rows):.4f} | "
                   f"{statistics.median(r[label + ' joint'] for r in rows):.3f}")
+        print()
+        print_paired(rows, "hexcal, nothing stated")
 
 
 if __name__ == "__main__":
