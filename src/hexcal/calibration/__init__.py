@@ -263,6 +263,10 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
         problem = problem.with_sigmas(settled.sigmas)
         fit.extra.update(_noise_summary(noise, settled))
         final_evaluation = settled.evaluation if settled.evaluation is not None else assess(fit, fit.weights)[0]
+        if (fit.analysis is None and equations is None and settled.pieces is not None
+                and final_evaluation is fit.evaluation):
+            # the noise estimate's information spectrum is the final fit's: finish and the zero test reuse it
+            fit.analysis = (fit.evaluation, settled.pieces.information)
         zeros = zero_notes(missing_zeros(final_evaluation, fit.weights, work, free_indices,
                                          None if equations is None else equations.precision,
                                          None if fit.analysis is None else fit.analysis[1], settled.pieces), work)
