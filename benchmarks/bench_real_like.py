@@ -214,10 +214,12 @@ def paired(ratios, rng) -> dict:
 def print_paired(rows, label: str) -> None:
     """Per seed, the ratio of ``label``'s later-session rms to plain least squares', and :func:`paired`."""
     rng = np.random.default_rng(0)
-    for metric, suffix in (("limb rms at the tracker poses", ""), ("tracker-position rms at the FK poses", " tracker")):
+    for metric, suffix in (("later-session limb rms at the tracker poses", ""),
+                           ("later-session tracker-position rms at the FK poses", " tracker"),
+                           ("worst joint error", " joint")):
         ratios = [r[label + suffix] / r[PLAIN + suffix] for r in rows]
         stats = paired(ratios, rng)
-        print(f"{label} / plain least squares, later-session {metric}, per seed: "
+        print(f"{label} / plain least squares, {metric}, per seed: "
               + " ".join(f"{ratio:.4f}" for ratio in ratios))
         print(f"  median {stats['median']:.4f}, bootstrap 95% interval [{stats['low']:.4f}, {stats['high']:.4f}]; "
               f"{label} better on {stats['wins']} of {stats['seeds']} seeds (sign test p = {stats['sign_p']:.2g})")
