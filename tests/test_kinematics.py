@@ -206,6 +206,19 @@ def test_fitted_start_takes_the_candidate_that_fits_the_legs(rng):
     np.testing.assert_allclose(result.poses, hanging, atol=1e-8)
 
 
+def test_fk_of_a_hanging_robot_whose_zero_pose_is_where_it_works(rng):
+    # the platform joints 565 mm under the base at the zero pose (legs sloping down): the legs alone are
+    # solved on that side, not at the mirror image above (where a platform normally is)
+    upright = symmetric_hexapod(400.0, 250.0, 565.0, sensors=3)
+    flip = np.array([1.0, 1.0, -1.0])
+    hanging = upright.replace(platform_joints=upright.platform_joints * flip,
+                              sensor_platform_points=upright.sensor_platform_points * flip)
+    poses = working_poses(rng, 20, 0.0)
+    result = forward_kinematics(hanging, encoder_readings(hanging, poses))
+    assert result.all_converged, result.describe()
+    np.testing.assert_allclose(result.poses, poses, atol=1e-8)
+
+
 def test_fk_angles_are_wrapped_to_a_half_open_turn(freehex):
     # Newton turns the platform by more than two turns (beta -862.9 degrees) on the way to
     # these (reachable, far out) lengths; the angles come back in (-180, 180] degrees, same pose
