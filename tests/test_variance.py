@@ -124,6 +124,20 @@ def test_replicates_of_the_paper_sequence_give_the_pure_error(pure_noise):
     assert replicate_sigmas(truth, random, noise_model(truth, random)) == {}
 
 
+def test_replicate_sets_group_rows_by_their_grid_cells_in_lexicographic_order(rng):
+    """Rows in one grid cell share a set; sets numbered by their cells' lexicographic order, as numpy.unique does."""
+    commanded = rng.integers(0, 4, size=(300, 6)) * 10.0  # 4^6 commanded readings: most rows repeat another's
+    encoders = commanded + rng.normal(scale=1e-6, size=commanded.shape)
+    sets = replicate_sets(encoders)
+    _, cell = np.unique(commanded, axis=0, return_inverse=True)
+    cell = cell.ravel()
+    repeated = np.bincount(cell)[cell] > 1
+    expected = np.full(len(cell), -1)
+    expected[repeated] = np.unique(cell[repeated], return_inverse=True)[1].ravel()
+    assert repeated.any() and not repeated.all()
+    np.testing.assert_array_equal(sets, expected)
+
+
 def test_stated_sigmas_are_kept_and_checked(pure_noise, freehex_start):
     _, draws = pure_noise
     result = calibrate(freehex_start, draws[0], free=FREE, sigma_encoder=0.005)

@@ -355,8 +355,13 @@ def replicate_sets(encoders: np.ndarray) -> np.ndarray:
     fractions = (sample[:, :, None] + shifts) % 1.0  # (rows, 6, 16)
     near = np.sum((fractions < 0.1) | (fractions > 0.9), axis=0)  # readings near a boundary, (6, 16)
     cells = np.floor(scaled + shifts[np.argmin(near, axis=1)]).astype(np.int64)
-    _, component = np.unique(cells, axis=0, return_inverse=True)
-    component = component.ravel()
+    # the rows' cells numbered in lexicographic order (numpy.unique(cells, axis=0) sorts rows as records,
+    # several times slower than a lexsort of the six columns)
+    order = np.lexsort(cells.T[::-1])
+    ordered = cells[order]
+    new_cell = np.r_[True, np.any(ordered[1:] != ordered[:-1], axis=1)]
+    component = np.empty(len(cells), dtype=np.int64)
+    component[order] = np.cumsum(new_cell) - 1
     repeated = np.bincount(component)[component] > 1
     _, numbers = np.unique(component[repeated], return_inverse=True)
     sets[repeated] = numbers.ravel()
