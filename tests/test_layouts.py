@@ -17,6 +17,7 @@ from hexcal.geometry import pack, unpack
 from hexcal.model.evaluation import column_map, evaluate, stack_sessions
 from hexcal.model.frames import rigid_fit
 from hexcal.model.sessions import SessionGeometry
+from hexcal.model.setup import ProblemSetup
 from hexcal.simulation import move_feet, paper_sequence, perturb, random_poses, simulate
 
 SIGMA = 0.001  # mm
@@ -225,6 +226,22 @@ def test_bad_layouts(rng, caplog):
     assert result.converged and np.abs(result.session_geometries[1].base_joints - truths[1].base_joints).max() < 1e-6
     with pytest.raises(UsageError, match="paper method"):
         calibrate(starts, data, free="base", per_session="base", method="paper")
+
+
+def test_the_setup_of_layouts_frees_every_sessions_copies():
+    """The free set over three layouts, against the expanded layout built by hand; one session drops per_session."""
+    truths = list(layouts())
+    setup = ProblemSetup.of(truths, 3, "base,platform,targets", fix="limb2.platform.z", per_session="base,targets")
+    by_hand = SessionGeometry.from_sessions(truths, ("base", "targets")).layout
+    assert setup.names == tuple(n for n, g in zip(by_hand.names, by_hand.groups, strict=True)
+                                if g in ("base", "platform", "targets") and n != "limb2.platform.z")
+    assert setup.groups == ("base", "targets") and setup.per_session == ("base", "targets")
+    assert setup.fix.base_free and setup.fix.base_per_session and not setup.fix.platform_free
+    assert "limb1.base.x~3" in setup.fix.held and setup.prior() is None
+    single = ProblemSetup.of(truths[:1], 1, "base", per_session="base")
+    assert single.per_session == () and single.work is truths[0] and not single.several_layouts
+    with pytest.raises(UsageError, match="'base' must also be free"):
+        ProblemSetup.of(truths[:1], 1, "platform", per_session="base")  # checked even with one session
 
 
 def test_calibrate_command_with_two_layouts(rng, tmp_path, capsys):

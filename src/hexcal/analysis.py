@@ -44,19 +44,15 @@ import numpy as np
 
 from .diagnostics import where
 from .errors import DataError, UsageError
-from .geometry import KINDS, LENGTH_UNITS, LIMBS, SESSION_SEPARATOR, Geometry, ParameterLayout, check_free, pack
+from .geometry import KINDS, LENGTH_UNITS, LIMBS, SESSION_SEPARATOR, Geometry, ParameterLayout, pack
 from .kinematics import forward_kinematics
 from .measurements import Measurements
 from .model.evaluation import RowLayout, column_map, evaluate, row_sigmas, stack_sessions
-from .model.frames import (
-    FrameFix,
-    apply_base_transform,
-    apply_platform_transform,
-    check_convention,
-)
+from .model.frames import apply_base_transform, apply_platform_transform, check_convention
 from .model.information import convention_information, information_spectrum
-from .model.priors import prior_for, prior_summary
-from .model.sessions import SessionGeometry, check_per_session, layout_geometry
+from .model.priors import prior_summary
+from .model.sessions import SessionGeometry
+from .model.setup import ProblemSetup
 from .model.uncertainty import Spectrum, describe_direction
 from .rotation import wrap_angles
 from .simulation import simulate
@@ -570,25 +566,19 @@ def analyze(geometry: Geometry | Sequence[Geometry], poses, free, sigma_encoder:
         if not geometries or not (len(geometries) == len(pose_sets) == len(data_sets)):
             raise UsageError(f"{len(geometries)} geometries, {len(pose_sets)} pose sets and {len(data_sets)} data "
                              "sets: give one of each per session")
-    joints = check_convention(frame, frame_joints)
+    check_convention(frame, frame_joints)  # before the forward kinematics of the sessions' readings
     sessions = [_session_inputs(*inputs) for inputs in zip(geometries, pose_sets, data_sets, strict=True)]
-    geometry = geometries[0]
-    _, _, original_indices = check_free(geometry, free, fix)
-    groups = geometry.layout.complete_groups(original_indices)
-    per = check_per_session(per_session, geometry, groups)
-    per = per if len(geometries) > 1 else ()  # one session: nothing differs
-    work = layout_geometry(geometries, len(geometries), per)
+    setup = ProblemSetup.of(geometries, len(geometries), free, fix, per_session=per_session, frame=frame,
+                            frame_joints=frame_joints)
+    work, free_indices, names = setup.work, setup.free_indices, setup.names
     readings, session = stack_sessions([readings for _, readings, _, _ in sessions])
     poses = np.concatenate([session_poses for session_poses, _, _, _ in sessions])
-    free_indices = work.expanded_indices(original_indices) if isinstance(work, SessionGeometry) else original_indices
     sigmas = row_sigmas(work, sigma_encoder, sigma_sensor)
     evaluation = evaluate(work, poses, readings, column_map(work, free_indices), session=session)
     weights = evaluation.valid / sigmas
     rank_spectrum = information_spectrum(evaluation, weights)
-    fix = FrameFix.of(geometry, groups, frame, joints, len(geometries), per)
-    names = tuple(work.layout.names[k] for k in free_indices)
-    equations = prior_for(geometry, free_indices, prior, work=work)
-    fixed = convention_information(work, work, poses, readings, free_indices, weights, fix, session,
+    equations = setup.prior(prior)
+    fixed = convention_information(work, work, poses, readings, free_indices, weights, setup.fix, session,
                                    prior_precision=None if equations is None else equations.precision)
     kept_names = [n for n in names if n not in fixed.held]
     rows = RowLayout.of(work)

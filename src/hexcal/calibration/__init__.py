@@ -24,19 +24,12 @@ from threadpoolctl import ThreadpoolController
 
 from ..diagnostics import diagnose, where
 from ..errors import DataError, UsageError
-from ..geometry import Geometry, check_free, unpack
+from ..geometry import Geometry, unpack
 from ..kinematics import sensor_distances
 from ..measurements import Measurements, as_sessions
 from ..model.evaluation import stack_sessions
-from ..model.frames import FrameFix, check_convention
-from ..model.priors import prior_for
-from ..model.sessions import (
-    LIMB_GROUPS,
-    SessionGeometry,
-    check_per_session,
-    layout_geometry,
-    session_starts,
-)
+from ..model.sessions import LIMB_GROUPS, session_starts
+from ..model.setup import ProblemSetup
 from ..units import check_units
 from .mirror import nearer_twin
 from .ml import LOSSES, initial_poses, refine_poses, resume_ml, solve_ml
@@ -173,7 +166,6 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
     began = time.perf_counter()
     if method not in METHODS:
         raise UsageError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
-    joints = check_convention(frame, frame_joints)
     if method == "paper" and loss != "linear":
         raise UsageError("the paper method has no robust loss; use --method ml for --loss " + loss)
     if max_iterations is not None and max_iterations < 1:
@@ -183,24 +175,19 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
     sessions = as_sessions(data)
     starts = [geometry] if isinstance(geometry, Geometry) else list(geometry)
     starts_by_session = session_starts(starts, len(sessions))
-    geometry = starts[0]
-    items, fixed, original_indices = check_free(geometry, free, fix)
-    # the frame conventions, the mirror image and the per-session copies concern whole groups
-    groups = geometry.layout.complete_groups(original_indices)
-    per = check_per_session(per_session, geometry, groups)
-    per = per if len(sessions) > 1 else ()  # one session: nothing differs
-    if method == "paper" and set(per) & set(LIMB_GROUPS):
-        raise UsageError(f"per-session {', '.join(sorted(set(per) & set(LIMB_GROUPS)))}: the paper method's forward "
-                         "kinematics takes one geometry; use --method ml for several layouts")
-    work = layout_geometry(starts, len(sessions), per)
+    setup = ProblemSetup.of(starts, len(sessions), free, fix, per_session=per_session, frame=frame,
+                            frame_joints=frame_joints)
+    work, free_indices, several_layouts = setup.work, setup.free_indices, setup.several_layouts
+    limb_groups = sorted(set(setup.per_session) & set(LIMB_GROUPS))
+    if method == "paper" and limb_groups:
+        raise UsageError(f"per-session {', '.join(limb_groups)}: the paper method's forward kinematics takes one "
+                         "geometry; use --method ml for several layouts")
     for session_data, session_start in zip(sessions, starts_by_session, strict=True):
         session_data.check_matches(session_start)
         check_units(session_start, session_data)
     stacked, session = stack_sessions(sessions)
-    several_layouts = isinstance(work, SessionGeometry)
     noise = noise_model(work, stacked, sigma_encoder, sigma_sensor, sigma_tracker)
-    free_indices = work.expanded_indices(original_indices) if several_layouts else original_indices
-    equations = _prior_equations(geometry, work, free_indices, prior, method)
+    equations = _prior_equations(setup, prior, method)
     _check_counts(stacked, free_indices.size, method)
     for session_data, session_start in zip(sessions, starts_by_session, strict=True):
         findings = diagnose(session_start, session_data)
@@ -219,11 +206,10 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
             logger.warning("forward kinematics with the start geometry: %s (%s); the %s method starts them at %s",
                            fk.describe(), where(stacked, failed), method,
                            "their least-squares pose" if method == "ml" else "the nearest solved pose")
-        fix = FrameFix.of(geometry, groups, frame, joints, len(sessions), per)
         problem = CalibrationProblem(
             start=work, data=stacked, free_indices=free_indices, sigmas=noise.sigmas, session=session, method=method,
-            free=items, fixed=fixed, fix=fix, prior=equations, loss=loss, f_scale=f_scale, tolerance=tolerance,
-            max_iterations=max_iterations or (200 if method == "ml" else 500), progress=progress)
+            free=setup.free, fixed=setup.fixed, fix=setup.fix, prior=equations, loss=loss, f_scale=f_scale,
+            tolerance=tolerance, max_iterations=max_iterations or (200 if method == "ml" else 500), progress=progress)
         # several layouts: their zeros start as given
         initial = work if several_layouts else _zeros_from_readings(work, stacked, poses, free_indices)
         if method == "ml":
@@ -282,7 +268,7 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
                 logger.warning(note)
             if notes:
                 fit.message += "; warning: " + "; ".join(notes)
-        solved, solved_poses, images = nearer_twin(work, unpack(work, fit.parameters), fit.poses, groups)
+        solved, solved_poses, images = nearer_twin(work, unpack(work, fit.parameters), fit.poses, setup.groups)
         if images is not None:
             fit.extra["mirror"] = images
             if images["flipped"]:  # the solver's evaluation and information are those of the other image
@@ -292,19 +278,18 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
     return merge(result, work, session, [s.source or None for s in sessions]) if several_layouts else result
 
 
-def _prior_equations(geometry: Geometry, work: Geometry, free_indices: np.ndarray, prior, method: str):
+def _prior_equations(setup: ProblemSetup, prior, method: str):
     """The :class:`~hexcal.model.priors.Prior` of the free parameters (None without tolerances).
 
-    ``work`` is the working geometry (per-session copies), ``free_indices`` in its layout; the
-    copies take their original's tolerance.
+    A later session's copy of a parameter takes its original's tolerance (:meth:`ProblemSetup.prior`).
     """
     if method == "paper":
         if prior:
             raise UsageError("the paper method has no prior equations; use --method ml with --prior")
-        if prior_for(geometry, free_indices, work=work) is not None:
+        if setup.prior() is not None:
             logger.warning("the paper method ignores the geometry's [tolerance] table (use --method ml)")
         return None
-    return prior_for(geometry, free_indices, prior, work=work)
+    return setup.prior(prior)
 
 
 def _noise_summary(noise, settled) -> dict:

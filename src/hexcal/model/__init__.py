@@ -11,5 +11,7 @@ pose design (:mod:`hexcal.design`) and the simulation build on these modules; th
 * :mod:`~hexcal.model.information`: the reduced information of a fit, and its covariance in the frame convention;
 * :mod:`~hexcal.model.priors`: tolerances from the drawing as weighted equations;
 * :mod:`~hexcal.model.frames`: the frames the readings cannot see, and their conventions;
-* :mod:`~hexcal.model.sessions`: the geometry of several sessions (per-session parameter groups).
+* :mod:`~hexcal.model.sessions`: the geometry of several sessions (per-session parameter groups);
+* :mod:`~hexcal.model.setup`: the free set, its layout over the sessions and the frame fix, worked out once
+  for a calibration and its analysis alike.
 """
