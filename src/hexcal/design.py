@@ -53,11 +53,11 @@ from threadpoolctl import threadpool_limits
 
 from .analysis import Analysis, analyze, joint_columns, joint_std
 from .errors import UsageError
-from .geometry import LIMBS, Geometry, check_free, strokes_known
+from .geometry import LIMBS, Geometry, strokes_known
 from .kinematics import encoder_readings, forward_kinematics, point_distances
 from .model.evaluation import row_sigmas
-from .model.frames import FrameFix
 from .model.information import convention_information
+from .model.setup import ProblemSetup
 from .simulation import random_poses, simulate
 
 __all__ = [
@@ -469,10 +469,10 @@ def information_factors(geometry: Geometry, poses, free, sigma_encoder: float | 
     -------
     InformationFactors
     """
-    _, _, free_indices = check_free(geometry, free, fix)
+    setup = ProblemSetup.of([geometry], 1, free, fix, frame=frame, frame_joints=frame_joints)
+    free_indices, frames = setup.free_indices, setup.fix
     poses = np.atleast_2d(np.asarray(poses, dtype=float))
     data = simulate(geometry, poses)
-    frames = FrameFix.of(geometry, geometry.layout.complete_groups(free_indices), frame, frame_joints)
     row_weights = 1.0 / row_sigmas(geometry, sigma_encoder, sigma_sensor)
     weights = np.broadcast_to(row_weights, (len(poses), len(row_weights)))
     # the same convention, held parameters and frames as the covariance analyze reports
@@ -482,7 +482,7 @@ def information_factors(geometry: Geometry, poses, free, sigma_encoder: float | 
     left, _, _ = np.linalg.svd(pose_jacobian, full_matrices=True)
     complement = left[:, :, 6:]  # Q_k: orthogonal to the pose directions
     factors = np.swapaxes(complement, 1, 2) @ parameter_jacobian
-    names = tuple(name for name in (geometry.layout.names[k] for k in free_indices) if name not in fixed.held)
+    names = tuple(name for name in setup.names if name not in fixed.held)
     return InformationFactors(factors=factors, parameters=names, groups=geometry.layout.groups_of(free_indices))
 
 
