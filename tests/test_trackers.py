@@ -11,7 +11,7 @@ from hexcal.geometry import Tracker, pack, unpack
 from hexcal.measurements import Measurements
 from hexcal.model.evaluation import RowLayout, column_map, evaluate
 from hexcal.model.frames import align_rigid
-from hexcal.model.trackers import tracked_poses, tracker_readings
+from hexcal.model.trackers import pose_tracker_readings, tracked_poses, tracker_readings
 from hexcal.rotation import inverse_right_jacobian, rotation_matrix
 from hexcal.simulation import perturb, random_poses, simulate, symmetric_hexapod
 
@@ -228,6 +228,22 @@ def test_tracked_poses_invert_the_readings(freehex, rng):
     readings[3] = np.nan
     missing = Measurements(data.encoders, data.sensors, {"mocap": readings})
     assert np.all(np.isnan(tracked_poses(geometry, missing)[3]))
+
+
+def test_a_row_takes_the_next_pose_tracker_that_read_it(freehex, rng):
+    """Only pose trackers with readings count, in order: a row the first missed comes from the second."""
+    geometry = with_trackers(freehex, rng)
+    geometry = geometry.replace(trackers=(*geometry.trackers, Tracker("cam", "pose", random_frame(rng),
+                                                                      random_frame(rng, 100.0))))
+    poses = random_poses(geometry, 6, rng)
+    data = simulate(geometry, poses)
+    first = data.trackers["mocap"].copy()
+    first[3] = np.nan
+    both = Measurements(data.encoders, data.sensors, {**data.trackers, "mocap": first})
+    assert [t.name for t, _ in pose_tracker_readings(geometry, both)] == ["mocap", "cam"]
+    np.testing.assert_allclose(tracked_poses(geometry, both), poses, atol=1e-9)
+    without = Measurements(data.encoders, data.sensors, {"lt": data.trackers["lt"], "cam": data.trackers["cam"]})
+    assert [t.name for t, _ in pose_tracker_readings(geometry, without)] == ["cam"]
 
 
 def test_initial_poses_start_on_the_trackers_side(rng):

@@ -30,7 +30,7 @@ from .kinematics import FKResult, forward_kinematics, leg_lengths
 from .measurements import Measurements
 from .model.evaluation import RowLayout, evaluate
 from .model.frames import rigid_fit
-from .model.trackers import tracker_platform_poses
+from .model.trackers import pose_tracker_readings, tracker_platform_poses
 from .rotation import angles_from_matrix, rotation_matrix
 from .units import check_units
 
@@ -284,10 +284,7 @@ def _limb_statistics(geometry: Geometry, data: Measurements) -> dict:
     """Per pose tracker: limb lengths predicted at the measured poses minus the measured ones."""
     measured_lengths = geometry.offsets + geometry.encoder_scale * data.encoders
     limbs = {}
-    for tracker in geometry.trackers:
-        readings = data.trackers.get(tracker.name)
-        if tracker.kind != "pose" or readings is None:
-            continue
+    for tracker, readings in pose_tracker_readings(geometry, data):
         poses = tracker_platform_poses(tracker, readings)
         present = ~np.isnan(poses).any(axis=1)
         errors = np.full(measured_lengths.shape, np.nan)

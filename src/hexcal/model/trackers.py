@@ -34,6 +34,8 @@ A missing reading (NaN) gives zero rows and ``valid`` False.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 
 from ..geometry import Geometry, Tracker
@@ -48,7 +50,8 @@ from ..rotation import (
 )
 from .rows import RowLayout
 
-__all__ = ["predict_tracker", "tracked_poses", "tracker_platform_poses", "tracker_readings", "tracker_rows"]
+__all__ = ["pose_tracker_readings", "predict_tracker", "tracked_poses", "tracker_platform_poses", "tracker_readings",
+           "tracker_rows"]
 
 
 def predict_tracker(tracker: Tracker, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
@@ -151,6 +154,14 @@ def tracker_platform_poses(tracker: Tracker, readings) -> np.ndarray:
     return poses
 
 
+def pose_tracker_readings(geometry: Geometry, data: Measurements) -> Iterator[tuple[Tracker, np.ndarray]]:
+    """Each pose tracker of ``geometry`` that ``data`` has readings of, in order, with them: (tracker, (n, 7))."""
+    for tracker in geometry.trackers:
+        readings = data.trackers.get(tracker.name)
+        if tracker.kind == "pose" and readings is not None:
+            yield tracker, readings
+
+
 def tracked_poses(geometry: Geometry, data: Measurements) -> np.ndarray:
     """The platform poses the pose trackers read (:func:`tracker_platform_poses`), one per row.
 
@@ -162,10 +173,7 @@ def tracked_poses(geometry: Geometry, data: Measurements) -> np.ndarray:
         Length units and radians; NaN rows where no pose tracker read.
     """
     poses = np.full((data.count, 6), np.nan)
-    for tracker in geometry.trackers:
-        readings = data.trackers.get(tracker.name)
-        if tracker.kind != "pose" or readings is None:
-            continue
+    for tracker, readings in pose_tracker_readings(geometry, data):
         rows = np.flatnonzero(np.isnan(poses[:, 0]))
         if rows.size == 0:
             break
