@@ -159,11 +159,11 @@ def test_fk_rejects_bad_input(freehex):
         forward_kinematics(freehex, [30.0] * 6, max_iterations=0)
 
 
-def flat_robot(below: bool = False):
+def flat_robot():
     """A robot whose zero pose has its platform in the base plane (every leg horizontal: singular).
 
-    It works 565 mm up (``below``: 565 mm down, hanging): its platform frame sits in the plane of its
-    platform joints, not at the working height.
+    It works 565 mm up, or 565 mm down, hanging (the same legs): its platform frame sits in the plane
+    of its platform joints, not at the working height.
     """
     upright = symmetric_hexapod(400.0, 250.0, 565.0, sensors=3)
     drop = np.array([0.0, 0.0, 565.0])
