@@ -1,7 +1,8 @@
 """The calibration problem, built once, and the fit each solver returns.
 
-:func:`hexcal.calibration.calibrate` checks its arguments, works out the noise model and the frame
-convention, and bundles them in a frozen :class:`CalibrationProblem`: the start geometry, the stacked
+:func:`hexcal.calibration.calibrate` checks its arguments, takes the free set, the working layout and
+the frame fix from :class:`~hexcal.model.setup.ProblemSetup` (as :func:`hexcal.analysis.analyze` does),
+works out the noise model, and bundles them in a frozen :class:`CalibrationProblem`: the start geometry, the stacked
 readings and their sessions, the free set, the sigmas, the frame fix, the prior, the loss and the
 budget. Both solvers (:func:`~hexcal.calibration.ml.solve_ml`,
 :func:`~hexcal.calibration.paper.solve_paper`) take it and return a :class:`Fit`; the result
