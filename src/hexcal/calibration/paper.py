@@ -49,7 +49,8 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 
@@ -223,8 +224,8 @@ def published_calibration_matrix(geometry: Geometry, poses: np.ndarray, data: Me
 
 
 @dataclass(frozen=True)
-class _Linearization:
-    """Everything one iteration needs at one parameter vector."""
+class _Point:
+    """FK and the weighted sensor errors at one parameter vector; the calibration matrix once it is accepted."""
 
     parameters: np.ndarray     # full layout
     poses: np.ndarray          # (n, 6), finite: the previous pose where FK failed
@@ -232,15 +233,16 @@ class _Linearization:
     solved: np.ndarray         # (n,) bool, FK converged
     row_weights: np.ndarray    # (n_ok, r) 1 / sigma, 0 for missing readings
     residuals: np.ndarray      # (n_ok, r) weighted rho - r
-    matrix: np.ndarray         # (n_ok, r, c) weighted C
-    pose_jacobian: np.ndarray  # (n_ok, m, 6) unweighted: S and B
     cost: float
+    matrix: np.ndarray | None = None         # (n_ok, r, c) weighted C (:func:`_linearized`)
+    pose_jacobian: np.ndarray | None = None  # (n_ok, m, 6) unweighted: S and B
 
     @property
     def failures(self) -> int:
         return int(np.sum(~self.solved))
 
-    def step(self) -> tuple[np.ndarray, Spectrum]:
+    @cached_property
+    def correction(self) -> tuple[np.ndarray, Spectrum]:
         """The minimum-norm least-squares correction ``C^+ e`` (Fig. 3) and the spectrum of ``C^T C``."""
         width = self.matrix.shape[-1]
         flat = self.matrix.reshape(-1, width)
@@ -255,8 +257,12 @@ class _Linearization:
 _FK_ITERATIONS = 20
 
 
-def _linearize(problem: CalibrationProblem, parameters: np.ndarray, warm: np.ndarray, jacobian: str) -> _Linearization:
-    """FK at ``parameters`` from ``warm`` poses, then errors and C on the poses that FK solved."""
+def _point(problem: CalibrationProblem, parameters: np.ndarray, warm: np.ndarray) -> _Point:
+    """FK at ``parameters`` from ``warm`` poses, then the errors and cost on the poses that FK solved.
+
+    A trial step needs no more to be judged (:func:`_acceptable`); most trials of a far start are
+    rejected, so the calibration matrix waits for :func:`_linearized`.
+    """
     geometry = problem.geometry(parameters)
     data, sigmas = problem.data, problem.sigmas
     # only the converged poses count: an unreachable one stops where it is found so (not at its least-squares
@@ -266,28 +272,34 @@ def _linearize(problem: CalibrationProblem, parameters: np.ndarray, warm: np.nda
     solved = fk.converged
     poses = np.where(solved[:, None], fk.poses, warm)
     rows = np.flatnonzero(solved)
-    subset = data.subset(rows)
-    evaluation = evaluate(geometry, poses[rows], subset, problem.columns, session=problem.session[rows])
-    if jacobian == "implicit":
-        matrix = _implicit_matrix(evaluation)
-    else:
-        matrix = published_calibration_matrix(geometry, poses[rows], subset, problem.free_indices)
+    evaluation = evaluate(geometry, poses[rows], data.subset(rows), jacobians=False, session=problem.session[rows])
     row_weights = evaluation.valid[:, LIMBS:] / sigmas[LIMBS:]
     residuals = evaluation.residuals[:, LIMBS:] * row_weights
     with np.errstate(over="ignore", invalid="ignore"):
         cost = 0.5 * float(np.sum(residuals**2)) if rows.size else np.nan
-    return _Linearization(parameters=parameters, poses=poses, fk=fk, solved=solved, row_weights=row_weights,
-                          residuals=residuals,
-                          matrix=matrix * row_weights[..., None], pose_jacobian=evaluation.pose_jacobian,
-                          cost=cost)
+    return _Point(parameters=parameters, poses=poses, fk=fk, solved=solved, row_weights=row_weights,
+                  residuals=residuals, cost=cost)
 
 
-def _breaks_fk(trial: _Linearization, current: _Linearization) -> bool:
+def _linearized(problem: CalibrationProblem, point: _Point, jacobian: str) -> _Point:
+    """``point`` with the weighted calibration matrix C and the pose Jacobians of its solved poses."""
+    geometry = problem.geometry(point.parameters)
+    rows = np.flatnonzero(point.solved)
+    subset = problem.data.subset(rows)
+    evaluation = evaluate(geometry, point.poses[rows], subset, problem.columns, session=problem.session[rows])
+    if jacobian == "implicit":
+        matrix = _implicit_matrix(evaluation)
+    else:
+        matrix = published_calibration_matrix(geometry, point.poses[rows], subset, problem.free_indices)
+    return replace(point, matrix=matrix * point.row_weights[..., None], pose_jacobian=evaluation.pose_jacobian)
+
+
+def _breaks_fk(trial: _Point, current: _Point) -> bool:
     """Whether FK fails for many more poses (a tenth of them) at the trial than at the current point."""
     return trial.failures > current.failures + max(1, len(trial.solved) // 10)
 
 
-def _acceptable(trial: _Linearization, current: _Linearization) -> bool:
+def _acceptable(trial: _Point, current: _Point) -> bool:
     """Whether a trial step keeps FK working for most poses and does not increase the cost."""
     if not trial.solved.any() or not np.isfinite(trial.cost) or _breaks_fk(trial, current):
         return False
@@ -295,7 +307,7 @@ def _acceptable(trial: _Linearization, current: _Linearization) -> bool:
     return trial.cost <= current.cost + _ROUNDING_COST * trial.residuals.size
 
 
-def _failed_step(trial: _Linearization, current: _Linearization, start: Geometry, iteration: int,
+def _failed_step(trial: _Point, current: _Point, start: Geometry, iteration: int,
                  jacobian: str) -> tuple[Status, str]:
     """Status and message when no fraction of the correction is acceptable."""
     halved = f", even with the correction halved {_HALVINGS} times"
@@ -311,7 +323,7 @@ def _failed_step(trial: _Linearization, current: _Linearization, start: Geometry
                        f"iteration {iteration} (cost {current.cost:.6g}); {why}")
 
 
-def _fk_failure_message(point: _Linearization, start: Geometry, iteration: int) -> str:
+def _fk_failure_message(point: _Point, start: Geometry, iteration: int) -> str:
     warnings = degeneracy_warnings(unpack(start, point.parameters))
     which = "start geometry" if iteration == 1 else "geometry"
     why = f"; {which}: {'; '.join(warnings)}" if warnings else ""
@@ -319,7 +331,7 @@ def _fk_failure_message(point: _Linearization, start: Geometry, iteration: int) 
             f"{iteration} ({point.fk.describe()}){why}")
 
 
-def _paper_std(point: _Linearization, sigmas: np.ndarray, layout: ParameterLayout, names) -> dict[str, float]:
+def _paper_std(point: _Point, sigmas: np.ndarray, layout: ParameterLayout, names) -> dict[str, float]:
     """Sandwich std of the paper's estimator with the encoder noise propagated through FK.
 
     The errors of pose k are ``e_k = eps_s - B S^{-1} eps_g`` (``eps_g``: limb-length noise from the
@@ -327,9 +339,7 @@ def _paper_std(point: _Linearization, sigmas: np.ndarray, layout: ParameterLayou
     ``A = C^T C`` (weighted) the estimate's covariance is ``A^{-1} (A + sum K_k K_k^T) A^{-1}``,
     ``K_k = C_k^T G_k``. Angles in degrees, like the summary's ``std``.
     """
-    width = point.matrix.shape[-1]
-    flat = point.matrix.reshape(-1, width)
-    inverse = covariance(spectrum(flat.T @ flat))
+    inverse = covariance(point.correction[1])
     leg = point.pose_jacobian[:, :LIMBS]
     gain = point.row_weights[..., None] * (point.pose_jacobian[:, LIMBS:] @ np.linalg.pinv(leg)) * sigmas[:LIMBS]
     coupling = np.swapaxes(point.matrix, 1, 2) @ gain                   # K_k, (n, c, 6)
@@ -396,25 +406,23 @@ def solve_paper(problem: CalibrationProblem, initial: Geometry, initial_poses: n
     fit.extra = {"jacobian": "implicit (true derivative through FK)" if jacobian == "implicit"
                  else "published (Eqs. 3.4-3.11 as printed)", "fk_failures": [], "step_halvings": 0}
 
-    def linearize(parameters, warm):
-        return _linearize(problem, parameters, warm, jacobian)
-
-    current = linearize(fit.parameters, fit.poses)
+    current = _point(problem, fit.parameters, fit.poses)
     fit.extra["fk_failures"].append(current.failures)
     if not current.solved.any():
         fit.status, fit.message = Status.FK_FAILED, _fk_failure_message(current, start, 1)
         return _finish(problem, fit, current)
+    current = _linearized(problem, current, jacobian)
     fit.poses = current.poses
     fit.history.append(current.cost)
     while fit.iterations < problem.max_iterations:
-        step, eigen = current.step()
+        step, eigen = current.correction
         fit.extra["paper_rank"] = eigen.rank
         largest = float(np.max(np.abs(step) * problem.lengths, initial=0.0))
         factor = min(1.0, _LONGEST_STEP * start.size / largest) if largest > 0 else 1.0
         for _ in range(_HALVINGS + 1):
             parameters = current.parameters.copy()
             parameters[free_indices] += factor * step
-            trial = linearize(parameters, current.poses)
+            trial = _point(problem, parameters, current.poses)
             if _acceptable(trial, current):
                 break
             factor *= 0.5
@@ -423,7 +431,7 @@ def solve_paper(problem: CalibrationProblem, initial: Geometry, initial_poses: n
             fit.status, fit.message = _failed_step(trial, current, start, fit.iterations + 1, jacobian)
             break
         fit.iterations += 1
-        current = trial
+        current = _linearized(problem, trial, jacobian)
         fit.parameters, fit.poses = current.parameters, current.poses
         fit.history.append(current.cost)
         fit.extra["fk_failures"].append(current.failures)
@@ -444,12 +452,12 @@ def solve_paper(problem: CalibrationProblem, initial: Geometry, initial_poses: n
     return _finish(problem, fit, current)
 
 
-def _finish(problem: CalibrationProblem, fit: Fit, current: _Linearization) -> Fit:
+def _finish(problem: CalibrationProblem, fit: Fit, current: _Point) -> Fit:
     """The fit with the result weights (``1 / sigma`` on every existing reading) and the estimator's own std."""
     valid = evaluate(unpack(problem.start, fit.parameters), fit.poses, problem.data, jacobians=False,
                      session=problem.session).valid
     if current.solved.any():
-        _, eigen = current.step()
+        _, eigen = current.correction
         fit.extra["paper_rank"] = eigen.rank
         if eigen.rank == len(problem.free_indices):
             fit.extra["paper_std"] = _paper_std(current, problem.sigmas, problem.start.layout, problem.names)
