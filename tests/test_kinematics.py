@@ -142,6 +142,32 @@ def test_sequence_helps_a_pose_that_fails_from_the_zero_start(freehex):
     np.testing.assert_allclose(chained.poses, path, atol=1e-9)
 
 
+def test_retry_if_sees_the_first_attempt_and_decides_the_retries(freehex):
+    target = np.array([15.0, -12.0, 20.0, 0.25, -0.2, 0.5])
+    readings = encoder_readings(freehex, np.linspace(0.0, 1.0, 30)[:, None] * target)
+    alone = forward_kinematics(freehex, readings, np.zeros(6), max_iterations=4)
+    chained = forward_kinematics(freehex, readings, np.zeros(6), max_iterations=4, sequence=True)
+    seen = []
+
+    def decide(answer):
+        def retry_if(first):
+            seen.append(first)
+            return answer
+        return retry_if
+
+    kept = forward_kinematics(freehex, readings, np.zeros(6), max_iterations=4, sequence=True, retry_if=decide(False))
+    np.testing.assert_array_equal(kept.status, alone.status)
+    np.testing.assert_array_equal(kept.poses, alone.poses)
+    np.testing.assert_array_equal(seen[0].status, alone.status)
+    retried = forward_kinematics(freehex, readings, np.zeros(6), max_iterations=4, sequence=True,
+                                 retry_if=decide(True))
+    np.testing.assert_array_equal(retried.status, chained.status)
+    np.testing.assert_array_equal(retried.poses, chained.poses)
+    assert len(seen) == 2  # once per call: only before the first retry
+    forward_kinematics(freehex, readings[:5], np.zeros(6), sequence=True, retry_if=decide(False))
+    assert len(seen) == 2  # nothing failed: not asked
+
+
 def test_iteration_limit_status(freehex):
     readings = encoder_readings(freehex, [20.0, 10.0, 10.0, 0.2, 0.1, 0.3])
     result = forward_kinematics(freehex, readings, max_iterations=1)

@@ -731,7 +731,7 @@ def fitted_start(geometry: Geometry, readings, candidates=None) -> np.ndarray:
 
 def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: bool = False,
                        tolerance: float | None = None, max_iterations: int = 50,
-                       least_squares: bool = True) -> FKResult:
+                       least_squares: bool = True, retry_if=None) -> FKResult:
     """Forward kinematics (Fig. 2): platform poses from encoder readings, all poses at once.
 
     Parameters
@@ -757,6 +757,11 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
         Take a pose found unreachable (its cost creeping down, see :data:`_STALL_STEPS`) on towards its
         least-squares pose while iterations are left (default), or stop it where it was found so: far
         cheaper when the geometry is far off, for a caller that uses the converged poses only.
+    retry_if : callable, optional
+        With ``sequence``: called with the :class:`FKResult` of the first attempt when some pose failed
+        that an earlier one could restart; the retries are made only when it returns True (a caller
+        that can already tell the result is of no use, e.g. by a bound on what the poses solved cost,
+        saves them). The retries only add converged poses.
 
     Returns
     -------
@@ -811,6 +816,7 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
         poses[:, chosen], status[chosen] = new[0][:, improved], new[1][improved]
         residuals[chosen] = new[2][improved]
         iterations[chosen] += new[3][improved]
+    first = True
     while sequence:
         failed = np.flatnonzero(status != FKStatus.CONVERGED)
         good = np.flatnonzero(status == FKStatus.CONVERGED)
@@ -820,6 +826,10 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
         retry = failed[earlier >= 0]
         if retry.size == 0:
             break
+        if first and retry_if is not None and not retry_if(
+                _result(poses.copy(), status.copy(), residuals.copy(), iterations.copy())):
+            break
+        first = False
         new = _solve_blocks(equations, targets[:, retry], poses[:, good[earlier[earlier >= 0]]], tolerance,
                             max_iterations, least_squares)
         improved = new[1] == FKStatus.CONVERGED
@@ -829,6 +839,11 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
         poses[:, chosen], status[chosen] = new[0][:, improved], new[1][improved]
         residuals[chosen] = new[2][improved]
         iterations[chosen] += new[3][improved]
+    return _result(poses, status, residuals, iterations)
+
+
+def _result(poses: np.ndarray, status: np.ndarray, residuals: np.ndarray, iterations: np.ndarray) -> FKResult:
+    """The FKResult of :func:`_solve_blocks` arrays, poses (6, n) wrapped in place."""
     # Newton may turn the platform by whole turns on the way (far from the start, unreachable readings)
     poses[3:] = wrap_angles(poses[3:])
     return FKResult(poses=np.ascontiguousarray(poses.T), status=status, residuals=residuals, iterations=iterations)

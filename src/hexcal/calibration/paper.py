@@ -40,7 +40,8 @@ millimetres along directions the 241-pose sequence barely sees. Halving alone br
 the paper's, only its length is controlled: the correction is scaled so that no parameter moves by
 more than ``_LONGEST_STEP`` times the robot's size in one iteration, and then halved (up to
 ``_HALVINGS`` times, a simple backtracking line search) while the cost grows, becomes non-finite, or
-FK fails for many more poses (a tenth of them). A pose whose FK fails (singular, unreachable,
+FK fails for many more poses (a tenth of them); a trial is judged on FK and its cost alone, and C is
+formed only for the step taken. A pose whose FK fails (singular, unreachable,
 iteration limit) is left out of that iteration. Steps are minimum-norm (the pseudo-inverse, taken in
 the eigenbasis of the scaled ``C^T C``), so directions the data cannot see are never moved.
 """
@@ -257,28 +258,47 @@ class _Point:
 _FK_ITERATIONS = 20
 
 
-def _point(problem: CalibrationProblem, parameters: np.ndarray, warm: np.ndarray) -> _Point:
+def _point(problem: CalibrationProblem, parameters: np.ndarray, warm: np.ndarray, bound: float | None = None) -> _Point:
     """FK at ``parameters`` from ``warm`` poses, then the errors and cost on the poses that FK solved.
 
     A trial step needs no more to be judged (:func:`_acceptable`); most trials of a far start are
-    rejected, so the calibration matrix waits for :func:`_linearized`.
+    rejected, so the calibration matrix waits for :func:`_linearized`. With a ``bound`` on the cost,
+    FK's retries of failed poses from earlier ones are left out when the poses its first attempt
+    solved already cost more (the retries only add poses, each adding to the cost): the point is then
+    rejected as it would have been, for about half the FK (far starts: most rejected trials).
     """
     geometry = problem.geometry(parameters)
-    data, sigmas = problem.data, problem.sigmas
+
+    def worth_retrying(first: FKResult) -> bool:
+        return not _errors(problem, geometry, first.poses, first.converged)[2] * (1.0 - _BOUND_ROUNDING) > bound
+
     # only the converged poses count: an unreachable one stops where it is found so (not at its least-squares
     # pose), and one that needs more than _FK_ITERATIONS from its warm start counts as unsolved
-    fk = forward_kinematics(geometry, data.encoders, warm, sequence=True, least_squares=False,
-                            max_iterations=_FK_ITERATIONS)
+    fk = forward_kinematics(geometry, problem.data.encoders, warm, sequence=True, least_squares=False,
+                            max_iterations=_FK_ITERATIONS, retry_if=None if bound is None else worth_retrying)
     solved = fk.converged
     poses = np.where(solved[:, None], fk.poses, warm)
+    row_weights, residuals, cost = _errors(problem, geometry, poses, solved)
+    return _Point(parameters=parameters, poses=poses, fk=fk, solved=solved, row_weights=row_weights,
+                  residuals=residuals, cost=cost)
+
+
+#: Relative rounding of a sum of squares of a few thousand terms, by far: a first attempt's cost counts as
+#: above the bound only beyond it (the same terms summed in another order may differ by this much).
+_BOUND_ROUNDING = 1e-9
+
+
+def _errors(problem: CalibrationProblem, geometry: Geometry, poses: np.ndarray,
+            solved: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Row weights (n_ok, r), weighted errors ``rho - r`` (n_ok, r) and their cost on the ``solved`` poses."""
     rows = np.flatnonzero(solved)
-    evaluation = evaluate(geometry, poses[rows], data.subset(rows), jacobians=False, session=problem.session[rows])
-    row_weights = evaluation.valid[:, LIMBS:] / sigmas[LIMBS:]
+    evaluation = evaluate(geometry, poses[rows], problem.data.subset(rows), jacobians=False,
+                          session=problem.session[rows])
+    row_weights = evaluation.valid[:, LIMBS:] / problem.sigmas[LIMBS:]
     residuals = evaluation.residuals[:, LIMBS:] * row_weights
     with np.errstate(over="ignore", invalid="ignore"):
         cost = 0.5 * float(np.sum(residuals**2)) if rows.size else np.nan
-    return _Point(parameters=parameters, poses=poses, fk=fk, solved=solved, row_weights=row_weights,
-                  residuals=residuals, cost=cost)
+    return row_weights, residuals, cost
 
 
 def _linearized(problem: CalibrationProblem, point: _Point, jacobian: str) -> _Point:
@@ -419,10 +439,12 @@ def solve_paper(problem: CalibrationProblem, initial: Geometry, initial_poses: n
         fit.extra["paper_rank"] = eigen.rank
         largest = float(np.max(np.abs(step) * problem.lengths, initial=0.0))
         factor = min(1.0, _LONGEST_STEP * start.size / largest) if largest > 0 else 1.0
-        for _ in range(_HALVINGS + 1):
+        # what _acceptable allows a trial to cost at most; the last trial is evaluated in full, for its message
+        bound = current.cost + _ROUNDING_COST * current.residuals.shape[1] * len(current.solved)
+        for halving in range(_HALVINGS + 1):
             parameters = current.parameters.copy()
             parameters[free_indices] += factor * step
-            trial = _point(problem, parameters, current.poses)
+            trial = _point(problem, parameters, current.poses, bound if halving < _HALVINGS else None)
             if _acceptable(trial, current):
                 break
             factor *= 0.5
