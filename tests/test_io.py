@@ -526,7 +526,7 @@ BAD_MEASUREMENTS = [
     (f"{HEADER}\n{ROW}\n\xff{ROW}\n", "data.csv, line 3: not UTF-8 text"),
     (f"{HEADER},lt.x,lt.z\n{ROW},1,2\n", "line 1: missing column(s) lt.y (tracker lt)"),
     (f"{HEADER},{MOCAP}\n{ROW},0,0,0,0,0,0,1\n{ROW},0,0,0,0,0.1,0,1\n",
-     "data.csv, line 3: tracker mocap: quaternion mocap.qx..mocap.qw has norm"),
+     "data.csv, line 3: tracker mocap: quaternion mocap.qx..mocap.qw has norm 1.00499, expected 1 "),
     (f"{HEADER},{MOCAP}\n{ROW},0,0,0,0,0,0,\n", "line 2: tracker mocap: some cells are empty"),
     (f"{HEADER},{MOCAP}\n{ROW},0,0,0,0,0,0,one\n",
      "line 2, column mocap.qw: tracker reading 'one' is not a number"),

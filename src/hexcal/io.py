@@ -702,7 +702,7 @@ def _check_tracker_readings(name: str, values: np.ndarray, lines: list[int], sou
         bad = np.flatnonzero(np.abs(norms - 1) > _QUATERNION_TOLERANCE)
         if bad.size:
             raise DataError(f"{source}, line {lines[bad[0]]}: tracker {name}: quaternion "
-                            f"{name}.qx..{name}.qw has norm {norms[bad[0]]!r}, expected 1 "
+                            f"{name}.qx..{name}.qw has norm {norms[bad[0]]:.6g}, expected 1 "
                             f"(within {_QUATERNION_TOLERANCE})")
 
 
