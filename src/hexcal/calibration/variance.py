@@ -721,7 +721,7 @@ def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: 
     rounds, first_iterations = 0, state.iterations
     while True:
         evaluation, judged = assess(state, weights)
-        pieces = hat_pieces(evaluation, judged, precision)
+        pieces = hat_pieces(evaluation, judged, precision, _solver_spectrum(state, evaluation, judged is weights))
         estimate = variance_components(evaluation, judged, model, sigmas, precision=precision, pieces=pieces)
         updated = sigmas.copy()
         for group in model.estimated:
@@ -755,7 +755,8 @@ def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: 
                 evaluation = None
             if float(np.max(np.abs(ratio - 1.0))) > SETTLED:
                 evaluation, judged = assess(state, weights)
-                pieces = hat_pieces(evaluation, judged, precision)
+                pieces = hat_pieces(evaluation, judged, precision,
+                                    _solver_spectrum(state, evaluation, judged is weights))
                 estimate = variance_components(evaluation, judged, model, sigmas, precision=precision,
                                                pieces=pieces)
             break
@@ -779,6 +780,19 @@ def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: 
     final = evaluation is not None and judged is weights
     return state, weights, SettledNoise(sigmas=sigmas, estimate=estimate, rounds=rounds, notes=tuple(notes),
                                         evaluation=evaluation, pieces=pieces if final else None)
+
+
+def _solver_spectrum(state, evaluation: Evaluation, same_weights: bool) -> Spectrum | None:
+    """The spectrum the solver left with its fit (``state.analysis``), when it is that of ``evaluation``.
+
+    The solver keeps it where its last step found nothing to gain: its evaluation, weights and prior
+    are the final fit's, so the reduced information is the one :func:`hat_pieces` would form.
+    ``same_weights``: ``assess`` judged the fit with the solver's weights.
+    """
+    analysis = getattr(state, "analysis", None)
+    if same_weights and analysis is not None and analysis[0] is evaluation:
+        return analysis[1]
+    return None
 
 
 #: A group whose residuals are more than this many times its reference sigma (the stated one, or the
