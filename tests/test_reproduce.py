@@ -170,6 +170,17 @@ def test_one_worker_and_two_workers_give_identical_numbers():
     assert len(inline["calibrations"]) == 6 and inline["multistart"]["starts"] == 3
 
 
+def test_figures_drawn_on_a_process_pool_are_the_ones_drawn_here():
+    from hexcal.report.reproduction import reproduction_figures
+
+    small = Settings(methods=("ml",), starts=1, pose_counts=(45,), subsets=1)
+    reproduction = reproduce(small, progress=False)
+    here = reproduction_figures(reproduction)
+    with ProcessPoolExecutor(2) as pool:
+        assert reproduction_figures(reproduction, pool) == here
+    assert sorted(here) == sorted(name for name in FILES if name.endswith(".png"))
+
+
 def test_settings_are_checked():
     with pytest.raises(UsageError, match="pose counts"):
         reproduce(Settings(pose_counts=(3,)), progress=False)

@@ -110,14 +110,15 @@ def run_reproduce(args: argparse.Namespace) -> int:
     describe = (f"Dask scheduler {args.scheduler}" if args.scheduler
                 else f"{args.workers or available_cores()} local worker process(es)")
     # the files go to the directory only when all are written: an interrupt or a failure leaves none
-    with io.staged_directory(args.output) as staging:
-        with make_executor(workers=args.workers, scheduler=args.scheduler) as executor:
-            reproduction = reproduce(settings, executor, describe=describe, progress=not args.quiet)
+    # the figures are drawn by the calibrations' local workers too (a Dask worker may have no matplotlib)
+    with io.staged_directory(args.output) as staging, make_executor(workers=args.workers,
+                                                                    scheduler=args.scheduler) as executor:
+        reproduction = reproduce(settings, executor, describe=describe, progress=not args.quiet)
         if not args.quiet:
             stage(f"reproduce: writing the tables{'' if args.no_report else ', figures and report'}")
         write_results(reproduction, staging)
         if not args.no_report:
-            reproduction_report(reproduction, staging)
+            reproduction_report(reproduction, staging, None if args.scheduler else executor)
     if not args.quiet:
         _print_summary(reproduction.summary(), args.output)
     return 0

@@ -11,9 +11,11 @@ from __future__ import annotations
 import csv
 import io as _io
 import math
+from concurrent.futures import Executor
 from pathlib import Path
 
 from .. import __version__, io
+from ..executor import InlineExecutor, run_tasks
 from ..model.frames import align_rigid
 from ..reproduce import LAYOUT_COUNT, LAYOUT_MOVE, TRUTH_SIGMAS, Reproduction
 from . import _LENGTH_UNIT, _now, plots, point_changes, residual_panels
@@ -134,7 +136,81 @@ def _by_set(reproduction) -> dict[int, dict[str, dict]]:
     return sets
 
 
-def reproduction_figures(reproduction) -> dict[str, bytes]:
+def _calibrated(reproduction, record):
+    """A Tables 3-5 calibration's geometry in the truth's frames."""
+    geometry = record["result"].geometry
+    return align_rigid(geometry, reproduction.truth) if record["aligned"] else geometry
+
+
+def _convergence(reproduction) -> bytes:
+    return plots.convergence_figure([(f"{n} parameters", {m: r["result"].history for m, r in records.items()})
+                                     for n, records in _by_set(reproduction).items()])
+
+
+def _poses(reproduction) -> bytes:
+    return plots.poses_figure(reproduction.summary()["poses_study_by_method"])
+
+
+def _plan(reproduction) -> bytes:
+    first = reproduction.settings.methods[0]
+    return plots.plan_figure([
+        plots.PlanView(f"{n} parameters ({first})", ("truth", reproduction.truth),
+                       ("calibrated", _calibrated(reproduction, records[first])), arrows="error",
+                       context={"start (Table 2)": reproduction.start})
+        for n, records in _by_set(reproduction).items()])
+
+
+def _joint_errors(reproduction) -> bytes:
+    first, truth = reproduction.settings.methods[0], reproduction.truth
+    return plots.corrections_figure([
+        (f"{n} parameters ({first}): error of each calibrated point",
+         *point_changes(truth, _calibrated(reproduction, records[first]), records[first]["result"].std_by_name()),
+         f"|calibrated − truth| ({truth.units})") for n, records in _by_set(reproduction).items()], bars="error")
+
+
+def _middle(reproduction) -> dict[str, dict]:
+    """The 36-parameter calibrations by method (the first set when there is none)."""
+    sets = _by_set(reproduction)
+    return sets[36] if 36 in sets else next(iter(sets.values()))
+
+
+def _geometry_3d(reproduction) -> bytes:
+    first = reproduction.settings.methods[0]
+    return plots.geometry_3d_figure({"truth": reproduction.truth, "start": reproduction.start,
+                                     "calibrated": _calibrated(reproduction, _middle(reproduction)[first])})
+
+
+def _residuals(reproduction) -> bytes:
+    return plots.residuals_figure([panel for m, r in _middle(reproduction).items()
+                                   for panel in residual_panels(f"{m}, 36 parameters", r["result"])])
+
+
+def _residuals_by_pose(reproduction) -> bytes:
+    first = reproduction.settings.methods[0]
+    return plots.residuals_by_pose_figure(
+        residual_panels(f"{first}, 36 parameters", _middle(reproduction)[first]["result"])[0])
+
+
+#: The figures of a reproduction: file name, what draws it; the slowest first (CPU, 2-core machine:
+#: 1.1, 0.8, 0.4, 0.4, 0.3, 0.25, 0.2 s), so that on several workers the last to finish is a short one.
+_FIGURES = {
+    "geometry_plan.png": _plan,
+    "fig7_convergence.png": _convergence,
+    "residuals_by_pose.png": _residuals_by_pose,
+    "joint_errors.png": _joint_errors,
+    "geometry_3d.png": _geometry_3d,
+    "residuals.png": _residuals,
+    "fig8_poses.png": _poses,
+}
+
+
+def _figure(item) -> bytes:
+    """One figure of :data:`_FIGURES` from ``(reproduction, file name)`` (a task for an executor)."""
+    reproduction, name = item
+    return _FIGURES[name](reproduction)
+
+
+def reproduction_figures(reproduction, executor: Executor | None = None) -> dict[str, bytes]:
     """The PNG figures of a reproduction, by file name.
 
     ``fig7_convergence.png`` (cost per iteration of each calibration, both methods), ``fig8_poses.png``
@@ -143,37 +219,17 @@ def reproduction_figures(reproduction) -> dict[str, bytes]:
     (each calibrated point's error beside its σ), ``geometry_3d.png`` (the 36-parameter calibration),
     ``residuals.png`` (per encoder and sensor, 36 parameters, each method) and
     ``residuals_by_pose.png`` (36 parameters, the first method).
+
+    Parameters
+    ----------
+    reproduction : Reproduction
+    executor : concurrent.futures.Executor, optional
+        Where to draw them, one task per figure (:func:`hexcal.executor.run_tasks`); default in this
+        process.
     """
-    sets = _by_set(reproduction)
-    first = reproduction.settings.methods[0]
-    truth = reproduction.truth
-
-    def calibrated(record):
-        geometry = record["result"].geometry
-        return align_rigid(geometry, truth) if record["aligned"] else geometry
-
-    convergence = [(f"{n} parameters", {m: r["result"].history for m, r in records.items()})
-                   for n, records in sets.items()]
-    plan = [plots.PlanView(f"{n} parameters ({first})", ("truth", truth), ("calibrated", calibrated(records[first])),
-                           arrows="error", context={"start (Table 2)": reproduction.start})
-            for n, records in sets.items()]
-    errors = [(f"{n} parameters ({first}): error of each calibrated point",
-               *point_changes(truth, calibrated(records[first]), records[first]["result"].std_by_name()),
-               f"|calibrated − truth| ({truth.units})") for n, records in sets.items()]
-    middle = sets[36] if 36 in sets else next(iter(sets.values()))
-    residuals = [panel for m, r in middle.items() for panel in residual_panels(f"{m}, 36 parameters", r["result"])]
-    poses = reproduction.summary()["poses_study_by_method"]
-    return {
-        "fig7_convergence.png": plots.convergence_figure(convergence),
-        "fig8_poses.png": plots.poses_figure(poses),
-        "geometry_plan.png": plots.plan_figure(plan),
-        "joint_errors.png": plots.corrections_figure(errors, bars="error"),
-        "geometry_3d.png": plots.geometry_3d_figure({"truth": truth, "start": reproduction.start,
-                                                     "calibrated": calibrated(middle[first])}),
-        "residuals.png": plots.residuals_figure(residuals),
-        "residuals_by_pose.png": plots.residuals_by_pose_figure(
-            residual_panels(f"{first}, 36 parameters", middle[first]["result"])[0]),
-    }
+    names = list(_FIGURES)
+    figures = run_tasks(_figure, [(reproduction, name) for name in names], executor or InlineExecutor())
+    return dict(zip(names, figures, strict=True))
 
 
 def _multistart_rows(reproduction) -> list[list]:
@@ -264,8 +320,15 @@ def _layouts_study_section(rows: list[dict]) -> str:
                          [[row[h] for h in LAYOUT_HEADERS] for row in rows]))
 
 
-def reproduction_report(reproduction, directory) -> dict[str, Path]:
+def reproduction_report(reproduction, directory, executor: Executor | None = None) -> dict[str, Path]:
     """Write ``report.html`` and its figures as PNG files into ``directory``.
+
+    Parameters
+    ----------
+    reproduction : Reproduction
+    directory : str or pathlib.Path
+    executor : concurrent.futures.Executor, optional
+        Where the figures are drawn (:func:`reproduction_figures`); default in this process.
 
     Returns
     -------
@@ -273,7 +336,7 @@ def reproduction_report(reproduction, directory) -> dict[str, Path]:
         The files written, by name.
     """
     directory = Path(directory)
-    figures = reproduction_figures(reproduction)
+    figures = reproduction_figures(reproduction, executor)
     paths = {}
     for name, png in figures.items():
         paths[name] = directory / name
