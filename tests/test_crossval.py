@@ -7,6 +7,7 @@ two cases it must tell apart: noise only (generalises) and too many parameters f
 
 import json
 import logging
+import re
 
 import numpy as np
 import pytest
@@ -160,3 +161,18 @@ def test_no_data_set_at_all_is_one_data_error_for_calibrate_and_cross_validate()
         calibrate(start, [], free="base")
     with pytest.raises(DataError, match=r"^no measurements given$"):
         cross_validate(start, [], 3, free="base")
+
+
+
+def test_inputs_that_are_not_geometries_or_measurements_are_usage_errors_naming_the_argument(freehex_paper_data):
+    start = example_geometry("start")
+    geometry_expected = "geometry: expected a Geometry (hexcal.load_geometry), or one per session, got "
+    for geometry, got in (("start.toml", "str"), (None, "NoneType"), ([start, "b.toml"], "str")):
+        with pytest.raises(UsageError, match="^" + re.escape(geometry_expected + got) + "$"):
+            calibrate(geometry, freehex_paper_data, free="base")
+    data_expected = "data: expected Measurements (hexcal.load_measurements), or one per session, got "
+    for data, got in ((None, "NoneType"), (np.zeros((5, 9)), "ndarray"), ([freehex_paper_data, "b.csv"], "str")):
+        with pytest.raises(UsageError, match="^" + re.escape(data_expected + got) + "$"):
+            calibrate(start, data, free="base")
+        with pytest.raises(UsageError, match="^" + re.escape(data_expected + got) + "$"):
+            cross_validate(start, data, 3, free="base")

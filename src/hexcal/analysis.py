@@ -51,7 +51,7 @@ from .model.evaluation import RowLayout, column_map, evaluate, row_sigmas, stack
 from .model.frames import apply_base_transform, apply_platform_transform, check_convention
 from .model.information import convention_information, information_spectrum
 from .model.priors import prior_summary
-from .model.sessions import SessionGeometry
+from .model.sessions import SessionGeometry, as_starts
 from .model.setup import ProblemSetup
 from .model.uncertainty import Spectrum, describe_direction
 from .rotation import wrap_angles
@@ -556,10 +556,7 @@ def analyze(geometry: Geometry | Sequence[Geometry], poses, free, sigma_encoder:
     if isinstance(geometry, Geometry):
         geometries, pose_sets, data_sets = [geometry], [poses], [data]
     else:
-        if isinstance(geometry, str) or not isinstance(geometry, Sequence):
-            raise UsageError(f"geometry: expected a Geometry (hexcal.load_geometry), or one per session, got "
-                             f"{type(geometry).__name__}")
-        geometries = list(geometry)
+        geometries = as_starts(geometry)
         pose_sets = [poses] if isinstance(poses, Measurements) else list(poses)
         data_sets = [None] * len(geometries) if data is None else [data] if isinstance(data, Measurements) \
             else list(data)

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import DataError
+from .errors import DataError, UsageError
 from .geometry import Geometry
 
 __all__ = ["Measurements", "as_sessions"]
@@ -133,7 +133,8 @@ class Measurements:
 
 
 def as_sessions(data: Measurements | Sequence[Measurements]) -> list[Measurements]:
-    """One data set or several sessions, as a list of sessions (a DataError when there is none).
+    """One data set or several sessions, as a list of sessions (a DataError when there is none, a
+    UsageError naming ``data`` when one is not Measurements).
 
     Examples
     --------
@@ -144,8 +145,19 @@ def as_sessions(data: Measurements | Sequence[Measurements]) -> list[Measurement
     Traceback (most recent call last):
     ...
     hexcal.errors.DataError: no measurements given
+    >>> as_sessions(np.zeros((2, 9)))
+    Traceback (most recent call last):
+    ...
+    hexcal.errors.UsageError: data: expected Measurements (hexcal.load_measurements), or one per session, got ndarray
     """
-    sessions = [data] if isinstance(data, Measurements) else list(data)
+    sessions = [data] if isinstance(data, Measurements) else data
+    if isinstance(sessions, str) or not isinstance(sessions, Sequence):
+        sessions = [sessions]
+    stray = [type(session).__name__ for session in sessions if not isinstance(session, Measurements)]
+    if stray:
+        raise UsageError(f"data: expected Measurements (hexcal.load_measurements), or one per session, got "
+                         f"{stray[0]}")
+    sessions = list(sessions)
     if not sessions:
         raise DataError("no measurements given")
     return sessions

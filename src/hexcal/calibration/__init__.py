@@ -28,7 +28,7 @@ from ..geometry import Geometry, unpack
 from ..kinematics import sensor_distances
 from ..measurements import Measurements, as_sessions
 from ..model.evaluation import stack_sessions
-from ..model.sessions import LIMB_GROUPS, session_starts
+from ..model.sessions import LIMB_GROUPS, as_starts, session_starts
 from ..model.setup import ProblemSetup
 from ..units import check_units
 from .mirror import nearer_twin
@@ -173,7 +173,7 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
     if tolerance is not None and not (np.isfinite(tolerance) and tolerance > 0):
         raise UsageError(f"tolerance: expected a positive length, got {tolerance}")
     sessions = as_sessions(data)
-    starts = [geometry] if isinstance(geometry, Geometry) else list(geometry)
+    starts = as_starts(geometry)
     starts_by_session = session_starts(starts, len(sessions))
     setup = ProblemSetup.of(starts, len(sessions), free, fix, per_session=per_session, frame=frame,
                             frame_joints=frame_joints)

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -273,6 +274,28 @@ def layout_geometry(starts, count: int, per_session: tuple[str, ...], *, names=N
     if not per_session or count == 1:
         return first
     return SessionGeometry.from_sessions(geometries, per_session)
+
+
+def as_starts(geometry) -> list[Geometry]:
+    """One start geometry or one per session, as a list (a UsageError naming ``geometry`` otherwise).
+
+    Examples
+    --------
+    >>> from hexcal.examples import example_geometry
+    >>> len(as_starts(example_geometry())), len(as_starts([example_geometry()] * 2))
+    (1, 2)
+    >>> as_starts("start.toml")
+    Traceback (most recent call last):
+    ...
+    hexcal.errors.UsageError: geometry: expected a Geometry (hexcal.load_geometry), or one per session, got str
+    """
+    starts = [geometry] if isinstance(geometry, Geometry) else geometry
+    if isinstance(starts, str) or not isinstance(starts, Sequence):
+        starts = [starts]
+    stray = [type(start).__name__ for start in starts if not isinstance(start, Geometry)]
+    if stray:
+        raise UsageError(f"geometry: expected a Geometry (hexcal.load_geometry), or one per session, got {stray[0]}")
+    return list(starts)
 
 
 def session_starts(starts, count: int) -> list:
