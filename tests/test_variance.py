@@ -138,6 +138,27 @@ def test_replicate_sets_group_rows_by_their_grid_cells_in_lexicographic_order(rn
     np.testing.assert_array_equal(sets, expected)
 
 
+
+def test_a_mistyped_encoder_cell_makes_no_replicates_of_different_poses(pure_noise):
+    """One gross reading must not widen the grid: before, l1 = 530 (about 30) in one row of the paper
+    sequence made 5 mm cells, pairing poses a 1 mm step apart (replicate scatter 0.7 mm, the noise
+    estimated 600 times too large, a calibration 333 mm off reported converged)."""
+    truth, draws = pure_noise
+    clean = replicate_sets(draws[0].encoders)
+    encoders = draws[0].encoders.copy()
+    encoders[4, 0] += 500.0
+    sets = replicate_sets(encoders)
+    partner = np.flatnonzero(clean == clean[4])
+    assert sets[4] == -1 and len(partner) == 2 and np.all(sets[partner] == -1)
+    others = np.setdiff1d(np.arange(len(sets)), partner)
+    # the other rows are paired exactly as in the clean data (same partition, sets renumbered)
+    same = clean[others][:, None] == clean[others][None, :]
+    np.testing.assert_array_equal(sets[others][:, None] == sets[others][None, :], same)
+    mistyped = dataclasses.replace(draws[0], encoders=encoders)
+    values = replicate_sigmas(truth, mistyped, noise_model(truth, mistyped))
+    assert values["encoder"][0] == pytest.approx(0.005, rel=0.1) and values["encoder"][1] == 714
+
+
 def test_stated_sigmas_are_kept_and_checked(pure_noise, freehex_start):
     _, draws = pure_noise
     result = calibrate(freehex_start, draws[0], free=FREE, sigma_encoder=0.005)

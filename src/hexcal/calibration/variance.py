@@ -324,7 +324,8 @@ def replicate_sets(encoders: np.ndarray) -> np.ndarray:
 
     Two rows are replicates when their encoder readings fall in the same cell of a grid whose spacing
     is :data:`REPLICATE_TOLERANCE` of the largest range of one encoder over the data (the commanded
-    readings are the same; the noise is far below a step of the sequence). Each encoder's grid is
+    readings are the same; the noise is far below a step of the sequence), a gross reading left out
+    of that range (one beyond the encoder's 1st or 99th percentile by more than their distance). Each encoder's grid is
     shifted (by one of 16 fractions of a cell) so that the fewest readings lie near a cell boundary:
     the commanded readings of a sequence sit on multiples of its step, and a grid whose boundaries
     fall there would split their replicates (two grids half a cell apart still split a 6-D set cut
@@ -346,10 +347,18 @@ def replicate_sets(encoders: np.ndarray) -> np.ndarray:
     """
     encoders = np.asarray(encoders, dtype=float)
     sets = np.full(len(encoders), -1)
-    spread = float(np.max(np.ptp(encoders, axis=0))) if len(encoders) else 0.0
-    if len(encoders) < 2 or spread == 0:
+    if len(encoders) < 2:
         return sets
-    scaled = (encoders - encoders.min(axis=0)) / (REPLICATE_TOLERANCE * spread)
+    # the range over the readings within one 1-99 percentile range of those percentiles: a gross
+    # reading (one mistyped cell) would otherwise widen the cells past the sequence's step and make
+    # replicates of different poses
+    low, high = np.percentile(encoders, [1, 99], axis=0)
+    inside = (encoders >= 2 * low - high) & (encoders <= 2 * high - low)
+    lowest = np.array([column[keep].min() for column, keep in zip(encoders.T, inside.T, strict=True)])
+    spread = float(max(np.ptp(column[keep]) for column, keep in zip(encoders.T, inside.T, strict=True)))
+    if spread == 0:
+        return sets
+    scaled = (encoders - lowest) / (REPLICATE_TOLERANCE * spread)
     shifts = np.arange(16) / 16.0
     sample = scaled[:: max(1, len(scaled) // 4096)]  # the shift is chosen on at most ~4096 rows
     fractions = (sample[:, :, None] + shifts) % 1.0  # (rows, 6, 16)
