@@ -218,6 +218,15 @@ def _number(table: dict, key: str, where: str) -> float:
     return _as_number(table[key], where, f"key {key!r}")
 
 
+def _sigmas(table: dict, count: int | None, where: str) -> list[float]:
+    """A table's ``sigma``: one positive number (``count`` None) or a list of ``count``, as written."""
+    values = [_number(table, "sigma", where)] if count is None else _numbers(table, "sigma", count, where)
+    if min(values) <= 0:
+        noun = "a positive number" if count is None else f"a list of {count} positive numbers"
+        raise GeometryError(f"{where}: key 'sigma': expected {noun}, got {_show(table['sigma'])}")
+    return values
+
+
 def _string(table: dict, key: str, where: str) -> str:
     value = table[key]
     if not isinstance(value, str):
@@ -261,7 +270,7 @@ def _read_limb(table: dict, where: str) -> tuple[list[float], list[float], float
 def _read_sensor(table: dict, where: str) -> tuple[str, list[float], list[float], float, str, float]:
     """``(name, platform point, target, sigma (NaN: not stated), kind, zero)`` of one ``[[sensor]]``."""
     _check_table(table, where, _SENSOR_KEYS, ("name", "platform", "base"))
-    sigma = _number(table, "sigma", where) if "sigma" in table else math.nan
+    sigma = _sigmas(table, None, where)[0] if "sigma" in table else math.nan
     kind = _string(table, "kind", where) if "kind" in table else "distance"
     if kind not in SENSOR_KINDS:
         raise GeometryError(f"{where}: key 'kind': expected {' or '.join(map(repr, SENSOR_KINDS))}, got {kind!r}")
@@ -275,7 +284,7 @@ def _read_sensor(table: dict, where: str) -> tuple[str, list[float], list[float]
 def _read_encoder(table, where: str) -> tuple[list[float] | None, float | None]:
     _check_table(table, where, _ENCODER_KEYS, ())
     scale = _numbers(table, "scale", LIMBS, where) if "scale" in table else None
-    sigma = _number(table, "sigma", where) if "sigma" in table else None
+    sigma = _sigmas(table, None, where)[0] if "sigma" in table else None
     return scale, sigma
 
 
@@ -284,10 +293,8 @@ def _read_tracker_sigma(table: dict, kind: str, where: str) -> tuple[float, ...]
     if "sigma" not in table:
         return None
     if kind == "point":
-        if isinstance(table["sigma"], list):
-            return tuple(_numbers(table, "sigma", 1, where))
-        return (_number(table, "sigma", where),)
-    length, degrees = _numbers(table, "sigma", 2, where)
+        return tuple(_sigmas(table, 1 if isinstance(table["sigma"], list) else None, where))
+    length, degrees = _sigmas(table, 2, where)
     return length, float(np.radians(degrees))
 
 
