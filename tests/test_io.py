@@ -226,7 +226,10 @@ BAD_GEOMETRIES = [
     (_set(("tolerance", "limb1.base.zz"), 0.1),
      "[tolerance]: unknown parameter group 'limb1.base.zz' (nor a parameter of this geometry); did you mean "
      "'limb1.base.z'?"),
-    (_set(("tolerance", "base"), -0.5), "[tolerance]: tolerance.base: expected a positive number"),
+    (_set(("tolerance", "base"), -0.5),
+     "[tolerance]: key 'base': expected a positive number or [length, degrees], got -0.5"),
+    (_set(("tolerance", "tracker-frames"), [2.0, -1.0]),
+     "[tolerance]: key 'tracker-frames': expected a positive number or [length, degrees], got [2.0, -1.0]"),
     (_set(("tolerance", "base"), "0.5"), "[tolerance]: key 'base': expected a number, got '0.5'"),
     (_set(("tolerance", "tracker-frames"), 0.5),
      "tolerance.tracker-frames: the group has lengths and angles: give [length, degrees]"),
@@ -290,6 +293,7 @@ def test_bad_geometry_files_are_named_errors(tmp_path, mutate, expected, suffix)
     message = str(caught.value)
     assert message.startswith(f"{path}: "), message
     assert expected in message
+    assert message.count(str(path)) == 1, message
 
 
 BAD_GEOMETRY_TEXTS = [

@@ -373,8 +373,9 @@ def geometry_from_dict(data: dict, source: str = "") -> Geometry:
 
 def _read_tolerances(geometry: Geometry, table, where: str) -> Geometry:
     """``geometry`` with the ``[tolerance]`` table."""
+    tolerances = tolerances_from_file(geometry, table, where)  # its errors name where already
     try:
-        return geometry.replace(tolerances=tolerances_from_file(geometry, table, where))
+        return geometry.replace(tolerances=tolerances)
     except GeometryError as error:
         raise GeometryError(f"{where}: {error}") from None
 
@@ -397,6 +398,9 @@ def tolerances_from_file(geometry: Geometry, table, where: str) -> dict[str, tup
     for key, value in table.items():
         numbers = (_numbers(table, key, 2, where) if isinstance(value, list)
                    else [_as_number(value, where, f"key {key!r}")])
+        if min(numbers) <= 0:
+            raise GeometryError(f"{where}: key {key!r}: expected a positive number or [length, degrees], "
+                                f"got {_show(value)}")
         angular = _angular_kinds(geometry, key, where)
         if len(numbers) == 2:
             numbers[1] = math.radians(numbers[1])
