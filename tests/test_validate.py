@@ -192,3 +192,16 @@ def test_a_robot_whose_platform_joints_sit_below_the_base_plane_at_the_zero_pose
     capsys.readouterr()
     fk = np.loadtxt(solved, delimiter=",", skiprows=1, usecols=range(1, 7), ndmin=2)
     np.testing.assert_allclose(fk[:, :3], sessions["second"][:, :3], atol=1e-5)
+
+
+def test_validating_on_a_plan_without_readings_is_refused(freehex, tmp_path, capsys):
+    """A plan (the CSV design or plan writes, its sensor cells empty) has nothing to compare: exit 2, one line."""
+    planned = simulate(freehex, random_poses(freehex, 12, rng=3))
+    planned = dataclasses.replace(planned, sensors=np.full_like(planned.sensors, np.nan))
+    save_geometry(freehex, tmp_path / "cal.toml")
+    save_measurements(planned, freehex, tmp_path / "plan.csv")
+    code = main(["validate", str(tmp_path / "cal.toml"), str(tmp_path / "plan.csv"), "--json",
+                 str(tmp_path / "out.json")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "\n" not in err and not (tmp_path / "out.json").exists()
+    assert err.startswith(f"hexcal: error: {tmp_path / 'plan.csv'}: no sensor or tracker reading at all"), err

@@ -14,7 +14,7 @@ import numpy as np
 from .errors import DataError, UsageError
 from .geometry import Geometry
 
-__all__ = ["Measurements", "as_sessions"]
+__all__ = ["Measurements", "as_sessions", "require_readings"]
 
 
 def _readonly(array: np.ndarray) -> np.ndarray:
@@ -161,3 +161,26 @@ def as_sessions(data: Measurements | Sequence[Measurements]) -> list[Measurement
     if not sessions:
         raise DataError("no measurements given")
     return sessions
+
+
+def require_readings(data: Measurements) -> int:
+    """The number of sensor and tracker equations of ``data``; a DataError when there is none.
+
+    Examples
+    --------
+    >>> data = Measurements(encoders=np.zeros((2, 6)), sensors=np.array([[1.0], [np.nan]]))
+    >>> require_readings(data)
+    1
+    >>> plan = Measurements(encoders=np.zeros((2, 6)), sensors=np.full((2, 1), np.nan), source="p.csv")
+    >>> require_readings(plan)  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    hexcal.errors.DataError: p.csv: no sensor or tracker reading at all, only encoder readings (every sensor ...
+    """
+    equations = int(np.sum(~np.isnan(data.sensors))) + sum(
+        int(np.sum(~np.isnan(v[:, 0]))) * (6 if v.shape[1] == 7 else 3) for v in data.trackers.values())
+    if equations == 0:
+        raise DataError(f"{data.source or 'data'}: no sensor or tracker reading at all, only encoder readings "
+                        "(every sensor cell is empty: a plan from design or plan, still to be measured? fill "
+                        "in the readings taken at its poses)")
+    return equations

@@ -27,7 +27,7 @@ from .calibration import CalibrationResult, calibrate
 from .errors import UsageError
 from .geometry import Geometry, Tracker, file_pose
 from .kinematics import FKResult, forward_kinematics, leg_lengths
-from .measurements import Measurements
+from .measurements import Measurements, require_readings
 from .model.evaluation import RowLayout, evaluate
 from .model.frames import rigid_fit
 from .model.trackers import pose_tracker_readings, tracker_platform_poses
@@ -327,6 +327,7 @@ def validate(geometry: Geometry, data: Measurements, register: bool = False, *,
     (10, True)
     """
     data.check_matches(geometry)
+    require_readings(data)  # nothing to compare with
     check_units(geometry, data)
     registration = None
     start = geometry

@@ -26,7 +26,7 @@ from ..diagnostics import diagnose, where
 from ..errors import DataError, UsageError
 from ..geometry import Geometry, unpack
 from ..kinematics import sensor_distances
-from ..measurements import Measurements, as_sessions
+from ..measurements import Measurements, as_sessions, require_readings
 from ..model.evaluation import stack_sessions
 from ..model.sessions import LIMB_GROUPS, as_starts, session_starts
 from ..model.setup import ProblemSetup
@@ -56,13 +56,8 @@ METHODS = ("ml", "paper")
 
 def _check_counts(data: Measurements, free_count: int, method: str) -> None:
     """Refuse a problem with fewer equations than unknowns, giving the counts."""
-    sensor_equations = int(np.sum(~np.isnan(data.sensors))) + sum(
-        int(np.sum(~np.isnan(v[:, 0]))) * (6 if v.shape[1] == 7 else 3) for v in data.trackers.values())
+    sensor_equations = require_readings(data)
     poses = data.count
-    if sensor_equations == 0:
-        raise DataError(f"{data.source or 'data'}: no sensor or tracker reading at all, only encoder readings "
-                        "(every sensor cell is empty: a plan from design or plan, still to be measured? fill "
-                        "in the readings taken at its poses)")
     if method == "paper":
         needed, have = free_count, sensor_equations
         what = "sensor and tracker readings"
