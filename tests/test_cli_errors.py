@@ -191,6 +191,21 @@ def test_output_in_missing_directory_is_refused_before_anything_is_written(files
     assert not os.path.exists("out.toml")
 
 
+
+@pytest.mark.parametrize("argv", [
+    ["simulate", "truth.toml", "-o", "nowhere/data.csv"],
+    ["analyze", "start.toml", "data.csv", "--free", "base", "--json", "nowhere/a.json"],
+    ["validate", "truth.toml", "data.csv", "--json", "nowhere/v.json"],
+    ["fk", "truth.toml", "--input", "data.csv", "-o", "nowhere/poses.csv"],
+    ["design", "start.toml", "--count", "8", "--free", "base", "-o", "nowhere/poses.csv"],
+    ["export", "truth.toml", "-o", "nowhere/robot.hal"],
+])
+def test_every_command_refuses_an_output_in_a_missing_directory_before_any_work(files, capsys, argv):
+    """The same check as calibrate's, before the work (it was an OSError at the end, after it)."""
+    assert main(argv) == 2
+    _one_error_line(capsys, f"{argv[-1]}: cannot write: directory", "does not exist")
+    assert not os.path.exists("nowhere")
+
 def test_output_naming_a_directory_is_refused(files, capsys):
     os.mkdir("results")
     assert main(["calibrate", "start.toml", "data.csv", "--free", "base", "-o", "results"]) == 2

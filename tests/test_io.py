@@ -651,7 +651,12 @@ def test_check_outputs_refuses_to_overwrite_an_input(tmp_path, monkeypatch):
 def test_check_outputs_accepts_distinct_and_new_paths(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     Path("data.csv").write_text("x")
+    Path("sub").mkdir()
     check_outputs(["out.toml", None, "sub/new.json"], ["data.csv", None])
+    with pytest.raises(UsageError, match=re.escape("sub: cannot write: is a directory")):
+        check_outputs(["sub"], ["data.csv"])
+    with pytest.raises(UsageError, match=re.escape("none/new.json: cannot write: directory")):
+        check_outputs(["none/new.json"], ["data.csv"])
     check_outputs([], ["data.csv"])
     with pytest.raises(UsageError):
         check_outputs(["new/../new.csv"], ["new.csv"])

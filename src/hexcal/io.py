@@ -991,7 +991,9 @@ def check_distinct_inputs(paths, what: str) -> None:
 
 
 def check_outputs(outputs, inputs) -> None:
-    """Raise UsageError if any output path is one of the input files (None entries are ignored).
+    """Raise UsageError if any output path is one of the input files, names a directory or lies in a
+    missing one (None entries are ignored): checked before any work, so a late failure cannot leave
+    some outputs written and not the others.
 
     Paths are compared as files (``os.path.samefile``: symlinks, hard links, different relative
     spellings), or by their resolved paths when one does not exist yet.
@@ -1000,3 +1002,11 @@ def check_outputs(outputs, inputs) -> None:
         for source in inputs:
             if output is not None and source is not None and _same_file(output, source):
                 raise UsageError(f"refusing to overwrite input file {source} with the output {output}")
+    for output in outputs:
+        if output is None:
+            continue
+        if os.path.isdir(output):
+            raise UsageError(f"{output}: cannot write: is a directory")
+        directory = os.path.dirname(os.path.abspath(output))
+        if not os.path.isdir(directory):
+            raise UsageError(f"{output}: cannot write: directory {directory} does not exist")

@@ -319,22 +319,6 @@ def _write_residuals(path: str, result) -> None:
     io.write_text_atomic(path, "\n".join(lines) + "\n")
 
 
-def _check_writable(outputs) -> None:
-    """Refuse, before calibrating, an output that names a directory or lies in a missing one.
-
-    The outputs are written one after the other: a late failure would leave some written and not
-    the others.
-    """
-    for output in outputs:
-        if output is None:
-            continue
-        if os.path.isdir(output):
-            raise UsageError(f"{output}: cannot write: is a directory")
-        directory = os.path.dirname(os.path.abspath(output))
-        if not os.path.isdir(directory):
-            raise UsageError(f"{output}: cannot write: directory {directory} does not exist")
-
-
 def _save_calibrated(result, args, starts, geometries) -> None:
     """The calibrated geometry of each layout, named as such, with a header saying how it was made."""
     summary = result.summary()
@@ -370,7 +354,6 @@ def run_calibrate(args: argparse.Namespace) -> int:
     outputs = [*args.output, args.summary, args.report, args.residuals]
     io.check_outputs(outputs, [args.geometry, *args.data])
     io.check_distinct_inputs([path for _, files in layouts for path in files], "data files")
-    _check_writable(outputs)
     for output in args.output:
         io.geometry_format(output)
     named = [o for o in outputs if o]
