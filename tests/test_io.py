@@ -691,3 +691,14 @@ def test_staged_directory_writes_all_files_or_none(tmp_path):
     assert not missing.exists()
 
 
+
+
+def test_a_calibration_summary_that_cannot_be_read_is_named_once(tmp_path):
+    from hexcal.io import load_summary_rms
+
+    missing = tmp_path / "nothere.json"
+    with pytest.raises(DataError, match="^" + re.escape(f"{missing}: cannot read") + "[^(]*$"):
+        load_summary_rms(missing, "mm")
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(DataError, match="^" + re.escape(f"{tmp_path / 'bad.json'}: not a JSON summary (")):
+        load_summary_rms(tmp_path / "bad.json", "mm")

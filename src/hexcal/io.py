@@ -499,8 +499,9 @@ def load_summary_rms(path, units: str) -> float:
     file, bad JSON, a missing or non-positive value or other units is a DataError naming the file.
     """
     source = str(path)
+    text = _read_text(path, DataError)  # its error names the file already
     try:
-        summary = _parse_json(_read_text(path, DataError))
+        summary = _parse_json(text)
     except ValueError as error:
         raise DataError(f"{source}: not a JSON summary ({error})") from None
     value = summary.get("prediction_rms") if isinstance(summary, dict) else None
