@@ -188,6 +188,14 @@ def test_one_layout_alone_and_together_the_platform_sigma(rng):
     # 1/sqrt(3) = 0.58 for three repeats of one layout; three different layouts see the platform in
     # complementary ways and do better (0.21-0.36 here)
     assert np.all(ratio <= 0.75)
+    # SPEC: result.std names a shared parameter as before and a per-session one with its session
+    by_name = together.std_by_name()
+    assert together.std["limb1.platform.x"] == by_name["limb1.platform.x"]
+    assert together.std["limb1.base.x~2"] == by_name["limb1.base.x~2"] > 0
+    assert "limb1.base.x~3" in together.std and "limb1.base.x~4" not in together.std
+    assert dict(together.std) == {n: together.std[k] for k, n in enumerate(together.parameter_names)}
+    with pytest.raises(KeyError, match=r"limb1\.base\.x~4"):
+        together.std["limb1.base.x~4"]
 
 
 def test_monte_carlo_errors_agree_with_the_reported_sigma():

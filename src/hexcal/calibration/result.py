@@ -21,11 +21,66 @@ from .problem import CalibrationProblem, Fit, Status
 
 __all__ = [
     "CalibrationResult",
+    "NamedParameters",
     "finish",
     "residual_statistics",
 ]
 
 logger = logging.getLogger("hexcal")
+
+class NamedParameters(np.ndarray):
+    """One value per free parameter: a 1-D float array that a parameter's name also indexes.
+
+    Integer, slice and mask indexing, arithmetic and numpy functions behave as on a plain array and
+    return plain arrays; a string key (``"limb1.platform.x"``, a session copy ``"limb1.base.x~2"``)
+    returns that parameter's value as a float, in parameter units (mm, radians for angles) like the
+    array itself. ``names`` gives the order.
+
+    Examples
+    --------
+    >>> std = NamedParameters([0.5, 0.25], ("limb1.base.x", "limb1.base.x~2"))
+    >>> std["limb1.base.x~2"], float(std[0]), "limb1.base.x" in std, type(2 * std).__name__
+    (0.25, 0.5, True, 'ndarray')
+    >>> std["limb1.base.y"]
+    Traceback (most recent call last):
+    ...
+    KeyError: "'limb1.base.y' is not a free parameter (free: limb1.base.x, limb1.base.x~2)"
+    """
+
+    names: tuple[str, ...]
+
+    def __new__(cls, values, names) -> NamedParameters:
+        array = np.array(values, dtype=float).view(cls)
+        if array.shape != (len(names),):
+            raise ValueError(f"{len(names)} names for values of shape {array.shape}")
+        array.names = tuple(names)
+        return array
+
+    def __array_finalize__(self, source) -> None:
+        self.names = getattr(source, "names", ())
+
+    def __array_wrap__(self, result, context=None, return_scalar=False):
+        plain = np.asarray(result)
+        return plain[()] if return_scalar else plain
+
+    def __getitem__(self, key):
+        if isinstance(key, str):
+            try:
+                return float(np.asarray(self)[self.names.index(key)])
+            except ValueError:
+                shown = ", ".join(self.names[:8]) + (", ..." if len(self.names) > 8 else "")
+                raise KeyError(f"{key!r} is not a free parameter (free: {shown})") from None
+        return np.asarray(self)[key]
+
+    def __contains__(self, key) -> bool:
+        if isinstance(key, str):
+            return key in self.names
+        return np.asarray(self).__contains__(key)
+
+    def keys(self) -> tuple[str, ...]:
+        """The parameter names, in order (so ``dict(result.std)`` works too)."""
+        return self.names
+
 
 #: A reading is flagged as an outlier beyond this many (robust) standard deviations.
 OUTLIER_THRESHOLD = 5.0
@@ -138,9 +193,13 @@ class CalibrationResult:
         return layout.complete_groups([k for k, n in enumerate(layout.names) if n in names])
 
     @property
-    def std(self) -> np.ndarray:
-        """Standard deviation of each free parameter, parameter units (radians for angles)."""
-        return np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
+    def std(self) -> NamedParameters:
+        """Standard deviation of each free parameter, parameter units (radians for angles).
+
+        An array in ``parameter_names`` order that the names index too: ``result.std["limb1.base.x~2"]``
+        (:meth:`std_by_name` gives the file units, degrees for angles).
+        """
+        return NamedParameters(np.sqrt(np.clip(np.diag(self.covariance), 0.0, None)), self.parameter_names)
 
     @property
     def correlation(self) -> np.ndarray:
