@@ -22,7 +22,7 @@ from hexcal.calibration.variance import (
 )
 from hexcal.cli import main
 from hexcal.examples import example_geometry
-from hexcal.geometry import pack
+from hexcal.geometry import Tracker, pack
 from hexcal.model.evaluation import column_map, evaluate
 from hexcal.simulation import paper_sequence, random_poses, simulate, with_joint_play
 
@@ -425,3 +425,16 @@ def test_a_displacement_sensor_with_a_wrong_fixed_zero_is_named_and_a_free_zero_
     shared = missing_zeros(evaluation, weights, result.geometry, indices, pieces=hat_pieces(evaluation, weights))
     assert [name for name, _, _ in shared] == [name for name, _, _ in found]
     np.testing.assert_allclose([item[1:] for item in shared], [item[1:] for item in found], rtol=1e-12)
+
+
+def test_a_sigma_for_an_instrument_the_geometry_lacks_is_said_to_be_ignored(freehex, freehex_paper_data, caplog):
+    truth, data = freehex, freehex_paper_data
+    caplog.set_level(logging.WARNING, logger="hexcal")
+    noise_model(truth, data, sigma_tracker=(0.02, 0.002))
+    assert "a tracker sigma was given, but the geometry has no tracker: it is ignored" in caplog.text
+    caplog.clear()
+    noise_model(truth, data, sigma_encoder=0.001, sigma_sensor=0.001)  # both instruments present: silent
+    assert "ignored" not in caplog.text
+    tracked = truth.without_sensors(trackers=(Tracker("lt", "point", np.zeros(6), np.zeros(3)),))
+    noise_model(tracked, simulate(tracked, paper_sequence(tracked)[:20]), sigma_sensor=0.001)
+    assert "a sensor sigma was given, but the geometry has no distance sensor: it is ignored" in caplog.text

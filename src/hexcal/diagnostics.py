@@ -97,7 +97,8 @@ def _duplicate_poses(data: Measurements) -> list[Finding]:
     findings = []
     if copied.size:
         findings.append(Finding("warning", f"{where(data, copied)}: every reading repeats exactly, {copies} times "
-                                           "or more: a row given twice? (each copy counts in the fit)"))
+                                           "or more: a row given twice? (each copy counts in the fit; only noise-free "
+                                           "simulated data repeat a pose exactly)"))
     replicated = np.setdiff1d(replicated, copied)
     if replicated.size:
         findings.append(Finding("info", f"{where(data, replicated)}: the same encoder readings appear "

@@ -47,6 +47,7 @@ sigma, the reference against which a misfit is judged (:func:`misfit`).
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -65,6 +66,8 @@ from ..model.evaluation import (
 )
 from ..model.schur import reduce_poses
 from ..model.uncertainty import Spectrum, covariance, covariance_factor, spectrum
+
+logger = logging.getLogger("hexcal")
 
 __all__ = [
     "AUTO",
@@ -309,6 +312,10 @@ def noise_model(geometry: Geometry, data: Measurements, sigma_encoder=None, sigm
             add(f"{instrument}.orientation", instrument, parts["orientation"],
                 *_choose(orientation_argument, stated[1] if len(stated) > 1 else None, geometry_source),
                 angular=True)
+    if sigma_tracker is not None and not instruments:
+        logger.warning("a tracker sigma was given, but the geometry has no tracker: it is ignored")
+    if sigma_sensor is not None and not geometry.sensor_count:
+        logger.warning("a sensor sigma was given, but the geometry has no distance sensor: it is ignored")
     model = NoiseModel(sigmas=sigmas, groups=tuple(groups), floor=ROUNDING_FLOOR * geometry.size)
     replicates = replicate_sigmas(geometry, data, model)
     for group in model.estimated:
