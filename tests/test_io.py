@@ -462,6 +462,15 @@ def test_a_column_named_in_the_wrong_case_gets_a_hint(tmp_path):
                                  "names are case-sensitive: the file has 'L1' for l1, 'BB2' for bb2")
 
 
+@pytest.mark.parametrize("separator", [";", "\t"])
+def test_a_file_separated_by_semicolons_or_tabs_gets_a_hint(tmp_path, separator):
+    path = tmp_path / "data.csv"
+    path.write_text(f"{HEADER.replace(',', separator)}\n{ROW.replace(',', separator)}\n")
+    with pytest.raises(DataError, match="the header is one column: columns are separated by commas, not "
+                                        "semicolons or tabs"):
+        load_measurements(path, reference_geometry())
+
+
 def test_the_same_file_twice_is_refused(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     Path("data.csv").write_text("x")

@@ -675,6 +675,8 @@ def _column_group(columns: dict[str, int], names, what: str, where: str, require
     by_case = {column.casefold(): column for column in columns}
     hints = [f"{by_case[name.casefold()]!r} for {name}" for name in missing if name.casefold() in by_case]
     hint = f"; names are case-sensitive: the file has {', '.join(hints)}" if hints else ""
+    if not hint and len(columns) == 1 and any(sep in next(iter(columns)) for sep in ";\t"):
+        hint = "; the header is one column: columns are separated by commas, not semicolons or tabs"
     raise DataError(f"{where}: missing column(s) {', '.join(missing)} ({what}){hint}")
 
 
