@@ -23,6 +23,7 @@ import numpy as np
 
 from .errors import DataError
 from .geometry import LENGTH_UNITS, Geometry
+from .kinematics import sensor_distances
 from .measurements import Measurements
 from .model.trackers import tracker_readings
 
@@ -134,15 +135,15 @@ def _stroke_unit(geometry: Geometry, limbs: np.ndarray, readings: np.ndarray) ->
     return None
 
 
-def _sensor_ratios(geometry: Geometry, data: Measurements) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Distance sensors with readings: their indices, median readings and those over their zero-pose lengths."""
-    lengths = np.linalg.norm(geometry.sensor_platform_points - geometry.sensor_base_points, axis=1)
+def _sensor_ratios(geometry: Geometry, data: Measurements) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Distance sensors with readings: their indices, median readings, zero-pose lengths and the ratios of the two."""
+    lengths = sensor_distances(geometry, np.zeros(6))
     with np.errstate(all="ignore"):
         medians = np.array([np.nanmedian(column) if np.any(np.isfinite(column)) else np.nan
                             for column in data.sensors.T]).reshape(-1)
     chosen = np.flatnonzero((np.array(geometry.sensor_kinds) == "distance") & (lengths > 1e-9 * geometry.size)
                             & np.isfinite(medians))
-    return chosen, medians[chosen], medians[chosen] / lengths[chosen]
+    return chosen, medians[chosen], lengths[chosen], medians[chosen] / lengths[chosen]
 
 
 def _tracker_ratio(geometry: Geometry, data: Measurements) -> tuple[float, float]:
@@ -191,13 +192,12 @@ def check_units(geometry: Geometry, data: Measurements) -> None:
     hexcal.errors.DataError: m.csv: sensor readings look like m (median 0.11... where the sensors' ...
     """
     check_encoder_units(geometry, data.encoders, data.source)
-    chosen, medians, ratios = _sensor_ratios(geometry, data)
+    chosen, medians, lengths, ratios = _sensor_ratios(geometry, data)
     if chosen.size:
         unit = _likely_unit(_proportional(float(np.median(ratios))), geometry)
         if unit is not None:
-            lengths = np.linalg.norm(geometry.sensor_platform_points - geometry.sensor_base_points, axis=1)
             _refuse(data.source, "sensor readings", unit, float(np.median(medians)),
-                    f" where the sensors' lengths at the zero pose are about {np.median(lengths[chosen]):.4g}",
+                    f" where the sensors' lengths at the zero pose are about {np.median(lengths):.4g}",
                     geometry, ", or declare displacement sensors (LVDT, dial gauge, draw-wire) with "
                               "kind = \"displacement\" in their [[sensor]] table")
     median, ratio = _tracker_ratio(geometry, data)
@@ -227,8 +227,8 @@ def displacement_hints(geometry: Geometry, data: Measurements) -> list[str]:
     >>> hint[:71]
     'sensor bb2 reads 4.98 (median) where its length at the zero pose is 113'
     """
-    lengths = np.linalg.norm(geometry.sensor_platform_points - geometry.sensor_base_points, axis=1)
-    chosen, medians, ratios = _sensor_ratios(geometry, data)
+    chosen, medians, lengths, ratios = _sensor_ratios(geometry, data)
     return [f"sensor {geometry.sensor_names[j]} reads {median:.3g} (median) where its length at the zero pose is "
-            f"{lengths[j]:.3g}: a displacement sensor (kind = \"displacement\", with its zero in sensor-zeros)?"
-            for j, median, ratio in zip(chosen, medians, ratios, strict=True) if abs(ratio) < 1.0 / NATURAL]
+            f"{length:.3g}: a displacement sensor (kind = \"displacement\", with its zero in sensor-zeros)?"
+            for j, median, length, ratio in zip(chosen, medians, lengths, ratios, strict=True)
+            if abs(ratio) < 1.0 / NATURAL]
