@@ -376,7 +376,7 @@ def _nearest_angles(values: np.ndarray, reference: np.ndarray, triples) -> np.nd
 
 def _label_null_space(geometry: Geometry, free_indices: np.ndarray, rank_spectrum: Spectrum) -> list[dict]:
     """The null space of the free set as rigid-motion generators first, then the remaining combinations."""
-    names = [geometry.layout.names[k] for k in free_indices]
+    names = list(geometry.layout.names_of(free_indices))
     null = rank_spectrum.vectors[:, rank_spectrum.rank:]  # orthonormal, scaled coordinates
     if null.shape[1] == 0:
         return []

@@ -520,6 +520,18 @@ class ParameterLayout:
         return tuple(g for g in GROUPS
                      if self._group_indices[g].size and chosen[self._group_indices[g]].all())
 
+    def names_of(self, indices: Iterable[int]) -> tuple[str, ...]:
+        """The names of the parameters at ``indices``, in that order.
+
+        Examples
+        --------
+        >>> from hexcal.examples import example_geometry
+        >>> layout = example_geometry().layout
+        >>> layout.names_of(layout.select("limb1.base.z,limb2.platform.x"))
+        ('limb1.base.z', 'limb2.platform.x')
+        """
+        return tuple(self.names[k] for k in indices)
+
     def groups_of(self, indices: Iterable[int]) -> tuple[str, ...]:
         """The groups with at least one parameter among ``indices``, in :data:`GROUPS` order."""
         present = {self.groups[k] for k in indices}

@@ -134,7 +134,7 @@ class CalibrationProblem:
     @cached_property
     def names(self) -> tuple[str, ...]:
         """Names of the free parameters, shape (c,)."""
-        return tuple(self.start.layout.names[k] for k in self.free_indices)
+        return self.start.layout.names_of(self.free_indices)
 
     def geometry(self, parameters: np.ndarray) -> Geometry:
         """The geometry of a full-layout parameter vector (unchecked: trial values may be non-finite)."""

@@ -71,7 +71,7 @@ class SessionCalibrationResult(CalibrationResult):
         values = dict(zip(self.parameter_names, self.parameters, strict=True))
         per_session = self.expanded.per_session
         first = self.expanded.one_session_layout
-        names = [first.names[i] for i in first.indices(per_session)]
+        names = first.names_of(first.indices(per_session))
         layouts = []
         for k, rows in enumerate(session_slices(self.session, len(self.session_geometries))):
             suffix = "" if k == 0 else f"{SESSION_SEPARATOR}{k + 1}"

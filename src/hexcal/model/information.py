@@ -88,7 +88,7 @@ def convention_information(start: Geometry, geometry: Geometry, poses: np.ndarra
                                      evaluation=evaluation, undetermined=unmoved_spectrum.null_directions,
                                      covariance=covariance(unmoved_spectrum))
     layout = start.layout
-    names = [layout.names[k] for k in free_indices]
+    names = list(layout.names_of(free_indices))
     fitted = fix.convention == "start" and (fix.base_free or fix.platform_free)
     try:
         final, final_poses = apply_convention(geometry, poses, fix, start, session)
@@ -106,7 +106,7 @@ def convention_information(start: Geometry, geometry: Geometry, poses: np.ndarra
     if fitted:
         # the "start" convention holds nothing: the parameters change only as its rigid fit allows
         # (orthonormal basis of the changes that meet its conditions, see hexcal.model.frames)
-        conditions = fit_conditions(final, fix, [layout.names[k] for k in kept])
+        conditions = fit_conditions(final, fix, list(layout.names_of(kept)))
         basis = np.linalg.svd(conditions, full_matrices=True)[0][:, conditions.shape[1]:]
         information = basis.T @ information @ basis
     kept_spectrum = spectrum(information)

@@ -108,7 +108,7 @@ class ProblemSetup:
     @cached_property
     def names(self) -> tuple[str, ...]:
         """Names of the free parameters in ``work``'s layout, shape (c,)."""
-        return tuple(self.work.layout.names[k] for k in self.free_indices)
+        return self.work.layout.names_of(self.free_indices)
 
     def prior(self, prior: Mapping | None = None) -> Prior | None:
         """The prior equations of the free parameters: the start's tolerances, with ``prior``'s beside or over them.
