@@ -37,8 +37,9 @@ from hexcal.calibration import calibrate
 from hexcal.geometry import Tracker, pack, unpack
 from hexcal.measurements import Measurements
 from hexcal.model.evaluation import column_map, evaluate
+from hexcal.model.trackers import tracker_platform_poses
 from hexcal.simulation import perturb, random_poses, simulate, symmetric_hexapod
-from hexcal.validate import tracker_platform_poses, validate
+from hexcal.validate import validate
 
 FREE = ("base", "platform", "offsets", "scale")
 NOISE = {"noise_encoder": 0.01, "noise_tracker": (0.1, np.radians(0.05))}

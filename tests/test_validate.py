@@ -12,9 +12,10 @@ from hexcal.errors import UsageError
 from hexcal.geometry import Tracker
 from hexcal.io import load_geometry, save_geometry, save_measurements
 from hexcal.kinematics import forward_kinematics
+from hexcal.model.trackers import tracker_platform_poses
 from hexcal.rotation import rotation_matrix
 from hexcal.simulation import random_poses, simulate, symmetric_hexapod
-from hexcal.validate import tracker_platform_poses, validate
+from hexcal.validate import validate
 from test_trackers import with_trackers
 
 NOISE = {"noise_encoder": 0.005, "noise_sensor": 0.005, "noise_tracker": (0.05, np.radians(0.02))}

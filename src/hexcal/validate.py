@@ -34,8 +34,7 @@ from .model.trackers import pose_tracker_readings, tracker_platform_poses
 from .rotation import angles_from_matrix, rotation_matrix
 from .units import check_units
 
-__all__ = ["ValidationResult", "encoder_poses", "prediction_errors", "register_trackers", "tracker_platform_poses",
-           "validate"]
+__all__ = ["ValidationResult", "encoder_poses", "prediction_errors", "register_trackers", "validate"]
 
 
 def _statistics(values: np.ndarray) -> dict[str, float | int]:
