@@ -316,8 +316,11 @@ def test_reported_uncertainty_is_that_of_the_final_estimate(freehex, freehex_sta
         row_weights = row_weights * loss_weights(evaluation.residuals * row_weights, loss, 2.0)[0]
     fresh = information_spectrum(evaluation, row_weights)
     assert result.rank == fresh.rank == 36
+    # the estimated sigmas rescale the solver's spectrum (exactly: 1 / sigma^2), where the fresh one is
+    # formed at the rescaled weights: the two differ by rounding times the condition (~1e7), 2.5e-9 of
+    # the largest entry here; the covariance at parameters 5e-5 mm off (the last step) differs by 5e-6 of it
     np.testing.assert_allclose(result.covariance, covariance(fresh), rtol=1e-6,
-                               atol=1e-9 * np.abs(result.covariance).max())
+                               atol=1e-8 * np.abs(result.covariance).max())
 
 
 def test_summary_has_every_spec_key(freehex_data, freehex_start):

@@ -24,6 +24,7 @@ from hexcal.cli import main
 from hexcal.examples import example_geometry
 from hexcal.geometry import Tracker, pack
 from hexcal.model.evaluation import column_map, evaluate
+from hexcal.model.uncertainty import covariance
 from hexcal.simulation import paper_sequence, random_poses, simulate, with_joint_play
 
 FREE = "base,platform"
@@ -44,6 +45,24 @@ def dense_residual_projector(evaluation, weights):
         jacobian[k * rows:(k + 1) * rows, 6 * k:6 * k + 6] = poses[k]
         jacobian[k * rows:(k + 1) * rows, 6 * count:] = parameters[k]
     return np.eye(count * rows) - jacobian @ np.linalg.pinv(jacobian)
+
+
+def test_hat_pieces_of_weights_scaled_alike_are_the_pieces_scaled(freehex):
+    """Every weight times f: projectors unchanged, P times f, the information's spectrum that of f^2 H."""
+    poses = random_poses(freehex, 60, rng=3)
+    data = simulate(freehex, poses, noise_encoder=0.001, noise_sensor=0.001, rng=1)
+    free = freehex.layout.indices(["base"])
+    evaluation = evaluate(freehex, poses, data, column_map(freehex, free))
+    weights = np.ones((60, 9)) / np.array([0.001] * 6 + [0.003] * 3)
+    pieces = hat_pieces(evaluation, weights)
+    scaled, fresh = pieces.scaled(0.7), hat_pieces(evaluation, 0.7 * weights)
+    np.testing.assert_array_equal(scaled.present, fresh.present)
+    np.testing.assert_allclose(scaled.projector, fresh.projector, atol=1e-12)
+    np.testing.assert_allclose(scaled.parameters.values, fresh.parameters.values, rtol=1e-14)
+    np.testing.assert_allclose(covariance(scaled.information), covariance(pieces.information) / 0.49, rtol=1e-13)
+    # the fresh decomposition differs by rounding times the condition
+    np.testing.assert_allclose(covariance(scaled.information), covariance(fresh.information), rtol=1e-8)
+    assert scaled.information.rank == fresh.information.rank == 18
 
 
 @pytest.mark.parametrize("block", [None, 7])

@@ -49,7 +49,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -474,6 +474,12 @@ class HatPieces:
     parameters: ParameterJacobian
     information: Spectrum
 
+    def scaled(self, factor: float) -> HatPieces:
+        """The pieces with every row weight multiplied by ``factor``: the projectors stay, ``P`` and ``H`` scale."""
+        return HatPieces(present=self.present, projector=self.projector,
+                         parameters=replace(self.parameters, values=self.parameters.values * factor),
+                         information=self.information.scaled(factor))
+
 
 def hat_pieces(evaluation: Evaluation, weights: np.ndarray, precision: np.ndarray | None = None,
                information: Spectrum | None = None) -> HatPieces:
@@ -766,9 +772,16 @@ def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: 
                 sigmas = sigmas * common
                 # least squares: the weights are 1 / sigma where a reading exists, formed as the solver
                 # forms them (a rescaled copy differs in rounding, which ill-conditioned directions amplify)
+                same_weights = judged is weights
                 weights = np.where(weights != 0, 1.0 / sigmas, 0.0)
-                state.analysis = None  # the solver's information was for the old weights
-                evaluation = None
+                # the information scales by 1 / common^2: the solver's spectrum and the hat-matrix pieces
+                # follow exactly, without forming them again
+                if getattr(state, "analysis", None) is not None:
+                    state.analysis = (state.analysis[0], state.analysis[1].scaled(1.0 / common))
+                if same_weights:
+                    pieces, judged = pieces.scaled(1.0 / common), weights
+                else:
+                    evaluation = None
             if float(np.max(np.abs(ratio - 1.0))) > SETTLED:
                 evaluation, judged = assess(state, weights)
                 pieces = hat_pieces(evaluation, judged, precision,

@@ -50,6 +50,14 @@ class Spectrum:
         scaled = -(kept @ ((kept.T @ (gradient / self.scale)) / (self.values[:self.rank] + damping)))
         return scaled / self.scale
 
+    def scaled(self, factor: float) -> Spectrum:
+        """The spectrum of ``factor**2 H`` (every row weight multiplied by ``factor``): only the scale changes.
+
+        Exact where a new decomposition would differ in rounding, amplified along the ill-conditioned
+        directions.
+        """
+        return Spectrum(scale=self.scale * factor, values=self.values, vectors=self.vectors, rank=self.rank)
+
     @property
     def condition(self) -> float:
         """Ratio of the largest to the smallest kept singular value of the scaled weighted Jacobian."""
