@@ -53,7 +53,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 from bench_mocap import least_squares_baseline
 from hexcal import io
 from hexcal.calibration import calibrate
-from hexcal.geometry import LIMBS, Tracker, pack
+from hexcal.geometry import LENGTH_UNITS, LIMBS, Tracker, pack
+from hexcal.kinematics import leg_lengths
 from hexcal.rotation import rotation_matrix
 from hexcal.simulation import (
     perturb,
@@ -83,6 +84,9 @@ class Rig:
     second_frame: np.ndarray               # the tracker set up again for session 2
     poses: tuple[int, int]                 # poses in sessions 1 and 2
     start_error: tuple[float, float]       # the start: joints and offsets moved by up to, scales by up to
+    tracker_scale: float = 0.0             # the tracker reads x (1 + this) and y (1 - this) times (its axes)
+    backlash: float = 0.0                  # an encoder reads this much more moving out than moving in
+    units: str = "mm"                      # "m": the rig drawn in mm, given in metres
 
 
 REAL_LIKE = Rig("real-like", encoder_sigma=0.005, tracker_sigma=(0.05, float(np.radians(0.02))), play=0.15,
@@ -98,6 +102,23 @@ SECOND_RIG = Rig("second rig", encoder_sigma=0.005, tracker_sigma=(0.02, float(n
 #: The second rig works this far above its base (mm); its zero pose lies in the base plane.
 WORKING_HEIGHT = 565.0
 RIGS = {"real-like": REAL_LIKE, "second": SECOND_RIG}
+#: Held-out variants of the real-like rig, none of them tuned to (``--variants``): the instruments' noise
+#: far above or far below the unmodelled errors, other unmodelled errors (a tracker scale error,
+#: direction-dependent encoder backlash), fewer poses, no unmodelled error at all, the robot in metres.
+VARIANTS = {
+    "real sizes": REAL_LIKE,
+    "noisy tracker": dataclasses.replace(REAL_LIKE, name="noisy tracker: 0.5 mm, 0.2 degree",
+                                         tracker_sigma=(0.5, float(np.radians(0.2)))),
+    "precise tracker": dataclasses.replace(REAL_LIKE, name="precise tracker: 5 um, 0.001 degree",
+                                           tracker_sigma=(0.005, float(np.radians(0.001)))),
+    "tracker scale": dataclasses.replace(REAL_LIKE, name="tracker scale x +2e-3, y -2e-3, no joint play, no bias",
+                                         play=0.0, bias=0.0, bias_angle=0.0, tracker_scale=2e-3),
+    "backlash": dataclasses.replace(REAL_LIKE, name="encoder backlash 0.2 mm, no joint play", play=0.0,
+                                    backlash=0.2),
+    "few poses": dataclasses.replace(REAL_LIKE, name="30 calibration poses", poses=(30, 60)),
+    "white noise": dataclasses.replace(REAL_LIKE, name="white noise only", play=0.0, bias=0.0, bias_angle=0.0),
+    "metres": dataclasses.replace(REAL_LIKE, name="real-like, in metres", units="m"),
+}
 
 
 def robot(rng, rig: Rig = REAL_LIKE) -> object:
@@ -127,12 +148,38 @@ def robot(rng, rig: Rig = REAL_LIKE) -> object:
 
 
 def session(truth, poses, rng, frame=None, rig: Rig = REAL_LIKE):
-    """Readings with white noise, joint play and a smooth tracker bias (the tracker at ``frame``)."""
+    """Readings with white noise, joint play, backlash, a tracker scale error and bias (the tracker at ``frame``)."""
     tracker = truth.trackers[0] if frame is None else dataclasses.replace(truth.trackers[0], frame=frame)
     robot_now = truth.replace(trackers=(tracker,))
     data = simulate(robot_now, poses, noise_encoder=rig.encoder_sigma, noise_tracker=rig.tracker_sigma, rng=rng)
     data = with_joint_play(truth, data, rig.play, **rig.load)
+    if rig.backlash:
+        # each encoder lags its leg by half the backlash against the way the leg last moved (the poses in order)
+        lengths = leg_lengths(truth, data.true_poses)
+        moving_out = np.sign(np.diff(lengths, axis=0, prepend=lengths[:1] - 1.0))
+        data = dataclasses.replace(data, encoders=data.encoders - 0.5 * rig.backlash * moving_out / truth.encoder_scale)
+    if rig.tracker_scale:
+        readings = data.trackers["mocap"].copy()
+        # not alike on every axis: a similarity would only scale the whole calibrated robot with it
+        readings[:, :3] *= [1.0 + rig.tracker_scale, 1.0 - rig.tracker_scale, 1.0]
+        data = dataclasses.replace(data, trackers={"mocap": readings})
     return with_tracker_bias(data, "mocap", rig.bias, rig.wavelength, rig.bias_angle)
+
+
+def in_metres(geometry):
+    """``geometry`` (in mm) given in metres: every length over 1000, encoder readings as they were."""
+    trackers = tuple(dataclasses.replace(t, frame=np.r_[t.frame[:3] / 1000, t.frame[3:]],
+                                         tool=np.r_[t.tool[:3] / 1000, t.tool[3:]]) for t in geometry.trackers)
+    return geometry.replace(base_joints=geometry.base_joints / 1000, platform_joints=geometry.platform_joints / 1000,
+                            offsets=geometry.offsets / 1000, encoder_scale=geometry.encoder_scale / 1000,
+                            trackers=trackers, units="m")
+
+
+def data_in_metres(data):
+    """Readings (tracker positions in mm) in metres."""
+    trackers = {name: np.c_[values[:, :3] / 1000, values[:, 3:]] for name, values in data.trackers.items()}
+    true_poses = None if data.true_poses is None else np.c_[data.true_poses[:, :3] / 1000, data.true_poses[:, 3:]]
+    return dataclasses.replace(data, trackers=trackers, true_poses=true_poses)
 
 
 def case(seed: int, rig: Rig = REAL_LIKE):
@@ -142,6 +189,8 @@ def case(seed: int, rig: Rig = REAL_LIKE):
     first = session(truth, poses(truth, rig.poses[0], rng, rig), rng, rig=rig)
     second = session(truth, poses(truth, rig.poses[1], rng, rig), rng, frame=rig.second_frame, rig=rig)
     start = perturb(perturb(truth, FREE[:3], rig.start_error[0], rng=rng), "scale", rig.start_error[1], rng=rng)
+    if rig.units == "m":
+        return in_metres(truth), in_metres(start), data_in_metres(first), data_in_metres(second)
     return truth, start, first, second
 
 
@@ -159,11 +208,14 @@ def poses(geometry, count, rng, rig: Rig = REAL_LIKE):
 
 
 def fits(rig: Rig) -> dict:
-    """The sigmas of each hexcal fit compared."""
+    """The sigmas of each hexcal fit compared (in the rig's units)."""
+    unit = 1.0 / LENGTH_UNITS[rig.units]
     return {
         "hexcal, nothing stated": {},
-        "hexcal, true noise stated": {"sigma_encoder": rig.encoder_sigma, "sigma_tracker": rig.tracker_sigma},
-        "hexcal, old 1 µm default": {"sigma_encoder": 0.001, "sigma_tracker": (0.001, float(np.radians(0.01)))},
+        "hexcal, true noise stated": {"sigma_encoder": rig.encoder_sigma * unit,
+                                      "sigma_tracker": (rig.tracker_sigma[0] * unit, rig.tracker_sigma[1])},
+        "hexcal, old 1 µm default": {"sigma_encoder": 0.001 * unit,
+                                     "sigma_tracker": (0.001 * unit, float(np.radians(0.01)))},
     }
 
 
@@ -236,15 +288,39 @@ def write_example(directory: Path) -> None:
     io.save_geometry(truth, directory / "reallike_truth.toml", header="The simulated truth (seed 0)")
 
 
+def print_variants(seeds: int) -> None:
+    """Per variant: the default's paired ratios to plain least squares and to the true noise stated, and its sigmas."""
+    rng = np.random.default_rng(0)
+    default, true = "hexcal, nothing stated", "hexcal, true noise stated"
+    print("variant | default/LSQ limb rms [95%] | default/true-noise limb rms [95%] | default/LSQ tracker rms | "
+          "default/LSQ worst joint | estimated sigmas (median over seeds: encoder, tracker position, degrees) | "
+          "not converged")
+    for rig in VARIANTS.values():
+        rows = [one_seed(seed, rig) for seed in range(seeds)]
+        cells = []
+        for against, suffix in ((PLAIN, ""), (true, ""), (PLAIN, " tracker"), (PLAIN, " joint")):
+            stats = paired([r[default + suffix] / r[against + suffix] for r in rows], rng)
+            cells.append(f"{stats['median']:.3f} [{stats['low']:.3f}, {stats['high']:.3f}]")
+        sigmas = np.array([[r["estimated"]["encoder"], *r["estimated"]["mocap"]] for r in rows])
+        failed = sum(r["status"] != "converged" for r in rows)
+        print(f"{rig.name} | " + " | ".join(cells) + " | "
+              + ", ".join(f"{v:.3g}" for v in np.median(sigmas, axis=0))
+              + f" (NaN on {int(np.sum(np.isnan(sigmas).any(axis=1)))}) | {failed}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=8)
     parser.add_argument("--rig", choices=[*RIGS, "both"], default="both")
+    parser.add_argument("--variants", action="store_true", help="the held-out variants of the real-like rig instead")
     parser.add_argument("--write", type=Path, metavar="DIR", help="write seed 0's files there and stop")
     args = parser.parse_args()
     logging.getLogger("hexcal").setLevel(logging.ERROR)
     if args.write:
         write_example(args.write)
+        return
+    if args.variants:
+        print_variants(args.seeds)
         return
     for name in RIGS if args.rig == "both" else [args.rig]:
         rig = RIGS[name]

@@ -269,6 +269,12 @@ def solve_ml(problem: CalibrationProblem, initial: Geometry, initial_poses: np.n
             logger.info("ml from %s: the minimum of the first start again (chi2/dof %.3g); no more starts",
                         label, chi2)
             first.confirmed = fit.confirmed = True
+            for ended in (first, fit):
+                if ended.status == Status.STALLED:  # where the cost stagnates: a minimum, reached twice
+                    ended.status = Status.CONVERGED
+                    ended.message = (f"converged in {ended.iterations} iterations: the cost stagnates "
+                                     f"({_STAGNATION_GAIN:.0%} lower or less over the last {_STAGNATION_STEPS}) "
+                                     f"at the minimum another start reached too (cost {ended.history[-1]:.6g})")
             break
         logger.info("ml from %s: %s, chi2/dof %.3g; trying another start", label, fit.status, chi2)
     if unfinished is not None and spent < budget:
@@ -348,8 +354,14 @@ def _far_start(start: Geometry, data: Measurements, poses: np.ndarray, start_fk:
 
 
 def _same_minimum(first: Fit, other: Fit) -> bool:
-    """Both fits converged, to costs equal to a millionth (a different minimum differs far more)."""
-    return (first.converged and other.converged
+    """Both fits converged or stalled, to costs equal to a millionth (a different minimum differs far more).
+
+    Two starts that stall at one cost have found one minimum, not a floor they creep along: with the
+    sigmas still to be estimated (the start's 1 µm) every real fit stagnates "far above the noise"
+    (issue 11's real-like rig with a 0.5 mm tracker: three starts stalled at the same cost to 1e-9).
+    """
+    ended = (Status.CONVERGED, Status.STALLED)
+    return (first.status in ended and other.status in ended
             and abs(first.history[-1] - other.history[-1]) <= _SAME_COST * first.history[-1])
 
 

@@ -93,8 +93,13 @@ AUTO = "auto"
 ROUNDING_FLOOR = 1e-9
 #: A group needs at least this redundancy (readings less their share of the unknowns) to be estimated.
 MINIMUM_REDUNDANCY = 2.0
-#: The estimates have settled when no sigma changes by more than this fraction in one round.
+#: The estimates have settled when no sigma changes by more than this fraction in one round, or by
+#: more than :data:`SETTLED_STD` of its own standard deviation.
 SETTLED = 1e-3
+#: A sigma whose change in one round is below this share of its estimate's std has settled: the rest
+#: of the way is noise. An instrument with little redundancy (the encoders beside a 0.5 mm tracker:
+#: 5 of 648 readings' worth, std above the estimate) otherwise drifts 10 % a round for 20 rounds.
+SETTLED_STD = 0.1
 #: At most this many re-fits with updated sigmas.
 MAX_ROUNDS = 20
 #: Rows whose encoder readings all agree to this fraction of the readings' range are replicates.
@@ -764,6 +769,12 @@ def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: 
                 updated[group.rows] = model.group_floor(group)
         ratio = updated / sigmas
         common = float(np.median(ratio))
+        # per row: the share a sigma may still change by and count as settled
+        settled = np.full_like(ratio, SETTLED)
+        for group in model.estimated:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                share = SETTLED_STD * estimate.std[group.name] / sigmas[group.rows[0]]
+            settled[group.rows] = max(SETTLED, share) if np.isfinite(share) else SETTLED
         if scale_invariant and float(np.max(np.abs(ratio / common - 1.0))) <= SETTLED:
             # every sigma scaled alike (to the settling tolerance): the fit's solution does not change,
             # only its weights; one common factor keeps the weights exactly those of the sigmas
@@ -789,7 +800,7 @@ def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: 
                 estimate = variance_components(evaluation, judged, model, sigmas, precision=precision,
                                                pieces=pieces)
             break
-        if float(np.max(np.abs(ratio - 1.0))) <= SETTLED or getattr(state, "status", "converged") != "converged":
+        if np.all(np.abs(ratio - 1.0) <= settled) or getattr(state, "status", "converged") != "converged":
             break
         # at most a factor 10 per round: the first estimates, at weights far from the truth, may be wild
         updated = sigmas * np.clip(ratio, 0.1, 10.0)
