@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from hexcal.calibration import calibrate
-from hexcal.calibration.ml import loss_weights
+from hexcal.calibration.ml import _converging, loss_weights
 from hexcal.errors import DataError
 from hexcal.examples import example_geometry
 from hexcal.geometry import pack
@@ -203,6 +203,40 @@ def test_converges_from_starts_200_mm_off_in_the_papers_budget(freehex_data):
         iterations.append(result.iterations)
     # the paper's budget of 100 iterations holds over all the restarts of a calibration
     assert min(iterations) > 0 and max(iterations) <= 100, iterations
+
+
+def test_a_fit_out_of_its_share_goes_on_while_it_converges():
+    # within the noise, or at most 10 times RESTART_CHI2 and falling fourfold over the last 6 steps
+    assert _converging([5.0] * 10, 0.9)
+    assert _converging([4000.0, 3000.0, 2000.0, 1500.0, 1200.0, 1000.0, 990.0], 500.0)
+    assert not _converging([4000.0, 3000.0, 2000.0, 1500.0, 1200.0, 1100.0, 1010.0], 500.0)  # 3.96 times
+    assert not _converging([400.0, 1.0], 500.0)  # too few steps to tell
+    assert not _converging([1e6, 1e5, 1e4, 1e3, 1e2, 10.0, 1.0], 2000.0)  # a wrong minimum's level
+
+
+def test_far_starts_converging_out_of_their_share_are_not_left_for_other_starts(freehex_data, caplog):
+    # this start's first first-order fit is at chi2/dof 1e-18 when its share (35 of 100) runs out: it
+    # goes on (36 iterations in all) instead of waiting behind three other starts (73 in all before)
+    truth, data = freehex_data
+    start = far_starts(truth, 8, np.random.default_rng(11))[7]
+    with caplog.at_level(logging.INFO, logger="hexcal"):
+        result = calibrate(start, data, free="base,platform", max_iterations=100)
+    assert result.converged and aligned_error(result, truth, "base,platform") < MM
+    assert "out of its share but converging" in caplog.text and "trying another start" not in caplog.text
+    assert result.iterations < 50, result.iterations
+
+
+def test_a_far_start_leaves_its_wrong_minima_by_the_flattened_first_order_start(freehex_data, caplog):
+    # both unflattened first-order starts of this start lead to wrong minima (chi2/dof in the
+    # thousands, 171 mm off with them alone); the flattened one (joints pulled towards a plane per
+    # body) leads to the truth in the paper's budget
+    truth, data = freehex_data
+    start = far_starts(truth, 16, np.random.default_rng(1))[15]
+    with caplog.at_level(logging.INFO, logger="hexcal"):
+        result = calibrate(start, data, free="base,platform", max_iterations=100)
+    assert result.converged and aligned_error(result, truth, "base,platform") < MM
+    assert "first order (pass 3)" in result.message
+    assert result.iterations <= 100
 
 
 def test_the_iteration_budget_counts_every_start(freehex_data):

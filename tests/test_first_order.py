@@ -5,8 +5,8 @@ import logging
 import numpy as np
 import pytest
 
-from hexcal.calibration import calibrate
-from hexcal.calibration.first_order import first_order_start, measured_influence
+from hexcal.calibration import calibrate, initial_poses
+from hexcal.calibration.first_order import PLANAR, first_order_start, measured_influence, response_mismatch
 from hexcal.geometry import Tracker, pack
 from hexcal.kinematics import forward_kinematics, sensor_distances
 from hexcal.measurements import Measurements
@@ -95,3 +95,28 @@ def test_coincident_limbs_are_moved_apart_whatever_the_last_digits(freehex_data,
         separation = np.linalg.norm(points[1] - points[0])
         assert separation > 0.1 * np.linalg.norm(true_points[1] - true_points[0])
     assert forward_kinematics(moved, shaken.encoders).all_converged
+
+
+def plane_offsets(points):
+    """Largest distance of the points (k, 3) from their best-fit plane: an independent route (lstsq on z)."""
+    design = np.column_stack([points[:, :2], np.ones(len(points))])
+    coefficients, *_ = np.linalg.lstsq(design, points[:, 2], rcond=None)
+    normal = np.array([-coefficients[0], -coefficients[1], 1.0])
+    return np.max(np.abs(points[:, 2] - design @ coefficients)) / np.linalg.norm(normal)
+
+
+def test_the_planar_pull_flattens_the_free_bodies_only(freehex_data):
+    # a start 200 mm off has its joints up to ~200 mm out of any plane; the flattened pass brings each
+    # free body near a plane and still meets the first-order equations (its mismatch stays small)
+    truth, data = freehex_data
+    start = perturb(truth, FREE, 200.0, np.random.default_rng(11))
+    free = truth.layout.indices(FREE.split(","))
+    plain, flat = first_order_start(start, data, free), first_order_start(start, data, free, planar=PLANAR)
+    for name in ("base_joints", "platform_joints"):
+        assert plane_offsets(getattr(flat, name)) < 0.2 * plane_offsets(getattr(plain, name)), name
+    assert response_mismatch(flat, data, initial_poses(flat, data)[0]) < 0.1
+    # the platform joints fixed: only the base is pulled to a plane, the platform stays as it is
+    base_only = truth.layout.indices(["base"])
+    moved = first_order_start(start, data, base_only, planar=PLANAR)
+    np.testing.assert_array_equal(moved.platform_joints, start.platform_joints)
+    assert plane_offsets(moved.base_joints) < 0.2 * plane_offsets(first_order_start(start, data, base_only).base_joints)

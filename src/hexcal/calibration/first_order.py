@@ -32,11 +32,16 @@ from ..measurements import Measurements
 from ..model.evaluation import length_equivalents
 from ..model.sessions import SessionGeometry
 
-__all__ = ["PULL", "first_order_start", "measured_influence", "response_mismatch"]
+__all__ = ["PLANAR", "PULL", "first_order_start", "measured_influence", "response_mismatch"]
 
 #: Default weight of the pull towards the start estimate (per unit of length moved), relative to the
 #: first-order equations (length units): it only picks one solution among the many that meet them.
 PULL = 1e-3
+#: Weight of the pull of each body's joints towards a plane in the flattened first-order start
+#: (``planar`` of :func:`first_order_start`): 10 mm off the plane weighs as 1 mm of leg length. On
+#: the Free-Hex, of three starts 200 mm off whose first-order starts all lead to wrong minima, 0.1 and
+#: 1 led two to the truth (0.01: two, in 71 and 14 iterations instead of 21 and 13; 1e-3: none).
+PLANAR = 0.1
 #: Joints of the start that coincide (the paper's failure case) are first moved apart by this share of
 #: the robot's size, towards the centroid of their set: at coincident joints the first-order equations
 #: are symmetric in the two limbs, and whether the fit separates them was left to rounding (on the
@@ -191,8 +196,20 @@ def _separated(start: Geometry, free_indices: np.ndarray) -> Geometry:
     return start.replace(**changes)
 
 
+def _plane_offsets(points: np.ndarray) -> np.ndarray:
+    """Signed distances of each point set's points (k, p, 3) from its best-fit plane, shape (k, p).
+
+    The plane's normal is turned to +z, so that the sign does not flip between the nearby trial
+    geometries of a finite difference (an SVD leaves it to rounding).
+    """
+    centred = points - points.mean(axis=1, keepdims=True)
+    normal = np.linalg.svd(centred)[2][:, -1]
+    normal *= np.where(normal[:, 2:3] < 0, -1.0, 1.0)
+    return np.einsum("kpi,ki->kp", centred, normal)
+
+
 def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndarray,
-                      pull: float = PULL) -> Geometry | None:
+                      pull: float = PULL, planar: float = 0.0) -> Geometry | None:
     """The start estimate moved the least so that it explains the readings to first order.
 
     Parameters
@@ -205,6 +222,12 @@ def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndar
     pull : float
         Weight of the pull towards ``start`` (see :data:`PULL`); a weaker pull lets the result move
         further from ``start`` towards a closer fit of the equations.
+    planar : float
+        Weight of a pull of the base joints towards their best-fit plane, and of the platform joints
+        towards theirs (per unit of length off the plane, relative to the equations), for each body
+        whose joints are all free; 0 for none. Most hexapods have each body's joints nearly in a
+        plane; the pull only picks, among the geometries that meet the equations, one with flatter
+        bodies (:data:`PLANAR`), and nothing holds the fit that starts from it to a plane.
 
     Returns
     -------
@@ -243,6 +266,9 @@ def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndar
     units = np.concatenate([length_equivalents(start, free_indices, data), np.ones(3), np.full(3, start.size)])
     values = pack(start)
     initial = np.concatenate([values[free_indices], np.zeros(6)])
+    free = set(free_indices.tolist())
+    flattened = [name for name in ("base_joints", "platform_joints")
+                 if planar > 0 and set(positions[name].ravel().tolist()) <= free]
 
     def equations(unknowns: np.ndarray) -> np.ndarray:
         """The weighted equations for a batch of unknown vectors, shape (k, c + 6) -> (k, equations)."""
@@ -256,9 +282,12 @@ def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndar
         modelled = _modelled_influence(legs, sensors)
         lengths_at_reference = (full[:, positions["offsets"]]
                                 + full[:, positions["encoder_scale"]] * data.encoders[reference])
-        return np.concatenate([amplitude * (modelled - influence).reshape(len(unknowns), -1),
-                               lengths - lengths_at_reference, distances - readings_at_reference,
-                               pull * units * (unknowns - initial)], axis=1)
+        parts = [amplitude * (modelled - influence).reshape(len(unknowns), -1),
+                 lengths - lengths_at_reference, distances - readings_at_reference,
+                 pull * units * (unknowns - initial)]
+        for name in flattened:
+            parts.append(planar * _plane_offsets(points[name]))
+        return np.concatenate(parts, axis=1)
 
     def jacobian(unknowns: np.ndarray) -> np.ndarray:
         """Forward differences, every column in one batch."""

@@ -20,8 +20,9 @@ re-estimated (a damped per-pose Gauss-Newton) before the next attempt.
 
 A fit that ends statistically inconsistent (chi2/dof above :data:`RESTART_CHI2`) is taken for a wrong
 local minimum and restarted, from a bounded list of other starts (:func:`_starts`): first the start
-geometry moved to explain the readings to first order (:mod:`hexcal.calibration.first_order`), then
-other starts for the poses. The lowest cost wins; the message says which start it came from.
+geometry moved to explain the readings to first order (:mod:`hexcal.calibration.first_order`; twice
+more with each body's joints pulled towards a plane), then other starts for the poses. The lowest
+cost wins; the message says which start it came from.
 
 Robust losses (``huber``, ``soft_l1``, ``cauchy``) are applied by iteratively reweighted least squares
 on the residuals normalised by their sigma, with the loss scale ``f_scale`` in sigma units (the poses
@@ -49,7 +50,7 @@ from ..model.priors import add_prior
 from ..model.schur import block_normals, reduce_poses
 from ..model.trackers import tracked_poses
 from ..model.uncertainty import spectrum
-from .first_order import first_order_start, response_mismatch
+from .first_order import PLANAR, first_order_start, response_mismatch
 from .problem import CalibrationProblem, Fit, Status
 
 __all__ = ["LOSSES", "Termination", "check_termination", "initial_poses", "loss_weights", "refine_poses", "resume_ml",
@@ -205,8 +206,10 @@ def solve_ml(problem: CalibrationProblem, initial: Geometry, initial_poses: np.n
     ----------
     problem : CalibrationProblem
         Its ``max_iterations`` is the budget of the whole calibration, shared by all its starts: each
-        start may take :data:`START_SHARE` of what the starts before it left, and the best fit that
-        ran out of its share resumes with the rest once the first-order starts are spent. Its prior
+        start may take :data:`START_SHARE` of what the starts before it left; one that runs out of
+        it on its way to a fit consistent with the noise (:func:`_converging`) goes on at once, and
+        the best other fit that ran out of its share resumes with the rest once the first-order
+        starts are spent. Its prior
         stays centred on ``problem.start`` whichever start the fit runs from; the prior's cost is
         part of ``history``.
     initial : Geometry
@@ -251,6 +254,14 @@ def solve_ml(problem: CalibrationProblem, initial: Geometry, initial_poses: np.n
                     accelerate="always" if far or attempts > 1 else "on-demand")
         spent += fit.iterations
         chi2 = chi2_per_dof(fit.evaluation, problem.sigmas, problem.free_indices.size)
+        if fit.status == Status.ITERATION_LIMIT and spent < budget and _converging(fit.history, chi2):
+            logger.info("ml from %s: out of its share but converging (chi2/dof %.3g); goes on with the %d "
+                        "iterations left", label, chi2, budget - spent)
+            before = fit.iterations
+            stage = run(fit, stage, before + budget - spent,
+                        accelerate="always" if far or attempts > 1 else "on-demand")
+            spent += fit.iterations - before
+            chi2 = chi2_per_dof(fit.evaluation, problem.sigmas, problem.free_indices.size)
         if best is None or fit.history[-1] < best[0].history[-1]:
             best = (fit, label, attempts, stage)
         if fit.status == Status.ITERATION_LIMIT and (unfinished is None
@@ -353,6 +364,30 @@ def _far_start(start: Geometry, data: Measurements, poses: np.ndarray, start_fk:
     return False
 
 
+def _converging(history: list[float], chi2: float) -> bool:
+    """Whether a fit that ran out of its share is on its way to a minimum consistent with the noise.
+
+    So when its chi2/dof is at most :data:`RESTART_CHI2` already, or at most :data:`_CONVERGING_CHI2`
+    and falling by a factor :data:`_CONVERGING_FALL` or more over the last :data:`_STAGNATION_STEPS`
+    steps. Such a fit goes on at once instead of after the other starts: of 22 far starts (reproduce's
+    multistart and bench_far_starts, 8 seeds) whose first first-order fit ran out of its share, 10 were
+    within the noise or falling like this (then 35 to 46 iterations in all instead of 73 to 83); the
+    wrong minima crawl at chi2/dof 1e3-1e4, a few per cent a step.
+
+    Parameters
+    ----------
+    history : list of float
+        The fit's cost after each iteration.
+    chi2 : float
+        Its chi2/dof now.
+    """
+    if not chi2 > RESTART_CHI2:
+        return True
+    window = history[-_STAGNATION_STEPS - 1:]
+    return (chi2 <= _CONVERGING_CHI2 and len(window) > _STAGNATION_STEPS
+            and window[0] >= _CONVERGING_FALL * window[-1])
+
+
 def _same_minimum(first: Fit, other: Fit) -> bool:
     """Both fits converged or stalled, to costs equal to a millionth (a different minimum differs far more).
 
@@ -376,6 +411,7 @@ RESTART_CHI2 = 100.0
 #: At 0.5 the first first-order start of a far start could crawl through 50 of the paper's 100 iterations
 #: and the one that converges (in 34) ran out: the reproduction's multistart 97 of 101 at 0.5, 98 at
 #: 0.35 (start 51; CPU 49 -> 45 s); 162 other far starts (bench_far_starts, 8 seeds, 1 um) 161 either way.
+#: A fit that runs out of it while converging goes on (:func:`_converging`).
 START_SHARE = 0.35
 #: A fit far above the noise whose cost fell by less than this share over the last :data:`_STAGNATION_STEPS`
 #: steps is in a wrong minimum (see :func:`_iterate`).
@@ -390,8 +426,15 @@ FAR_START_FK = 0.5
 #: them (1 µm noise); at 1.0, 3 of 90 such subsets went to the first-order start first and ended stalled
 #: 200-390 mm off. Starts 200 mm off whose forward kinematics solves (58 of 100) give 0.82 to 250.
 FAR_START_MISMATCH = 1.2
-#: The pulls towards the previous start of the successive first-order starts (see :func:`_starts`).
-FIRST_ORDER_PULLS = (1e-3, 1e-3, 1e-4)
+#: The successive first-order starts (see :func:`_starts`), each ``(pull, planar, chained)``: the pull
+#: towards the geometry it is moved from and the pull of each body's joints towards a plane
+#: (:func:`~hexcal.calibration.first_order.first_order_start`), and whether it is moved from the
+#: previous pass's result (True) or from the start estimate.
+FIRST_ORDER_PASSES = ((1e-3, 0.0, True), (1e-3, 0.0, True), (1e-3, PLANAR, False), (1e-4, PLANAR, True))
+#: A fit out of its share with chi2/dof up to this whose cost fell by :data:`_CONVERGING_FALL` over the
+#: last :data:`_STAGNATION_STEPS` steps goes on (see :func:`_converging`).
+_CONVERGING_CHI2 = 10.0 * RESTART_CHI2
+_CONVERGING_FALL = 4.0
 #: Relative difference of two fits' costs below which they ended in the same minimum.
 _SAME_COST = 1e-6
 #: A predicted decrease of the cost below this (half a squared Mahalanobis step of 1.4e-3) is nothing.
@@ -410,16 +453,20 @@ def _starts(problem: CalibrationProblem, start: Geometry, given_poses: np.ndarra
     is far off, the fit can end in a wrong minimum; then the start geometry is moved the least so that
     it explains the readings to first order (:mod:`hexcal.calibration.first_order`) and started with
     its own forward kinematics; if that fit fails too, the moved geometry is moved again (the
-    first-order equations are not linear: one pass does not meet them), with the pulls of
-    :data:`FIRST_ORDER_PULLS`. Measured on the Free-Hex
+    first-order equations are not linear: one pass does not meet them), then the start estimate is
+    moved with each body's joints pulled towards a plane, and that once more
+    (:data:`FIRST_ORDER_PASSES`). Measured on the Free-Hex
     paper sequence from 80 starts with every joint up to 200 mm off (three seeds), 16 reached the
     truth without these starts and 78 with them (on 50 of them: 46 with the first pass alone); from
-    30 starts up to 100 mm off, 25 without and 30 with. After that the start geometry is tried with
+    30 starts up to 100 mm off, 25 without and 30 with. The wrong minima the unflattened passes lead
+    to meet the first-order equations as well as the truth does, with joints hundreds of mm out of
+    their body's plane; the flattened passes took 3 of the 4 of 269 far starts (reproduce's 101 and
+    bench_far_starts' 8 seeds) that ended there to the truth. After that the start geometry is tried with
     the poses started from what the distance sensors say alone: the poses nearest the zero pose that
     fit the sensor readings (the encoders, which depend on the wrong geometry, weigh 100 times less;
     this start comes before the first-order ones when six sensors or more fix the poses), and finally
     the zero pose itself (from starts up to 100 mm off, these two raised the share from 5 to 8 in 10
-    before the first-order start existed). At most ``3 + len(FIRST_ORDER_PULLS)`` starts in
+    before the first-order start existed). At most ``3 + len(FIRST_ORDER_PASSES)`` starts in
     all, sharing one iteration budget; everything is deterministic.
 
     A ``far`` start (:func:`_far_start`) comes after the first-order starts instead of first: from it
@@ -437,8 +484,9 @@ def _starts(problem: CalibrationProblem, start: Geometry, given_poses: np.ndarra
     if sensors_fix_poses:
         yield _sensor_pose_start(problem, start)
     matched = start
-    for number, pull in enumerate(FIRST_ORDER_PULLS, start=1):
-        matched = first_order_start(matched, problem.data, problem.free_indices, pull)
+    for number, (pull, planar, chained) in enumerate(FIRST_ORDER_PASSES, start=1):
+        matched = first_order_start(matched if chained else start, problem.data, problem.free_indices, pull,
+                                    planar)
         if matched is None:
             break
         yield (f"{_MATCHED_START} (pass {number}), with its forward kinematics"), matched, \
