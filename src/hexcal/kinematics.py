@@ -91,17 +91,17 @@ def point_distances(platform_points, base_points, poses, jacobian: bool = False)
     poses = np.asarray(poses, dtype=float)
     count, points = len(poses), len(platform_points)
     rotation = rotation_matrix(poses[:, 3:])
-    # Work on (n, k) arrays, one per vector component: contiguous, and one (3n, 3) @ (3, k) product
-    # instead of n small ones.
-    rotated = (rotation.reshape(3 * count, 3) @ platform_points.T).reshape(count, 3, points)
-    vx, vy, vz = (poses[:, a, None] + rotated[:, a] - base_points[None, :, a] for a in range(3))
+    # Work on contiguous (n, k) arrays, one per vector component: one (3n, 3) @ (3, k) product instead
+    # of n small ones, its rows in component order (numpy runs an operation on a strided (n, k) view
+    # as n loops over k numbers; the Jacobian at 24,100 poses: 19 -> 16 ms)
+    rx, ry, rz = (np.swapaxes(rotation, 0, 1).reshape(3 * count, 3) @ platform_points.T).reshape(3, count, points)
+    vx, vy, vz = (poses[:, a, None] + rotated - base_points[None, :, a] for a, rotated in enumerate((rx, ry, rz)))
     distances = np.sqrt(vx * vx + vy * vy + vz * vz)
     if not jacobian:
         return distances
     with np.errstate(invalid="ignore", divide="ignore"):
         inverse = 1.0 / distances
     ux, uy, uz = vx * inverse, vy * inverse, vz * inverse
-    rx, ry, rz = rotated[:, 0], rotated[:, 1], rotated[:, 2]
     pose_jacobian = np.empty((count, points, 6))
     directions = pose_jacobian[..., :3]
     directions[..., 0], directions[..., 1], directions[..., 2] = ux, uy, uz
