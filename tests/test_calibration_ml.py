@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from hexcal.calibration import calibrate
-from hexcal.calibration.ml import _converging, loss_weights
+from hexcal.calibration.ml import _converging, _refined_poses, loss_weights, refine_poses
 from hexcal.errors import DataError
 from hexcal.examples import example_geometry
 from hexcal.geometry import pack
@@ -355,6 +355,24 @@ def test_reported_uncertainty_is_that_of_the_final_estimate(freehex, freehex_sta
     # the largest entry here; the covariance at parameters 5e-5 mm off (the last step) differs by 5e-6 of it
     np.testing.assert_allclose(result.covariance, covariance(fresh), rtol=1e-6,
                                atol=1e-8 * np.abs(result.covariance).max())
+
+
+@pytest.mark.parametrize("iterations", [1, 3])
+def test_refined_poses_return_the_evaluation_at_their_poses(freehex, freehex_start, iterations):
+    """Residuals and both Jacobians equal a fresh evaluation at the refined poses, also where some pose's
+    step was refused (it keeps the evaluation at its old pose)."""
+    poses = random_poses(freehex, 40, rng=5)
+    data = simulate(freehex, poses, noise_encoder=1e-3, noise_sensor=1e-3, rng=6)
+    columns = column_map(freehex_start, freehex_start.layout.indices(["base", "platform"]))
+    weights = np.full((40, 9), 1e3)
+    # the first five at their best already: their steps gain nothing (four of them are refused here)
+    start = refine_poses(freehex_start, poses, data, weights, iterations=50)
+    start[5:] += np.random.default_rng(7).normal(scale=0.2, size=start[5:].shape)
+    refined, evaluation = _refined_poses(freehex_start, start, data, weights, iterations, None, columns)
+    fresh = evaluate(freehex_start, refined, data, columns)
+    np.testing.assert_allclose(evaluation.residuals, fresh.residuals, atol=1e-12)
+    np.testing.assert_allclose(evaluation.pose_jacobian, fresh.pose_jacobian, atol=1e-12)
+    np.testing.assert_allclose(evaluation.parameter_jacobian, fresh.parameter_jacobian, atol=1e-12)
 
 
 def test_summary_has_every_spec_key(freehex_data, freehex_start):

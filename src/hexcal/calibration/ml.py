@@ -169,13 +169,15 @@ def _refined_poses(geometry: Geometry, poses: np.ndarray, data: Measurements, we
     """:func:`refine_poses`, and the evaluation at the refined poses (parameter entries of ``columns``).
 
     Each pose keeps its step only when its own weighted cost falls, so the returned evaluation is,
-    pose by pose, the last evaluation at an accepted pose: nothing is evaluated twice.
+    pose by pose, the last evaluation at an accepted pose: nothing is evaluated twice. The parameter
+    entries are formed only by the last iteration's trial (every pose's step is accepted there as a rule),
+    and again at the end for the poses of earlier evaluations when one is not.
     """
     poses = poses.copy()
-    evaluation = evaluate(geometry, poses, data, columns, session=session)
+    evaluation = evaluate(geometry, poses, data, session=session)
     cost = np.sum((evaluation.residuals * weights) ** 2, axis=1)
     damping = np.full(len(poses), 1e-3)
-    for _ in range(iterations):
+    for iteration in range(iterations):
         residuals = evaluation.residuals * weights
         jacobian = evaluation.pose_jacobian * weights[..., None]
         damped = block_normals(jacobian)
@@ -185,7 +187,8 @@ def _refined_poses(geometry: Geometry, poses: np.ndarray, data: Measurements, we
         gradient = np.einsum("nmi,nm->ni", jacobian, residuals)
         step = -np.linalg.solve(damped, gradient[..., None])[..., 0]
         trial = poses + step
-        trial_evaluation = evaluate(geometry, trial, data, columns, session=session)
+        trial_evaluation = evaluate(geometry, trial, data, columns if iteration == iterations - 1 else None,
+                                    session=session)
         trial_cost = np.sum((trial_evaluation.residuals * weights) ** 2, axis=1)
         better = np.isfinite(trial_cost) & (trial_cost < cost)
         poses[better] = trial[better]
@@ -195,6 +198,8 @@ def _refined_poses(geometry: Geometry, poses: np.ndarray, data: Measurements, we
         damping = np.where(better, np.maximum(damping / 5.0, 1e-9), damping * 10.0)
         if np.all(~better | (gain < 1e-12)):
             break
+    if columns is not None and evaluation.parameters is None:
+        evaluation = evaluate(geometry, poses, data, columns, session=session)
     return poses, evaluation
 
 

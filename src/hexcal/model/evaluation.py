@@ -70,7 +70,8 @@ class Evaluation:
     def with_poses_from(self, other: Evaluation, chosen: np.ndarray) -> Evaluation:
         """This evaluation with the blocks of the ``chosen`` poses (bool, (n,)) taken from ``other``.
 
-        Both must evaluate the same readings with the same geometry and columns (at other poses).
+        Both must evaluate the same readings with the same geometry and columns (at other poses), or
+        this one without parameter entries: the result then has none unless every pose is chosen.
         """
         if np.all(chosen):
             return other
