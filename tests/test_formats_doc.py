@@ -99,7 +99,7 @@ def test_the_entries_of_the_summary_lists_and_tables_are_documented(summaries):
     summary = summaries[0]
     entries = set(next(iter(summary["residuals"].values())))
     entries |= set(summary["unidentifiable"][0][0]) if summary["unidentifiable"] else {"parameter", "coefficient"}
-    entries |= {"pose", "sensor", "residual", "normalized"}  # an outlier's (see result._flag_outliers)
+    entries |= {"pose", "line", "sensor", "residual", "normalized", "gross"}  # an outlier's (result, diagnostics)
     missing = sorted(key for key in entries if f"`{key}`" not in text and f'"{key}"' not in text)
     assert not missing, missing
 

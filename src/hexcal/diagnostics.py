@@ -15,10 +15,16 @@ from .geometry import Geometry, degeneracy_warnings
 from .measurements import Measurements
 from .units import displacement_hints
 
-__all__ = ["Finding", "diagnose", "where"]
+__all__ = ["Finding", "diagnose", "gross_note", "gross_readings", "merge_outliers", "where"]
 
 #: At most this many poses are named in one finding; the rest are counted.
 _SHOWN = 5
+#: A reading is gross when, at the start geometry, it is this many robust standard deviations (of its
+#: kind's residuals over all poses) off what the other readings of its pose give ...
+GROSS = 20.0
+#: ... and leaving it out lowers the weighted rms of the pose's other readings this many times more
+#: than leaving out a typical one (the median over its readings).
+STANDS_OUT = 4.0
 
 
 @dataclass(frozen=True)
@@ -143,3 +149,130 @@ def _impossible_distances(geometry: Geometry, data: Measurements) -> list[Findin
             findings.append(Finding("error", f"{where(data, rows)}: tracker {name} reading is not finite "
                                              "(nan for a missing one)"))
     return findings
+
+
+def gross_readings(geometry: Geometry, data: Measurements, poses: np.ndarray, sigmas: np.ndarray,
+                   session: np.ndarray | None = None) -> list[dict]:
+    """Readings far off what the other readings of their pose give: a mistyped cell, a wild instrument.
+
+    A least-squares fit moves a pose to take up one gross reading (the errors-in-variables model has
+    six degrees of freedom per pose), so the fit's residuals need not show it; the readings of one pose
+    against each other do. At the start geometry and poses, each residual less its column's median over
+    the poses (the start's error, much the same at every pose) is judged in robust standard deviations
+    of its kind (1.4826 times the median absolute such deviation, at least the row's sigma: the start's
+    own error sets the scale). A pose with one beyond :data:`GROSS` is fitted (``refine_poses``)
+    without each of its readings in turn (from its own start and from its neighbours' in the file). The
+    reading whose leaving out fits the others best is gross when it is that far off the pose they give,
+    and they fit :data:`STANDS_OUT` times better (weighted rms) than without a typical one of the pose's
+    readings. A pose needs two readings more than its six unknowns to tell which one is wild.
+
+    Parameters
+    ----------
+    geometry : Geometry
+        The start estimate (or a :class:`~hexcal.model.sessions.SessionGeometry` with ``session``).
+    data : Measurements
+    poses : numpy.ndarray, shape (n, 6)
+        Start poses (length units, radians), e.g. by forward kinematics.
+    sigmas : numpy.ndarray, shape (m,)
+        Row sigmas (only their ratios within a pose's rows weigh its fit).
+    session : numpy.ndarray of int, shape (n,), optional
+
+    Returns
+    -------
+    list of dict
+        Per gross reading: ``row`` (0-based pose), ``pose`` (label), ``line`` (file line or None),
+        ``sensor`` (the reading's column: ``l1``, ``bb2``, ``mocap.z``), ``residual`` (modelled minus
+        read at the pose the other readings give, less its column's median; length units or radians) and
+        ``normalized`` (the same in robust standard deviations of its kind; a calibration result gives
+        it in the fit's sigmas, as its other outliers).
+    """
+    from .calibration.ml import refine_poses  # here: the calibration package imports this module
+    from .model.evaluation import evaluate
+    from .model.rows import RowLayout
+
+    layout = RowLayout.of(geometry)
+    kinds = np.array(layout.kinds)
+
+    def residuals(rows, pose_rows, weight_rows):
+        """Residuals (k, m) at ``pose_rows`` refitted to the readings of ``rows`` with ``weight_rows``."""
+        subset = data.subset(rows)
+        part = None if session is None else session[rows]
+        fitted = refine_poses(geometry, pose_rows, subset, weight_rows, session=part)
+        evaluation = evaluate(geometry, fitted, subset, jacobians=False, session=part)
+        return np.where(evaluation.valid, evaluation.residuals, np.nan)
+
+    evaluation = evaluate(geometry, poses, data, jacobians=False, session=session)
+    weights = evaluation.valid / sigmas
+    first = np.where(evaluation.valid, evaluation.residuals, np.nan)
+    with np.errstate(all="ignore"):
+        # each column less its median (a start geometry's error is much the same at every pose: a
+        # sensor target 25 mm off reads 25 mm off everywhere), scaled by its kind's spread about it
+        read = np.isfinite(first).any(axis=0)  # columns with a reading
+        centre = np.zeros(kinds.size)
+        centre[read] = np.nanmedian(first[:, read], axis=0)
+        scale = np.ones(kinds.size)
+        for kind in set(kinds):
+            values = np.abs(first[:, kinds == kind] - centre[kinds == kind])
+            values = values[np.isfinite(values)]
+            scale[kinds == kind] = 1.4826 * np.median(values) if values.size else np.inf
+        scale = np.maximum(scale, sigmas)  # readings the start poses fit (encoders by FK): their noise
+        normalized = np.abs(first - centre) / scale
+    valid = np.isfinite(first)
+    candidates = np.flatnonzero((np.nan_to_num(normalized) > GROSS).any(axis=1) & (valid.sum(axis=1) >= 8))
+    if not candidates.size:
+        return []
+    # one trial per candidate pose, reading left out and start: the pose's own start (which the wild
+    # reading may have pulled) and its neighbours' in the file (a sequence moves little from row to row)
+    rows, columns, starts = [], [], []
+    for row in candidates:
+        for column in np.flatnonzero(valid[row]):
+            for neighbour in (row, max(row - 1, 0), min(row + 1, data.count - 1)):
+                rows.append(row)
+                columns.append(column)
+                starts.append(neighbour)
+    rows, columns, starts = np.array(rows), np.array(columns), np.array(starts)
+    trials = weights[rows]
+    trials[np.arange(rows.size), columns] = 0.0
+    with np.errstate(all="ignore"):
+        left_out = (residuals(rows, poses[starts], trials) - centre) / scale
+    cost = np.sum((np.nan_to_num(left_out * scale) * trials) ** 2, axis=1)  # of the readings kept
+    signed = left_out[np.arange(rows.size), columns]
+    found = []
+    for row in candidates:
+        trials_of = [np.flatnonzero((rows == row) & (columns == column)) for column in np.flatnonzero(valid[row])]
+        chosen = np.array([trial[np.argmin(cost[trial])] for trial in trials_of])  # the start fitting best
+        best = chosen[np.argmin(cost[chosen])]  # the reading whose leaving out fits the others best
+        if not (abs(signed[best]) > GROSS and STANDS_OUT**2 * cost[best] < np.median(cost[chosen])):
+            continue
+        column = int(columns[best])
+        found.append({"row": int(row), "pose": data.labels[row],
+                      "line": None if data.lines is None else data.lines[row], "sensor": layout.names[column],
+                      "residual": float(signed[best] * scale[column]), "normalized": float(signed[best])})
+    return found
+
+
+
+def gross_note(data: Measurements, found: list[dict], units: str) -> str:
+    """The gross readings of :func:`gross_readings` in words: which pose (file line) and which column."""
+    shown = []
+    for entry in found[:_SHOWN]:
+        line = f" (line {entry['line']})" if entry["line"] is not None else ""
+        size = (f"{np.degrees(abs(entry['residual'])):.3g} degrees" if entry["sensor"].endswith((".rx", ".ry", ".rz"))
+                else f"{abs(entry['residual']):.4g} {units}")
+        shown.append(f"pose {entry['pose']}{line} {entry['sensor']} ({size} off what the pose's other readings give)")
+    more = f" and {len(found) - _SHOWN} more" if len(found) > _SHOWN else ""
+    prefix = f"{data.source}: " if data.source else ""
+    return (f"{prefix}gross reading{'s' if len(found) > 1 else ''}: {', '.join(shown)}{more}: a mistyped cell or a "
+            "wild instrument? correct or blank it, or use a robust loss (--loss huber)")
+
+
+def merge_outliers(gross: list[dict], flagged: list[dict]) -> list[dict]:
+    """One outlier list: the gross readings first (each once, marked ``gross``), then the other flagged ones."""
+    merged, seen = [], set()
+    for entry in gross:
+        key = (entry["pose"], entry["sensor"])
+        if key not in seen:
+            seen.add(key)
+            merged.append({"pose": entry["pose"], "sensor": entry["sensor"], "residual": entry["residual"],
+                           "normalized": entry["normalized"], "line": entry["line"], "gross": True})
+    return merged + [entry for entry in flagged if (entry["pose"], entry["sensor"]) not in seen]

@@ -22,7 +22,7 @@ from collections.abc import Callable, Mapping, Sequence
 import numpy as np
 from threadpoolctl import ThreadpoolController
 
-from ..diagnostics import diagnose, where
+from ..diagnostics import diagnose, gross_note, gross_readings, where
 from ..errors import DataError, UsageError
 from ..geometry import Geometry, unpack
 from ..kinematics import sensor_distances
@@ -201,6 +201,9 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
             logger.warning("forward kinematics with the start geometry: %s (%s); the %s method starts them at %s",
                            fk.describe(), where(stacked, failed), method,
                            "their least-squares pose" if method == "ml" else "the nearest solved pose")
+        gross = gross_readings(work, stacked, poses, noise.sigmas, session if several_layouts else None)
+        if gross:
+            logger.warning(gross_note(stacked, gross, work.units))
         problem = CalibrationProblem(
             start=work, data=stacked, free_indices=free_indices, sigmas=noise.sigmas, session=session, method=method,
             free=setup.free, fixed=setup.fixed, fix=setup.fix, prior=equations, loss=loss, f_scale=f_scale,
@@ -252,7 +255,9 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
                                          None if equations is None else equations.precision,
                                          None if fit.analysis is None else fit.analysis[1], settled.pieces), work)
         verdict = misfit(noise, settled.estimate, final_evaluation, work,
-                         fit.confirmed if method == "ml" else None, hints=zeros) if fit.converged else None
+                         fit.confirmed if method == "ml" else None,
+                         hints=[*zeros, *([gross_note(stacked, gross, work.units)] if gross else [])]
+                         ) if fit.converged else None
         if verdict is not None:
             logger.warning(verdict)
             fit.status, fit.message = Status.MISFIT, f"{verdict} ({fit.message})"
@@ -268,7 +273,7 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
             fit.extra["mirror"] = images
             if images["flipped"]:  # the solver's evaluation and information are those of the other image
                 fit.analysis = fit.evaluation = None
-        result = finish(problem, fit, solved, solved_poses, seconds=time.perf_counter() - began)
+        result = finish(problem, fit, solved, solved_poses, seconds=time.perf_counter() - began, gross=gross)
     result = _note_mirror(_note_outliers(result, loss))
     return merge(result, work, session, [s.source or None for s in sessions]) if several_layouts else result
 
@@ -347,8 +352,10 @@ def _note_outliers(result: CalibrationResult, loss: str) -> CalibrationResult:
     if loss != "linear" or not result.outliers:
         return result
     first = result.outliers[0]
-    note = (f"{len(result.outliers)} reading(s) flagged as outliers (first: pose {first['pose']} "
-            f"{first['sensor']}, {first['normalized']:.3g} sigma); with the linear loss they bias the "
-            "estimate: use a robust loss (--loss huber, method ml)")
+    line = f" (line {first['line']})" if first.get("line") is not None else ""
+    gross = sum(bool(entry.get("gross")) for entry in result.outliers)
+    note = (f"{len(result.outliers)} reading(s) flagged as outliers{f', {gross} gross' if gross else ''} (first: "
+            f"pose {first['pose']}{line} {first['sensor']}, {first['normalized']:.3g} sigma); with the linear loss "
+            "they bias the estimate: use a robust loss (--loss huber, method ml)")
     logger.warning(note)
     return dataclasses.replace(result, message=f"{result.message}; warning: {note}")

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..diagnostics import merge_outliers
 from ..geometry import Geometry, pack
 from ..model.evaluation import RowLayout, chi2_per_dof, column_map, evaluate
 from ..model.information import convention_information, information_spectrum
@@ -276,7 +277,7 @@ def residual_statistics(residuals: np.ndarray, row_names, row_kinds) -> dict:
             "residuals": per_row}
 
 
-def _flag_outliers(residuals: np.ndarray, sigmas: np.ndarray, names, labels, kinds) -> list[dict]:
+def _flag_outliers(residuals: np.ndarray, sigmas: np.ndarray, names, labels, kinds, lines=None) -> list[dict]:
     """Readings whose normalized residual exceeds OUTLIER_THRESHOLD robust standard deviations.
 
     The spread is estimated per kind of equation (encoders, sensors, ...) by the median absolute
@@ -295,14 +296,14 @@ def _flag_outliers(residuals: np.ndarray, sigmas: np.ndarray, names, labels, kin
         rows, cols = np.nonzero(np.abs(np.nan_to_num(block)) > OUTLIER_THRESHOLD * spread)
         for row, col in zip(rows, cols, strict=True):
             column = columns[col]
-            flagged.append({"pose": labels[row], "sensor": names[column],
+            flagged.append({"pose": labels[row], "line": None if lines is None else lines[row], "sensor": names[column],
                             "residual": float(residuals[row, column]),
                             "normalized": float(normalized[row, column])})
     return flagged
 
 
 def finish(problem: CalibrationProblem, fit: Fit, geometry: Geometry, poses: np.ndarray, seconds: float,
-           extra: dict | None = None) -> CalibrationResult:
+           extra: dict | None = None, gross: list[dict] = ()) -> CalibrationResult:
     """Apply the frame convention and compute everything a result reports.
 
     Parameters
@@ -322,6 +323,9 @@ def finish(problem: CalibrationProblem, fit: Fit, geometry: Geometry, poses: np.
     seconds : float
     extra : dict, optional
         More summary keys (default: the fit's).
+    gross : list of dict
+        Gross readings found before the fit (:func:`~hexcal.diagnostics.gross_readings` at the start
+        geometry): they head ``outliers`` (marked ``gross``).
     """
     start, data, free_indices, sigmas = problem.start, problem.data, problem.free_indices, problem.sigmas
     names = problem.names
@@ -342,7 +346,11 @@ def finish(problem: CalibrationProblem, fit: Fit, geometry: Geometry, poses: np.
     evaluation = convention.evaluation
     residuals = np.where(evaluation.valid, evaluation.residuals, np.nan)
     row_layout = RowLayout.of(start)
-    outliers = _flag_outliers(residuals, sigmas, row_layout.names, data.labels, row_layout.kinds)
+    # a wild reading the fit's pose took up hides from its residuals: the start's screen names it first
+    gross = [{**entry, "normalized": entry["residual"] / sigmas[row_layout.names.index(entry["sensor"])]}
+             for entry in gross]  # in the final sigmas, as the other outliers
+    outliers = merge_outliers(gross, _flag_outliers(residuals, sigmas, row_layout.names, data.labels,
+                                                    row_layout.kinds, data.lines))
     chi2 = chi2_per_dof(evaluation, sigmas, rank_spectrum.rank)
     message = fit.message
     if chi2 > INCONSISTENT_CHI2 and fit.converged:

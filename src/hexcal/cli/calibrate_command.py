@@ -279,8 +279,12 @@ def _print_result(result, args) -> None:
             print("  " + " ".join(f"{e['coefficient']:+.2f} {e['parameter']}" for e in direction))
     print_priors(result.priors, units)
     if result.outliers:
-        print(f"{len(result.outliers)} reading(s) flagged as outliers, e.g. pose {result.outliers[0]['pose']} "
-              f"{result.outliers[0]['sensor']}: {result.outliers[0]['residual']:.4g} {units}")
+        gross = [entry for entry in result.outliers if entry.get("gross")]
+        print(f"{len(result.outliers)} reading(s) flagged as outliers, e.g. {_reading(result.outliers[0])}: "
+              f"{result.outliers[0]['residual']:.4g} {units}")
+        for entry in gross[:5]:
+            print(f"  gross: {_reading(entry)}, {abs(entry['residual']):.4g} {units} off what the pose's other "
+                  "readings give (a mistyped cell or a wild instrument?)")
     std = result.std_by_name()
     lengths = {name: value for name, value in std.items() if result.start.layout.kind(name) == "length"}
     worst = sorted(lengths.items(), key=lambda item: -item[1])[:5]
@@ -381,3 +385,9 @@ def run_calibrate(args: argparse.Namespace) -> int:
         if not result.converged and not args.write_unconverged:
             print(f"{', '.join(args.output)} not written (use --write-unconverged to write it anyway)")
     return 0 if result.converged else 1
+
+
+def _reading(entry: dict) -> str:
+    """``'pose 5 (line 6) l1'``: an outlier's pose, file line and column."""
+    line = f" (line {entry['line']})" if entry.get("line") is not None else ""
+    return f"pose {entry['pose']}{line} {entry['sensor']}"
