@@ -7,6 +7,7 @@ from hexcal import io
 from hexcal.calibration import calibrate
 from hexcal.calibration.mirror import describe_images, mirror_twin, nearer_twin
 from hexcal.examples import example_geometry
+from hexcal.geometry import pack, unpack
 from hexcal.kinematics import encoder_readings, sensor_distances
 from hexcal.model.frames import align_rigid
 from hexcal.simulation import paper_sequence, perturb
@@ -53,6 +54,19 @@ def test_nearer_twin_returns_the_image_on_the_start_side(freehex, poses):
     _, _, again = nearer_twin(start, freehex, poses, "base,platform")
     assert not again["flipped"] and again == describe_images(freehex, poses, "base,platform")
     assert nearer_twin(start, freehex, poses, "platform")[2] is None
+
+
+def test_a_start_about_as_far_from_both_images_keeps_the_solvers(freehex, poses):
+    # a start 45% of the way from the truth to its twin is 34 and 41 mm (rms) from them: not clearly
+    # nearer either (CLEARLY_NEARER), so whichever image the solver reached is kept; at 30% it is
+    twin, twin_poses = mirror_twin(freehex, poses, "base,platform")
+    for share, flips in ((0.45, (False, False)), (0.55, (False, False)), (0.3, (True, False)), (0.7, (False, True))):
+        start = unpack(freehex, (1 - share) * pack(freehex) + share * pack(twin))
+        for (reached, reached_poses, other), flipped in zip(((twin, twin_poses, freehex), (freehex, poses, twin)),
+                                                            flips, strict=True):
+            chosen, _, images = nearer_twin(start, reached, reached_poses, "base,platform")
+            assert images["flipped"] == flipped, share
+            np.testing.assert_allclose(chosen.base_joints, (other if flipped else reached).base_joints, atol=1e-9)
 
 
 def test_describe_images_tells_them_apart_by_where_the_platform_is(freehex, poses):

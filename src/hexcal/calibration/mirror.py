@@ -10,7 +10,8 @@ so with three distance sensors whose targets and points are fixed (three points 
 always when both frames are free (then the twin is the mirror image of the whole set-up).
 
 The data cannot tell the twins apart; the start estimate can. :func:`nearer_twin` keeps whichever of
-the solution and its twin lies nearer the start. A start on the wrong side leads to the wrong twin;
+the solution and its twin lies clearly nearer the start (by :data:`CLEARLY_NEARER`), and the solution
+when neither does. A start on the wrong side leads to the wrong twin;
 what tells them apart physically is where the platform is: :func:`describe_images` gives the height
 of the platform joints over the plane of the base joints in each (on the +z side of the base frame,
 where a platform normally is) and that of the sensor targets.
@@ -25,7 +26,14 @@ from ..model.frames import align_free_frames
 from ..model.sessions import SessionGeometry
 from ..rotation import angles_from_matrix, split_pose
 
-__all__ = ["describe_images", "mirror_twin", "nearer_twin"]
+__all__ = ["CLEARLY_NEARER", "describe_images", "mirror_twin", "nearer_twin"]
+
+#: The twin replaces the solution only when its distance to the start is below this share of the
+#: solution's. A start far off can be as near one as the other: of the 200 of 202 starts 200 mm off
+#: (reproduce's multistart, seeds 0 and 1) that reach the truth, the truth is 33-88 mm (rms) from its
+#: start and its twin 76-130 mm; in one the twin is 76.4 mm off and the truth, where the solver had
+#: ended, 78.0 mm, and the twin (the platform below the base) was reported before this margin.
+CLEARLY_NEARER = 0.8
 
 
 def _best_fit_plane(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
@@ -148,7 +156,11 @@ def _distance_to(geometry: Geometry, start: Geometry, free) -> float:
 
 
 def nearer_twin(start: Geometry, geometry: Geometry, poses: np.ndarray, free):
-    """``(geometry, poses, images)``: the solution or its mirror twin, whichever is nearer the start.
+    """``(geometry, poses, images)``: the solution, or its mirror twin when that is clearly nearer the start.
+
+    Clearly: its distance to the start (rms over the free points, after fitting the frames the data
+    leave free) below :data:`CLEARLY_NEARER` times the solution's; a start about as far from both does
+    not tell them apart, and the image the solver reached from it is kept.
 
     ``images`` is :func:`describe_images`' account of the one returned and the other (its
     ``flipped``: the twin is returned), or None when there is no twin.
@@ -157,7 +169,7 @@ def nearer_twin(start: Geometry, geometry: Geometry, poses: np.ndarray, free):
     if reflected is None:
         return geometry, poses, None
     twin, frames, twin_frames = reflected[0], split_pose(poses), _twin_frames(poses, *reflected[1:])
-    if _distance_to(twin, start, free) >= _distance_to(geometry, start, free):
+    if not _distance_to(twin, start, free) < CLEARLY_NEARER * _distance_to(geometry, start, free):
         return geometry, poses, _images(geometry, frames, twin, twin_frames, flipped=False)
     return twin, _pose_vectors(*twin_frames), _images(twin, twin_frames, geometry, frames, flipped=True)
 
