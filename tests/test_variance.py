@@ -24,6 +24,7 @@ from hexcal.cli import main
 from hexcal.examples import example_geometry
 from hexcal.geometry import Tracker, pack
 from hexcal.model.evaluation import column_map, evaluate
+from hexcal.model.schur import reduce_poses
 from hexcal.model.uncertainty import covariance
 from hexcal.simulation import paper_sequence, random_poses, simulate, with_joint_play
 
@@ -48,7 +49,8 @@ def dense_residual_projector(evaluation, weights):
 
 
 def test_hat_pieces_of_weights_scaled_alike_are_the_pieces_scaled(freehex):
-    """Every weight times f: projectors unchanged, P times f, the information's spectrum that of f^2 H."""
+    """Every weight times f: projectors unchanged, P times f, the information's spectrum that of f^2 H; and the
+    pieces from a given pose reduction."""
     poses = random_poses(freehex, 60, rng=3)
     data = simulate(freehex, poses, noise_encoder=0.001, noise_sensor=0.001, rng=1)
     free = freehex.layout.indices(["base"])
@@ -63,6 +65,11 @@ def test_hat_pieces_of_weights_scaled_alike_are_the_pieces_scaled(freehex):
     # the fresh decomposition differs by rounding times the condition
     np.testing.assert_allclose(covariance(scaled.information), covariance(fresh.information), rtol=1e-8)
     assert scaled.information.rank == fresh.information.rank == 18
+    # the solver's pose reduction of the same evaluation and weights gives the same pieces
+    reduced = reduce_poses(evaluation.pose_jacobian * weights[..., None], evaluation.parameters.scaled(weights))
+    given = hat_pieces(evaluation, weights, information=pieces.information, reduced=reduced)
+    np.testing.assert_array_equal(given.projector, pieces.projector)
+    np.testing.assert_array_equal(given.parameters.values, pieces.parameters.values)
 
 
 @pytest.mark.parametrize("block", [None, 7])

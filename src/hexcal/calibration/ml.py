@@ -674,7 +674,7 @@ def _iterate(problem: CalibrationProblem, fit: Fit, loss: str, limit: int, aband
     minimum (on the Free-Hex from some first-order starts 200 mm off: 40 steps and more at one cost).
     """
     began = time.perf_counter()
-    fit.analysis = None
+    fit.analysis = fit.reduction = None
     data, free_indices, prior = problem.data, problem.free_indices, problem.prior
 
     def score(evaluation, parameters):
@@ -795,7 +795,7 @@ def _iterate(problem: CalibrationProblem, fit: Fit, loss: str, limit: int, aband
             fit.message = (f"converged in {fit.iterations} iterations ({loss} loss): {why}, cost {cost:.6g}, "
                            f"{time.perf_counter() - began:.3g} s")
             if outcome is _Step.FLOOR:  # the evaluation and its reduction are those of the final state
-                fit.analysis = (evaluation, eigen)
+                fit.analysis, fit.reduction = (evaluation, eigen), reduced
             fit.weights, fit.evaluation = weights, evaluation
             return
     else:

@@ -28,6 +28,7 @@ from ..measurements import Measurements
 from ..model.evaluation import Evaluation, column_map, evaluate, length_equivalents
 from ..model.frames import FrameFix
 from ..model.priors import Prior
+from ..model.schur import ReducedSystem
 from ..model.uncertainty import Spectrum
 
 __all__ = ["CalibrationProblem", "Fit", "Status"]
@@ -169,6 +170,9 @@ class Fit:
     analysis : (Evaluation, Spectrum), optional
         The evaluation and information spectrum at the final parameters and poses, when the solver
         stopped where it stood (the result reuses them); None otherwise.
+    reduction : ReducedSystem, optional
+        The solver's weighted, pose-reduced system behind ``analysis`` (its evaluation, ``weights``):
+        its pose factors serve the noise estimate; only with ``analysis``.
     confirmed : bool
         Another start converged to the same minimum (a misfit, if any, is not the start's).
     extra : dict
@@ -184,6 +188,7 @@ class Fit:
     message: str = ""
     evaluation: Evaluation | None = None
     analysis: tuple[Evaluation, Spectrum] | None = None
+    reduction: ReducedSystem | None = None
     confirmed: bool = False
     extra: dict = field(default_factory=dict)
 

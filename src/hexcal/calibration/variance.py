@@ -64,7 +64,7 @@ from ..model.evaluation import (
     ParameterJacobian,
     RowLayout,
 )
-from ..model.schur import reduce_poses
+from ..model.schur import ReducedSystem, reduce_poses
 from ..model.uncertainty import Spectrum, covariance, covariance_factor, spectrum
 
 logger = logging.getLogger("hexcal")
@@ -487,15 +487,18 @@ class HatPieces:
 
 
 def hat_pieces(evaluation: Evaluation, weights: np.ndarray, precision: np.ndarray | None = None,
-               information: Spectrum | None = None) -> HatPieces:
+               information: Spectrum | None = None, reduced: ReducedSystem | None = None) -> HatPieces:
     """The :class:`HatPieces` of ``evaluation`` at row ``weights`` (n, m).
 
     ``precision`` (c,): the prior equations' weights (see :func:`helmert_matrix`). ``information``: the
-    spectrum of ``H`` at these weights when the caller has it (the solver's), not formed again.
+    spectrum of ``H`` at these weights when the caller has it (the solver's), not formed again; likewise
+    ``reduced``, the weighted pose reduction of ``evaluation`` (:func:`~hexcal.model.schur.reduce_poses`).
     """
-    pose_jacobian = evaluation.pose_jacobian * weights[..., None]
-    parameters = evaluation.parameters.scaled(weights)
-    reduced = reduce_poses(pose_jacobian, parameters, information=information is None)
+    if reduced is None:
+        pose_jacobian = evaluation.pose_jacobian * weights[..., None]
+        reduced = reduce_poses(pose_jacobian, evaluation.parameters.scaled(weights),
+                               information=information is None)
+    parameters = reduced.parameter_jacobian
     if information is None:
         information = spectrum(reduced.information if precision is None else
                                reduced.information + np.diag(precision))
@@ -748,7 +751,7 @@ def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: 
     rounds, first_iterations = 0, state.iterations
     while True:
         evaluation, judged = assess(state, weights)
-        pieces = hat_pieces(evaluation, judged, precision, _solver_spectrum(state, evaluation, judged is weights))
+        pieces = hat_pieces(evaluation, judged, precision, *_solver_analysis(state, evaluation, judged is weights))
         estimate = variance_components(evaluation, judged, model, sigmas, precision=precision, pieces=pieces)
         updated = sigmas.copy()
         for group in model.estimated:
@@ -789,6 +792,7 @@ def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: 
                 # follow exactly, without forming them again
                 if getattr(state, "analysis", None) is not None:
                     state.analysis = (state.analysis[0], state.analysis[1].scaled(1.0 / common))
+                    state.reduction = None  # its weighted parameter Jacobian is for the old weights
                 if same_weights:
                     pieces, judged = pieces.scaled(1.0 / common), weights
                 else:
@@ -796,7 +800,7 @@ def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: 
             if float(np.max(np.abs(ratio - 1.0))) > SETTLED:
                 evaluation, judged = assess(state, weights)
                 pieces = hat_pieces(evaluation, judged, precision,
-                                    _solver_spectrum(state, evaluation, judged is weights))
+                                    *_solver_analysis(state, evaluation, judged is weights))
                 estimate = variance_components(evaluation, judged, model, sigmas, precision=precision,
                                                pieces=pieces)
             break
@@ -822,17 +826,18 @@ def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: 
                                         evaluation=evaluation, pieces=pieces if final else None)
 
 
-def _solver_spectrum(state, evaluation: Evaluation, same_weights: bool) -> Spectrum | None:
-    """The spectrum the solver left with its fit (``state.analysis``), when it is that of ``evaluation``.
+def _solver_analysis(state, evaluation: Evaluation, same_weights: bool) -> tuple[Spectrum | None, ReducedSystem | None]:
+    """The spectrum and pose reduction the solver left with its fit (``state.analysis``, ``state.reduction``),
+    when they are those of ``evaluation``; ``(None, None)`` otherwise.
 
-    The solver keeps it where its last step found nothing to gain: its evaluation, weights and prior
-    are the final fit's, so the reduced information is the one :func:`hat_pieces` would form.
+    The solver keeps them where its last step found nothing to gain: its evaluation, weights and prior
+    are the final fit's, so the reduction and its information are the ones :func:`hat_pieces` would form.
     ``same_weights``: ``assess`` judged the fit with the solver's weights.
     """
     analysis = getattr(state, "analysis", None)
     if same_weights and analysis is not None and analysis[0] is evaluation:
-        return analysis[1]
-    return None
+        return analysis[1], getattr(state, "reduction", None)
+    return None, None
 
 
 #: A group whose residuals are more than this many times its reference sigma (the stated one, or the
