@@ -18,6 +18,9 @@ encoder and sensor reading; start: the paper's Table 2 estimate. Measured, each 
   parameters) in a fresh interpreter, as a user runs it: imports, reading, calibration and writing.
 
 ``--profile`` adds the ``cProfile`` top entries (CPU time) of one ``ml`` run at 241 and at 24,100 poses.
+
+The machine's load average is printed before and after: on a shared machine the wall times grow with
+it (the CPU column less so), and figures are comparable only at a like load.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ import argparse
 import cProfile
 import io as text_io
 import logging
+import os
 import pstats
 import statistics
 import subprocess
@@ -131,6 +135,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per case (median reported)")
     parser.add_argument("--profile", action="store_true", help="print cProfile top entries of ml runs")
     args = parser.parse_args()
+    load_before = os.getloadavg()[0]
     logging.getLogger("hexcal").setLevel(logging.ERROR)  # the paper sequence repeats its poses (a warning)
     truth, start = example_geometry("reference"), example_geometry("start")
     rng = np.random.default_rng(1)
@@ -173,7 +178,8 @@ def main() -> None:
 
     command = command_seconds(max(3, args.repeats))
     print(f"calibration, Free-Hex, paper sequence, start = paper Table 2, noise {SIGMA * 1000:g} um; "
-          f"median of {args.repeats} runs ({max(1, args.repeats // 2)} for the baseline and 24,100 poses)")
+          f"median of {args.repeats} runs ({max(1, args.repeats // 2)} for the baseline and 24,100 poses); "
+          f"load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after, {os.cpu_count()} cores")
     print(f"{'method':30s} {'params':>6s} {'poses':>6s} {'wall s':>9s} {'cpu s':>9s} {'iter':>6s} "
           f"{'x faster':>9s}  (than the Table 2 baseline; 1 mm off: than its own)")
     peers = {count: seconds for name, count, _, seconds, _, _ in rows if name == "naive, 1 mm off"}
