@@ -111,15 +111,17 @@ def reduce_poses(pose_jacobian: np.ndarray, parameter_jacobian: ParameterJacobia
     normal_poses = block_normals(pose_jacobian)  # V_k
     diagonal = normal_poses.reshape(count, 36)[:, ::7]  # a view of the six diagonals
     diagonal += regularization * diagonal + np.finfo(float).tiny
-    if residuals is None:
-        residuals = np.zeros((count, rows))
+    gradient = None
+    if residuals is None:  # b is zero: nothing to project
+        residuals, gradient = np.zeros((count, rows)), np.zeros(parameter_jacobian.shape[2])
     factor = _inverse_factor(normal_poses)
     whitened = pose_jacobian @ factor  # Y_k
     schur = None
     if information:
         schur = parameter_jacobian.normal() - parameter_jacobian.left_gram(np.swapaxes(whitened, 1, 2))
         schur = 0.5 * (schur + schur.T)
-    gradient = _projected_gradient(parameter_jacobian, whitened, residuals)
+    if gradient is None:
+        gradient = _projected_gradient(parameter_jacobian, whitened, residuals)
     return ReducedSystem(information=schur, gradient=gradient, inverse_factor=factor,
                          whitened_pose_jacobian=whitened, residuals=residuals, parameter_jacobian=parameter_jacobian)
 
