@@ -309,3 +309,27 @@ def test_without_least_squares_an_unreachable_pose_stops_where_it_is_found_so(fr
         return np.sum(errors**2, axis=1)
 
     assert np.all(squares(full) <= squares(cheap) * (1 + 1e-12))
+
+
+def test_on_solved_reports_converged_poses_as_they_leave_and_can_stop_the_solve(freehex, rng):
+    truth = random_poses(freehex, 300, rng=rng)
+    readings = encoder_readings(freehex, truth)
+    readings[:3] += 400.0  # unreachable: never reported
+    plain = forward_kinematics(freehex, readings, np.zeros(6), max_iterations=30, least_squares=False)
+    reported = []
+    watched = forward_kinematics(freehex, readings, np.zeros(6), max_iterations=30, least_squares=False,
+                                 on_solved=lambda rows, poses: reported.append((rows, poses)))
+    np.testing.assert_array_equal(watched.poses, plain.poses)
+    rows = np.concatenate([r for r, _ in reported])
+    assert len(reported) > 1 and len(np.unique(rows)) == len(rows) > 250
+    assert np.all(plain.converged[rows])
+    np.testing.assert_array_equal(np.concatenate([p for _, p in reported]), plain.poses[rows])
+
+    class Enough(Exception):
+        pass
+
+    def stop(rows, poses):
+        raise Enough
+
+    with pytest.raises(Enough):
+        forward_kinematics(freehex, readings, np.zeros(6), on_solved=stop)

@@ -185,22 +185,26 @@ def test_two_coincident_base_joints_alone_do_not_stop_it(freehex, freehex_start,
 
 
 def test_the_cost_bound_on_trials_changes_nothing(freehex, freehex_paper_data, monkeypatch):
-    """A far start whose trials are mostly rejected: the same fit with FK's retries made at every trial."""
+    """A far start whose trials are mostly rejected: the same fit with every trial's FK run to the end, its
+    retries made (not skipped on the bound, nor FK given up while it runs, :class:`paper._CostTally`)."""
     from hexcal.calibration import paper
 
     start = perturb(freehex, "base,platform", 200.0, rng=np.random.default_rng(2))
     bounded = calibrate(start, freehex_paper_data, free="base,platform", method="paper", max_iterations=40)
-    point, skipped = paper._point, []
+    point, skipped, abandoned = paper._point, [], []
 
     def unbounded(problem, parameters, warm, bound=None):
         full = point(problem, parameters, warm)
         if bound is not None:
-            skipped.append(point(problem, parameters, warm, bound).solved.sum() < full.solved.sum())
+            trial = point(problem, parameters, warm, bound)
+            skipped.append(trial.solved.sum() < full.solved.sum())
+            abandoned.append(trial.fk is None)
         return full
 
     monkeypatch.setattr(paper, "_point", unbounded)
     full = calibrate(start, freehex_paper_data, free="base,platform", method="paper", max_iterations=40)
     assert sum(skipped) > 10, "few trials rejected on the bound: the test does not test it"
+    assert sum(abandoned) > 5, "few trials given up while FK ran: the test does not test it"
     assert (bounded.status, bounded.iterations) == (full.status, full.iterations)
     np.testing.assert_array_equal(pack(bounded.geometry), pack(full.geometry))
     np.testing.assert_array_equal(bounded.history, full.history)

@@ -30,7 +30,7 @@ import numpy as np
 from .errors import UsageError
 from .geometry import Geometry
 from .progress import Progress
-from .rotation import rotation_matrix, wrap_angles
+from .rotation import rotation_matrix, rotation_rows, wrap_angles
 
 __all__ = [
     "FKResult",
@@ -331,7 +331,7 @@ class _LegEquations:
         """Leg-length errors (6, n) at ``poses`` (6, n), and the parts :meth:`jacobian` takes."""
         count = poses.shape[1]
         # contiguous (9, n): the product below then runs at full speed (a transposed view is ~5x slower)
-        rotation = np.ascontiguousarray(rotation_matrix(poses[3:].T).reshape(count, 9).T)
+        rotation = rotation_rows(poses[3:])
         rotated = (self.mixing @ rotation).reshape(len(self.base), 3, count)
         vectors = rotated + poses[None, :3]
         vectors -= self.base
@@ -396,9 +396,9 @@ def _damped_steps(jacobian: np.ndarray, residual: np.ndarray, damping: np.ndarra
 def _pivoted_damped_steps(jacobian: np.ndarray, residual: np.ndarray, damping: np.ndarray) -> np.ndarray:
     """:func:`_damped_steps` by LAPACK, poses first: S (m, 6, 6), g and result (m, 6)."""
     normal = np.matmul(np.swapaxes(jacobian, 1, 2), jacobian)
-    diagonal = np.diagonal(normal, axis1=1, axis2=2)
+    diagonal = np.einsum("nii->ni", normal)  # a view: the damping is added in place
     floor = 1e-12 * np.max(diagonal, axis=1, keepdims=True)
-    normal[:, np.arange(6), np.arange(6)] += damping[:, None] * np.maximum(diagonal, floor)
+    diagonal += damping[:, None] * np.maximum(diagonal, floor)
     gradient = np.einsum("nki,nk->ni", jacobian, residual)
     with np.errstate(all="ignore"):
         return -np.linalg.solve(normal, gradient[..., None])[..., 0]
@@ -481,6 +481,8 @@ def _steps(jacobian: np.ndarray, residual: np.ndarray, damping: np.ndarray) -> n
     ``jacobian`` (6, 6, m) in twist coordinates, ``residual`` (6, m); returns (6, m).
     """
     plain = damping == 0
+    if not plain.any():
+        return _damped_steps(jacobian, residual, damping)
     if plain.all():
         return _newton_steps(jacobian, residual)
     steps = np.empty_like(residual)
@@ -549,7 +551,7 @@ class _Working:
 
 
 def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarray, tolerance: float,
-                 max_iterations: int, least_squares: bool = True):
+                 max_iterations: int, least_squares: bool = True, on_solved=None):
     """Damped Newton on every pose at once, poses last (targets, poses (6, n)).
 
     A pose whose residual is within ``tolerance`` takes one more (polishing) step, which brings a
@@ -557,7 +559,8 @@ def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarra
     leave the working arrays (:class:`_Working`), so every operation runs on the poses that go on, and
     the Jacobian is formed only at the accepted poses that go on. A pose found creeping (unreachable)
     goes on towards its least-squares pose while iterations are left, or, without ``least_squares``,
-    stops there.
+    stops there. ``on_solved``, where given, is called with the indices (m,) and final poses (6, m) of
+    the poses that converge as they leave (not those that converge on the last iteration).
 
     Returns
     -------
@@ -577,10 +580,9 @@ def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarra
     else:
         work = _Working(np.flatnonzero(finite), targets[:, finite], poses[:, finite], residual[:, finite],
                         jacobian[..., finite])
-    for _ in range(max_iterations - int(shared)):
+    for done in range(int(shared) + 1, max_iterations + 1):  # done: the iterations of the poses that go on
         if work.index.size == 0:
             break
-        iterations[work.index] += 1
         within = work.largest <= tolerance
         twists = _steps(work.jacobian, work.residual, work.damping)
         # a singular S gives no Newton step: the pose stays, which counts as a failed step (damped next)
@@ -619,15 +621,17 @@ def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarra
             work.jacobian[..., formed] = equations.jacobian(trial_parts, np.flatnonzero(formed))
         if leaving.any():
             gone = work.index[leaving]
-            poses[:, gone], largest[gone] = work.poses[:, leaving], work.largest[leaving]
+            poses[:, gone], largest[gone], iterations[gone] = work.poses[:, leaving], work.largest[leaving], done
             status[gone] = np.where(within[leaving], FKStatus.CONVERGED, FKStatus.UNREACHABLE)
+            if on_solved is not None and within.any():
+                on_solved(work.index[within], work.poses[:, within])
             unsolved = leaving & ~within
             if unsolved.any():
                 singular = work.index[unsolved][_singular(work.jacobian[..., unsolved])]
                 status[singular], poses[:, singular] = FKStatus.SINGULAR, np.nan
             work.keep(~leaving)
     left = work.index
-    poses[:, left], largest[left] = work.poses, work.largest
+    poses[:, left], largest[left], iterations[left] = work.poses, work.largest, max_iterations
     # a pose whose last allowed step brought it within the tolerance has converged too; a creeping pose
     # goes on towards its least-squares pose while iterations are left: it is unreachable
     status[left] = np.where(work.largest <= tolerance, FKStatus.CONVERGED,
@@ -645,16 +649,18 @@ FK_BLOCK = 4096
 
 
 def _solve_blocks(equations: _LegEquations, targets: np.ndarray, poses: np.ndarray, tolerance: float,
-                  max_iterations: int, least_squares: bool, progress: Progress | None = None):
+                  max_iterations: int, least_squares: bool, progress: Progress | None = None, on_solved=None):
     """:func:`_solve_batch` over blocks of :data:`FK_BLOCK` poses, results joined; ``progress`` is told
-    the poses solved after each block."""
+    the poses solved after each block, ``on_solved`` the indices (over all blocks) as in :func:`_solve_batch`."""
     count = poses.shape[1]
     if count <= FK_BLOCK:
-        return _solve_batch(equations, targets, poses, tolerance, max_iterations, least_squares)
+        return _solve_batch(equations, targets, poses, tolerance, max_iterations, least_squares, on_solved)
     blocks = []
     for first in range(0, count, FK_BLOCK):
+        report = None if on_solved is None else (
+            lambda index, solved, first=first: on_solved(index + first, solved))
         blocks.append(_solve_batch(equations, targets[:, first:first + FK_BLOCK], poses[:, first:first + FK_BLOCK],
-                                   tolerance, max_iterations, least_squares))
+                                   tolerance, max_iterations, least_squares, report))
         if progress is not None:
             progress.set(min(first + FK_BLOCK, count))
     return tuple(np.concatenate(parts, axis=-1) for parts in zip(*blocks, strict=True))
@@ -731,7 +737,7 @@ def fitted_start(geometry: Geometry, readings, candidates=None) -> np.ndarray:
 
 def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: bool = False,
                        tolerance: float | None = None, max_iterations: int = 50,
-                       least_squares: bool = True, retry_if=None) -> FKResult:
+                       least_squares: bool = True, retry_if=None, on_solved=None) -> FKResult:
     """Forward kinematics (Fig. 2): platform poses from encoder readings, all poses at once.
 
     Parameters
@@ -762,6 +768,11 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
         that an earlier one could restart; the retries are made only when it returns True (a caller
         that can already tell the result is of no use, e.g. by a bound on what the poses solved cost,
         saves them). The retries only add converged poses.
+    on_solved : callable, optional
+        Called as ``on_solved(rows, poses)`` while the first attempt runs, each time some poses converge
+        (rows (m,) of ``readings``, their final poses (m, 6)); the poses that converge on the last
+        iteration are not reported. A caller that can tell from these that the result is of no use
+        raises an exception of its own, which stops the solve and propagates.
 
     Returns
     -------
@@ -805,8 +816,11 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
     equations = _LegEquations(geometry)
     targets = np.ascontiguousarray((geometry.offsets + geometry.encoder_scale * readings).T)
     with Progress("forward kinematics", count, "poses") as progress:
+        report = None if on_solved is None else (
+            lambda rows, solved: on_solved(rows, np.concatenate([solved[:3], wrap_angles(solved[3:])]).T))
         poses, status, residuals, iterations = _solve_blocks(equations, targets, np.ascontiguousarray(start.T),
-                                                             tolerance, max_iterations, least_squares, progress)
+                                                             tolerance, max_iterations, least_squares, progress,
+                                                             report)
     failed = np.flatnonzero(status != FKStatus.CONVERGED)
     if fitted and failed.size:
         own = np.ascontiguousarray(fitted_start(geometry, readings[failed]).T)

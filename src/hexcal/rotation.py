@@ -27,6 +27,7 @@ __all__ = [
     "invert_poses",
     "rotation_derivatives",
     "rotation_matrix",
+    "rotation_rows",
     "skew",
     "split_pose",
     "wrap_angles",
@@ -45,15 +46,7 @@ def _closed_form(angles, derivatives: bool):
     cg, sg = np.cos(angles[..., 2]), np.sin(angles[..., 2])
     sa_sg, sa_cg = sa * sg, sa * cg
     rotation = np.empty((*angles.shape[:-1], 3, 3))
-    rotation[..., 0, 0] = cb * cg + sb * sa_sg
-    rotation[..., 0, 1] = sb * sa_cg - cb * sg
-    rotation[..., 0, 2] = sb * ca
-    rotation[..., 1, 0] = ca * sg
-    rotation[..., 1, 1] = ca * cg
-    rotation[..., 1, 2] = -sa
-    rotation[..., 2, 0] = cb * sa_sg - sb * cg
-    rotation[..., 2, 1] = sb * sg + cb * sa_cg
-    rotation[..., 2, 2] = cb * ca
+    _fill_entries(rotation.reshape(*angles.shape[:-1], 9), -1, ca, sa, cb, sb, cg, sg)
     if not derivatives:
         return rotation
     d = np.zeros((*angles.shape[:-1], 3, 3, 3))
@@ -74,6 +67,48 @@ def _closed_form(angles, derivatives: bool):
     d[..., 2, :, 0] = rotation[..., :, 1]
     d[..., 2, :, 1] = -rotation[..., :, 0]
     return rotation, d
+
+
+def _fill_entries(out: np.ndarray, axis: int, ca, sa, cb, sb, cg, sg) -> None:
+    """Write the nine entries of ``R`` (row by row) along ``axis`` of ``out`` from the angles' cosines and sines."""
+    sa_sg, sa_cg = sa * sg, sa * cg
+    entries = np.moveaxis(out, axis, 0)
+    entries[0] = cb * cg + sb * sa_sg
+    entries[1] = sb * sa_cg - cb * sg
+    entries[2] = sb * ca
+    entries[3] = ca * sg
+    entries[4] = ca * cg
+    entries[5] = -sa
+    entries[6] = cb * sa_sg - sb * cg
+    entries[7] = sb * sg + cb * sa_cg
+    entries[8] = cb * ca
+
+
+def rotation_rows(angles) -> np.ndarray:
+    """Rotation matrices of many poses with the poses last: the layout of batched code over contiguous rows.
+
+    Parameters
+    ----------
+    angles : array_like, shape (3, n)
+        ``alpha``, ``beta``, ``gamma`` rows, radians.
+
+    Returns
+    -------
+    numpy.ndarray, shape (9, n)
+        Row ``3 a + b`` holds ``R[a, b]``: ``rotation_matrix(angles.T).reshape(n, 9).T``, bit for bit.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> angles = np.array([[0.1, -0.2], [0.3, 0.0], [0.5, 1.0]])
+    >>> bool(np.array_equal(rotation_rows(angles), rotation_matrix(angles.T).reshape(2, 9).T))
+    True
+    """
+    angles = np.asarray(angles, dtype=float)
+    rows = np.empty((9, angles.shape[1]))
+    _fill_entries(rows, 0, np.cos(angles[0]), np.sin(angles[0]), np.cos(angles[1]), np.sin(angles[1]),
+                  np.cos(angles[2]), np.sin(angles[2]))
+    return rows
 
 
 def rotation_matrix(angles) -> np.ndarray:
