@@ -555,7 +555,9 @@ def helmert_matrix(evaluation: Evaluation, weights: np.ndarray, groups, precisio
     diagonal = np.diagonal(projector, axis1=1, axis2=2)
     redundancies = np.array([float(np.sum(diagonal[:, g.rows])) for g in groups])
     reduced_grams = np.zeros((len(groups), factor.shape[1], factor.shape[1]))  # L^T G_g L
-    matrix = np.zeros((len(groups), len(groups)))
+    # per reading pair (i, j), summed over the poses: M_ij^2 and Q_ij M_ij; a group pair's terms are
+    # then sums over its corner of these (m, m) matrices
+    squares, crossed = np.zeros(projector.shape[1:]), np.zeros(projector.shape[1:])
     for first in range(0, count, POSE_BLOCK):  # the (b, m, c) dense blocks stay small
         block = slice(first, first + POSE_BLOCK)
         dense = parameters.dense(block)  # P_k, (b, m, c)
@@ -564,17 +566,19 @@ def helmert_matrix(evaluation: Evaluation, weights: np.ndarray, groups, precisio
         through = projector[block] @ through  # Z_k, (b, m, rank)
         for a, group in enumerate(groups):
             rows = through[:, group.rows].reshape(-1, factor.shape[1])
-            redundancies[a] -= float(np.sum(rows**2))
-            reduced_grams[a] += rows.T @ rows
-        if not cross_terms:
-            continue
-        shares = through @ np.swapaxes(through, 1, 2)  # Q_k, (b, m, m)
+            gram = rows.T @ rows
+            redundancies[a] -= float(np.trace(gram))  # |S_g Z|^2
+            reduced_grams[a] += gram
+        if cross_terms:
+            shares = through @ np.swapaxes(through, 1, 2)  # Q_k, (b, m, m)
+            squares += np.sum(projector[block] ** 2, axis=0)
+            crossed += np.sum(shares * projector[block], axis=0)
+    matrix = np.zeros((len(groups), len(groups)))
+    if cross_terms:
         for a, group in enumerate(groups):
             for b in range(a, len(groups)):  # T is symmetric
-                corner = projector[block][:, group.rows][:, :, groups[b].rows]  # S_g M S_j
-                cross = shares[:, group.rows][:, :, groups[b].rows]
-                matrix[a, b] += float(np.sum(corner**2)) - 2.0 * float(np.sum(cross * corner))
-    if cross_terms:
+                corner = np.ix_(group.rows, groups[b].rows)  # S_g . S_j
+                matrix[a, b] = float(np.sum(squares[corner])) - 2.0 * float(np.sum(crossed[corner]))
         flat = reduced_grams.reshape(len(groups), -1)
         matrix += flat @ flat.T
         matrix = np.triu(matrix) + np.triu(matrix, 1).T
