@@ -291,9 +291,43 @@ def test_bad_geometry_files_are_named_errors(tmp_path, mutate, expected, suffix)
     with pytest.raises(GeometryError) as caught:
         load_geometry(path)
     message = str(caught.value)
-    assert message.startswith(f"{path}: "), message
     assert expected in message
     assert message.count(str(path)) == 1, message
+    if suffix == ".json" or any(whole in expected for whole in NO_ONE_LINE):
+        assert message.startswith(f"{path}: "), message
+        return
+    _assert_names_its_line(path.read_text(), message, str(path))
+
+
+#: Errors about the whole file, that no one line holds.
+NO_ONE_LINE = ("expected exactly 6", "missing key 'units'", "at least one distance sensor")
+
+
+def _assert_names_its_line(text: str, message: str, source: str) -> None:
+    """``source, line N: ...`` where line N holds the key the message names (or a repeated name), else the
+    header of the table it names, counted independently: the k-th ``[[limb]]`` for ``[[limb]] k``."""
+    found = re.match(re.escape(source) + r", line (\d+): (.*)", message)
+    assert found, message
+    number, body = int(found[1]), found[2]
+    lines = text.splitlines()
+    line = lines[number - 1].strip()
+    array = re.match(r"\[\[(\w+)\]\] (\d+): ", body)
+    table = re.match(r"\[\[?(\w+)\]\]?", body)
+    if array and not line.startswith(f"{array[1]} ="):  # the line lies in the k-th table of that array
+        headers = [k for k, text_line in enumerate(lines[:number], start=1) if text_line.strip() == f"[[{array[1]}]]"]
+        assert len(headers) == int(array[2]), (message, line)
+    key = re.search(r"(?<!missing )key '([^']+)'", body)
+    repeated = re.search(r"repeated: (\S+)", body)
+    if repeated:
+        assert line.replace(" ", "") == f'name="{repeated[1]}"', (message, line)
+    elif key:  # the key, or a table written where the key's value was expected
+        assert re.match(rf"\"?{re.escape(key[1])}\"? *=", line) or line.strip("[]") == key[1], (message, line)
+    elif table and line.startswith(f"{table[1]} ="):  # the table written as a value
+        pass
+    elif "stroke" in body or "scale" in body or "units" in body or "leg_diameter" in body or "tolerance" in body:
+        assert line.split("=")[0].strip().strip('"') in body or line.startswith("["), (message, line)
+    else:
+        assert line.startswith("["), (message, line)
 
 
 BAD_GEOMETRY_TEXTS = [
@@ -331,7 +365,7 @@ def test_non_finite_and_huge_numbers_are_rejected(tmp_path, value, expected):
     text = tomli_w.dumps(full_geometry_dict()).replace("offset = 180.709562", f"offset = {value}", 1)
     assert text != tomli_w.dumps(full_geometry_dict())
     (tmp_path / "start.toml").write_text(text)
-    with pytest.raises(GeometryError, match=r"start\.toml: \[\[limb\]\] 1: key 'offset': " + expected):
+    with pytest.raises(GeometryError, match=r"start\.toml, line \d+: \[\[limb\]\] 1: key 'offset': " + expected):
         load_geometry(tmp_path / "start.toml")
 
 

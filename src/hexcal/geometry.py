@@ -282,7 +282,8 @@ class Geometry:
             raise GeometryError(f"strokes: expected shape (6, 2), got {strokes.shape}")
         for limb, (low, high) in enumerate(strokes, start=1):
             if np.isnan(low) != np.isnan(high) or np.isinf(low) or np.isinf(high) or low >= high:
-                raise GeometryError(f"limb {limb} stroke: expected [min, max] with min < max, got {[low, high]}")
+                raise GeometryError(f"limb {limb} stroke: expected [min, max] with min < max, "
+                                    f"got {[float(low), float(high)]}")
         strokes.flags.writeable = False
         setter(self, "strokes", strokes)
         trackers = tuple(self.trackers)

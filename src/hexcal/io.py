@@ -13,7 +13,7 @@ point tracker), and the optional limits of pose design and planning: ``max_joint
 the largest angle the joints allow between a limb and the base or platform normal) and
 ``leg_diameter`` (no two leg axes closer). Reading is strict: an unknown or missing key, a wrong
 count, a non-number (TOML ``true`` is not a number) is a :class:`~hexcal.errors.GeometryError`
-naming the file, table and key.
+naming the file, table and key, and in a TOML file the line (``start.toml, line 23: [[limb]] 3: ...``).
 
 An optional ``[tolerance]`` table gives the drawing's tolerances, per group or parameter name
 (``base = 0.5``, ``"limb1.base.z" = 0.1``; a key whose parameters are lengths and angles, such as
@@ -514,6 +514,109 @@ def load_summary_rms(path, units: str) -> float:
     return float(value)
 
 
+@dataclass(frozen=True)
+class _TomlPlaces:
+    """Where a TOML text's tables and keys are: 1-based lines (see :func:`_toml_places`).
+
+    ``tables`` maps ``(table, k)`` (``k`` the 1-based count of an array of tables, 1 for a table) to
+    its header's line; ``keys`` maps ``(table, k, key)`` to the key's line (``(None, 0, key)`` at the
+    top level); ``names`` lists ``(name value, (table, k))`` of the tables with a ``name``, in file order.
+    """
+
+    tables: dict
+    keys: dict
+    names: list
+
+
+_TOML_HEADER = re.compile(r"\s*(\[\[?)\s*([A-Za-z0-9_-]+)\s*\]\]?")
+_TOML_KEY = re.compile(r"""\s*("(?:[^"\\]|\\.)*"|'[^']*'|[A-Za-z0-9_.-]+)\s*=\s*(.*)""")
+
+
+def _toml_places(text: str) -> _TomlPlaces:
+    """The lines of a geometry file's tables and keys, by a scan of its text (tomllib gives no positions).
+
+    Enough for the flat geometry files: ``[table]`` and ``[[array]]`` headers, ``key = value`` lines
+    (bare or quoted keys); lines inside a multi-line array or inline table are skipped.
+    """
+    tables, keys, names = {}, {}, []
+    counts: dict[str, int] = {}
+    table, depth = None, 0
+    for number, line in enumerate(text.splitlines(), start=1):
+        code = line.split("#", 1)[0] if '"' not in line and "'" not in line else line
+        if depth > 0:
+            depth = max(depth + code.count("[") + code.count("{") - code.count("]") - code.count("}"), 0)
+            continue
+        header = _TOML_HEADER.match(code)
+        if header and not _TOML_KEY.match(code):
+            name = header.group(2)
+            counts[name] = counts.get(name, 0) + 1 if header.group(1) == "[[" else 1
+            table = (name, counts[name])
+            tables.setdefault(table, number)
+            continue
+        entry = _TOML_KEY.match(code)
+        if entry is None:
+            continue
+        key, value = entry.group(1).strip("\"'"), entry.group(2)
+        place = (None, 0) if table is None else table
+        keys.setdefault((*place, key), number)
+        if key == "name" and table is not None:
+            names.append((value.split("#", 1)[0].strip().strip("\"'"), table))
+        depth = max(value.count("[") + value.count("{") - value.count("]") - value.count("}"), 0)
+    return _TomlPlaces(tables, keys, names)
+
+
+#: What a geometry error names first (after the file): its table, then a key or an instrument.
+_ERROR_TABLE = re.compile(r"\[\[(?P<array>[\w-]+)\]\] (?P<k>\d+): |\[(?P<table>[\w-]+)\]: ")
+_ERROR_KEY = re.compile(r"(?:unknown |missing )?key '(?P<key>[^']+)'")
+#: Messages of the Geometry and Tracker constructors: the table and key they come from.
+_CONSTRUCTOR_PLACES = (
+    (re.compile(r"limb (?P<k>\d) stroke"), "limb", "stroke"),
+    (re.compile(r"encoder scale: limb"), "encoder", "scale"),
+    (re.compile(r"encoder sigma"), "encoder", "sigma"),
+    (re.compile(r"(?:tracker|sensor) '(?P<name>[^']+)'(?: (?P<key>kind|zero|sigma|frame|tool|point))?"), None, None),
+    (re.compile(r"sensor and tracker names must be unique; repeated: (?P<name>[^,]+)"), None, "name"),
+    (re.compile(r"(?P<key>units|max_joint_angle|leg_diameter): "), None, None),
+)
+
+
+def _error_line(text: str, body: str) -> int | None:
+    """The line of a geometry file ``text`` that the error ``body`` (its message after the file) is about.
+
+    The key's line where the message names a key its table has, else the table's header; None where
+    the message names no one place (six limbs expected, say).
+    """
+    places = _toml_places(text)
+    table = _ERROR_TABLE.match(body)
+    if table:
+        place = (table["array"], int(table["k"])) if table["array"] else (table["table"], 1)
+        key = _ERROR_KEY.match(body[table.end():])
+        # else the first quoted word that is one of the table's keys ("unknown parameter group 'x'")
+        named = [key["key"]] if key else re.findall(r"'([^']+)'", body[table.end():])
+        # else the table's header; else the top-level key that holds it (``limb = [...]``, ``encoder = 3``)
+        return next((places.keys[(*place, word)] for word in named if (*place, word) in places.keys),
+                    places.tables.get(place, places.keys.get((None, 0, place[0]))))
+    key = _ERROR_KEY.match(body)
+    if key:  # a top-level key, or a table where a key was expected (``[limb]`` for ``[[limb]]``)
+        return places.keys.get((None, 0, key["key"]), places.tables.get((key["key"], 1)))
+    for pattern, table_name, key_name in _CONSTRUCTOR_PLACES:
+        found = pattern.match(body)
+        if found is None:
+            continue
+        groups = found.groupdict()
+        name = groups.get("key") or key_name
+        if groups.get("name") is not None:
+            tables = [where for value, where in places.names if value == groups["name"].strip()]
+            if not tables:
+                return None
+            place = tables[1] if key_name == "name" and len(tables) > 1 else tables[0]  # a repeat: the second
+        elif groups.get("k"):
+            place = (table_name, int(groups["k"]))
+        else:
+            place = (None, 0) if table_name is None else (table_name, 1)
+        return places.keys.get((*place, name), places.tables.get(place))
+    return None
+
+
 def load_geometry(path) -> Geometry:
     """Read a geometry file: TOML (``.toml``), JSON (``.json``), else whichever of the two parses.
 
@@ -531,11 +634,34 @@ def load_geometry(path) -> Geometry:
     ------
     GeometryError
         For a missing or unreadable file, a syntax error (with line and column) or any invalid
-        content, naming the file as given and the table and key at fault.
+        content, naming the file as given, the table and key at fault and, in a TOML file, their
+        line (``start.toml, line 23: [[limb]] 3: key 'offset': ...``; :func:`_toml_places`).
     """
     source = str(path)
-    data = _parse_geometry_text(_read_text(path, GeometryError), source)
-    return geometry_from_dict(data, source)
+    text = _read_text(path, GeometryError)
+    data = _parse_geometry_text(text, source)
+    try:
+        return geometry_from_dict(data, source)
+    except GeometryError as error:
+        message = str(error)
+        if not message.startswith(f"{source}: ") or isinstance(data, list) or not _is_toml(source, text):
+            raise
+        line = _error_line(text, message[len(source) + 2:])
+        if line is None:
+            raise
+        raise GeometryError(f"{source}, line {line}: {message[len(source) + 2:]}") from None
+
+
+def _is_toml(source: str, text: str) -> bool:
+    """Whether the geometry file ``source`` was read as TOML (JSON files give no lines here)."""
+    suffix = Path(source).suffix.lower()
+    if suffix in (".toml", ".json"):
+        return suffix == ".toml"
+    try:
+        tomllib.loads(text)
+    except ValueError:
+        return False
+    return True
 
 
 #: Geometry file formats by file suffix.
