@@ -113,7 +113,9 @@ def test_bad_sensor_entries_in_files_are_named(tmp_path, entry, expected):
     path.write_text("\n".join(lines[:first + 1] + entry.splitlines() + lines[first + 1:]) + "\n")
     with pytest.raises(GeometryError) as caught:
         io.load_geometry(path)
-    assert str(caught.value).startswith(f"{path}: ")
+    key = expected.split("key '")[1].split("'")[0]
+    line = first + 2 + next(k for k, text in enumerate(entry.splitlines()) if text.startswith(key))
+    assert str(caught.value).startswith(f"{path}, line {line}: ")  # the entry's own line
     assert expected in str(caught.value)
 
 
