@@ -2,6 +2,8 @@
 
 import dataclasses
 import json
+import logging
+import re
 
 import numpy as np
 import pytest
@@ -206,3 +208,28 @@ def test_validating_on_a_plan_without_readings_is_refused(freehex, tmp_path, cap
     err = capsys.readouterr().err.strip()
     assert code == 2 and "\n" not in err and not (tmp_path / "out.json").exists()
     assert err.startswith(f"hexcal: error: {tmp_path / 'plan.csv'}: no sensor or tracker reading at all"), err
+
+
+def test_a_tracker_set_up_again_is_said_without_registration(robot, caplog):
+    """A session taken with the trackers elsewhere, validated without --register: a note names each
+    tracker, how far its frame moved (the true 40-50 mm, about 10 degrees) and --register; none for a
+    session with the trackers in place."""
+    same_day = session(robot, 40, 3, **NOISE)
+    with caplog.at_level(logging.WARNING, logger="hexcal"):
+        validate(robot, same_day)
+    assert "set up again" not in caplog.text
+    later = session(moved(robot), 40, 4, **NOISE)
+    with caplog.at_level(logging.WARNING, logger="hexcal"):
+        validate(robot, later)
+    notes = [r.getMessage() for r in caplog.records if "set up again" in r.getMessage()]
+    assert [note.split()[1] for note in notes] == ["mocap", "lt"] and all("--register" in n for n in notes)
+    for note, tracker, after in zip(notes, robot.trackers, moved(robot).trackers, strict=True):
+        moved_by, turned = (float(v) for v in re.search(r"moved ([\d.]+) mm and turned ([\d.]+) degrees",
+                                                        note).groups())
+        relative = rotation_matrix(tracker.frame[3:]).T @ rotation_matrix(after.frame[3:])
+        assert moved_by == pytest.approx(np.linalg.norm(after.frame[:3] - tracker.frame[:3]), abs=0.5)
+        assert turned == pytest.approx(np.degrees(np.arccos((np.trace(relative) - 1) / 2)), abs=0.2)
+    with caplog.at_level(logging.WARNING, logger="hexcal"):
+        caplog.clear()
+        validate(robot, later, register=True)
+    assert "set up again" not in caplog.text

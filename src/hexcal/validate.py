@@ -19,6 +19,7 @@ else.
 from __future__ import annotations
 
 import dataclasses
+import logging
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,6 +34,8 @@ from .model.frames import rigid_fit
 from .model.trackers import pose_tracker_readings, tracker_platform_poses
 from .rotation import angles_from_matrix, rotation_matrix
 from .units import check_units
+
+logger = logging.getLogger("hexcal")
 
 __all__ = ["ValidationResult", "encoder_poses", "prediction_errors", "register_trackers", "validate"]
 
@@ -199,6 +202,40 @@ def _initial_frame(tracker: Tracker, poses: np.ndarray, readings: np.ndarray) ->
     return np.concatenate([frame_position, angles_from_matrix(frame_rotation)])
 
 
+#: Without registration, a tracker whose readings fit this many times better (position rms) once its
+#: frame is moved rigidly was set up again since the calibration: a note says so.
+MOVED_TRACKER = 10.0
+
+
+def moved_trackers(geometry: Geometry, data: Measurements, fk: FKResult) -> list[str]:
+    """Notes on trackers whose readings a rigid move of their frame fits far better: set up again?
+
+    Each tracker's frame is fitted (Kabsch) to map its readings onto the points the FK poses (n, 6)
+    predict; when that lowers the rms distance between predicted and read positions
+    :data:`MOVED_TRACKER` times or more, the data were likely taken with the tracker elsewhere, and the
+    comparison says more about the set-up than the calibration (``register`` fits the frame first).
+    """
+    poses = np.where(fk.converged[:, None], fk.poses, np.nan)
+    notes = []
+    for tracker in geometry.trackers:
+        if tracker.name not in data.trackers:
+            continue
+        frame = _initial_frame(tracker, poses, data.trackers[tracker.name])
+        moved = geometry.replace(trackers=tuple(dataclasses.replace(t, frame=frame) if t is tracker else t
+                                                for t in geometry.trackers))
+        before, after = (_reading_statistics(g, data, fk)[1][tracker.name]["position"]["rms"]
+                         for g in (geometry, moved))
+        if before > MOVED_TRACKER * after:
+            shift = np.linalg.norm(frame[:3] - tracker.frame[:3])
+            relative = rotation_matrix(tracker.frame[3:]).T @ rotation_matrix(frame[3:])
+            turn = np.degrees(np.arccos(np.clip((np.trace(relative) - 1.0) / 2.0, -1.0, 1.0)))
+            notes.append(f"the {tracker.name} readings fit {before / after:.3g} times better with its frame moved "
+                         f"{shift:.4g} {geometry.units} and turned {turn:.3g} degrees (position rms {before:.4g} -> "
+                         f"{after:.4g} {geometry.units}): was the tracker set up again since the calibration? "
+                         "--register (register=True) fits its frame to these data first")
+    return notes
+
+
 def register_trackers(geometry: Geometry, data: Measurements, **sigmas) -> CalibrationResult:
     """Fit only the tracker frames and displacement-sensor zeros of ``geometry`` to ``data`` (set up again).
 
@@ -335,6 +372,9 @@ def validate(geometry: Geometry, data: Measurements, register: bool = False, *,
                                          sigma_tracker=sigma_tracker)
         geometry = registration.geometry
     fk = encoder_poses(geometry, data)
+    if not register:
+        for note in moved_trackers(geometry, data, fk):
+            logger.warning(note)
     readings, trackers = _reading_statistics(geometry, data, fk)
     return ValidationResult(geometry=geometry, poses=np.where(fk.converged[:, None], fk.poses, np.nan),
                             fk_converged=fk.converged, readings=readings, trackers=trackers,
