@@ -3,6 +3,7 @@
 import csv
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -238,3 +239,20 @@ def test_plan_keeps_to_the_limits_design_keeps_to(tmp_path, geometry_file, capsy
                        "-o", tmp_path / "low.csv")
     assert code == 2 and "below the zero pose's own largest joint angle (32.5 deg" in err
     assert "draw more" not in err and not (tmp_path / "low.csv").exists()
+
+
+def test_analyze_takes_a_tracker_sigma_and_says_when_none_is_stated(tmp_path, capsys):
+    """The shipped real-like case (encoders in revolutions, motion capture, nothing stated): analyze
+    says its std are at the default noise; every sigma doubled (--sigma-tracker included) doubles
+    every predicted std, as the Fisher information says."""
+    examples = Path(__file__).parent.parent / "examples"
+    common = ["analyze", str(examples / "reallike_start.toml"), str(examples / "reallike_session1.csv"),
+              "--free", "base,platform,offsets,scale"]
+    stds = []
+    for noise in ([], ["--sigma-encoder", "0.002", "--sigma-tracker", "0.002,0.02"]):
+        out = tmp_path / f"a{len(noise)}.json"
+        assert main([*common, *noise, "--json", str(out)]) == 0
+        text = capsys.readouterr().out
+        assert ("no noise stated for the encoders, mocap" in text) == (not noise)
+        stds.append(np.array(list(json.loads(out.read_text())["std"].values())))
+    np.testing.assert_allclose(stds[1], 2 * stds[0], rtol=1e-6)

@@ -10,6 +10,7 @@ columns): the encoder targets to command, with the sensor readings still to be t
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 
 import numpy as np
@@ -20,6 +21,7 @@ from ..design import CRITERIA, JOINT_ANGLE_MARGIN, MAX_CONDITION, check_poses, d
 from ..errors import UsageError
 from ..geometry import Geometry
 from ..measurements import Measurements
+from ..model.evaluation import DEFAULT_ORIENTATION_SIGMA
 from ..model.sessions import session_starts
 from ..simulation import paper_sequence
 from . import (
@@ -31,7 +33,13 @@ from . import (
     print_priors,
     print_table,
 )
-from .calibrate_command import add_layout_arguments, add_per_session_argument, load_layouts, split_layouts
+from .calibrate_command import (
+    add_layout_arguments,
+    add_per_session_argument,
+    add_tracker_sigma_argument,
+    load_layouts,
+    split_layouts,
+)
 from .kinematics_commands import (
     POSE_COLUMNS,
     _read_table,
@@ -67,6 +75,7 @@ def _register_analyze(subparsers) -> None:
     add_layout_arguments(parser)
     add_free_argument(parser)
     add_sigma_arguments(parser)
+    add_tracker_sigma_argument(parser)
     add_prior_argument(parser)
     add_per_session_argument(parser)
     parser.add_argument("--json", metavar="OUT.json", help="write the analysis as JSON")
@@ -172,15 +181,48 @@ def run_analyze(args: argparse.Namespace) -> int:
     """``hexcal analyze``: identifiability and predicted std at the data's poses (of every layout)."""
     io.check_outputs([args.json], [args.geometry, *args.data])
     starts, sessions, prior = load_layouts(split_layouts(args.geometry, args.data), args.prior)
+    if args.sigma_tracker is not None:
+        starts = [_with_tracker_sigma(start, args.sigma_tracker) for start in starts]
     analysis = analyze(session_starts(starts, len(sessions)), sessions, args.free, args.sigma_encoder,
                        args.sigma_sensor, fix=args.fix, prior=prior, per_session=args.per_session)
     if analysis.planned:
         print(f"{', '.join(args.data)} has no sensor reading at all (a plan, as design and plan write it): "
               "predicted as if every sensor reading at its poses will be taken")
     _print_analysis(analysis)
+    unstated = _unstated_noise(starts[0], args)
+    if unstated:
+        print(f"note: no noise stated for {', '.join(unstated)}: the predicted std are at the default (1 µm, "
+              "0.01 degree) and scale with it; state --sigma-encoder, --sigma-sensor, --sigma-tracker (hexcal "
+              "calibrate estimates them: its summary's estimated_sigmas)")
     if args.json:
         io.write_json(args.json, analysis.to_dict())
     return 0
+
+
+def _with_tracker_sigma(geometry: Geometry, sigma: tuple[float, ...]) -> Geometry:
+    """``geometry`` with every tracker's sigma ``(position[, orientation rad])`` as ``--sigma-tracker`` gives it.
+
+    A pose tracker given a position only keeps its stated orientation sigma (else the default).
+    """
+    trackers = []
+    for tracker in geometry.trackers:
+        if tracker.kind == "point":
+            trackers.append(dataclasses.replace(tracker, sigma=sigma[:1]))
+            continue
+        orientation = sigma[1] if len(sigma) > 1 else tracker.sigma[1] if tracker.sigma else DEFAULT_ORIENTATION_SIGMA
+        trackers.append(dataclasses.replace(tracker, sigma=(sigma[0], orientation)))
+    return geometry.replace(trackers=tuple(trackers))
+
+
+def _unstated_noise(geometry: Geometry, args: argparse.Namespace) -> list[str]:
+    """The instruments whose noise neither the geometry file nor the command line states."""
+    unstated = []
+    if args.sigma_encoder is None and geometry.encoder_sigma is None:
+        unstated.append("the encoders")
+    if geometry.sensor_count and args.sigma_sensor is None and np.isnan(geometry.sensor_sigmas).any():
+        unstated.append("the distance sensors")
+    unstated += [tracker.name for tracker in geometry.trackers if tracker.sigma is None]
+    return unstated
 
 
 # --------------------------------------------------------------------------------------------------
