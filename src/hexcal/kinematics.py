@@ -382,7 +382,7 @@ def _damped_steps(jacobian: np.ndarray, residual: np.ndarray, damping: np.ndarra
     without row exchanges: from :data:`BATCHED_SOLVE` poses on, all at once (:func:`_eliminate`).
     """
     if len(damping) < BATCHED_SOLVE:
-        return _pivoted_damped_steps(np.moveaxis(jacobian, -1, 0), residual.T, damping).T
+        return _pivoted_damped_steps(jacobian.transpose(2, 0, 1), residual.T, damping).T
     normal = np.einsum("lin,ljn->ijn", jacobian, jacobian)
     diagonal = np.einsum("iin->in", normal)  # a view: the damping is added in place
     # a floor on the diagonal keeps the system solvable when a column of S vanishes
@@ -395,9 +395,9 @@ def _damped_steps(jacobian: np.ndarray, residual: np.ndarray, damping: np.ndarra
 
 def _pivoted_damped_steps(jacobian: np.ndarray, residual: np.ndarray, damping: np.ndarray) -> np.ndarray:
     """:func:`_damped_steps` by LAPACK, poses first: S (m, 6, 6), g and result (m, 6)."""
-    normal = np.matmul(np.swapaxes(jacobian, 1, 2), jacobian)
+    normal = np.matmul(jacobian.transpose(0, 2, 1), jacobian)
     diagonal = np.einsum("nii->ni", normal)  # a view: the damping is added in place
-    floor = 1e-12 * np.max(diagonal, axis=1, keepdims=True)
+    floor = 1e-12 * diagonal.max(axis=1, keepdims=True)
     diagonal += damping[:, None] * np.maximum(diagonal, floor)
     gradient = np.einsum("nki,nk->ni", jacobian, residual)
     with np.errstate(all="ignore"):
@@ -467,7 +467,7 @@ def _newton_steps(jacobian: np.ndarray, residual: np.ndarray) -> np.ndarray:
 
 def _pivoted_steps(jacobian: np.ndarray, residual: np.ndarray) -> np.ndarray:
     """:func:`_newton_steps` by LAPACK (row exchanges), the pseudo-inverse when some S is exactly singular."""
-    blocks, right = np.moveaxis(jacobian, -1, 0), residual.T
+    blocks, right = jacobian.transpose(2, 0, 1), residual.T
     with np.errstate(all="ignore"):
         try:
             return -np.linalg.solve(blocks, right[..., None])[..., 0].T
@@ -524,7 +524,7 @@ def _first_step(equations: _LegEquations, targets: np.ndarray, poses: np.ndarray
 
 def _singular(jacobian: np.ndarray) -> np.ndarray:
     """Mask (m,) of the leg Jacobians (6, 6, m) that are singular (not finite, or condition above the limit)."""
-    blocks = np.moveaxis(jacobian, -1, 0)
+    blocks = jacobian.transpose(2, 0, 1)
     finite = np.all(np.isfinite(blocks), axis=(1, 2))
     condition = np.full(len(blocks), np.inf)
     condition[finite] = np.linalg.cond(blocks[finite])
@@ -588,19 +588,19 @@ def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarra
         # a singular S gives no Newton step: the pose stays, which counts as a failed step (damped next)
         trial = work.poses + _pose_steps(np.where(np.isfinite(twists), twists, 0.0), work.poses[3:])
         trial_residual, trial_parts = equations.residuals(trial, work.targets)
-        trial_cost = np.sum(trial_residual**2, axis=0)
+        trial_cost = (trial_residual**2).sum(axis=0)
         better = np.isfinite(trial_cost) & (trial_cost < work.cost)
         # a step that gains nothing measurable means the least-squares pose has been reached
         stationary = better & ~within & (work.cost - trial_cost <= 1e-15 * work.cost)
         if better.all():
             work.poses, work.residual, work.cost = trial, trial_residual, trial_cost
-            work.largest = np.max(np.abs(trial_residual), axis=0)
+            work.largest = np.abs(trial_residual).max(axis=0)
             work.damping /= 10.0
         else:
             np.copyto(work.poses, trial, where=better)
             np.copyto(work.residual, trial_residual, where=better)
             np.copyto(work.cost, trial_cost, where=better)
-            np.copyto(work.largest, np.max(np.abs(trial_residual), axis=0), where=better)
+            np.copyto(work.largest, np.abs(trial_residual).max(axis=0), where=better)
             work.damping = np.where(better, work.damping / 10.0, np.maximum(work.damping * 10.0, 1e-6))
         work.damping[work.damping < 1e-9] = 0.0
         work.accepted_steps += better
