@@ -1,6 +1,6 @@
 """Simulated analogues of issue 11's real case: what nothing stated gives, against a careful fit.
 
-Run: ``python benchmarks/bench_real_like.py [--seeds 8] [--rig real-like|second|both]``; ``--write DIR``
+Run: ``python benchmarks/bench_real_like.py [--seeds 8] [--rig real-like|second|both] [--variants]``; ``--write DIR``
 writes the real-like rig's seed 0 (the shipped ``examples/reallike_*``: start geometry, calibration
 session, later session).
 
@@ -35,6 +35,9 @@ estimated), hexcal given the true white-noise sigmas, hexcal with the old 1 µm 
 squares on the limb residuals at the tracker-measured poses (what users of such robots run). The
 default against plain least squares is also stated paired, seed by seed (the same data for both):
 each seed's ratio, their median with a bootstrap 95 % interval, and on how many seeds the default wins.
+
+``--variants``: the real-like rig varied where nothing was tuned (:data:`VARIANTS`), each line the
+default's paired ratios to plain least squares and to the true noise stated, and its estimated sigmas.
 """
 
 from __future__ import annotations
