@@ -3,6 +3,7 @@
 import csv
 import hashlib
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -187,3 +188,25 @@ def test_simulate_says_how_many_poses_forward_kinematics_failed_for(tmp_path, ge
     assert int(match[1]) + int(match[2]) == 241 and int(match[1]) > 0
     assert "_" not in err.split("first:")[1]
     assert not (tmp_path / "d.csv").exists()
+
+
+def test_simulate_adds_tracker_noise(tmp_path):
+    """--noise-tracker 0.05,0.02 on the real-like rig: the tracker positions scatter by 0.05 mm per axis
+    about the noise-free run's (same seed, same poses); without a tracker it is refused."""
+    truth = Path(__file__).parent.parent / "examples" / "reallike_truth.toml"
+    geometry = io.load_geometry(truth)
+    runs = []
+    for noise in (["--noise-tracker", "0.05,0.02"], []):
+        path = tmp_path / f"sim{len(noise)}.csv"
+        assert main(["simulate", str(truth), "-o", str(path), "--poses", "random", "--count", "400",
+                     "--seed", "5", *noise]) == 0
+        runs.append(io.load_measurements(path, geometry))
+    noisy, clean = runs
+    np.testing.assert_array_equal(noisy.encoders, clean.encoders)
+    scatter = np.std(noisy.trackers["mocap"][:, :3] - clean.trackers["mocap"][:, :3])
+    assert scatter == pytest.approx(0.05, rel=0.1)
+    dots = np.abs(np.sum(noisy.trackers["mocap"][:, 3:] * clean.trackers["mocap"][:, 3:], axis=1))
+    angles = np.degrees(2 * np.arccos(np.clip(dots, 0.0, 1.0)))  # a rotation vector of 0.02 deg per axis
+    assert np.sqrt(np.mean(angles**2)) == pytest.approx(0.02 * np.sqrt(3), rel=0.1)
+    assert main(["simulate", str(truth.parent / "freehex_reference.toml"), "-o", str(tmp_path / "x.csv"),
+                 "--noise-tracker", "0.05"]) == 2

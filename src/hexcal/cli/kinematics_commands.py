@@ -61,9 +61,23 @@ def _register_simulate(subparsers) -> None:
                         help="encoder noise standard deviation, length units (default 0)")
     parser.add_argument("--noise-sensor", type=nonnegative_float, default=0.0, metavar="SIGMA",
                         help="distance-sensor noise standard deviation, length units (default 0)")
+    parser.add_argument("--noise-tracker", type=_tracker_noise, default=(0.0, 0.0), metavar="POS[,DEG]",
+                        help="tracker noise standard deviations: position per axis (length units) and, for "
+                             "pose trackers, orientation per axis (degrees) (default 0)")
     parser.add_argument("--seed", type=int, metavar="N",
                         help="random seed for poses and noise (default: fresh entropy each run)")
     parser.set_defaults(handler=run_simulate)
+
+
+def _tracker_noise(text: str) -> tuple[float, float]:
+    """Argparse type for ``--noise-tracker POS[,DEG]``: (position, orientation in radians), zero allowed."""
+    try:
+        values = [float(part) for part in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) not in (1, 2) or not all(np.isfinite(v) and v >= 0 for v in values):
+        raise argparse.ArgumentTypeError(f"expected POS or POS,DEG (non-negative numbers), got {text!r}")
+    return values[0], float(np.radians(values[1])) if len(values) > 1 else 0.0
 
 
 def _register_ik(subparsers) -> None:
@@ -152,8 +166,10 @@ def run_simulate(args: argparse.Namespace) -> int:
         poses = paper_sequence_poses(geometry, args)
     else:
         poses = random_poses(geometry, 241 if args.count is None else args.count, rng)
+    if any(args.noise_tracker) and not geometry.trackers:
+        raise UsageError(f"simulate: --noise-tracker, but {args.geometry} has no tracker")
     data = simulate(geometry, poses, noise_encoder=args.noise_encoder, noise_sensor=args.noise_sensor,
-                    rng=rng)
+                    noise_tracker=args.noise_tracker, rng=rng)
     io.save_measurements(data, geometry, args.output)
     print(f"wrote {data.count} poses ({args.poses}) to {args.output}")
     return 0
