@@ -263,7 +263,8 @@ def gross_note(data: Measurements, found: list[dict], units: str) -> str:
     more = f" and {len(found) - _SHOWN} more" if len(found) > _SHOWN else ""
     prefix = f"{data.source}: " if data.source else ""
     return (f"{prefix}gross reading{'s' if len(found) > 1 else ''}: {', '.join(shown)}{more}: a mistyped cell or a "
-            "wild instrument? correct or blank it, or use a robust loss (--loss huber)")
+            "wild instrument? correct it, or leave it out (blank a sensor or tracker cell, remove the row of an "
+            "encoder); a fit with it may end far off, robust loss or not")
 
 
 def merge_outliers(gross: list[dict], flagged: list[dict]) -> list[dict]:

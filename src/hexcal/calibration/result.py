@@ -347,7 +347,7 @@ def finish(problem: CalibrationProblem, fit: Fit, geometry: Geometry, poses: np.
     residuals = np.where(evaluation.valid, evaluation.residuals, np.nan)
     row_layout = RowLayout.of(start)
     # a wild reading the fit's pose took up hides from its residuals: the start's screen names it first
-    gross = [{**entry, "normalized": entry["residual"] / sigmas[row_layout.names.index(entry["sensor"])]}
+    gross = [{**entry, "normalized": float(entry["residual"] / sigmas[row_layout.names.index(entry["sensor"])])}
              for entry in gross]  # in the final sigmas, as the other outliers
     outliers = merge_outliers(gross, _flag_outliers(residuals, sigmas, row_layout.names, data.labels,
                                                     row_layout.kinds, data.lines))

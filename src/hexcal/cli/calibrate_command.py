@@ -284,7 +284,7 @@ def _print_result(result, args) -> None:
               f"{result.outliers[0]['residual']:.4g} {units}")
         for entry in gross[:5]:
             print(f"  gross: {_reading(entry)}, {abs(entry['residual']):.4g} {units} off what the pose's other "
-                  "readings give (a mistyped cell or a wild instrument?)")
+                  "readings give (a mistyped cell or a wild instrument? correct it or leave it out)")
     std = result.std_by_name()
     lengths = {name: value for name, value in std.items() if result.start.layout.kind(name) == "length"}
     worst = sorted(lengths.items(), key=lambda item: -item[1])[:5]
