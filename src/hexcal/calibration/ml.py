@@ -504,12 +504,15 @@ def _starts(problem: CalibrationProblem, start: Geometry, given_poses: np.ndarra
 
 
 def _sensor_pose_start(problem: CalibrationProblem, start: Geometry):
-    """``(label, start, poses)``: the poses nearest the zero pose that fit the sensor readings."""
+    """``(label, start, poses)``: the poses nearest the zero pose that fit the sensor (and tracker) readings."""
     weights = problem.base_weights.copy()
     weights[:, :6] *= 1e-2
     poses = refine_poses(start, np.zeros((problem.data.count, 6)), problem.data, weights, iterations=30,
                          session=problem.session)
-    return "the poses nearest the zero pose that fit the sensor readings", start, poses
+    # named by the instruments there are (a motion-capture rig has no distance sensor)
+    instruments = " and ".join(name for name, count in (("sensor", start.sensor_count),
+                                                        ("tracker", len(start.trackers))) if count)
+    return f"the poses nearest the zero pose that fit the {instruments} readings", start, poses
 
 
 #: Where along a step the residuals are probed for its geodesic acceleration (fraction of the step).
