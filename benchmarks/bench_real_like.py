@@ -90,6 +90,7 @@ class Rig:
     tracker_scale: float = 0.0             # the tracker reads x (1 + this) and y (1 - this) times (its axes)
     backlash: float = 0.0                  # an encoder reads this much more moving out than moving in
     units: str = "mm"                      # "m": the rig drawn in mm, given in metres
+    robot: str = "real-like"               # which robot (:func:`robot`): "real-like" or "second"
 
 
 REAL_LIKE = Rig("real-like", encoder_sigma=0.005, tracker_sigma=(0.05, float(np.radians(0.02))), play=0.15,
@@ -101,13 +102,15 @@ SECOND_RIG = Rig("second rig", encoder_sigma=0.005, tracker_sigma=(0.02, float(n
                  load={"centre": (-60.0, 90.0, 150.0), "force": (-0.3, 0.5, -1.0)},
                  bias=0.06, bias_angle=float(np.radians(0.004)), wavelength=250.0,
                  second_frame=np.array([-180.0, 110.0, 1340.0, 2.9, 0.1, 1.0]), poses=(80, 50),
-                 start_error=(3.0, 0.002))
+                 start_error=(3.0, 0.002), robot="second")
 #: The second rig works this far above its base (mm); its zero pose lies in the base plane.
 WORKING_HEIGHT = 565.0
 RIGS = {"real-like": REAL_LIKE, "second": SECOND_RIG}
-#: Held-out variants of the real-like rig, none of them tuned to (``--variants``): the instruments' noise
-#: far above or far below the unmodelled errors, other unmodelled errors (a tracker scale error,
-#: direction-dependent encoder backlash), fewer poses, no unmodelled error at all, the robot in metres.
+#: Held-out variants of the two rigs, none of them tuned to (``--variants``): the instruments' noise
+#: far above or far below the unmodelled errors, other unmodelled errors (an anisotropic tracker scale
+#: error, direction-dependent encoder backlash), fewer poses, no unmodelled error at all, the robot in
+#: metres; the second rig with a noisy tracker and with 40 poses. (A tracker scale error alike on all
+#: axes is no test: with base, platform, offsets and scales free the whole robot scales with it.)
 VARIANTS = {
     "real sizes": REAL_LIKE,
     "noisy tracker": dataclasses.replace(REAL_LIKE, name="noisy tracker: 0.5 mm, 0.2 degree",
@@ -121,6 +124,9 @@ VARIANTS = {
     "few poses": dataclasses.replace(REAL_LIKE, name="30 calibration poses", poses=(30, 60)),
     "white noise": dataclasses.replace(REAL_LIKE, name="white noise only", play=0.0, bias=0.0, bias_angle=0.0),
     "metres": dataclasses.replace(REAL_LIKE, name="real-like, in metres", units="m"),
+    "second, noisy tracker": dataclasses.replace(SECOND_RIG, name="second rig, tracker 0.3 mm, 0.05 degree",
+                                                 tracker_sigma=(0.3, float(np.radians(0.05)))),
+    "second, 40 poses": dataclasses.replace(SECOND_RIG, name="second rig, 40 calibration poses", poses=(40, 50)),
 }
 
 
@@ -132,7 +138,7 @@ def robot(rng, rig: Rig = REAL_LIKE) -> object:
     in the base plane), encoders in mm (scales within 0.2 % of 1), a 6-D laser tracker on a tool 60 mm
     above the platform.
     """
-    if rig is SECOND_RIG:
+    if rig.robot == "second":
         upright = symmetric_hexapod(400.0, 250.0, WORKING_HEIGHT, sensors=1, stroke=200.0, rng=11)
         # the platform frame in the plane of the platform joints, 1 mm above the base joints' on average
         # (the side forward kinematics takes its height-fit start on)
@@ -199,7 +205,7 @@ def case(seed: int, rig: Rig = REAL_LIKE):
 
 def poses(geometry, count, rng, rig: Rig = REAL_LIKE):
     """Random poses: real-like +-60 mm and +-8 degrees; second rig +-40 mm and +-10 degrees at its working height."""
-    if rig is not SECOND_RIG:
+    if rig.robot != "second":
         return random_poses(geometry, count, rng=rng, position_range=60.0, angle_range=np.radians(8))
     # drawn for the robot with its platform frame at the working height (strokes checked there), then
     # moved to the frame in the platform joints' plane: h = h_up + R (0, 0, height)
