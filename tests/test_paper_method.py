@@ -193,10 +193,10 @@ def test_the_cost_bound_on_trials_changes_nothing(freehex, freehex_paper_data, m
     bounded = calibrate(start, freehex_paper_data, free="base,platform", method="paper", max_iterations=40)
     point, skipped, abandoned = paper._point, [], []
 
-    def unbounded(problem, parameters, warm, bound=None):
+    def unbounded(problem, parameters, warm, bound=None, watch=False):
         full = point(problem, parameters, warm)
         if bound is not None:
-            trial = point(problem, parameters, warm, bound)
+            trial = point(problem, parameters, warm, bound, watch)
             skipped.append(trial.solved.sum() < full.solved.sum())
             abandoned.append(trial.fk is None)
         return full

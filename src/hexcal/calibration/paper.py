@@ -258,16 +258,17 @@ class _Point:
 _FK_ITERATIONS = 20
 
 
-def _point(problem: CalibrationProblem, parameters: np.ndarray, warm: np.ndarray, bound: float | None = None) -> _Point:
+def _point(problem: CalibrationProblem, parameters: np.ndarray, warm: np.ndarray, bound: float | None = None,
+           watch: bool = False) -> _Point:
     """FK at ``parameters`` from ``warm`` poses, then the errors and cost on the poses that FK solved.
 
     A trial step needs no more to be judged (:func:`_acceptable`); most trials of a far start are
     rejected, so the calibration matrix waits for :func:`_linearized`. With a ``bound`` on the cost,
     FK's retries of failed poses from earlier ones are left out when the poses its first attempt
     solved already cost more (the retries only add poses, each adding to the cost): the point is then
-    rejected as it would have been, for about half the FK (far starts: most rejected trials); and FK is
-    given up as soon as the poses solved so far cost more (:class:`_CostTally`): the point then has
-    ``fk`` None, infinite cost and the poses solved until then, and is rejected likewise.
+    rejected as it would have been, for about half the FK (far starts: most rejected trials); and, with
+    ``watch``, FK is given up as soon as the poses solved so far cost more (:class:`_CostTally`): the
+    point then has ``fk`` None, infinite cost and the poses solved until then, and is rejected likewise.
     """
     geometry = problem.geometry(parameters)
 
@@ -276,7 +277,7 @@ def _point(problem: CalibrationProblem, parameters: np.ndarray, warm: np.ndarray
 
     # only the converged poses count: an unreachable one stops where it is found so (not at its least-squares
     # pose), and one that needs more than _FK_ITERATIONS from its warm start counts as unsolved
-    tally = None if bound is None else _CostTally(problem, geometry, bound)
+    tally = _CostTally(problem, geometry, bound) if watch and bound is not None else None
     try:
         fk = forward_kinematics(geometry, problem.data.encoders, warm, sequence=True, least_squares=False,
                                 max_iterations=_FK_ITERATIONS, retry_if=None if bound is None else worth_retrying,
@@ -301,8 +302,9 @@ class _CostTally:
     The cost of a trial is a sum over its solved poses, and every pose FK's first attempt solves stays
     solved, so once the part summed exceeds the ``bound`` the trial will be rejected, whatever the
     poses still iterating do: :class:`_AboveBound` is raised then, which saves their iterations (far
-    starts: many rejected trials have a few poses that iterate to FK's limit and fail). Measured on 30
-    of the reproduction's far starts: 13% fewer FK iterations, the fits bit for bit the same.
+    starts: many rejected trials have a few poses that iterate to FK's limit and fail). Measured on 40
+    of the reproduction's far starts, watching every trial after a rejected one: 20% less CPU with this
+    session's FK changes, the fits bit for bit the same; the poses study (Table 2 starts) unchanged.
     """
 
     def __init__(self, problem: CalibrationProblem, geometry: Geometry, bound: float):
@@ -482,7 +484,10 @@ def solve_paper(problem: CalibrationProblem, initial: Geometry, initial_poses: n
         for halving in range(_HALVINGS + 1):
             parameters = current.parameters.copy()
             parameters[free_indices] += factor * step
-            trial = _point(problem, parameters, current.poses, bound if halving < _HALVINGS else None)
+            # the cost is watched while FK runs once a trial of this step was rejected: a first trial is
+            # accepted as a rule near the solution, where watching it would cost ~10% and save nothing
+            trial = _point(problem, parameters, current.poses, bound if halving < _HALVINGS else None,
+                           watch=halving > 0)
             if _acceptable(trial, current):
                 break
             factor *= 0.5
