@@ -23,10 +23,11 @@ from hexcal.calibration.variance import (
 from hexcal.cli import main
 from hexcal.examples import example_geometry
 from hexcal.geometry import Tracker, pack
+from hexcal.measurements import Measurements
 from hexcal.model.evaluation import column_map, evaluate
 from hexcal.model.schur import reduce_poses
 from hexcal.model.uncertainty import covariance
-from hexcal.simulation import paper_sequence, random_poses, simulate, with_joint_play
+from hexcal.simulation import paper_sequence, paper_sequence_readings, random_poses, simulate, with_joint_play
 
 FREE = "base,platform"
 
@@ -183,6 +184,71 @@ def test_a_mistyped_encoder_cell_makes_no_replicates_of_different_poses(pure_noi
     mistyped = dataclasses.replace(draws[0], encoders=encoders)
     values = replicate_sigmas(truth, mistyped, noise_model(truth, mistyped))
     assert values["encoder"][0] == pytest.approx(0.005, rel=0.1) and values["encoder"][1] == 714
+
+
+def test_distinct_poses_that_share_a_grid_cell_by_chance_are_no_replicates(freehex):
+    """24,100 random poses: two of them 0.45 mm apart shared a grid cell, and their scatter (0.23 mm, 230
+    times the 1 µm noise) became the encoders' replicate sigma. Commanded repeats added to the same data are
+    still found, and their scatter is the noise."""
+    poses = random_poses(freehex, 24100, rng=1)
+    data = simulate(freehex, poses, noise_encoder=0.001, noise_sensor=0.001, rng=1)
+    # the neighbours, checked from the true poses and readings: distinct poses, closer than a grid cell
+    pair = [6977, 15492]
+    cell = variance.REPLICATE_TOLERANCE * np.ptp(data.encoders, axis=0).max()
+    apart = np.abs(np.diff(data.encoders[pair], axis=0)).max()
+    assert np.abs(np.diff(poses[pair], axis=0)).max() > 0.1 and 100 * 0.001 < apart < cell
+    assert np.all(replicate_sets(data.encoders) == -1)
+    assert noise_model(freehex, data).replicates == {}
+    # the first 20 poses read again (fresh noise): 20 pairs, the chance neighbours still apart
+    again = simulate(freehex, poses[:20], noise_encoder=0.001, noise_sensor=0.001, rng=2)
+    both = Measurements(encoders=np.vstack([data.encoders, again.encoders]),
+                        sensors=np.vstack([data.sensors, again.sensors]))
+    sets = replicate_sets(both.encoders)
+    assert np.array_equal(np.flatnonzero(sets >= 0), np.r_[0:20, 24100:24120])
+    np.testing.assert_array_equal(sets[:20], sets[24100:])
+    assert replicate_sigmas(freehex, both, noise_model(freehex, both))["encoder"][0] == pytest.approx(0.001, rel=0.25)
+
+
+def paired_readings(spreads, keep=None):
+    """The paper sequence's commanded readings (reference robot), pair k (rows 1 + k and 121 + k) apart by
+    ``spreads[k]`` grid cells (the spread of :func:`replicate_sets`: rms deviation from the pair's mean per
+    degree of freedom), each encoder by as much, signs drawn; only the second-pass rows ``keep`` kept."""
+    commanded = paper_sequence_readings(example_geometry("reference"))
+    cell = variance.REPLICATE_TOLERANCE * np.ptp(commanded, axis=0).max()
+    signs = np.random.default_rng(4).choice([-1.0, 1.0], size=(120, 6))
+    # deviations +-d from the mean in all six readings: s^2 = 2 * 6 d^2 / 6
+    deviation = (np.asarray(spreads, dtype=float)[:, None] / np.sqrt(2.0)) * cell * signs
+    encoders = commanded.copy()
+    encoders[1:121] += deviation
+    encoders[121:] -= deviation
+    rows = np.r_[0:121, 121 + np.arange(120)[keep if keep is not None else slice(None)]]
+    return encoders[rows]
+
+
+def test_replicate_sets_are_as_tight_as_a_commanded_repeat_or_as_the_other_sets():
+    """A set a fifth of a cell wide: a replicate where 120 sets repeat alike (noisy encoders), not where it
+    is one of two; a set a third of a cell wide among sets 0.01 wide is a chance neighbour, sets 9 times as
+    wide as the others (backlash) are not."""
+    sets = replicate_sets(paired_readings(np.full(120, 0.15)))
+    assert sets.max() == 119 and np.all(sets[1:121] == sets[121:]) and sets[0] == -1
+    assert np.all(replicate_sets(paired_readings(np.full(120, 0.15), keep=[3, 70])) == -1)
+    two = replicate_sets(paired_readings(np.full(120, 0.05), keep=[3, 70]))
+    assert np.array_equal(np.flatnonzero(two >= 0), [4, 71, 121, 122])
+    spreads = np.full(120, 0.01)
+    spreads[::6] = 0.09  # approached from the other side: 9 times the others
+    spreads[50] = 0.3  # a pose 0.3 of a cell from another
+    sets = replicate_sets(paired_readings(spreads))
+    assert np.array_equal(np.flatnonzero(sets == -1), [0, 51, 171]) and sets.max() == 118
+
+
+def test_gross_readings_too_far_apart_to_pack_the_cells_into_one_key_give_the_same_sets(pure_noise):
+    """A row read 10^5 off in every encoder: the six cell ranges overflow one int64 key; the lexsort route
+    pairs the other rows as before."""
+    _, draws = pure_noise
+    clean = replicate_sets(draws[0].encoders)
+    sets = replicate_sets(np.vstack([draws[0].encoders, draws[0].encoders[:1] + 1e5]))
+    assert sets[-1] == -1
+    np.testing.assert_array_equal(sets[:-1], clean)
 
 
 def test_stated_sigmas_are_kept_and_checked(pure_noise, freehex_start):

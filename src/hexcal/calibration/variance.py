@@ -42,7 +42,10 @@ Replicates (pure error)
 Poses commanded twice with the same encoder readings (the paper's sequence runs twice) read the same
 true pose: the scatter of every reading within such a set is the instrument's noise, whatever the
 model (:func:`replicate_sigmas`). It is the start value of an estimated group and, beside a stated
-sigma, the reference against which a misfit is judged (:func:`misfit`).
+sigma, the reference against which a misfit is judged (:func:`misfit`). Such sets are rows in one cell
+of a fine grid over the encoder readings (:func:`replicate_sets`) that repeat as tightly as a commanded
+pose does, or as the other sets do: among thousands of random poses two distinct ones share a cell by
+chance, and their distance would pass for the noise.
 """
 
 from __future__ import annotations
@@ -104,6 +107,24 @@ SETTLED_STD = 0.1
 MAX_ROUNDS = 20
 #: Rows whose encoder readings all agree to this fraction of the readings' range are replicates.
 REPLICATE_TOLERANCE = 1e-2
+#: A replicate set's spread (rms deviation of its encoder readings from their means, per degree of
+#: freedom) at most this fraction of a grid cell: two distinct poses that share a cell by chance lie
+#: anywhere in it (spread 0.28 of a cell at the median), and as tight as this with probability 0.5 %
+#: (two points uniform in a 6-D cube). A pose commanded again repeats to its noise, far below a cell.
+REPLICATE_SPREAD = 0.1
+#: Where at least :data:`REPLICATE_CONSENSUS` sets have a median spread below :data:`REPLICATE_TYPICAL`, a
+#: set up to :data:`REPLICATE_FACTOR` times that median is a replicate set too: the sets' spreads are then the
+#: instruments' repeatability, which the grid finds even where it is a good share of a cell (the commanded
+#: readings of a sequence lie on multiples of its step: 30 µm encoders on the paper's 20 mm sequence
+#: spread 0.15 of a cell). Gaussian noise leaves a pair of rows more than 2.3 times the median spread
+#: with probability 1e-4; backlash (repeats approached from different directions) widens some sets several
+#: times over the others (9 times on the real-like rig's 0.2 mm backlash).
+REPLICATE_FACTOR = 5.0
+#: The sets needed for a median spread (:data:`REPLICATE_FACTOR`).
+REPLICATE_CONSENSUS = 3
+#: A median spread (in cells) below which the sets show a repeatability, not chance: a chance pair is
+#: this tight with probability 14 %, the median of 3 chance sets with probability 5 %, of 5 with 2 %.
+REPLICATE_TYPICAL = 0.2
 
 
 @dataclass(frozen=True)
@@ -334,28 +355,40 @@ def noise_model(geometry: Geometry, data: Measurements, sigma_encoder=None, sigm
 def replicate_sets(encoders: np.ndarray) -> np.ndarray:
     """Which rows repeat another row's encoder readings: a set number per row (-1: no replicate).
 
-    Two rows are replicates when their encoder readings fall in the same cell of a grid whose spacing
+    Two rows are candidates when their encoder readings fall in the same cell of a grid whose spacing
     is :data:`REPLICATE_TOLERANCE` of the largest range of one encoder over the data (the commanded
     readings are the same; the noise is far below a step of the sequence), a gross reading left out
     of that range (one beyond the encoder's 1st or 99th percentile by more than their distance). Each encoder's grid is
     shifted (by one of 16 fractions of a cell) so that the fewest readings lie near a cell boundary:
     the commanded readings of a sequence sit on multiples of its step, and a grid whose boundaries
     fall there would split their replicates (two grids half a cell apart still split a 6-D set cut
-    by one grid in one encoder and by the other in another). Linear in the rows (sorts), whatever
-    the number of repetitions.
+    by one grid in one encoder and by the other in another).
+
+    A cell's rows are a replicate set when they repeat as a commanded pose does, not as neighbours
+    that share a cell by chance (among thousands of random poses some pair does, 0.3 of a cell
+    apart): the set's spread ``s`` (rms deviation of its readings from their means, per degree of
+    freedom, in cells) is at most :data:`REPLICATE_SPREAD`, or at most :data:`REPLICATE_FACTOR`
+    times the median spread of the sets where that median is below :data:`REPLICATE_TYPICAL` and
+    there are :data:`REPLICATE_CONSENSUS` sets or more (the repeatability the other sets show). Linear
+    in the rows (one sort of a key packing the six cells, else a lexsort), whatever the number of
+    repetitions.
 
     Parameters
     ----------
     encoders : numpy.ndarray, shape (n, 6)
+        Encoder readings, encoder units.
 
     Returns
     -------
     numpy.ndarray of int, shape (n,)
+        Sets numbered 0, 1, ... in the lexicographic order of their cells.
 
     Examples
     --------
     >>> replicate_sets(np.array([[0.0] * 6, [5.0] * 6, [1e-4] * 6]))
     array([ 0, -1,  0])
+    >>> replicate_sets(np.array([[0.0] * 6, [5.0] * 6, [1e-2] * 6]))  # apart by a cell's fifth
+    array([-1, -1, -1])
     """
     encoders = np.asarray(encoders, dtype=float)
     sets = np.full(len(encoders), -1)
@@ -373,20 +406,64 @@ def replicate_sets(encoders: np.ndarray) -> np.ndarray:
     scaled = (encoders - lowest) / (REPLICATE_TOLERANCE * spread)
     shifts = np.arange(16) / 16.0
     sample = scaled[:: max(1, len(scaled) // 4096)]  # the shift is chosen on at most ~4096 rows
-    fractions = (sample[:, :, None] + shifts) % 1.0  # (rows, 6, 16)
+    shifted = sample[:, :, None] + shifts  # (rows, 6, 16)
+    fractions = shifted - np.floor(shifted)  # shifted % 1.0 to the bit, at a sixth of numpy.remainder's cost
     near = np.sum((fractions < 0.1) | (fractions > 0.9), axis=0)  # readings near a boundary, (6, 16)
     cells = np.floor(scaled + shifts[np.argmin(near, axis=1)]).astype(np.int64)
-    # the rows' cells numbered in lexicographic order (numpy.unique(cells, axis=0) sorts rows as records,
-    # several times slower than a lexsort of the six columns)
-    order = np.lexsort(cells.T[::-1])
-    ordered = cells[order]
-    new_cell = np.r_[True, np.any(ordered[1:] != ordered[:-1], axis=1)]
-    component = np.empty(len(cells), dtype=np.int64)
-    component[order] = np.cumsum(new_cell) - 1
-    repeated = np.bincount(component)[component] > 1
-    _, numbers = np.unique(component[repeated], return_inverse=True)
-    sets[repeated] = numbers.ravel()
+    component = _cell_numbers(cells)
+    shared = np.bincount(component) > 1
+    repeated = np.flatnonzero(shared[component])
+    if repeated.size == 0:
+        return sets
+    candidate = (np.cumsum(shared) - 1)[component[repeated]]  # the shared cells numbered in their order
+    spreads = _set_spreads(scaled[repeated], candidate)
+    limit = REPLICATE_SPREAD
+    typical = float(np.median(spreads))
+    if spreads.size >= REPLICATE_CONSENSUS and typical < REPLICATE_TYPICAL:
+        limit = max(limit, REPLICATE_FACTOR * typical)
+    kept = spreads <= limit
+    member = kept[candidate]
+    sets[repeated[member]] = np.cumsum(kept)[candidate[member]] - 1
     return sets
+
+
+def _cell_numbers(cells: np.ndarray) -> np.ndarray:
+    """Each row's cell numbered in the lexicographic order of the cells, (n,), from integer cells (n, 6).
+
+    The six cell indices packed into one int64 key (first encoder most significant) where their ranges
+    allow, so that one argsort does what a lexsort of the six columns does at several times its cost;
+    numpy.unique(cells, axis=0) sorts rows as records, slower still.
+    """
+    offset = cells - cells.min(axis=0)
+    sizes = offset.max(axis=0) + 1
+    if float(np.prod(sizes.astype(float))) < 2.0**62:
+        strides = np.r_[np.cumprod(sizes[:0:-1])[::-1], 1].astype(np.int64)
+        key = offset @ strides
+        order = np.argsort(key, kind="stable")
+        ordered = key[order]
+        new_cell = np.r_[True, ordered[1:] != ordered[:-1]]
+    else:  # readings far apart (gross ones): the cells do not pack into 63 bits
+        order = np.lexsort(cells.T[::-1])
+        ordered = cells[order]
+        new_cell = np.r_[True, np.any(ordered[1:] != ordered[:-1], axis=1)]
+    numbers = np.empty(len(cells), dtype=np.int64)
+    numbers[order] = np.cumsum(new_cell) - 1
+    return numbers
+
+
+def _set_spreads(values: np.ndarray, sets: np.ndarray) -> np.ndarray:
+    """Per set, the rms deviation of its rows' ``values`` (m, k) from the set's means, per degree of freedom.
+
+    ``sets`` (m,) numbers the sets 0, 1, ..., each with two rows or more; the degrees of freedom of a set
+    of ``c`` rows are ``k (c - 1)``.
+    """
+    count = int(sets.max()) + 1
+    rows = np.bincount(sets, minlength=count)
+    squares = np.zeros(count)
+    for column in values.T:
+        means = np.bincount(sets, weights=column, minlength=count) / rows
+        squares += np.bincount(sets, weights=(column - means[sets]) ** 2, minlength=count)
+    return np.sqrt(squares / (values.shape[1] * (rows - 1)))
 
 
 def _pooled_std(values: np.ndarray, sets: np.ndarray) -> tuple[float, int]:
