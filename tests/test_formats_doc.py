@@ -99,7 +99,8 @@ def test_the_entries_of_the_summary_lists_and_tables_are_documented(summaries):
     summary = summaries[0]
     entries = set(next(iter(summary["residuals"].values())))
     entries |= set(summary["unidentifiable"][0][0]) if summary["unidentifiable"] else {"parameter", "coefficient"}
-    entries |= {"pose", "line", "sensor", "residual", "normalized", "gross"}  # an outlier's (result, diagnostics)
+    # an outlier's (result, diagnostics)
+    entries |= {"pose", "line", "sensor", "residual", "normalized", "gross", "left_out", "read"}
     missing = sorted(key for key in entries if f"`{key}`" not in text and f'"{key}"' not in text)
     assert not missing, missing
 

@@ -39,19 +39,88 @@ def test_clean_data_have_no_gross_reading(paper):
     assert screen(truth, data) == []
 
 
-def test_a_mistyped_encoder_cell_is_the_first_outlier_and_the_fit_still_fails(paper):
-    """l1 = 534 for 34 in pose 5: the fit's pose takes it up (its residuals there are 15 µm), the fit
-    stalls 337 mm off; before, 24 other readings were listed as outliers and pose 5 not at all."""
+def joint_error(result, truth) -> float:
+    """The largest base or platform joint error (mm); the paper sequence's frames are the truth's."""
+    return float(np.abs(np.concatenate([result.geometry.base_joints - truth.base_joints,
+                                        result.geometry.platform_joints - truth.platform_joints])).max())
+
+
+@pytest.fixture(scope="module")
+def clean_fit(paper):
     _, data = paper
+    return calibrate(example_geometry("start"), data, free=("base", "platform"))
+
+
+def test_a_mistyped_encoder_cell_is_left_out_and_the_fit_reaches_the_truth(paper, clean_fit):
+    """l1 = 534 for 34 in pose 5: named before the fit and its pose left out (an encoder is always read).
+    Before, the fit it pulled ended 339-345 mm off the truth, 'converged' with exit 0 (seed 1) or stalled
+    (seed 0); ``--loss huber`` ended 307 mm off. Now the geometry is the one without that pose."""
+    truth, data = paper
     encoders = data.encoders.copy()
     encoders[4, 0] += 500.0
     result = calibrate(example_geometry("start"), dataclasses.replace(data, encoders=encoders),
                        free=("base", "platform"))
-    assert not result.converged  # the misfit exit stays (issue 13)
+    without = calibrate(example_geometry("start"), data.subset(np.arange(data.count) != 4), free=("base", "platform"))
+    assert result.converged
+    assert joint_error(result, truth) < 1.2 * joint_error(clean_fit, truth)
+    np.testing.assert_array_equal(result.geometry.base_joints, without.geometry.base_joints)
     first = result.outliers[0]
-    assert (first["pose"], first["sensor"], first["gross"]) == ("5", "l1", True)
-    assert first["residual"] < -300  # the model gives far less than the 534 read
-    assert "pose 5 l1" in result.message
+    assert (first["pose"], first["sensor"], first["gross"], first["left_out"]) == ("5", "l1", True, True)
+    assert first["read"] == encoders[4, 0]
+    # the calibrated model gives the true leg there: about 500 below the reading (encoder scale 1)
+    assert first["residual"] == pytest.approx(data.encoders[4, 0] - encoders[4, 0], abs=0.05)
+    assert "left out of the fit: pose 5 l1" in result.message
+    assert "5" not in result.labels
+
+
+def test_a_wild_ball_bar_reading_the_fit_took_up_is_left_out(paper, clean_fit):
+    """bb1 5 mm off in pose 5 (2500 of its sigmas): too small for the screen at the start geometry, but
+    the linear fit takes it up by moving the joints along what the paper sequence sees weakly (their z):
+    it ended 'converged', chi2/dof 1.01, 73-75 mm off the truth, exit 0, the reading at 26 sigma. Found
+    after the fit, it is left out and the fit done again."""
+    truth, data = paper
+    sensors = data.sensors.copy()
+    sensors[4, 0] += 5.0
+    result = calibrate(example_geometry("start"), dataclasses.replace(data, sensors=sensors), free=("base", "platform"))
+    assert result.converged
+    assert joint_error(result, truth) < 1.2 * joint_error(clean_fit, truth)
+    first = result.outliers[0]
+    assert (first["pose"], first["sensor"], first["left_out"]) == ("5", "bb1", True)
+    assert first["residual"] == pytest.approx(-5.0, abs=0.05)  # modelled minus read
+    assert np.isnan(result.residuals[4, 6])  # treated as missing: the pose itself stays
+
+
+@pytest.mark.parametrize("cell", ["l1", "bb1"])
+def test_kept_gross_readings_make_a_misfit(paper, cell):
+    """--keep-gross: the fit pulled off by the reading is not reported as success (exit 1)."""
+    _, data = paper
+    encoders, sensors = data.encoders.copy(), data.sensors.copy()
+    if cell == "l1":
+        encoders[4, 0] += 500.0
+    else:
+        sensors[4, 0] += 5.0
+    result = calibrate(example_geometry("start"), dataclasses.replace(data, encoders=encoders, sensors=sensors),
+                       free=("base", "platform"), keep_gross=True)
+    assert not result.converged
+    assert not any(entry.get("left_out") for entry in result.outliers)
+    assert f"pose 5 {cell}" in result.message
+
+
+def test_clean_sessions_with_a_tracker_set_up_again_have_no_gross_reading():
+    """A tracker moved 50 mm and 17 degrees for session 2: the start's session-2 residuals are far off
+    at every pose; judged against the pooled sessions' medians, 11 of its encoder readings were called
+    gross (and would now be left out); each session is judged against its own."""
+    rng = np.random.default_rng(3)
+    geometry = symmetric_hexapod(600.0, 350.0, 800.0, sensors=1, stroke=300.0, rng=7)
+    truth = geometry.without_sensors(trackers=(Tracker("mocap", "pose", np.zeros(6), [5.0, -12.0, 820.0, 0, 0, 0.5]),))
+    moved = truth.replace(trackers=(dataclasses.replace(truth.trackers[0],
+                                                        frame=np.array([40.0, -25.0, 20.0, 0.05, -0.03, 0.3])),))
+    sessions = [simulate(robot, random_poses(truth, 60, rng=rng, position_range=60.0, angle_range=np.radians(8)),
+                         noise_encoder=0.005, noise_tracker=(0.05, np.radians(0.02)), rng=rng)
+                for robot in (truth, moved)]
+    result = calibrate(truth, sessions, free=("base", "platform", "tracker-frames"), per_session=("tracker-frames",))
+    assert result.converged
+    assert not any(entry.get("gross") for entry in result.outliers)
 
 
 def test_a_wild_sensor_reading_is_named(paper):
@@ -82,9 +151,14 @@ def test_cli_names_the_line_and_column_of_a_gross_reading(tmp_path, paper, capsy
     io.save_measurements(dataclasses.replace(data, sensors=sensors), start, path)
     io.save_geometry(start, tmp_path / "start.toml")
     line = next(k for k, text in enumerate(path.read_text().splitlines(), start=1) if text.startswith("101,"))
-    main(["calibrate", str(tmp_path / "start.toml"), str(path), "--free", "base,platform",
-          "-o", str(tmp_path / "cal.toml"), "--summary", str(summary)])
+    assert main(["calibrate", str(tmp_path / "start.toml"), str(path), "--free", "base,platform",
+                 "-o", str(tmp_path / "cal.toml"), "--summary", str(summary)]) == 0
     out = capsys.readouterr().out
-    assert f"gross: pose 101 (line {line}) bb2" in out
+    assert f"LEFT OUT of the fit (gross): pose 101 (line {line}) bb2 reads {sensors[100, 1]:.6g}" in out
     first = json.loads(summary.read_text())["outliers"][0]
-    assert (first["pose"], first["line"], first["sensor"], first["gross"]) == ("101", line, "bb2", True)
+    assert (first["pose"], first["line"], first["sensor"], first["gross"], first["left_out"]) == (
+        "101", line, "bb2", True, True)
+    assert (tmp_path / "cal.toml").exists()
+    code = main(["calibrate", str(tmp_path / "start.toml"), str(path), "--free", "base,platform",
+                 "-o", str(tmp_path / "kept.toml"), "--keep-gross"])
+    assert code == 1 and not (tmp_path / "kept.toml").exists()

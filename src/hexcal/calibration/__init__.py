@@ -22,12 +22,13 @@ from collections.abc import Callable, Mapping, Sequence
 import numpy as np
 from threadpoolctl import ThreadpoolController
 
-from ..diagnostics import diagnose, gross_note, gross_readings, where
+from ..diagnostics import diagnose, fitted_gross, gross_note, gross_readings, leave_out, merge_outliers, where
 from ..errors import DataError, UsageError
 from ..geometry import Geometry, unpack
 from ..kinematics import sensor_distances
 from ..measurements import Measurements, as_sessions, require_readings
-from ..model.evaluation import stack_sessions
+from ..model.evaluation import evaluate, stack_sessions
+from ..model.rows import RowLayout
 from ..model.sessions import LIMB_GROUPS, as_starts, session_starts
 from ..model.setup import ProblemSetup
 from ..units import check_units
@@ -52,6 +53,9 @@ __all__ = ["LOSSES", "METHODS", "CalibrationProblem", "CalibrationResult", "Stat
 logger = logging.getLogger("hexcal")
 
 METHODS = ("ml", "paper")
+#: Gross readings found after a fit (:func:`~hexcal.diagnostics.fitted_gross`) are left out one at a
+#: time, the fit done again, at most this many times.
+FITTED_ROUNDS = 3
 
 
 def _check_counts(data: Measurements, free_count: int, method: str) -> None:
@@ -84,7 +88,8 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
               frame: str = "paper", frame_joints: tuple[int, int, int] = (1, 2, 3),
               tolerance: float | None = None, max_iterations: int | None = None,
               progress: Callable[[int, float], None] | None = None,
-              per_session: Sequence[str] = (), prior: Mapping | None = None) -> CalibrationResult:
+              per_session: Sequence[str] = (), prior: Mapping | None = None,
+              keep_gross: bool = False) -> CalibrationResult:
     """Calibrate a hexapod: the geometry that best explains the readings.
 
     Parameters
@@ -143,6 +148,15 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
         quantities are all per session has one invisible frame per session, each fixed by its own
         joints (see :mod:`~hexcal.model.sessions`). Default: every group shared.
 
+    keep_gross : bool
+        Fit the gross readings too. By default a reading far off what its pose's other readings give
+        (:func:`~hexcal.diagnostics.gross_readings`, at the start), or far off while the fit explains
+        every other reading (:func:`~hexcal.diagnostics.fitted_gross`: the fit was pulled to it), is left
+        out as a missing reading (an encoder's whole pose, as encoders are always read), said in the log
+        and the message, and listed first in ``outliers`` with ``left_out`` True, the value ``read`` and
+        the ``residual`` the calibrated model gives there. Kept, a gross reading the fit ends far off
+        makes it a misfit.
+
     Returns
     -------
     CalibrationResult
@@ -191,19 +205,11 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
             raise DataError("; ".join(errors))
         for finding in findings:
             logger.log(logging.INFO if finding.level == "info" else logging.WARNING, finding.message)
-    # The products here are thin (one block of 6 + n_r rows per pose, a few dozen columns): multi-threaded
-    # BLAS gains little on them and loses badly when the cores are busy (measured 25x slower for
-    # J^T J at 24,100 poses with the other core loaded), e.g. when studies run calibrations in parallel.
-    with _threadpools().limit(limits=1, user_api="blas"):
-        poses, fk = session_initial_poses(work, stacked, session) if several_layouts else initial_poses(work, stacked)
-        if not fk.all_converged:
-            failed = np.flatnonzero(~fk.converged)
-            logger.warning("forward kinematics with the start geometry: %s (%s); the %s method starts them at %s",
-                           fk.describe(), where(stacked, failed), method,
-                           "their least-squares pose" if method == "ml" else "the nearest solved pose")
-        gross = gross_readings(work, stacked, poses, noise.sigmas, session if several_layouts else None)
-        if gross:
-            logger.warning(gross_note(stacked, gross, work.units))
+    def start_poses(stacked, session):
+        return session_initial_poses(work, stacked, session) if several_layouts else initial_poses(work, stacked)
+
+    def solve(stacked, session, noise, poses, fk, gross):
+        """One calibration of ``stacked`` from the start poses ``poses`` (``fk`` their forward kinematics)."""
         problem = CalibrationProblem(
             start=work, data=stacked, free_indices=free_indices, sigmas=noise.sigmas, session=session, method=method,
             free=setup.free, fixed=setup.fixed, fix=setup.fix, prior=equations, loss=loss, f_scale=f_scale,
@@ -273,7 +279,57 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
             fit.extra["mirror"] = images
             if images["flipped"]:  # the solver's evaluation and information are those of the other image
                 fit.analysis = fit.evaluation = None
-        result = finish(problem, fit, solved, solved_poses, seconds=time.perf_counter() - began, gross=gross)
+        return finish(problem, fit, solved, solved_poses, seconds=time.perf_counter() - began, gross=gross)
+
+    # The products here are thin (one block of 6 + n_r rows per pose, a few dozen columns): multi-threaded
+    # BLAS gains little on them and loses badly when the cores are busy (measured 25x slower for
+    # J^T J at 24,100 poses with the other core loaded), e.g. when studies run calibrations in parallel.
+    with _threadpools().limit(limits=1, user_api="blas"):
+        poses, fk = start_poses(stacked, session)
+        if not fk.all_converged:
+            failed = np.flatnonzero(~fk.converged)
+            logger.warning("forward kinematics with the start geometry: %s (%s); the %s method starts them at %s",
+                           fk.describe(), where(stacked, failed), method,
+                           "their least-squares pose" if method == "ml" else "the nearest solved pose")
+        gross = gross_readings(work, stacked, poses, noise.sigmas, session if several_layouts else None)
+        if gross:
+            logger.warning(gross_note(stacked, gross, work.units, left_out=not keep_gross))
+        original, original_session, kept, left = stacked, session, np.arange(stacked.count), []
+        if gross and not keep_gross:
+            # a gross reading is left out: the fit treats it as missing (an encoder's whole pose), so one
+            # wild cell cannot pull the joints along a direction the data see weakly
+            left = gross
+            stacked, kept = leave_out(work, original, left)
+            session = original_session[kept]
+            noise = noise_model(work, stacked, sigma_encoder, sigma_sensor, sigma_tracker)
+            poses, fk = start_poses(stacked, session)
+        result = solve(stacked, session, noise, poses, fk, gross if keep_gross else [])
+        for _ in range(FITTED_ROUNDS):
+            # one the fit took up: its residual alone is far off while the fit converged and is otherwise clean
+            found = fitted_gross(result.residuals, result.sigmas, result.row_kinds, result.row_names,
+                                 stacked) if result.converged else None
+            if found is None:
+                break
+            found["row"] = int(kept[found["row"]])
+            if keep_gross:
+                result = _gross_misfit(result, found)
+                break
+            logger.warning(gross_note(original, [found], work.units, left_out=True)
+                           + " (found after the fit, which it had pulled off)")
+            left = [*left, found]
+            stacked, kept = leave_out(work, original, left)
+            session = original_session[kept]
+            noise = noise_model(work, stacked, sigma_encoder, sigma_sensor, sigma_tracker)
+            poses, fk = start_poses(stacked, session)
+            result = solve(stacked, session, noise, poses, fk, [])
+        else:
+            found = fitted_gross(result.residuals, result.sigmas, result.row_kinds, result.row_names,
+                                 stacked) if result.converged else None
+            if found is not None:
+                found["row"] = int(kept[found["row"]])
+                result = _gross_misfit(result, found)
+        if left:
+            result = _note_left_out(result, original, original_session if several_layouts else None, kept, left)
     result = _note_mirror(_note_outliers(result, loss))
     return merge(result, work, session, [s.source or None for s in sessions]) if several_layouts else result
 
@@ -336,6 +392,63 @@ def _zeros_from_readings(start: Geometry, data: Measurements, poses: np.ndarray,
     return start.replace(sensor_zeros=zeros)
 
 
+def _gross_misfit(result: CalibrationResult, found: dict) -> CalibrationResult:
+    """A fit ending far off one reading while it explains the others: a misfit (exit 1), whatever its status."""
+    line = f" (line {found['line']})" if found["line"] is not None else ""
+    note = (f"misfit: pose {found['pose']}{line} {found['sensor']} is {abs(found['normalized']):.3g} sigma off the "
+            "fit while the other readings fit: a gross reading the fit was pulled to; correct it or leave it out "
+            "(without --keep-gross it is left out)")
+    logger.warning(note)
+    if result.converged:
+        return dataclasses.replace(result, converged=False, status=Status.MISFIT,
+                                   message=f"{note} ({result.message})")
+    return dataclasses.replace(result, message=f"{result.message}; {note}")
+
+
+def _note_left_out(result: CalibrationResult, data: Measurements, session, kept: np.ndarray,
+                   left: list[dict]) -> CalibrationResult:
+    """``result`` with the readings left out of it first in ``outliers`` and named in its message.
+
+    Each entry gets ``left_out`` True, ``read`` (the value in the file: encoder units for an encoder)
+    and, at the calibrated geometry and the pose the pose's other readings give (a left-out encoder's
+    pose refined from its nearest kept neighbour's), ``residual`` (modelled minus read) and
+    ``normalized`` (in the fit's sigmas).
+    """
+    layout = RowLayout.of(result.start)
+    entries = []
+    for entry in left:
+        row, name = entry["row"], entry["sensor"]
+        column = layout.names.index(name)
+        one = data.subset([row])
+        instrument = name.split(".")[0] if "." in name else name  # a tracker's reading is all its columns
+        weights = np.where(evaluate(result.geometry, result.poses[:1], one, jacobians=False,
+                                    session=None if session is None else session[[row]]).valid, 1.0 / result.sigmas,
+                           0.0)
+        weights[0, [k for k, n in enumerate(layout.names) if (n.split(".")[0] if "." in n else n) == instrument]] = 0.0
+        part = None if session is None else session[[row]]
+        near = result.poses[[int(np.argmin(np.abs(kept - row)))]]  # its own pose where it was kept
+        pose = refine_poses(result.geometry, near, one, weights, session=part)
+        residual = float(evaluate(result.geometry, pose, one, jacobians=False, session=part).residuals[0, column])
+        entries.append({**entry, "residual": residual, "normalized": residual / float(result.sigmas[column]),
+                        "left_out": True, "read": _read(one, result.start, name)})
+    shown = ", ".join(f"pose {e['pose']}" + ("" if e["line"] is None else f" (line {e['line']})") + f" {e['sensor']}"
+                      for e in entries)
+    return dataclasses.replace(result, outliers=merge_outliers(entries, result.outliers),
+                               message=f"{result.message}; {len(entries)} gross reading(s) left out of the fit: "
+                                       f"{shown} (--keep-gross keeps them)")
+
+
+def _read(one: Measurements, geometry: Geometry, name: str) -> float | None:
+    """The value read in column ``name`` of a one-row ``one`` (encoder units for an encoder; None for an
+    orientation, which a quaternion gives)."""
+    if name in geometry.sensor_names:
+        return float(one.sensors[0, geometry.sensor_names.index(name)])
+    tracker, _, axis = name.partition(".")
+    if axis:
+        return float(one.trackers[tracker][0, "xyz".index(axis)]) if axis in ("x", "y", "z") else None
+    return float(one.encoders[0, int(name[1:]) - 1])
+
+
 def _note_mirror(result: CalibrationResult) -> CalibrationResult:
     """When the reported image is in doubt (the solver ended at the other, or the platform is below the base
     in this one and above it in the other), say so in the message and the log with what tells them apart."""
@@ -349,12 +462,13 @@ def _note_mirror(result: CalibrationResult) -> CalibrationResult:
 
 def _note_outliers(result: CalibrationResult, loss: str) -> CalibrationResult:
     """With the linear loss, flagged outliers bias the estimate: say so in the message and the log."""
-    if loss != "linear" or not result.outliers:
+    fitted = [entry for entry in result.outliers if not entry.get("left_out")]  # the others are not in the fit
+    if loss != "linear" or not fitted:
         return result
-    first = result.outliers[0]
+    first = fitted[0]
     line = f" (line {first['line']})" if first.get("line") is not None else ""
-    gross = sum(bool(entry.get("gross")) for entry in result.outliers)
-    note = (f"{len(result.outliers)} reading(s) flagged as outliers{f', {gross} gross' if gross else ''} (first: "
+    gross = sum(bool(entry.get("gross")) for entry in fitted)
+    note = (f"{len(fitted)} reading(s) flagged as outliers{f', {gross} gross' if gross else ''} (first: "
             f"pose {first['pose']}{line} {first['sensor']}, {first['normalized']:.3g} sigma); with the linear loss "
             "they bias the estimate: use a robust loss (--loss huber, method ml)")
     logger.warning(note)

@@ -113,6 +113,11 @@ def register(subparsers) -> None:
                         help="also calibrate K times, each time without one K-th of the poses (replicates of a "
                              "pose together), and predict those poses' readings: the held-out rms beside the "
                              "in-sample one, with a warning when the calibration does not generalise")
+    parser.add_argument("--keep-gross", action="store_true",
+                        help="fit gross readings too: by default a reading far off what its pose's other readings "
+                             "give (a mistyped cell, a wild instrument), or one the fit was pulled to, is left out "
+                             "as a missing reading (an encoder's whole pose) and named; kept, a fit ending far off "
+                             "one is a misfit (exit 1)")
     parser.add_argument("--summary", metavar="SUMMARY.json", help="write the calibration summary as JSON")
     parser.add_argument("--report", metavar="REPORT.html", help="write an HTML report with plots")
     parser.add_argument("--residuals", metavar="RESIDUALS.csv",
@@ -222,7 +227,7 @@ def _calibration_options(args, prior: dict | None) -> dict:
     return dict(free=args.free, fix=args.fix, prior=prior, method=args.method, sigma_encoder=args.sigma_encoder,
                 sigma_sensor=args.sigma_sensor, sigma_tracker=args.sigma_tracker, per_session=args.per_session,
                 loss=args.loss, f_scale=args.f_scale, frame=args.frame, frame_joints=args.frame_joints,
-                tolerance=args.tolerance, max_iterations=args.max_iterations)
+                tolerance=args.tolerance, max_iterations=args.max_iterations, keep_gross=args.keep_gross)
 
 
 def _print_generalisation(keys: dict, units: str) -> None:
@@ -279,9 +284,15 @@ def _print_result(result, args) -> None:
             print("  " + " ".join(f"{e['coefficient']:+.2f} {e['parameter']}" for e in direction))
     print_priors(result.priors, units)
     if result.outliers:
-        gross = [entry for entry in result.outliers if entry.get("gross")]
+        left = [entry for entry in result.outliers if entry.get("left_out")]
+        gross = [entry for entry in result.outliers if entry.get("gross") and not entry.get("left_out")]
         print(f"{len(result.outliers)} reading(s) flagged as outliers, e.g. {_reading(result.outliers[0])}: "
               f"{result.outliers[0]['residual']:.4g} {units}")
+        for entry in left[:5]:
+            read = "" if entry.get("read") is None else f"reads {entry['read']:.6g}, "
+            print(f"  LEFT OUT of the fit (gross): {_reading(entry)} {read}the calibrated model gives "
+                  f"{entry['residual']:+.4g} {units} from it at the pose the other readings give (a mistyped cell "
+                  "or a wild instrument? correct the file; --keep-gross fits it)")
         for entry in gross[:5]:
             print(f"  gross: {_reading(entry)}, {abs(entry['residual']):.4g} {units} off what the pose's other "
                   "readings give (a mistyped cell or a wild instrument? correct it or leave it out)")
