@@ -70,7 +70,28 @@ def test_a_mistyped_encoder_cell_is_left_out_and_the_fit_reaches_the_truth(paper
     # the calibrated model gives the true leg there: about 500 below the reading (encoder scale 1)
     assert first["residual"] == pytest.approx(data.encoders[4, 0] - encoders[4, 0], abs=0.05)
     assert "left out of the fit: pose 5 l1" in result.message
-    assert "5" not in result.labels
+    # the pose is back in the result, from its other readings; its l1 missing there
+    assert result.poses.shape == (data.count, 6) and result.labels == data.labels
+    assert np.isnan(result.residuals[4, 0])
+    assert np.abs(result.residuals[4, 1:]).max() < 0.05  # the other eight fit there, at the noise's size
+
+
+def test_cli_leaves_out_a_mistyped_encoder_and_writes_the_geometry(tmp_path, paper, capsys):
+    """The CLI with l1 = 534 for 34: exit 0, the geometry written, the cell named with its line; its
+    prediction figures take every row (a row left out of the fit is back in the result)."""
+    _, data = paper
+    start = example_geometry("start")
+    encoders = data.encoders.copy()
+    encoders[4, 0] += 500.0
+    path, summary = tmp_path / "data.csv", tmp_path / "summary.json"
+    io.save_measurements(dataclasses.replace(data, encoders=encoders), start, path)
+    io.save_geometry(start, tmp_path / "start.toml")
+    assert main(["calibrate", str(tmp_path / "start.toml"), str(path), "--free", "base,platform",
+                 "-o", str(tmp_path / "cal.toml"), "--summary", str(summary), "--cross-validate", "3"]) == 0
+    assert "LEFT OUT of the fit (gross): pose 5 (line 6) l1 reads 534" in capsys.readouterr().out
+    written = json.loads(summary.read_text())
+    assert written["outliers"][0]["left_out"] and written["poses"] == data.count
+    assert (tmp_path / "cal.toml").exists()
 
 
 def test_a_wild_ball_bar_reading_the_fit_took_up_is_left_out(paper, clean_fit):

@@ -331,7 +331,7 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
         if left:
             result = _note_left_out(result, original, original_session if several_layouts else None, kept, left)
     result = _note_mirror(_note_outliers(result, loss))
-    return merge(result, work, session, [s.source or None for s in sessions]) if several_layouts else result
+    return merge(result, work, original_session, [s.source or None for s in sessions]) if several_layouts else result
 
 
 def _prior_equations(setup: ProblemSetup, prior, method: str):
@@ -407,33 +407,47 @@ def _gross_misfit(result: CalibrationResult, found: dict) -> CalibrationResult:
 
 def _note_left_out(result: CalibrationResult, data: Measurements, session, kept: np.ndarray,
                    left: list[dict]) -> CalibrationResult:
-    """``result`` with the readings left out of it first in ``outliers`` and named in its message.
+    """``result`` with the readings left out of it first in ``outliers``, named in its message, and its
+    rows those of ``data`` again.
 
     Each entry gets ``left_out`` True, ``read`` (the value in the file: encoder units for an encoder)
-    and, at the calibrated geometry and the pose the pose's other readings give (a left-out encoder's
-    pose refined from its nearest kept neighbour's), ``residual`` (modelled minus read) and
-    ``normalized`` (in the fit's sigmas).
+    and, at the calibrated geometry and the pose the pose's other readings give, ``residual`` (modelled
+    minus read) and ``normalized`` (in the fit's sigmas). A pose left out for its encoder is back in
+    ``poses`` (refined from its nearest kept neighbour's) and ``residuals``, its left-out reading NaN
+    there as a missing one.
     """
     layout = RowLayout.of(result.start)
+
+    def instrument(name):  # a tracker's reading is all its columns
+        return name.split(".")[0] if "." in name else name
+
+    poses = np.empty((data.count, 6))
+    residuals = np.full((data.count, len(layout.names)), np.nan)
+    poses[kept], residuals[kept] = result.poses, result.residuals
+    at = {}
+    for row in sorted({entry["row"] for entry in left}):
+        one, part = data.subset([row]), None if session is None else session[[row]]
+        gone = {instrument(entry["sensor"]) for entry in left if entry["row"] == row}
+        columns = [k for k, name in enumerate(layout.names) if instrument(name) in gone]
+        valid = evaluate(result.geometry, poses[kept[:1]], one, jacobians=False, session=part).valid
+        weights = np.where(valid, 1.0 / result.sigmas, 0.0)
+        weights[0, columns] = 0.0
+        near = result.poses[[int(np.argmin(np.abs(kept - row)))]]  # its own pose where it was kept
+        poses[row] = refine_poses(result.geometry, near, one, weights, session=part)[0]
+        at[row] = evaluate(result.geometry, poses[[row]], one, jacobians=False, session=part).residuals[0]
+        if row not in kept:
+            residuals[row] = np.where(valid[0], at[row], np.nan)
+            residuals[row, columns] = np.nan
     entries = []
     for entry in left:
-        row, name = entry["row"], entry["sensor"]
-        column = layout.names.index(name)
-        one = data.subset([row])
-        instrument = name.split(".")[0] if "." in name else name  # a tracker's reading is all its columns
-        weights = np.where(evaluate(result.geometry, result.poses[:1], one, jacobians=False,
-                                    session=None if session is None else session[[row]]).valid, 1.0 / result.sigmas,
-                           0.0)
-        weights[0, [k for k, n in enumerate(layout.names) if (n.split(".")[0] if "." in n else n) == instrument]] = 0.0
-        part = None if session is None else session[[row]]
-        near = result.poses[[int(np.argmin(np.abs(kept - row)))]]  # its own pose where it was kept
-        pose = refine_poses(result.geometry, near, one, weights, session=part)
-        residual = float(evaluate(result.geometry, pose, one, jacobians=False, session=part).residuals[0, column])
+        column = layout.names.index(entry["sensor"])
+        residual = float(at[entry["row"]][column])
         entries.append({**entry, "residual": residual, "normalized": residual / float(result.sigmas[column]),
-                        "left_out": True, "read": _read(one, result.start, name)})
+                        "left_out": True, "read": _read(data.subset([entry["row"]]), result.start, entry["sensor"])})
     shown = ", ".join(f"pose {e['pose']}" + ("" if e["line"] is None else f" (line {e['line']})") + f" {e['sensor']}"
                       for e in entries)
-    return dataclasses.replace(result, outliers=merge_outliers(entries, result.outliers),
+    return dataclasses.replace(result, outliers=merge_outliers(entries, result.outliers), poses=poses,
+                               residuals=residuals, labels=data.labels,
                                message=f"{result.message}; {len(entries)} gross reading(s) left out of the fit: "
                                        f"{shown} (--keep-gross keeps them)")
 
