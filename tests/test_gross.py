@@ -183,3 +183,17 @@ def test_cli_names_the_line_and_column_of_a_gross_reading(tmp_path, paper, capsy
     code = main(["calibrate", str(tmp_path / "start.toml"), str(path), "--free", "base,platform",
                  "-o", str(tmp_path / "kept.toml"), "--keep-gross"])
     assert code == 1 and not (tmp_path / "kept.toml").exists()
+
+
+def test_kept_gross_readings_that_move_the_geometry_make_a_misfit():
+    """Seed 1, l1 = 534 for 34 kept: the fit took the reading up entirely (every residual within 5 sigma,
+    the encoder sigma estimated 19 times the replicate scatter) and 'converged' 339 mm off the truth,
+    exit 0. The fit without the reading puts a joint 254 of its std elsewhere: a misfit."""
+    truth = example_geometry("reference")
+    data = simulate(truth, paper_sequence(truth), noise_encoder=0.005, noise_sensor=0.002, rng=1)
+    encoders = data.encoders.copy()
+    encoders[4, 0] += 500.0
+    result = calibrate(example_geometry("start"), dataclasses.replace(data, encoders=encoders),
+                       free=("base", "platform"), keep_gross=True)
+    assert result.status == "misfit" and not result.converged
+    assert "gross reading(s) kept (--keep-gross) move" in result.message

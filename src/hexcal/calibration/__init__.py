@@ -154,8 +154,9 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
         every other reading (:func:`~hexcal.diagnostics.fitted_gross`: the fit was pulled to it), is left
         out as a missing reading (an encoder's whole pose, as encoders are always read), said in the log
         and the message, and listed first in ``outliers`` with ``left_out`` True, the value ``read`` and
-        the ``residual`` the calibrated model gives there. Kept, a gross reading the fit ends far off
-        makes it a misfit.
+        the ``residual`` the calibrated model gives there. Kept, a gross reading the fit ends far off,
+        or gross readings that move a parameter more than :data:`GROSS_SHIFT` std from the fit without
+        them (fitted too, to tell), make the fit a misfit.
 
     Returns
     -------
@@ -304,6 +305,13 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
             noise = noise_model(work, stacked, sigma_encoder, sigma_sensor, sigma_tracker)
             poses, fk = start_poses(stacked, session)
         result = solve(stacked, session, noise, poses, fk, gross if keep_gross else [])
+        if gross and keep_gross and result.converged:
+            # kept: the fit without them says whether they moved the geometry beyond its uncertainty
+            without, kept_rows = leave_out(work, original, gross)
+            alone = original_session[kept_rows]
+            reference = solve(without, alone, noise_model(work, without, sigma_encoder, sigma_sensor, sigma_tracker),
+                              *start_poses(without, alone), [])
+            result = _kept_gross_shift(result, reference, gross)
         for _ in range(FITTED_ROUNDS):
             # one the fit took up: its residual alone is far off while the fit converged and is otherwise clean
             found = fitted_gross(result.residuals, result.sigmas, result.row_kinds, result.row_names,
@@ -390,6 +398,28 @@ def _zeros_from_readings(start: Geometry, data: Measurements, poses: np.ndarray,
     zeros = start.sensor_zeros.copy()
     zeros[sensors] = np.where(np.isfinite(found), found, zeros[sensors])
     return start.replace(sensor_zeros=zeros)
+
+
+#: Gross readings kept (``keep_gross``) that move a free parameter more than this many of its std (of
+#: the fit without them) make the fit a misfit.
+GROSS_SHIFT = 10.0
+
+
+def _kept_gross_shift(result: CalibrationResult, reference: CalibrationResult, gross: list[dict]) -> CalibrationResult:
+    """``result`` (gross readings kept) a misfit when it lies far from ``reference`` (the fit without them)."""
+    if not reference.converged:
+        return result
+    with np.errstate(divide="ignore", invalid="ignore"):
+        shift = np.abs(result.parameters - reference.parameters) / reference.std
+    shift = np.where(reference.std > 0, shift, 0.0)
+    if not shift.max(initial=0.0) > GROSS_SHIFT:
+        return result
+    worst = int(np.argmax(shift))
+    note = (f"misfit: the {len(gross)} gross reading(s) kept (--keep-gross) move {result.parameter_names[worst]} "
+            f"{abs(result.parameters[worst] - reference.parameters[worst]):.4g} {result.geometry.units} "
+            f"({shift[worst]:.3g} std) from the fit without them: leave them out or correct them")
+    logger.warning(note)
+    return dataclasses.replace(result, converged=False, status=Status.MISFIT, message=f"{note} ({result.message})")
 
 
 def _gross_misfit(result: CalibrationResult, found: dict) -> CalibrationResult:
