@@ -197,3 +197,20 @@ def test_kept_gross_readings_that_move_the_geometry_make_a_misfit():
                        free=("base", "platform"), keep_gross=True)
     assert result.status == "misfit" and not result.converged
     assert "gross reading(s) kept (--keep-gross) move" in result.message
+
+
+def test_a_gross_reading_of_a_later_session_is_left_out_with_its_file_and_line(tmp_path, paper):
+    """Two files: bb2 300 mm off in the second's pose 101 is named by its file and line and left out."""
+    _, data = paper
+    start = example_geometry("start")
+    sensors = data.sensors.copy()
+    sensors[100, 1] += 300.0
+    first, second = tmp_path / "one.csv", tmp_path / "two.csv"
+    io.save_measurements(data, start, first)
+    io.save_measurements(dataclasses.replace(data, sensors=sensors), start, second)
+    line = next(k for k, text in enumerate(second.read_text().splitlines(), start=1) if text.startswith("101,"))
+    sessions = [io.load_measurements(path, start) for path in (first, second)]
+    result = calibrate(start, sessions, free=("base", "platform"))
+    entry = result.outliers[0]
+    assert (entry["pose"], entry["line"], entry["sensor"], entry["left_out"]) == (f"{second}:101", line, "bb2", True)
+    assert result.converged

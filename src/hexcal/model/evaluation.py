@@ -227,7 +227,9 @@ def stack_sessions(sessions: list[Measurements]) -> tuple[Measurements, np.ndarr
         sensors=np.concatenate([s.sensors for s in sessions]),
         trackers={name: np.concatenate([s.trackers[name] for s in sessions]) for name in names},
         labels=tuple(f"{s.source or k + 1}:{label}" for k, s in enumerate(sessions) for label in s.labels),
-        source=", ".join(s.source for s in sessions))
+        source=", ".join(s.source for s in sessions),
+        # each row's line in its own file (the label names the file)
+        lines=None if any(s.lines is None for s in sessions) else tuple(n for s in sessions for n in s.lines))
     session = np.concatenate([np.full(s.count, k) for k, s in enumerate(sessions)])
     return stacked, session
 
