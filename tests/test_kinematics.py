@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from conftest import central_differences
+from hexcal.errors import UsageError
 from hexcal.kinematics import (
     _LARGEST_MULTIPLIER,
     BATCHED_SOLVE,
@@ -333,3 +334,24 @@ def test_on_solved_reports_converged_poses_as_they_leave_and_can_stop_the_solve(
 
     with pytest.raises(Enough):
         forward_kinematics(freehex, readings, np.zeros(6), on_solved=stop)
+
+
+def test_give_up_stops_stagnating_poses_and_leaves_the_others_bit_for_bit(freehex, rng):
+    poses = random_poses(freehex, 60, rng, angle_range=np.radians(10.0))
+    readings = encoder_readings(freehex, poses)
+    readings[::3, 0] += 60.0  # every third pose: limb 1 60 mm longer than the others allow
+    start = poses + rng.normal(scale=[1.0, 1.0, 1.0, 0.01, 0.01, 0.01], size=poses.shape)
+    plain = forward_kinematics(freehex, readings, start, max_iterations=20, least_squares=False)
+    quick = forward_kinematics(freehex, readings, start, max_iterations=20, least_squares=False, give_up=3)
+    bad = np.arange(60) % 3 == 0
+    assert plain.converged[~bad].all() and not plain.converged[bad].any()
+    # the poses whose leg errors cannot be met stop at a check (every 3 iterations) once their error is no
+    # longer halved, with the status of the iteration limit, well before it or the unreachable test
+    np.testing.assert_array_equal(quick.status[bad], FKStatus.ITERATION_LIMIT)
+    assert np.all(quick.iterations[bad] % 3 == 0) and np.all(quick.iterations[bad] < plain.iterations[bad])
+    # those that converge (quadratically, from 1 mm off) are untouched
+    np.testing.assert_array_equal(quick.status[~bad], plain.status[~bad])
+    np.testing.assert_array_equal(quick.poses[~bad], plain.poses[~bad])
+    np.testing.assert_array_equal(quick.iterations[~bad], plain.iterations[~bad])
+    with pytest.raises(UsageError, match="give_up"):
+        forward_kinematics(freehex, readings, start, give_up=0)

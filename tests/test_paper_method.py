@@ -12,7 +12,7 @@ from hexcal.calibration.paper import calibration_matrix, published_calibration_m
 from hexcal.calibration.problem import CalibrationProblem
 from hexcal.errors import UsageError
 from hexcal.geometry import LIMBS, pack, unpack
-from hexcal.kinematics import forward_kinematics
+from hexcal.kinematics import FKStatus, forward_kinematics
 from hexcal.model.evaluation import evaluate, row_sigmas
 from hexcal.model.frames import align_rigid
 from hexcal.simulation import paper_sequence, perturb, random_poses, simulate
@@ -189,6 +189,7 @@ def test_the_cost_bound_on_trials_changes_nothing(freehex, freehex_paper_data, m
     retries made (not skipped on the bound, nor FK given up while it runs, :class:`paper._CostTally`)."""
     from hexcal.calibration import paper
 
+    monkeypatch.setattr(paper, "_FK_GIVE_UP", None)  # a far start's path depends on the poses FK gives up
     start = perturb(freehex, "base,platform", 200.0, rng=np.random.default_rng(2))
     bounded = calibrate(start, freehex_paper_data, free="base,platform", method="paper", max_iterations=40)
     point, skipped, abandoned = paper._point, [], []
@@ -208,6 +209,43 @@ def test_the_cost_bound_on_trials_changes_nothing(freehex, freehex_paper_data, m
     assert (bounded.status, bounded.iterations) == (full.status, full.iterations)
     np.testing.assert_array_equal(pack(bounded.geometry), pack(full.geometry))
     np.testing.assert_array_equal(bounded.history, full.history)
+
+
+@pytest.mark.parametrize("displacement", [0.0, 1.0])
+def test_giving_up_stagnating_poses_leaves_near_fits_bit_for_bit(freehex, freehex_start, freehex_paper_data,
+                                                                 monkeypatch, displacement):
+    """From the paper's Table 2 start, or 1 mm off the truth, no pose is given up: the same fit without it."""
+    from hexcal.calibration import paper
+
+    start = freehex_start if displacement == 0 else perturb(freehex, "base,platform", displacement, rng=3)
+    given = calibrate(start, freehex_paper_data, free="base,platform", method="paper")
+    monkeypatch.setattr(paper, "_FK_GIVE_UP", None)
+    plain = calibrate(start, freehex_paper_data, free="base,platform", method="paper")
+    assert given.converged and (given.iterations, given.message.split(",")[:2]) == (
+        plain.iterations, plain.message.split(",")[:2])
+    np.testing.assert_array_equal(pack(given.geometry), pack(plain.geometry))
+    np.testing.assert_array_equal(given.history, plain.history)
+
+
+def test_a_far_start_gives_up_poses_and_fails_as_without(freehex, freehex_paper_data, monkeypatch):
+    """200 mm off (the multistart's displacement), FK gives up poses in the trials; the fit still fails."""
+    from hexcal.calibration import paper
+
+    start = perturb(freehex, "base,platform", 200.0, rng=np.random.default_rng(2))
+    forward, given_up = paper.forward_kinematics, []
+
+    def counted(*args, **kwargs):
+        result = forward(*args, **kwargs)
+        given_up.append(int(np.sum((result.status == FKStatus.ITERATION_LIMIT)
+                                   & (result.iterations < paper._FK_ITERATIONS))))
+        return result
+
+    monkeypatch.setattr(paper, "forward_kinematics", counted)
+    given = calibrate(start, freehex_paper_data, free="base,platform", method="paper", max_iterations=40)
+    assert sum(given_up) > 100, "few poses given up: the test does not test it"
+    monkeypatch.setattr(paper, "_FK_GIVE_UP", None)
+    plain = calibrate(start, freehex_paper_data, free="base,platform", method="paper", max_iterations=40)
+    assert not given.converged and not plain.converged
 
 
 def test_iteration_limit_and_progress(freehex, freehex_start, freehex_paper_data):

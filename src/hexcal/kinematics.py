@@ -300,6 +300,9 @@ _MAX_DAMPING = 1e12
 #: iterations are left. Newton on reachable lengths gains orders of magnitude in as many steps.
 _STALL_STEPS = 5
 _STALL_GAIN = 0.01
+#: A pose whose largest leg error is not at least halved over the ``give_up`` iterations of a check, and still
+#: above this many tolerances, is given up (ITERATION_LIMIT) when the caller asks (``give_up``).
+_GIVE_UP_FLOOR = 1e3
 #: Gauss-Newton passes of the height fit in :func:`fitted_start`.
 _HEIGHT_PASSES = 3
 #: :func:`fitted_start` puts the platform below the base only when the zero pose has it there clearly:
@@ -542,16 +545,17 @@ class _Working:
         self.damping = np.zeros(index.size)
         self.accepted_steps = np.zeros(index.size, dtype=int)
         self.creeping = np.zeros(index.size, dtype=bool)
+        self.checked_largest = self.largest.copy()
 
     def keep(self, kept: np.ndarray) -> None:
         """Keep the poses ``kept`` (a mask) only."""
         for name in ("index", "targets", "poses", "residual", "jacobian", "cost", "largest", "window_cost",
-                     "damping", "accepted_steps", "creeping"):
+                     "damping", "accepted_steps", "creeping", "checked_largest"):
             setattr(self, name, getattr(self, name)[..., kept])
 
 
 def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarray, tolerance: float,
-                 max_iterations: int, least_squares: bool = True, on_solved=None):
+                 max_iterations: int, least_squares: bool = True, on_solved=None, give_up: int | None = None):
     """Damped Newton on every pose at once, poses last (targets, poses (6, n)).
 
     A pose whose residual is within ``tolerance`` takes one more (polishing) step, which brings a
@@ -560,7 +564,10 @@ def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarra
     the Jacobian is formed only at the accepted poses that go on. A pose found creeping (unreachable)
     goes on towards its least-squares pose while iterations are left, or, without ``least_squares``,
     stops there. ``on_solved``, where given, is called with the indices (m,) and final poses (6, m) of
-    the poses that converge as they leave (not those that converge on the last iteration).
+    the poses that converge as they leave (not those that converge on the last iteration). With
+    ``give_up``, a pose whose largest leg error has not been halved over the last ``give_up`` iterations
+    (checked every ``give_up`` iterations) while still above :data:`_GIVE_UP_FLOOR` tolerances stops
+    with ITERATION_LIMIT at fewer than ``max_iterations`` iterations (no singular test).
 
     Returns
     -------
@@ -608,7 +615,12 @@ def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarra
         work.creeping |= checked & (work.cost > (1.0 - _STALL_GAIN) * work.window_cost) & (work.largest > tolerance)
         np.copyto(work.window_cost, work.cost, where=checked)
         limited = ~within & ((work.damping >= _MAX_DAMPING) | (work.creeping & (not least_squares)))
-        leaving = within | stationary | limited
+        stagnant = np.zeros_like(within)
+        if give_up is not None and done % give_up == 0:
+            stagnant = ~within & ~limited & (work.largest > 0.5 * work.checked_largest) & (
+                work.largest > _GIVE_UP_FLOOR * tolerance)
+            work.checked_largest = work.largest.copy()
+        leaving = within | stationary | limited | stagnant
         # the Jacobian at the accepted poses that go on, and at the unsolved that stop (for the singular
         # test); formed for all at once when most need it (a rejected step keeps the Jacobian it had)
         formed = better & (~leaving | ~within)
@@ -622,10 +634,11 @@ def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarra
         if leaving.any():
             gone = work.index[leaving]
             poses[:, gone], largest[gone], iterations[gone] = work.poses[:, leaving], work.largest[leaving], done
-            status[gone] = np.where(within[leaving], FKStatus.CONVERGED, FKStatus.UNREACHABLE)
+            status[gone] = np.where(within[leaving], FKStatus.CONVERGED,
+                                    np.where(stagnant[leaving], FKStatus.ITERATION_LIMIT, FKStatus.UNREACHABLE))
             if on_solved is not None and within.any():
                 on_solved(work.index[within], work.poses[:, within])
-            unsolved = leaving & ~within
+            unsolved = leaving & ~within & ~stagnant
             if unsolved.any():
                 singular = work.index[unsolved][_singular(work.jacobian[..., unsolved])]
                 status[singular], poses[:, singular] = FKStatus.SINGULAR, np.nan
@@ -649,18 +662,20 @@ FK_BLOCK = 4096
 
 
 def _solve_blocks(equations: _LegEquations, targets: np.ndarray, poses: np.ndarray, tolerance: float,
-                  max_iterations: int, least_squares: bool, progress: Progress | None = None, on_solved=None):
+                  max_iterations: int, least_squares: bool, progress: Progress | None = None, on_solved=None,
+                  give_up: int | None = None):
     """:func:`_solve_batch` over blocks of :data:`FK_BLOCK` poses, results joined; ``progress`` is told
-    the poses solved after each block, ``on_solved`` the indices (over all blocks) as in :func:`_solve_batch`."""
+    the poses solved after each block, ``on_solved`` the indices (over all blocks) and ``give_up`` as in
+    :func:`_solve_batch`."""
     count = poses.shape[1]
     if count <= FK_BLOCK:
-        return _solve_batch(equations, targets, poses, tolerance, max_iterations, least_squares, on_solved)
+        return _solve_batch(equations, targets, poses, tolerance, max_iterations, least_squares, on_solved, give_up)
     blocks = []
     for first in range(0, count, FK_BLOCK):
         report = None if on_solved is None else (
             lambda index, solved, first=first: on_solved(index + first, solved))
         blocks.append(_solve_batch(equations, targets[:, first:first + FK_BLOCK], poses[:, first:first + FK_BLOCK],
-                                   tolerance, max_iterations, least_squares, report))
+                                   tolerance, max_iterations, least_squares, report, give_up))
         if progress is not None:
             progress.set(min(first + FK_BLOCK, count))
     return tuple(np.concatenate(parts, axis=-1) for parts in zip(*blocks, strict=True))
@@ -737,7 +752,8 @@ def fitted_start(geometry: Geometry, readings, candidates=None) -> np.ndarray:
 
 def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: bool = False,
                        tolerance: float | None = None, max_iterations: int = 50,
-                       least_squares: bool = True, retry_if=None, on_solved=None) -> FKResult:
+                       least_squares: bool = True, retry_if=None, on_solved=None,
+                       give_up: int | None = None) -> FKResult:
     """Forward kinematics (Fig. 2): platform poses from encoder readings, all poses at once.
 
     Parameters
@@ -773,6 +789,12 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
         (rows (m,) of ``readings``, their final poses (m, 6)); the poses that converge on the last
         iteration are not reported. A caller that can tell from these that the result is of no use
         raises an exception of its own, which stops the solve and propagates.
+    give_up : int, optional
+        Stop a pose whose largest leg error has not been halved over the last ``give_up`` iterations
+        while above ``1000 * tolerance``, checked every ``give_up`` iterations: its status is then
+        ITERATION_LIMIT with fewer than ``max_iterations`` iterations (a pose that reaches the limit has
+        exactly that many). Some such poses would still converge; for a caller that can tell when the
+        poses given up do not matter (the paper method's rejected trial steps). Default: none.
 
     Returns
     -------
@@ -799,6 +821,8 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
     count = len(readings)
     if max_iterations < 1:
         raise UsageError(f"max_iterations: expected >= 1, got {max_iterations}")
+    if give_up is not None and give_up < 1:
+        raise UsageError(f"give_up: expected >= 1 iterations, got {give_up}")
     tolerance = 1e-10 * geometry.size if tolerance is None else float(tolerance)
     if not tolerance > 0:
         raise UsageError(f"tolerance: expected a positive length, got {tolerance}")
@@ -820,11 +844,12 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
             lambda rows, solved: on_solved(rows, np.concatenate([solved[:3], wrap_angles(solved[3:])]).T))
         poses, status, residuals, iterations = _solve_blocks(equations, targets, np.ascontiguousarray(start.T),
                                                              tolerance, max_iterations, least_squares, progress,
-                                                             report)
+                                                             report, give_up)
     failed = np.flatnonzero(status != FKStatus.CONVERGED)
     if fitted and failed.size:
         own = np.ascontiguousarray(fitted_start(geometry, readings[failed]).T)
-        new = _solve_blocks(equations, targets[:, failed], own, tolerance, max_iterations, least_squares)
+        new = _solve_blocks(equations, targets[:, failed], own, tolerance, max_iterations, least_squares,
+                            give_up=give_up)
         improved = (new[1] == FKStatus.CONVERGED) | (new[2] < residuals[failed])
         chosen = failed[improved]
         poses[:, chosen], status[chosen] = new[0][:, improved], new[1][improved]
@@ -845,7 +870,7 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
             break
         first = False
         new = _solve_blocks(equations, targets[:, retry], poses[:, good[earlier[earlier >= 0]]], tolerance,
-                            max_iterations, least_squares)
+                            max_iterations, least_squares, give_up=give_up)
         improved = new[1] == FKStatus.CONVERGED
         if not np.any(improved):
             break

@@ -256,6 +256,13 @@ class _Point:
 #: (from starts 200 mm off: 26 of the reproduction's multistart starts 2.2x faster, statuses unchanged on
 #: 24, the paper-method tests unchanged).
 _FK_ITERATIONS = 20
+#: FK of a trial step with a cost bound gives up a pose whose leg error is not halved over this many
+#: iterations (:func:`~hexcal.kinematics.forward_kinematics`' ``give_up``; None: never), see :func:`_point`.
+#: On 51 of the reproduction's paper-method far starts (the coincident one among them), alternated in one
+#: process: 0.76 of the CPU with 3 (0.91 with 5); the same one converged, bit for bit, the others fail
+#: still, 5 of them by the iteration limit instead of stalling (their paths differ: some poses given up
+#: would have converged late). Fits from the Table 2 start or 1 mm off give no pose up.
+_FK_GIVE_UP: int | None = 3
 
 
 def _point(problem: CalibrationProblem, parameters: np.ndarray, warm: np.ndarray, bound: float | None = None,
@@ -269,6 +276,13 @@ def _point(problem: CalibrationProblem, parameters: np.ndarray, warm: np.ndarray
     rejected as it would have been, for about half the FK (far starts: most rejected trials); and, with
     ``watch``, FK is given up as soon as the poses solved so far cost more (:class:`_CostTally`): the
     point then has ``fk`` None, infinite cost and the poses solved until then, and is rejected likewise.
+
+    With a ``bound`` (every trial step but the last of a step's halvings), FK also gives up the poses
+    whose leg error is not halved over :data:`_FK_GIVE_UP` iterations: a pose near the solution
+    converges quadratically and is never given up (the Table 2 starts' fits are the same bit for bit),
+    while in far starts such poses mostly end at the iteration limit anyway. Some of those would have
+    converged late, so a far start's path changes (not its outcome, measured on the reproduction's
+    multistart: see :data:`_FK_GIVE_UP`).
     """
     geometry = problem.geometry(parameters)
 
@@ -281,7 +295,7 @@ def _point(problem: CalibrationProblem, parameters: np.ndarray, warm: np.ndarray
     try:
         fk = forward_kinematics(geometry, problem.data.encoders, warm, sequence=True, least_squares=False,
                                 max_iterations=_FK_ITERATIONS, retry_if=None if bound is None else worth_retrying,
-                                on_solved=tally)
+                                on_solved=tally, give_up=None if bound is None else _FK_GIVE_UP)
     except _AboveBound:
         return _Point(parameters=parameters, poses=warm, fk=None, solved=tally.solved, row_weights=np.zeros((0, 0)),
                       residuals=np.zeros((0, 0)), cost=np.inf)
