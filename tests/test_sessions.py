@@ -2,18 +2,21 @@
 
 import dataclasses
 import json
+import logging
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from hexcal import calibrate
 from hexcal.cli import main
 from hexcal.errors import UsageError
-from hexcal.geometry import pack
+from hexcal.geometry import Tracker, pack
 from hexcal.io import load_geometry, save_geometry, save_measurements
 from hexcal.model.frames import rigid_fit
+from hexcal.model.trackers import frame_move, registered_frame, tracker_position_rms
 from hexcal.rotation import rotation_matrix
-from hexcal.simulation import perturb, random_poses, simulate
+from hexcal.simulation import perturb, random_poses, simulate, symmetric_hexapod
 from test_trackers import assert_recovered, random_frame, with_trackers
 
 
@@ -83,6 +86,64 @@ def test_per_session_frames_with_free_base_joints(large_hexapod, rng):
         assert np.abs(position - true.trackers[0].frame[:3]).max() < 1e-6
         turned = rotation @ rotation_matrix(frame[3:])
         assert np.abs(turned - rotation_matrix(true.trackers[0].frame[3:])).max() < 1e-6
+
+
+def low_platform_rig():
+    """A 400/250 mm hexapod whose zero pose lies in the base plane, working 565 mm up, with a laser
+    tracker high above, looking down; and random poses at the working height."""
+    upright = symmetric_hexapod(400.0, 250.0, 565.0, sensors=1, stroke=200.0, rng=11)
+    drop = np.array([0.0, 0.0, np.mean(upright.platform_joints[:, 2] - upright.base_joints[:, 2]) - 1.0])
+    tracker = Tracker("mocap", "pose", [0.0, 0.0, 60.0, 0.0, 0.0, 0.0], [-30.0, 20.0, 1400.0, 3.1, 0.02, 0.4])
+    robot = upright.without_sensors(platform_joints=upright.platform_joints - drop, trackers=(tracker,))
+
+    def poses(count, rng):
+        drawn = random_poses(upright, count, rng=rng, position_range=40.0, angle_range=np.radians(10))
+        drawn[:, :3] += rotation_matrix(drawn[:, 3:]) @ drop  # the same platform joints, h + R drop
+        return drawn
+
+    return robot, poses
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_tracker_set_up_far_away_again_starts_where_its_readings_put_it(seed, caplog):
+    """The second session's tracker 170 mm and about 35 degrees from the first's, on a robot whose FK
+    start the tracker decides: each session's frame starts from its own readings. (Started from the one
+    start frame, the second session's tracked poses put FK on the wrong side: the fit stalled or ran out
+    of iterations 1 to 3 m off on seeds 0-2, noise-free.)"""
+    rng = np.random.default_rng(seed)
+    truth, poses = low_platform_rig()
+    second = truth.replace(trackers=(dataclasses.replace(
+        truth.trackers[0], frame=np.array([-180.0, 110.0, 1340.0, 2.9, 0.1, 1.0])),))
+    data = [simulate(robot, poses(30, rng)) for robot in (truth, second)]
+    free = ("base", "platform", "offsets", "tracker-frames")
+    start = perturb(truth, free, 2.0, rng=rng, angle_magnitude=np.radians(1))
+    with caplog.at_level(logging.INFO, logger="hexcal"):
+        result = calibrate(start, data, free=free, per_session=("tracker-frames",))
+    assert result.converged
+    rotation, translation = rigid_fit(result.geometry.base_joints, truth.base_joints)
+    assert np.abs(result.geometry.base_joints @ rotation.T + translation - truth.base_joints).max() < 1e-6
+    for found, true in ((result.session_geometries[0], truth), (result.session_geometries[1], second)):
+        frame = found.trackers[0].frame
+        assert np.abs(rotation @ frame[:3] + translation - true.trackers[0].frame[:3]).max() < 1e-6
+    assert "session 2: the mocap frame starts where its readings put it" in caplog.text
+
+
+def test_registered_frame_maps_the_readings_onto_the_poses(large_hexapod, rng):
+    truth = with_trackers(large_hexapod, rng, sensors=False, kinds=("pose",))
+    tracker = truth.trackers[0]
+    poses = random_poses(truth, 12, rng=rng)
+    readings = simulate(truth, poses).trackers[tracker.name]
+    moved = dataclasses.replace(tracker, frame=tracker.frame + np.array([80.0, 30.0, -20.0, 0.3, 0.2, -0.1]))
+    frame = registered_frame(moved, poses, readings)
+    assert same_frame(frame, tracker.frame, 1e-9)
+    assert tracker_position_rms(tracker, poses, readings) < 1e-9 < 1.0 < tracker_position_rms(moved, poses, readings)
+    shift, turn = frame_move(moved.frame, frame)
+    assert shift == pytest.approx(np.linalg.norm([80.0, 30.0, -20.0]))
+    relative = rotation_matrix(moved.frame[3:]).T @ rotation_matrix(frame[3:])
+    assert turn == pytest.approx(np.degrees(np.linalg.norm(Rotation.from_matrix(relative).as_rotvec())))
+    too_few = readings.copy()
+    too_few[2:] = np.nan
+    assert np.array_equal(registered_frame(moved, poses, too_few), moved.frame)
 
 
 def test_shared_frame_when_sessions_agree(large_hexapod, rng):

@@ -31,7 +31,7 @@ from .kinematics import FKResult, forward_kinematics, leg_lengths
 from .measurements import Measurements, require_readings
 from .model.evaluation import RowLayout, evaluate
 from .model.frames import rigid_fit
-from .model.trackers import pose_tracker_readings, tracker_platform_poses
+from .model.trackers import MOVED_TRACKER, frame_move, pose_tracker_readings, registered_frame, tracker_platform_poses
 from .rotation import angles_from_matrix, rotation_matrix
 from .units import check_units
 
@@ -103,18 +103,14 @@ class ValidationResult:
 
     def summary(self) -> dict:
         """The ``--json`` object: every statistic above, plus the registration's frames."""
-        from scipy.spatial.transform import Rotation  # here: scipy takes half a second to import
-
         registration = None
         if self.registration is not None:
             registration = {"converged": self.registration.converged, "message": self.registration.message,
                             "iterations": self.registration.iterations, "frames": {}, "moved": {}}
             for before, after in zip(self.start.trackers, self.geometry.trackers, strict=True):
                 registration["frames"][after.name] = file_pose(after.frame)
-                turn = rotation_matrix(before.frame[3:]).T @ rotation_matrix(after.frame[3:])
-                registration["moved"][after.name] = {
-                    "position": float(np.linalg.norm(after.frame[:3] - before.frame[:3])),
-                    "angle_deg": float(np.degrees(Rotation.from_matrix(turn).magnitude()))}
+                shift, turn = frame_move(before.frame, after.frame)
+                registration["moved"][after.name] = {"position": shift, "angle_deg": turn}
         return {"units": self.geometry.units, "poses": len(self.poses),
                 "fk_failed": int(np.sum(~self.fk_converged)), "registered": self.registration is not None,
                 "registration": registration, "readings": self.readings, "trackers": self.trackers,
@@ -190,23 +186,6 @@ def _rigid_misfit(tracker: Tracker, poses: np.ndarray, readings: np.ndarray) -> 
     return float(np.mean(np.sum((points @ rotation.T + position - predicted) ** 2, axis=1)))
 
 
-def _initial_frame(tracker: Tracker, poses: np.ndarray, readings: np.ndarray) -> np.ndarray:
-    """The frame that best maps the tracked points onto their FK positions (Kabsch), or the old one."""
-    present = ~np.isnan(readings).any(axis=1) & ~np.isnan(poses).any(axis=1)
-    points = readings[present, :3]
-    if len(points) < 3 or np.linalg.matrix_rank(points - points.mean(axis=0), tol=1e-9 * np.abs(points).max()) < 2:
-        return tracker.frame
-    rotation = rotation_matrix(poses[present, 3:])
-    base_points = poses[present, :3] + rotation @ tracker.tool[:3]
-    frame_rotation, frame_position = rigid_fit(points, base_points)
-    return np.concatenate([frame_position, angles_from_matrix(frame_rotation)])
-
-
-#: Without registration, a tracker whose readings fit this many times better (position rms) once its
-#: frame is moved rigidly was set up again since the calibration: a note says so.
-MOVED_TRACKER = 10.0
-
-
 def moved_trackers(geometry: Geometry, data: Measurements, fk: FKResult) -> list[str]:
     """Notes on trackers whose readings a rigid move of their frame fits far better: set up again?
 
@@ -220,15 +199,13 @@ def moved_trackers(geometry: Geometry, data: Measurements, fk: FKResult) -> list
     for tracker in geometry.trackers:
         if tracker.name not in data.trackers:
             continue
-        frame = _initial_frame(tracker, poses, data.trackers[tracker.name])
+        frame = registered_frame(tracker, poses, data.trackers[tracker.name])
         moved = geometry.replace(trackers=tuple(dataclasses.replace(t, frame=frame) if t is tracker else t
                                                 for t in geometry.trackers))
         before, after = (_reading_statistics(g, data, fk)[1][tracker.name]["position"]["rms"]
                          for g in (geometry, moved))
         if before > MOVED_TRACKER * after:
-            shift = np.linalg.norm(frame[:3] - tracker.frame[:3])
-            relative = rotation_matrix(tracker.frame[3:]).T @ rotation_matrix(frame[3:])
-            turn = np.degrees(np.arccos(np.clip((np.trace(relative) - 1.0) / 2.0, -1.0, 1.0)))
+            shift, turn = frame_move(tracker.frame, frame)
             notes.append(f"the {tracker.name} readings fit {before / after:.3g} times better with its frame moved "
                          f"{shift:.4g} {geometry.units} and turned {turn:.3g} degrees (position rms {before:.4g} -> "
                          f"{after:.4g} {geometry.units}): was the tracker set up again since the calibration? "
@@ -261,7 +238,7 @@ def register_trackers(geometry: Geometry, data: Measurements, **sigmas) -> Calib
                          "has neither")
     fk = encoder_poses(geometry, data)
     poses = np.where(fk.converged[:, None], fk.poses, np.nan)
-    trackers = tuple(dataclasses.replace(t, frame=_initial_frame(t, poses, data.trackers[t.name]))
+    trackers = tuple(dataclasses.replace(t, frame=registered_frame(t, poses, data.trackers[t.name]))
                      if t.name in data.trackers else t for t in geometry.trackers)
     return calibrate(geometry.replace(trackers=trackers), data, free=free, **sigmas)
 

@@ -36,7 +36,7 @@ from .mirror import nearer_twin
 from .ml import LOSSES, initial_poses, refine_poses, resume_ml, solve_ml
 from .problem import CalibrationProblem, Status
 from .result import CalibrationResult, finish
-from .sessions import merge, session_initial_poses
+from .sessions import merge, registered_session_starts, session_initial_poses
 from .variance import (
     above_replicates,
     instrument_values,
@@ -185,6 +185,8 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
     sessions = as_sessions(data)
     starts = as_starts(geometry)
     starts_by_session = session_starts(starts, len(sessions))
+    if "tracker-frames" in per_session:
+        starts = starts_by_session = registered_session_starts(starts_by_session, sessions)
     setup = ProblemSetup.of(starts, len(sessions), free, fix, per_session=per_session, frame=frame,
                             frame_joints=frame_joints)
     work, free_indices, several_layouts = setup.work, setup.free_indices, setup.several_layouts

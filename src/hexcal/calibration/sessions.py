@@ -11,18 +11,70 @@ layout's residuals and per-session parameters.
 from __future__ import annotations
 
 import dataclasses
+import logging
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..geometry import SESSION_SEPARATOR, Geometry, file_pose, pack
-from ..kinematics import FKResult
+from ..kinematics import FKResult, fitted_start, forward_kinematics
 from ..measurements import Measurements
 from ..model.sessions import SessionGeometry, session_rows, session_slices
-from .ml import initial_poses
+from ..model.trackers import MOVED_TRACKER, frame_move, registered_frame, tracker_position_rms
+from .ml import INITIAL_POSE_TOLERANCE, initial_poses
 from .result import CalibrationResult, residual_statistics
 
-__all__ = ["SessionCalibrationResult", "merge", "session_initial_poses"]
+__all__ = ["SessionCalibrationResult", "merge", "registered_session_starts", "session_initial_poses"]
+
+logger = logging.getLogger("hexcal")
+
+
+def registered_session_starts(starts: list[Geometry], sessions: list[Measurements]) -> list[Geometry]:
+    """Each session's start with its tracker frames fitted to its readings where they are clearly elsewhere.
+
+    With a frame per session (``per_session=("tracker-frames",)``: the tracker set up again between
+    sessions), every session starts from the one start frame, which can be hundreds of mm and tens of
+    degrees from where the tracker stood; the fit then ends in a wrong minimum or runs out of
+    iterations. So each tracker's frame is fitted (Kabsch) to map its readings onto the points forward
+    kinematics of the encoders at the start geometry puts them at (started from the legs alone, on the
+    physical side: :func:`~hexcal.kinematics.fitted_start`), and taken when it fits the positions
+    :data:`~hexcal.model.trackers.MOVED_TRACKER` times better (rms); a frame about right is kept as given.
+
+    Parameters
+    ----------
+    starts : list of Geometry
+        One start per session.
+    sessions : list of Measurements
+
+    Returns
+    -------
+    list of Geometry
+    """
+    registered = []
+    for number, (start, data) in enumerate(zip(starts, sessions, strict=True), start=1):
+        trackers = [t for t in start.trackers if t.name in data.trackers]
+        if not trackers:
+            registered.append(start)
+            continue
+        # from the legs alone: FK started from the tracker's readings would take the frame it registers
+        fk = forward_kinematics(start, data.encoders, fitted_start(start, data.encoders), sequence=True,
+                                tolerance=INITIAL_POSE_TOLERANCE * start.size)
+        poses = np.where(fk.converged[:, None], fk.poses, np.nan)
+        moved = {}
+        for tracker in trackers:
+            readings = data.trackers[tracker.name]
+            frame = registered_frame(tracker, poses, readings)
+            before = tracker_position_rms(tracker, poses, readings)
+            after = tracker_position_rms(dataclasses.replace(tracker, frame=frame), poses, readings)
+            if before > MOVED_TRACKER * after:
+                moved[tracker.name] = frame
+                shift, turn = frame_move(tracker.frame, frame)
+                logger.info(f"session {number}: the {tracker.name} frame starts where its readings put it, "
+                            f"{shift:.4g} {start.units} and {turn:.3g} degrees from the start geometry's "
+                            f"(position rms {before:.4g} -> {after:.4g} {start.units})")
+        registered.append(start.replace(trackers=tuple(
+            dataclasses.replace(t, frame=moved[t.name]) if t.name in moved else t for t in start.trackers)))
+    return registered
 
 
 def session_initial_poses(geometry: SessionGeometry, data: Measurements, session: np.ndarray

@@ -48,10 +48,15 @@ from ..rotation import (
     skew,
     split_pose,
 )
+from .frames import rigid_fit
 from .rows import RowLayout
 
-__all__ = ["pose_tracker_readings", "predict_tracker", "tracked_poses", "tracker_platform_poses", "tracker_readings",
-           "tracker_rows"]
+__all__ = ["MOVED_TRACKER", "frame_move", "pose_tracker_readings", "predict_tracker", "registered_frame",
+           "tracked_poses", "tracker_platform_poses", "tracker_position_rms", "tracker_readings", "tracker_rows"]
+
+#: A tracker whose readings fit this many times better (position rms) once its frame is moved rigidly
+#: was set up elsewhere than its frame says (set up again since the calibration, or for another session).
+MOVED_TRACKER = 10.0
 
 
 def predict_tracker(tracker: Tracker, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
@@ -78,6 +83,53 @@ def predict_tracker(tracker: Tracker, poses: np.ndarray) -> tuple[np.ndarray, np
     if tracker.kind == "point":
         return measured_position, None
     return measured_position, frame_rotation.T @ rotation @ rotation_matrix(tracker.tool[3:])
+
+
+def registered_frame(tracker: Tracker, poses: np.ndarray, readings: np.ndarray) -> np.ndarray:
+    """The frame that best maps the tracked points onto the points ``poses`` put them at (Kabsch).
+
+    Parameters
+    ----------
+    tracker : Tracker
+    poses : numpy.ndarray, shape (n, 6)
+        Platform poses in the base frame (NaN rows are left out), e.g. forward kinematics of the encoders.
+    readings : numpy.ndarray, shape (n, 3) or (n, 7)
+        The tracker's readings (only the positions are used).
+
+    Returns
+    -------
+    numpy.ndarray, shape (6,)
+        ``x, y, z`` (length units) and angles (radians) of the frame in the base frame; the tracker's
+        own frame when fewer than three readings, or readings all on one line, leave it undetermined.
+    """
+    present = ~np.isnan(readings).any(axis=1) & ~np.isnan(poses).any(axis=1)
+    points = readings[present, :3]
+    if len(points) < 3 or np.linalg.matrix_rank(points - points.mean(axis=0), tol=1e-9 * np.abs(points).max()) < 2:
+        return tracker.frame
+    rotation = rotation_matrix(poses[present, 3:])
+    base_points = poses[present, :3] + rotation @ tracker.tool[:3]
+    frame_rotation, frame_position = rigid_fit(points, base_points)
+    return np.concatenate([frame_position, angles_from_matrix(frame_rotation)])
+
+
+def frame_move(old: np.ndarray, new: np.ndarray) -> tuple[float, float]:
+    """How far frame ``new`` (6,) lies from frame ``old`` (6,): shift (length units) and turn (degrees)."""
+    relative = rotation_matrix(old[3:]).T @ rotation_matrix(new[3:])
+    # the rotation angle from sin and cos alike: arccos of the trace alone loses small angles to rounding
+    sine = 0.5 * np.linalg.norm(relative - relative.T) / np.sqrt(2.0)
+    turn = np.degrees(np.arctan2(sine, (np.trace(relative) - 1.0) / 2.0))
+    return float(np.linalg.norm(new[:3] - old[:3])), float(turn)
+
+
+def tracker_position_rms(tracker: Tracker, poses: np.ndarray, readings: np.ndarray) -> float:
+    """Rms distance (length units) between the positions a tracker read and those it would at ``poses``.
+
+    Rows where a reading or a pose is NaN are left out; NaN when none is left.
+    """
+    predicted, _ = predict_tracker(tracker, poses)
+    misses = np.sum((predicted - readings[:, :3]) ** 2, axis=1)
+    misses = misses[np.isfinite(misses)]
+    return float(np.sqrt(np.mean(misses))) if misses.size else float("nan")
 
 
 def tracker_readings(geometry: Geometry, poses: np.ndarray) -> dict[str, np.ndarray]:
