@@ -150,9 +150,12 @@ def test_per_session_parameters_are_shown_with_their_session(freehex):
     data, second = two_sessions(truth, rng, count=20)
     result = calibrate(truth, data, free="tracker-frames", per_session=("tracker-frames",))
     text = calibration_page(result)
+    # the second session's frame starts where its readings put the tracker (set up again: it is far
+    # from the start's), the first's where the start geometry has it
+    starts = (truth.trackers[0].frame[0], second.trackers[0].frame[0])
     for session, name in enumerate(("mocap.frame.x", "mocap.frame.x~2")):
         unit, start, shown, _sigma, _change = cells(text, name)
-        assert unit == "mm" and float(start) == pytest.approx(truth.trackers[0].frame[0])
+        assert unit == "mm" and float(start) == pytest.approx(starts[session], abs=1e-3)
         assert float(shown) == pytest.approx(result.session_geometries[session].trackers[0].frame[0], abs=1e-3)
     assert float(cells(text, "mocap.frame.x~2")[2]) == pytest.approx(second.trackers[0].frame[0], abs=1e-3)
 
