@@ -1,7 +1,7 @@
 """Gross readings (a mistyped cell, a wild instrument) are named: pose, file line and column.
 
 A least-squares fit moves the pose to take up one wild reading, so its residuals need not show it;
-:func:`hexcal.diagnostics.gross_readings` checks each pose's readings against each other.
+:func:`hexcal.calibration.gross.gross_readings` checks each pose's readings against each other.
 """
 
 import dataclasses
@@ -12,10 +12,10 @@ import pytest
 
 from hexcal import io
 from hexcal.calibration import calibrate
+from hexcal.calibration.gross import gross_readings
 from hexcal.calibration.ml import initial_poses
 from hexcal.calibration.variance import noise_model
 from hexcal.cli import main
-from hexcal.diagnostics import gross_readings
 from hexcal.examples import example_geometry
 from hexcal.geometry import Tracker
 from hexcal.simulation import paper_sequence, random_poses, simulate, symmetric_hexapod

@@ -22,7 +22,7 @@ from collections.abc import Callable, Mapping, Sequence
 import numpy as np
 from threadpoolctl import ThreadpoolController
 
-from ..diagnostics import diagnose, fitted_gross, gross_note, gross_readings, leave_out, merge_outliers, where
+from ..diagnostics import diagnose, where
 from ..errors import DataError, UsageError
 from ..geometry import Geometry, unpack
 from ..kinematics import sensor_distances
@@ -32,6 +32,7 @@ from ..model.rows import RowLayout
 from ..model.sessions import LIMB_GROUPS, as_starts, session_starts
 from ..model.setup import ProblemSetup
 from ..units import check_units
+from .gross import fitted_gross, gross_note, gross_readings, leave_out, merge_outliers
 from .mirror import nearer_twin
 from .ml import LOSSES, initial_poses, refine_poses, resume_ml, solve_ml
 from .problem import CalibrationProblem, Status
@@ -53,7 +54,7 @@ __all__ = ["LOSSES", "METHODS", "CalibrationProblem", "CalibrationResult", "Stat
 logger = logging.getLogger("hexcal")
 
 METHODS = ("ml", "paper")
-#: Gross readings found after a fit (:func:`~hexcal.diagnostics.fitted_gross`) are left out one at a
+#: Gross readings found after a fit (:func:`~hexcal.calibration.gross.fitted_gross`) are left out one at a
 #: time, the fit done again, at most this many times.
 FITTED_ROUNDS = 3
 
@@ -150,8 +151,8 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
 
     keep_gross : bool
         Fit the gross readings too. By default a reading far off what its pose's other readings give
-        (:func:`~hexcal.diagnostics.gross_readings`, at the start), or far off while the fit explains
-        every other reading (:func:`~hexcal.diagnostics.fitted_gross`: the fit was pulled to it), is left
+        (:func:`~hexcal.calibration.gross.gross_readings`, at the start), or far off while the fit explains
+        every other reading (:func:`~hexcal.calibration.gross.fitted_gross`: the fit was pulled to it), is left
         out as a missing reading (an encoder's whole pose, as encoders are always read), said in the log
         and the message, and listed first in ``outliers`` with ``left_out`` True, the value ``read`` and
         the ``residual`` the calibrated model gives there. Kept, a gross reading the fit ends far off,

@@ -12,12 +12,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..diagnostics import merge_outliers
 from ..geometry import Geometry, pack
 from ..model.evaluation import RowLayout, chi2_per_dof, column_map, evaluate
 from ..model.information import convention_information, information_spectrum
 from ..model.priors import prior_summary
 from ..model.uncertainty import describe_direction
+from .gross import merge_outliers
 from .problem import CalibrationProblem, Fit, Status
 
 __all__ = [
@@ -324,7 +324,7 @@ def finish(problem: CalibrationProblem, fit: Fit, geometry: Geometry, poses: np.
     extra : dict, optional
         More summary keys (default: the fit's).
     gross : list of dict
-        Gross readings found before the fit (:func:`~hexcal.diagnostics.gross_readings` at the start
+        Gross readings found before the fit (:func:`~hexcal.calibration.gross.gross_readings` at the start
         geometry): they head ``outliers`` (marked ``gross``).
     """
     start, data, free_indices, sigmas = problem.start, problem.data, problem.free_indices, problem.sigmas
