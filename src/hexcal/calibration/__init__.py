@@ -298,47 +298,40 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
         gross = gross_readings(work, stacked, poses, noise.sigmas, session if several_layouts else None)
         if gross:
             logger.warning(gross_note(stacked, gross, work.units, left_out=not keep_gross))
-        original, original_session, kept, left = stacked, session, np.arange(stacked.count), []
-        if gross and not keep_gross:
+        original, original_session = stacked, session
+
+        def fit_without(left):
+            """Calibrate again with the readings ``left`` left out: the result, its data and their rows."""
+            remaining, rows = leave_out(work, original, left)
+            part = original_session[rows]
+            return (solve(remaining, part, noise_model(work, remaining, sigma_encoder, sigma_sensor, sigma_tracker),
+                          *start_poses(remaining, part), []), remaining, rows)
+
+        left = [] if keep_gross else gross
+        if left:
             # a gross reading is left out: the fit treats it as missing (an encoder's whole pose), so one
             # wild cell cannot pull the joints along a direction the data see weakly
-            left = gross
-            stacked, kept = leave_out(work, original, left)
-            session = original_session[kept]
-            noise = noise_model(work, stacked, sigma_encoder, sigma_sensor, sigma_tracker)
-            poses, fk = start_poses(stacked, session)
-        result = solve(stacked, session, noise, poses, fk, gross if keep_gross else [])
+            result, stacked, kept = fit_without(left)
+        else:
+            result, kept = solve(stacked, session, noise, poses, fk, gross), np.arange(stacked.count)
         if gross and keep_gross and result.converged:
             # kept: the fit without them says whether they moved the geometry beyond its uncertainty
-            without, kept_rows = leave_out(work, original, gross)
-            alone = original_session[kept_rows]
-            reference = solve(without, alone, noise_model(work, without, sigma_encoder, sigma_sensor, sigma_tracker),
-                              *start_poses(without, alone), [])
-            result = _kept_gross_shift(result, reference, gross)
-        for _ in range(FITTED_ROUNDS):
-            # one the fit took up: its residual alone is far off while the fit converged and is otherwise clean
+            result = _kept_gross_shift(result, fit_without(gross)[0], gross)
+        for round_number in range(FITTED_ROUNDS + 1):
+            # one the fit took up: its residual alone is far off while the fit converged and is otherwise
+            # clean; left out and fitted again up to FITTED_ROUNDS times, then (or when kept) a misfit
             found = fitted_gross(result.residuals, result.sigmas, result.row_kinds, result.row_names,
                                  stacked) if result.converged else None
             if found is None:
                 break
             found["row"] = int(kept[found["row"]])
-            if keep_gross:
+            if keep_gross or round_number == FITTED_ROUNDS:
                 result = _gross_misfit(result, found)
                 break
             logger.warning(gross_note(original, [found], work.units, left_out=True)
                            + " (found after the fit, which it had pulled off)")
             left = [*left, found]
-            stacked, kept = leave_out(work, original, left)
-            session = original_session[kept]
-            noise = noise_model(work, stacked, sigma_encoder, sigma_sensor, sigma_tracker)
-            poses, fk = start_poses(stacked, session)
-            result = solve(stacked, session, noise, poses, fk, [])
-        else:
-            found = fitted_gross(result.residuals, result.sigmas, result.row_kinds, result.row_names,
-                                 stacked) if result.converged else None
-            if found is not None:
-                found["row"] = int(kept[found["row"]])
-                result = _gross_misfit(result, found)
+            result, stacked, kept = fit_without(left)
         if left:
             result = _note_left_out(result, original, original_session if several_layouts else None, kept, left)
     result = _note_mirror(_note_outliers(result, loss))
@@ -452,7 +445,7 @@ def _note_left_out(result: CalibrationResult, data: Measurements, session, kept:
     layout = RowLayout.of(result.start)
 
     def instrument(name):  # a tracker's reading is all its columns
-        return name.split(".")[0] if "." in name else name
+        return name.partition(".")[0]
 
     poses = np.empty((data.count, 6))
     residuals = np.full((data.count, len(layout.names)), np.nan)
