@@ -20,7 +20,7 @@ from ..model.rows import RowLayout
 from .ml import refine_poses
 
 __all__ = ["FITTED_FEW", "FITTED_GROSS", "GROSS", "STANDS_OUT", "fitted_gross", "gross_note", "gross_readings",
-           "leave_out", "merge_outliers"]
+           "kind_spreads", "leave_out", "merge_outliers"]
 
 #: A reading is gross when, at the start geometry, it is this many robust standard deviations (of its
 #: kind's residuals over all poses) off what the other readings of its pose give ...
@@ -178,6 +178,32 @@ def leave_out(geometry: Geometry, data: Measurements, found: list[dict]) -> tupl
     return (blanked.subset(kept) if dropped else blanked), kept
 
 
+def kind_spreads(normalized: np.ndarray, kinds) -> np.ndarray:
+    """Robust standard deviation of normalized residuals per kind of reading, given per column.
+
+    Parameters
+    ----------
+    normalized : numpy.ndarray, shape (n, m)
+        Residuals over their sigmas (NaN where missing).
+    kinds : sequence of str, length m
+        Each column's kind (:class:`~hexcal.model.rows.RowLayout`).
+
+    Returns
+    -------
+    numpy.ndarray, shape (m,)
+        1.4826 times the median absolute value over the kind's finite entries, at least 1 (a sigma stated
+        too small then does not flag every reading); NaN for a kind without any.
+    """
+    kinds = np.asarray(kinds)
+    spreads = np.full(kinds.size, np.nan)
+    for kind in set(kinds.tolist()):
+        block = normalized[:, kinds == kind]
+        finite = block[np.isfinite(block)]
+        if finite.size:
+            spreads[kinds == kind] = max(1.0, 1.4826 * float(np.median(np.abs(finite))))
+    return spreads
+
+
 def fitted_gross(residuals: np.ndarray, sigmas: np.ndarray, kinds, names, data: Measurements) -> dict | None:
     """The one reading a fit left far off while it fits the others: gross, or None.
 
@@ -203,14 +229,7 @@ def fitted_gross(residuals: np.ndarray, sigmas: np.ndarray, kinds, names, data: 
         As :func:`gross_readings`'s entries (``normalized`` in the fit's sigmas).
     """
     normalized = residuals / sigmas
-    kinds = np.asarray(kinds)
-    scaled = np.full(normalized.shape, np.nan)
-    for kind in set(kinds.tolist()):
-        block = normalized[:, kinds == kind]
-        finite = block[np.isfinite(block)]
-        if finite.size:
-            scaled[:, kinds == kind] = block / max(1.0, 1.4826 * float(np.median(np.abs(finite))))
-    scaled = np.abs(np.nan_to_num(scaled))
+    scaled = np.abs(np.nan_to_num(normalized / kind_spreads(normalized, kinds)))
     if not (scaled.max(initial=0.0) > FITTED_GROSS
             and np.sum(scaled > 5.0) <= FITTED_FEW * np.isfinite(normalized).sum()):
         return None

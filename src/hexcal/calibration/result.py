@@ -17,7 +17,7 @@ from ..model.evaluation import RowLayout, chi2_per_dof, column_map, evaluate
 from ..model.information import convention_information, information_spectrum
 from ..model.priors import prior_summary
 from ..model.uncertainty import describe_direction
-from .gross import merge_outliers
+from .gross import kind_spreads, merge_outliers
 from .problem import CalibrationProblem, Fit, Status
 
 __all__ = [
@@ -285,15 +285,14 @@ def _flag_outliers(residuals: np.ndarray, sigmas: np.ndarray, names, labels, kin
     every reading.
     """
     normalized = residuals / sigmas
+    spreads = kind_spreads(normalized, kinds)
     flagged = []
     for kind in sorted(set(kinds)):
         columns = [k for k, value in enumerate(kinds) if value == kind]
-        block = normalized[:, columns]
-        finite = block[np.isfinite(block)]
-        if finite.size == 0:
+        if np.isnan(spreads[columns[0]]):  # no reading of this kind
             continue
-        spread = max(1.0, 1.4826 * float(np.median(np.abs(finite))))
-        rows, cols = np.nonzero(np.abs(np.nan_to_num(block)) > OUTLIER_THRESHOLD * spread)
+        block = normalized[:, columns]
+        rows, cols = np.nonzero(np.abs(np.nan_to_num(block)) > OUTLIER_THRESHOLD * spreads[columns[0]])
         for row, col in zip(rows, cols, strict=True):
             column = columns[col]
             flagged.append({"pose": labels[row], "line": None if lines is None else lines[row], "sensor": names[column],
