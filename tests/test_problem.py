@@ -13,6 +13,7 @@ from hexcal.calibration.paper import solve_paper
 from hexcal.calibration.problem import CalibrationProblem, Fit, Status
 from hexcal.kinematics import forward_kinematics
 from hexcal.model.evaluation import row_sigmas
+from hexcal.model.uncertainty import covariance
 from hexcal.simulation import paper_sequence, perturb, simulate
 
 
@@ -35,9 +36,9 @@ def test_a_loose_tolerance_stops_at_the_first_step_below_it(freehex, freehex_sta
     """The step tolerance ends the fit as soon as a step's largest change is below it, not later."""
     data = simulate(freehex, paper_sequence(freehex), noise_encoder=1e-3, noise_sensor=1e-3, rng=rng)
     tight = calibrate(freehex_start, data, free="base", sigma_encoder=1e-3, sigma_sensor=1e-3)
-    loose = calibrate(freehex_start, data, free="base", sigma_encoder=1e-3, sigma_sensor=1e-3, tolerance=0.05)
+    loose = calibrate(freehex_start, data, free="base", sigma_encoder=1e-3, sigma_sensor=1e-3, tolerance=0.5)
     step = float(re.search(r"largest parameter step (\S+) mm", loose.message).group(1))
-    assert step < 0.05
+    assert step < 0.5
     assert loose.iterations < tight.iterations
 
 
@@ -99,7 +100,10 @@ def test_a_refit_from_a_solution_takes_gauss_newton_steps_to_the_fresh_fit(freeh
     fresh = solve_ml(other, freehex_start, poses, start_fk=fk)
     assert refit.converged and refit.iterations - fit.iterations <= 2
     assert refit.history[-1] == pytest.approx(fresh.history[-1], rel=1e-9)
-    assert np.abs(refit.parameters - fresh.parameters).max() < 1e-5
+    # each stops once its next step is below 1.4e-3 std (ml._STATISTICAL_FLOOR): they meet to a few of that
+    std = np.sqrt(np.diag(covariance(fresh.analysis[1])))
+    shift = np.abs(refit.parameters - fresh.parameters)[problem.free_indices] / std
+    assert shift.max() < 3e-3
     assert np.abs(refit.parameters - fit.parameters).max() > 1e-3  # the minimum did move
 
 

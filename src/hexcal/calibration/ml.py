@@ -701,6 +701,18 @@ def _iterate(problem: CalibrationProblem, fit: Fit, loss: str, limit: int, aband
                             fit.parameters[free_indices])
         return residuals, pose_jacobian, parameter_jacobian, reduced, spectrum(reduced.information)
 
+    def predict(value, residuals, pose_jacobian, parameter_jacobian, reduced, eigen):
+        """The step at damping ``value``, its pose steps, its linearised residual change (n, m) and the decrease
+        of the linearised cost it predicts, ``-(g.d) - |J d|^2 / 2`` (the prior's included)."""
+        step = eigen.solve(reduced.gradient, value)
+        parameter_change = parameter_jacobian.apply(step)
+        pose_steps = reduced.pose_steps(step, parameter_change)
+        linear = np.einsum("nmi,ni->nm", pose_jacobian, pose_steps) + parameter_change
+        predicted = -(float(residuals.ravel() @ linear.ravel()) + 0.5 * float(np.sum(linear**2)))
+        if prior is not None:
+            predicted += prior.predicted_decrease(fit.parameters[free_indices], step)
+        return step, pose_steps, linear, predicted
+
     def probe(step, pose_steps, fraction, weights):
         """Weighted residuals (n, m) a ``fraction`` of the way along the step."""
         parameters = fit.parameters.copy()
@@ -714,22 +726,26 @@ def _iterate(problem: CalibrationProblem, fit: Fit, loss: str, limit: int, aband
         fit.history.append(cost)
     freedom = int(np.sum(evaluation.valid)) - 6 * data.count - free_indices.size
     abandon_above = 0.5 * RESTART_CHI2 * freedom if abandon and loss == "linear" and freedom > 0 else np.inf
+    # a least-squares stage has settled when its next step is below 1.4e-3 std at the sigmas its residuals
+    # give (chi2/dof times the stated ones): a predicted decrease below _STATISTICAL_FLOOR * chi2 / dof
+    settled_scale = 2.0 / freedom if loss == "linear" and freedom > 0 else 0.0
     damping = _Damping(accelerate)
     for _ in range(limit - fit.iterations):
         residuals, pose_jacobian, parameter_jacobian, reduced, eigen = reduce(evaluation, weights)
         outcome, refined, first_predicted = None, False, None
         while outcome is None:
-            step = eigen.solve(reduced.gradient, damping.value)
-            parameter_change = parameter_jacobian.apply(step)
-            pose_steps = reduced.pose_steps(step, parameter_change)
-            # predicted decrease of the linearised model: -(g.d) - |J d|^2 / 2
-            linear = np.einsum("nmi,ni->nm", pose_jacobian, pose_steps) + parameter_change
-            predicted = -(float(residuals.ravel() @ linear.ravel()) + 0.5 * float(np.sum(linear**2)))
-            if prior is not None:
-                predicted += prior.predicted_decrease(fit.parameters[free_indices], step)
+            step, pose_steps, linear, predicted = predict(damping.value, residuals, pose_jacobian, parameter_jacobian,
+                                                          reduced, eigen)
             first_predicted = predicted if first_predicted is None else first_predicted
             if predicted <= 1e-12 * cost:
                 outcome = _Step.FLOOR  # nothing left to gain beyond rounding: converged where we stand
+                break
+            if (predicted <= _STATISTICAL_FLOOR * settled_scale * cost
+                    and predict(0.0, residuals, pose_jacobian, parameter_jacobian, reduced, eigen)[3]
+                    <= _STATISTICAL_FLOOR * settled_scale * cost):
+                # even the undamped step (which the damped one's predicted decrease is below) would move the
+                # parameters by less than 1.4e-3 of their std at the sigmas the residuals give: settled
+                outcome = _Step.FLOOR
                 break
             if damping.accelerating and not damping.linear_regime:
                 step, pose_steps = _accelerated(step, pose_steps, linear, residuals, reduced, eigen, damping.value,
