@@ -5,7 +5,7 @@ import itertools
 import numpy as np
 import pytest
 
-from hexcal.errors import GeometryError, UsageError
+from hexcal.errors import GeometryError, GeometryPlace, UsageError
 from hexcal.geometry import GROUPS, Geometry, Tracker, degeneracy_warnings, pack, parse_groups, unpack
 
 
@@ -38,6 +38,22 @@ def test_validation_errors_name_the_problem(freehex, changes, message):
     with pytest.raises(GeometryError) as error:
         freehex.replace(**changes)
     assert message in str(error.value)
+
+
+@pytest.mark.parametrize(("changes", "place"), [
+    ({"sensor_names": ("bb1", "bb1", "bb3")}, GeometryPlace(name="bb1", key="name", occurrence=2)),
+    ({"strokes": [[0.0, 60.0]] * 5 + [[60.0, 0.0]]}, GeometryPlace("limb", 6, key="stroke")),
+    ({"units": "inch"}, GeometryPlace(key="units")),
+    ({"encoder_scale": [1, 1, 0, 1, 1, 1]}, GeometryPlace("encoder", key="scale")),
+    ({"sensor_sigmas": [np.nan, -1.0, 0.002]}, GeometryPlace("sensor", name="bb2", key="sigma")),
+    ({"sensor_kinds": ("distance", "gauge", "distance")}, GeometryPlace("sensor", name="bb2", key="kind")),
+    ({"offsets": [1.0, 2.0]}, None),  # the six limbs together: no one table
+])
+def test_validation_errors_carry_the_table_and_key_they_are_about(freehex, changes, place):
+    """The place a file reader turns into a line (``io.load_geometry``), given by the constructor itself."""
+    with pytest.raises(GeometryError) as error:
+        freehex.replace(**changes)
+    assert error.value.place == place
 
 
 def test_arrays_are_read_only(freehex):

@@ -311,23 +311,32 @@ def _assert_names_its_line(text: str, message: str, source: str) -> None:
     number, body = int(found[1]), found[2]
     lines = text.splitlines()
     line = lines[number - 1].strip()
-    array = re.match(r"\[\[(\w+)\]\] (\d+): ", body)
+    array = re.match(r"\[\[(\w+)\]\] (\d+): ", body) or re.match(r"(limb) (\d) stroke", body)
     table = re.match(r"\[\[?(\w+)\]\]?", body)
     if array and not line.startswith(f"{array[1]} ="):  # the line lies in the k-th table of that array
         headers = [k for k, text_line in enumerate(lines[:number], start=1) if text_line.strip() == f"[[{array[1]}]]"]
         assert len(headers) == int(array[2]), (message, line)
     key = re.search(r"(?<!missing )key '([^']+)'", body)
     repeated = re.search(r"repeated: (\S+)", body)
-    if repeated:
+    # messages that name a key in their own words
+    worded = next((found.groups()[0] if found.groups() else key for fragment, key in WORDED_KEYS.items()
+                   if (found := re.match(fragment, body))), None)
+    if repeated:  # the second table with the name
         assert line.replace(" ", "") == f'name="{repeated[1]}"', (message, line)
+        assert [text_line.replace(" ", "") for text_line in lines[:number]].count(line.replace(" ", "")) == 2
     elif key:  # the key, or a table written where the key's value was expected
         assert re.match(rf"\"?{re.escape(key[1])}\"? *=", line) or line.strip("[]") == key[1], (message, line)
+    elif worded:
+        assert re.match(rf"\"?{re.escape(worded)}\"? *=", line), (message, line)
     elif table and line.startswith(f"{table[1]} ="):  # the table written as a value
         pass
-    elif "stroke" in body or "scale" in body or "units" in body or "leg_diameter" in body or "tolerance" in body:
-        assert line.split("=")[0].strip().strip('"') in body or line.startswith("["), (message, line)
     else:
         assert line.startswith("["), (message, line)
+
+
+#: The key a message (its start) is about: the Geometry constructor's, or the tolerance group named.
+WORDED_KEYS = {r"limb \d stroke": "stroke", "encoder scale": "scale", "units:": "units",
+               "leg_diameter:": "leg_diameter", r"\[tolerance\]: unknown parameter group '([^']+)'": None}
 
 
 BAD_GEOMETRY_TEXTS = [

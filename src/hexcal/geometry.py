@@ -36,7 +36,7 @@ from functools import cached_property
 
 import numpy as np
 
-from .errors import GeometryError, UsageError
+from .errors import GeometryError, GeometryPlace, UsageError
 
 __all__ = [
     "GROUPS",
@@ -121,17 +121,17 @@ def file_pose(pose) -> list[float]:
     return [*pose[:3].tolist(), *file_degrees(pose[3:]).tolist()]
 
 
-def _array(value, shape: tuple[int, ...], what: str) -> np.ndarray:
+def _array(value, shape: tuple[int, ...], what: str, place: GeometryPlace | None = None) -> np.ndarray:
     """A read-only float copy of ``value`` with the given shape, or a GeometryError naming ``what``."""
     try:
         array = np.array(value, dtype=float)
     except (TypeError, ValueError) as error:
-        raise GeometryError(f"{what}: expected numbers, got {value!r}") from error
+        raise GeometryError(f"{what}: expected numbers, got {value!r}", place) from error
     if array.shape != shape:
-        raise GeometryError(f"{what}: expected shape {shape}, got {array.shape}")
+        raise GeometryError(f"{what}: expected shape {shape}, got {array.shape}", place)
     bad = np.argwhere(~np.isfinite(array))
     if bad.size:
-        raise GeometryError(f"{what}: non-finite value at index {tuple(int(i) for i in bad[0])}")
+        raise GeometryError(f"{what}: non-finite value at index {tuple(int(i) for i in bad[0])}", place)
     array.flags.writeable = False
     return array
 
@@ -164,19 +164,24 @@ class Tracker:
 
     def __post_init__(self):
         where = f"tracker {self.name!r}"
+
+        def place(key: str) -> GeometryPlace:
+            return GeometryPlace("tracker", name=self.name, key=key)
+
         if not isinstance(self.name, str) or not self.name:
             raise GeometryError(f"{where}: name must be a non-empty string")
         if self.kind not in ("pose", "point"):
-            raise GeometryError(f"{where}: kind must be 'pose' or 'point', got {self.kind!r}")
-        object.__setattr__(self, "frame", _array(self.frame, (6,), f"{where} frame"))
+            raise GeometryError(f"{where}: kind must be 'pose' or 'point', got {self.kind!r}", place("kind"))
+        object.__setattr__(self, "frame", _array(self.frame, (6,), f"{where} frame", place("frame")))
         tool_shape = (6,) if self.kind == "pose" else (3,)
         tool_name = "tool" if self.kind == "pose" else "point"
-        object.__setattr__(self, "tool", _array(self.tool, tool_shape, f"{where} {tool_name}"))
+        object.__setattr__(self, "tool", _array(self.tool, tool_shape, f"{where} {tool_name}", place(tool_name)))
         if self.sigma is not None:
             sigma = tuple(float(s) for s in np.atleast_1d(self.sigma))
             expected = 2 if self.kind == "pose" else 1
             if len(sigma) != expected or not all(np.isfinite(s) and s > 0 for s in sigma):
-                raise GeometryError(f"{where} sigma: expected {expected} positive number(s), got {sigma}")
+                raise GeometryError(f"{where} sigma: expected {expected} positive number(s), got {sigma}",
+                                    place("sigma"))
             object.__setattr__(self, "sigma", sigma)
 
     @property
@@ -273,17 +278,18 @@ class Geometry:
                _array(self.sensor_platform_points, (count, 3), "sensor platform points"))
         setter(self, "sensor_base_points", _array(self.sensor_base_points, (count, 3), "sensor base points"))
         scale = np.ones(LIMBS) if self.encoder_scale is None else self.encoder_scale
-        setter(self, "encoder_scale", _array(scale, (LIMBS,), "encoder scale"))
+        scale_place = GeometryPlace("encoder", key="scale")
+        setter(self, "encoder_scale", _array(scale, (LIMBS,), "encoder scale", scale_place))
         if np.any(self.encoder_scale == 0):
             limb = int(np.argmin(np.abs(self.encoder_scale))) + 1
-            raise GeometryError(f"encoder scale: limb {limb} has scale 0")
+            raise GeometryError(f"encoder scale: limb {limb} has scale 0", scale_place)
         strokes = np.full((LIMBS, 2), np.nan) if self.strokes is None else np.array(self.strokes, dtype=float)
         if strokes.shape != (LIMBS, 2):
             raise GeometryError(f"strokes: expected shape (6, 2), got {strokes.shape}")
         for limb, (low, high) in enumerate(strokes, start=1):
             if np.isnan(low) != np.isnan(high) or np.isinf(low) or np.isinf(high) or low >= high:
                 raise GeometryError(f"limb {limb} stroke: expected [min, max] with min < max, "
-                                    f"got {[float(low), float(high)]}")
+                                    f"got {[float(low), float(high)]}", GeometryPlace("limb", limb, key="stroke"))
         strokes.flags.writeable = False
         setter(self, "strokes", strokes)
         trackers = tuple(self.trackers)
@@ -293,33 +299,41 @@ class Geometry:
         instrument_names = names + tuple(t.name for t in trackers)
         duplicates = sorted({n for n in instrument_names if instrument_names.count(n) > 1})
         if duplicates:
-            raise GeometryError(f"sensor and tracker names must be unique; repeated: {', '.join(duplicates)}")
+            raise GeometryError(f"sensor and tracker names must be unique; repeated: {', '.join(duplicates)}",
+                                GeometryPlace(name=duplicates[0], key="name", occurrence=2))
         if not instrument_names:
             raise GeometryError("a geometry needs at least one distance sensor or tracker")
         if self.units not in LENGTH_UNITS:
-            raise GeometryError(f"units: expected one of {', '.join(LENGTH_UNITS)}, got {self.units!r}")
+            raise GeometryError(f"units: expected one of {', '.join(LENGTH_UNITS)}, got {self.units!r}",
+                                GeometryPlace(key="units"))
         if self.encoder_sigma is not None:
             sigma = float(self.encoder_sigma)
             if not (np.isfinite(sigma) and sigma > 0):
-                raise GeometryError(f"encoder sigma: expected a positive number, got {self.encoder_sigma!r}")
+                raise GeometryError(f"encoder sigma: expected a positive number, got {self.encoder_sigma!r}",
+                                    GeometryPlace("encoder", key="sigma"))
             setter(self, "encoder_sigma", sigma)
         sigmas = np.full(count, np.nan) if self.sensor_sigmas is None else np.array(self.sensor_sigmas, float)
-        if sigmas.shape != (count,) or np.any(sigmas[~np.isnan(sigmas)] <= 0):
+        if sigmas.shape != (count,):
             raise GeometryError(f"sensor sigmas: expected {count} positive numbers or NaN, got {sigmas}")
+        if np.any(sigmas <= 0):
+            bad = names[int(np.argmax(sigmas <= 0))]
+            raise GeometryError(f"sensor sigmas: expected {count} positive numbers or NaN, got {sigmas}",
+                                GeometryPlace("sensor", name=bad, key="sigma"))
         sigmas.flags.writeable = False
         setter(self, "sensor_sigmas", sigmas)
         self._set_sensor_kinds(count)
         try:
             tolerances = tolerance_values(self, dict(self.tolerances), "tolerance")
         except UsageError as error:
-            raise GeometryError(str(error)) from None
+            raise GeometryError(str(error), GeometryPlace("tolerance")) from None
         setter(self, "tolerances", tuple(tolerances.items()))
         for key, upper in (("max_joint_angle", np.pi), ("leg_diameter", np.inf)):
             value = getattr(self, key)
             if value is not None:
                 if isinstance(value, bool) or not (np.isfinite(float(value)) and 0 < float(value) < upper):
                     unit = "radians, below pi" if key == "max_joint_angle" else "length units"
-                    raise GeometryError(f"{key}: expected a positive number ({unit}), got {value!r}")
+                    raise GeometryError(f"{key}: expected a positive number ({unit}), got {value!r}",
+                                        GeometryPlace(key=key))
                 setter(self, key, float(value))
 
     def _set_sensor_kinds(self, count: int) -> None:
@@ -328,14 +342,16 @@ class Geometry:
             raise GeometryError(f"sensor kinds: expected {count} (one per sensor), got {len(kinds)}")
         for name, kind in zip(self.sensor_names, kinds, strict=True):
             if kind not in SENSOR_KINDS:
-                raise GeometryError(f"sensor {name!r} kind: expected one of {', '.join(SENSOR_KINDS)}, got {kind!r}")
+                raise GeometryError(f"sensor {name!r} kind: expected one of {', '.join(SENSOR_KINDS)}, got {kind!r}",
+                                    GeometryPlace("sensor", name=name, key="kind"))
         object.__setattr__(self, "sensor_kinds", kinds)
         zeros = np.zeros(count) if self.sensor_zeros is None else self.sensor_zeros
         zeros = _array(zeros, (count,), "sensor zeros")
         for name, kind, zero in zip(self.sensor_names, kinds, zeros, strict=True):
             if kind == "distance" and zero != 0:
                 raise GeometryError(f"sensor {name!r} zero: only a displacement sensor has a zero "
-                                    f"(kind = \"displacement\"), got {zero!r} for a distance sensor")
+                                    f"(kind = \"displacement\"), got {zero!r} for a distance sensor",
+                                    GeometryPlace("sensor", name=name, key="zero"))
         object.__setattr__(self, "sensor_zeros", zeros)
 
     @cached_property

@@ -53,13 +53,13 @@ import re
 import shutil
 import tempfile
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import tomli_w
 
-from .errors import DataError, GeometryError, UsageError
+from .errors import DataError, GeometryError, GeometryPlace, UsageError
 from .geometry import LIMBS, SENSOR_KINDS, Geometry, Tracker, file_degrees, file_pose
 from .measurements import Measurements
 from .progress import Progress
@@ -171,76 +171,96 @@ def _show(value) -> str:
     return f"a {type(value).__name__}"
 
 
-def _check_table(value, where: str, keys: tuple[str, ...], required: tuple[str, ...]) -> dict:
+@dataclass(frozen=True)
+class _Table:
+    """A table of a geometry file being read: how messages name it, and where it is.
+
+    ``label`` goes in front of every message about the table (``start.toml: [[limb]] 3``); ``place``
+    (its key None) is the table for the reader to find the line of (:func:`_place_line`).
+    """
+
+    label: str
+    place: GeometryPlace
+
+    def __str__(self) -> str:
+        return self.label
+
+    def error(self, message: str, key: str | None = None) -> GeometryError:
+        """A GeometryError ``label: message`` about the table's ``key`` (None: the table)."""
+        return GeometryError(f"{self.label}: {message}", replace(self.place, key=key))
+
+
+def _check_table(value, where: _Table, keys: tuple[str, ...], required: tuple[str, ...]) -> dict:
     """``value`` if it is a table with only ``keys`` and every ``required`` key, else GeometryError."""
     if not isinstance(value, dict):
-        raise GeometryError(f"{where}: expected a table, got {_show(value)}")
+        raise where.error(f"expected a table, got {_show(value)}")
     unknown = [key for key in value if key not in keys]
     if unknown:
-        raise GeometryError(f"{where}: unknown key {unknown[0]!r} (expected {', '.join(keys)})")
+        raise where.error(f"unknown key {unknown[0]!r} (expected {', '.join(keys)})", unknown[0])
     missing = [key for key in required if key not in value]
     if missing:
-        raise GeometryError(f"{where}: missing key {missing[0]!r}")
+        raise where.error(f"missing key {missing[0]!r}")
     return value
 
 
-def _tables(data: dict, key: str, where: str) -> list:
+def _tables(data: dict, key: str, where: _Table) -> list:
     """The array of tables ``[[key]]`` of the top level (empty when absent)."""
     value = data.get(key, [])
     if not isinstance(value, list):
-        raise GeometryError(f"{where}: key {key!r}: expected an array of tables [[{key}]], "
-                            f"got {_show(value)}")
+        raise where.error(f"key {key!r}: expected an array of tables [[{key}]], got {_show(value)}", key)
     return value
 
 
-def _as_number(value, where: str, what: str) -> float:
+def _as_number(value, where: _Table, key: str, item: int | None = None) -> float:
+    """``value`` (of ``key``, or its 1-based ``item``) as a finite float, else GeometryError."""
+    what = f"key {key!r}" if item is None else f"key {key!r}, item {item}"
     if isinstance(value, bool) or not isinstance(value, int | float):
-        raise GeometryError(f"{where}: {what}: expected a number, got {_show(value)}")
+        raise where.error(f"{what}: expected a number, got {_show(value)}", key)
     try:
         number = float(value)
     except OverflowError:
-        raise GeometryError(f"{where}: {what}: number too large") from None
+        raise where.error(f"{what}: number too large", key) from None
     if not math.isfinite(number):
-        raise GeometryError(f"{where}: {what}: expected a finite number, got {number}")
+        raise where.error(f"{what}: expected a finite number, got {number}", key)
     return number
 
 
-def _numbers(table: dict, key: str, count: int, where: str) -> list[float]:
+def _numbers(table: dict, key: str, count: int, where: _Table) -> list[float]:
     """The list of ``count`` finite numbers at ``key`` of ``table`` (``where`` names the table)."""
     value = table[key]
     if not isinstance(value, list) or len(value) != count:
         noun = "number" if count == 1 else "numbers"
-        raise GeometryError(f"{where}: key {key!r}: expected a list of {count} {noun}, got {_show(value)}")
-    return [_as_number(item, where, f"key {key!r}, item {k}") for k, item in enumerate(value, start=1)]
+        raise where.error(f"key {key!r}: expected a list of {count} {noun}, got {_show(value)}", key)
+    return [_as_number(item, where, key, k) for k, item in enumerate(value, start=1)]
 
 
-def _number(table: dict, key: str, where: str) -> float:
-    return _as_number(table[key], where, f"key {key!r}")
+def _number(table: dict, key: str, where: _Table) -> float:
+    return _as_number(table[key], where, key)
 
 
-def _sigmas(table: dict, count: int | None, where: str) -> list[float]:
+def _sigmas(table: dict, count: int | None, where: _Table) -> list[float]:
     """A table's ``sigma``: one positive number (``count`` None) or a list of ``count``, as written."""
     values = [_number(table, "sigma", where)] if count is None else _numbers(table, "sigma", count, where)
     if min(values) <= 0:
         noun = "a positive number" if count is None else f"a list of {count} positive numbers"
-        raise GeometryError(f"{where}: key 'sigma': expected {noun}, got {_show(table['sigma'])}")
+        raise where.error(f"key 'sigma': expected {noun}, got {_show(table['sigma'])}", "sigma")
     return values
 
 
-def _string(table: dict, key: str, where: str) -> str:
+def _string(table: dict, key: str, where: _Table) -> str:
     value = table[key]
     if not isinstance(value, str):
-        raise GeometryError(f"{where}: key {key!r}: expected a string, got {_show(value)}")
+        raise where.error(f"key {key!r}: expected a string, got {_show(value)}", key)
     return value
 
 
-def _instrument_name(table: dict, where: str) -> str:
+def _instrument_name(table: dict, where: _Table) -> str:
     """A sensor's or tracker's name, checked to be usable as (the stem of) a data column name."""
     name = _string(table, "name", where)
     if not _COLUMN_NAME.fullmatch(name) or name in _RESERVED_COLUMNS:
         reserved = ", ".join(sorted(_RESERVED_COLUMNS))
-        raise GeometryError(f"{where}: key 'name': {name!r} cannot name a data column (no spaces, "
-                            f"commas, quotes, dots or '#', and none of {reserved})")
+        raise where.error(f"key 'name': {name!r} cannot name a data column (no spaces, commas, quotes, "
+                          f"dots or '#', and none of {reserved})", "name")
     return name
 
 
@@ -250,7 +270,9 @@ def _prefixed(source: str):
     try:
         yield
     except GeometryError as error:
-        raise GeometryError(f"{source}: {error}" if source else str(error)) from None
+        if not source:
+            raise
+        raise error.prefixed(source) from None
 
 
 def _pose_from_file(values) -> np.ndarray:
@@ -260,35 +282,35 @@ def _pose_from_file(values) -> np.ndarray:
     return pose
 
 
-def _read_limb(table: dict, where: str) -> tuple[list[float], list[float], float, list[float]]:
+def _read_limb(table: dict, where: _Table) -> tuple[list[float], list[float], float, list[float]]:
     _check_table(table, where, _LIMB_KEYS, ("base", "platform", "offset"))
     stroke = _numbers(table, "stroke", 2, where) if "stroke" in table else [math.nan, math.nan]
     return (_numbers(table, "base", 3, where), _numbers(table, "platform", 3, where),
             _number(table, "offset", where), stroke)
 
 
-def _read_sensor(table: dict, where: str) -> tuple[str, list[float], list[float], float, str, float]:
+def _read_sensor(table: dict, where: _Table) -> tuple[str, list[float], list[float], float, str, float]:
     """``(name, platform point, target, sigma (NaN: not stated), kind, zero)`` of one ``[[sensor]]``."""
     _check_table(table, where, _SENSOR_KEYS, ("name", "platform", "base"))
     sigma = _sigmas(table, None, where)[0] if "sigma" in table else math.nan
     kind = _string(table, "kind", where) if "kind" in table else "distance"
     if kind not in SENSOR_KINDS:
-        raise GeometryError(f"{where}: key 'kind': expected {' or '.join(map(repr, SENSOR_KINDS))}, got {kind!r}")
+        raise where.error(f"key 'kind': expected {' or '.join(map(repr, SENSOR_KINDS))}, got {kind!r}", "kind")
     if "zero" in table and kind != "displacement":
-        raise GeometryError(f"{where}: key 'zero': only a displacement sensor has a zero (kind = \"displacement\")")
+        raise where.error("key 'zero': only a displacement sensor has a zero (kind = \"displacement\")", "zero")
     zero = _number(table, "zero", where) if "zero" in table else 0.0
     return (_instrument_name(table, where), _numbers(table, "platform", 3, where),
             _numbers(table, "base", 3, where), sigma, kind, zero)
 
 
-def _read_encoder(table, where: str) -> tuple[list[float] | None, float | None]:
+def _read_encoder(table, where: _Table) -> tuple[list[float] | None, float | None]:
     _check_table(table, where, _ENCODER_KEYS, ())
     scale = _numbers(table, "scale", LIMBS, where) if "scale" in table else None
     sigma = _sigmas(table, None, where)[0] if "sigma" in table else None
     return scale, sigma
 
 
-def _read_tracker_sigma(table: dict, kind: str, where: str) -> tuple[float, ...] | None:
+def _read_tracker_sigma(table: dict, kind: str, where: _Table) -> tuple[float, ...] | None:
     """``(length,)`` or ``(length, radians)``; the file gives the orientation sigma in degrees."""
     if "sigma" not in table:
         return None
@@ -298,11 +320,11 @@ def _read_tracker_sigma(table: dict, kind: str, where: str) -> tuple[float, ...]
     return length, float(np.radians(degrees))
 
 
-def _read_tracker(table, where: str, source: str) -> Tracker:
+def _read_tracker(table, where: _Table, source: str) -> Tracker:
     _check_table(table, where, _TRACKER_ANY_KEYS, ("kind",))
     kind = _string(table, "kind", where)
     if kind not in _TRACKER_KEYS:
-        raise GeometryError(f"{where}: key 'kind': expected 'pose' or 'point', got {kind!r}")
+        raise where.error(f"key 'kind': expected 'pose' or 'point', got {kind!r}", "kind")
     tool_key = "tool" if kind == "pose" else "point"
     _check_table(table, where, _TRACKER_KEYS[kind], ("name", "frame", tool_key))
     name = _instrument_name(table, where)
@@ -336,8 +358,13 @@ def geometry_from_dict(data: dict, source: str = "") -> Geometry:
     GeometryError
         Naming the file, the table (``[[limb]] 3``) and the key at fault.
     """
-    top = source or "geometry"
+    top = _Table(source or "geometry", GeometryPlace())
     prefix = f"{source}: " if source else ""
+
+    def table(name: str, index: int | None = None) -> _Table:
+        header = f"[{name}]" if index is None else f"[[{name}]] {index}"
+        return _Table(f"{prefix}{header}", GeometryPlace(name, index))
+
     _check_table(data, top, _TOP_KEYS, ("units", "limb"))
     units = _string(data, "units", top)
     name = _string(data, "name", top) if "name" in data else ""
@@ -345,18 +372,19 @@ def geometry_from_dict(data: dict, source: str = "") -> Geometry:
     if len(limbs) != LIMBS:
         raise GeometryError(f"{top}: expected exactly {LIMBS} [[limb]] tables, got {len(limbs)}")
     base, platform, offsets, strokes = zip(
-        *(_read_limb(t, f"{prefix}[[limb]] {i}") for i, t in enumerate(limbs, start=1)), strict=True)
-    sensors = [_read_sensor(t, f"{prefix}[[sensor]] {i}")
+        *(_read_limb(t, table("limb", i)) for i, t in enumerate(limbs, start=1)), strict=True)
+    sensors = [_read_sensor(t, table("sensor", i))
                for i, t in enumerate(_tables(data, "sensor", top), start=1)]
     sensor_names, sensor_points, target_points, sensor_sigmas, sensor_kinds, sensor_zeros = (
         zip(*sensors, strict=True) if sensors else ((), np.zeros((0, 3)), np.zeros((0, 3)), (), (), ()))
-    scale, encoder_sigma = _read_encoder(data.get("encoder", {}), f"{prefix}[encoder]")
-    trackers = tuple(_read_tracker(t, f"{prefix}[[tracker]] {i}", source)
+    scale, encoder_sigma = _read_encoder(data.get("encoder", {}), table("encoder"))
+    trackers = tuple(_read_tracker(t, table("tracker", i), source)
                      for i, t in enumerate(_tables(data, "tracker", top), start=1))
     max_joint_angle, leg_diameter = (_number(data, key, top) if key in data else None
                                      for key in ("max_joint_angle", "leg_diameter"))
     if max_joint_angle is not None and not 0 < max_joint_angle < 180:
-        raise GeometryError(f"{top}: key 'max_joint_angle': expected degrees between 0 and 180, got {max_joint_angle}")
+        raise top.error(f"key 'max_joint_angle': expected degrees between 0 and 180, got {max_joint_angle}",
+                        "max_joint_angle")
     with _prefixed(source):
         geometry = Geometry(base_joints=base, platform_joints=platform, offsets=offsets,
                             sensor_names=sensor_names, sensor_platform_points=sensor_points,
@@ -368,16 +396,11 @@ def geometry_from_dict(data: dict, source: str = "") -> Geometry:
                             leg_diameter=leg_diameter)
     if "tolerance" not in data:
         return geometry
-    return _read_tolerances(geometry, data["tolerance"], f"{prefix}[tolerance]")
-
-
-def _read_tolerances(geometry: Geometry, table, where: str) -> Geometry:
-    """``geometry`` with the ``[tolerance]`` table."""
-    tolerances = tolerances_from_file(geometry, table, where)  # its errors name where already
+    tolerances = _tolerance_entries(geometry, data["tolerance"], table("tolerance"))
     try:
         return geometry.replace(tolerances=tolerances)
     except GeometryError as error:
-        raise GeometryError(f"{where}: {error}") from None
+        raise error.prefixed(f"{prefix}[tolerance]") from None
 
 
 def tolerances_from_file(geometry: Geometry, table, where: str) -> dict[str, tuple[float, ...]]:
@@ -392,15 +415,19 @@ def tolerances_from_file(geometry: Geometry, table, where: str) -> dict[str, tup
     >>> tolerances_from_file(example_geometry(), {"base": 0.5}, "--prior")
     {'base': (0.5,)}
     """
+    return _tolerance_entries(geometry, table, _Table(where, GeometryPlace("tolerance")))
+
+
+def _tolerance_entries(geometry: Geometry, table, where: _Table) -> dict[str, tuple[float, ...]]:
+    """:func:`tolerances_from_file`, its errors about ``where``'s keys."""
     if not isinstance(table, dict):
-        raise GeometryError(f"{where}: expected a table, got {_show(table)}")
+        raise where.error(f"expected a table, got {_show(table)}")
     entries = {}
     for key, value in table.items():
-        numbers = (_numbers(table, key, 2, where) if isinstance(value, list)
-                   else [_as_number(value, where, f"key {key!r}")])
+        numbers = _numbers(table, key, 2, where) if isinstance(value, list) else [_as_number(value, where, key)]
         if min(numbers) <= 0:
-            raise GeometryError(f"{where}: key {key!r}: expected a positive number or [length, degrees], "
-                                f"got {_show(value)}")
+            raise where.error(f"key {key!r}: expected a positive number or [length, degrees], got {_show(value)}",
+                              key)
         angular = _angular_kinds(geometry, key, where)
         if len(numbers) == 2:
             numbers[1] = math.radians(numbers[1])
@@ -410,12 +437,12 @@ def tolerances_from_file(geometry: Geometry, table, where: str) -> dict[str, tup
     return entries
 
 
-def _angular_kinds(geometry: Geometry, key: str, where: str) -> set[bool]:
+def _angular_kinds(geometry: Geometry, key: str, where: _Table) -> set[bool]:
     """Whether the parameters of a tolerance key are angles: ``{False}``, ``{True}`` or both."""
     try:
         indices = geometry.layout.indices([key])
     except UsageError as error:
-        raise GeometryError(f"{where}: {error}") from None
+        raise where.error(str(error), key) from None
     return {bool(angular) for angular in geometry.layout.angular[indices]}
 
 
@@ -565,56 +592,27 @@ def _toml_places(text: str) -> _TomlPlaces:
     return _TomlPlaces(tables, keys, names)
 
 
-#: What a geometry error names first (after the file): its table, then a key or an instrument.
-_ERROR_TABLE = re.compile(r"\[\[(?P<array>[\w-]+)\]\] (?P<k>\d+): |\[(?P<table>[\w-]+)\]: ")
-_ERROR_KEY = re.compile(r"(?:unknown |missing )?key '(?P<key>[^']+)'")
-#: Messages of the Geometry and Tracker constructors: the table and key they come from.
-_CONSTRUCTOR_PLACES = (
-    (re.compile(r"limb (?P<k>\d) stroke"), "limb", "stroke"),
-    (re.compile(r"encoder scale: limb"), "encoder", "scale"),
-    (re.compile(r"encoder sigma"), "encoder", "sigma"),
-    (re.compile(r"(?:tracker|sensor) '(?P<name>[^']+)'(?: (?P<key>kind|zero|sigma|frame|tool|point))?"), None, None),
-    (re.compile(r"sensor and tracker names must be unique; repeated: (?P<name>[^,]+)"), None, "name"),
-    (re.compile(r"(?P<key>units|max_joint_angle|leg_diameter): "), None, None),
-)
+def _place_line(text: str, place: GeometryPlace | None) -> int | None:
+    """The line of a geometry file ``text`` that an error about ``place`` is about.
 
-
-def _error_line(text: str, body: str) -> int | None:
-    """The line of a geometry file ``text`` that the error ``body`` (its message after the file) is about.
-
-    The key's line where the message names a key its table has, else the table's header; None where
-    the message names no one place (six limbs expected, say).
+    The key's line where the table has the key, else the table's header, else the top-level key that
+    holds the table (``limb = [...]``, ``encoder = 3``); a top-level key may also have been written as
+    a table (``[limb]`` for ``[[limb]]``). None where the place is not in the text, or there is no
+    one place (six limbs expected).
     """
+    if place is None:
+        return None
     places = _toml_places(text)
-    table = _ERROR_TABLE.match(body)
-    if table:
-        place = (table["array"], int(table["k"])) if table["array"] else (table["table"], 1)
-        key = _ERROR_KEY.match(body[table.end():])
-        # else the first quoted word that is one of the table's keys ("unknown parameter group 'x'")
-        named = [key["key"]] if key else re.findall(r"'([^']+)'", body[table.end():])
-        # else the table's header; else the top-level key that holds it (``limb = [...]``, ``encoder = 3``)
-        return next((places.keys[(*place, word)] for word in named if (*place, word) in places.keys),
-                    places.tables.get(place, places.keys.get((None, 0, place[0]))))
-    key = _ERROR_KEY.match(body)
-    if key:  # a top-level key, or a table where a key was expected (``[limb]`` for ``[[limb]]``)
-        return places.keys.get((None, 0, key["key"]), places.tables.get((key["key"], 1)))
-    for pattern, table_name, key_name in _CONSTRUCTOR_PLACES:
-        found = pattern.match(body)
-        if found is None:
-            continue
-        groups = found.groupdict()
-        name = groups.get("key") or key_name
-        if groups.get("name") is not None:
-            tables = [where for value, where in places.names if value == groups["name"].strip()]
-            if not tables:
-                return None
-            place = tables[1] if key_name == "name" and len(tables) > 1 else tables[0]  # a repeat: the second
-        elif groups.get("k"):
-            place = (table_name, int(groups["k"]))
-        else:
-            place = (None, 0) if table_name is None else (table_name, 1)
-        return places.keys.get((*place, name), places.tables.get(place))
-    return None
+    if place.name is not None:
+        named = [table for value, table in places.names if value == place.name]
+        if len(named) < place.occurrence:
+            return None
+        table = named[place.occurrence - 1]
+    elif place.table is None:
+        return places.keys.get((None, 0, place.key), places.tables.get((place.key, 1)))
+    else:
+        table = (place.table, place.index or 1)
+    return places.keys.get((*table, place.key), places.tables.get(table, places.keys.get((None, 0, table[0]))))
 
 
 def load_geometry(path) -> Geometry:
@@ -644,12 +642,10 @@ def load_geometry(path) -> Geometry:
         return geometry_from_dict(data, source)
     except GeometryError as error:
         message = str(error)
-        if not message.startswith(f"{source}: ") or isinstance(data, list) or not _is_toml(source, text):
+        line = _place_line(text, error.place) if _is_toml(source, text) else None
+        if line is None or not message.startswith(f"{source}: "):
             raise
-        line = _error_line(text, message[len(source) + 2:])
-        if line is None:
-            raise
-        raise GeometryError(f"{source}, line {line}: {message[len(source) + 2:]}") from None
+        raise GeometryError(f"{source}, line {line}: {message[len(source) + 2:]}", error.place) from None
 
 
 def _is_toml(source: str, text: str) -> bool:
