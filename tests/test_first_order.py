@@ -45,6 +45,24 @@ def test_the_truth_barely_moves(freehex_data):
     assert np.max(np.abs(pack(moved) - pack(truth))) < 5.0
 
 
+def test_the_fit_runs_scipys_blas_on_one_thread(freehex_data, monkeypatch):
+    # scipy's BLAS is loaded after calibrate limits the loaded libraries: the first-order fit limits it
+    import scipy.optimize
+    from threadpoolctl import threadpool_info
+
+    solve = scipy.optimize.least_squares
+    threads = []
+
+    def watched(*args, **kwargs):
+        threads.extend(pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas")
+        return solve(*args, **kwargs)
+
+    monkeypatch.setattr(scipy.optimize, "least_squares", watched)
+    truth, data = freehex_data
+    first_order_start(truth, data, truth.layout.indices(FREE.split(",")))
+    assert threads and set(threads) == {1}, threads
+
+
 def test_a_far_start_is_moved_towards_the_truth(freehex_data):
     truth, data = freehex_data
     rng = np.random.default_rng(11)

@@ -25,6 +25,7 @@ truth 78 times in 80.
 from __future__ import annotations
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from ..geometry import Geometry, pack, unpack
 from ..kinematics import point_distances
@@ -297,7 +298,9 @@ def first_order_start(start: Geometry, data: Measurements, free_indices: np.ndar
 
     from scipy.optimize import least_squares  # here, not at the top: importing scipy takes half a second
 
-    with np.errstate(all="ignore"):
+    # scipy's own BLAS is loaded only now, after calibrate limited the loaded libraries to one thread:
+    # its SVDs of this thin matrix (a few hundred rows) ran 5x slower on two threads with the cores busy
+    with np.errstate(all="ignore"), threadpool_limits(limits=1, user_api="blas"):
         if not np.all(np.isfinite(equations(initial[None]))):
             return None
         try:
