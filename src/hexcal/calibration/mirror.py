@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import Geometry, parse_groups
+from ..geometry import Geometry, pack, parse_groups, unpack
 from ..model.frames import align_free_frames
 from ..model.sessions import SessionGeometry
 from ..rotation import angles_from_matrix, split_pose
@@ -119,12 +119,15 @@ def _reflected(geometry: Geometry, free):
         return None
     base_matrix, base_shift = _reflection(*base_plane)
     platform_matrix, platform_shift = _reflection(*platform_plane)
-    twin = geometry.replace(
-        base_joints=geometry.base_joints @ base_matrix.T + base_shift,
-        sensor_base_points=geometry.sensor_base_points @ base_matrix.T + base_shift,
-        platform_joints=geometry.platform_joints @ platform_matrix.T + platform_shift,
-        sensor_platform_points=geometry.sensor_platform_points @ platform_matrix.T + platform_shift)
-    return twin, (base_matrix, base_shift), (platform_matrix, platform_shift)
+    # the reflection of a valid geometry's points: built without validating them again (a third of the check)
+    full, layout = pack(geometry), geometry.layout
+    for group, points, (matrix, shift) in (
+            ("base", geometry.base_joints, (base_matrix, base_shift)),
+            ("targets", geometry.sensor_base_points, (base_matrix, base_shift)),
+            ("platform", geometry.platform_joints, (platform_matrix, platform_shift)),
+            ("sensors", geometry.sensor_platform_points, (platform_matrix, platform_shift))):
+        full[layout.indices([group])] = (points @ matrix.T + shift).ravel()
+    return unpack(geometry, full, checked=False), (base_matrix, base_shift), (platform_matrix, platform_shift)
 
 
 def _twin_frames(poses: np.ndarray, base_reflection, platform_reflection) -> tuple[np.ndarray, np.ndarray]:
