@@ -11,6 +11,7 @@ from hexcal.kinematics import (
     FKStatus,
     _damped_steps,
     _eliminate,
+    _Factors,
     _LegEquations,
     _newton_steps,
     _pivot_order,
@@ -273,11 +274,47 @@ def test_batched_newton_steps_match_lapack_where_the_shared_row_order_suits_and_
         _, multiplier = _eliminate(stacked[order], residual.copy())
     unsuited = multiplier[:-1] > _LARGEST_MULTIPLIER
     assert 0 < np.count_nonzero(unsuited) < count // 2
-    steps = _newton_steps(stacked, residual)
+    steps = _newton_steps(stacked, residual)[0]
     blocks = np.moveaxis(stacked, -1, 0)
     expected = -np.linalg.solve(blocks[:-1], residual[:, :-1].T[..., None])[..., 0].T
     np.testing.assert_allclose(steps[:, :-1], expected, rtol=1e-9, atol=1e-12 * np.max(np.abs(expected)))
     np.testing.assert_allclose(steps[:, -1], -np.linalg.pinv(blocks[-1]) @ residual[:, -1], rtol=1e-9)
+
+
+def test_the_factors_of_a_batched_step_solve_other_right_hand_sides(freehex, rng):
+    count = BATCHED_SOLVE + 60
+    poses = random_poses(freehex, count, rng, angle_range=np.radians(15.0))
+    _, parts = _LegEquations(freehex).residuals(np.ascontiguousarray(poses.T), np.zeros((6, count)))
+    stacked = _LegEquations.jacobian(parts)
+    _, factors = _newton_steps(stacked, rng.normal(size=(6, count)))
+    assert isinstance(factors, _Factors) and factors.valid.all()
+    other = rng.normal(size=(6, count))
+    expected = -np.linalg.solve(np.moveaxis(stacked, -1, 0), other.T[..., None])[..., 0].T
+    np.testing.assert_allclose(factors.steps(other), expected, rtol=1e-9, atol=1e-12 * np.max(np.abs(expected)))
+    assert _newton_steps(stacked[..., :50], other[:, :50])[1] is None  # LAPACK below the batched count
+
+
+def test_a_large_batch_gives_the_poses_and_statuses_of_small_ones(freehex, rng):
+    # a large batch polishes with the factors of the step before and skips the polish at rounding
+    # level; small batches take every polish as a full Newton step, solved by LAPACK
+    count = 3 * BATCHED_SOLVE
+    poses = random_poses(freehex, count, rng, angle_range=np.radians(10.0))
+    readings = encoder_readings(freehex, poses)
+    readings[::97, 0] += 60.0  # unreachable
+    start = fitted_start(freehex, np.median(readings, axis=0))  # one start for all, as without ``initial``
+    large = forward_kinematics(freehex, readings, start)
+    small = [forward_kinematics(freehex, readings[k:k + 100], start) for k in range(0, count, 100)]
+    small_poses = np.concatenate([part.poses for part in small])
+    small_status = np.concatenate([part.status for part in small])
+    solved = large.converged
+    np.testing.assert_array_equal(small_status == FKStatus.CONVERGED, solved)
+    # the unreachable: whether the least-squares pose is singular (condition above 1e12) is decided at
+    # rounding level, in either batch
+    assert set(large.status[~solved]) | set(small_status[~solved]) <= {FKStatus.UNREACHABLE, FKStatus.SINGULAR}
+    assert np.count_nonzero(~solved) == len(readings[::97])
+    np.testing.assert_allclose(large.poses[solved], small_poses[solved], rtol=0, atol=1e-11)
+    np.testing.assert_allclose(large.poses[solved], poses[solved], rtol=0, atol=1e-9)
+    assert np.max(large.residuals[solved]) < 1e-13 * freehex.size
 
 
 @pytest.mark.parametrize("count", [50, 700])

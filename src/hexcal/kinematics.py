@@ -303,6 +303,12 @@ _STALL_GAIN = 0.01
 #: A pose whose largest leg error is not at least halved over the ``give_up`` iterations of a check, and still
 #: above this many tolerances, is given up (ITERATION_LIMIT) when the caller asks (``give_up``).
 _GIVE_UP_FLOOR = 1e3
+#: In a batch of :data:`BATCHED_SOLVE` poses or more, a pose whose Newton step takes its largest leg error
+#: below this fraction of the robot's size is at rounding level (where a quadratically converging step
+#: from within the tolerance lands, ~1e-16 of the size): it stops without the polish, unless the factors
+#: of that step are at hand (:class:`_Factors`), which make the polish cheap. Smaller batches polish
+#: every pose, as they did before (their results, and the calibrations built on them, bit for bit).
+_POLISHED = 1e-14
 #: Gauss-Newton passes of the height fit in :func:`fitted_start`.
 _HEIGHT_PASSES = 3
 #: :func:`fitted_start` puts the platform below the base only when the zero pose has it there clearly:
@@ -325,6 +331,8 @@ class _LegEquations:
 
     def __init__(self, geometry: Geometry):
         self.base = geometry.base_joints[:, :, None]
+        #: largest leg error at rounding level, length units (:data:`_POLISHED`)
+        self.rounding = _POLISHED * geometry.size
         mixing = np.zeros((len(geometry.platform_joints), 3, 3, 3))
         for axis in range(3):
             mixing[:, axis, axis, :] = geometry.platform_joints  # rotated[l, a] = sum_b R[a, b] m[l, b]
@@ -344,7 +352,7 @@ class _LegEquations:
     @staticmethod
     def jacobian(parts, chosen: np.ndarray | None = None) -> np.ndarray:
         """``d length / d (h, omega)`` (6, 6, m) of the poses ``chosen`` (all when None) of :meth:`residuals`."""
-        rotated, vectors, lengths = parts if chosen is None else (part[..., chosen] for part in parts)
+        rotated, vectors, lengths = parts if chosen is None else (_columns(part, chosen) for part in parts)
         jacobian = np.empty((len(lengths), 6, lengths.shape[1]))
         with np.errstate(invalid="ignore", divide="ignore"):
             units = np.divide(vectors, lengths[:, None], out=jacobian[:, :3])
@@ -352,6 +360,18 @@ class _LegEquations:
             np.multiply(rotated[:, first], units[:, second], out=jacobian[:, 3 + axis])
             jacobian[:, 3 + axis] -= rotated[:, second] * units[:, first]
         return jacobian
+
+
+def _columns(array: np.ndarray, chosen: np.ndarray) -> np.ndarray:
+    """The poses ``chosen`` (a mask or indices) of a poses-last ``array``, as a C-contiguous array.
+
+    ``array[..., chosen]`` would give the poses-first memory layout (numpy puts an advanced index's axis
+    first in memory), on which every later operation runs strided: the elimination at 4,096 poses is
+    three times slower on it.
+    """
+    if chosen.dtype == bool:
+        return np.compress(chosen, array, axis=-1)
+    return np.take(array, chosen, axis=-1)
 
 
 def _pose_steps(twists: np.ndarray, angles: np.ndarray) -> np.ndarray:
@@ -421,24 +441,41 @@ def _pivot_order(matrix: np.ndarray) -> np.ndarray:
 def _eliminate(matrices: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``x`` with ``A x = b`` by Gaussian elimination in the given row order, poses last: A (6, 6, m), b (6, m).
 
-    Both arguments are overwritten. Each operation runs over all poses at once, which makes this
-    three times faster than a LAPACK call per 6 x 6 system; without row exchanges it is accurate only
-    where the order suits the system, which the largest multiplier tells (with row exchanges no
+    Both arguments are overwritten: ``right`` by ``x``, ``matrices`` by its factors ``A = L U``, the
+    multipliers of ``L`` (unit diagonal) in its strict lower triangle and ``U`` in the rest, with which
+    :func:`_substitute` solves further systems. Each operation runs over all poses at once, which makes
+    this three times faster than a LAPACK call per 6 x 6 system; without row exchanges it is accurate
+    only where the order suits the system, which the largest multiplier tells (with row exchanges no
     multiplier exceeds 1). Returns ``x`` (6, m) and that multiplier (m,).
     """
     size = len(matrices)
     largest = np.zeros(matrices.shape[-1])
     for k in range(size - 1):
-        for row in range(k + 1, size):
-            factor = matrices[row, k] / matrices[k, k]
+        for row in range(k + 1, size):  # row by row: the temporaries stay small (all rows at once is slower)
+            factor = np.divide(matrices[row, k], matrices[k, k], out=matrices[row, k])
             np.maximum(largest, np.abs(factor), out=largest)
             matrices[row, k + 1:] -= factor * matrices[k, k + 1:]
             right[row] -= factor * right[k]
+    return _back_substitute(matrices, right), largest
+
+
+def _substitute(factors: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """``x`` with ``L U x = b`` from the factors (6, 6, m) that :func:`_eliminate` leaves, poses last;
+    ``right`` (6, m) is overwritten by ``x`` and returned."""
+    for k in range(len(factors) - 1):
+        for row in range(k + 1, len(factors)):
+            right[row] -= factors[row, k] * right[k]
+    return _back_substitute(factors, right)
+
+
+def _back_substitute(factors: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """``x`` with ``U x = b`` for the upper triangle of ``factors`` (6, 6, m); ``right`` (6, m) becomes ``x``."""
+    size = len(factors)
     for k in range(size - 1, -1, -1):
         if k < size - 1:
-            right[k] -= np.einsum("jn,jn->n", matrices[k, k + 1:], right[k + 1:])
-        right[k] /= matrices[k, k]
-    return right, largest
+            right[k] -= np.einsum("jn,jn->n", factors[k, k + 1:], right[k + 1:])
+        right[k] /= factors[k, k]
+    return right
 
 
 #: Largest multiplier accepted in :func:`_eliminate`: it bounds the growth of rounding errors by
@@ -446,26 +483,51 @@ def _eliminate(matrices: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.
 _LARGEST_MULTIPLIER = 4.0
 
 
-def _newton_steps(jacobian: np.ndarray, residual: np.ndarray) -> np.ndarray:
-    """Newton steps ``x = -S^{-1} g``, poses last: S (6, 6, m), g (6, m), result (6, m).
+@dataclass
+class _Factors:
+    """The factors ``S = P^T L U`` that :func:`_eliminate` left of a batch of leg Jacobians, poses last.
+
+    ``lu`` (6, 6, m) holds ``L`` and ``U``, ``order`` (6,) the shared row order ``P``; ``valid`` (m,)
+    says which systems they solve (the others were solved again by LAPACK).
+    """
+
+    lu: np.ndarray
+    order: np.ndarray
+    valid: np.ndarray
+
+    def subset(self, chosen: np.ndarray) -> _Factors:
+        """The factors of the systems ``chosen`` (a mask or indices) only."""
+        return _Factors(_columns(self.lu, chosen), self.order, self.valid[chosen])
+
+    def steps(self, residual: np.ndarray) -> np.ndarray:
+        """Steps ``-S^{-1} g`` (6, m) for residuals ``g`` (6, m) of the valid systems (all assumed valid)."""
+        with np.errstate(all="ignore"):
+            return _substitute(self.lu, -residual[self.order])
+
+
+def _newton_steps(jacobian: np.ndarray, residual: np.ndarray) -> tuple[np.ndarray, _Factors | None]:
+    """Newton steps ``x = -S^{-1} g``, poses last: S (6, 6, m), g (6, m), result (6, m); and their factors.
 
     From :data:`BATCHED_SOLVE` poses on: the poses of a batch have similar leg Jacobians, so the row
     order that partial pivoting picks for one of them serves all, and every system is eliminated in
     that order at once (:func:`_eliminate`); a system it does not suit (a multiplier above
     :data:`_LARGEST_MULTIPLIER`, or a zero pivot) is solved again by LAPACK, with row exchanges, as all
-    are below that count. A singular S gives the pseudo-inverse step (or a non-finite one).
+    are below that count. A singular S gives the pseudo-inverse step (or a non-finite one). The
+    factors (:class:`_Factors`) are returned where the systems were eliminated, None below that count.
     """
     if residual.shape[1] < BATCHED_SOLVE:
-        return _pivoted_steps(jacobian, residual)
+        return _pivoted_steps(jacobian, residual), None
     finite = [0] if np.all(np.isfinite(jacobian[..., 0])) else np.flatnonzero(np.all(np.isfinite(jacobian),
                                                                                      axis=(0, 1)))
     order = _pivot_order(jacobian[..., finite[0]]) if len(finite) else np.arange(len(jacobian))
+    lu = jacobian[order]
     with np.errstate(all="ignore"):
-        steps, multiplier = _eliminate(jacobian[order], -residual[order])
-    doubtful = np.flatnonzero(~(multiplier <= _LARGEST_MULTIPLIER) | ~np.all(np.isfinite(steps), axis=0))
-    if doubtful.size:
+        steps, multiplier = _eliminate(lu, -residual[order])
+    valid = (multiplier <= _LARGEST_MULTIPLIER) & np.all(np.isfinite(steps), axis=0)
+    if not valid.all():
+        doubtful = np.flatnonzero(~valid)
         steps[:, doubtful] = _pivoted_steps(jacobian[..., doubtful], residual[:, doubtful])
-    return steps
+    return steps, _Factors(lu, order, valid)
 
 
 def _pivoted_steps(jacobian: np.ndarray, residual: np.ndarray) -> np.ndarray:
@@ -478,21 +540,21 @@ def _pivoted_steps(jacobian: np.ndarray, residual: np.ndarray) -> np.ndarray:
             return -np.einsum("nij,nj->in", np.linalg.pinv(blocks), right)
 
 
-def _steps(jacobian: np.ndarray, residual: np.ndarray, damping: np.ndarray) -> np.ndarray:
+def _steps(jacobian: np.ndarray, residual: np.ndarray, damping: np.ndarray) -> tuple[np.ndarray, _Factors | None]:
     """Newton steps ``-S^{-1} g`` where undamped, damped least-squares steps elsewhere.
 
-    ``jacobian`` (6, 6, m) in twist coordinates, ``residual`` (6, m); returns (6, m).
+    ``jacobian`` (6, 6, m) in twist coordinates, ``residual`` (6, m); returns the steps (6, m) and,
+    when all were Newton steps, their factors as :func:`_newton_steps` gives them (else None).
     """
     plain = damping == 0
     if not plain.any():
-        return _damped_steps(jacobian, residual, damping)
+        return _damped_steps(jacobian, residual, damping), None
     if plain.all():
         return _newton_steps(jacobian, residual)
     steps = np.empty_like(residual)
-    if plain.any():
-        steps[:, plain] = _newton_steps(jacobian[..., plain], residual[:, plain])
-    steps[:, ~plain] = _damped_steps(jacobian[..., ~plain], residual[:, ~plain], damping[~plain])
-    return steps
+    steps[:, plain] = _newton_steps(_columns(jacobian, plain), _columns(residual, plain))[0]
+    steps[:, ~plain] = _damped_steps(_columns(jacobian, ~plain), _columns(residual, ~plain), damping[~plain])
+    return steps, None
 
 
 def _first_step(equations: _LegEquations, targets: np.ndarray, poses: np.ndarray):
@@ -546,12 +608,19 @@ class _Working:
         self.accepted_steps = np.zeros(index.size, dtype=int)
         self.creeping = np.zeros(index.size, dtype=bool)
         self.checked_largest = self.largest.copy()
+        #: the poses (a mask) whose last step, a batched Newton step, took them within the tolerance:
+        #: they are polished with that step's factors (``factors``, of all poses, used where ``polish``)
+        #: instead of a Jacobian formed at the new iterate and eliminated
+        self.polish = np.zeros(index.size, dtype=bool)
+        self.factors: _Factors | None = None
 
     def keep(self, kept: np.ndarray) -> None:
         """Keep the poses ``kept`` (a mask) only."""
         for name in ("index", "targets", "poses", "residual", "jacobian", "cost", "largest", "window_cost",
-                     "damping", "accepted_steps", "creeping", "checked_largest"):
-            setattr(self, name, getattr(self, name)[..., kept])
+                     "damping", "accepted_steps", "creeping", "checked_largest", "polish"):
+            setattr(self, name, _columns(getattr(self, name), kept))
+        if self.factors is not None:
+            self.factors = self.factors.subset(kept)
 
 
 def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarray, tolerance: float,
@@ -559,7 +628,10 @@ def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarra
     """Damped Newton on every pose at once, poses last (targets, poses (6, n)).
 
     A pose whose residual is within ``tolerance`` takes one more (polishing) step, which brings a
-    quadratically converging Newton iteration to rounding level, and then stops. The poses that stop
+    quadratically converging Newton iteration to rounding level, and then stops; where the step that
+    brought it there was eliminated in a batch (:func:`_newton_steps`), the polish reuses that step's
+    factors (a chord step: the Jacobian one iterate back, which at these residuals changes the result at
+    rounding level only; see :data:`_POLISHED`). The poses that stop
     leave the working arrays (:class:`_Working`), so every operation runs on the poses that go on, and
     the Jacobian is formed only at the accepted poses that go on. A pose found creeping (unreachable)
     goes on towards its least-squares pose while iterations are left, or, without ``least_squares``,
@@ -574,6 +646,7 @@ def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarra
     poses (6, n), status (n,), residuals (n,), iterations (n,)
     """
     count = poses.shape[1]
+    rounding = equations.rounding if count >= BATCHED_SOLVE else -np.inf  # see _POLISHED
     poses, residual, jacobian, shared = _first_step(equations, targets, poses)
     largest = np.max(np.abs(residual), axis=0)
     status = np.full(count, FKStatus.ITERATION_LIMIT, dtype=int)
@@ -585,13 +658,22 @@ def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarra
     if finite.all():
         work = _Working(np.arange(count), targets, poses.copy(), residual, jacobian)
     else:
-        work = _Working(np.flatnonzero(finite), targets[:, finite], poses[:, finite], residual[:, finite],
-                        jacobian[..., finite])
+        work = _Working(np.flatnonzero(finite), *(_columns(part, finite) for part in (targets, poses, residual,
+                                                                                      jacobian)))
     for done in range(int(shared) + 1, max_iterations + 1):  # done: the iterations of the poses that go on
         if work.index.size == 0:
             break
         within = work.largest <= tolerance
-        twists = _steps(work.jacobian, work.residual, work.damping)
+        polish = work.polish
+        if not polish.any():
+            twists, factors = _steps(work.jacobian, work.residual, work.damping)
+        elif polish.all():
+            twists, factors = work.factors.steps(work.residual), None
+        else:
+            twists, factors = np.empty_like(work.residual), None
+            twists[:, polish] = work.factors.subset(polish).steps(work.residual[:, polish])
+            twists[:, ~polish] = _steps(_columns(work.jacobian, ~polish), _columns(work.residual, ~polish),
+                                        work.damping[~polish])[0]
         # a singular S gives no Newton step: the pose stays, which counts as a failed step (damped next)
         trial = work.poses + _pose_steps(np.where(np.isfinite(twists), twists, 0.0), work.poses[3:])
         trial_residual, trial_parts = equations.residuals(trial, work.targets)
@@ -620,10 +702,18 @@ def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarra
             stagnant = ~within & ~limited & (work.largest > 0.5 * work.checked_largest) & (
                 work.largest > _GIVE_UP_FLOOR * tolerance)
             work.checked_largest = work.largest.copy()
-        leaving = within | stationary | limited | stagnant
-        # the Jacobian at the accepted poses that go on, and at the unsolved that stop (for the singular
-        # test); formed for all at once when most need it (a rejected step keeps the Jacobian it had)
-        formed = better & (~leaving | ~within)
+        # a pose this step took within the tolerance is polished next with the factors of this step; one
+        # that has none (solved by LAPACK) and is at rounding level already has converged without a polish
+        arrived = better & ~within & (work.largest <= tolerance)
+        factored = arrived & (False if factors is None else factors.valid)
+        converged = within | (arrived & ~factored & (work.largest <= rounding))
+        leaving = converged | stationary | limited | stagnant
+        work.polish = factored & ~leaving
+        work.factors = factors if work.polish.any() else None
+        # the Jacobian at the accepted poses that go on (not to be polished), and at the unsolved that
+        # stop (for the singular test); formed for all at once when most need it (a rejected step keeps
+        # the Jacobian it had)
+        formed = better & (~leaving | ~converged) & ~work.polish
         if 2 * np.count_nonzero(formed) > formed.size:
             jacobian = equations.jacobian(trial_parts)
             if not better.all():
@@ -634,11 +724,11 @@ def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarra
         if leaving.any():
             gone = work.index[leaving]
             poses[:, gone], largest[gone], iterations[gone] = work.poses[:, leaving], work.largest[leaving], done
-            status[gone] = np.where(within[leaving], FKStatus.CONVERGED,
+            status[gone] = np.where(converged[leaving], FKStatus.CONVERGED,
                                     np.where(stagnant[leaving], FKStatus.ITERATION_LIMIT, FKStatus.UNREACHABLE))
-            if on_solved is not None and within.any():
-                on_solved(work.index[within], work.poses[:, within])
-            unsolved = leaving & ~within & ~stagnant
+            if on_solved is not None and converged.any():
+                on_solved(work.index[converged], work.poses[:, converged])
+            unsolved = leaving & ~converged & ~stagnant
             if unsolved.any():
                 singular = work.index[unsolved][_singular(work.jacobian[..., unsolved])]
                 status[singular], poses[:, singular] = FKStatus.SINGULAR, np.nan
