@@ -369,6 +369,24 @@ def test_a_misfit_exits_1_and_writes_no_geometry(tmp_path, capsys, monkeypatch):
     assert output.exists()
 
 
+def test_a_fit_stopped_short_says_first_to_start_nearer(pure_noise, freehex):
+    """Out of iterations 200 mm off: residuals hundreds of times the replicate scatter, which on a converged
+    fit would be an unmodelled error or sensor zeros to check; here the start is what to change first."""
+    from hexcal.simulation import perturb
+
+    _, draws = pure_noise
+    start = perturb(freehex, FREE, 200.0, np.random.default_rng(5))
+    result = calibrate(start, draws[0], free=FREE, max_iterations=3)
+    assert result.status == "iteration-limit", result.message
+    note = result.message.index("the fit did not converge, its residuals ")
+    assert "try a start estimate nearer the robot" in result.message[note:]
+    for converged_fits_hint in ("an unmodelled error larger than the noise", "a zero of its own", "robust loss"):
+        assert converged_fits_hint not in result.message[:note], result.message
+    ratio = float(result.message[note:].split("its residuals ")[1].split(" times")[0])
+    assert ratio > variance.MODEL_ERROR_RATIO
+    assert "did not converge" not in calibrate(example_geometry("start"), draws[0], free=FREE).message
+
+
 def test_unmodelled_joint_play_of_tenths_of_a_mm_is_not_a_misfit(pure_noise, freehex_start):
     """Each leg longer than its encoder says by up to 0.3 mm, following its force: a slightly wrong model."""
     truth, draws = pure_noise

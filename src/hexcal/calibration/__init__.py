@@ -46,6 +46,7 @@ from .variance import (
     noise_model,
     settle,
     stated_below_replicates,
+    unconverged_note,
     zero_notes,
 )
 
@@ -272,7 +273,9 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
             logger.warning(verdict)
             fit.status, fit.message = Status.MISFIT, f"{verdict} ({fit.message})"
         else:
+            # a fit that stopped short: first what to try, then what its residuals would say of a converged one
             notes = [*settled.notes, *stated_below_replicates(noise, work.units),
+                     *([] if fit.converged else [unconverged_note(noise, settled.estimate)]),
                      *above_replicates(noise, settled.estimate, final_evaluation, work), *zeros]
             for note in notes:
                 logger.warning(note)

@@ -996,6 +996,31 @@ def misfit(model: NoiseModel, estimate: NoiseEstimate, evaluation: Evaluation, g
             + f"try {advice}, and check the stated sigmas ('auto' estimates them)")
 
 
+def unconverged_note(model: NoiseModel, estimate: NoiseEstimate) -> str:
+    """What to try first after a fit that did not converge, before the hints its residuals give.
+
+    A fit that stopped short (out of iterations, or stalled in a wrong minimum from a far start) has
+    large residuals because its geometry is far off, more often than because the model leaves something
+    out: the notes for a converged fit (an unmodelled error, a sensor's missing zero, outliers) come
+    after this one, as what to check once the start is near. How far above the noise the fit stopped
+    is said where a stated sigma or the replicate scatter measures the noise.
+
+    Parameters
+    ----------
+    model : NoiseModel
+    estimate : NoiseEstimate
+        At the best fit.
+    """
+    ratios = [estimate.sigmas.get(name, float("nan")) / reference
+              for name, (reference, _) in reference_sigmas(model).items()]
+    ratios = [ratio for ratio in ratios if np.isfinite(ratio)]
+    above = (f", its residuals {max(ratios):.3g} times the noise" if ratios and max(ratios) > MODEL_ERROR_RATIO
+             else "")
+    return (f"the fit did not converge{above}: a start too far from the robot is the likely cause; try a start "
+            "estimate nearer the robot (every start up to 100 mm off the joints converged in the tests), or more "
+            "iterations (--max-iterations); if the start is near, check what follows")
+
+
 def dominant_rows(evaluation: Evaluation, geometry: Geometry, count: int = 3, rows=None) -> str:
     """The readings with the largest rms residual relative to the others of their kind, in words.
 
