@@ -306,9 +306,16 @@ _GIVE_UP_FLOOR = 1e3
 #: In a batch of :data:`BATCHED_SOLVE` poses or more, a pose whose Newton step takes its largest leg error
 #: below this fraction of the robot's size is at rounding level (where a quadratically converging step
 #: from within the tolerance lands, ~1e-16 of the size): it stops without the polish, unless the factors
-#: of that step are at hand (:class:`_Factors`), which make the polish cheap. Smaller batches polish
-#: every pose, as they did before (their results, and the calibrations built on them, bit for bit).
+#: of that step are at hand (:class:`_Factors`), which make the polish a cheap chord step. Smaller batches
+#: polish every pose, as they did before (their results, and the calibrations built on them, bit for bit).
 _POLISHED = 1e-14
+#: A pose that a batched Newton step takes within this many tolerances, its largest leg error multiplied
+#: by :data:`_CHORD_GAIN` or less, goes on by chord steps with that step's factors while each gains as
+#: much: near the solution a chord step gains about what the Newton step before it gained (Newton's
+#: error e -> c e^2, the chord's e -> c e_factored e), at a fifth of a Newton step's cost; one chord step
+#: then takes the pose within the tolerance. Newton steps that gain less (further off) go on.
+_CHORD_START = 1e3
+_CHORD_GAIN = 1e-4
 #: Gauss-Newton passes of the height fit in :func:`fitted_start`.
 _HEIGHT_PASSES = 3
 #: :func:`fitted_start` puts the platform below the base only when the zero pose has it there clearly:
@@ -608,16 +615,15 @@ class _Working:
         self.accepted_steps = np.zeros(index.size, dtype=int)
         self.creeping = np.zeros(index.size, dtype=bool)
         self.checked_largest = self.largest.copy()
-        #: the poses (a mask) whose last step, a batched Newton step, took them within the tolerance:
-        #: they are polished with that step's factors (``factors``, of all poses, used where ``polish``)
-        #: instead of a Jacobian formed at the new iterate and eliminated
-        self.polish = np.zeros(index.size, dtype=bool)
+        #: the poses (a mask) whose next step is a chord step: the factors ``factors`` (of all poses, used
+        #: where ``chord``) of an earlier batched Newton step instead of a Jacobian formed and eliminated
+        self.chord = np.zeros(index.size, dtype=bool)
         self.factors: _Factors | None = None
 
     def keep(self, kept: np.ndarray) -> None:
         """Keep the poses ``kept`` (a mask) only."""
         for name in ("index", "targets", "poses", "residual", "jacobian", "cost", "largest", "window_cost",
-                     "damping", "accepted_steps", "creeping", "checked_largest", "polish"):
+                     "damping", "accepted_steps", "creeping", "checked_largest", "chord"):
             setattr(self, name, _columns(getattr(self, name), kept))
         if self.factors is not None:
             self.factors = self.factors.subset(kept)
@@ -628,10 +634,12 @@ def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarra
     """Damped Newton on every pose at once, poses last (targets, poses (6, n)).
 
     A pose whose residual is within ``tolerance`` takes one more (polishing) step, which brings a
-    quadratically converging Newton iteration to rounding level, and then stops; where the step that
-    brought it there was eliminated in a batch (:func:`_newton_steps`), the polish reuses that step's
-    factors (a chord step: the Jacobian one iterate back, which at these residuals changes the result at
-    rounding level only; see :data:`_POLISHED`). The poses that stop
+    quadratically converging Newton iteration to rounding level, and then stops. A pose that a Newton
+    step eliminated in a batch (:func:`_newton_steps`) took within the tolerance, or within
+    :data:`_CHORD_START` tolerances while gaining :data:`_CHORD_GAIN`, goes on by chord steps: that
+    step's factors again, while each gains as much (a chord step converges at the rate the Newton step
+    gained; the polish of a pose within the tolerance changes its result at rounding level only); see
+    also :data:`_POLISHED`. The poses that stop
     leave the working arrays (:class:`_Working`), so every operation runs on the poses that go on, and
     the Jacobian is formed only at the accepted poses that go on. A pose found creeping (unreachable)
     goes on towards its least-squares pose while iterations are left, or, without ``least_squares``,
@@ -664,16 +672,21 @@ def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarra
         if work.index.size == 0:
             break
         within = work.largest <= tolerance
-        polish = work.polish
-        if not polish.any():
+        previous = work.largest.copy()
+        chord = work.chord
+        if not chord.any():
             twists, factors = _steps(work.jacobian, work.residual, work.damping)
-        elif polish.all():
-            twists, factors = work.factors.steps(work.residual), None
+        elif chord.all():
+            twists, factors = work.factors.steps(work.residual), work.factors
         else:
-            twists, factors = np.empty_like(work.residual), None
-            twists[:, polish] = work.factors.subset(polish).steps(work.residual[:, polish])
-            twists[:, ~polish] = _steps(_columns(work.jacobian, ~polish), _columns(work.residual, ~polish),
-                                        work.damping[~polish])[0]
+            twists, factors = np.empty_like(work.residual), work.factors
+            twists[:, chord] = factors.subset(chord).steps(_columns(work.residual, chord))
+            rest = np.flatnonzero(~chord)
+            twists[:, rest], new = _steps(_columns(work.jacobian, rest), _columns(work.residual, rest),
+                                          work.damping[rest])
+            factors = _Factors(factors.lu, factors.order, chord.copy())
+            if new is not None and np.array_equal(new.order, factors.order):  # as good as always
+                factors.lu[..., rest], factors.valid[rest] = new.lu, new.valid
         # a singular S gives no Newton step: the pose stays, which counts as a failed step (damped next)
         trial = work.poses + _pose_steps(np.where(np.isfinite(twists), twists, 0.0), work.poses[3:])
         trial_residual, trial_parts = equations.residuals(trial, work.targets)
@@ -702,18 +715,26 @@ def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarra
             stagnant = ~within & ~limited & (work.largest > 0.5 * work.checked_largest) & (
                 work.largest > _GIVE_UP_FLOOR * tolerance)
             work.checked_largest = work.largest.copy()
-        # a pose this step took within the tolerance is polished next with the factors of this step; one
-        # that has none (solved by LAPACK) and is at rounding level already has converged without a polish
+        # a pose this step took within the tolerance is polished next with the factors of this step, and
+        # one it took near enough goes on with them (see above); one that has none (solved by LAPACK) and
+        # is at rounding level already has converged without a polish
         arrived = better & ~within & (work.largest <= tolerance)
-        factored = arrived & (False if factors is None else factors.valid)
-        converged = within | (arrived & ~factored & (work.largest <= rounding))
+        near = better & ~within & (work.largest <= _CHORD_START * tolerance) & (work.largest <= _CHORD_GAIN * previous)
+        factored = (arrived | near) & (False if factors is None else factors.valid)
+        converged = within | (arrived & (work.largest <= rounding) & ~factored)
         leaving = converged | stationary | limited | stagnant
-        work.polish = factored & ~leaving
-        work.factors = factors if work.polish.any() else None
-        # the Jacobian at the accepted poses that go on (not to be polished), and at the unsolved that
+        # a batch that mixes chord and Newton steps copies its arrays apart, which costs more than the
+        # chord steps save unless most take them: the poses near (not within) go on by Newton steps then
+        if 2 * np.count_nonzero(factored & ~leaving) < np.count_nonzero(~leaving):
+            factored &= arrived
+        # a chord step that failed leaves its pose without the Jacobian there: formed again below
+        lost = chord & ~better & ~leaving
+        work.chord = factored & ~leaving
+        work.factors = factors if work.chord.any() else None
+        # the Jacobian at the accepted poses that go on (not by chord steps), and at the unsolved that
         # stop (for the singular test); formed for all at once when most need it (a rejected step keeps
         # the Jacobian it had)
-        formed = better & (~leaving | ~converged) & ~work.polish
+        formed = better & (~leaving | ~converged) & ~work.chord
         if 2 * np.count_nonzero(formed) > formed.size:
             jacobian = equations.jacobian(trial_parts)
             if not better.all():
@@ -721,6 +742,10 @@ def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarra
             work.jacobian = jacobian
         elif formed.any():
             work.jacobian[..., formed] = equations.jacobian(trial_parts, np.flatnonzero(formed))
+        if lost.any():
+            lost = np.flatnonzero(lost)
+            work.jacobian[..., lost] = equations.jacobian(equations.residuals(
+                _columns(work.poses, lost), _columns(work.targets, lost))[1])
         if leaving.any():
             gone = work.index[leaving]
             poses[:, gone], largest[gone], iterations[gone] = work.poses[:, leaving], work.largest[leaving], done
