@@ -10,9 +10,12 @@ calibrated for the 36 joint coordinates with the default ``ml`` method and the g
 budget (counted over every restart of one calibration).
 
 For every start it prints whether the fit reached the truth (worst joint error after the rigid
-alignment below ``1e-3 + 500 noise`` mm), the status, the iterations used and the wall time; at the end
-the count that reached the truth, the median and worst times, and how many wrong minima were reported
-as ``converged`` (the issue asks for none).
+alignment below ``1e-3 + 500 noise`` mm), the status, the iterations used, whether a second start
+ended at the first one's minimum (``confirmed``: the misfit check then judges the residuals by
+plausibility alone) and the wall time; at the end the count that reached the truth, the median and
+worst times, the most iterations a start that reached the truth used (its margin to the budget), and
+how many wrong minima were reported as ``converged`` or confirmed by a second start (the issue asks
+for none).
 """
 
 from __future__ import annotations
@@ -67,14 +70,20 @@ def main() -> None:
         aligned = align_rigid(result.geometry, truth, base=True, platform=True)
         error = float(np.max(np.abs(pack(aligned) - pack(truth))))
         reached = error < tolerance
-        rows.append((reached, str(result.status), seconds))
+        confirmed = bool(result.extra.get("minimum_confirmed", False))
+        rows.append((reached, str(result.status), seconds, result.iterations, confirmed))
         print(f"{label:>14}: {'truth' if reached else 'WRONG'}  {result.status!s:<12} "
-              f"{result.iterations:4d} iterations  {seconds:6.2f} s  worst joint error {error:.2g} mm", flush=True)
-    reached = sum(r for r, _, _ in rows)
-    times = [t for _, _, t in rows]
-    false_success = sum(1 for r, status, _ in rows if not r and status == "converged")
-    print(f"reached the truth: {reached} of {len(rows)}; median {np.median(times):.2f} s, worst {max(times):.2f} s; "
-          f"wrong minima reported as converged: {false_success}")
+              f"{result.iterations:4d} iterations{'  confirmed' if confirmed else ''}  {seconds:6.2f} s  "
+              f"worst joint error {error:.2g} mm", flush=True)
+    reached = [row for row in rows if row[0]]
+    wrong = [row for row in rows if not row[0]]
+    times = [row[2] for row in rows]
+    most = max((row[3] for row in reached), default=0)
+    false_success = sum(row[1] == "converged" for row in wrong)
+    print(f"reached the truth: {len(reached)} of {len(rows)}; median {np.median(times):.2f} s, "
+          f"worst {max(times):.2f} s; most iterations at the truth {most} of {args.max_iterations}; "
+          f"wrong minima reported as converged: {false_success}, confirmed by a second start: "
+          f"{sum(row[4] for row in wrong)}")
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ from hexcal.calibration import calibrate
 from hexcal.calibration.ml import _converging, _refined_poses, loss_weights, refine_poses
 from hexcal.errors import DataError
 from hexcal.examples import example_geometry
+from hexcal.executor import task_seeds
 from hexcal.geometry import pack
 from hexcal.kinematics import encoder_readings, sensor_distances
 from hexcal.measurements import Measurements
@@ -249,6 +250,24 @@ def test_the_iteration_budget_counts_every_start(freehex_data):
     assert result.iterations == len(tried) == 12
     assert "over all starts" in result.message
 
+
+
+def test_restarts_stalling_near_one_wrong_minimum_are_not_reported_converged(freehex, caplog):
+    # hexcal reproduce --seed 1, multistart start 38 (every joint up to 200 mm off, 1 um noise), at the
+    # default budget: today every start of the restart list ends in a wrong minimum, three of them stalled
+    # at chi2/dof 1.44e3-1.48e3 (two costs 7e-4 apart): not one minimum, so none is confirmed and the misfit
+    # check is not bypassed. Whatever a later change finds, a fit off the truth is not a success.
+    noise_seed, starts_seed, _, _ = task_seeds(1, 4)
+    data = simulate(freehex, paper_sequence(freehex), noise_encoder=1e-3, noise_sensor=1e-3,
+                    rng=np.random.default_rng(noise_seed))
+    start = perturb(freehex, "base,platform", 200.0, np.random.default_rng(task_seeds(starts_seed, 100)[38]))
+    with caplog.at_level(logging.INFO, logger="hexcal"):
+        result = calibrate(start, data, free="base,platform")
+    at_truth = aligned_error(result, freehex, "base,platform") < 2.0  # 5 sigma of the Table 2 calibration
+    assert result.converged == at_truth, result.message
+    assert at_truth or not result.extra["minimum_confirmed"]
+    assert at_truth or caplog.text.count("stalled, chi2/dof") >= 2  # the case a confirmation is about
+    assert "the minimum of the first start again" not in caplog.text or at_truth
 
 def mirror_through_targets(geometry, poses):
     """The mirror image of robot and poses through the plane of the three targets, as a geometry and poses.
