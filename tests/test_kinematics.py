@@ -295,9 +295,8 @@ def test_the_factors_of_a_batched_step_solve_other_right_hand_sides(freehex, rng
 
 
 def test_a_large_batch_gives_the_poses_and_statuses_of_small_ones(freehex, rng):
-    # a large batch goes on near the solution by chord steps (the factors of a Newton step before) and skips the
-    # polish at rounding
-    # level; small batches take every polish as a full Newton step, solved by LAPACK
+    # a large batch goes on near the solution by chord steps (the factors of a Newton step before) and
+    # skips the polish at rounding level; small batches take every step as a Newton step, by LAPACK
     count = 3 * BATCHED_SOLVE
     poses = random_poses(freehex, count, rng, angle_range=np.radians(10.0))
     readings = encoder_readings(freehex, poses)

@@ -607,7 +607,9 @@ class _Working:
     """The poses :func:`_solve_batch` still iterates, poses last, with their state; shrunk as poses finish."""
 
     def __init__(self, index, targets, poses, residual, jacobian):
-        self.index, self.targets, self.poses, self.residual, self.jacobian = index, targets, poses, residual, jacobian
+        """The arrays given become the state (:meth:`keep` writes into them), ``targets`` excepted."""
+        self.index, self.poses, self.residual, self.jacobian = index, poses, residual, jacobian
+        self.targets = targets.copy()
         self.cost = np.sum(residual**2, axis=0)
         self.largest = np.max(np.abs(residual), axis=0)
         self.window_cost = self.cost.copy()
@@ -621,12 +623,30 @@ class _Working:
         self.factors: _Factors | None = None
 
     def keep(self, kept: np.ndarray) -> None:
-        """Keep the poses ``kept`` (a mask) only."""
-        for name in ("index", "targets", "poses", "residual", "jacobian", "cost", "largest", "window_cost",
-                     "damping", "accepted_steps", "creeping", "checked_largest", "chord"):
-            setattr(self, name, _columns(getattr(self, name), kept))
+        """Keep the poses ``kept`` (a mask) only.
+
+        When few leave, the last poses kept move into their places and the arrays end there (views
+        whose rows stay contiguous), instead of copying every array: the poses change order, which
+        ``index`` follows.
+        """
+        names = ["index", "targets", "poses", "residual", "jacobian", "cost", "largest", "window_cost",
+                 "damping", "accepted_steps", "creeping", "checked_largest", "chord"]
+        arrays = [getattr(self, name) for name in names]
         if self.factors is not None:
-            self.factors = self.factors.subset(kept)
+            arrays += [self.factors.lu, self.factors.valid]
+        remaining = np.count_nonzero(kept)
+        if 4 * (kept.size - remaining) > kept.size:
+            arrays = [_columns(array, kept) for array in arrays]
+        else:
+            holes = np.flatnonzero(~kept[:remaining])
+            moved = remaining + np.flatnonzero(kept[remaining:])
+            for array in arrays:
+                array[..., holes] = array[..., moved]
+            arrays = [array[..., :remaining] for array in arrays]
+        for name, array in zip(names, arrays, strict=False):
+            setattr(self, name, array)
+        if self.factors is not None:
+            self.factors = _Factors(arrays[-2], self.factors.order, arrays[-1])
 
 
 def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarray, tolerance: float,
