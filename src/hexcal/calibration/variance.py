@@ -214,6 +214,9 @@ class NoiseEstimate:
         Readings per group.
     squares : dict of str to float
         ``e^T S_g e``, the weighted squared residuals per group.
+    helmert : (numpy.ndarray, numpy.ndarray), optional
+        The Helmert matrix and redundancies the estimate was solved from (:func:`helmert_matrix`): every
+        weight scaled by one factor leaves them as they are (the hat matrix does not change).
     """
 
     sigmas: dict
@@ -221,6 +224,7 @@ class NoiseEstimate:
     redundancy: dict
     readings: dict
     squares: dict = field(default_factory=dict)
+    helmert: tuple | None = field(default=None, repr=False, compare=False)
 
 
 def _stated(value, what: str):
@@ -677,7 +681,8 @@ def _helmert_solve(system: np.ndarray, right: np.ndarray, fallback: np.ndarray) 
 
 def variance_components(evaluation: Evaluation, weights: np.ndarray, model: NoiseModel,
                         sigmas: np.ndarray | None = None, use_replicates: bool = True,
-                        precision: np.ndarray | None = None, pieces: HatPieces | None = None) -> NoiseEstimate:
+                        precision: np.ndarray | None = None, pieces: HatPieces | None = None,
+                        helmert: tuple[np.ndarray, np.ndarray] | None = None) -> NoiseEstimate:
     """The sigma of every group at a solution: one Fisher-scoring (Helmert) step of REML.
 
     The estimated groups' variance factors ``f`` solve ``(T_EE + D) f = q_E - T_ES 1 + D f_0``
@@ -703,6 +708,9 @@ def variance_components(evaluation: Evaluation, weights: np.ndarray, model: Nois
         Prior equations' weights (see :func:`helmert_matrix`).
     pieces : HatPieces, optional
         :func:`hat_pieces` of ``evaluation``, ``weights`` and ``precision`` when the caller has them.
+    helmert : (numpy.ndarray, numpy.ndarray), optional
+        :func:`helmert_matrix` of them, or of ``weights`` times a common factor (``NoiseEstimate.helmert``
+        of an estimate there), when the caller has it: not formed again.
 
     Returns
     -------
@@ -711,8 +719,8 @@ def variance_components(evaluation: Evaluation, weights: np.ndarray, model: Nois
     """
     sigmas = model.sigmas if sigmas is None else sigmas
     groups = model.groups
-    matrix, redundancies = helmert_matrix(evaluation, weights, groups, precision,
-                                          cross_terms=any(g.estimated for g in groups), pieces=pieces)
+    matrix, redundancies = helmert if helmert is not None else helmert_matrix(
+        evaluation, weights, groups, precision, cross_terms=any(g.estimated for g in groups), pieces=pieces)
     weighted = evaluation.residuals * weights
     squares = np.array([float(np.sum(weighted[:, g.rows] ** 2)) for g in groups])
     current = np.array([model.group_sigma(g, sigmas) for g in groups])
@@ -744,7 +752,8 @@ def variance_components(evaluation: Evaluation, weights: np.ndarray, model: Nois
         redundancy[group.name] = float(redundancies[k])
         readings[group.name] = int(np.sum(evaluation.valid[:, group.rows] & (weights[:, group.rows] != 0)))
     return NoiseEstimate(sigmas=estimate, std=std, redundancy=redundancy, readings=readings,
-                         squares={g.name: float(squares[k]) for k, g in enumerate(groups)})
+                         squares={g.name: float(squares[k]) for k, g in enumerate(groups)},
+                         helmert=(matrix, redundancies))
 
 
 @dataclass(frozen=True)
@@ -879,11 +888,15 @@ def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: 
                 else:
                     evaluation = None
             if float(np.max(np.abs(ratio - 1.0))) > SETTLED:
-                evaluation, judged = assess(state, weights)
-                pieces = hat_pieces(evaluation, judged, precision,
-                                    *_solver_analysis(state, evaluation, judged is weights))
+                # the estimate again at the scaled sigmas (its ridge and replicate prior are centred on them);
+                # with the solver's weights scaled, the hat matrix and the Helmert matrix stand as they are
+                helmert = estimate.helmert if evaluation is not None else None
+                if evaluation is None:
+                    evaluation, judged = assess(state, weights)
+                    pieces = hat_pieces(evaluation, judged, precision,
+                                        *_solver_analysis(state, evaluation, judged is weights))
                 estimate = variance_components(evaluation, judged, model, sigmas, precision=precision,
-                                               pieces=pieces)
+                                               pieces=pieces, helmert=helmert)
             break
         if np.all(np.abs(ratio - 1.0) <= settled) or getattr(state, "status", "converged") != "converged":
             break
