@@ -965,21 +965,22 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
     # then share their first Newton step); a pose that fails from it is retried from its own
     fitted = initial is None
     if fitted:
-        start = np.repeat(fitted_start(geometry, np.median(readings, axis=0)), count, axis=0)
+        start = np.repeat(fitted_start(geometry, np.median(readings, axis=0)).T, count, axis=1)  # (6, n)
     else:
         initial = np.broadcast_to(np.asarray(initial, dtype=float), (count, 6))
         unknown = ~np.all(np.isfinite(initial), axis=1)
         start = initial.copy()
         if np.any(unknown):
             start[unknown] = fitted_start(geometry, readings[unknown])
+        start = np.ascontiguousarray(start.T)
     equations = _LegEquations(geometry)
-    targets = np.ascontiguousarray((geometry.offsets + geometry.encoder_scale * readings).T)
+    # poses last from the start: on (n, 6) arrays each operation runs n loops over 6 numbers
+    targets = geometry.offsets[:, None] + geometry.encoder_scale[:, None] * np.ascontiguousarray(readings.T)
     with Progress("forward kinematics", count, "poses") as progress:
         report = None if on_solved is None else (
             lambda rows, solved: on_solved(rows, np.concatenate([solved[:3], wrap_angles(solved[3:])]).T))
-        poses, status, residuals, iterations = _solve_blocks(equations, targets, np.ascontiguousarray(start.T),
-                                                             tolerance, max_iterations, least_squares, progress,
-                                                             report, give_up)
+        poses, status, residuals, iterations = _solve_blocks(equations, targets, start, tolerance, max_iterations,
+                                                             least_squares, progress, report, give_up)
     failed = np.flatnonzero(status != FKStatus.CONVERGED)
     if fitted and failed.size:
         own = np.ascontiguousarray(fitted_start(geometry, readings[failed]).T)
@@ -1018,6 +1019,11 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
 
 def _result(poses: np.ndarray, status: np.ndarray, residuals: np.ndarray, iterations: np.ndarray) -> FKResult:
     """The FKResult of :func:`_solve_blocks` arrays, poses (6, n) wrapped in place."""
-    # Newton may turn the platform by whole turns on the way (far from the start, unreachable readings)
-    poses[3:] = wrap_angles(poses[3:])
+    # Newton may turn the platform by whole turns on the way (far from the start, unreachable readings);
+    # wrap_angles leaves the angles in range as they are, so only the others are passed (it takes ~50 ns
+    # an angle)
+    angles = poses[3:]
+    outside = np.flatnonzero(~np.all((angles > -np.pi) & (angles <= np.pi), axis=0))
+    if outside.size:
+        angles[:, outside] = wrap_angles(angles[:, outside])
     return FKResult(poses=np.ascontiguousarray(poses.T), status=status, residuals=residuals, iterations=iterations)
