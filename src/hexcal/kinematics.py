@@ -816,6 +816,23 @@ def _solve_blocks(equations: _LegEquations, targets: np.ndarray, poses: np.ndarr
     return tuple(np.concatenate(parts, axis=-1) for parts in zip(*blocks, strict=True))
 
 
+#: glibc hands the top of its heap back to the system whenever more than twice the largest block it has
+#: mapped and freed again lies free there; FK of a large batch allocates and frees some MB of arrays an
+#: iteration, which then fault in again page by page (24,100 poses: ~26 MB, ~14 ms of system time a
+#: call, a fifth of its time). Freeing one mapped block of this many bytes raises that threshold for the
+#: rest of the process (glibc's dynamic mmap and trim thresholds, mallopt(3)); elsewhere it costs a map.
+_HEAP_BLOCK = 16 * 2**20
+_heap_kept = False
+
+
+def _keep_heap() -> None:
+    """Allocate and free one :data:`_HEAP_BLOCK` array, once a process (the block is never touched)."""
+    global _heap_kept
+    if not _heap_kept:
+        np.empty(_HEAP_BLOCK // 8)
+        _heap_kept = True
+
+
 def fitted_start(geometry: Geometry, readings, candidates=None) -> np.ndarray:
     """Start poses for forward kinematics that fit the leg lengths, not the zero pose blindly.
 
@@ -973,6 +990,8 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
         if np.any(unknown):
             start[unknown] = fitted_start(geometry, readings[unknown])
         start = np.ascontiguousarray(start.T)
+    if count >= BATCHED_SOLVE:
+        _keep_heap()
     equations = _LegEquations(geometry)
     # poses last from the start: on (n, 6) arrays each operation runs n loops over 6 numbers
     targets = geometry.offsets[:, None] + geometry.encoder_scale[:, None] * np.ascontiguousarray(readings.T)
