@@ -248,6 +248,7 @@ def test_the_iteration_budget_counts_every_start(freehex_data):
                        progress=lambda iteration, cost: tried.append(iteration))
     assert not result.converged and result.status == "iteration-limit"
     assert result.iterations == len(tried) == 12
+    assert tried == list(range(1, 13))  # progress counts over the starts too, not from 1 at each
     assert "over all starts" in result.message
 
 

@@ -137,7 +137,8 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
         Default 200 (``ml``) or 500 (``paper``). With ``ml`` it is the budget of the whole calibration,
         counted over all its restarts (``result.iterations`` is that total).
     progress : callable, optional
-        ``progress(iteration, cost)`` after each iteration.
+        ``progress(iteration, cost)`` after each iteration, ``iteration`` counted (with ``ml``) over
+        all the calibration's restarts, as its budget is.
     per_session : sequence of str
         Groups that get one value per session (data set), each also free: ``("tracker-frames",)``
         when an instrument was set up again, ``("base",)`` (and ``"targets"``) for the layouts of a

@@ -241,6 +241,7 @@ def solve_ml(problem: CalibrationProblem, initial: Geometry, initial_poses: np.n
     def run(fit: Fit, first_stage: int, limit: int, abandon: bool = True, accelerate: str = "always") -> int:
         """The loss stages from ``first_stage`` on, up to ``limit`` iterations of ``fit``: the stage reached."""
         known = len(fit.history)
+        fit.earlier_iterations = spent - fit.iterations  # the other starts' (spent counts this fit's so far)
         stage = _fit_stages(problem, fit, limit, first_stage, abandon, accelerate)
         costs.extend(fit.history[known or (1 if costs else 0):])
         return stage
@@ -307,7 +308,7 @@ def solve_ml(problem: CalibrationProblem, initial: Geometry, initial_poses: np.n
     if fit.status == Status.ITERATION_LIMIT:
         fit.message = (f"iteration limit {budget} reached before convergence, counted over all starts "
                        f"(cost {fit.history[-1]:.6g})")
-    fit.iterations, fit.history = spent, costs
+    fit.iterations, fit.history, fit.earlier_iterations = spent, costs, 0
     if not fit.converged:
         fit.message += f" (best of {attempts} starts: {label})"
     elif label != _FIRST_START:
@@ -796,7 +797,7 @@ def _iterate(problem: CalibrationProblem, fit: Fit, loss: str, limit: int, aband
             evaluation, weights, cost = trial
             fit.history.append(cost)
             if problem.progress is not None:
-                problem.progress(fit.iterations, cost)
+                problem.progress(fit.earlier_iterations + fit.iterations, cost)
             if cost > abandon_above and _stagnant(fit.history):
                 fit.status = Status.STALLED
                 fit.message = (f"the cost stagnates far above the noise after {fit.iterations} iterations "

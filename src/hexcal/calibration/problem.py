@@ -88,7 +88,8 @@ class CalibrationProblem:
     max_iterations : int
         The budget of the whole calibration, counted over all restarts.
     progress : callable, optional
-        ``progress(iteration, cost)`` after each iteration.
+        ``progress(iteration, cost)`` after each iteration, ``iteration`` counted over all the
+        calibration's starts and re-fits (as its budget is).
     """
 
     start: Geometry
@@ -162,6 +163,9 @@ class Fit:
     history : list of float
         The cost at the start and after each iteration.
     iterations : int
+    earlier_iterations : int
+        Iterations the calibration spent on other starts before this fit's own, so that progress
+        counts over the whole calibration (its budget is counted so).
     status : Status
     message : str
     evaluation : Evaluation, optional
@@ -184,6 +188,7 @@ class Fit:
     weights: np.ndarray | None = None
     history: list[float] = field(default_factory=list)
     iterations: int = 0
+    earlier_iterations: int = 0
     status: Status = Status.ITERATION_LIMIT
     message: str = ""
     evaluation: Evaluation | None = None
