@@ -115,3 +115,17 @@ def test_a_failed_paper_step_reports_a_status_member(freehex, freehex_paper_data
     poses = forward_kinematics(start, freehex_paper_data.encoders, sequence=True).poses
     fit = solve_paper(problem, start, poses, jacobian="published")
     assert fit.status is Status.STALLED and not fit.converged
+
+
+def test_fits_from_two_starts_stop_within_a_small_fraction_of_a_std_of_each_other(freehex, freehex_start):
+    """A least-squares stage stops once its next step is below 1.4e-3 std (Termination.SETTLED): fits of one
+    data set from the Table 2 start and from 1 mm off the truth end at one minimum to a few of that."""
+    data = simulate(freehex, paper_sequence(freehex), noise_encoder=1e-3, noise_sensor=1e-3,
+                    rng=np.random.default_rng(7))
+    table2 = calibrate(freehex_start, data, free="base,platform")
+    near = calibrate(perturb(freehex, "base,platform", 1.0, rng=3), data, free="base,platform")
+    assert table2.converged and near.converged
+    assert Termination.SETTLED.value in table2.message + near.message
+    seen = table2.std > 0
+    shift = np.abs(table2.parameters - near.parameters)[seen] / table2.std[seen]
+    assert shift.max() < 3e-3

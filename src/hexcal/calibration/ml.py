@@ -563,6 +563,7 @@ class Termination(enum.Enum):
     """Why a loss stage converged (:func:`check_termination`)."""
 
     FLOOR = "no step can lower the cost beyond rounding"
+    SETTLED = "the next step would move the fit by less than 1.4e-3 standard deviations"
     STEP = "the largest parameter step is below the tolerance"
     COST = "the cost no longer falls (by 1e-14 of itself or less)"
     ROBUST = "the robust stage's step is below a thousandth of a standard deviation"
@@ -733,7 +734,7 @@ def _iterate(problem: CalibrationProblem, fit: Fit, loss: str, limit: int, aband
     damping = _Damping(accelerate)
     for _ in range(limit - fit.iterations):
         residuals, pose_jacobian, parameter_jacobian, reduced, eigen = reduce(evaluation, weights)
-        outcome, refined, first_predicted = None, False, None
+        outcome, refined, first_predicted, floor = None, False, None, Termination.FLOOR
         while outcome is None:
             step, pose_steps, linear, predicted = predict(damping.value, residuals, pose_jacobian, parameter_jacobian,
                                                           reduced, eigen)
@@ -746,7 +747,7 @@ def _iterate(problem: CalibrationProblem, fit: Fit, loss: str, limit: int, aband
                     <= _STATISTICAL_FLOOR * settled_scale * cost):
                 # even the undamped step (which the damped one's predicted decrease is below) would move the
                 # parameters by less than 1.4e-3 of their std at the sigmas the residuals give: settled
-                outcome = _Step.FLOOR
+                outcome, floor = _Step.FLOOR, Termination.SETTLED
                 break
             if damping.accelerating and not damping.linear_regime:
                 step, pose_steps = _accelerated(step, pose_steps, linear, residuals, reduced, eigen, damping.value,
@@ -789,7 +790,7 @@ def _iterate(problem: CalibrationProblem, fit: Fit, loss: str, limit: int, aband
             fit.message = (f"no step reduces the cost any more after {fit.iterations} iterations "
                            f"(cost {cost:.6g}); the start may be too far off or the data inconsistent")
             break
-        termination = Termination.FLOOR
+        termination = floor
         if outcome is _Step.ACCEPTED:
             fit.iterations += 1
             previous_cost = cost

@@ -41,7 +41,8 @@ class Status(enum.StrEnum):
     """Why a fit stopped (the summary's ``status``)."""
 
     CONVERGED = "converged"
-    """The step or the cost's fall met the tolerance, or no step can lower the cost beyond rounding."""
+    """The step or the cost's fall met the tolerance, no step can lower the cost beyond rounding, or the next
+    step would move the parameters by less than 1.4e-3 of their standard deviation."""
     ITERATION_LIMIT = "iteration-limit"
     """The budget ran out first."""
     STALLED = "stalled"
