@@ -53,7 +53,14 @@ _EVALUATIONS = 300
 
 
 def _reference_row(data: Measurements) -> int | None:
-    """The complete row whose encoders are nearest the median reading of every limb, or None."""
+    """The complete row whose encoders are nearest the median reading of every limb, or None.
+
+    Sequences that move one leg at a time from a home pose (the paper's: 240 of its 241 rows differ
+    from the home row in one leg, by 1 to 10 mm) measure the influence about the home row only: about
+    any other row the changes mix two legs, whose cross terms no row determines. About other rows even
+    the truth's :func:`response_mismatch` is 0.4 to 1.0 (instead of 0.007), so first-order starts from
+    other reference rows, or from several at once, do not help there.
+    """
     complete = np.flatnonzero(np.all(np.isfinite(data.sensors), axis=1) & np.all(np.isfinite(data.encoders), axis=1))
     if complete.size == 0:
         return None
