@@ -604,9 +604,11 @@ def helmert_matrix(evaluation: Evaluation, weights: np.ndarray, groups, precisio
     ``T_gj = |S_g M S_j|^2 - 2 sum_k <S_g Q_k S_j, S_g M_k S_j> + <L^T G_g L, L^T G_j L>``,
     ``G_g = P~^T S_g P~`` (so ``L^T G_g L = sum_k Z_k^T S_g Z_k``), and ``r_g = trace(S_g M) - |S_g Z|^2``.
 
-    ``Z`` is one product of the stacked dense ``P_k`` with ``L`` and a batched one with ``M_k``; each
-    group's ``L^T G_g L`` one product of ``Z``'s rows: ``n m c rank + n m rank^2`` work in large BLAS
-    calls, where the sums over parameter-Jacobian entries of every group pair took ``4 n m E^2``.
+    ``Z`` is formed from the entries of ``P_k`` (each row's entries times their rows of ``L``: ``n E rank``
+    work, not the ``n m c rank`` of the dense ``P_k``, each sum in that product's order) and one batched
+    product with ``M_k``; each group's ``L^T G_g L`` one product of ``Z``'s rows: ``n E rank + n m rank^2``
+    work in large BLAS calls, where the sums over parameter-Jacobian entries of every group pair took
+    ``4 n m E^2``.
 
     Parameters
     ----------
@@ -635,18 +637,27 @@ def helmert_matrix(evaluation: Evaluation, weights: np.ndarray, groups, precisio
     # a reading's share of the pose part of the hat matrix is 1 - M_ii (0 for a missing one)
     diagonal = np.diagonal(projector, axis1=1, axis2=2)
     redundancies = np.array([float(np.sum(diagonal[:, g.rows])) for g in groups])
-    reduced_grams = np.zeros((len(groups), factor.shape[1], factor.shape[1]))  # L^T G_g L
+    rank = factor.shape[1]
+    reduced_grams = np.zeros((len(groups), rank, rank))  # L^T G_g L
     # per reading pair (i, j), summed over the poses: M_ij^2 and Q_ij M_ij; a group pair's terms are
     # then sums over its corner of these (m, m) matrices
     squares, crossed = np.zeros(projector.shape[1:]), np.zeros(projector.shape[1:])
-    for first in range(0, count, POSE_BLOCK):  # the (b, m, c) dense blocks stay small
+    # each row's entries of P_k in the order of their columns, so that each sum runs in the order of the
+    # product with the dense P_k (the same numbers, to the bit here): those columns and the entries' positions
+    entry_rows = []
+    for row in np.unique(parameters.rows):
+        entries = np.flatnonzero(parameters.rows == row)
+        entries = entries[np.argsort(parameters.columns[entries], kind="stable")]
+        entry_rows.append((row, parameters.columns[entries], entries))
+    for first in range(0, count, POSE_BLOCK):  # the (b, m, rank) blocks stay small
         block = slice(first, first + POSE_BLOCK)
-        dense = parameters.dense(block)  # P_k, (b, m, c)
-        height, width = dense.shape[1:]
-        through = (dense.reshape(-1, width) @ factor).reshape(-1, height, factor.shape[1])  # P_k L
+        values = parameters.values[block]
+        through = np.zeros((len(values), projector.shape[1], rank))  # P_k L, from the entries
+        for row, columns, entries in entry_rows:
+            through[:, row] = values[:, entries] @ factor[columns]
         through = projector[block] @ through  # Z_k, (b, m, rank)
         for a, group in enumerate(groups):
-            rows = through[:, group.rows].reshape(-1, factor.shape[1])
+            rows = through[:, group.rows].reshape(-1, rank)
             gram = rows.T @ rows
             redundancies[a] -= float(np.trace(gram))  # |S_g Z|^2
             reduced_grams[a] += gram
