@@ -216,3 +216,20 @@ def test_cli_rank_deficiency_is_reported(tmp_path, freehex, freehex_start, label
     assert f"sensor {freehex.sensor_names[0]} has no readings" in captured.err
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["identifiable"] == 17 and len(summary["undetermined"]) == 1
+
+
+def test_repeated_rows_are_those_numpy_unique_finds():
+    # independent route: numpy.unique over the rows as records; NaN equal to NaN, -0 to +0, and many
+    # rows sharing few values (so that groups of every size occur)
+    from hexcal.diagnostics import _repeated_rows
+
+    rng = np.random.default_rng(7)
+    values = rng.integers(0, 3, size=(400, 4)).astype(float)
+    values[rng.random(values.shape) < 0.1] = np.nan
+    values[rng.random(values.shape) < 0.1] = -0.0
+    for rows in (values, values[:1], values[:0], np.unique(np.nan_to_num(values, nan=9.0), axis=0)):
+        _, first, counts = np.unique(np.where(np.isnan(rows), np.inf, rows), axis=0, return_index=True,
+                                     return_counts=True)
+        found, largest = _repeated_rows(rows)
+        np.testing.assert_array_equal(found, np.sort(first[counts > 1]))
+        assert largest == int(counts.max(initial=0))
