@@ -90,6 +90,30 @@ def point_distances(platform_points, base_points, poses, jacobian: bool = False)
     base_points = np.asarray(base_points, dtype=float)
     poses = np.asarray(poses, dtype=float)
     count, points = len(poses), len(platform_points)
+    if count <= DISTANCE_BLOCK:
+        return _block_distances(platform_points, base_points, poses, jacobian)
+    # block by block: each block's (b, k) temporaries stay in the processor's cache, the numbers are the same
+    distances = np.empty((count, points))
+    if jacobian:
+        pose_jacobian, rotation = np.empty((count, points, 6)), np.empty((count, 3, 3))
+    for first in range(0, count, DISTANCE_BLOCK):
+        block = slice(first, first + DISTANCE_BLOCK)
+        part = _block_distances(platform_points, base_points, poses[block], jacobian)
+        if jacobian:
+            distances[block], _, pose_jacobian[block], rotation[block] = part
+        else:
+            distances[block] = part
+    return (distances, pose_jacobian[..., :3], pose_jacobian, rotation) if jacobian else distances
+
+
+#: Poses per block of :func:`point_distances`: a block's temporaries then stay in the processor's cache
+#: (the Jacobian of 9 distances at 24,100 poses: 28 -> 14 ms at 1024 or 2048, 22 ms at 4096).
+DISTANCE_BLOCK = 1024
+
+
+def _block_distances(platform_points: np.ndarray, base_points: np.ndarray, poses: np.ndarray, jacobian: bool):
+    """:func:`point_distances` of one block of poses (float arrays)."""
+    count, points = len(poses), len(platform_points)
     rotation = rotation_matrix(poses[:, 3:])
     # Work on contiguous (n, k) arrays, one per vector component: one (3n, 3) @ (3, k) product instead
     # of n small ones, its rows in component order (numpy runs an operation on a strided (n, k) view
