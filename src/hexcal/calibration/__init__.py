@@ -32,6 +32,7 @@ from ..model.rows import RowLayout
 from ..model.sessions import LIMB_GROUPS, as_starts, session_starts
 from ..model.setup import ProblemSetup
 from ..units import check_units
+from .drift import drift_notes
 from .gross import fitted_gross, gross_note, gross_readings, leave_out, merge_outliers
 from .mirror import nearer_twin
 from .ml import LOSSES, initial_poses, refine_poses, resume_ml, solve_ml
@@ -211,6 +212,9 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
             raise DataError("; ".join(errors))
         for finding in findings:
             logger.log(logging.INFO if finding.level == "info" else logging.WARNING, finding.message)
+    drifts = [f"{session_data.source}: {note}" if session_data.source else note
+              for number, (session_data, session_start) in enumerate(zip(sessions, starts_by_session, strict=True))
+              for note in drift_notes(session_start, session_data, noise.sets[session == number])]
     def start_poses(stacked, session):
         return session_initial_poses(work, stacked, session) if several_layouts else initial_poses(work, stacked)
 
@@ -268,7 +272,7 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
                                          None if fit.analysis is None else fit.analysis[1], settled.pieces), work)
         verdict = misfit(noise, settled.estimate, final_evaluation, work,
                          fit.confirmed if method == "ml" else None,
-                         hints=[*zeros, *([gross_note(stacked, gross, work.units)] if gross else [])]
+                         hints=[*zeros, *drifts, *([gross_note(stacked, gross, work.units)] if gross else [])]
                          ) if fit.converged else None
         if verdict is not None:
             logger.warning(verdict)
@@ -277,7 +281,7 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
             # a fit that stopped short: first what to try, then what its residuals would say of a converged one
             notes = [*settled.notes, *stated_below_replicates(noise, work.units),
                      *([] if fit.converged else [unconverged_note(noise, settled.estimate)]),
-                     *above_replicates(noise, settled.estimate, final_evaluation, work), *zeros]
+                     *above_replicates(noise, settled.estimate, final_evaluation, work), *zeros, *drifts]
             for note in notes:
                 logger.warning(note)
             if notes:

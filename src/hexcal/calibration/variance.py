@@ -175,6 +175,8 @@ class NoiseModel:
         The replicate (pure-error) sigma per group name where replicates exist.
     replicate_freedom : dict of str to int
         Its degrees of freedom.
+    sets : numpy.ndarray of int, shape (n,), optional
+        The replicate set of each pose of the data (:func:`replicate_sets`), -1 for none.
     """
 
     sigmas: np.ndarray
@@ -182,6 +184,7 @@ class NoiseModel:
     floor: float
     replicates: dict = field(default_factory=dict)
     replicate_freedom: dict = field(default_factory=dict)
+    sets: np.ndarray | None = None
 
     @property
     def estimated(self) -> tuple[NoiseGroup, ...]:
@@ -347,13 +350,14 @@ def noise_model(geometry: Geometry, data: Measurements, sigma_encoder=None, sigm
     if sigma_sensor is not None and not geometry.sensor_count:
         logger.warning("a sensor sigma was given, but the geometry has no distance sensor: it is ignored")
     model = NoiseModel(sigmas=sigmas, groups=tuple(groups), floor=ROUNDING_FLOOR * geometry.size)
-    replicates = replicate_sigmas(geometry, data, model)
+    sets = replicate_sets(data.encoders)
+    replicates = replicate_sigmas(geometry, data, model, sets)
     for group in model.estimated:
         if replicates.get(group.name, (0.0, 0))[0] > model.group_floor(group):
             sigmas[group.rows] = replicates[group.name][0]
     return NoiseModel(sigmas=sigmas, groups=model.groups, floor=model.floor,
                       replicates={name: value[0] for name, value in replicates.items()},
-                      replicate_freedom={name: value[1] for name, value in replicates.items()})
+                      replicate_freedom={name: value[1] for name, value in replicates.items()}, sets=sets)
 
 
 def replicate_sets(encoders: np.ndarray) -> np.ndarray:
@@ -487,7 +491,8 @@ def _pooled_std(values: np.ndarray, sets: np.ndarray) -> tuple[float, int]:
     return (float(np.sqrt(total / freedom)) if freedom else 0.0), freedom
 
 
-def replicate_sigmas(geometry: Geometry, data: Measurements, model: NoiseModel) -> dict[str, tuple[float, int]]:
+def replicate_sigmas(geometry: Geometry, data: Measurements, model: NoiseModel,
+                     sets: np.ndarray | None = None) -> dict[str, tuple[float, int]]:
     """The pure-error sigma of every group from poses repeated with the same encoder readings.
 
     Encoders in length units (times their scale); tracker orientations as the rotation from each
@@ -499,7 +504,7 @@ def replicate_sigmas(geometry: Geometry, data: Measurements, model: NoiseModel) 
     dict of str to (float, int)
         Per group name, the sigma and its degrees of freedom; empty when no pose repeats.
     """
-    sets = replicate_sets(data.encoders)
+    sets = replicate_sets(data.encoders) if sets is None else sets
     if not np.any(sets >= 0):
         return {}
     columns = {"encoder": data.encoders * geometry.encoder_scale}
