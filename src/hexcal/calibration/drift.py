@@ -88,9 +88,9 @@ def drift_notes(geometry: Geometry, data: Measurements, sets: np.ndarray | None 
         notes.append(f"{name} readings drift with the order of the poses: a pose read again {gap:.0f} poses later "
                      f"reads {abs(slope) * gap:.3g} {geometry.units} {more} ({abs(slope) / error:.3g} standard errors; "
                      f"{abs(slope) * span:.3g} {geometry.units} over the session, {abs(slope) * span / scatter:.3g} "
-                     f"times the scatter of repeated poses): thermal drift or a creeping instrument, which the "
-                     "model has no term for and the geometry absorbs in part; let the machine warm up first, "
-                     "or measure in shorter sessions")
+                     f"times the scatter of repeated poses): thermal drift, a creeping instrument or one set up "
+                     "again partway, which the model has no term for and the geometry absorbs in part; let the "
+                     "machine warm up first, or measure in shorter sessions (one data file each)")
     return notes
 
 
