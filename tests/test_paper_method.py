@@ -139,6 +139,16 @@ def test_recovers_the_freehex_from_the_paper_start(freehex, freehex_start, freeh
     assert np.all(np.diff(history) <= 1e-6 * freehex_paper_data.sensors.size)
 
 
+def test_progress_counts_on_through_the_noise_re_fit(freehex, freehex_start):
+    # 5 um encoders, 2 um ball-bars, nothing stated: one re-fit with the estimated sigmas after the first fit
+    data = simulate(freehex, paper_sequence(freehex), noise_encoder=0.005, noise_sensor=0.002, rng=1)
+    seen = []
+    result = calibrate(freehex_start, data, free="base,platform", method="paper",
+                       progress=lambda iteration, cost: seen.append(iteration))
+    assert "re-fit" in result.message
+    assert seen == list(range(1, result.iterations + 1))  # not 1, 2, ..., then 1 again
+
+
 @pytest.mark.parametrize("free", list(SETS))
 def test_recovers_a_large_hexapod(large_hexapod, free):
     data = simulate(large_hexapod, random_poses(large_hexapod, 60, rng=1))

@@ -242,7 +242,11 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
             fit = solve_paper(problem, initial, poses)
 
             def refit(sigmas, fitted):
-                refitted = solve_paper(problem.with_sigmas(sigmas), unpack(work, fitted.parameters), fitted.poses)
+                again = problem.with_sigmas(sigmas)
+                if progress is not None:  # counted on from the fits before, as the ml method's re-fits are
+                    again = dataclasses.replace(again, progress=lambda iteration, cost: progress(
+                        fitted.iterations + iteration, cost))
+                refitted = solve_paper(again, unpack(work, fitted.parameters), fitted.poses)
                 refitted.iterations += fitted.iterations
                 refitted.history = fitted.history + refitted.history[1:]
                 refitted.extra = {**fitted.extra, **refitted.extra}
