@@ -17,7 +17,9 @@ Forward kinematics (Fig. 2) solves ``|h + R m_i - f_i| = o_i + scale_i l_i`` for
 damped Newton iteration (Levenberg-Marquardt on the six leg equations), all poses at once. With zero
 damping a step is the paper's Newton step ``dq = -S^{-1} g``; damping is raised only for a pose whose
 step failed to reduce its residual, which makes the solver return the least-squares pose when the
-lengths cannot be reached exactly (a poor geometry estimate) instead of wandering off.
+lengths cannot be reached exactly (a poor geometry estimate) instead of wandering off. Near the
+solution, a pose of a large batch reuses the factors of its last Newton step (chord steps), which
+converge at the rate that step gained for a fifth of a Newton step's work.
 """
 
 from __future__ import annotations
@@ -682,8 +684,8 @@ def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarra
     step eliminated in a batch (:func:`_newton_steps`) took within the tolerance, or within
     :data:`_CHORD_START` tolerances while gaining :data:`_CHORD_GAIN`, goes on by chord steps: that
     step's factors again, while each gains as much (a chord step converges at the rate the Newton step
-    gained; the polish of a pose within the tolerance changes its result at rounding level only); see
-    also :data:`_POLISHED`. The poses that stop
+    gained; polished so, a pose's leg errors end below ~1e-14 of the robot's size, as with a Newton
+    step); see also :data:`_POLISHED`. The poses that stop
     leave the working arrays (:class:`_Working`), so every operation runs on the poses that go on, and
     the Jacobian is formed only at the accepted poses that go on. A pose found creeping (unreachable)
     goes on towards its least-squares pose while iterations are left, or, without ``least_squares``,
@@ -947,8 +949,8 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
         solution of the nearest earlier pose that converged (repeated while that helps).
     tolerance : float, optional
         Largest accepted leg-length error, length units. Default ``1e-10 * geometry.size``; a
-        pose within it takes one more Newton step, so the returned error is usually at rounding
-        level.
+        pose within it takes one more Newton (or, in a large batch, chord) step, so the returned error
+        is usually at rounding level.
     max_iterations : int
         Newton iterations per attempt.
     least_squares : bool
