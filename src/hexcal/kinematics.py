@@ -538,11 +538,14 @@ class _Factors:
             return _substitute(self.lu, -residual[self.order])
 
 
-def _newton_steps(jacobian: np.ndarray, residual: np.ndarray) -> tuple[np.ndarray, _Factors | None]:
+def _newton_steps(jacobian: np.ndarray, residual: np.ndarray,
+                  rank: np.ndarray | None = None) -> tuple[np.ndarray, _Factors | None]:
     """Newton steps ``x = -S^{-1} g``, poses last: S (6, 6, m), g (6, m), result (6, m); and their factors.
 
     From :data:`BATCHED_SOLVE` poses on: the poses of a batch have similar leg Jacobians, so the row
-    order that partial pivoting picks for one of them serves all, and every system is eliminated in
+    order that partial pivoting picks for one of them (the first finite one, in the order ``rank``
+    (m,) gives, where given: the poses' order in the batch, which :meth:`_Working.keep` changes) serves
+    all, and every system is eliminated in
     that order at once (:func:`_eliminate`); a system it does not suit (a multiplier above
     :data:`_LARGEST_MULTIPLIER`, or a zero pivot) is solved again by LAPACK, with row exchanges, as all
     are below that count. A singular S gives the pseudo-inverse step (or a non-finite one). The
@@ -550,8 +553,11 @@ def _newton_steps(jacobian: np.ndarray, residual: np.ndarray) -> tuple[np.ndarra
     """
     if residual.shape[1] < BATCHED_SOLVE:
         return _pivoted_steps(jacobian, residual), None
-    finite = [0] if np.all(np.isfinite(jacobian[..., 0])) else np.flatnonzero(np.all(np.isfinite(jacobian),
-                                                                                     axis=(0, 1)))
+    lead = 0 if rank is None else int(np.argmin(rank))
+    finite = [lead] if np.all(np.isfinite(jacobian[..., lead])) else np.flatnonzero(
+        np.all(np.isfinite(jacobian), axis=(0, 1)))
+    if len(finite) > 1 and rank is not None:
+        finite = [finite[np.argmin(rank[finite])]]
     order = _pivot_order(jacobian[..., finite[0]]) if len(finite) else np.arange(len(jacobian))
     lu = jacobian[order]
     with np.errstate(all="ignore"):
@@ -573,19 +579,21 @@ def _pivoted_steps(jacobian: np.ndarray, residual: np.ndarray) -> np.ndarray:
             return -np.einsum("nij,nj->in", np.linalg.pinv(blocks), right)
 
 
-def _steps(jacobian: np.ndarray, residual: np.ndarray, damping: np.ndarray) -> tuple[np.ndarray, _Factors | None]:
+def _steps(jacobian: np.ndarray, residual: np.ndarray, damping: np.ndarray,
+           rank: np.ndarray) -> tuple[np.ndarray, _Factors | None]:
     """Newton steps ``-S^{-1} g`` where undamped, damped least-squares steps elsewhere.
 
-    ``jacobian`` (6, 6, m) in twist coordinates, ``residual`` (6, m); returns the steps (6, m) and,
-    when all were Newton steps, their factors as :func:`_newton_steps` gives them (else None).
+    ``jacobian`` (6, 6, m) in twist coordinates, ``residual`` (6, m), ``rank`` (m,) as in
+    :func:`_newton_steps`; returns the steps (6, m) and, when all were Newton steps, their factors as
+    :func:`_newton_steps` gives them (else None).
     """
     plain = damping == 0
     if not plain.any():
         return _damped_steps(jacobian, residual, damping), None
     if plain.all():
-        return _newton_steps(jacobian, residual)
+        return _newton_steps(jacobian, residual, rank)
     steps = np.empty_like(residual)
-    steps[:, plain] = _newton_steps(_columns(jacobian, plain), _columns(residual, plain))[0]
+    steps[:, plain] = _newton_steps(_columns(jacobian, plain), _columns(residual, plain), rank[plain])[0]
     steps[:, ~plain] = _damped_steps(_columns(jacobian, ~plain), _columns(residual, ~plain), damping[~plain])
     return steps, None
 
@@ -721,7 +729,7 @@ def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarra
         previous = work.largest.copy()
         chord = work.chord
         if not chord.any():
-            twists, factors = _steps(work.jacobian, work.residual, work.damping)
+            twists, factors = _steps(work.jacobian, work.residual, work.damping, work.index)
         elif chord.all():
             twists, factors = work.factors.steps(work.residual), work.factors
         else:
@@ -729,7 +737,7 @@ def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarra
             twists[:, chord] = factors.subset(chord).steps(_columns(work.residual, chord))
             rest = np.flatnonzero(~chord)
             twists[:, rest], new = _steps(_columns(work.jacobian, rest), _columns(work.residual, rest),
-                                          work.damping[rest])
+                                          work.damping[rest], work.index[rest])
             factors = _Factors(factors.lu, factors.order, chord.copy())
             if new is not None and np.array_equal(new.order, factors.order):  # as good as always
                 factors.lu[..., rest], factors.valid[rest] = new.lu, new.valid
