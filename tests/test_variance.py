@@ -92,6 +92,9 @@ def test_helmert_matrix_and_redundancies_equal_those_of_the_dense_hat_matrix(fre
                                rtol=1e-6)  # (the pose blocks are regularised by 1e-14)
     # the rows of Helmert's matrix add up to the redundancies, which add up to the degrees of freedom
     np.testing.assert_allclose(matrix.sum(axis=1), redundancies, rtol=1e-6)
+    # the redundancies alone (every sigma stated) are the same
+    np.testing.assert_allclose(helmert_matrix(evaluation, weights, groups, cross_terms=False)[1], redundancies,
+                               rtol=1e-12)
     assert redundancies.sum() == pytest.approx(30 * 9 - 6 * 30 - free.size, rel=1e-6)
 
 

@@ -663,6 +663,9 @@ def helmert_matrix(evaluation: Evaluation, weights: np.ndarray, groups, precisio
         through = projector[block] @ through  # Z_k, (b, m, rank)
         for a, group in enumerate(groups):
             rows = through[:, group.rows].reshape(-1, rank)
+            if not cross_terms:  # |S_g Z|^2 alone: the squares of Z's rows, not their products
+                redundancies[a] -= float(np.vdot(rows, rows))
+                continue
             gram = rows.T @ rows
             redundancies[a] -= float(np.trace(gram))  # |S_g Z|^2
             reduced_grams[a] += gram
