@@ -12,6 +12,7 @@ from hexcal.rotation import (
     invert_poses,
     rotation_derivatives,
     rotation_matrix,
+    rotation_rows,
     wrap_angles,
 )
 
@@ -38,6 +39,18 @@ def test_matches_elementary_product(rng):
     ry = np.array([[c(beta), 0, s(beta)], [0, 1, 0], [-s(beta), 0, c(beta)]])
     rz = np.array([[c(gamma), -s(gamma), 0], [s(gamma), c(gamma), 0], [0, 0, 1]])
     np.testing.assert_allclose(rotation_matrix([alpha, beta, gamma]), ry @ rx @ rz, atol=1e-14)
+
+
+def test_rotation_rows_are_rotation_matrix_bit_for_bit(rng):
+    # poses last, from a strided view of a (6, n) pose array (rows not adjacent), an odd count: the
+    # sines and cosines of all angles in one call each give each matrix entry's bits of rotation_matrix
+    poses = random_poses(rng, 1001).T
+    view = poses[3:, 1:]
+    rows = rotation_rows(view)
+    assert rows.shape == (9, 1000)
+    assert np.array_equal(rows, rotation_matrix(view.T).reshape(1000, 9).T)
+    expected = Rotation.from_euler("zxy", view.T[:, [2, 0, 1]]).as_matrix().reshape(1000, 9).T
+    np.testing.assert_allclose(rows, expected, atol=1e-14)
 
 
 def test_single_and_batched_shapes():

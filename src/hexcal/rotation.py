@@ -46,7 +46,7 @@ def _closed_form(angles, derivatives: bool):
     cg, sg = np.cos(angles[..., 2]), np.sin(angles[..., 2])
     sa_sg, sa_cg = sa * sg, sa * cg
     rotation = np.empty((*angles.shape[:-1], 3, 3))
-    _fill_entries(rotation.reshape(*angles.shape[:-1], 9), -1, ca, sa, cb, sb, cg, sg)
+    _fill_entries(np.moveaxis(rotation.reshape(*angles.shape[:-1], 9), -1, 0), ca, sa, cb, sb, cg, sg)
     if not derivatives:
         return rotation
     d = np.zeros((*angles.shape[:-1], 3, 3, 3))
@@ -69,19 +69,24 @@ def _closed_form(angles, derivatives: bool):
     return rotation, d
 
 
-def _fill_entries(out: np.ndarray, axis: int, ca, sa, cb, sb, cg, sg) -> None:
-    """Write the nine entries of ``R`` (row by row) along ``axis`` of ``out`` from the angles' cosines and sines."""
+def _fill_entries(entries: np.ndarray, ca, sa, cb, sb, cg, sg) -> None:
+    """Write the nine entries of ``R`` (row by row) into ``entries[0..8]`` from the angles' cosines and sines.
+
+    Each entry is computed in its place (``out=``) with one scratch array for the second products:
+    the same operations in the same order as the expressions written out, without their temporaries.
+    """
     sa_sg, sa_cg = sa * sg, sa * cg
-    entries = np.moveaxis(out, axis, 0)
-    entries[0] = cb * cg + sb * sa_sg
-    entries[1] = sb * sa_cg - cb * sg
-    entries[2] = sb * ca
-    entries[3] = ca * sg
-    entries[4] = ca * cg
-    entries[5] = -sa
-    entries[6] = cb * sa_sg - sb * cg
-    entries[7] = sb * sg + cb * sa_cg
-    entries[8] = cb * ca
+    product = np.empty_like(sa_sg)
+    entries = [entries[k, ...] for k in range(9)]  # arrays (``entries[k]`` of one matrix is a scalar)
+    np.add(np.multiply(cb, cg, out=entries[0]), np.multiply(sb, sa_sg, out=product), out=entries[0])
+    np.subtract(np.multiply(sb, sa_cg, out=entries[1]), np.multiply(cb, sg, out=product), out=entries[1])
+    np.multiply(sb, ca, out=entries[2])
+    np.multiply(ca, sg, out=entries[3])
+    np.multiply(ca, cg, out=entries[4])
+    np.negative(sa, out=entries[5])
+    np.subtract(np.multiply(cb, sa_sg, out=entries[6]), np.multiply(sb, cg, out=product), out=entries[6])
+    np.add(np.multiply(sb, sg, out=entries[7]), np.multiply(cb, sa_cg, out=product), out=entries[7])
+    np.multiply(cb, ca, out=entries[8])
 
 
 def rotation_rows(angles) -> np.ndarray:
@@ -106,8 +111,9 @@ def rotation_rows(angles) -> np.ndarray:
     """
     angles = np.asarray(angles, dtype=float)
     rows = np.empty((9, angles.shape[1]))
-    _fill_entries(rows, 0, np.cos(angles[0]), np.sin(angles[0]), np.cos(angles[1]), np.sin(angles[1]),
-                  np.cos(angles[2]), np.sin(angles[2]))
+    # the cosines and sines of all angles in one call each (one loop, not three)
+    (ca, cb, cg), (sa, sb, sg) = np.cos(angles), np.sin(angles)
+    _fill_entries(rows, ca, sa, cb, sb, cg, sg)
     return rows
 
 
