@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 
 from hexcal.calibration import calibrate, initial_poses
-from hexcal.calibration.first_order import PLANAR, first_order_start, measured_influence, response_mismatch
+from hexcal.calibration.first_order import (
+    PLANAR,
+    _influence_fit,
+    _reference_row,
+    first_order_start,
+    measured_influence,
+    response_mismatch,
+)
 from hexcal.geometry import Tracker, pack
 from hexcal.kinematics import forward_kinematics, sensor_distances
 from hexcal.measurements import Measurements
@@ -35,6 +42,23 @@ def test_measured_influence_matches_forward_kinematics(freehex_data):
     # the fit sees motions of up to 10 mm, so third-order terms bias it by a few per cent; a transposed
     # or sign-flipped influence would be off by the size of the entries
     np.testing.assert_allclose(influence, expected, rtol=0, atol=2e-2 * np.max(np.abs(expected)))
+
+
+def test_the_far_start_checks_joint_fit_is_the_per_sensor_fit(freehex_data, freehex_start):
+    # independent route: the per-sensor solves of measured_influence; with a missing reading the check
+    # falls back to them (equal to the bit), without one it solves for all sensors at once (to rounding)
+    _, data = freehex_data
+    reference = _reference_row(data)
+    separate = measured_influence(freehex_start, data, reference)
+    joint = _influence_fit(freehex_start, data, reference, jointly=True)
+    np.testing.assert_allclose(joint[0], separate[0], rtol=0, atol=1e-10 * np.max(np.abs(separate[0])))
+    assert joint[1] == separate[1]
+    sensors = data.sensors.copy()
+    sensors[reference + 1, 1] = np.nan
+    gappy = Measurements(encoders=data.encoders, sensors=sensors)
+    np.testing.assert_array_equal(_influence_fit(freehex_start, gappy, reference, jointly=True)[0],
+                                  measured_influence(freehex_start, gappy, reference)[0])
+    assert 0.5 < response_mismatch(freehex_start, data, initial_poses(freehex_start, data)[0]) < 1.2
 
 
 def test_the_truth_barely_moves(freehex_data):

@@ -97,17 +97,38 @@ def measured_influence(geometry: Geometry, data: Measurements, reference: int) -
     >>> influence.shape, round(amplitude, 1)
     ((6, 3), 2.5)
     """
+    return _influence_fit(geometry, data, reference, jointly=False)
+
+
+def _influence_fit(geometry: Geometry, data: Measurements, reference: int,
+                   jointly: bool) -> tuple[np.ndarray, float] | None:
+    """:func:`measured_influence`; ``jointly``: one least-squares solve for all the sensors when no usable row
+    misses a reading (else one per sensor, as without).
+
+    The joint solve (one SVD of the design instead of one per sensor: 24,100 rows, 3 sensors, 35 -> 13 ms)
+    gives the coefficients to a few units of rounding of the per-sensor solves, not to the bit: it serves
+    the far-start check (:func:`response_mismatch`), whose threshold no such difference crosses, and not
+    the first-order starts, whose fits it would move by rounding.
+    """
     changes = geometry.offsets + geometry.encoder_scale * data.encoders
     changes = changes - changes[reference]
     upper = np.triu_indices(6)
     design = np.concatenate([changes, (changes[:, :, None] * changes[:, None, :])[:, upper[0], upper[1]]], axis=1)
+    usable = np.all(np.isfinite(design), axis=1)
     influence = np.empty((6, data.sensors.shape[1]))
-    for sensor, readings in enumerate(data.sensors.T):
-        rows = np.isfinite(readings) & np.all(np.isfinite(design), axis=1)
-        if np.sum(rows) <= design.shape[1]:
+    if jointly and np.all(np.isfinite(data.sensors[usable])):
+        if np.sum(usable) <= design.shape[1]:
             return None
-        coefficients, *_ = np.linalg.lstsq(design[rows], readings[rows] - readings[reference], rcond=None)
-        influence[:, sensor] = coefficients[:6]
+        coefficients, *_ = np.linalg.lstsq(design[usable], data.sensors[usable] - data.sensors[reference],
+                                           rcond=None)
+        influence[:] = coefficients[:6]
+    else:
+        for sensor, readings in enumerate(data.sensors.T):
+            rows = np.isfinite(readings) & usable
+            if np.sum(rows) <= design.shape[1]:
+                return None
+            coefficients, *_ = np.linalg.lstsq(design[rows], readings[rows] - readings[reference], rcond=None)
+            influence[:, sensor] = coefficients[:6]
     valid = np.all(np.isfinite(changes), axis=1)
     return influence, float(np.sqrt(np.mean(changes[valid] ** 2)))
 
@@ -176,7 +197,7 @@ def response_mismatch(start: Geometry, data: Measurements, poses: np.ndarray) ->
     if not start.sensor_count or start.trackers:
         return None
     reference = _reference_row(data)
-    measured = None if reference is None else measured_influence(start, data, reference)
+    measured = None if reference is None else _influence_fit(start, data, reference, jointly=True)
     if measured is None or not np.all(np.isfinite(poses[reference])):
         return None
     pose = poses[reference][None]
