@@ -403,8 +403,8 @@ def _columns(array: np.ndarray, chosen: np.ndarray) -> np.ndarray:
     three times slower on it.
     """
     if chosen.dtype == bool:
-        return np.compress(chosen, array, axis=-1)
-    return np.take(array, chosen, axis=-1)
+        return array.compress(chosen, axis=-1)
+    return array.take(chosen, axis=-1)
 
 
 def _pose_steps(twists: np.ndarray, angles: np.ndarray) -> np.ndarray:
@@ -772,19 +772,27 @@ def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarra
         # a pose this step took within the tolerance is polished next with the factors of this step, and
         # one it took near enough goes on with them (see above); one that has none (solved by LAPACK) and
         # is at rounding level already has converged without a polish
-        arrived = better & ~within & (work.largest <= tolerance)
-        near = better & ~within & (work.largest <= _CHORD_START * tolerance) & (work.largest <= _CHORD_GAIN * previous)
-        factored = (arrived | near) & (False if factors is None else factors.valid)
-        converged = within | (arrived & (work.largest <= rounding) & ~factored)
-        leaving = converged | stationary | limited | stagnant
-        # a batch that mixes chord and Newton steps copies its arrays apart, which costs more than the
-        # chord steps save unless most take them: the poses near (not within) go on by Newton steps then
-        if 2 * np.count_nonzero(factored & ~leaving) < np.count_nonzero(~leaving):
-            factored &= arrived
-        # a chord step that failed leaves its pose without the Jacobian there: formed again below
-        lost = chord & ~better & ~leaving
-        work.chord = factored & ~leaving
-        work.factors = factors if work.chord.any() else None
+        if factors is None:
+            # LAPACK's steps (a small batch, or damping): no chord step follows (work.chord stays all
+            # False), and a pose at rounding level (never in a small batch) has converged without the polish
+            converged = within | (better & (work.largest <= rounding))
+            leaving = converged | stationary | limited | stagnant
+            lost = None
+        else:
+            arrived = better & ~within & (work.largest <= tolerance)
+            near = better & ~within & (work.largest <= _CHORD_START * tolerance) & (
+                work.largest <= _CHORD_GAIN * previous)
+            factored = (arrived | near) & factors.valid
+            converged = within | (arrived & (work.largest <= rounding) & ~factored)
+            leaving = converged | stationary | limited | stagnant
+            # a batch that mixes chord and Newton steps copies its arrays apart, which costs more than the
+            # chord steps save unless most take them: the poses near (not within) go on by Newton steps then
+            if 2 * np.count_nonzero(factored & ~leaving) < np.count_nonzero(~leaving):
+                factored &= arrived
+            # a chord step that failed leaves its pose without the Jacobian there: formed again below
+            lost = chord & ~better & ~leaving
+            work.chord = factored & ~leaving
+            work.factors = factors if work.chord.any() else None
         # the Jacobian at the accepted poses that go on (not by chord steps), and at the unsolved that
         # stop (for the singular test); formed for all at once when most need it (a rejected step keeps
         # the Jacobian it had)
@@ -796,7 +804,7 @@ def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarra
             work.jacobian = jacobian
         elif formed.any():
             work.jacobian[..., formed] = equations.jacobian(trial_parts, np.flatnonzero(formed))
-        if lost.any():
+        if lost is not None and lost.any():
             lost = np.flatnonzero(lost)
             work.jacobian[..., lost] = equations.jacobian(equations.residuals(
                 _columns(work.poses, lost), _columns(work.targets, lost))[1])
