@@ -631,9 +631,10 @@ def _first_step(equations: _LegEquations, targets: np.ndarray, poses: np.ndarray
 def _singular(jacobian: np.ndarray) -> np.ndarray:
     """Mask (m,) of the leg Jacobians (6, 6, m) that are singular (not finite, or condition above the limit)."""
     blocks = jacobian.transpose(2, 0, 1)
-    finite = np.all(np.isfinite(blocks), axis=(1, 2))
+    finite = np.isfinite(blocks).all(axis=(1, 2))
     condition = np.full(len(blocks), np.inf)
-    condition[finite] = np.linalg.cond(blocks[finite])
+    if finite.any():  # (numpy's cond of no matrices still costs ~14 us; most calls have none)
+        condition[finite] = np.linalg.cond(blocks[finite])
     return condition > _SINGULAR_CONDITION
 
 
