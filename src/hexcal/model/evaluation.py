@@ -159,7 +159,9 @@ class ParameterJacobian:
 
     def scaled(self, weights: np.ndarray) -> ParameterJacobian:
         """Every row multiplied by its weight, ``weights`` (n, m)."""
-        return replace(self, values=self.values * weights[:, self.rows])
+        scaled = np.take(weights, self.rows, axis=1)  # (n, E), then multiplied in place: one array, not two
+        scaled *= self.values
+        return replace(self, values=scaled)
 
     def _group_parts(self):
         """``(poses, part)`` per pose group: the group's poses and its own entries (see ``groups``)."""
@@ -178,17 +180,16 @@ class ParameterJacobian:
         Summed over blocks of :data:`POSE_BLOCK` poses: the ``(poses, q, E)`` products of all poses at
         once would take tens of megabytes at 24,100 poses, memory the allocator maps and unmaps anew
         at every call (measured 30% slower than the blocks). Each entry's column of ``X_k`` is picked by
-        one product with the 0/1 matrix of the entries' rows (exact for finite ``X``; 15% faster than
-        gathering the columns of the strided ``X``, 241 and 24,100 poses, 36 parameters).
+        ``numpy.take`` (the numbers a product with the 0/1 matrix of the entries' rows gives, for finite
+        ``X``, and at 24,100 poses, 36 parameters, 24 -> 22 ms; fancy indexing of the strided ``X``: 35 ms).
         """
         if self.groups is not None:
             return sum(part.left_gram(matrices[poses]) for poses, part in self._group_parts())
         count = len(matrices)
         gram = np.zeros((len(self.rows), len(self.rows)))
-        selection = self._row_matrix.T  # (m, E)
         for first in range(0, count, POSE_BLOCK):
             block = slice(first, first + POSE_BLOCK)
-            products = matrices[block] @ selection  # (b, q, E): X_k's column of each entry's row
+            products = np.take(matrices[block], self.rows, axis=2)  # (b, q, E): X_k's column of each entry's row
             products *= self.values[block, None, :]
             products = products.reshape(-1, len(self.rows))
             gram += products.T @ products
