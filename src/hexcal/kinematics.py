@@ -364,8 +364,10 @@ class _LegEquations:
 
     def __init__(self, geometry: Geometry):
         self.base = geometry.base_joints[:, :, None]
-        #: largest leg error at rounding level, length units (:data:`_POLISHED`)
-        self.rounding = _POLISHED * geometry.size
+        #: ``geometry.size`` (taken once: it costs ~10 us) and the largest leg error at rounding level
+        #: (:data:`_POLISHED`), length units
+        self.size = geometry.size
+        self.rounding = _POLISHED * self.size
         mixing = np.zeros((len(geometry.platform_joints), 3, 3, 3))
         for axis in range(3):
             mixing[:, axis, axis, :] = geometry.platform_joints  # rotated[l, a] = sum_b R[a, b] m[l, b]
@@ -1018,7 +1020,8 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
         raise UsageError(f"max_iterations: expected >= 1, got {max_iterations}")
     if give_up is not None and give_up < 1:
         raise UsageError(f"give_up: expected >= 1 iterations, got {give_up}")
-    tolerance = 1e-10 * geometry.size if tolerance is None else float(tolerance)
+    equations = _LegEquations(geometry)
+    tolerance = 1e-10 * equations.size if tolerance is None else float(tolerance)
     if not tolerance > 0:
         raise UsageError(f"tolerance: expected a positive length, got {tolerance}")
     # one start for all poses when none is given: the fitted start of the median readings (all poses
@@ -1035,7 +1038,6 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
         start = np.ascontiguousarray(start.T)
     if count >= BATCHED_SOLVE:
         _keep_heap()
-    equations = _LegEquations(geometry)
     # poses last from the start: on (n, 6) arrays each operation runs n loops over 6 numbers
     targets = geometry.offsets[:, None] + geometry.encoder_scale[:, None] * np.ascontiguousarray(readings.T)
     with Progress("forward kinematics", count, "poses") as progress:
