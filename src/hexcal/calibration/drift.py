@@ -107,8 +107,9 @@ def _drift(readings: np.ndarray, order: np.ndarray, sets: np.ndarray) -> tuple[f
     deviations = _within(members, readings[rows])
     robust = 1.4826 * float(np.median(np.abs(deviations))) if rows.size else 0.0
     wild = np.unique(members[np.abs(deviations) > GROSS * robust]) if robust > 0 else np.zeros(0, int)
-    rows = rows[~np.isin(members, wild)]
-    members = np.unique(sets[rows], return_inverse=True)[1]
+    if wild.size:  # numbered again without them (else the numbering stands: 24,100 poses, a sort saved)
+        rows = rows[~np.isin(members, wild)]
+        members = np.unique(sets[rows], return_inverse=True)[1]
     counts = np.bincount(members)
     freedom = int(np.sum(counts - 1)) - 1
     if freedom < MINIMUM_FREEDOM:
