@@ -168,13 +168,16 @@ def _cholesky_inverses(matrices: np.ndarray) -> np.ndarray | None:
     None when a pivot is not positive (a block indefinite, or NaN), as where ``numpy.linalg.cholesky``
     raises.
     """
-    size = matrices.shape[-1]
-    lower = np.ascontiguousarray(np.moveaxis(matrices, 0, -1))  # (s, s, n), V's lower triangle overwritten by L
-    reciprocal = np.empty((size, lower.shape[-1]))  # 1 / L_jj
+    size, count = matrices.shape[-1], len(matrices)
+    lower = np.empty((size, size, count))  # (s, s, n): V's lower triangle (the rest is never read), overwritten by L
+    for j in range(size):
+        lower[j:, j] = matrices[:, j:, j].T
+    reciprocal = np.empty((size, count))  # 1 / L_jj
+    scratch = np.empty((size, count))  # the products, written in place of a new temporary each
     for j in range(size):  # column j of L: (V_ij - sum_k<j L_ik L_jk) / L_jj, i >= j, one operation per k
         column = lower[j:, j]
         for k in range(j):
-            column -= lower[j:, k] * lower[j, k]
+            column -= np.multiply(lower[j:, k], lower[j, k], out=scratch[j:])
         if not np.all(column[0] > 0):
             return None
         np.sqrt(column[0], out=column[0])
@@ -184,7 +187,7 @@ def _cholesky_inverses(matrices: np.ndarray) -> np.ndarray | None:
     for i in range(size):
         row = inverse[i, :i]
         for k in range(i):
-            row -= lower[i, k] * inverse[k, :i]
+            row -= np.multiply(lower[i, k], inverse[k, :i], out=scratch[:i])
         row *= reciprocal[i]
         inverse[i, i] = reciprocal[i]
     return inverse
