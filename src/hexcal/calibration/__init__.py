@@ -33,7 +33,7 @@ from ..model.sessions import LIMB_GROUPS, as_starts, session_starts
 from ..model.setup import ProblemSetup
 from ..units import check_units
 from .drift import drift_notes
-from .gross import fitted_gross, gross_note, gross_readings, leave_out, merge_outliers
+from .gross import fitted_gross, gross_note, gross_readings, leave_out, merge_outliers, reading_place
 from .mirror import nearer_twin
 from .ml import LOSSES, initial_poses, refine_poses, resume_ml, solve_ml
 from .problem import CalibrationProblem, Status
@@ -432,8 +432,7 @@ def _kept_gross_shift(result: CalibrationResult, reference: CalibrationResult, g
 
 def _gross_misfit(result: CalibrationResult, found: dict) -> CalibrationResult:
     """A fit ending far off one reading while it explains the others: a misfit (exit 1), whatever its status."""
-    line = f" (line {found['line']})" if found["line"] is not None else ""
-    note = (f"misfit: pose {found['pose']}{line} {found['sensor']} is {abs(found['normalized']):.3g} sigma off the "
+    note = (f"misfit: {reading_place(found)} is {abs(found['normalized']):.3g} sigma off the "
             "fit while the other readings fit: a gross reading the fit was pulled to; correct it or leave it out "
             "(without --keep-gross it is left out)")
     logger.warning(note)
@@ -482,8 +481,7 @@ def _note_left_out(result: CalibrationResult, data: Measurements, session, kept:
         residual = float(at[entry["row"]][column])
         entries.append({**entry, "residual": residual, "normalized": residual / float(result.sigmas[column]),
                         "left_out": True, "read": _read(data.subset([entry["row"]]), result.start, entry["sensor"])})
-    shown = ", ".join(f"pose {e['pose']}" + ("" if e["line"] is None else f" (line {e['line']})") + f" {e['sensor']}"
-                      for e in entries)
+    shown = ", ".join(reading_place(entry) for entry in entries)
     return dataclasses.replace(result, outliers=merge_outliers(entries, result.outliers), poses=poses,
                                residuals=residuals, labels=data.labels,
                                message=f"{result.message}; {len(entries)} gross reading(s) left out of the fit: "
@@ -518,10 +516,9 @@ def _note_outliers(result: CalibrationResult, loss: str) -> CalibrationResult:
     if loss != "linear" or not fitted:
         return result
     first = fitted[0]
-    line = f" (line {first['line']})" if first.get("line") is not None else ""
     gross = sum(bool(entry.get("gross")) for entry in fitted)
     note = (f"{len(fitted)} reading(s) flagged as outliers{f', {gross} gross' if gross else ''} (first: "
-            f"pose {first['pose']}{line} {first['sensor']}, {first['normalized']:.3g} sigma); with the linear loss "
+            f"{reading_place(first)}, {first['normalized']:.3g} sigma); with the linear loss "
             "they bias the estimate: use a robust loss (--loss huber, method ml)")
     logger.warning(note)
     return dataclasses.replace(result, message=f"{result.message}; warning: {note}")

@@ -20,7 +20,7 @@ from ..model.rows import RowLayout
 from .ml import refine_poses
 
 __all__ = ["FITTED_FEW", "FITTED_GROSS", "GROSS", "STANDS_OUT", "fitted_gross", "gross_note", "gross_readings",
-           "kind_spreads", "leave_out", "merge_outliers"]
+           "kind_spreads", "leave_out", "merge_outliers", "reading_place"]
 
 #: A reading is gross when, at the start geometry, it is this many robust standard deviations (of its
 #: kind's residuals over all poses) off what the other readings of its pose give ...
@@ -239,14 +239,19 @@ def fitted_gross(residuals: np.ndarray, sigmas: np.ndarray, kinds, names, data: 
             "normalized": float(normalized[row, column])}
 
 
+def reading_place(entry: dict) -> str:
+    """``'pose 5 (line 6) l1'``: the pose, file line (where known) and column of an outlier or gross reading."""
+    line = f" (line {entry['line']})" if entry.get("line") is not None else ""
+    return f"pose {entry['pose']}{line} {entry['sensor']}"
+
+
 def gross_note(data: Measurements, found: list[dict], units: str, left_out: bool = False) -> str:
     """The gross readings of :func:`gross_readings` in words: which pose (file line) and which column."""
     shown = []
     for entry in found[:SHOWN]:
-        line = f" (line {entry['line']})" if entry["line"] is not None else ""
         size = (f"{np.degrees(abs(entry['residual'])):.3g} degrees" if entry["sensor"].endswith((".rx", ".ry", ".rz"))
                 else f"{abs(entry['residual']):.4g} {units}")
-        shown.append(f"pose {entry['pose']}{line} {entry['sensor']} ({size} off what the pose's other readings give)")
+        shown.append(f"{reading_place(entry)} ({size} off what the pose's other readings give)")
     more = f" and {len(found) - SHOWN} more" if len(found) > SHOWN else ""
     prefix = f"{data.source}: " if data.source else ""
     plural = len(found) > 1

@@ -12,6 +12,7 @@ import numpy as np
 
 from .. import __version__, io
 from ..calibration import LOSSES, METHODS, calibrate
+from ..calibration.gross import reading_place
 from ..crossval import cross_validate, prediction_rms, verdict_lines
 from ..errors import UsageError
 from ..model.frames import CONVENTIONS
@@ -286,15 +287,15 @@ def _print_result(result, args) -> None:
     if result.outliers:
         left = [entry for entry in result.outliers if entry.get("left_out")]
         gross = [entry for entry in result.outliers if entry.get("gross") and not entry.get("left_out")]
-        print(f"{len(result.outliers)} reading(s) flagged as outliers, e.g. {_reading(result.outliers[0])}: "
+        print(f"{len(result.outliers)} reading(s) flagged as outliers, e.g. {reading_place(result.outliers[0])}: "
               f"{result.outliers[0]['residual']:.4g} {units}")
         for entry in left[:5]:
             read = "" if entry.get("read") is None else f"reads {entry['read']:.6g}, "
-            print(f"  LEFT OUT of the fit (gross): {_reading(entry)} {read}the calibrated model gives "
+            print(f"  LEFT OUT of the fit (gross): {reading_place(entry)} {read}the calibrated model gives "
                   f"{entry['residual']:+.4g} {units} from it at the pose the other readings give (a mistyped cell "
                   "or a wild instrument? correct the file; --keep-gross fits it)")
         for entry in gross[:5]:
-            print(f"  gross: {_reading(entry)}, {abs(entry['residual']):.4g} {units} off what the pose's other "
+            print(f"  gross: {reading_place(entry)}, {abs(entry['residual']):.4g} {units} off what the pose's other "
                   "readings give (a mistyped cell or a wild instrument? correct it or leave it out)")
     std = result.std_by_name()
     lengths = {name: value for name, value in std.items() if result.start.layout.kind(name) == "length"}
@@ -396,9 +397,3 @@ def run_calibrate(args: argparse.Namespace) -> int:
         if not result.converged and not args.write_unconverged:
             print(f"{', '.join(args.output)} not written (use --write-unconverged to write it anyway)")
     return 0 if result.converged else 1
-
-
-def _reading(entry: dict) -> str:
-    """``'pose 5 (line 6) l1'``: an outlier's pose, file line and column."""
-    line = f" (line {entry['line']})" if entry.get("line") is not None else ""
-    return f"pose {entry['pose']}{line} {entry['sensor']}"
