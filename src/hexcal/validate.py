@@ -31,7 +31,13 @@ from .kinematics import FKResult, forward_kinematics, leg_lengths
 from .measurements import Measurements, require_readings
 from .model.evaluation import RowLayout, evaluate
 from .model.frames import rigid_fit
-from .model.trackers import MOVED_TRACKER, frame_move, pose_tracker_readings, registered_frame, tracker_platform_poses
+from .model.trackers import (
+    frame_move,
+    moved_frame,
+    pose_tracker_readings,
+    registered_frame,
+    tracker_platform_poses,
+)
 from .rotation import angles_from_matrix, rotation_matrix
 from .units import check_units
 
@@ -191,20 +197,16 @@ def moved_trackers(geometry: Geometry, data: Measurements, fk: FKResult) -> list
 
     Each tracker's frame is fitted (Kabsch) to map its readings onto the points the FK poses (n, 6)
     predict; when that lowers the rms distance between predicted and read positions
-    :data:`MOVED_TRACKER` times or more, the data were likely taken with the tracker elsewhere, and the
-    comparison says more about the set-up than the calibration (``register`` fits the frame first).
+    :data:`~hexcal.model.trackers.MOVED_TRACKER` times or more (:func:`~hexcal.model.trackers.moved_frame`),
+    the data were likely taken with the tracker elsewhere, and the comparison says more about the
+    set-up than the calibration (``register`` fits the frame first).
     """
     poses = np.where(fk.converged[:, None], fk.poses, np.nan)
     notes = []
     for tracker in geometry.trackers:
-        if tracker.name not in data.trackers:
-            continue
-        frame = registered_frame(tracker, poses, data.trackers[tracker.name])
-        moved = geometry.replace(trackers=tuple(dataclasses.replace(t, frame=frame) if t is tracker else t
-                                                for t in geometry.trackers))
-        before, after = (_reading_statistics(g, data, fk)[1][tracker.name]["position"]["rms"]
-                         for g in (geometry, moved))
-        if before > MOVED_TRACKER * after:
+        found = moved_frame(tracker, poses, data.trackers[tracker.name]) if tracker.name in data.trackers else None
+        if found is not None:
+            frame, before, after = found
             shift, turn = frame_move(tracker.frame, frame)
             notes.append(f"the {tracker.name} readings fit {before / after:.3g} times better with its frame moved "
                          f"{shift:.4g} {geometry.units} and turned {turn:.3g} degrees (position rms {before:.4g} -> "

@@ -20,7 +20,7 @@ from ..geometry import SESSION_SEPARATOR, Geometry, file_pose, pack
 from ..kinematics import FKResult, fitted_start, forward_kinematics
 from ..measurements import Measurements
 from ..model.sessions import SessionGeometry, session_rows, session_slices
-from ..model.trackers import MOVED_TRACKER, frame_move, registered_frame, tracker_position_rms
+from ..model.trackers import frame_move, moved_frame
 from .ml import INITIAL_POSE_TOLERANCE, initial_poses
 from .result import CalibrationResult, residual_statistics
 
@@ -37,8 +37,8 @@ def registered_session_starts(starts: list[Geometry], sessions: list[Measurement
     degrees from where the tracker stood; the fit then ends in a wrong minimum or runs out of
     iterations. So each tracker's frame is fitted (Kabsch) to map its readings onto the points forward
     kinematics of the encoders at the start geometry puts them at (started from the legs alone, on the
-    physical side: :func:`~hexcal.kinematics.fitted_start`), and taken when it fits the positions
-    :data:`~hexcal.model.trackers.MOVED_TRACKER` times better (rms); a frame about right is kept as given.
+    physical side: :func:`~hexcal.kinematics.fitted_start`), and taken when it fits the positions far
+    better (:func:`~hexcal.model.trackers.moved_frame`); a frame about right is kept as given.
 
     Parameters
     ----------
@@ -62,11 +62,9 @@ def registered_session_starts(starts: list[Geometry], sessions: list[Measurement
         poses = np.where(fk.converged[:, None], fk.poses, np.nan)
         moved = {}
         for tracker in trackers:
-            readings = data.trackers[tracker.name]
-            frame = registered_frame(tracker, poses, readings)
-            before = tracker_position_rms(tracker, poses, readings)
-            after = tracker_position_rms(dataclasses.replace(tracker, frame=frame), poses, readings)
-            if before > MOVED_TRACKER * after:
+            found = moved_frame(tracker, poses, data.trackers[tracker.name])
+            if found is not None:
+                frame, before, after = found
                 moved[tracker.name] = frame
                 shift, turn = frame_move(tracker.frame, frame)
                 logger.info(f"session {number}: the {tracker.name} frame starts where its readings put it, "

@@ -34,6 +34,7 @@ A missing reading (NaN) gives zero rows and ``valid`` False.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator
 
 import numpy as np
@@ -51,8 +52,9 @@ from ..rotation import (
 from .frames import rigid_fit
 from .rows import RowLayout
 
-__all__ = ["MOVED_TRACKER", "frame_move", "pose_tracker_readings", "predict_tracker", "registered_frame",
-           "tracked_poses", "tracker_platform_poses", "tracker_position_rms", "tracker_readings", "tracker_rows"]
+__all__ = ["MOVED_TRACKER", "frame_move", "moved_frame", "pose_tracker_readings", "predict_tracker",
+           "registered_frame", "tracked_poses", "tracker_platform_poses", "tracker_position_rms", "tracker_readings",
+           "tracker_rows"]
 
 #: A tracker whose readings fit this many times better (position rms) once its frame is moved rigidly
 #: was set up elsewhere than its frame says (set up again since the calibration, or for another session).
@@ -130,6 +132,31 @@ def tracker_position_rms(tracker: Tracker, poses: np.ndarray, readings: np.ndarr
     misses = np.sum((predicted - readings[:, :3]) ** 2, axis=1)
     misses = misses[np.isfinite(misses)]
     return float(np.sqrt(np.mean(misses))) if misses.size else float("nan")
+
+
+def moved_frame(tracker: Tracker, poses: np.ndarray, readings: np.ndarray) -> tuple[np.ndarray, float, float] | None:
+    """Where a tracker's readings put its frame, when it was clearly set up elsewhere than its frame says.
+
+    The :func:`registered_frame` of the readings, taken when it fits their positions
+    :data:`MOVED_TRACKER` times better (:func:`tracker_position_rms`) than the tracker's own frame.
+
+    Parameters
+    ----------
+    tracker : Tracker
+    poses : numpy.ndarray, shape (n, 6)
+        Platform poses in the base frame (NaN rows are left out), e.g. forward kinematics of the encoders.
+    readings : numpy.ndarray, shape (n, 3) or (n, 7)
+
+    Returns
+    -------
+    (numpy.ndarray, float, float) or None
+        The frame (6,) and the position rms with the tracker's frame and with it (length units); None
+        when the tracker stands about where its frame says.
+    """
+    frame = registered_frame(tracker, poses, readings)
+    before = tracker_position_rms(tracker, poses, readings)
+    after = tracker_position_rms(dataclasses.replace(tracker, frame=frame), poses, readings)
+    return (frame, before, after) if before > MOVED_TRACKER * after else None
 
 
 def tracker_readings(geometry: Geometry, poses: np.ndarray) -> dict[str, np.ndarray]:
