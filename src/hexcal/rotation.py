@@ -44,11 +44,11 @@ def _closed_form(angles, derivatives: bool):
     ca, sa = np.cos(angles[..., 0]), np.sin(angles[..., 0])
     cb, sb = np.cos(angles[..., 1]), np.sin(angles[..., 1])
     cg, sg = np.cos(angles[..., 2]), np.sin(angles[..., 2])
-    sa_sg, sa_cg = sa * sg, sa * cg
     rotation = np.empty((*angles.shape[:-1], 3, 3))
     _fill_entries(np.moveaxis(rotation.reshape(*angles.shape[:-1], 9), -1, 0), ca, sa, cb, sb, cg, sg)
     if not derivatives:
         return rotation
+    sa_sg, sa_cg = sa * sg, sa * cg
     d = np.zeros((*angles.shape[:-1], 3, 3, 3))
     # d/d alpha
     d[..., 0, 0, 0] = sb * ca * sg
