@@ -25,6 +25,7 @@ converge at the rate that step gained for a fifth of a Newton step's work.
 from __future__ import annotations
 
 import enum
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -867,15 +868,12 @@ def _solve_blocks(equations: _LegEquations, targets: np.ndarray, poses: np.ndarr
 #: call, a fifth of its time). Freeing one mapped block of this many bytes raises that threshold for the
 #: rest of the process (glibc's dynamic mmap and trim thresholds, mallopt(3)); elsewhere it costs a map.
 _HEAP_BLOCK = 16 * 2**20
-_heap_kept = False
 
 
+@functools.cache
 def _keep_heap() -> None:
     """Allocate and free one :data:`_HEAP_BLOCK` array, once a process (the block is never touched)."""
-    global _heap_kept
-    if not _heap_kept:
-        np.empty(_HEAP_BLOCK // 8)
-        _heap_kept = True
+    np.empty(_HEAP_BLOCK // 8)
 
 
 def fitted_start(geometry: Geometry, readings, candidates=None) -> np.ndarray:
