@@ -107,6 +107,23 @@ def test_a_refit_from_a_solution_takes_gauss_newton_steps_to_the_fresh_fit(freeh
     assert np.abs(refit.parameters - fit.parameters).max() > 1e-3  # the minimum did move
 
 
+def test_a_refit_runs_within_the_calibrations_budget(freehex, freehex_start):
+    """``max_iterations`` is the whole calibration's budget: a refit continues the count and stops where it ends."""
+    data = simulate(freehex, paper_sequence(freehex), noise_encoder=1e-3, noise_sensor=1.2e-3,
+                    rng=np.random.default_rng(0))
+    problem = CalibrationProblem(freehex_start, data, freehex_start.layout.indices(["base", "platform"]),
+                                 row_sigmas(freehex_start, 1e-3, 1e-3))
+    poses, fk = initial_poses(freehex_start, data)
+    fit = solve_ml(problem, freehex_start, poses, start_fk=fk)
+    other = problem.with_sigmas(row_sigmas(freehex_start, 1e-3, 1.2e-3))
+    spent = resume_ml(dataclasses.replace(other, max_iterations=fit.iterations), fit)
+    assert spent.status == Status.ITERATION_LIMIT and spent.iterations == fit.iterations
+    np.testing.assert_array_equal(spent.parameters, fit.parameters)
+    one_more = resume_ml(dataclasses.replace(other, max_iterations=fit.iterations + 1), fit)
+    assert one_more.iterations == fit.iterations + 1 and not one_more.converged
+    assert resume_ml(other, fit).converged
+
+
 def test_a_failed_paper_step_reports_a_status_member(freehex, freehex_paper_data):
     """The published C stalls next to the truth: the status is the enum's, not a bare string."""
     start = perturb(freehex, "base", 0.01, rng=1)

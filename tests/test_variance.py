@@ -462,6 +462,19 @@ def test_the_message_counts_the_refits_iterations_as_the_result_does(method, pur
     assert "iterations in all" not in stated.message and f"in {stated.iterations} iterations" in stated.message
 
 
+def test_the_refits_share_the_calibrations_budget(pure_noise, freehex_start):
+    """``max_iterations`` counts the re-fits with estimated sigmas too: one short of what they need, the fit
+    before the last re-fit stands, within the budget, and the message says the sigmas had not settled."""
+    _, draws = pure_noise
+    full = calibrate(freehex_start, draws[0], free=FREE, method="paper")
+    assert full.converged and full.summary()["noise_rounds"] > 0
+    assert "had not settled" not in full.message
+    budget = full.iterations - 1
+    short = calibrate(freehex_start, draws[0], free=FREE, method="paper", max_iterations=budget)
+    assert short.converged and short.iterations <= budget
+    assert f"the estimated sigmas had not settled when the budget of {budget} iterations ran out" in short.message
+
+
 def _without_zero(data, sensor=1, zero=25.0):
     """The readings of a displacement sensor whose zero the geometry leaves out: ``zero`` short at every pose."""
     sensors = data.sensors.copy()

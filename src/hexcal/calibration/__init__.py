@@ -135,8 +135,9 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
     tolerance : float, optional
         Stop when the largest parameter correction is below this (length units); default 1e-6 mm.
     max_iterations : int, optional
-        Default 200 (``ml``) or 500 (``paper``). With ``ml`` it is the budget of the whole calibration,
-        counted over all its restarts (``result.iterations`` is that total).
+        Default 200 (``ml``) or 500 (``paper``): the budget of the whole calibration, counted over all
+        its restarts (``ml``) and the re-fits with estimated sigmas (``result.iterations`` is that total).
+        A re-fit that runs out of it leaves the fit before it, with a warning that the sigmas had not settled.
     progress : callable, optional
         ``progress(iteration, cost)`` after each iteration, ``iteration`` counted (with ``ml``) over
         all the calibration's restarts, as its budget is.
@@ -242,7 +243,9 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
             fit = solve_paper(problem, initial, poses)
 
             def refit(sigmas, fitted):
-                again = problem.with_sigmas(sigmas)
+                # what is left of the calibration's budget (settle re-fits only while some is)
+                again = dataclasses.replace(problem.with_sigmas(sigmas),
+                                            max_iterations=problem.max_iterations - fitted.iterations)
                 if progress is not None:  # counted on from the fits before, as the ml method's re-fits are
                     again = dataclasses.replace(again, progress=lambda iteration, cost: progress(
                         fitted.iterations + iteration, cost))
@@ -262,7 +265,8 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
         # a prior's equations do not scale with the sigmas: then a common factor moves the solution too
         fit, weights, settled = settle(noise, fit, fit.weights, refit, assess, work.units,
                                        scale_invariant=loss == "linear" and equations is None,
-                                       precision=None if equations is None else equations.precision)
+                                       precision=None if equations is None else equations.precision,
+                                       budget=problem.max_iterations)
         fit.weights = weights  # rescaled when every sigma moved by one common factor
         problem = problem.with_sigmas(settled.sigmas)
         fit.extra.update(_noise_summary(noise, settled))

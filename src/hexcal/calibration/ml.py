@@ -339,13 +339,14 @@ def _fit_stages(problem: CalibrationProblem, fit: Fit, limit: int, first_stage: 
 def resume_ml(problem: CalibrationProblem, fit: Fit) -> Fit:
     """The fit continued from a solution ``fit`` for ``problem`` (other sigmas), without restarts.
 
-    ``problem.max_iterations`` more iterations are allowed; the returned fit continues ``fit``'s count
-    and cost history (the cost jumps where the weights change).
+    It runs up to ``problem.max_iterations`` iterations in all, ``fit``'s included (the calibration's
+    budget, counted over its starts and re-fits); the returned fit continues ``fit``'s count and cost
+    history (the cost jumps where the weights change).
     """
     resumed = Fit(parameters=fit.parameters.copy(), poses=fit.poses.copy(), history=list(fit.history),
                   iterations=fit.iterations, evaluation=fit.evaluation, confirmed=fit.confirmed,
                   extra=dict(fit.extra))
-    _fit_stages(problem, resumed, fit.iterations + problem.max_iterations, accelerate="refit")
+    _fit_stages(problem, resumed, problem.max_iterations, accelerate="refit")
     if fit.message and resumed.status == fit.status:
         resumed.message = fit.message
     return resumed

@@ -823,7 +823,8 @@ def _at_rounding(model: NoiseModel, estimate: NoiseEstimate, sigmas: np.ndarray)
 
 
 def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: str = "mm",
-           max_rounds: int | None = None, scale_invariant: bool = True, precision: np.ndarray | None = None):
+           max_rounds: int | None = None, scale_invariant: bool = True, precision: np.ndarray | None = None,
+           budget: int | None = None):
     """Re-estimate the estimated groups' sigmas and re-fit until they settle.
 
     Parameters
@@ -848,6 +849,11 @@ def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: 
         robust loss, whose weights depend on the residuals in sigmas): then no re-fit is needed for it.
     precision : numpy.ndarray, shape (c,), optional
         The fit's prior equations' weights (see :func:`helmert_matrix`).
+    budget : int, optional
+        The calibration's iteration budget, counted over the fit and its re-fits (``state.iterations``
+        is the count so far; ``refit`` gives a re-fit what is left). A re-fit that runs out of it
+        leaves the fit before it, with the sigmas behind that one and a note (the iterations it spent
+        are counted). Default: no budget.
 
     Returns
     -------
@@ -926,8 +932,18 @@ def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: 
             notes.append(f"the estimated sigmas had not settled after {max_rounds} re-fits (last change "
                          f"{100 * change:.2g}%)")
             break
-        sigmas = updated
-        state, weights = refit(sigmas, state)
+        if budget is not None and state.iterations >= budget:
+            notes.append(_budget_note(budget, rounds, change))
+            break
+        refitted, refitted_weights = refit(updated, state)
+        if budget is not None and refitted.status == "iteration-limit":
+            # the re-fit ran out of what was left: the fit before it stands (its sigmas, evaluation and
+            # estimate are those of the loop's last round), with the iterations the re-fit spent counted
+            state.iterations = refitted.iterations
+            rounds += 1
+            notes.append(_budget_note(budget, rounds, change, during=True))
+            break
+        sigmas, state, weights = updated, refitted, refitted_weights
         rounds += 1
     if state.iterations != first_iterations and state.message:
         # the message counts the first fit's iterations; the result's count (summary, file header) all
@@ -937,6 +953,17 @@ def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: 
     final = evaluation is not None and judged is weights
     return state, weights, SettledNoise(sigmas=sigmas, estimate=estimate, rounds=rounds, notes=tuple(notes),
                                         evaluation=evaluation, pieces=pieces if final else None)
+
+
+def _budget_note(budget: int, rounds: int, change: float, during: bool = False) -> str:
+    """The note of a fit whose estimated sigmas could not settle within the iteration budget.
+
+    ``rounds`` re-fits ran, the last one out of budget if ``during``; ``change`` is the sigmas' last relative change.
+    """
+    when = (f"in re-fit {rounds}" if during else f"after {rounds} re-fit{'s' if rounds != 1 else ''}" if rounds
+            else "before its first re-fit")
+    return (f"the estimated sigmas had not settled when the budget of {budget} iterations ran out {when} (last "
+            f"change {100 * change:.2g}%): the fit is that at the sigmas before; raise max_iterations to settle them")
 
 
 def _solver_analysis(state, evaluation: Evaluation, same_weights: bool) -> tuple[Spectrum | None, ReducedSystem | None]:

@@ -108,8 +108,8 @@ def register(subparsers) -> None:
                         help="stop when the largest parameter correction is below this (length units; "
                              "default 1e-6 mm)")
     parser.add_argument("--max-iterations", type=positive_int, metavar="N",
-                        help="iteration limit (default 200 for ml, 500 for paper); for ml counted over all "
-                             "the restarts of the calibration")
+                        help="iteration budget of the calibration (default 200 for ml, 500 for paper), counted "
+                             "over all its restarts (ml) and the re-fits with estimated sigmas")
     parser.add_argument("--cross-validate", type=_folds, metavar="K",
                         help="also calibrate K times, each time without one K-th of the poses (replicates of a "
                              "pose together), and predict those poses' readings: the held-out rms beside the "
