@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from hexcal.calibration import calibrate
-from hexcal.calibration.ml import Termination, check_termination, initial_poses, resume_ml, solve_ml
+from hexcal.calibration.ml import Termination, _same_minimum, check_termination, initial_poses, resume_ml, solve_ml
 from hexcal.calibration.paper import solve_paper
 from hexcal.calibration.problem import CalibrationProblem, Fit, Status
 from hexcal.kinematics import forward_kinematics
@@ -122,6 +122,34 @@ def test_a_refit_runs_within_the_calibrations_budget(freehex, freehex_start):
     one_more = resume_ml(dataclasses.replace(other, max_iterations=fit.iterations + 1), fit)
     assert one_more.iterations == fit.iterations + 1 and not one_more.converged
     assert resume_ml(other, fit).converged
+
+
+def test_two_fits_at_one_cost_are_one_minimum_only_where_their_parameters_agree(freehex, freehex_start):
+    """A confirmed minimum is spared the misfit check, so a cost alone must not name it: a second fit
+    stalled at the same cost but 3 std away (one joint coordinate moved by 3 of its std) is another
+    minimum; 0.3 std away along the covariance (the coordinate moved by 0.3 std, the others following
+    it), the same one. The std come from the covariance of the converged fit, not from the check."""
+    data = simulate(freehex, paper_sequence(freehex), noise_encoder=1e-3, noise_sensor=1e-3,
+                    rng=np.random.default_rng(3))
+    problem = CalibrationProblem(freehex_start, data, freehex_start.layout.indices(["base", "platform"]),
+                                 row_sigmas(freehex_start, 1e-3, 1e-3))
+    poses, fk = initial_poses(freehex_start, data)
+    fit = solve_ml(problem, freehex_start, poses, start_fk=fk)
+    assert fit.status is Status.CONVERGED
+    covariances = covariance(fit.analysis[1])
+    weakest = int(np.argmax(np.diag(covariances)))
+    std = np.sqrt(covariances[weakest, weakest])
+
+    def stalled_at_the_same_cost(change):
+        parameters = fit.parameters.copy()
+        parameters[problem.free_indices] += change
+        return Fit(parameters=parameters, poses=fit.poses, history=[fit.history[-1]], status=Status.STALLED)
+
+    unit = np.zeros(problem.free_indices.size)
+    unit[weakest] = 1.0
+    assert not _same_minimum(problem, fit, stalled_at_the_same_cost(3.0 * std * unit))
+    assert _same_minimum(problem, fit, stalled_at_the_same_cost(0.3 * covariances[:, weakest] / std))
+    assert not _same_minimum(problem, fit, dataclasses.replace(fit, history=[fit.history[-1] * (1 + 1e-5)]))
 
 
 def test_a_failed_paper_step_reports_a_status_member(freehex, freehex_paper_data):

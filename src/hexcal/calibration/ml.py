@@ -280,7 +280,7 @@ def solve_ml(problem: CalibrationProblem, initial: Geometry, initial_poses: np.n
             break
         if first is None:
             first = fit
-        elif _same_minimum(first, fit):
+        elif _same_minimum(problem, first, fit):
             # a far-moved start converging where the first did says the misfit is in the data or the
             # stated sigmas, not in the start: more starts would only find it again
             logger.info("ml from %s: the minimum of the first start again (chi2/dof %.3g); no more starts",
@@ -395,16 +395,36 @@ def _converging(history: list[float], chi2: float) -> bool:
             and window[0] >= _CONVERGING_FALL * window[-1])
 
 
-def _same_minimum(first: Fit, other: Fit) -> bool:
-    """Both fits converged or stalled, to costs equal to a millionth (a different minimum differs far more).
+def _same_minimum(problem: CalibrationProblem, first: Fit, other: Fit) -> bool:
+    """Both fits converged or stalled, to costs equal to a millionth, at parameters that agree.
 
     Two starts that stall at one cost have found one minimum, not a floor they creep along: with the
     sigmas still to be estimated (the start's 1 µm) every real fit stagnates "far above the noise"
     (issue 11's real-like rig with a 0.5 mm tracker: three starts stalled at the same cost to 1e-9).
+    A cost alone does not name a minimum, though: the parameters must agree too, to
+    :data:`_SAME_PARAMETERS` standard deviations (:func:`_parameter_distance`), since a confirmed
+    minimum is spared the misfit check.
     """
     ended = (Status.CONVERGED, Status.STALLED)
     return (first.status in ended and other.status in ended
-            and abs(first.history[-1] - other.history[-1]) <= _SAME_COST * first.history[-1])
+            and abs(first.history[-1] - other.history[-1]) <= _SAME_COST * first.history[-1]
+            and _parameter_distance(problem, first, other) <= _SAME_PARAMETERS)
+
+
+def _parameter_distance(problem: CalibrationProblem, first: Fit, other: Fit) -> float:
+    """How far ``other``'s free parameters are from ``first``'s, in standard deviations (Mahalanobis).
+
+    The information is ``first``'s (its weighted rows, the poses eliminated), its standard deviations
+    scaled by the square root of ``first``'s chi2/dof when that is above 1 (the sigmas its residuals
+    give): a stalled real fit with its sigmas still to be estimated is judged by its own scatter.
+    Directions the data do not see (a free frame) do not count. ``first`` must hold its evaluation
+    and weights (as every fit that ran does).
+    """
+    residuals, pose_jacobian, parameter_jacobian = _weighted(first.evaluation, first.weights)
+    information = reduce_poses(pose_jacobian, parameter_jacobian, residuals).information
+    change = (other.parameters - first.parameters)[problem.free_indices]
+    chi2 = chi2_per_dof(first.evaluation, problem.sigmas, problem.free_indices.size)
+    return float(np.sqrt(max(float(change @ information @ change), 0.0) / max(chi2, 1.0)))
 
 
 #: Leg-length error, relative to the robot's size, to which the initial poses are solved (23 µm on the
@@ -444,6 +464,10 @@ _CONVERGING_CHI2 = 10.0 * RESTART_CHI2
 _CONVERGING_FALL = 4.0
 #: Relative difference of two fits' costs below which they ended in the same minimum.
 _SAME_COST = 1e-6
+#: Mahalanobis distance (standard deviations) of two fits' parameters up to which they ended in the same
+#: minimum, given the same cost (see :func:`_same_minimum`). Two fits at one minimum differ by what their
+#: stopping rules leave, about 1e-3 std; the wrong minima of far starts are hundreds of mm apart.
+_SAME_PARAMETERS = 1.0
 #: A predicted decrease of the cost below this (half a squared Mahalanobis step of 1.4e-3) is nothing.
 _STATISTICAL_FLOOR = 1e-6
 #: Damping divisor after a step whose gain the linearisation predicted well (ratio > 0.75); the noisy
