@@ -144,25 +144,23 @@ def block_normals(jacobian: np.ndarray) -> np.ndarray:
 def _inverse_factor(normal_poses: np.ndarray) -> np.ndarray:
     """``F_k`` with ``F_k F_k^T = V_k^{-1}`` for every block, shape (n, 6, 6).
 
-    ``F_k = L_k^{-T}`` from the Cholesky factor ``V_k = L_k L_k^T`` (:func:`_inverse_cholesky_transposes`). When a
+    ``F_k = L_k^{-T}`` from the Cholesky factor ``V_k = L_k L_k^T`` (:func:`_cholesky_inverses`). When a
     block is so near singular that rounding makes it indefinite, every block takes ``U_k diag(lambda^-1/2)``
     from its eigen-decomposition instead, the directions of non-positive eigenvalues left out (a
     pseudo-inverse: the pose is not moved along a direction the readings cannot see).
     """
-    factors = _inverse_cholesky_transposes(normal_poses)  # F_k[j, i] at [j, i, k]
-    if factors is not None:
-        # (n, s, s) is the transpose of the (s * s, n) array: made contiguous (the batched products with F that
-        # follow are several times slower on a strided view) by one 2-d transposed copy, four times faster
-        # than the 3-d one of (s, s, n) (24,100 poses: 2.4 -> 0.8 ms)
-        return np.ascontiguousarray(factors.reshape(-1, len(normal_poses)).T).reshape(normal_poses.shape)
+    inverses = _cholesky_inverses(normal_poses)
+    if inverses is not None:
+        # contiguous: the batched products with F that follow are several times slower on a strided view
+        return np.ascontiguousarray(np.moveaxis(np.swapaxes(inverses, 0, 1), -1, 0))
     values, vectors = np.linalg.eigh(normal_poses)
     with np.errstate(divide="ignore"):
         scales = np.where(values > 0, 1.0 / np.sqrt(np.where(values > 0, values, 1.0)), 0.0)
     return vectors * scales[:, None, :]
 
 
-def _inverse_cholesky_transposes(matrices: np.ndarray) -> np.ndarray | None:
-    """``L_k^{-T}`` from the Cholesky factors ``L_k L_k^T = V_k`` of symmetric blocks (n, s, s), as (s, s, n).
+def _cholesky_inverses(matrices: np.ndarray) -> np.ndarray | None:
+    """``L_k^{-1}`` of the Cholesky factors ``L_k L_k^T = V_k`` of symmetric blocks (n, s, s), as (s, s, n).
 
     Vectorised over the blocks: each factor and inverse entry is one operation on ``n`` numbers, in a
     layout where each entry is contiguous over the blocks. For thousands of 6 x 6 blocks this is three
@@ -185,11 +183,11 @@ def _inverse_cholesky_transposes(matrices: np.ndarray) -> np.ndarray | None:
         np.sqrt(column[0], out=column[0])
         np.divide(1.0, column[0], out=reciprocal[j])
         column[1:] *= reciprocal[j]
-    inverse = np.zeros_like(lower)  # L^-T; row i of L^-1 (its column i): -(sum_k<i L_ik (L^-1)_k,:i) / L_ii
+    inverse = np.zeros_like(lower)  # row i of L^-1: -(sum_k<i L_ik (L^-1)_k,:i) / L_ii, one operation per k
     for i in range(size):
-        row = inverse[:i, i]
+        row = inverse[i, :i]
         for k in range(i):
-            row -= np.multiply(lower[i, k], inverse[:i, k], out=scratch[:i])
+            row -= np.multiply(lower[i, k], inverse[k, :i], out=scratch[:i])
         row *= reciprocal[i]
         inverse[i, i] = reciprocal[i]
     return inverse
