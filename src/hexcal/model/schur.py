@@ -169,25 +169,28 @@ def _cholesky_inverses(matrices: np.ndarray) -> np.ndarray | None:
     raises.
     """
     size, count = matrices.shape[-1], len(matrices)
-    lower = np.empty((size, size, count))  # (s, s, n): V's lower triangle (the rest is never read), overwritten by L
+    # (s, s, n), column by column: columns[j, i] is V_ij (i >= j; the rest is never read), overwritten by L_ij.
+    # Column-major, so that the part of a column each operation takes is one contiguous (s - j, n) block,
+    # which numpy runs as one loop (a strided one as s - j loops; the inverse's rows below are contiguous too)
+    columns = np.empty((size, size, count))
     for j in range(size):
-        lower[j:, j] = matrices[:, j:, j].T
+        columns[j, j:] = matrices[:, j:, j].T
     reciprocal = np.empty((size, count))  # 1 / L_jj
     scratch = np.empty((size, count))  # the products, written in place of a new temporary each
     for j in range(size):  # column j of L: (V_ij - sum_k<j L_ik L_jk) / L_jj, i >= j, one operation per k
-        column = lower[j:, j]
+        column = columns[j, j:]
         for k in range(j):
-            column -= np.multiply(lower[j:, k], lower[j, k], out=scratch[j:])
+            column -= np.multiply(columns[k, j:], columns[k, j], out=scratch[j:])
         if not np.all(column[0] > 0):
             return None
         np.sqrt(column[0], out=column[0])
         np.divide(1.0, column[0], out=reciprocal[j])
         column[1:] *= reciprocal[j]
-    inverse = np.zeros_like(lower)  # row i of L^-1: -(sum_k<i L_ik (L^-1)_k,:i) / L_ii, one operation per k
+    inverse = np.zeros_like(columns)  # row i of L^-1: -(sum_k<i L_ik (L^-1)_k,:i) / L_ii, one operation per k
     for i in range(size):
         row = inverse[i, :i]
         for k in range(i):
-            row -= np.multiply(lower[i, k], inverse[k, :i], out=scratch[:i])
+            row -= np.multiply(columns[k, i], inverse[k, :i], out=scratch[:i])
         row *= reciprocal[i]
         inverse[i, i] = reciprocal[i]
     return inverse
