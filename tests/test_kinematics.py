@@ -382,13 +382,35 @@ def test_give_up_stops_stagnating_poses_and_leaves_the_others_bit_for_bit(freehe
     quick = forward_kinematics(freehex, readings, start, max_iterations=20, least_squares=False, give_up=3)
     bad = np.arange(60) % 3 == 0
     assert plain.converged[~bad].all() and not plain.converged[bad].any()
-    # the poses whose leg errors cannot be met stop at a check (every 3 iterations) once their error is no
-    # longer halved, with the status of the iteration limit, well before it or the unreachable test
+    # the poses whose leg errors cannot be met stop once a step fails to lower their cost, or at a check
+    # (every 3 iterations) once their error is no longer halved, with the status of the iteration limit,
+    # well before it or the unreachable test
     np.testing.assert_array_equal(quick.status[bad], FKStatus.ITERATION_LIMIT)
-    assert np.all(quick.iterations[bad] % 3 == 0) and np.all(quick.iterations[bad] < plain.iterations[bad])
+    assert np.all(quick.iterations[bad] < plain.iterations[bad])
     # those that converge (quadratically, from 1 mm off) are untouched
     np.testing.assert_array_equal(quick.status[~bad], plain.status[~bad])
     np.testing.assert_array_equal(quick.poses[~bad], plain.poses[~bad])
     np.testing.assert_array_equal(quick.iterations[~bad], plain.iterations[~bad])
     with pytest.raises(UsageError, match="give_up"):
         forward_kinematics(freehex, readings, start, give_up=0)
+
+
+def test_give_up_stops_a_pose_at_its_first_failed_step(freehex, rng):
+    """Without a check in reach (give_up beyond the iterations), a pose stops when a step fails far off."""
+    poses = random_poses(freehex, 30, rng, angle_range=np.radians(10.0))
+    readings = encoder_readings(freehex, poses)
+    readings[::2, 0] += 60.0  # every other pose: limb 1 60 mm longer than the others allow
+    bad = np.arange(30) % 2 == 0
+    steps = []
+    for limit in range(1, 21):  # the iteration at which each pose's cost first fails to fall, without giving up
+        result = forward_kinematics(freehex, readings, poses, max_iterations=limit, least_squares=False)
+        steps.append(np.sum((leg_lengths(freehex, result.poses) - freehex.offsets - readings) ** 2, axis=1))
+    costs = np.array(steps)
+    rejected = costs[1:] >= costs[:-1]  # no cost change: the step was rejected
+    assert rejected[:, bad].any(axis=0).all()
+    failed = np.argmax(rejected, axis=0) + 2
+    quick = forward_kinematics(freehex, readings, poses, max_iterations=20, least_squares=False, give_up=100)
+    np.testing.assert_array_equal(quick.status[bad], FKStatus.ITERATION_LIMIT)
+    np.testing.assert_array_equal(quick.iterations[bad], failed[bad])
+    np.testing.assert_array_equal(quick.poses[~bad], forward_kinematics(
+        freehex, readings[~bad], poses[~bad], max_iterations=20, least_squares=False).poses)

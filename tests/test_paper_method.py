@@ -237,6 +237,29 @@ def test_giving_up_stagnating_poses_leaves_near_fits_bit_for_bit(freehex, freehe
     np.testing.assert_array_equal(given.history, plain.history)
 
 
+def test_trial_start_poses_are_the_fk_poses_to_first_order(freehex_start, freehex_paper_data, rng):
+    """The start of a trial's FK (:meth:`paper._Point.predicted_poses`) against FK at the trial's parameters:
+    its error falls with the square of the step (a quarter for half of it), far below how far the poses move."""
+    from hexcal.calibration import paper
+
+    free = freehex_start.layout.indices(["base", "platform"])
+    problem = CalibrationProblem(freehex_start, freehex_paper_data, free, row_sigmas(freehex_start), method="paper")
+    start = paper._point(problem, pack(freehex_start), np.zeros((freehex_paper_data.count, 6)))
+    point = paper._linearized(problem, start, "implicit")
+    direction = rng.normal(size=free.size)
+    errors, moves = [], []
+    for length in (2.0, 1.0):  # mm, every joint coordinate
+        change = length * direction / np.abs(direction).max()
+        parameters = point.parameters.copy()
+        parameters[free] += change
+        exact = forward_kinematics(problem.geometry(parameters), freehex_paper_data.encoders, point.poses)
+        assert exact.all_converged
+        errors.append(np.abs(point.predicted_poses(change) - exact.poses).max())
+        moves.append(np.abs(point.poses - exact.poses).max())
+    assert errors[0] < 0.02 * moves[0]
+    assert 0.15 < errors[1] / errors[0] < 0.35
+
+
 def test_a_far_start_gives_up_poses_and_fails_as_without(freehex, freehex_paper_data, monkeypatch):
     """200 mm off (the multistart's displacement), FK gives up poses in the trials; the fit still fails."""
     from hexcal.calibration import paper

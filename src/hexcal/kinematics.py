@@ -327,8 +327,9 @@ _MAX_DAMPING = 1e12
 #: iterations are left. Newton on reachable lengths gains orders of magnitude in as many steps.
 _STALL_STEPS = 5
 _STALL_GAIN = 0.01
-#: A pose whose largest leg error is not at least halved over the ``give_up`` iterations of a check, and still
-#: above this many tolerances, is given up (ITERATION_LIMIT) when the caller asks (``give_up``).
+#: A pose whose largest leg error is not at least halved over the ``give_up`` iterations of a check, or whose
+#: step fails to lower its cost, while still above this many tolerances, is given up (ITERATION_LIMIT) when the
+#: caller asks (``give_up``).
 _GIVE_UP_FLOOR = 1e3
 #: In a batch of :data:`BATCHED_SOLVE` poses or more, a pose whose Newton step takes its largest leg error
 #: below this fraction of the robot's size is at rounding level (where a quadratically converging step
@@ -703,8 +704,9 @@ def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarra
     goes on towards its least-squares pose while iterations are left, or, without ``least_squares``,
     stops there. ``on_solved``, where given, is called with the indices (m,) and final poses (6, m) of
     the poses that converge as they leave (not those that converge on the last iteration). With
-    ``give_up``, a pose whose largest leg error has not been halved over the last ``give_up`` iterations
-    (checked every ``give_up`` iterations) while still above :data:`_GIVE_UP_FLOOR` tolerances stops
+    ``give_up``, a pose whose step fails to lower its cost, or whose largest leg error has not been halved
+    over the last ``give_up`` iterations (checked every ``give_up`` iterations), while still above
+    :data:`_GIVE_UP_FLOOR` tolerances stops
     with ITERATION_LIMIT at fewer than ``max_iterations`` iterations (no singular test).
 
     Returns
@@ -769,10 +771,14 @@ def _solve_batch(equations: _LegEquations, targets: np.ndarray, poses: np.ndarra
         np.copyto(work.window_cost, work.cost, where=checked)
         limited = ~within & ((work.damping >= _MAX_DAMPING) | (work.creeping & (not least_squares)))
         stagnant = np.zeros_like(within)
-        if give_up is not None and done % give_up == 0:
-            stagnant = ~within & ~limited & (work.largest > 0.5 * work.checked_largest) & (
-                work.largest > _GIVE_UP_FLOOR * tolerance)
-            work.checked_largest = work.largest.copy()
+        if give_up is not None:
+            # a rejected step far from the lengths: the damping that follows takes several iterations to
+            # find a step that lowers the cost, and Newton's convergence is lost with it
+            stagnant = ~better & ~within & ~limited & (work.largest > _GIVE_UP_FLOOR * tolerance)
+            if done % give_up == 0:
+                stagnant |= ~within & ~limited & (work.largest > 0.5 * work.checked_largest) & (
+                    work.largest > _GIVE_UP_FLOOR * tolerance)
+                work.checked_largest = work.largest.copy()
         # a pose this step took within the tolerance is polished next with the factors of this step, and
         # one it took near enough goes on with them (see above); one that has none (solved by LAPACK) and
         # is at rounding level already has converged without a polish
@@ -985,11 +991,13 @@ def forward_kinematics(geometry: Geometry, readings, initial=None, *, sequence: 
         iteration are not reported. A caller that can tell from these that the result is of no use
         raises an exception of its own, which stops the solve and propagates.
     give_up : int, optional
-        Stop a pose whose largest leg error has not been halved over the last ``give_up`` iterations
-        while above ``1000 * tolerance``, checked every ``give_up`` iterations: its status is then
-        ITERATION_LIMIT with fewer than ``max_iterations`` iterations (a pose that reaches the limit has
-        exactly that many). Some such poses would still converge; for a caller that can tell when the
-        poses given up do not matter (the paper method's rejected trial steps). Default: none.
+        Stop a pose whose step fails to lower its cost, or whose largest leg error has not been halved
+        over the last ``give_up`` iterations (checked every ``give_up`` iterations), while above
+        ``1000 * tolerance``: its status is then ITERATION_LIMIT with fewer than ``max_iterations``
+        iterations (a pose that reaches the limit has exactly that many). Some such poses would still
+        converge (after the damping that a failed step raises has found a step that lowers the cost);
+        for a caller that can tell when the poses given up do not matter (the paper method's trial
+        steps). Default: none.
 
     Returns
     -------

@@ -3,7 +3,8 @@
 Each iteration of Fig. 3:
 
 1. forward kinematics (Fig. 2) of every pose from its encoder readings with the current parameters
-   ``p``, warm-started from the previous iteration's poses;
+   ``p``, warm-started from the previous iteration's poses (moved by the step to first order,
+   ``dq = -S^{-1} dg/dp dp``, see below);
 2. the predicted readings ``rho_jk`` (Eq. 3.1) and the errors ``e_jk = r_jk - rho_jk`` (Eq. 3.2);
 3. the calibration matrix ``C = d rho / d p`` (Eqs. 3.3-3.16);
 4. the correction ``dp = C^+ e`` (least squares, pseudo-inverse), ``p <- p + dp``;
@@ -82,14 +83,20 @@ _HALVINGS = 10
 _ROUNDING_COST = 1e-6
 
 
-def _implicit_matrix(evaluation: Evaluation) -> np.ndarray:
-    """``dh/dp - B S^{-1} dg/dp`` on the non-limb rows of an evaluation at FK poses, (n, r, c)."""
+def _pose_sensitivity(evaluation: Evaluation) -> np.ndarray:
+    """``S^{-1} dg/dp = -dq/dp`` (n, 6, c) of an evaluation at FK poses: how the poses follow the parameters."""
     leg = evaluation.pose_jacobian[:, :LIMBS]                      # S, Eq. 2.4
     limb_parameters = evaluation.parameter_jacobian[:, :LIMBS]     # dg/dp = -M (Eq. 3.10)
     try:
-        pose_sensitivity = np.linalg.solve(leg, limb_parameters)  # -dq/dp
+        return np.linalg.solve(leg, limb_parameters)
     except np.linalg.LinAlgError:  # an S exactly singular at a pose FK accepted: least squares there
-        pose_sensitivity = np.linalg.pinv(leg) @ limb_parameters
+        return np.linalg.pinv(leg) @ limb_parameters
+
+
+def _implicit_matrix(evaluation: Evaluation, pose_sensitivity: np.ndarray | None = None) -> np.ndarray:
+    """``dh/dp - B S^{-1} dg/dp`` on the non-limb rows of an evaluation at FK poses, (n, r, c)."""
+    if pose_sensitivity is None:
+        pose_sensitivity = _pose_sensitivity(evaluation)
     # Eq. 3.11 as the true derivative, C = dh/dp|_q + B dq/dp = N + B S^-1 M, which differs from the
     # printed one in two places: S here is Eq. 2.4's (rotational columns about H, like B of Eq. 3.4),
     # not Eq. 3.8's with (m_i - s_j); and N = +d rho / d(t_j, s_j) = [-v^T, v^T R], the opposite sign
@@ -237,10 +244,22 @@ class _Point:
     cost: float
     matrix: np.ndarray | None = None         # (n_ok, r, c) weighted C (:func:`_linearized`)
     pose_jacobian: np.ndarray | None = None  # (n_ok, m, 6) unweighted: S and B
+    pose_sensitivity: np.ndarray | None = None  # (n_ok, 6, c) -dq/dp (:func:`_pose_sensitivity`)
 
     @property
     def failures(self) -> int:
         return int(np.sum(~self.solved))
+
+    def predicted_poses(self, change: np.ndarray) -> np.ndarray:
+        """The poses (n, 6) to first order at the free parameters moved by ``change`` (c,), the start of a trial's FK.
+
+        ``q + dq/dp change`` at the solved poses (the others as they are): FK from there lands where it
+        would from ``q`` (the same solution), in fewer Newton iterations (from a far start's steps: 26%
+        fewer pose iterations on the reproduction's paper multistart).
+        """
+        poses = self.poses.copy()
+        poses[self.solved] -= self.pose_sensitivity @ change
+        return poses
 
     @cached_property
     def correction(self) -> tuple[np.ndarray, Spectrum]:
@@ -257,11 +276,15 @@ class _Point:
 #: 24, the paper-method tests unchanged).
 _FK_ITERATIONS = 20
 #: FK of a trial step with a cost bound gives up a pose whose leg error is not halved over this many
-#: iterations (:func:`~hexcal.kinematics.forward_kinematics`' ``give_up``; None: never), see :func:`_point`.
+#: iterations, or whose Newton step fails to lower its cost, far from the lengths
+#: (:func:`~hexcal.kinematics.forward_kinematics`' ``give_up``; None: never), see :func:`_point`.
 #: On 51 of the reproduction's paper-method far starts (the coincident one among them), alternated in one
 #: process: 0.76 of the CPU with 3 (0.91 with 5); the same one converged, bit for bit, the others fail
 #: still, 5 of them by the iteration limit instead of stalling (their paths differ: some poses given up
-#: would have converged late). Fits from the Table 2 start or 1 mm off give no pose up.
+#: would have converged late). Fits from the Table 2 start or 1 mm off give no pose up. Giving up at a failed
+#: step too, with the predicted trial starts (:meth:`_Point.predicted_poses`): 0.81 of the CPU on all 101 paper
+#: far starts (alternated in one process, load 5; FK loop iterations -22%, pose iterations -26%), the same
+#: one (the coincident start) converged, within 3e-12 mm; the others fail still, by other paths.
 _FK_GIVE_UP: int | None = 3
 
 
@@ -361,11 +384,13 @@ def _linearized(problem: CalibrationProblem, point: _Point, jacobian: str) -> _P
     rows = np.flatnonzero(point.solved)
     subset = problem.data.subset(rows)
     evaluation = evaluate(geometry, point.poses[rows], subset, problem.columns, session=problem.session[rows])
+    sensitivity = _pose_sensitivity(evaluation)
     if jacobian == "implicit":
-        matrix = _implicit_matrix(evaluation)
+        matrix = _implicit_matrix(evaluation, sensitivity)
     else:
         matrix = published_calibration_matrix(geometry, point.poses[rows], subset, problem.free_indices)
-    return replace(point, matrix=matrix * point.row_weights[..., None], pose_jacobian=evaluation.pose_jacobian)
+    return replace(point, matrix=matrix * point.row_weights[..., None], pose_jacobian=evaluation.pose_jacobian,
+                   pose_sensitivity=sensitivity)
 
 
 def _breaks_fk(trial: _Point, current: _Point) -> bool:
@@ -500,7 +525,8 @@ def solve_paper(problem: CalibrationProblem, initial: Geometry, initial_poses: n
             parameters[free_indices] += factor * step
             # the cost is watched while FK runs once a trial of this step was rejected: a first trial is
             # accepted as a rule near the solution, where watching it would cost ~10% and save nothing
-            trial = _point(problem, parameters, current.poses, bound if halving < _HALVINGS else None,
+            trial = _point(problem, parameters, current.predicted_poses(factor * step),
+                           bound if halving < _HALVINGS else None,
                            watch=halving > 0)
             if _acceptable(trial, current):
                 break
