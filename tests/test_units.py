@@ -174,3 +174,4 @@ def test_command_line_exits_2_with_one_line(tmp_path, freehex_case, capsys):
         error = capsys.readouterr().err.strip()
         assert error.count("\n") == 0 and "look like m (median 0." in error and "geometry is in mm" in error, error
     assert sorted(p.name for p in tmp_path.iterdir()) == ["freehex.toml", "metres.csv"]
+

@@ -7,6 +7,7 @@ and the reading. :func:`hexcal.calibrate` logs the information and warnings and 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -78,6 +79,18 @@ def diagnose(geometry: Geometry, data: Measurements) -> list[Finding]:
     return findings
 
 
+@functools.cache
+def _mixing(columns: int) -> np.ndarray:
+    """Odd 64-bit multipliers, one per column, that mix a row's bits into :func:`_repeated_rows`' key.
+
+    The same for every call (a generator seeded 0), made once per column count: a fresh generator costs
+    more than the key of the paper's 241 rows.
+    """
+    mixing = np.random.default_rng(0).integers(1, 2**63, size=columns, dtype=np.uint64) | np.uint64(1)
+    mixing.flags.writeable = False
+    return mixing
+
+
 def _repeated_rows(values: np.ndarray) -> tuple[np.ndarray, int]:
     """The first row of each group of equal rows of ``values`` (NaN equal to NaN), and the largest group.
 
@@ -89,8 +102,7 @@ def _repeated_rows(values: np.ndarray) -> tuple[np.ndarray, int]:
         return np.zeros(0, dtype=int), 0
     # NaN as inf and -0 as +0: the rows compare equal exactly when their bits do
     filled = np.ascontiguousarray(np.where(np.isnan(values), np.inf, values) + 0.0)
-    mixing = np.random.default_rng(0).integers(1, 2**63, size=filled.shape[1], dtype=np.uint64) | np.uint64(1)
-    key = np.sum(filled.view(np.uint64) * mixing, axis=1, dtype=np.uint64)  # modulo 2^64
+    key = np.sum(filled.view(np.uint64) * _mixing(filled.shape[1]), axis=1, dtype=np.uint64)  # modulo 2^64
     ordered = np.sort(key)
     shared = ordered[np.flatnonzero(ordered[1:] == ordered[:-1])]
     candidates = np.flatnonzero(np.isin(key, shared))
@@ -125,16 +137,15 @@ def _duplicate_poses(data: Measurements) -> list[Finding]:
 
 
 def _outside_strokes(geometry: Geometry, data: Measurements) -> list[Finding]:
+    """A warning per encoder with readings outside its stroke (where the stroke is known)."""
+    low, high = geometry.strokes.T
+    outside = ((data.encoders < low) | (data.encoders > high)) & ~np.isnan(low)
     findings = []
-    for limb in range(6):
-        low, high = geometry.strokes[limb]
-        if np.isnan(low):
-            continue
-        readings = data.encoders[:, limb]
-        rows = np.flatnonzero((readings < low) | (readings > high))
-        if rows.size:
-            findings.append(Finding("warning", f"{where(data, rows)}: encoder l{limb + 1} reads "
-                                               f"{readings[rows[0]]:.6g}, outside its stroke [{low:g}, {high:g}]"))
+    for limb in np.flatnonzero(outside.any(axis=0)):
+        rows = np.flatnonzero(outside[:, limb])
+        findings.append(Finding("warning", f"{where(data, rows)}: encoder l{limb + 1} reads "
+                                           f"{data.encoders[rows[0], limb]:.6g}, outside its stroke "
+                                           f"[{low[limb]:g}, {high[limb]:g}]"))
     return findings
 
 

@@ -25,6 +25,7 @@ from .errors import DataError
 from .geometry import LENGTH_UNITS, Geometry
 from .kinematics import sensor_distances
 from .measurements import Measurements
+from .medians import column_medians, median
 from .model.trackers import tracker_readings
 
 __all__ = ["check_encoder_units", "check_units", "displacement_hints"]
@@ -105,13 +106,13 @@ def check_encoder_units(geometry: Geometry, encoders, source: str = "") -> None:
         return
     readings = encoders[:, limbs]
     legs = np.linalg.norm(geometry.platform_joints - geometry.base_joints, axis=1)[limbs]
-    median = float(np.median(readings))
+    typical = float(median(readings))
     offsets, scale = geometry.offsets[limbs], geometry.encoder_scale[limbs]
-    unit = _likely_unit(lambda factor: float(np.median(np.abs(offsets + scale * factor * readings) / legs)), geometry)
+    unit = _likely_unit(lambda factor: float(median(np.abs(offsets + scale * factor * readings) / legs)), geometry)
     if unit is None:
         unit = _stroke_unit(geometry, limbs, readings)
     if unit is not None:
-        _refuse(source, "limb readings", unit, median, "", geometry, f" (or the geometry to {unit})")
+        _refuse(source, "limb readings", unit, typical, "", geometry, f" (or the geometry to {unit})")
 
 
 def _stroke_unit(geometry: Geometry, limbs: np.ndarray, readings: np.ndarray) -> str | None:
@@ -124,12 +125,12 @@ def _stroke_unit(geometry: Geometry, limbs: np.ndarray, readings: np.ndarray) ->
     values = readings[:, known]
     middle, half = 0.5 * (low + high), 0.5 * (high - low)
     # how many half-strokes the median reading lies from the stroke's middle, scaled by each unit
-    distance = float(np.median(np.abs(np.median(values, axis=0) - middle) / half))
+    distance = float(median(np.abs(median(values, axis=0) - middle) / half))
     if distance <= NATURAL:
         return None
     for unit, millimetres in _DATA_UNITS.items():
         factor = millimetres / geometry.millimetres_per_unit
-        scaled = float(np.median(np.abs(np.median(values * factor, axis=0) - middle) / half))
+        scaled = float(median(np.abs(median(values * factor, axis=0) - middle) / half))
         if unit != geometry.units and scaled <= 1.0:
             return unit
     return None
@@ -139,8 +140,7 @@ def _sensor_ratios(geometry: Geometry, data: Measurements) -> tuple[np.ndarray, 
     """Distance sensors with readings: their indices, median readings, zero-pose lengths and the ratios of the two."""
     lengths = sensor_distances(geometry, np.zeros(6))
     with np.errstate(all="ignore"):
-        medians = np.array([np.nanmedian(column) if np.any(np.isfinite(column)) else np.nan
-                            for column in data.sensors.T]).reshape(-1)
+        medians = column_medians(data.sensors)
     chosen = np.flatnonzero((np.array(geometry.sensor_kinds) == "distance") & (lengths > 1e-9 * geometry.size)
                             & np.isfinite(medians))
     return chosen, medians[chosen], lengths[chosen], medians[chosen] / lengths[chosen]
@@ -161,7 +161,7 @@ def _tracker_ratio(geometry: Geometry, data: Measurements) -> tuple[float, float
     if not measured or not np.concatenate(measured).size:
         return float("nan"), float("nan")
     measured, expected = np.concatenate(measured), np.concatenate(expected)
-    return float(np.median(measured)), float(np.median(measured / expected))
+    return float(median(measured)), float(median(measured / expected))
 
 
 def check_units(geometry: Geometry, data: Measurements) -> None:
@@ -194,16 +194,16 @@ def check_units(geometry: Geometry, data: Measurements) -> None:
     check_encoder_units(geometry, data.encoders, data.source)
     chosen, medians, lengths, ratios = _sensor_ratios(geometry, data)
     if chosen.size:
-        unit = _likely_unit(_proportional(float(np.median(ratios))), geometry)
+        unit = _likely_unit(_proportional(float(median(ratios))), geometry)
         if unit is not None:
             _refuse(data.source, "sensor readings", unit, float(np.median(medians)),
                     f" where the sensors' lengths at the zero pose are about {np.median(lengths):.4g}",
                     geometry, ", or declare displacement sensors (LVDT, dial gauge, draw-wire) with "
                               "kind = \"displacement\" in their [[sensor]] table")
-    median, ratio = _tracker_ratio(geometry, data)
+    typical, ratio = _tracker_ratio(geometry, data)
     unit = _likely_unit(_proportional(ratio), geometry)
     if unit is not None:
-        _refuse(data.source, "tracker positions", unit, median, "", geometry)
+        _refuse(data.source, "tracker positions", unit, typical, "", geometry)
 
 
 def displacement_hints(geometry: Geometry, data: Measurements) -> list[str]:

@@ -27,6 +27,7 @@ from ..errors import DataError, UsageError
 from ..geometry import Geometry, unpack
 from ..kinematics import sensor_distances
 from ..measurements import Measurements, as_sessions, require_readings
+from ..medians import column_medians
 from ..model.evaluation import evaluate, stack_sessions
 from ..model.rows import RowLayout
 from ..model.sessions import LIMB_GROUPS, as_starts, session_starts
@@ -406,7 +407,7 @@ def _zeros_from_readings(start: Geometry, data: Measurements, poses: np.ndarray,
     sensors = start.displacement_sensors[free]
     with np.errstate(all="ignore"):
         differences = sensor_distances(start, poses)[:, sensors] - data.sensors[:, sensors]
-        found = np.array([np.nanmedian(d) if np.isfinite(d).any() else np.nan for d in differences.T])
+        found = column_medians(differences)
     zeros = start.sensor_zeros.copy()
     zeros[sensors] = np.where(np.isfinite(found), found, zeros[sensors])
     return start.replace(sensor_zeros=zeros)

@@ -24,6 +24,7 @@ import numpy as np
 
 from ..geometry import Geometry
 from ..measurements import Measurements
+from ..medians import median
 from .variance import replicate_sets
 
 #: A drift is named when its slope is this many standard errors from zero: pure noise gives |t| below
@@ -105,7 +106,7 @@ def _drift(readings: np.ndarray, order: np.ndarray, sets: np.ndarray) -> tuple[f
     rows = np.flatnonzero((sets >= 0) & np.isfinite(readings))
     members = np.unique(sets[rows], return_inverse=True)[1]
     deviations = _within(members, readings[rows])
-    robust = 1.4826 * float(np.median(np.abs(deviations))) if rows.size else 0.0
+    robust = 1.4826 * float(median(np.abs(deviations))) if rows.size else 0.0
     wild = np.unique(members[np.abs(deviations) > GROSS * robust]) if robust > 0 else np.zeros(0, int)
     if wild.size:  # numbered again without them (else the numbering stands: 24,100 poses, a sort saved)
         rows = rows[~np.isin(members, wild)]

@@ -30,6 +30,7 @@ from threadpoolctl import threadpool_limits
 from ..geometry import Geometry, pack, unpack
 from ..kinematics import point_distances
 from ..measurements import Measurements
+from ..medians import median
 from ..model.evaluation import length_equivalents
 from ..model.sessions import SessionGeometry
 
@@ -64,7 +65,7 @@ def _reference_row(data: Measurements) -> int | None:
     complete = np.flatnonzero(np.all(np.isfinite(data.sensors), axis=1) & np.all(np.isfinite(data.encoders), axis=1))
     if complete.size == 0:
         return None
-    spread = np.abs(data.encoders[complete] - np.median(data.encoders[complete], axis=0))
+    spread = np.abs(data.encoders[complete] - median(data.encoders[complete], axis=0))
     return int(complete[np.argmin(np.sum(spread**2, axis=1))])
 
 

@@ -15,6 +15,7 @@ import numpy as np
 from ..diagnostics import ENCODER_NAMES, SHOWN
 from ..geometry import Geometry
 from ..measurements import Measurements
+from ..medians import column_medians, median
 from ..model.evaluation import evaluate
 from ..model.rows import RowLayout
 from .ml import refine_poses
@@ -97,12 +98,12 @@ def gross_readings(geometry: Geometry, data: Measurements, poses: np.ndarray, si
             block = first[rows]
             read = np.isfinite(block).any(axis=0)  # columns with a reading
             middle = np.zeros(kinds.size)
-            middle[read] = np.nanmedian(block[:, read], axis=0)
+            middle[read] = column_medians(block[:, read])
             spread = np.ones(kinds.size)
             for kind in set(kinds):
                 values = np.abs(block[:, kinds == kind] - middle[kinds == kind])
                 values = values[np.isfinite(values)]
-                spread[kinds == kind] = 1.4826 * np.median(values) if values.size else np.inf
+                spread[kinds == kind] = 1.4826 * median(values) if values.size else np.inf
             centre[rows], scale[rows] = middle, np.maximum(spread, sigmas)  # at least the rows' noise
         normalized = np.abs(first - centre) / scale
     valid = np.isfinite(first)
@@ -200,7 +201,7 @@ def kind_spreads(normalized: np.ndarray, kinds) -> np.ndarray:
         block = normalized[:, kinds == kind]
         finite = block[np.isfinite(block)]
         if finite.size:
-            spreads[kinds == kind] = max(1.0, 1.4826 * float(np.median(np.abs(finite))))
+            spreads[kinds == kind] = max(1.0, 1.4826 * float(median(np.abs(finite))))
     return spreads
 
 

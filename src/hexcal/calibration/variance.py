@@ -59,6 +59,7 @@ import numpy as np
 from ..errors import UsageError
 from ..geometry import LIMBS, Geometry
 from ..measurements import Measurements
+from ..medians import median
 from ..model.evaluation import (
     DEFAULT_ORIENTATION_SIGMA,
     DEFAULT_SIGMA_MM,
@@ -407,8 +408,8 @@ def replicate_sets(encoders: np.ndarray) -> np.ndarray:
     # replicates of different poses
     low, high = np.percentile(encoders, [1, 99], axis=0)
     inside = (encoders >= 2 * low - high) & (encoders <= 2 * high - low)
-    lowest = np.array([column[keep].min() for column, keep in zip(encoders.T, inside.T, strict=True)])
-    spread = float(max(np.ptp(column[keep]) for column, keep in zip(encoders.T, inside.T, strict=True)))
+    lowest = np.where(inside, encoders, np.inf).min(axis=0)
+    spread = float(np.max(np.where(inside, encoders, -np.inf).max(axis=0) - lowest))
     if spread == 0:
         return sets
     scaled = (encoders - lowest) / (REPLICATE_TOLERANCE * spread)
@@ -426,7 +427,7 @@ def replicate_sets(encoders: np.ndarray) -> np.ndarray:
     candidate = (np.cumsum(shared) - 1)[component[repeated]]  # the shared cells numbered in their order
     spreads = _set_spreads(scaled[repeated], candidate)
     limit = REPLICATE_SPREAD
-    typical = float(np.median(spreads))
+    typical = float(median(spreads))
     if spreads.size >= REPLICATE_CONSENSUS and typical < REPLICATE_TYPICAL:
         limit = max(limit, REPLICATE_FACTOR * typical)
     kept = spreads <= limit
@@ -480,7 +481,7 @@ def _pooled_std(values: np.ndarray, sets: np.ndarray) -> tuple[float, int]:
     values, sets = values[member], sets[member]
     present = np.isfinite(values)
     filled = np.where(present, values, 0.0)
-    count = len(np.unique(sets)) if sets.size else 0
+    count = int(sets.max()) + 1 if sets.size else 0  # sets 0, 1, ...: one without members adds nothing
     total, freedom = 0.0, 0
     for column, known in zip(filled.T, present.T, strict=True):
         counts = np.bincount(sets, weights=known, minlength=count)
@@ -886,7 +887,7 @@ def settle(model: NoiseModel, state, weights: np.ndarray, refit, assess, units: 
             for group in model.estimated:
                 updated[group.rows] = model.group_floor(group)
         ratio = updated / sigmas
-        common = float(np.median(ratio))
+        common = float(median(ratio))
         # per row: the share a sigma may still change by and count as settled
         settled = np.full_like(ratio, SETTLED)
         for group in model.estimated:

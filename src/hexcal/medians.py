@@ -1,0 +1,81 @@
+"""Medians as numpy gives them, to the bit, at a fraction of ``numpy.median``'s cost per call.
+
+The checks around a calibration (units, gross readings, drift, replicates, outliers) take some 25
+medians of a few hundred values each; ``numpy.median`` spends 20-40 µs a call on its generality, and
+``numpy.nanmedian`` takes a masked-array path below 600 rows (0.18 ms for 241 rows of 3 columns).
+:func:`median` partitions once for the one or two middle order statistics and averages them as
+``numpy.median`` does (their sum from 0.0, halved when there are two); :func:`column_medians` leaves out
+the NaN of each column as ``numpy.nanmedian`` does.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["column_medians", "median"]
+
+
+def median(values, axis: int | None = None):
+    """``numpy.median(values, axis)``, the same numbers to the bit (NaN where a NaN is among the values).
+
+    Parameters
+    ----------
+    values : array_like
+        Floats.
+    axis : int, optional
+        The axis to take the median along; None: of all the values.
+
+    Returns
+    -------
+    numpy.float64 or numpy.ndarray
+        A scalar with ``axis`` None, else ``values``' shape without ``axis``.
+
+    Examples
+    --------
+    >>> median([3.0, 1.0, 2.0, 10.0])
+    np.float64(2.5)
+    >>> median(np.array([[1.0, np.nan], [3.0, 4.0], [2.0, 5.0]]), axis=0)
+    array([ 2., nan])
+    """
+    values = np.asarray(values, dtype=float)
+    if axis is None:
+        values, axis = values.reshape(-1), 0
+    count = values.shape[axis]
+    if count == 0:
+        return np.median(values, axis=axis)  # numpy's NaN and its warning
+    middle, even = count // 2, count % 2 == 0
+    ordered = np.partition(values, [middle - 1, middle] if even else middle, axis=axis)
+    # numpy's mean of them: a sum from 0.0 (which turns a -0.0 to 0.0), halved when there are two
+    result = np.take(ordered, middle, axis=axis) + 0.0
+    if even:
+        result = (np.take(ordered, middle - 1, axis=axis) + result) / 2.0
+    return np.where(np.isnan(values).any(axis=axis), np.nan, result)[()]
+
+
+def column_medians(values: np.ndarray) -> np.ndarray:
+    """The median of each column over its entries that are not NaN (NaN for a column of NaN only).
+
+    What ``numpy.nanmedian(values, axis=0)`` gives, to the bit, without its warning for a column of
+    NaN only: the columns without NaN (most) in one :func:`median`, the others one at a time.
+
+    Parameters
+    ----------
+    values : numpy.ndarray, shape (n, k)
+
+    Returns
+    -------
+    numpy.ndarray, shape (k,)
+
+    Examples
+    --------
+    >>> column_medians(np.array([[1.0, np.nan, np.nan], [2.0, 5.0, np.nan], [4.0, 7.0, np.nan]]))
+    array([ 2.,  6., nan])
+    """
+    missing = np.isnan(values)
+    complete = ~missing.any(axis=0) & (len(values) > 0)
+    medians = np.full(values.shape[1], np.nan)
+    if complete.any():
+        medians[complete] = median(values[:, complete], axis=0)
+    for column in np.flatnonzero(~complete & ~missing.all(axis=0)):
+        medians[column] = median(values[~missing[:, column], column])
+    return medians
