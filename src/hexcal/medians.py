@@ -38,18 +38,19 @@ def median(values, axis: int | None = None):
     array([ 2., nan])
     """
     values = np.asarray(values, dtype=float)
-    if axis is None:
-        values, axis = values.reshape(-1), 0
-    count = values.shape[axis]
+    # a contiguous copy with the axis last: partitioning along a strided axis costs several times more
+    ordered = (values.reshape(-1) if axis is None else np.moveaxis(values, axis, -1)).copy(order="C")
+    count = ordered.shape[-1]
     if count == 0:
         return np.median(values, axis=axis)  # numpy's NaN and its warning
     middle, even = count // 2, count % 2 == 0
-    ordered = np.partition(values, [middle - 1, middle] if even else middle, axis=axis)
-    # numpy's mean of them: a sum from 0.0 (which turns a -0.0 to 0.0), halved when there are two
-    result = np.take(ordered, middle, axis=axis) + 0.0
+    # the last place too, as numpy does: a NaN (sorted last) is there when there is one
+    ordered.partition([middle - 1, middle, count - 1] if even else [middle, count - 1])
+    # numpy's mean of the middle ones: a sum from 0.0 (which turns a -0.0 to 0.0), halved when there are two
+    result = ordered[..., middle] + 0.0
     if even:
-        result = (np.take(ordered, middle - 1, axis=axis) + result) / 2.0
-    return np.where(np.isnan(values).any(axis=axis), np.nan, result)[()]
+        result = (ordered[..., middle - 1] + result) / 2.0
+    return np.where(np.isnan(ordered[..., -1]), np.nan, result)[()]
 
 
 def column_medians(values: np.ndarray) -> np.ndarray:

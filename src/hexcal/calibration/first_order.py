@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from ..geometry import Geometry, pack, unpack
+from ..geometry import LIMBS, Geometry, pack, unpack
 from ..kinematics import point_distances
 from ..measurements import Measurements
 from ..medians import median
@@ -201,11 +201,11 @@ def response_mismatch(start: Geometry, data: Measurements, poses: np.ndarray) ->
     measured = None if reference is None else _influence_fit(start, data, reference, jointly=True)
     if measured is None or not np.all(np.isfinite(poses[reference])):
         return None
-    pose = poses[reference][None]
-    _, legs = _paired(start.platform_joints[None], start.base_joints[None], pose)
-    _, sensors = _paired(start.sensor_platform_points[None], start.sensor_base_points[None], pose)
+    # the limbs' and the sensors' pose Jacobians in one batch (the same numbers as one call each)
+    _, jacobian = _paired(np.concatenate([start.platform_joints, start.sensor_platform_points])[None],
+                          np.concatenate([start.base_joints, start.sensor_base_points])[None], poses[reference][None])
     with np.errstate(all="ignore"):
-        modelled = _modelled_influence(legs, sensors)[0]
+        modelled = _modelled_influence(jacobian[:, :LIMBS], jacobian[:, LIMBS:])[0]
     mismatch = float(np.sqrt(np.mean((modelled - measured[0]) ** 2) / np.mean(measured[0] ** 2)))
     return mismatch if np.isfinite(mismatch) else None
 
