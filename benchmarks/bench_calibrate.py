@@ -14,6 +14,11 @@ encoder and sensor reading; start: the paper's Table 2 estimate. Measured, each 
   on 18 and 36 parameters, the same data, the baseline in the same run (the ratio of issue 13);
 * ``ml`` with 36 parameters on 241, 2,410 and 24,100 poses (the sequence repeated, fresh noise).
 
+* for ``ml`` from the Table 2 start (36 parameters) and from 1 mm off (18 and 36): the CPU time spent
+  outside its iterations (:func:`hexcal.calibration.ml._fit_stages`, timed by a wrapper in this
+  process): the checks, the start's forward kinematics, the noise estimation and the result, which
+  issue 13's 1 mm ratio mostly waits on;
+
 * ``hexcal calibrate`` of the shipped example (``examples/freehex_start.toml``, ``freehex_paper.csv``, 36
   parameters) in a fresh interpreter, as a user runs it: imports, reading, calibration and writing.
 
@@ -42,7 +47,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from threadpoolctl import threadpool_limits
 
-from hexcal.calibration import calibrate
+from hexcal.calibration import calibrate, ml
 from hexcal.examples import example_geometry
 from hexcal.geometry import pack, unpack
 from hexcal.kinematics import forward_kinematics, sensor_distances
@@ -71,6 +76,35 @@ def median_seconds(function, repeats: int) -> tuple[float, float, object]:
         walls.append(time.perf_counter() - began)
         cpus.append(time.process_time() - began_cpu)
     return statistics.median(walls), statistics.median(cpus), value
+
+
+def fixed_seconds(start, data, groups: str, repeats: int) -> tuple[float, float]:
+    """Median CPU time of ``calibrate(start, data, free=groups)`` and of its part outside the ml iterations.
+
+    The iterations are every call of :func:`hexcal.calibration.ml._fit_stages` (each start's fit and
+    the re-fits with the estimated sigmas), timed by wrapping it for these runs.
+    """
+    inside = [0.0]
+    stages = ml._fit_stages
+
+    def timed(*args, **kwargs):
+        began = time.process_time()
+        try:
+            return stages(*args, **kwargs)
+        finally:
+            inside[0] += time.process_time() - began
+
+    totals, outside = [], []
+    ml._fit_stages = timed
+    try:
+        for _ in range(repeats):
+            inside[0], began = 0.0, time.process_time()
+            calibrate(start, data, free=groups)
+            totals.append(time.process_time() - began)
+            outside.append(totals[-1] - inside[0])
+    finally:
+        ml._fit_stages = stages
+    return statistics.median(totals), statistics.median(outside)
 
 
 def readings(truth, repeats: int, rng):
@@ -160,8 +194,10 @@ def main() -> None:
             rows.append((f"{method}{'' if result.converged else ' (NOT converged)'}", count, data.count,
                          seconds, cpu, result.iterations))
     near_ratios = {}
+    fixed = {"36 parameters, Table 2 start": fixed_seconds(start, data, "base,platform", args.repeats)}
     for count, groups in NEAR_GROUPS.items():
         near = perturb(truth, groups, 1.0, rng=np.random.default_rng(count))
+        fixed[f"{count} parameters, 1 mm off"] = fixed_seconds(near, data, groups, args.repeats)
         peer_seconds, peer_cpu, peer = median_seconds(lambda g=groups, s=near: naive_baseline(s, data, g),
                                                       max(1, args.repeats // 2))
         seconds, cpu, result = median_seconds(lambda g=groups, s=near: calibrate(s, data, free=g), args.repeats)
@@ -191,6 +227,9 @@ def main() -> None:
     print(f"baseline: {baseline.nfev} evaluations + {baseline.njev} finite-difference Jacobians "
           f"(iter column: FK passes), {baseline.message.lower()} largest parameter error vs truth {error:.3g} mm")
     print(f"hexcal calibrate of the shipped example (fresh interpreter, 36 parameters): {command:.2f} s wall, median")
+    print("ml outside its iterations (checks, start FK, noise estimation, result; CPU medians): "
+          + "; ".join(f"{case} {outside * 1000:.1f} of {total * 1000:.1f} ms"
+                      for case, (total, outside) in fixed.items()))
     if note:
         print(note)
     ml_241 = next(s for n, c, p, s, _, _ in rows if n.startswith("ml") and c == 36 and p == data.count)
