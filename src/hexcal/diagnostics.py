@@ -139,10 +139,12 @@ def _duplicate_poses(data: Measurements) -> list[Finding]:
 def _outside_strokes(geometry: Geometry, data: Measurements) -> list[Finding]:
     """A warning per encoder with readings outside its stroke (where the stroke is known)."""
     low, high = geometry.strokes.T
-    outside = ((data.encoders < low) | (data.encoders > high)) & ~np.isnan(low)
+    known = np.flatnonzero(~np.isnan(low))
+    readings = data.encoders[:, known]
+    outside = (readings < low[known]) | (readings > high[known])
     findings = []
-    for limb in np.flatnonzero(outside.any(axis=0)):
-        rows = np.flatnonzero(outside[:, limb])
+    for column in np.flatnonzero(outside.any(axis=0)):
+        limb, rows = known[column], np.flatnonzero(outside[:, column])
         findings.append(Finding("warning", f"{where(data, rows)}: encoder l{limb + 1} reads "
                                            f"{data.encoders[rows[0], limb]:.6g}, outside its stroke "
                                            f"[{low[limb]:g}, {high[limb]:g}]"))

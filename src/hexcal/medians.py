@@ -57,7 +57,7 @@ def column_medians(values: np.ndarray) -> np.ndarray:
     """The median of each column over its entries that are not NaN (NaN for a column of NaN only).
 
     What ``numpy.nanmedian(values, axis=0)`` gives, to the bit, without its warning for a column of
-    NaN only: the columns without NaN (most) in one :func:`median`, the others one at a time.
+    NaN only: every column in one :func:`median`, those with a NaN (few) again one at a time.
 
     Parameters
     ----------
@@ -72,11 +72,12 @@ def column_medians(values: np.ndarray) -> np.ndarray:
     >>> column_medians(np.array([[1.0, np.nan, np.nan], [2.0, 5.0, np.nan], [4.0, 7.0, np.nan]]))
     array([ 2.,  6., nan])
     """
-    missing = np.isnan(values)
-    complete = ~missing.any(axis=0) & (len(values) > 0)
-    medians = np.full(values.shape[1], np.nan)
-    if complete.any():
-        medians[complete] = median(values[:, complete], axis=0)
-    for column in np.flatnonzero(~complete & ~missing.all(axis=0)):
-        medians[column] = median(values[~missing[:, column], column])
+    if not len(values):
+        return np.full(values.shape[1], np.nan)
+    medians = median(values, axis=0)  # NaN where a column holds a NaN: those again without theirs
+    for column in np.flatnonzero(np.isnan(medians)):
+        readings = values[:, column]
+        readings = readings[~np.isnan(readings)]
+        if readings.size:
+            medians[column] = median(readings)
     return medians
