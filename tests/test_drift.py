@@ -49,6 +49,19 @@ def test_a_drifting_sensor_is_named_with_how_much_a_pose_read_again_reads_more(t
         assert measured == pytest.approx(rate * gap, abs=3 * measured / errors)  # within 3 standard errors
 
 
+def test_a_drift_is_found_from_the_replicates_that_were_read(truth):
+    """A fifth of the drifting sensor's readings missing: its drift from the others, the others' as before."""
+    data = drifted(simulate(truth, paper_sequence(truth), noise_encoder=1e-3, noise_sensor=1e-3, rng=1))
+    sensors = data.sensors.copy()
+    sensors[np.random.default_rng(3).random(data.count) < 0.2, 0] = np.nan  # bb1
+    notes = drift_notes(truth, dataclasses.replace(data, sensors=sensors))
+    assert [note.split()[0] for note in notes] == ["bb1", "bb3"]
+    assert notes[1] == drift_notes(truth, data)[1]  # bb3, read everywhere
+    measured = float(notes[0].split(" poses later reads ")[1].split(" mm")[0])
+    errors = float(notes[0].split(" mm more (")[1].split(" standard errors")[0])
+    assert measured == pytest.approx(RATE * 120, abs=3 * measured / errors)  # 120 poses apart, as above
+
+
 def test_a_sensor_drifting_down_reads_less_and_a_tracker_axis_is_named(truth):
     poses = paper_sequence(truth)
     tracked = truth.replace(trackers=(Tracker("lt", "point", np.zeros(6), [0.0, 0.0, 50.0], sigma=(1e-3,)),))

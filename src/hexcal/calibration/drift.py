@@ -76,9 +76,11 @@ def drift_notes(geometry: Geometry, data: Measurements, sets: np.ndarray | None 
             columns[f"{tracker.name}.{letter}"] = data.trackers[tracker.name][:, axis]
     order = np.arange(data.count, dtype=float)
     span = data.count - 1.0
+    replicated = np.flatnonzero(sets >= 0)
+    numbering = replicated, np.unique(sets[replicated], return_inverse=True)[1]  # of a column read everywhere
     notes = []
     for name, readings in columns.items():
-        found = _drift(readings, order, sets)
+        found = _drift(readings, order, sets, numbering)
         if found is None:
             continue
         slope, error, scatter = found
@@ -95,16 +97,22 @@ def drift_notes(geometry: Geometry, data: Measurements, sets: np.ndarray | None 
     return notes
 
 
-def _drift(readings: np.ndarray, order: np.ndarray, sets: np.ndarray) -> tuple[float, float, float] | None:
+def _drift(readings: np.ndarray, order: np.ndarray, sets: np.ndarray,
+           numbering: tuple[np.ndarray, np.ndarray]) -> tuple[float, float, float] | None:
     """``(slope, its standard error, the within-set scatter)`` of ``readings`` on ``order``, or None.
 
     The pooled within-set regression of the module docstring over the rows of ``sets`` >= 0 with a
     finite reading, leaving out the sets with a reading more than :data:`GROSS` robust sigmas off its
     set's mean (a wild reading, which the calibration leaves out too); None with fewer than
-    :data:`MINIMUM_FREEDOM` degrees of freedom or no spread in time.
+    :data:`MINIMUM_FREEDOM` degrees of freedom or no spread in time. ``numbering``: the rows of
+    ``sets`` >= 0 and their sets numbered 0, 1, ..., which a column with every reading finite takes as
+    they are (the numbering is one sort of the rows: 24,100 poses, 1 ms a column).
     """
-    rows = np.flatnonzero((sets >= 0) & np.isfinite(readings))
-    members = np.unique(sets[rows], return_inverse=True)[1]
+    rows, members = numbering
+    finite = np.isfinite(readings[rows])
+    if not finite.all():
+        rows = rows[finite]
+        members = np.unique(sets[rows], return_inverse=True)[1]
     deviations = _within(members, readings[rows])
     robust = 1.4826 * float(median(np.abs(deviations))) if rows.size else 0.0
     wild = np.unique(members[np.abs(deviations) > GROSS * robust]) if robust > 0 else np.zeros(0, int)
