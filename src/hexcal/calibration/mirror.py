@@ -94,7 +94,7 @@ def mirror_twin(geometry: Geometry, poses: np.ndarray, free) -> tuple[Geometry, 
     if reflected is None:
         return None
     twin, base_reflection, platform_reflection = reflected
-    return twin, _pose_vectors(*_twin_frames(poses, base_reflection, platform_reflection))
+    return twin, _pose_vectors(*_twin_frames(split_pose(poses), base_reflection, platform_reflection))
 
 
 def _reflected(geometry: Geometry, free):
@@ -130,11 +130,12 @@ def _reflected(geometry: Geometry, free):
     return unpack(geometry, full, checked=False), (base_matrix, base_shift), (platform_matrix, platform_shift)
 
 
-def _twin_frames(poses: np.ndarray, base_reflection, platform_reflection) -> tuple[np.ndarray, np.ndarray]:
+def _twin_frames(frames, base_reflection, platform_reflection) -> tuple[np.ndarray, np.ndarray]:
     """Positions (n, 3) and rotations (n, 3, 3) of the mirror twin's poses: the platform frame reflected, seen
-    from the reflected base."""
+    from the reflected base; ``frames`` are the solution's (:func:`~hexcal.rotation.split_pose` of its poses,
+    formed once for both images)."""
     (base_matrix, base_shift), (platform_matrix, platform_shift) = base_reflection, platform_reflection
-    position, rotation = split_pose(poses)
+    position, rotation = frames
     twin_rotation = base_matrix @ rotation @ platform_matrix
     twin_position = (position @ base_matrix.T + (rotation @ platform_shift) @ base_matrix.T + base_shift)
     return twin_position, twin_rotation
@@ -171,7 +172,8 @@ def nearer_twin(start: Geometry, geometry: Geometry, poses: np.ndarray, free):
     reflected = _reflected(geometry, free)
     if reflected is None:
         return geometry, poses, None
-    twin, frames, twin_frames = reflected[0], split_pose(poses), _twin_frames(poses, *reflected[1:])
+    frames = split_pose(poses)
+    twin, twin_frames = reflected[0], _twin_frames(frames, *reflected[1:])
     if not _distance_to(twin, start, free) < CLEARLY_NEARER * _distance_to(geometry, start, free):
         return geometry, poses, _images(geometry, frames, twin, twin_frames, flipped=False)
     return twin, _pose_vectors(*twin_frames), _images(twin, twin_frames, geometry, frames, flipped=True)
@@ -224,7 +226,8 @@ def describe_images(geometry: Geometry, poses: np.ndarray, free, flipped: bool =
     reflected = _reflected(geometry, free)
     if reflected is None:
         return None
-    return _images(geometry, split_pose(poses), reflected[0], _twin_frames(poses, *reflected[1:]), flipped)
+    frames = split_pose(poses)
+    return _images(geometry, frames, reflected[0], _twin_frames(frames, *reflected[1:]), flipped)
 
 
 def _images(geometry: Geometry, frames, twin: Geometry, twin_frames, flipped: bool) -> dict:
