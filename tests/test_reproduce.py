@@ -273,10 +273,15 @@ def test_reproduce_rejects_bad_arguments(tmp_path, capsys):
 
 @pytest.mark.parametrize("workers", ["1", "2"])
 def test_ctrl_c_stops_reproduce_at_once_and_writes_nothing(tmp_path, workers):
-    """SIGINT while the calibrations run: the queue is dropped, exit 130 within seconds, no output."""
+    """SIGINT while the calibrations run: the queue is dropped, exit 130 within seconds, no output.
+
+    The child takes Ctrl-C as a foreground command does, whatever the shell that started the tests
+    did: one that starts them in the background without job control ignores SIGINT, which its
+    children inherit (and Python then never raises KeyboardInterrupt)."""
     output = tmp_path / "out"
-    command = [sys.executable, "-c", "import sys; from hexcal.cli import main; sys.exit(main(sys.argv[1:]))",
-               "reproduce", "-o", str(output), "--workers", workers]
+    code = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            "from hexcal.cli import main; sys.exit(main(sys.argv[1:]))")
+    command = [sys.executable, "-c", code, "reproduce", "-o", str(output), "--workers", workers]
     process = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
     watchdog = threading.Timer(120, process.kill)
     watchdog.start()
