@@ -20,6 +20,8 @@ from hexcal.kinematics import (
     forward_kinematics,
     leg_jacobian,
     leg_lengths,
+    paired_distances,
+    point_distances,
     sensor_distances,
     sensor_jacobian,
 )
@@ -45,6 +47,21 @@ def test_jacobians_match_central_differences(freehex, large_hexapod, rng, jacobi
         scale = np.array([1.0] * 3 + [size] * 3)  # compare angular columns in length per radian
         error = np.max(np.abs((analytic - numeric) / scale)) / np.max(np.abs(analytic / scale))
         assert error < 1e-6, f"{geometry.name}: relative error {error:.2e}"
+
+
+def test_paired_distances_are_each_sets_distances_at_its_own_pose(freehex, rng):
+    """Row i of :func:`paired_distances` against :func:`point_distances` of set i at pose i alone."""
+    count = 5
+    platform = freehex.platform_joints + rng.normal(scale=20.0, size=(count, 6, 3))
+    base = freehex.base_joints + rng.normal(scale=20.0, size=(count, 6, 3))
+    poses = random_poses(freehex, count, rng)
+    distances, directions, jacobian, rotation = paired_distances(platform, base, poses, jacobian=True)
+    assert distances.shape == (count, 6) and jacobian.shape == (count, 6, 6) and rotation.shape == (count, 3, 3)
+    np.testing.assert_allclose(paired_distances(platform, base, poses), distances, rtol=0, atol=0)
+    for i in range(count):
+        alone = point_distances(platform[i], base[i], poses[i:i + 1], jacobian=True)
+        for mine, reference in zip((distances, directions, jacobian, rotation), alone, strict=True):
+            np.testing.assert_allclose(mine[i], reference[0], rtol=1e-12, atol=1e-12)
 
 
 def test_single_pose_shapes(freehex):

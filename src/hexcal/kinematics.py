@@ -43,6 +43,7 @@ __all__ = [
     "forward_kinematics",
     "leg_jacobian",
     "leg_lengths",
+    "paired_distances",
     "point_distances",
     "sensor_distances",
     "sensor_jacobian",
@@ -121,8 +122,18 @@ def _block_distances(platform_points: np.ndarray, base_points: np.ndarray, poses
     # Work on contiguous (n, k) arrays, one per vector component: one (3n, 3) @ (3, k) product instead
     # of n small ones, its rows in component order (numpy runs an operation on a strided (n, k) view
     # as n loops over k numbers; the Jacobian at 24,100 poses: 19 -> 16 ms)
-    rx, ry, rz = (np.swapaxes(rotation, 0, 1).reshape(3 * count, 3) @ platform_points.T).reshape(3, count, points)
-    vx, vy, vz = (poses[:, a, None] + rotated - base_points[None, :, a] for a, rotated in enumerate((rx, ry, rz)))
+    rotated = (np.swapaxes(rotation, 0, 1).reshape(3 * count, 3) @ platform_points.T).reshape(3, count, points)
+    return _rotated_distances(rotated, base_points.T[:, None, :], poses, rotation, jacobian)
+
+
+def _rotated_distances(rotated: np.ndarray, base: np.ndarray, poses: np.ndarray, rotation: np.ndarray,
+                       jacobian: bool):
+    """Distances (n, k) from the rotated platform points ``R p`` (3, n, k) and the base points (3, *) that
+    broadcast with them, at ``poses`` (n, 6) with ``rotation`` (n, 3, 3); with ``jacobian`` as
+    :func:`point_distances` returns them."""
+    count, points = rotated.shape[1:]
+    rx, ry, rz = rotated
+    vx, vy, vz = (poses[:, a, None] + rotated[a] - base[a] for a in range(3))
     distances = np.sqrt(vx * vx + vy * vy + vz * vz)
     if not jacobian:
         return distances
@@ -135,6 +146,38 @@ def _block_distances(platform_points: np.ndarray, base_points: np.ndarray, poses
     pose_jacobian[..., 3], pose_jacobian[..., 4], pose_jacobian[..., 5] = _angular_columns(
         ry * uz - rz * uy, rz * ux - rx * uz, rx * uy - ry * ux, poses[:, 3, None], poses[:, 4, None])
     return distances, directions, pose_jacobian, rotation
+
+
+def paired_distances(platform_points, base_points, poses, jacobian: bool = False):
+    """:func:`point_distances` with a set of points per pose: the distances of set ``i`` at pose ``i`` only.
+
+    Parameters
+    ----------
+    platform_points : array_like, shape (n, k, 3)
+        Points fixed to the platform, platform frame, a set per pose.
+    base_points : array_like, shape (n, k, 3)
+        Points fixed to the base, base frame, a set per pose.
+    poses : array_like, shape (n, 6)
+    jacobian : bool
+
+    Returns
+    -------
+    As :func:`point_distances` (distances (n, k) and, with ``jacobian``, directions (n, k, 3), pose
+    Jacobian (n, k, 6), rotations (n, 3, 3)); row ``i`` is :func:`point_distances` of set ``i`` at pose ``i``.
+
+    Examples
+    --------
+    >>> paired_distances([[[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]]], np.zeros((2, 1, 3)), np.zeros((2, 6)))
+    array([[1.],
+           [1.]])
+    """
+    platform_points = np.asarray(platform_points, dtype=float)
+    base_points = np.asarray(base_points, dtype=float)
+    poses = np.asarray(poses, dtype=float)
+    rotation = rotation_matrix(poses[:, 3:])
+    rotated = np.einsum("nab,nkb->ank", rotation, platform_points)
+    parts = _rotated_distances(rotated, np.moveaxis(base_points, -1, 0), poses, rotation, jacobian)
+    return (parts[0], parts[2][..., :3], parts[2], rotation) if jacobian else parts
 
 
 def _angular_columns(moment_x, moment_y, moment_z, alpha, beta):

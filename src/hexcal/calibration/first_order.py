@@ -28,7 +28,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from ..geometry import LIMBS, Geometry, pack, unpack
-from ..kinematics import point_distances
+from ..kinematics import paired_distances
 from ..measurements import Measurements
 from ..medians import median
 from ..model.evaluation import length_equivalents
@@ -161,12 +161,8 @@ def _paired(platform_points: np.ndarray, base_points: np.ndarray, poses: np.ndar
     distances : numpy.ndarray, shape (k, p)
     pose_jacobian : numpy.ndarray, shape (k, p, 6)
     """
-    count, per = platform_points.shape[:2]
-    distances, _, jacobian, _ = point_distances(platform_points.reshape(-1, 3), base_points.reshape(-1, 3), poses,
-                                                jacobian=True)
-    rows = np.arange(count)[:, None]
-    own = rows * per + np.arange(per)
-    return distances[rows, own], jacobian[rows, own]
+    distances, _, jacobian, _ = paired_distances(platform_points, base_points, poses, jacobian=True)
+    return distances, jacobian
 
 
 def _modelled_influence(legs: np.ndarray, sensors: np.ndarray) -> np.ndarray:
