@@ -86,15 +86,20 @@ def test_both_solvers_return_one_shape(freehex, freehex_start, rng, method):
     assert np.abs(fit.parameters[problem.free_indices] - freehex.base_joints.ravel()).max() < 0.05
 
 
+def _table2_fit(truth, start, noise_sensor, seed):
+    """The ml fit of 36 parameters from ``start`` to the paper sequence simulated on ``truth`` (1 µm encoder
+    noise, ``noise_sensor`` on the ball-bars), at 1 µm sigmas: ``(problem, start poses, their FK, fit)``."""
+    data = simulate(truth, paper_sequence(truth), noise_encoder=1e-3, noise_sensor=noise_sensor,
+                    rng=np.random.default_rng(seed))
+    problem = CalibrationProblem(start, data, start.layout.indices(["base", "platform"]), row_sigmas(start, 1e-3, 1e-3))
+    poses, fk = initial_poses(start, data)
+    return problem, poses, fk, solve_ml(problem, start, poses, start_fk=fk)
+
+
 def test_a_refit_from_a_solution_takes_gauss_newton_steps_to_the_fresh_fit(freehex, freehex_start):
     """Other sigmas move the minimum a little: the refit from the old one reaches the new one in two steps
     (five with the damping of a fresh start, 1e-3, and its pose refinement passes)."""
-    data = simulate(freehex, paper_sequence(freehex), noise_encoder=1e-3, noise_sensor=1.2e-3,
-                    rng=np.random.default_rng(0))
-    problem = CalibrationProblem(freehex_start, data, freehex_start.layout.indices(["base", "platform"]),
-                                 row_sigmas(freehex_start, 1e-3, 1e-3))
-    poses, fk = initial_poses(freehex_start, data)
-    fit = solve_ml(problem, freehex_start, poses, start_fk=fk)
+    problem, poses, fk, fit = _table2_fit(freehex, freehex_start, noise_sensor=1.2e-3, seed=0)
     other = problem.with_sigmas(row_sigmas(freehex_start, 1e-3, 1.2e-3))
     refit = resume_ml(other, fit)
     fresh = solve_ml(other, freehex_start, poses, start_fk=fk)
@@ -109,12 +114,7 @@ def test_a_refit_from_a_solution_takes_gauss_newton_steps_to_the_fresh_fit(freeh
 
 def test_a_refit_runs_within_the_calibrations_budget(freehex, freehex_start):
     """``max_iterations`` is the whole calibration's budget: a refit continues the count and stops where it ends."""
-    data = simulate(freehex, paper_sequence(freehex), noise_encoder=1e-3, noise_sensor=1.2e-3,
-                    rng=np.random.default_rng(0))
-    problem = CalibrationProblem(freehex_start, data, freehex_start.layout.indices(["base", "platform"]),
-                                 row_sigmas(freehex_start, 1e-3, 1e-3))
-    poses, fk = initial_poses(freehex_start, data)
-    fit = solve_ml(problem, freehex_start, poses, start_fk=fk)
+    problem, _, _, fit = _table2_fit(freehex, freehex_start, noise_sensor=1.2e-3, seed=0)
     other = problem.with_sigmas(row_sigmas(freehex_start, 1e-3, 1.2e-3))
     spent = resume_ml(dataclasses.replace(other, max_iterations=fit.iterations), fit)
     assert spent.status == Status.ITERATION_LIMIT and spent.iterations == fit.iterations
@@ -129,12 +129,7 @@ def test_two_fits_at_one_cost_are_one_minimum_only_where_their_parameters_agree(
     stalled at the same cost but 3 std away (one joint coordinate moved by 3 of its std) is another
     minimum; 0.3 std away along the covariance (the coordinate moved by 0.3 std, the others following
     it), the same one. The std come from the covariance of the converged fit, not from the check."""
-    data = simulate(freehex, paper_sequence(freehex), noise_encoder=1e-3, noise_sensor=1e-3,
-                    rng=np.random.default_rng(3))
-    problem = CalibrationProblem(freehex_start, data, freehex_start.layout.indices(["base", "platform"]),
-                                 row_sigmas(freehex_start, 1e-3, 1e-3))
-    poses, fk = initial_poses(freehex_start, data)
-    fit = solve_ml(problem, freehex_start, poses, start_fk=fk)
+    problem, _, _, fit = _table2_fit(freehex, freehex_start, noise_sensor=1e-3, seed=3)
     assert fit.status is Status.CONVERGED
     covariances = covariance(fit.analysis[1])
     weakest = int(np.argmax(np.diag(covariances)))
