@@ -10,6 +10,7 @@ import logging
 import numpy as np
 import pytest
 
+from hexcal import calibration
 from hexcal.calibration import calibrate
 from hexcal.calibration.ml import _converging, _refined_poses, loss_weights, refine_poses
 from hexcal.errors import DataError
@@ -251,6 +252,30 @@ def test_the_iteration_budget_counts_every_start(freehex_data):
     assert tried == list(range(1, 13))  # progress counts over the starts too, not from 1 at each
     assert "over all starts" in result.message
 
+
+
+def test_calibrate_runs_without_numpys_huge_page_advice_and_restores_it(freehex_data):
+    """The advice costs a fresh process up to a second of page compaction at 24,100 poses (see
+    calibration._without_huge_page_advice): off while the fit runs, the caller's setting again after."""
+    switch = calibration._huge_page_advice()
+    if switch is None:
+        pytest.skip("this numpy has no huge-page advice switch")
+    seen = []
+
+    def progress(iteration, cost):
+        current = switch(False)
+        switch(current)
+        seen.append(current)
+
+    truth, data = freehex_data
+    before = switch(True)
+    try:
+        calibrate(truth, data, free="base", progress=progress)
+        after = switch(before)
+    finally:
+        switch(before)
+    assert seen and not any(seen)
+    assert after is True
 
 
 def test_restarts_stalling_near_one_wrong_minimum_are_not_reported_converged(freehex, caplog):

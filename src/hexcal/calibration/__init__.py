@@ -13,8 +13,10 @@ They share the measurement model (:mod:`~hexcal.model.evaluation`), the frame co
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import importlib
 import logging
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -76,6 +78,40 @@ def _check_counts(data: Measurements, free_count: int, method: str) -> None:
         unknowns = f"{free_count} parameters" + ("" if method == "paper" else f" + {6 * poses} pose coordinates")
         raise DataError(f"too few readings: {have} {what} for {needed} unknowns ({unknowns}, {poses} poses); "
                         "take more poses or free fewer parameters")
+
+
+@functools.cache
+def _huge_page_advice() -> Callable[[bool], bool] | None:
+    """numpy's switch of its huge-page advice (``_set_madvise_hugepage``: sets it, returns the previous), if any."""
+    for name in ("numpy._core.multiarray", "numpy.core.multiarray"):  # numpy 2, numpy 1
+        with contextlib.suppress(ImportError):
+            switch = getattr(importlib.import_module(name), "_set_madvise_hugepage", None)
+            if switch is not None:
+                return switch
+    return None
+
+
+@contextlib.contextmanager
+def _without_huge_page_advice():
+    """numpy's huge-page advice off for the calibration, as it was again after.
+
+    numpy advises the kernel to back every array of 4 MB or more with 2 MB pages (``madvise``); with
+    the kernel's common ``defrag = madvise``, the first touch of such memory then compacts memory to
+    find free 2 MB pages. The calibration's arrays are short-lived (a few dozen of 10-60 MB at 24,100
+    poses), so that paid for nothing: a fresh process spent 0.5-0.9 s of system time of a 1.2-2.2 s
+    24,100-pose calibration on it, and 0.07 s with the advice off (1.2-1.5 s in all); warm calls are as
+    fast either way (0.97 off/on). The switch is process-wide: a thread running other numpy code
+    meanwhile gets no advice either.
+    """
+    switch = _huge_page_advice()
+    if switch is None:
+        yield
+        return
+    before = switch(False)
+    try:
+        yield
+    finally:
+        switch(before)
 
 
 @functools.cache
@@ -305,7 +341,7 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
     # The products here are thin (one block of 6 + n_r rows per pose, a few dozen columns): multi-threaded
     # BLAS gains little on them and loses badly when the cores are busy (measured 25x slower for
     # J^T J at 24,100 poses with the other core loaded), e.g. when studies run calibrations in parallel.
-    with _threadpools().limit(limits=1, user_api="blas"):
+    with _threadpools().limit(limits=1, user_api="blas"), _without_huge_page_advice():
         poses, fk = start_poses(stacked, session)
         if not fk.all_converged:
             failed = np.flatnonzero(~fk.converged)
