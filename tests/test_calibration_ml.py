@@ -278,6 +278,20 @@ def test_calibrate_runs_without_numpys_huge_page_advice_and_restores_it(freehex_
     assert after is True
 
 
+def test_a_wrong_minimum_from_a_start_1000_mm_off_is_not_reported_converged(freehex):
+    """Every joint up to 1,000 mm off (1 µm noise, nothing stated): the best of the restarts today ends
+    245 mm off the truth, converged, its residuals 16 times the replicate scatter (the noise estimate, 8-10
+    times that scatter, makes it look good): below the 30 that a fit from a near start may reach, above
+    the 10 allowed from a start judged far off. Whatever a later change finds, a fit off the truth is not
+    a success."""
+    data = simulate(freehex, paper_sequence(freehex), noise_encoder=1e-3, noise_sensor=1e-3,
+                    rng=np.random.default_rng(0))
+    result = calibrate(perturb(freehex, "base,platform", 1000.0, rng=3), data, free="base,platform")
+    assert result.summary()["far_start"]
+    error = np.abs(result.geometry.base_joints - freehex.base_joints).max()
+    assert not (result.converged and error > 1.0), (error, result.message)
+
+
 def test_restarts_stalling_near_one_wrong_minimum_are_not_reported_converged(freehex, caplog):
     # hexcal reproduce --seed 1, multistart start 38 (every joint up to 200 mm off, 1 um noise), at the
     # default budget: today every start of the restart list ends in a wrong minimum, three of them stalled

@@ -415,6 +415,11 @@ def test_misfit_rule(pure_noise):
     assert misfit(model, estimate(20 * replicate, 0.002), evaluation, truth, confirmed=False) is None
     assert misfit(model, estimate(40 * replicate, 0.002), evaluation, truth, confirmed=True) is None
     assert misfit(model, estimate(40 * replicate, 0.002), evaluation, truth, confirmed=None) is None
+    # from a start judged far off, 10 times the noise unconfirmed is a wrong minimum already
+    far = misfit(model, estimate(20 * replicate, 0.002), evaluation, truth, confirmed=False, far=True)
+    assert far is not None and "from a start this far off" in far
+    assert misfit(model, estimate(5 * replicate, 0.002), evaluation, truth, confirmed=False, far=True) is None
+    assert misfit(model, estimate(20 * replicate, 0.002), evaluation, truth, confirmed=True, far=True) is None
     implausible = misfit(model, estimate(0.005, 0.02 * truth.size), evaluation, truth, confirmed=True)
     assert implausible is not None and "above any such instrument's noise" in implausible
     hinted = misfit(model, estimate(40 * replicate, 0.002), evaluation, truth, confirmed=False, hints=["look at bb2"])

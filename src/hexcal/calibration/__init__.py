@@ -316,7 +316,7 @@ def calibrate(geometry: Geometry | Sequence[Geometry], data: Measurements | Sequ
                                          None if equations is None else equations.precision,
                                          None if fit.analysis is None else fit.analysis[1], settled.pieces), work)
         verdict = misfit(noise, settled.estimate, final_evaluation, work,
-                         fit.confirmed if method == "ml" else None,
+                         fit.confirmed if method == "ml" else None, far=bool(fit.extra.get("far_start", False)),
                          hints=[*zeros, *drifts, *([gross_note(stacked, gross, work.units)] if gross else [])]
                          ) if fit.converged else None
         if verdict is not None:

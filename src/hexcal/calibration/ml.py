@@ -316,6 +316,7 @@ def solve_ml(problem: CalibrationProblem, initial: Geometry, initial_poses: np.n
         fit.message += (f" (started from {label}, start {number} of {attempts} tried: {why}; {spent} iterations "
                         "over all starts)")
     fit.extra["minimum_confirmed"] = fit.confirmed
+    fit.extra["far_start"] = far  # a misfit is judged more strictly from such a start (variance.misfit)
     return fit
 
 

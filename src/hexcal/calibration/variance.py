@@ -984,6 +984,12 @@ def _solver_analysis(state, evaluation: Evaluation, same_weights: bool) -> tuple
 #: A group whose residuals are more than this many times its reference sigma (the stated one, or the
 #: replicate scatter) makes the fit a misfit, unless another start reached the same minimum.
 MISFIT_RATIO = 30.0
+#: The same for a fit from a start the solver judged far off (its first-order starts went first): there
+#: residuals this many times the reference that no second start reproduces mark a wrong minimum, the level
+#: at which the ml solver itself takes a fit for one and tries another start (chi2/dof 100). Measured: joint
+#: play of 0.1-0.3 mm from starts 200 mm off, 1.04-1.24; a wrong minimum from a start 1,000 mm off that
+#: the noise estimate had made look good (its sigmas 8-10 times the replicate scatter), 15.9.
+FAR_MISFIT_RATIO = 10.0
 #: An estimated sigma above this fraction of the robot's size (lengths) is not an instrument's noise.
 IMPLAUSIBLE_LENGTH = 1e-2
 #: An estimated orientation sigma above this (radians, 1 degree) is not a tracker's noise.
@@ -1007,11 +1013,12 @@ def reference_sigmas(model: NoiseModel) -> dict[str, tuple[float, str]]:
 
 
 def misfit(model: NoiseModel, estimate: NoiseEstimate, evaluation: Evaluation, geometry: Geometry,
-           confirmed: bool | None, hints: Sequence[str] = ()) -> str | None:
+           confirmed: bool | None, hints: Sequence[str] = (), far: bool = False) -> str | None:
     """Why the final fit explains the readings far worse than the noise allows, or None.
 
     A misfit: a group's residual sigma (from :func:`variance_components`) more than
-    :data:`MISFIT_RATIO` times its reference (:func:`reference_sigmas`) while no second start reached
+    :data:`MISFIT_RATIO` times its reference (:func:`reference_sigmas`), :data:`FAR_MISFIT_RATIO` times
+    from a start judged far off (``far``), while no second start reached
     the same minimum (``confirmed`` False: a wrong local minimum is the likely cause; with one, the
     misfit is the model's or the data's, and a good fit of real data with unmodelled errors of a few
     tenths of a millimetre is not called one); or an estimated sigma that no instrument has (above
@@ -1032,15 +1039,19 @@ def misfit(model: NoiseModel, estimate: NoiseEstimate, evaluation: Evaluation, g
         which is then judged by plausibility alone.
     hints : sequence of str
         What else points at a cause (:func:`zero_notes`), added to the message.
+    far : bool
+        The solver judged the start far off (the ml method's first-order starts went first).
     """
     units = geometry.units
     problems = []
+    ratio = FAR_MISFIT_RATIO if far else MISFIT_RATIO
     for name, (reference, what) in reference_sigmas(model).items():
         sigma = estimate.sigmas.get(name, float("nan"))
-        if confirmed is False and sigma > MISFIT_RATIO * reference:
+        if confirmed is False and sigma > ratio * reference:
             group = next(g for g in model.groups if g.name == name)
             problems.append(f"the {name} residuals are {sigma / reference:.3g} times the {what} "
                             f"({_sigma_text(sigma, group, units)} against {_sigma_text(reference, group, units)})")
+    above_noise = bool(problems)
     for group in model.estimated:
         sigma = estimate.sigmas.get(group.name, float("nan"))
         limit = IMPLAUSIBLE_ANGLE if group.angular else IMPLAUSIBLE_LENGTH * geometry.size
@@ -1051,6 +1062,9 @@ def misfit(model: NoiseModel, estimate: NoiseEstimate, evaluation: Evaluation, g
         return None
     advice = ("a start estimate nearer the robot, or more iterations (--max-iterations)" if confirmed is False
               else "the model and the data (units, sensor kinds and zeros, which file holds which session)")
+    if far and above_noise:
+        problems.append(f"from a start this far off (its first-order start went first), residuals above "
+                        f"{FAR_MISFIT_RATIO:g} times the noise that no second start reaches mark a wrong minimum")
     return (f"misfit: {'; '.join(problems)}; largest residuals: {dominant_rows(evaluation, geometry)}; "
             + "".join(f"{hint}; " for hint in hints)
             + f"try {advice}, and check the stated sigmas ('auto' estimates them)")
