@@ -100,8 +100,9 @@ def _without_huge_page_advice():
     find free 2 MB pages. The calibration's arrays are short-lived (a few dozen of 10-60 MB at 24,100
     poses), so that paid for nothing: a fresh process spent 0.5-0.9 s of system time of a 1.2-2.2 s
     24,100-pose calibration on it, and 0.07 s with the advice off (1.2-1.5 s in all); warm calls are as
-    fast either way (0.97 off/on). The switch is process-wide: a thread running other numpy code
-    meanwhile gets no advice either.
+    fast either way (0.97 off/on). The switch is process-wide, as the BLAS thread limit is: a thread
+    running other numpy code meanwhile gets no advice either, and calibrations overlapping in threads
+    may leave it off after them (a matter of speed only: numpy's results do not depend on it).
     """
     switch = _huge_page_advice()
     if switch is None:
