@@ -176,8 +176,7 @@ def paired_distances(platform_points, base_points, poses, jacobian: bool = False
     poses = np.asarray(poses, dtype=float)
     rotation = rotation_matrix(poses[:, 3:])
     rotated = np.einsum("nab,nkb->ank", rotation, platform_points)
-    parts = _rotated_distances(rotated, np.moveaxis(base_points, -1, 0), poses, rotation, jacobian)
-    return (parts[0], parts[2][..., :3], parts[2], rotation) if jacobian else parts
+    return _rotated_distances(rotated, np.moveaxis(base_points, -1, 0), poses, rotation, jacobian)
 
 
 def _angular_columns(moment_x, moment_y, moment_z, alpha, beta):
